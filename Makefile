@@ -1,0 +1,63 @@
+# PMP-DRL build entry points. `make run` and `make test` install what they need on first use:
+# a project-local Python virtual environment with PyPI's torch 2.13.0 (the libtorch that
+# tch 0.26 links against). protoc comes from the protoc-bin-vendored crate.
+
+SHELL := /bin/bash
+PYTHON ?= python3
+VENV := $(CURDIR)/.venv
+TORCH_VERSION := 2.13.0
+VENV_STAMP := $(VENV)/.pmp-torch-$(TORCH_VERSION)
+PY_PACKAGES := torch==$(TORCH_VERSION) numpy pandas safetensors
+
+# .cargo/config.toml points tch at .venv/torch (a link to the wheel's package directory);
+# build.rs files embed its lib directory as an rpath, so nothing needs LD_LIBRARY_PATH.
+export PATH := $(VENV)/bin:$(PATH)
+export CARGO_TERM_COLOR ?= never
+
+CARGO ?= cargo
+RUN_DIR ?= runs/default
+
+.PHONY: all build release run test test-fast bench bench-parse fmt clippy clean venv
+
+all: build
+
+venv: $(VENV_STAMP)
+
+$(VENV_STAMP):
+	@echo "==> setting up $(VENV) with torch $(TORCH_VERSION) (first use only)"
+	$(PYTHON) -m venv $(VENV)
+	$(VENV)/bin/pip install --quiet --disable-pip-version-check $(PY_PACKAGES)
+	$(VENV)/bin/python -c "import torch; assert torch.__version__.startswith('$(TORCH_VERSION)'), torch.__version__"
+	ln -sfn "$$($(VENV)/bin/python -c 'import torch, os; print(os.path.dirname(torch.__file__))')" $(VENV)/torch
+	@touch $@
+
+build: $(VENV_STAMP)
+	$(CARGO) build --workspace --bins
+
+release: $(VENV_STAMP)
+	$(CARGO) build --release --bin pmp
+
+# The main job on the embedded default data.
+run: release
+	./target/release/pmp demo --out $(RUN_DIR)
+
+# The whole test suite.
+test: $(VENV_STAMP)
+	$(CARGO) build --workspace --bins
+	$(CARGO) test --workspace --no-fail-fast
+
+bench: $(VENV_STAMP)
+	$(CARGO) bench -p pmp-common
+
+# Parse + index of a full-density 15-minute window against pandas.read_csv, whole process.
+bench-parse: release
+	scripts/bench-parse.sh
+
+fmt:
+	$(CARGO) fmt --all
+
+clippy: $(VENV_STAMP)
+	$(CARGO) clippy --workspace --all-targets
+
+clean:
+	$(CARGO) clean

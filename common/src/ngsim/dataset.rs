@@ -1,0 +1,336 @@
+//! The indexed form of one NGSIM window: per-vehicle tracks and per-frame occupancy.
+//!
+//! Rows live in structure-of-arrays form, each vehicle's rows contiguous and in frame order,
+//! so a track is a slice. The frame index buckets every frame's vehicles by longitudinal
+//! position (bins of [`BIN_M`]); the candidates near `y` at frame `f` are one contiguous slice,
+//! found in constant time, so a neighbourhood query costs O(1) plus O(1) per candidate.
+
+use std::collections::HashMap;
+use std::path::PathBuf;
+
+use super::parse::{ParseReport, RawRow};
+use super::window::{Location, window_name};
+use crate::{Error, Result};
+
+/// Width of a longitudinal bin of the frame index, metres.
+pub const BIN_M: f32 = 10.0;
+
+/// One vehicle's recorded trajectory: rows `offset .. offset + len` of the dataset arrays.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Track {
+    /// NGSIM `Vehicle_ID`.
+    pub vehicle: u32,
+    /// Frame of the first row.
+    pub first_frame: u32,
+    /// Number of rows (frames), gap-free.
+    pub len: u32,
+    /// Index of the first row in the dataset arrays.
+    pub offset: u32,
+    /// Vehicle length, metres.
+    pub length: f32,
+    /// Vehicle width, metres.
+    pub width: f32,
+    /// `v_Class` (1 motorcycle, 2 car, 3 truck).
+    pub class: u8,
+}
+
+impl Track {
+    /// Frame after the last row.
+    pub fn end_frame(&self) -> u32 {
+        self.first_frame + self.len
+    }
+
+    /// Row index of `frame`, if the track covers it.
+    #[inline]
+    pub fn row(&self, frame: u32) -> Option<usize> {
+        if frame >= self.first_frame && frame < self.first_frame + self.len {
+            Some((self.offset + frame - self.first_frame) as usize)
+        } else {
+            None
+        }
+    }
+
+    /// The rows of this track as a range into the dataset arrays.
+    pub fn rows(&self) -> std::ops::Range<usize> {
+        self.offset as usize..(self.offset + self.len) as usize
+    }
+}
+
+/// A vehicle present in a frame, as stored in the frame index.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Occupant {
+    /// Lateral position, metres.
+    pub x: f32,
+    /// Longitudinal position, metres.
+    pub y: f32,
+    /// Index into [`Dataset::tracks`].
+    pub track: u32,
+    /// Row index into the dataset arrays.
+    pub row: u32,
+}
+
+/// One indexed 15-minute window (or part of one) of one site, in SI units.
+#[derive(Debug, Clone)]
+pub struct Dataset {
+    /// Window name, e.g. `us-101:0750-0805`.
+    pub name: String,
+    /// Site.
+    pub location: Location,
+    /// Window origin: epoch milliseconds of frame 0.
+    pub origin_ms: i64,
+    /// Files the rows came from.
+    pub sources: Vec<PathBuf>,
+    /// Tracks ordered by vehicle id.
+    pub tracks: Vec<Track>,
+    /// Lateral position per row, metres.
+    pub x: Vec<f32>,
+    /// Longitudinal position per row, metres.
+    pub y: Vec<f32>,
+    /// Recorded speed (`v_Vel`) per row, m/s.
+    pub speed: Vec<f32>,
+    /// Recorded acceleration (`v_Acc`) per row, m/s².
+    pub accel: Vec<f32>,
+    /// `Lane_ID` per row.
+    pub lane: Vec<u8>,
+    /// Track index per row.
+    pub track_of_row: Vec<u32>,
+    /// First frame with any vehicle.
+    pub first_frame: u32,
+    /// Number of frames from `first_frame` to the last frame with any vehicle.
+    pub frame_count: u32,
+    index: FrameIndex,
+    by_vehicle: HashMap<u32, u32>,
+}
+
+/// Per-frame occupancy bucketed by longitudinal position.
+#[derive(Debug, Clone, Default)]
+struct FrameIndex {
+    y_min: f32,
+    bins: u32,
+    /// `offsets[f * bins + b] .. offsets[f * bins + b + 1]` are the entries of frame
+    /// `first_frame + f`, bin `b`.
+    offsets: Vec<u32>,
+    entries: Vec<Occupant>,
+}
+
+impl Dataset {
+    /// Validates and indexes the rows of one window. `report` receives lenient-mode drops;
+    /// in strict mode a duplicate (vehicle, frame) or a frame gap is an error naming both lines.
+    pub fn from_rows(
+        location: Location,
+        origin_ms: i64,
+        mut rows: Vec<RawRow>,
+        report: &mut ParseReport,
+        lenient: bool,
+    ) -> Result<Dataset> {
+        let name = window_name(location, origin_ms);
+        rows.sort_by_key(|r| (u64::from(r.vehicle) << 32) | u64::from(r.frame));
+        let file_of = |r: &RawRow| report.files.get(usize::from(r.file)).cloned().unwrap_or_default();
+
+        // Duplicates and gaps, per vehicle.
+        let mut keep = vec![true; rows.len()];
+        let mut i = 0;
+        let mut dropped: Vec<(u32, u64)> = Vec::new();
+        let mut skipped: Vec<(PathBuf, u64, String)> = Vec::new();
+        while i < rows.len() {
+            let v = rows[i].vehicle;
+            let mut j = i;
+            let mut gap = false;
+            while j + 1 < rows.len() && rows[j + 1].vehicle == v {
+                let (a, b) = (&rows[j], &rows[j + 1]);
+                if b.frame == a.frame {
+                    let message = format!(
+                        "duplicate frame {} (lines {} and {})",
+                        a.frame, a.line, b.line
+                    );
+                    if !lenient {
+                        return Err(Error::Track { file: file_of(b), vehicle: v, message });
+                    }
+                    keep[j + 1] = false;
+                    skipped.push((file_of(b), u64::from(b.line), format!("vehicle {v}: {message}")));
+                    // Compare the next row with the kept one.
+                    rows.swap(j, j + 1);
+                    keep.swap(j, j + 1);
+                } else if b.frame != a.frame + 1 && keep[j] {
+                    let message = format!(
+                        "frame gap: frame {} (line {}) is followed by frame {} (line {})",
+                        a.frame, a.line, b.frame, b.line
+                    );
+                    if !lenient {
+                        return Err(Error::Track { file: file_of(b), vehicle: v, message });
+                    }
+                    gap = true;
+                }
+                j += 1;
+            }
+            if gap {
+                let n = (i..=j).filter(|&k| keep[k]).count() as u64;
+                for k in keep.iter_mut().take(j + 1).skip(i) {
+                    *k = false;
+                }
+                dropped.push((v, n));
+            }
+            i = j + 1;
+        }
+        for (file, line, reason) in skipped {
+            report.rows_skipped += 1;
+            if report.skipped.len() < super::parse::MAX_SKIP_DETAILS {
+                report.skipped.push(super::parse::Skipped { file, line, reason });
+            }
+        }
+        for (v, n) in dropped {
+            report.vehicles_dropped.push((name.clone(), v, n));
+        }
+
+        let kept: Vec<RawRow> =
+            rows.into_iter().zip(keep).filter_map(|(r, k)| k.then_some(r)).collect();
+        let n = kept.len();
+        if n > u32::MAX as usize {
+            return Err(Error::invalid("rows", "more than 2^32 rows in one window"));
+        }
+        let mut ds = Dataset {
+            name,
+            location,
+            origin_ms,
+            sources: report.files.clone(),
+            tracks: Vec::new(),
+            x: Vec::with_capacity(n),
+            y: Vec::with_capacity(n),
+            speed: Vec::with_capacity(n),
+            accel: Vec::with_capacity(n),
+            lane: Vec::with_capacity(n),
+            track_of_row: Vec::with_capacity(n),
+            first_frame: 0,
+            frame_count: 0,
+            index: FrameIndex::default(),
+            by_vehicle: HashMap::new(),
+        };
+        for r in &kept {
+            let new_track = ds.tracks.last().is_none_or(|t| t.vehicle != r.vehicle);
+            if new_track {
+                ds.tracks.push(Track {
+                    vehicle: r.vehicle,
+                    first_frame: r.frame,
+                    len: 0,
+                    offset: ds.x.len() as u32,
+                    length: r.length,
+                    width: r.width,
+                    class: r.class,
+                });
+            }
+            let t = ds.tracks.len() - 1;
+            ds.tracks[t].len += 1;
+            ds.x.push(r.x);
+            ds.y.push(r.y);
+            ds.speed.push(r.speed);
+            ds.accel.push(r.accel);
+            ds.lane.push(r.lane);
+            ds.track_of_row.push(t as u32);
+        }
+        ds.by_vehicle = ds.tracks.iter().enumerate().map(|(i, t)| (t.vehicle, i as u32)).collect();
+        ds.build_index();
+        Ok(ds)
+    }
+
+    fn build_index(&mut self) {
+        if self.tracks.is_empty() {
+            return;
+        }
+        let first = self.tracks.iter().map(|t| t.first_frame).min().unwrap_or(0);
+        let end = self.tracks.iter().map(|t| t.end_frame()).max().unwrap_or(0);
+        self.first_frame = first;
+        self.frame_count = end - first;
+        let (mut y_min, mut y_max) = (f32::INFINITY, f32::NEG_INFINITY);
+        for &y in &self.y {
+            y_min = y_min.min(y);
+            y_max = y_max.max(y);
+        }
+        let bins = (((y_max - y_min) / BIN_M).floor() as u32 + 1).max(1);
+        let cells = self.frame_count as usize * bins as usize;
+        let cell_of = |frame: u32, y: f32| -> usize {
+            (frame - first) as usize * bins as usize + ((y - y_min) / BIN_M) as usize
+        };
+        let mut counts = vec![0u32; cells + 1];
+        for t in &self.tracks {
+            for (k, row) in t.rows().enumerate() {
+                counts[cell_of(t.first_frame + k as u32, self.y[row]) + 1] += 1;
+            }
+        }
+        for c in 1..counts.len() {
+            counts[c] += counts[c - 1];
+        }
+        let mut fill = counts.clone();
+        let mut entries = vec![Occupant { x: 0.0, y: 0.0, track: 0, row: 0 }; self.x.len()];
+        for (ti, t) in self.tracks.iter().enumerate() {
+            for (k, row) in t.rows().enumerate() {
+                let cell = cell_of(t.first_frame + k as u32, self.y[row]);
+                entries[fill[cell] as usize] =
+                    Occupant { x: self.x[row], y: self.y[row], track: ti as u32, row: row as u32 };
+                fill[cell] += 1;
+            }
+        }
+        self.index = FrameIndex { y_min, bins, offsets: counts, entries };
+    }
+
+    /// Number of rows.
+    pub fn rows(&self) -> usize {
+        self.x.len()
+    }
+
+    /// Index into [`Dataset::tracks`] of a vehicle id.
+    pub fn track_index(&self, vehicle: u32) -> Option<usize> {
+        self.by_vehicle.get(&vehicle).map(|&i| i as usize)
+    }
+
+    /// Every vehicle present at `frame`.
+    pub fn occupants(&self, frame: u32) -> &[Occupant] {
+        let ix = &self.index;
+        if frame < self.first_frame || frame >= self.first_frame + self.frame_count {
+            return &[];
+        }
+        let f = (frame - self.first_frame) as usize * ix.bins as usize;
+        &ix.entries[ix.offsets[f] as usize..ix.offsets[f + ix.bins as usize] as usize]
+    }
+
+    /// Candidates near longitudinal position `y` at `frame`: every vehicle with
+    /// `|y_v − y| ≤ reach` is in the returned slice (others within one bin may be too).
+    #[inline]
+    pub fn near(&self, frame: u32, y: f32, reach: f32) -> &[Occupant] {
+        let ix = &self.index;
+        if frame < self.first_frame || frame >= self.first_frame + self.frame_count {
+            return &[];
+        }
+        let lo = ((y - reach - ix.y_min) / BIN_M).floor();
+        let hi = ((y + reach - ix.y_min) / BIN_M).floor();
+        if hi < 0.0 || lo >= ix.bins as f32 || !lo.is_finite() || !hi.is_finite() {
+            return &[];
+        }
+        let lo = lo.max(0.0) as usize;
+        let hi = (hi as usize).min(ix.bins as usize - 1);
+        let f = (frame - self.first_frame) as usize * ix.bins as usize;
+        &ix.entries[ix.offsets[f + lo] as usize..ix.offsets[f + hi + 1] as usize]
+    }
+
+    /// A 64-bit fingerprint of the window's content (tracks and positions), for cache keys.
+    pub fn fingerprint(&self) -> u64 {
+        let mut h = xxhash_rust::xxh3::Xxh3::new();
+        h.update(self.name.as_bytes());
+        let mut buf = Vec::with_capacity(1 << 16);
+        for t in &self.tracks {
+            buf.extend_from_slice(&t.vehicle.to_le_bytes());
+            buf.extend_from_slice(&t.first_frame.to_le_bytes());
+            buf.extend_from_slice(&t.len.to_le_bytes());
+        }
+        h.update(&buf);
+        for col in [&self.x, &self.y] {
+            for chunk in col.chunks(8192) {
+                buf.clear();
+                for v in chunk {
+                    buf.extend_from_slice(&v.to_le_bytes());
+                }
+                h.update(&buf);
+            }
+        }
+        h.digest()
+    }
+}

@@ -1,0 +1,60 @@
+//! NGSIM vehicle trajectories: parsing, window selection and the indexed [`Dataset`].
+//!
+//! ```text
+//! files ──► parse (streaming, both layouts, gzip) ──► rows grouped by (site, window origin)
+//!       ──► Dataset::from_rows (validate, SI, tracks, frame index) ──► one Dataset per window
+//! ```
+
+mod dataset;
+mod parse;
+pub mod stats;
+mod window;
+
+pub use dataset::{BIN_M, Dataset, Occupant, Track};
+pub use parse::{
+    EXPORT_COLUMNS, Layout, MAX_SKIP_DETAILS, ParseOptions, ParseReport, RESEARCH_COLUMNS, RawRow,
+    Skipped, parse_f64, parse_int, read_rows,
+};
+pub use window::{Location, WindowSelect, WindowSpec, nominal_start_ms, window_name};
+
+use std::path::PathBuf;
+
+use crate::Result;
+
+/// Reads `paths` and returns one indexed [`Dataset`] per (site, window) found, ordered by site
+/// and time, with the report of what was read and skipped.
+pub fn load(paths: &[PathBuf], opts: &ParseOptions) -> Result<(Vec<Dataset>, ParseReport)> {
+    let (groups, mut report) = read_rows(paths, opts)?;
+    let mut keys: Vec<_> = groups.keys().copied().collect();
+    keys.sort();
+    let mut groups = groups;
+    let mut out = Vec::with_capacity(keys.len());
+    for key in keys {
+        let rows = groups.remove(&key).unwrap_or_default();
+        out.push(Dataset::from_rows(key.0, key.1, rows, &mut report, opts.lenient)?);
+    }
+    Ok((out, report))
+}
+
+/// Like [`load`], but requires exactly one window and returns it.
+pub fn load_one(paths: &[PathBuf], opts: &ParseOptions) -> Result<(Dataset, ParseReport)> {
+    let (mut sets, report) = load(paths, opts)?;
+    match sets.len() {
+        1 => Ok((sets.remove(0), report)),
+        0 => Err(crate::Error::invalid(
+            "data",
+            format!(
+                "no rows selected from {} (window {})",
+                paths.iter().map(|p| p.display().to_string()).collect::<Vec<_>>().join(", "),
+                opts.window.as_ref().map(|w| w.to_string()).unwrap_or_else(|| "any".into())
+            ),
+        )),
+        n => Err(crate::Error::invalid(
+            "data",
+            format!(
+                "{n} windows found ({}); select one with --window",
+                sets.iter().map(|d| d.name.as_str()).collect::<Vec<_>>().join(", ")
+            ),
+        )),
+    }
+}

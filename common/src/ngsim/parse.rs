@@ -1,0 +1,628 @@
+//! Streaming parser for both NGSIM layouts, plain or gzip.
+//!
+//! The reader keeps one fixed-size buffer and only the selected rows (as compact [`RawRow`]s in
+//! SI units), so memory follows what is kept, not the file size. Numbers are parsed by a
+//! fast path for NGSIM's plain decimals and by the standard library otherwise.
+
+use std::collections::HashMap;
+use std::fs::File;
+use std::io::Read;
+use std::path::{Path, PathBuf};
+
+use serde::Serialize;
+
+use super::window::{Location, WindowSpec};
+use crate::{Error, Result, units};
+
+/// The two NGSIM file layouts.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+pub enum Layout {
+    /// data.transportation.gov export: 25 comma-separated columns with a `Location` column.
+    Export,
+    /// Research release: 18 columns separated by runs of spaces, one window per file.
+    Research,
+}
+
+/// Column names of the export layout, in order.
+pub const EXPORT_COLUMNS: [&str; 25] = [
+    "Vehicle_ID",
+    "Frame_ID",
+    "Total_Frames",
+    "Global_Time",
+    "Local_X",
+    "Local_Y",
+    "Global_X",
+    "Global_Y",
+    "v_length",
+    "v_Width",
+    "v_Class",
+    "v_Vel",
+    "v_Acc",
+    "Lane_ID",
+    "O_Zone",
+    "D_Zone",
+    "Int_ID",
+    "Section_ID",
+    "Direction",
+    "Movement",
+    "Preceding",
+    "Following",
+    "Space_Headway",
+    "Time_Headway",
+    "Location",
+];
+
+/// Column names of the research layout, in order.
+pub const RESEARCH_COLUMNS: [&str; 18] = [
+    "Vehicle_ID",
+    "Frame_ID",
+    "Total_Frames",
+    "Global_Time",
+    "Local_X",
+    "Local_Y",
+    "Global_X",
+    "Global_Y",
+    "v_Length",
+    "v_Width",
+    "v_Class",
+    "v_Vel",
+    "v_Acc",
+    "Lane_ID",
+    "Preceding",
+    "Following",
+    "Space_Headway",
+    "Time_Headway",
+];
+
+/// How to read NGSIM files.
+#[derive(Debug, Clone, Default)]
+pub struct ParseOptions {
+    /// Rows to keep; `None` keeps every row (of every site and window).
+    pub window: Option<WindowSpec>,
+    /// Site of research-release files, which carry no `Location` column. When absent it comes
+    /// from `window` or the file name.
+    pub location: Option<Location>,
+    /// Skip malformed rows (and drop vehicles with frame gaps) instead of failing; every skip
+    /// is reported in [`ParseReport`].
+    pub lenient: bool,
+}
+
+/// One selected row, converted to SI.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RawRow {
+    /// `Vehicle_ID`.
+    pub vehicle: u32,
+    /// `Frame_ID` (restarts in each window).
+    pub frame: u32,
+    /// `Global_Time`, epoch milliseconds.
+    pub time_ms: i64,
+    /// `Local_X` in metres (lateral, from the left edge).
+    pub x: f32,
+    /// `Local_Y` in metres (longitudinal).
+    pub y: f32,
+    /// `v_length` in metres.
+    pub length: f32,
+    /// `v_Width` in metres.
+    pub width: f32,
+    /// `v_Vel` in m/s.
+    pub speed: f32,
+    /// `v_Acc` in m/s².
+    pub accel: f32,
+    /// `v_Class` (1 motorcycle, 2 car, 3 truck).
+    pub class: u8,
+    /// `Lane_ID` (1 is the leftmost lane).
+    pub lane: u8,
+    /// Index of the source file in [`ParseReport::files`].
+    pub file: u16,
+    /// One-based line number in that file.
+    pub line: u32,
+}
+
+impl RawRow {
+    /// The window origin of this row: `Global_Time − 100 ms × Frame_ID`.
+    #[inline]
+    pub fn origin_ms(&self) -> i64 {
+        self.time_ms - 100 * i64::from(self.frame)
+    }
+}
+
+/// A row skipped in lenient mode.
+#[derive(Debug, Clone, Serialize)]
+pub struct Skipped {
+    /// File of the row.
+    pub file: PathBuf,
+    /// One-based line number.
+    pub line: u64,
+    /// Why it was skipped.
+    pub reason: String,
+}
+
+/// What a parse read, kept and skipped.
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct ParseReport {
+    /// Files read, in order.
+    pub files: Vec<PathBuf>,
+    /// Layout detected per file.
+    pub layouts: Vec<Layout>,
+    /// Bytes of input after decompression.
+    pub bytes: u64,
+    /// Data rows read (header and blank lines excluded).
+    pub rows_read: u64,
+    /// Rows not selected by the window or site (not an error).
+    pub rows_outside_selection: u64,
+    /// Rows skipped as malformed (lenient mode only).
+    pub rows_skipped: u64,
+    /// The first skipped rows with reasons (at most [`MAX_SKIP_DETAILS`]).
+    pub skipped: Vec<Skipped>,
+    /// Vehicles dropped whole because their track had a frame gap (lenient mode only), as
+    /// (window name, vehicle id, rows).
+    pub vehicles_dropped: Vec<(String, u32, u64)>,
+}
+
+/// How many skipped rows are listed individually in a report.
+pub const MAX_SKIP_DETAILS: usize = 1000;
+
+impl ParseReport {
+    fn skip(&mut self, file: &Path, line: u64, reason: String) {
+        self.rows_skipped += 1;
+        if self.skipped.len() < MAX_SKIP_DETAILS {
+            self.skipped.push(Skipped { file: file.to_path_buf(), line, reason });
+        }
+    }
+}
+
+/// Rows of one (site, window origin), not yet indexed.
+pub type RowGroups = HashMap<(Location, i64), Vec<RawRow>>;
+
+/// Reads `paths` and groups the selected rows by (site, window origin).
+pub fn read_rows(paths: &[PathBuf], opts: &ParseOptions) -> Result<(RowGroups, ParseReport)> {
+    let mut groups = RowGroups::new();
+    let mut report = ParseReport::default();
+    if paths.len() > usize::from(u16::MAX) {
+        return Err(Error::invalid("files", format!("at most {} files per parse", u16::MAX)));
+    }
+    for (index, path) in paths.iter().enumerate() {
+        read_file(path, index as u16, opts, &mut groups, &mut report)?;
+    }
+    Ok((groups, report))
+}
+
+fn open(path: &Path) -> Result<Box<dyn Read>> {
+    let mut file = File::open(path).map_err(|e| Error::io(path, e))?;
+    let mut magic = [0u8; 2];
+    let n = read_full(&mut file, &mut magic).map_err(|e| Error::io(path, e))?;
+    let file = File::open(path).map_err(|e| Error::io(path, e))?;
+    if n == 2 && magic == [0x1f, 0x8b] {
+        Ok(Box::new(flate2::read::MultiGzDecoder::new(std::io::BufReader::with_capacity(
+            1 << 20,
+            file,
+        ))))
+    } else {
+        Ok(Box::new(file))
+    }
+}
+
+fn read_full(r: &mut impl Read, buf: &mut [u8]) -> std::io::Result<usize> {
+    let mut n = 0;
+    while n < buf.len() {
+        match r.read(&mut buf[n..])? {
+            0 => break,
+            k => n += k,
+        }
+    }
+    Ok(n)
+}
+
+/// Per-file parsing state.
+struct FileCtx<'a> {
+    path: &'a Path,
+    index: u16,
+    layout: Option<Layout>,
+    research_location: Option<Location>,
+    opts: &'a ParseOptions,
+}
+
+fn read_file(
+    path: &Path,
+    index: u16,
+    opts: &ParseOptions,
+    groups: &mut RowGroups,
+    report: &mut ParseReport,
+) -> Result<()> {
+    let mut reader = open(path)?;
+    report.files.push(path.to_path_buf());
+    let research_location = opts
+        .location
+        .or(opts.window.as_ref().map(|w| w.location))
+        .or_else(|| path.file_name().and_then(|n| n.to_str()).and_then(Location::from_file_name));
+    let mut ctx = FileCtx { path, index, layout: None, research_location, opts };
+    let mut buf = vec![0u8; 4 << 20];
+    let mut filled = 0usize;
+    let mut line_no: u64 = 0;
+    let mut eof = false;
+    while !eof {
+        let n = reader.read(&mut buf[filled..]).map_err(|e| Error::io(path, e))?;
+        if n == 0 {
+            eof = true;
+        }
+        report.bytes += n as u64;
+        filled += n;
+        let mut start = 0usize;
+        while let Some(pos) = memchr::memchr(b'\n', &buf[start..filled]) {
+            line_no += 1;
+            handle_line(&mut ctx, &buf[start..start + pos], line_no, groups, report)?;
+            start += pos + 1;
+        }
+        if eof && start < filled {
+            line_no += 1;
+            let end = filled;
+            handle_line(&mut ctx, &buf[start..end], line_no, groups, report)?;
+            start = end;
+        }
+        buf.copy_within(start..filled, 0);
+        filled -= start;
+        if filled == buf.len() {
+            return Err(Error::Row {
+                file: path.to_path_buf(),
+                line: line_no + 1,
+                message: format!("line longer than {} bytes", buf.len()),
+            });
+        }
+    }
+    report.layouts.push(ctx.layout.unwrap_or(Layout::Export));
+    Ok(())
+}
+
+fn handle_line(
+    ctx: &mut FileCtx<'_>,
+    mut line: &[u8],
+    line_no: u64,
+    groups: &mut RowGroups,
+    report: &mut ParseReport,
+) -> Result<()> {
+    if let [rest @ .., b'\r'] = line {
+        line = rest;
+    }
+    if line.iter().all(|b| b.is_ascii_whitespace()) {
+        return Ok(());
+    }
+    if ctx.layout.is_none() {
+        let first = line.iter().find(|b| !b.is_ascii_whitespace()).copied().unwrap_or(b'0');
+        if first.is_ascii_alphabetic() {
+            check_header(ctx, line, line_no)?;
+            return Ok(());
+        }
+        ctx.layout =
+            Some(if memchr::memchr(b',', line).is_some() { Layout::Export } else { Layout::Research });
+        if ctx.layout == Some(Layout::Research) && ctx.research_location.is_none() {
+            return Err(Error::Row {
+                file: ctx.path.to_path_buf(),
+                line: line_no,
+                message: "research-layout file without a Location column: name its site with \
+                          --window (e.g. us-101:0750-0805) or --location"
+                    .into(),
+            });
+        }
+    }
+    report.rows_read += 1;
+    match parse_row(ctx, line, line_no) {
+        Ok(row) => {
+            let (location, row) = row;
+            let keep = match &ctx.opts.window {
+                Some(w) => w.selects(location, row.time_ms, row.origin_ms()),
+                None => true,
+            };
+            if keep {
+                groups.entry((location, row.origin_ms())).or_default().push(row);
+            } else {
+                report.rows_outside_selection += 1;
+            }
+            Ok(())
+        }
+        Err(message) if ctx.opts.lenient => {
+            report.skip(ctx.path, line_no, message);
+            Ok(())
+        }
+        Err(message) => Err(Error::Row { file: ctx.path.to_path_buf(), line: line_no, message }),
+    }
+}
+
+fn check_header(ctx: &mut FileCtx<'_>, line: &[u8], line_no: u64) -> Result<()> {
+    let text = String::from_utf8_lossy(line);
+    let names: Vec<&str> = text.split(',').map(str::trim).collect();
+    let matches = names.len() == EXPORT_COLUMNS.len()
+        && names.iter().zip(EXPORT_COLUMNS).all(|(a, b)| a.eq_ignore_ascii_case(b));
+    if !matches {
+        return Err(Error::Row {
+            file: ctx.path.to_path_buf(),
+            line: line_no,
+            message: format!(
+                "header is not the NGSIM export layout ({} columns `{}`…); expected {} columns \
+                 starting `Vehicle_ID,Frame_ID,Total_Frames,Global_Time`",
+                names.len(),
+                names.iter().take(4).copied().collect::<Vec<_>>().join(","),
+                EXPORT_COLUMNS.len()
+            ),
+        });
+    }
+    ctx.layout = Some(Layout::Export);
+    Ok(())
+}
+
+/// Splits a line into fields, filling `out`; returns the number of fields (which may exceed
+/// `out.len()`, in which case the extra fields are only counted).
+#[inline]
+fn split_fields<'l>(line: &'l [u8], layout: Layout, out: &mut [&'l [u8]; 25]) -> usize {
+    let mut n = 0;
+    match layout {
+        Layout::Export => {
+            let mut start = 0;
+            for pos in memchr::memchr_iter(b',', line) {
+                if n < out.len() {
+                    out[n] = &line[start..pos];
+                }
+                n += 1;
+                start = pos + 1;
+            }
+            if n < out.len() {
+                out[n] = &line[start..];
+            }
+            n + 1
+        }
+        Layout::Research => {
+            let mut i = 0;
+            let len = line.len();
+            loop {
+                while i < len && (line[i] == b' ' || line[i] == b'\t') {
+                    i += 1;
+                }
+                if i >= len {
+                    break;
+                }
+                let s = i;
+                while i < len && line[i] != b' ' && line[i] != b'\t' {
+                    i += 1;
+                }
+                if n < out.len() {
+                    out[n] = &line[s..i];
+                }
+                n += 1;
+            }
+            n
+        }
+    }
+}
+
+/// Column positions of the fields a row needs, per layout.
+struct Columns {
+    vehicle: usize,
+    frame: usize,
+    time: usize,
+    x: usize,
+    y: usize,
+    length: usize,
+    width: usize,
+    class: usize,
+    speed: usize,
+    accel: usize,
+    lane: usize,
+}
+
+const COLUMNS: Columns = Columns {
+    vehicle: 0,
+    frame: 1,
+    time: 3,
+    x: 4,
+    y: 5,
+    length: 8,
+    width: 9,
+    class: 10,
+    speed: 11,
+    accel: 12,
+    lane: 13,
+};
+
+fn parse_row(
+    ctx: &FileCtx<'_>,
+    line: &[u8],
+    line_no: u64,
+) -> std::result::Result<(Location, RawRow), String> {
+    let layout = ctx.layout.unwrap_or(Layout::Export);
+    let mut f: [&[u8]; 25] = [&[]; 25];
+    let n = split_fields(line, layout, &mut f);
+    let (expected, names): (usize, &[&str]) = match layout {
+        Layout::Export => (EXPORT_COLUMNS.len(), &EXPORT_COLUMNS),
+        Layout::Research => (RESEARCH_COLUMNS.len(), &RESEARCH_COLUMNS),
+    };
+    if n != expected {
+        return Err(format!(
+            "{n} columns, expected {expected} ({} layout)",
+            match layout {
+                Layout::Export => "export",
+                Layout::Research => "research",
+            }
+        ));
+    }
+    let c = &COLUMNS;
+    let int = |i: usize| -> std::result::Result<i64, String> {
+        parse_int(f[i]).ok_or_else(|| bad_field(names[i], i, f[i], "an integer"))
+    };
+    let num = |i: usize| -> std::result::Result<f64, String> {
+        match parse_f64(f[i]) {
+            Some(v) if v.is_finite() => Ok(v),
+            Some(_) => Err(bad_field(names[i], i, f[i], "a finite number")),
+            None => Err(bad_field(names[i], i, f[i], "a number")),
+        }
+    };
+    let vehicle = int(c.vehicle)?;
+    let frame = int(c.frame)?;
+    let time_ms = int(c.time)?;
+    let lane = int(c.lane)?;
+    let class = int(c.class)?;
+    let range = |v: i64, lo: i64, hi: i64, i: usize| -> std::result::Result<i64, String> {
+        if (lo..=hi).contains(&v) {
+            Ok(v)
+        } else {
+            Err(format!("field `{}` (column {}): {v} is outside {lo}..={hi}", names[i], i + 1))
+        }
+    };
+    let vehicle = range(vehicle, 0, i64::from(u32::MAX), c.vehicle)? as u32;
+    let frame = range(frame, 0, i64::from(u32::MAX) / 2, c.frame)? as u32;
+    let lane = range(lane, 0, 255, c.lane)? as u8;
+    let class = range(class, 0, 255, c.class)? as u8;
+    let location = match layout {
+        Layout::Export => {
+            let raw = f[24];
+            let name = std::str::from_utf8(raw).unwrap_or("").trim();
+            Location::parse(name).ok_or_else(|| {
+                format!(
+                    "field `Location` (column 25): `{}` is not an NGSIM site (us-101, i-80, \
+                     lankershim, peachtree)",
+                    String::from_utf8_lossy(raw)
+                )
+            })?
+        }
+        Layout::Research => ctx.research_location.unwrap_or(Location::Us101),
+    };
+    let m = |v: f64| units::ft_to_m(v) as f32;
+    let row = RawRow {
+        vehicle,
+        frame,
+        time_ms,
+        x: m(num(c.x)?),
+        y: m(num(c.y)?),
+        length: m(num(c.length)?),
+        width: m(num(c.width)?),
+        speed: m(num(c.speed)?),
+        accel: m(num(c.accel)?),
+        class,
+        lane,
+        file: ctx.index,
+        line: u32::try_from(line_no).unwrap_or(u32::MAX),
+    };
+    Ok((location, row))
+}
+
+fn bad_field(name: &str, index: usize, raw: &[u8], what: &str) -> String {
+    let shown = String::from_utf8_lossy(raw);
+    if raw.is_empty() {
+        format!("field `{name}` (column {}): empty, expected {what}", index + 1)
+    } else {
+        format!("field `{name}` (column {}): `{shown}` is not {what}", index + 1)
+    }
+}
+
+/// Powers of ten that are exact in `f64`.
+const POW10: [f64; 19] = [
+    1e0, 1e1, 1e2, 1e3, 1e4, 1e5, 1e6, 1e7, 1e8, 1e9, 1e10, 1e11, 1e12, 1e13, 1e14, 1e15, 1e16,
+    1e17, 1e18,
+];
+
+/// Parses a decimal number. Plain decimals of at most 15 significant digits take an exact fast
+/// path (both operands exact, one correctly rounded division); anything else (exponents, long
+/// mantissas, `NaN`, `inf`) goes to the standard library.
+#[inline]
+pub fn parse_f64(s: &[u8]) -> Option<f64> {
+    let s = trim(s);
+    let (neg, digits) = match s.first()? {
+        b'-' => (true, &s[1..]),
+        b'+' => (false, &s[1..]),
+        _ => (false, s),
+    };
+    let mut mantissa: u64 = 0;
+    let mut count = 0usize;
+    let mut frac = 0usize;
+    let mut seen_dot = false;
+    let mut any = false;
+    for &b in digits {
+        match b {
+            b'0'..=b'9' => {
+                mantissa = mantissa.wrapping_mul(10).wrapping_add(u64::from(b - b'0'));
+                count += 1;
+                any = true;
+                if seen_dot {
+                    frac += 1;
+                }
+            }
+            b'.' if !seen_dot => seen_dot = true,
+            _ => return std::str::from_utf8(s).ok()?.parse::<f64>().ok(),
+        }
+    }
+    if !any {
+        return None;
+    }
+    if count > 15 {
+        return std::str::from_utf8(s).ok()?.parse::<f64>().ok();
+    }
+    let v = mantissa as f64 / POW10[frac];
+    Some(if neg { -v } else { v })
+}
+
+/// Parses an integer; accepts an integral decimal such as `5.0` or `5.000`.
+#[inline]
+pub fn parse_int(s: &[u8]) -> Option<i64> {
+    let s = trim(s);
+    let (neg, digits) = match s.first()? {
+        b'-' => (true, &s[1..]),
+        b'+' => (false, &s[1..]),
+        _ => (false, s),
+    };
+    if digits.is_empty() || digits.len() > 18 {
+        return None;
+    }
+    let mut v: i64 = 0;
+    for (i, &b) in digits.iter().enumerate() {
+        match b {
+            b'0'..=b'9' => v = v * 10 + i64::from(b - b'0'),
+            b'.' if i > 0 && digits[i + 1..].iter().all(|&d| d == b'0') => break,
+            _ => return None,
+        }
+    }
+    Some(if neg { -v } else { v })
+}
+
+#[inline]
+fn trim(mut s: &[u8]) -> &[u8] {
+    while let [b' ' | b'\t' | b'"', rest @ ..] = s {
+        s = rest;
+    }
+    while let [rest @ .., b' ' | b'\t' | b'"'] = s {
+        s = rest;
+    }
+    s
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn fast_float_path_matches_the_standard_library() {
+        for s in ["0", "52.884", "-3.5", "1118846985200", "0.000", "12.", ".5", "1e3", "2.5E-2"] {
+            assert_eq!(parse_f64(s.as_bytes()), s.parse::<f64>().ok(), "{s}");
+        }
+        for s in ["", "-", "abc", "1.2.3", "1,5"] {
+            assert_eq!(parse_f64(s.as_bytes()), None, "{s}");
+        }
+        assert!(parse_f64(b"NaN").unwrap().is_nan());
+    }
+
+    #[test]
+    fn integers_accept_integral_decimals_only() {
+        assert_eq!(parse_int(b"42"), Some(42));
+        assert_eq!(parse_int(b"-7"), Some(-7));
+        assert_eq!(parse_int(b"5.000"), Some(5));
+        assert_eq!(parse_int(b"5.5"), None);
+        assert_eq!(parse_int(b""), None);
+        assert_eq!(parse_int(b"x1"), None);
+    }
+
+    #[test]
+    fn splits_both_layouts() {
+        let mut f: [&[u8]; 25] = [&[]; 25];
+        assert_eq!(split_fields(b"a,b,,d", Layout::Export, &mut f), 4);
+        assert_eq!(f[2], b"");
+        assert_eq!(split_fields(b"  1   2 3\t4  ", Layout::Research, &mut f), 4);
+        assert_eq!(f[3], b"4");
+    }
+}

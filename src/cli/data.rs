@@ -1,0 +1,115 @@
+//! `pmp data …`: inspect, synthesize and label NGSIM data.
+
+use std::path::PathBuf;
+
+use anyhow::Context;
+use clap::{Args, Subcommand};
+use pmp_common::ngsim::{self, ParseOptions, WindowSpec, stats};
+
+/// Data subcommands.
+#[derive(Debug, Subcommand)]
+pub enum DataCommand {
+    /// Rows, vehicles, frames, lanes, time span and the velocity table of NGSIM files.
+    Inspect {
+        #[command(flatten)]
+        input: Input,
+        /// Print JSON instead of tables.
+        #[arg(long)]
+        json: bool,
+    },
+}
+
+/// Which files and rows to read.
+#[derive(Debug, Args)]
+pub struct Input {
+    /// NGSIM files (export CSV or research .txt, plain or .gz).
+    #[arg(required = true)]
+    pub files: Vec<PathBuf>,
+    /// Window to select: `us-101:0750-0805`, `i-80:1600-1615`, a clock range such as
+    /// `i-80:1605-1610`, `us-101:ms:START-END`, or a site alone.
+    #[arg(long, env = "PMP_WINDOW")]
+    pub window: Option<String>,
+    /// Site of research-release files when neither the window nor the file name tells it.
+    #[arg(long, env = "PMP_LOCATION")]
+    pub location: Option<String>,
+    /// Skip malformed rows and vehicles with frame gaps (reported) instead of failing.
+    #[arg(long, env = "PMP_LENIENT")]
+    pub lenient: bool,
+}
+
+impl Input {
+    /// Validated parse options.
+    pub fn options(&self) -> anyhow::Result<ParseOptions> {
+        let window = self.window.as_deref().map(WindowSpec::parse).transpose()?;
+        let location = match &self.location {
+            Some(l) => Some(
+                ngsim::Location::parse(l)
+                    .with_context(|| format!("--location `{l}`: unknown site"))?,
+            ),
+            None => None,
+        };
+        Ok(ParseOptions { window, location, lenient: self.lenient })
+    }
+
+    /// Loads every selected window.
+    pub fn load(&self) -> anyhow::Result<(Vec<ngsim::Dataset>, ngsim::ParseReport)> {
+        let opts = self.options()?;
+        let (sets, report) = ngsim::load(&self.files, &opts)?;
+        print_skips(&report);
+        anyhow::ensure!(!sets.is_empty(), "no rows selected (window {:?})", self.window);
+        Ok((sets, report))
+    }
+}
+
+/// Prints what lenient mode skipped, to stderr.
+fn print_skips(report: &ngsim::ParseReport) {
+    if report.rows_skipped > 0 {
+        eprintln!("skipped {} malformed rows:", report.rows_skipped);
+        for s in report.skipped.iter().take(20) {
+            eprintln!("  {}:{}: {}", s.file.display(), s.line, s.reason);
+        }
+        if report.skipped.len() > 20 {
+            eprintln!("  … {} more (see --json)", report.rows_skipped - 20);
+        }
+    }
+    for (w, v, n) in &report.vehicles_dropped {
+        eprintln!("dropped vehicle {v} of {w} ({n} rows): frame gap");
+    }
+}
+
+/// Runs a data subcommand.
+pub fn run(cmd: DataCommand) -> anyhow::Result<()> {
+    match cmd {
+        DataCommand::Inspect { input, json } => inspect(&input, json),
+    }
+}
+
+pub fn inspect(input: &Input, json: bool) -> anyhow::Result<()> {
+    let (sets, report) = input.load()?;
+    let summaries: Vec<stats::Summary> = sets.iter().map(stats::summarize).collect();
+    if json {
+        let out = serde_json::json!({ "windows": summaries, "report": report });
+        println!("{}", serde_json::to_string_pretty(&out)?);
+        return Ok(());
+    }
+    println!(
+        "read {} rows ({:.1} MB) from {} file(s); {} outside the selection, {} skipped",
+        report.rows_read,
+        report.bytes as f64 / 1e6,
+        report.files.len(),
+        report.rows_outside_selection,
+        report.rows_skipped
+    );
+    for s in &summaries {
+        println!();
+        println!("window {}  ({} to {}, {:.1} s)", s.window, s.time_span.0, s.time_span.1, s.duration_s);
+        println!("  rows      {:>10}", s.rows);
+        println!("  vehicles  {:>10}", s.vehicles);
+        println!("  frames    {:>10}  ({}..={})", s.frames, s.frame_range.0, s.frame_range.1);
+        let lanes: Vec<String> = s.lanes.iter().map(|(l, n)| format!("{l}:{n}")).collect();
+        println!("  lanes     {}", lanes.join("  "));
+        let v = &s.velocity;
+        println!("  velocity (m/s)   mean {:.3}  std {:.3}  p25 {:.3}  p50 {:.3}  p75 {:.3}", v.mean, v.std, v.p25, v.p50, v.p75);
+    }
+    Ok(())
+}

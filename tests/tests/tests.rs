@@ -1,0 +1,3 @@
+//! Integration tests, one binary so libtorch links once.
+
+mod cli;
