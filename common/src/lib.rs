@@ -2,14 +2,30 @@
 //!
 //! - [`ngsim`]: parsing of both NGSIM layouts (export CSV and research `.txt`, plain or gzip),
 //!   window selection, conversion to SI units and the per-vehicle / per-frame [`ngsim::Dataset`].
+//! - [`action`]: the 20 meta-actions and their (Δv, Δφ).
+//! - [`labels`]: rule-based and human decisions per (vehicle, frame).
+//! - [`predict`]: trajectory predictors and the on-disk prediction cache.
+//! - [`grid`]: the 60×13×3 context-aware occupancy grid and its compact encoding.
+//! - [`reward`]: the paper's Algorithm 2, term by term.
+//! - [`metrics`]: average acceleration, uncomfortable % and near-collision %.
+//! - [`synth`]: synthetic traffic (IDM + MOBIL) written in the NGSIM layouts.
 //! - [`units`]: the unit conversions and the constants of the paper.
 //!
 //! Units: everything inside is SI (metres, m/s, seconds). NGSIM's feet are converted once, at
 //! parse time. Axes follow NGSIM: `x` lateral from the left road edge (growing to the right),
 //! `y` longitudinal in the direction of travel.
 
+pub mod action;
+pub mod env;
 pub mod error;
+pub mod grid;
+pub mod labels;
+pub mod metrics;
 pub mod ngsim;
+pub mod policy;
+pub mod predict;
+pub mod reward;
+pub mod synth;
 pub mod units;
 
 
