@@ -17,6 +17,15 @@ pub enum DataCommand {
         #[arg(long)]
         json: bool,
     },
+    /// Distribution of rule-based and human decisions (the paper's Table "Details of NGSIM
+    /// traffic dataset"), next to the paper's US-101 07:50 column.
+    Labels {
+        #[command(flatten)]
+        input: Input,
+        /// Print JSON instead of tables.
+        #[arg(long)]
+        json: bool,
+    },
 }
 
 /// Which files and rows to read.
@@ -81,6 +90,7 @@ fn print_skips(report: &ngsim::ParseReport) {
 pub fn run(cmd: DataCommand) -> anyhow::Result<()> {
     match cmd {
         DataCommand::Inspect { input, json } => inspect(&input, json),
+        DataCommand::Labels { input, json } => labels(&input, json),
     }
 }
 
@@ -110,6 +120,45 @@ pub fn inspect(input: &Input, json: bool) -> anyhow::Result<()> {
         println!("  lanes     {}", lanes.join("  "));
         let v = &s.velocity;
         println!("  velocity (m/s)   mean {:.3}  std {:.3}  p25 {:.3}  p50 {:.3}  p75 {:.3}", v.mean, v.std, v.p25, v.p50, v.p75);
+    }
+    Ok(())
+}
+
+fn labels(input: &Input, json: bool) -> anyhow::Result<()> {
+    use pmp_common::action::ActionConfig;
+    use pmp_common::labels::{Distribution, LabelConfig, Labels, PAPER_US101_0750};
+    let (sets, _) = input.load()?;
+    let cfg = LabelConfig::default();
+    let actions = ActionConfig::default();
+    let mut out = Vec::new();
+    for ds in &sets {
+        let labels = Labels::compute(ds, &cfg, &actions);
+        let consensus = (0..ds.rows()).filter(|&r| labels.consensus(r)).count();
+        out.push(serde_json::json!({
+            "window": ds.name,
+            "rule": Distribution::of(&labels.rule),
+            "human": Distribution::of(&labels.human),
+            "consensus_pct": 100.0 * consensus as f64 / ds.rows().max(1) as f64,
+        }));
+    }
+    if json {
+        let v = serde_json::json!({ "windows": out, "paper_us101_0750": PAPER_US101_0750, "config": cfg });
+        println!("{}", serde_json::to_string_pretty(&v)?);
+        return Ok(());
+    }
+    for (ds, o) in sets.iter().zip(&out) {
+        let rule: Distribution = serde_json::from_value(o["rule"].clone())?;
+        let human: Distribution = serde_json::from_value(o["human"].clone())?;
+        println!("window {}", ds.name);
+        println!("  {:<22} {:>14} {:>12} {:>12}", "", "paper US-101", "rule-based", "human");
+        println!("  {:<22} {:>14} {:>12} {:>12}", "", "07:50-08:05", "(ours)", "(ours)");
+        for ((name, p), ((_, r), (_, h))) in
+            PAPER_US101_0750.rows().iter().zip(rule.rows().iter().zip(human.rows().iter()))
+        {
+            println!("  {name:<22} {p:>13.2}% {r:>11.2}% {h:>11.2}%");
+        }
+        println!("  {:<22} {:>14} {:>12} {:>12}", "Total samples", PAPER_US101_0750.samples, rule.samples, human.samples);
+        println!("  consensus steps (human = rule): {:.2}%", o["consensus_pct"].as_f64().unwrap_or(0.0));
     }
     Ok(())
 }
