@@ -345,12 +345,12 @@ mod tests {
     #[test]
     fn a_left_lane_change_is_labelled_left_within_four_seconds() {
         // 200 frames at 10 m/s; the lane changes from 3 to 2 at frame 100 while x moves left
-        // 3.66 m over 30 frames (1.22 m/s, above the hard threshold).
+        // 3.66 m over 20 frames (1.83 m/s, above the 1.4 m/s hard threshold).
         let n = 200;
         let ys: Vec<f32> = (0..n).map(|i| i as f32).collect();
         let xs: Vec<f32> = (0..n)
             .map(|i| {
-                let s = ((i as f32 - 85.0) / 30.0).clamp(0.0, 1.0);
+                let s = ((i as f32 - 90.0) / 20.0).clamp(0.0, 1.0);
                 9.0 - 3.66 * s
             })
             .collect();
@@ -360,7 +360,7 @@ mod tests {
         // 4 s = 40 frames on either side of the crossing.
         assert_eq!(rule[50].lateral, Lateral::SameLane);
         assert_eq!(rule[61].lateral, Lateral::SoftLeft); // lane at 101 differs, x still flat
-        assert_eq!(rule[100].lateral, Lateral::HardLeft); // mid-manoeuvre: 1.22 m/s
+        assert_eq!(rule[100].lateral, Lateral::HardLeft); // mid-manoeuvre: 1.83 m/s
         assert_eq!(rule[139].lateral, Lateral::SoftLeft);
         assert_eq!(rule[140].lateral, Lateral::SameLane);
         assert!(rule.iter().all(|a| a.longitudinal == Longitudinal::Cruise));
