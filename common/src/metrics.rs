@@ -1,1 +1,737 @@
-//! (in progress)
+//! The paper's evaluation metrics ("Performance Evaluation Metrics"), split into consensus and
+//! conflict steps.
+//!
+//! - Average acceleration: the mean of the ego's `(v_{t+1} − v_t) / Δt` over steps, m/s².
+//! - Uncomfortable %: the share of steps whose action is a jerk after the previous step's action
+//!   ([`Action::is_jerk_after`]); an episode's first step has no previous action, is not a jerk,
+//!   but counts as a step.
+//! - Near collision %: the share of steps where [`crate::reward::near_collision`] holds at the
+//!   ego's position 0.1 s ahead.
+//! - Off-road %: the share of steps whose ego position is off the road.
+//!
+//! A step is a *consensus* step when the logged driver's human decision equals the rule-based
+//! decision at that step, a *conflict* step otherwise; every metric is reported for both and for
+//! all steps. Empty sets report 0, not NaN, with `steps = 0`.
+//!
+//! Sums of f64 are kept exactly (a list of non-overlapping partials, as in Shewchuk's algorithm)
+//! and rounded once at the end, so that [`MetricsAccumulator::merge`] of accumulators filled in
+//! parallel gives bit for bit what one accumulator over all steps gives, whatever the split.
+
+use rand::rngs::StdRng;
+use rand::{Rng, SeedableRng};
+use serde::{Deserialize, Serialize};
+
+use crate::action::Action;
+
+/// What the metrics need to know about one step of one episode.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct StepOutcome {
+    /// Whether the human decision equals the rule-based decision at this step.
+    pub consensus: bool,
+    /// The ego's `(v_{t+1} − v_t) / Δt` over this step, m/s².
+    pub accel: f64,
+    /// Whether this step's action is a jerk after the previous step's (see [`jerk`]).
+    pub jerk: bool,
+    /// Whether some vehicle is in a negative region of Algorithm 2 at the ego 0.1 s ahead.
+    pub near_collision: bool,
+    /// Whether the ego is off the road after this step.
+    pub off_road: bool,
+    /// The step's total reward.
+    pub reward: f64,
+}
+
+/// Whether `action` is a jerk after `prev`; the first step of an episode (`prev = None`) is not.
+pub fn jerk(prev: Option<Action>, action: Action) -> bool {
+    prev.is_some_and(|p| action.is_jerk_after(p))
+}
+
+/// The acceleration `(v_next − v) / dt` in m/s² (speeds in m/s, `dt` in s).
+pub fn accel(v: f64, v_next: f64, dt: f64) -> f64 {
+    (v_next - v) / dt
+}
+
+/// The metrics of one set of steps.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+pub struct MetricSet {
+    /// Number of steps in the set.
+    pub steps: u64,
+    /// Mean acceleration, m/s² (0 for an empty set).
+    pub avg_accel: f64,
+    /// Percentage of steps that are jerks (0 for an empty set).
+    pub uncomfortable_pct: f64,
+    /// Percentage of steps with a near collision (0 for an empty set).
+    pub near_collision_pct: f64,
+    /// Percentage of steps off the road (0 for an empty set).
+    pub off_road_pct: f64,
+    /// Mean reward per step (0 for an empty set).
+    pub mean_reward: f64,
+}
+
+/// The metrics of an evaluation: consensus steps, conflict steps and all steps.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+pub struct Metrics {
+    /// Steps where the human decision equals the rule-based one.
+    pub consensus: MetricSet,
+    /// Steps where they differ.
+    pub conflict: MetricSet,
+    /// All steps.
+    pub all: MetricSet,
+    /// Number of episodes (an episode still open at [`MetricsAccumulator::finish`] counts).
+    pub episodes: u64,
+}
+
+/// Counts and sums of one set of steps within one episode.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+pub struct EpisodeCounts {
+    /// Steps.
+    pub steps: u64,
+    /// Steps that are jerks.
+    pub jerks: u64,
+    /// Steps with a near collision.
+    pub near_collisions: u64,
+    /// Steps off the road.
+    pub off_road: u64,
+    /// Sum of the steps' accelerations, m/s².
+    pub accel_sum: f64,
+    /// Sum of the steps' rewards.
+    pub reward_sum: f64,
+}
+
+impl EpisodeCounts {
+    fn add(&mut self, other: &EpisodeCounts) {
+        self.steps += other.steps;
+        self.jerks += other.jerks;
+        self.near_collisions += other.near_collisions;
+        self.off_road += other.off_road;
+        self.accel_sum += other.accel_sum;
+        self.reward_sum += other.reward_sum;
+    }
+}
+
+/// The counts of one episode, per consensus and conflict steps: the unit a bootstrap resamples.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+pub struct EpisodeMetrics {
+    /// Consensus steps of the episode.
+    pub consensus: EpisodeCounts,
+    /// Conflict steps of the episode.
+    pub conflict: EpisodeCounts,
+}
+
+impl EpisodeMetrics {
+    /// The counts of one subset (`All` adds consensus and conflict).
+    pub fn subset(&self, subset: Subset) -> EpisodeCounts {
+        match subset {
+            Subset::Consensus => self.consensus,
+            Subset::Conflict => self.conflict,
+            Subset::All => {
+                let mut c = self.consensus;
+                c.add(&self.conflict);
+                c
+            }
+        }
+    }
+}
+
+/// An exact sum of f64 values: non-overlapping partials whose exact sum is the exact sum of
+/// everything added (Shewchuk 1997, as in Python's `math.fsum`). Rounding happens only in
+/// [`ExactSum::value`], so the result does not depend on the order of additions. Non-finite
+/// inputs are kept apart, where IEEE addition of ±∞ and NaN is itself order-free.
+#[derive(Debug, Clone, Default)]
+struct ExactSum {
+    partials: Vec<f64>,
+    special: f64,
+}
+
+impl ExactSum {
+    fn add(&mut self, mut x: f64) {
+        if !x.is_finite() {
+            self.special += x;
+            return;
+        }
+        let mut kept = 0;
+        for i in 0..self.partials.len() {
+            let mut y = self.partials[i];
+            if x.abs() < y.abs() {
+                std::mem::swap(&mut x, &mut y);
+            }
+            let hi = x + y;
+            let lo = y - (hi - x);
+            if lo != 0.0 {
+                self.partials[kept] = lo;
+                kept += 1;
+            }
+            x = hi;
+        }
+        self.partials.truncate(kept);
+        self.partials.push(x);
+    }
+
+    fn add_sum(&mut self, other: &ExactSum) {
+        for &p in &other.partials {
+            self.add(p);
+        }
+        self.special += other.special;
+    }
+
+    /// The exact sum rounded to nearest (ties to even), as `math.fsum` rounds it.
+    fn value(&self) -> f64 {
+        if self.special != 0.0 {
+            return self.special;
+        }
+        let p = &self.partials;
+        let Some(mut n) = p.len().checked_sub(1) else { return 0.0 };
+        let mut hi = p[n];
+        let mut lo = 0.0;
+        while n > 0 {
+            n -= 1;
+            let x = hi;
+            let y = p[n];
+            hi = x + y;
+            let yr = hi - x;
+            lo = y - yr;
+            if lo != 0.0 {
+                break;
+            }
+        }
+        // Half-way case: the partials below decide the rounding direction.
+        if n > 0 && ((lo < 0.0 && p[n - 1] < 0.0) || (lo > 0.0 && p[n - 1] > 0.0)) {
+            let y = lo * 2.0;
+            let x = hi + y;
+            if y == x - hi {
+                hi = x;
+            }
+        }
+        hi
+    }
+}
+
+/// Integer counts and exact sums of one set of steps.
+#[derive(Debug, Clone, Default)]
+struct Totals {
+    steps: u64,
+    jerks: u64,
+    near_collisions: u64,
+    off_road: u64,
+    accel: ExactSum,
+    reward: ExactSum,
+}
+
+impl Totals {
+    fn add_step(&mut self, s: &StepOutcome) {
+        self.steps += 1;
+        self.jerks += u64::from(s.jerk);
+        self.near_collisions += u64::from(s.near_collision);
+        self.off_road += u64::from(s.off_road);
+        self.accel.add(s.accel);
+        self.reward.add(s.reward);
+    }
+
+    fn merge(&mut self, other: &Totals) {
+        self.steps += other.steps;
+        self.jerks += other.jerks;
+        self.near_collisions += other.near_collisions;
+        self.off_road += other.off_road;
+        self.accel.add_sum(&other.accel);
+        self.reward.add_sum(&other.reward);
+    }
+
+    fn counts(&self) -> EpisodeCounts {
+        EpisodeCounts {
+            steps: self.steps,
+            jerks: self.jerks,
+            near_collisions: self.near_collisions,
+            off_road: self.off_road,
+            accel_sum: self.accel.value(),
+            reward_sum: self.reward.value(),
+        }
+    }
+
+    fn metric_set(&self) -> MetricSet {
+        metric_set(&self.counts())
+    }
+}
+
+/// Ratios of one set's counts; 0 for an empty set.
+fn metric_set(c: &EpisodeCounts) -> MetricSet {
+    if c.steps == 0 {
+        return MetricSet::default();
+    }
+    let n = c.steps as f64;
+    let pct = |k: u64| 100.0 * k as f64 / n;
+    MetricSet {
+        steps: c.steps,
+        avg_accel: c.accel_sum / n,
+        uncomfortable_pct: pct(c.jerks),
+        near_collision_pct: pct(c.near_collisions),
+        off_road_pct: pct(c.off_road),
+        mean_reward: c.reward_sum / n,
+    }
+}
+
+/// Collects [`StepOutcome`]s episode by episode into [`Metrics`], keeping per-episode counts for
+/// a bootstrap over episodes ([`bootstrap_ci`]).
+#[derive(Debug, Clone, Default)]
+pub struct MetricsAccumulator {
+    consensus: Totals,
+    conflict: Totals,
+    episodes: Vec<EpisodeMetrics>,
+    open_consensus: Totals,
+    open_conflict: Totals,
+}
+
+impl MetricsAccumulator {
+    /// An empty accumulator.
+    pub fn new() -> Self {
+        Self::default()
+    }
+
+    /// Adds one step to the open episode.
+    pub fn add(&mut self, s: &StepOutcome) {
+        if s.consensus {
+            self.consensus.add_step(s);
+            self.open_consensus.add_step(s);
+        } else {
+            self.conflict.add_step(s);
+            self.open_conflict.add_step(s);
+        }
+    }
+
+    /// Ends the open episode; an episode without steps is not recorded.
+    pub fn end_episode(&mut self) {
+        if self.open_consensus.steps + self.open_conflict.steps == 0 {
+            return;
+        }
+        self.episodes.push(self.open_episode());
+        self.open_consensus = Totals::default();
+        self.open_conflict = Totals::default();
+    }
+
+    fn open_episode(&self) -> EpisodeMetrics {
+        EpisodeMetrics {
+            consensus: self.open_consensus.counts(),
+            conflict: self.open_conflict.counts(),
+        }
+    }
+
+    /// Adds everything `other` holds, as if its steps had been added here after ending this
+    /// accumulator's open episode: `other`'s ended episodes follow this one's, and `other`'s
+    /// open episode becomes this one's open episode. Totals are exact, so merging accumulators
+    /// filled in parallel gives the same [`Metrics`] as one accumulator over all steps.
+    pub fn merge(&mut self, other: &MetricsAccumulator) {
+        self.end_episode();
+        self.consensus.merge(&other.consensus);
+        self.conflict.merge(&other.conflict);
+        self.episodes.extend_from_slice(&other.episodes);
+        self.open_consensus = other.open_consensus.clone();
+        self.open_conflict = other.open_conflict.clone();
+    }
+
+    /// The ended episodes, in order (call [`MetricsAccumulator::end_episode`] first to include
+    /// the open one).
+    pub fn episodes(&self) -> &[EpisodeMetrics] {
+        &self.episodes
+    }
+
+    /// The metrics of every step added so far; an open episode with steps counts as an episode.
+    pub fn finish(&self) -> Metrics {
+        let mut all = self.consensus.clone();
+        all.merge(&self.conflict);
+        let open = u64::from(self.open_consensus.steps + self.open_conflict.steps > 0);
+        Metrics {
+            consensus: self.consensus.metric_set(),
+            conflict: self.conflict.metric_set(),
+            all: all.metric_set(),
+            episodes: self.episodes.len() as u64 + open,
+        }
+    }
+}
+
+/// The statistic a bootstrap estimates.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Stat {
+    /// [`MetricSet::avg_accel`].
+    AvgAccel,
+    /// [`MetricSet::uncomfortable_pct`].
+    UncomfortablePct,
+    /// [`MetricSet::near_collision_pct`].
+    NearCollisionPct,
+    /// [`MetricSet::off_road_pct`].
+    OffRoadPct,
+    /// [`MetricSet::mean_reward`].
+    MeanReward,
+}
+
+impl Stat {
+    /// The statistic's value in a metric set.
+    pub fn of(self, m: &MetricSet) -> f64 {
+        match self {
+            Stat::AvgAccel => m.avg_accel,
+            Stat::UncomfortablePct => m.uncomfortable_pct,
+            Stat::NearCollisionPct => m.near_collision_pct,
+            Stat::OffRoadPct => m.off_road_pct,
+            Stat::MeanReward => m.mean_reward,
+        }
+    }
+}
+
+/// Which steps a statistic is taken over.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Subset {
+    /// Consensus steps.
+    Consensus,
+    /// Conflict steps.
+    Conflict,
+    /// All steps.
+    All,
+}
+
+/// The statistic pooled over `episodes` (steps of all episodes together, as [`Metrics`] has it;
+/// equal to [`MetricsAccumulator::finish`]'s value up to the rounding of per-episode sums).
+pub fn pooled(episodes: &[EpisodeMetrics], stat: Stat, subset: Subset) -> f64 {
+    let mut c = EpisodeCounts::default();
+    for e in episodes {
+        c.add(&e.subset(subset));
+    }
+    stat.of(&metric_set(&c))
+}
+
+/// Percentile bootstrap confidence interval of `stat` over `subset`, resampling whole episodes
+/// with replacement (steps within an episode are correlated; episodes are the independent unit).
+///
+/// Each resample draws `episodes.len()` episodes and pools their steps, as [`pooled`] does; a
+/// resample without steps in the subset scores 0, like an empty [`MetricSet`]. `level` is the
+/// coverage (0.95 for a 95 % interval), clamped to `[0, 1]`; NaN is taken as 0.95. The bounds
+/// interpolate linearly between order statistics. No episodes give `(0, 0)`; no resamples give
+/// the point estimate twice. Deterministic for a `seed`.
+pub fn bootstrap_ci(
+    episodes: &[EpisodeMetrics],
+    stat: Stat,
+    subset: Subset,
+    resamples: usize,
+    seed: u64,
+    level: f64,
+) -> (f64, f64) {
+    if episodes.is_empty() {
+        return (0.0, 0.0);
+    }
+    if resamples == 0 {
+        let p = pooled(episodes, stat, subset);
+        return (p, p);
+    }
+    let level = if level.is_nan() { 0.95 } else { level.clamp(0.0, 1.0) };
+    let counts: Vec<EpisodeCounts> = episodes.iter().map(|e| e.subset(subset)).collect();
+    let mut rng = StdRng::seed_from_u64(seed);
+    let mut values = Vec::with_capacity(resamples);
+    for _ in 0..resamples {
+        let mut c = EpisodeCounts::default();
+        for _ in 0..counts.len() {
+            c.add(&counts[rng.random_range(0..counts.len())]);
+        }
+        values.push(stat.of(&metric_set(&c)));
+    }
+    values.sort_by(f64::total_cmp);
+    let alpha = (1.0 - level) / 2.0;
+    (quantile(&values, alpha), quantile(&values, 1.0 - alpha))
+}
+
+/// Quantile `q` of sorted, non-empty `v`, interpolating between order statistics.
+fn quantile(v: &[f64], q: f64) -> f64 {
+    let pos = q * (v.len() - 1) as f64;
+    let lo = pos.floor() as usize;
+    let hi = (lo + 1).min(v.len() - 1);
+    let frac = pos - lo as f64;
+    v[lo] + (v[hi] - v[lo]) * frac
+}
+
+/// A plain-text table in the paper's layout: a "Consensus cases" and a "Conflict cases" section,
+/// one row per policy, columns average acceleration (m/s^2), uncomfortable (%), near collision
+/// (%) and steps; three decimals as in the paper.
+pub fn table(rows: &[(String, Metrics)]) -> String {
+    use std::fmt::Write;
+    const HEADS: [&str; 4] =
+        ["Average acceleration (m/s^2)", "Uncomfortable (%)", "Near collision (%)", "Steps"];
+    let name_w = rows.iter().map(|(n, _)| n.chars().count()).chain([16]).max().unwrap_or(16);
+    let mut out = String::new();
+    // Writing to a String cannot fail; the results are ignored for that reason.
+    let _ = write!(out, "{:<name_w$}", "");
+    for h in HEADS {
+        let _ = write!(out, "  {h:>w$}", w = h.len());
+    }
+    out.push('\n');
+    let width = name_w + HEADS.iter().map(|h| h.len() + 2).sum::<usize>();
+    for (title, pick) in [
+        ("Consensus cases", (|m: &Metrics| m.consensus) as fn(&Metrics) -> MetricSet),
+        ("Conflict cases", |m: &Metrics| m.conflict),
+    ] {
+        let _ = writeln!(out, "{}", "-".repeat(width));
+        let _ = writeln!(out, "{title}");
+        for (name, m) in rows {
+            let s = pick(m);
+            let _ = writeln!(
+                out,
+                "{name:<name_w$}  {:>w0$.3}  {:>w1$.3}  {:>w2$.3}  {:>w3$}",
+                s.avg_accel,
+                s.uncomfortable_pct,
+                s.near_collision_pct,
+                s.steps,
+                w0 = HEADS[0].len(),
+                w1 = HEADS[1].len(),
+                w2 = HEADS[2].len(),
+                w3 = HEADS[3].len(),
+            );
+        }
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::action::{Lateral, Longitudinal};
+
+    fn step(consensus: bool, accel: f64, jerk: bool, near: bool) -> StepOutcome {
+        StepOutcome { consensus, accel, jerk, near_collision: near, off_road: false, reward: accel }
+    }
+
+    /// Two episodes: 4 consensus and 2 conflict steps in the first, 1 conflict in the second.
+    fn sample() -> Vec<Vec<StepOutcome>> {
+        vec![
+            vec![
+                step(true, 1.0, false, false),
+                step(true, -1.0, true, false),
+                step(false, 3.0, true, true),
+                step(true, 0.5, false, true),
+                StepOutcome { off_road: true, ..step(true, 0.5, false, false) },
+                step(false, -3.0, false, false),
+            ],
+            vec![step(false, 0.3, true, true)],
+        ]
+    }
+
+    fn fill(episodes: &[Vec<StepOutcome>]) -> MetricsAccumulator {
+        let mut acc = MetricsAccumulator::new();
+        for e in episodes {
+            for s in e {
+                acc.add(s);
+            }
+            acc.end_episode();
+        }
+        acc
+    }
+
+    fn close(a: f64, b: f64) {
+        assert!((a - b).abs() < 1e-12, "{a} != {b}");
+    }
+
+    #[test]
+    fn hand_made_sequence() {
+        let m = fill(&sample()).finish();
+        assert_eq!(m.episodes, 2);
+        // Consensus: accel 1, −1, 0.5, 0.5; one jerk; one near collision; one off road.
+        assert_eq!(m.consensus.steps, 4);
+        close(m.consensus.avg_accel, 1.0 / 4.0);
+        close(m.consensus.uncomfortable_pct, 25.0);
+        close(m.consensus.near_collision_pct, 25.0);
+        close(m.consensus.off_road_pct, 25.0);
+        close(m.consensus.mean_reward, 0.25);
+        // Conflict: accel 3, −3, 0.3; two jerks; two near collisions.
+        assert_eq!(m.conflict.steps, 3);
+        close(m.conflict.avg_accel, 0.3 / 3.0);
+        close(m.conflict.uncomfortable_pct, 200.0 / 3.0);
+        close(m.conflict.near_collision_pct, 200.0 / 3.0);
+        close(m.conflict.off_road_pct, 0.0);
+        // All: 7 steps, accel sum 1.3, 3 jerks, 3 near collisions, 1 off road.
+        assert_eq!(m.all.steps, 7);
+        close(m.all.avg_accel, 1.3 / 7.0);
+        close(m.all.uncomfortable_pct, 300.0 / 7.0);
+        close(m.all.near_collision_pct, 300.0 / 7.0);
+        close(m.all.off_road_pct, 100.0 / 7.0);
+    }
+
+    #[test]
+    fn per_episode_counts() {
+        let acc = fill(&sample());
+        let e = acc.episodes();
+        assert_eq!(e.len(), 2);
+        assert_eq!(
+            (e[0].consensus.steps, e[0].consensus.jerks, e[0].consensus.off_road),
+            (4, 1, 1)
+        );
+        assert_eq!((e[0].conflict.steps, e[0].conflict.near_collisions), (2, 1));
+        close(e[0].conflict.accel_sum, 0.0);
+        assert_eq!((e[1].consensus.steps, e[1].conflict.steps, e[1].conflict.jerks), (0, 1, 1));
+        assert_eq!(e[0].subset(Subset::All).steps, 6);
+        close(pooled(e, Stat::UncomfortablePct, Subset::All), 300.0 / 7.0);
+    }
+
+    #[test]
+    fn first_step_is_not_a_jerk() {
+        let a = Action::new(Lateral::SameLane, Longitudinal::Accelerate);
+        let b = Action::new(Lateral::SameLane, Longitudinal::Decelerate);
+        assert!(!jerk(None, b));
+        assert!(jerk(Some(a), b));
+        assert!(!jerk(Some(a), a));
+        close(accel(10.0, 10.1, 0.1), 1.0);
+    }
+
+    #[test]
+    fn empty_sets_are_zero_not_nan() {
+        let m = MetricsAccumulator::new().finish();
+        assert_eq!(m, Metrics::default());
+        assert_eq!(m.all.steps, 0);
+        assert_eq!(m.episodes, 0);
+        // Only conflict steps: the consensus set is empty and zero.
+        let m = fill(&[vec![step(false, 1.0, true, true)]]).finish();
+        assert_eq!(m.consensus, MetricSet::default());
+        assert!(m.consensus.avg_accel == 0.0 && m.consensus.uncomfortable_pct == 0.0);
+        assert_eq!(bootstrap_ci(&[], Stat::AvgAccel, Subset::All, 100, 1, 0.95), (0.0, 0.0));
+    }
+
+    #[test]
+    fn open_episode_counts_and_empty_episode_does_not() {
+        let mut acc = MetricsAccumulator::new();
+        acc.end_episode();
+        acc.add(&step(true, 1.0, false, false));
+        assert_eq!(acc.finish().episodes, 1);
+        assert!(acc.episodes().is_empty());
+        acc.end_episode();
+        acc.end_episode();
+        assert_eq!(acc.episodes().len(), 1);
+        assert_eq!(acc.finish().episodes, 1);
+    }
+
+    #[test]
+    fn merge_equals_sequential() {
+        // Values whose naive f64 sums depend on the order of addition.
+        let mut episodes = Vec::new();
+        for e in 0..23u32 {
+            let mut steps = Vec::new();
+            for t in 0..(7 + e % 5) {
+                let x = f64::from(e * 31 + t * 17);
+                let a = (x * 0.37).sin() * 10f64.powi((x as i32 % 9) - 4);
+                steps.push(StepOutcome {
+                    consensus: (e + t) % 3 != 0,
+                    accel: a,
+                    jerk: t % 4 == 1,
+                    near_collision: (e * t) % 5 == 2,
+                    off_road: t == 3,
+                    reward: 1e8 * a + 0.1,
+                });
+            }
+            episodes.push(steps);
+        }
+        let seq = fill(&episodes);
+        for split in [vec![0, 23], vec![0, 1, 23], vec![0, 5, 6, 14, 23], vec![0, 11, 12, 22, 23]] {
+            let parts: Vec<MetricsAccumulator> =
+                split.windows(2).map(|w| fill(&episodes[w[0]..w[1]])).collect();
+            // Merge in reverse to show that the totals do not depend on the order.
+            let mut rev = MetricsAccumulator::new();
+            for p in parts.iter().rev() {
+                rev.merge(p);
+            }
+            assert_eq!(rev.finish(), seq.finish(), "split {split:?}");
+            let mut fwd = MetricsAccumulator::new();
+            for p in &parts {
+                fwd.merge(p);
+            }
+            assert_eq!(fwd.finish(), seq.finish());
+            assert_eq!(fwd.episodes(), seq.episodes());
+        }
+    }
+
+    #[test]
+    fn merge_carries_the_open_episode() {
+        let mut a = MetricsAccumulator::new();
+        a.add(&step(true, 1.0, false, false));
+        let mut b = MetricsAccumulator::new();
+        b.add(&step(false, 2.0, true, false));
+        a.merge(&b);
+        assert_eq!(a.episodes().len(), 1);
+        assert_eq!(a.finish().episodes, 2);
+        a.add(&step(false, 4.0, false, false));
+        a.end_episode();
+        assert_eq!(a.episodes()[1].conflict.steps, 2);
+        close(a.episodes()[1].conflict.accel_sum, 6.0);
+    }
+
+    #[test]
+    fn exact_sum_is_order_free() {
+        let xs = [1e16, 1.0, -1e16, 1e-3, 3.0, -2e-3, 0.1, 0.2, -0.3];
+        let mut fwd = ExactSum::default();
+        xs.iter().for_each(|&x| fwd.add(x));
+        let mut rev = ExactSum::default();
+        xs.iter().rev().for_each(|&x| rev.add(x));
+        assert_eq!(fwd.value(), rev.value());
+        close(fwd.value(), 4.0 - 1e-3 + 0.1 + 0.2 - 0.3);
+        assert_eq!(ExactSum::default().value(), 0.0);
+        let mut inf = ExactSum::default();
+        inf.add(1.0);
+        inf.add(f64::INFINITY);
+        assert_eq!(inf.value(), f64::INFINITY);
+    }
+
+    #[test]
+    fn bootstrap_contains_the_estimate_and_is_deterministic() {
+        let mut episodes = Vec::new();
+        for e in 0..40u32 {
+            let steps: Vec<StepOutcome> = (0..20u32)
+                .map(|t| StepOutcome {
+                    consensus: (e + t) % 4 != 0,
+                    accel: f64::from((e * 7 + t * 3) % 11) / 10.0 - 0.5,
+                    jerk: (e * 13 + t * 5) % 7 < 2,
+                    near_collision: (e + 3 * t) % 9 == 0,
+                    off_road: false,
+                    reward: 0.0,
+                })
+                .collect();
+            episodes.push(steps);
+        }
+        let acc = fill(&episodes);
+        let m = acc.finish();
+        let eps = acc.episodes();
+        for (stat, subset, point) in [
+            (Stat::AvgAccel, Subset::All, m.all.avg_accel),
+            (Stat::UncomfortablePct, Subset::Consensus, m.consensus.uncomfortable_pct),
+            (Stat::NearCollisionPct, Subset::Conflict, m.conflict.near_collision_pct),
+        ] {
+            close(pooled(eps, stat, subset), point);
+            let (lo, hi) = bootstrap_ci(eps, stat, subset, 500, 7, 0.95);
+            assert!(lo <= point && point <= hi, "{stat:?} {subset:?}: {lo} {point} {hi}");
+            assert!(lo < hi);
+            assert_eq!(bootstrap_ci(eps, stat, subset, 500, 7, 0.95), (lo, hi));
+            let (lo90, hi90) = bootstrap_ci(eps, stat, subset, 500, 7, 0.90);
+            assert!(lo <= lo90 && hi90 <= hi);
+        }
+        // No resamples: the point estimate, pooled from the episodes' rounded sums (equal to
+        // `finish` up to rounding).
+        let (lo, hi) = bootstrap_ci(eps, Stat::AvgAccel, Subset::All, 0, 7, 0.95);
+        assert_eq!(lo, hi);
+        close(lo, m.all.avg_accel);
+        assert_ne!(
+            bootstrap_ci(eps, Stat::AvgAccel, Subset::All, 200, 1, 0.95),
+            bootstrap_ci(eps, Stat::AvgAccel, Subset::All, 200, 2, 0.95)
+        );
+    }
+
+    #[test]
+    fn table_has_the_papers_layout() {
+        let a = fill(&sample()).finish();
+        let t =
+            table(&[("Rule based".to_string(), a), ("PMP-DRL".to_string(), Metrics::default())]);
+        let lines: Vec<&str> = t.lines().collect();
+        assert!(lines[0].contains("Average acceleration (m/s^2)"));
+        assert!(lines[0].contains("Uncomfortable (%)") && lines[0].contains("Near collision (%)"));
+        let cons = lines.iter().position(|l| *l == "Consensus cases").expect("consensus section");
+        let conf = lines.iter().position(|l| *l == "Conflict cases").expect("conflict section");
+        assert!(cons < conf);
+        assert!(lines[cons + 1].starts_with("Rule based"));
+        assert!(lines[cons + 1].contains("0.250") && lines[cons + 1].contains("25.000"));
+        assert!(lines[cons + 1].trim_end().ends_with('4'));
+        assert!(lines[conf + 1].contains("66.667"));
+        assert!(lines[conf + 2].starts_with("PMP-DRL"));
+        // Columns line up: every row has the header's width.
+        assert!(lines.iter().filter(|l| l.contains('.')).all(|l| l.len() == lines[0].len()));
+    }
+}

@@ -94,7 +94,10 @@ impl RewardConfig {
         ];
         for (what, v) in lengths {
             if !(v.is_finite() && v > 0.0) {
-                return Err(Error::invalid(what, format!("must be a positive length in ft, got {v}")));
+                return Err(Error::invalid(
+                    what,
+                    format!("must be a positive length in ft, got {v}"),
+                ));
             }
         }
         if self.d1_ft > self.d2_ft {
@@ -337,8 +340,8 @@ mod tests {
         assert_eq!((c.vehicle_length_ft, c.d1_ft, c.d2_ft), (15.0, 16.0, 25.0));
         assert_eq!((c.c1, c.c2, c.k1, c.k2), (5.0, 125.0, 2.0, -6.0));
         assert_eq!((c.imit_x_weight, c.imit_y_weight, c.imit_scale), (0.25, 0.1, -0.5));
-        c.validate().unwrap();
-        let partial: RewardConfig = serde_json::from_str(r#"{"c1": 4.0}"#).unwrap();
+        c.validate().expect("defaults are valid");
+        let partial: RewardConfig = serde_json::from_str(r#"{"c1": 4.0}"#).expect("partial config");
         assert_eq!(partial, RewardConfig { c1: 4.0, ..RewardConfig::default() });
         assert!(serde_json::from_str::<RewardConfig>(r#"{"c3": 1.0}"#).is_err());
         assert!(RewardConfig { c1: 0.0, ..c.clone() }.validate().is_err());

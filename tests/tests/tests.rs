@@ -1,3 +1,4 @@
 //! Integration tests, one binary so libtorch links once.
 
 mod cli;
+mod ngsim;
