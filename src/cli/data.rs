@@ -17,6 +17,15 @@ pub enum DataCommand {
         #[arg(long)]
         json: bool,
     },
+    /// Near-collision share of the logged drivers (the paper's Table "Near collision scenarios
+    /// inside test dataset"), for consensus and conflict steps.
+    HumanNearCollision {
+        #[command(flatten)]
+        input: Input,
+        /// Print JSON instead of a table.
+        #[arg(long)]
+        json: bool,
+    },
     /// Distribution of rule-based and human decisions (the paper's Table "Details of NGSIM
     /// traffic dataset"), next to the paper's US-101 07:50 column.
     Labels {
@@ -91,6 +100,7 @@ pub fn run(cmd: DataCommand) -> anyhow::Result<()> {
     match cmd {
         DataCommand::Inspect { input, json } => inspect(&input, json),
         DataCommand::Labels { input, json } => labels(&input, json),
+        DataCommand::HumanNearCollision { input, json } => human_near_collision(&input, json),
     }
 }
 
@@ -159,6 +169,35 @@ fn labels(input: &Input, json: bool) -> anyhow::Result<()> {
         }
         println!("  {:<22} {:>14} {:>12} {:>12}", "Total samples", PAPER_US101_0750.samples, rule.samples, human.samples);
         println!("  consensus steps (human = rule): {:.2}%", o["consensus_pct"].as_f64().unwrap_or(0.0));
+    }
+    Ok(())
+}
+
+fn human_near_collision(input: &Input, json: bool) -> anyhow::Result<()> {
+    use pmp_common::action::ActionConfig;
+    use pmp_common::evaluate::{HUMAN_NEAR_COLLISION_PAPER, human_near_collision};
+    use pmp_common::labels::LabelConfig;
+    use pmp_common::reward::RewardConfig;
+    let (sets, _) = input.load()?;
+    let rows: Vec<_> = sets
+        .iter()
+        .map(|ds| human_near_collision(ds, &LabelConfig::default(), &ActionConfig::default(), &RewardConfig::default()))
+        .collect();
+    if json {
+        println!("{}", serde_json::to_string_pretty(&serde_json::json!({ "windows": rows, "paper": HUMAN_NEAR_COLLISION_PAPER }))?);
+        return Ok(());
+    }
+    println!("Near collision scenarios of the logged drivers (ego = each recorded vehicle)");
+    println!("  {:<20} {:>12} {:>12} {:>12} {:>12}", "window", "consensus %", "conflict %", "steps", "consensus");
+    for r in &rows {
+        println!(
+            "  {:<20} {:>11.3}% {:>11.3}% {:>12} {:>12}",
+            r.window, r.consensus_pct, r.conflict_pct, r.steps, r.consensus_steps
+        );
+    }
+    println!("  paper (Table \"Near collision scenarios inside test dataset\"):");
+    for (w, c, f) in HUMAN_NEAR_COLLISION_PAPER {
+        println!("  {w:<20} {c:>11.3}% {f:>11.3}%");
     }
     Ok(())
 }
