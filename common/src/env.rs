@@ -1,1 +1,511 @@
-//! (in progress)
+//! The driving environment: a unicycle ego among vehicles that replay their NGSIM logs.
+//!
+//! One episode per recorded vehicle: the ego starts at that vehicle's state once 3 s of its
+//! history exist (the grid's past channels need them), the other vehicles replay their logs
+//! and never react, and the episode ends where the recorded track ends (the reward needs the
+//! logged position one step ahead). The recorded vehicle itself is removed from the scene.
+//!
+//! `reset(episode)` / `step(action)` follow the Gym conventions; episodes are deterministic
+//! given the data and the actions, and [`VecEnv`] shuffles its episode order from a seed.
+//!
+//! Dynamics (the paper's equation "update_equ"): speed and yaw come from the last displacement,
+//! the action adds its (Δv, Δφ), and the unicycle steps `x += v sin φ Δt`, `y += v cos φ Δt`.
+
+use std::sync::Arc;
+
+use rand::SeedableRng;
+use rand::seq::SliceRandom;
+use serde::{Deserialize, Serialize};
+
+use crate::action::{Action, ActionConfig};
+use crate::grid::{self, ContextGrid, FUTURE, FutureInput, GridGeometry, GridMode, PAST};
+use crate::labels::{LabelConfig, Labels};
+use crate::metrics::StepOutcome;
+use crate::ngsim::Dataset;
+use crate::predict::PredictionCache;
+use crate::reward::{self, RewardConfig, RewardTerms};
+use crate::units::{DT, LANE_WIDTH_M};
+use crate::{Error, Result};
+
+/// Configuration of the environment, with the paper's defaults.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct EnvConfig {
+    /// (Δv, Δφ) of the 20 actions.
+    pub actions: ActionConfig,
+    /// Constants of Algorithm 2.
+    pub reward: RewardConfig,
+    /// Grid cell sizes.
+    pub grid: GridGeometry,
+    /// Which channels the observation fills (P, PP or PMP). Default PMP.
+    pub mode: GridMode,
+    /// Road lanes for the off-road test; `None` takes the site's (`Location::road_lanes`).
+    pub road_lanes: Option<u32>,
+    /// Upper bound of the ego's speed, m/s. Default 40.
+    pub max_speed: f64,
+    /// Below this displacement per step (m) the yaw is kept from the previous step, since a
+    /// standing vehicle has no heading. Default 0.01.
+    pub min_displacement: f64,
+}
+
+impl Default for EnvConfig {
+    fn default() -> Self {
+        EnvConfig {
+            actions: ActionConfig::default(),
+            reward: RewardConfig::default(),
+            grid: GridGeometry::default(),
+            mode: GridMode::PMP,
+            road_lanes: None,
+            max_speed: 40.0,
+            min_displacement: 0.01,
+        }
+    }
+}
+
+/// Everything an environment reads: one window's data, its predictions and its labels.
+#[derive(Debug)]
+pub struct Scenario {
+    /// The indexed window.
+    pub ds: Dataset,
+    /// Cached predictions for every (vehicle, frame) of `ds`.
+    pub preds: PredictionCache,
+    /// Rule-based and human decisions per row.
+    pub labels: Labels,
+}
+
+impl Scenario {
+    /// Bundles a window with its predictions, computing its labels.
+    pub fn new(ds: Dataset, preds: PredictionCache, labels_cfg: &LabelConfig, actions: &ActionConfig) -> Result<Scenario> {
+        if preds.len() != ds.rows() {
+            return Err(Error::invalid(
+                "predictions",
+                format!("cache has {} rows, window {} has {}", preds.len(), ds.name, ds.rows()),
+            ));
+        }
+        let labels = Labels::compute(&ds, labels_cfg, actions);
+        Ok(Scenario { ds, preds, labels })
+    }
+
+    /// Episodes: indices of tracks long enough for at least one step (history + 2 frames).
+    pub fn episodes(&self) -> Vec<u32> {
+        (0..self.ds.tracks.len() as u32)
+            .filter(|&t| self.ds.tracks[t as usize].len as usize > PAST + 1)
+            .collect()
+    }
+}
+
+/// Result of one step.
+#[derive(Debug, Clone, Copy)]
+pub struct Step {
+    /// Terms of the reward (Algorithm 2).
+    pub reward: RewardTerms,
+    /// True when the episode ended with this step.
+    pub done: bool,
+    /// What the metrics count for this step.
+    pub outcome: StepOutcome,
+    /// Rule-based decision of the recorded vehicle at this step (cruise sub-sampling uses it).
+    pub rule: Action,
+    /// Human decision of the recorded vehicle at this step.
+    pub human: Action,
+}
+
+/// A single environment over one [`Scenario`].
+#[derive(Debug, Clone)]
+pub struct Env {
+    scenario: Arc<Scenario>,
+    cfg: EnvConfig,
+    road_width: f64,
+    state: Option<EgoState>,
+    others: Vec<(f64, f64)>,
+}
+
+/// The ego's state inside an episode.
+#[derive(Debug, Clone)]
+struct EgoState {
+    track: u32,
+    /// Row offset of the current step inside the track (frame = first_frame + k).
+    k: u32,
+    pos: (f64, f64),
+    prev: (f64, f64),
+    yaw: f64,
+    /// Past occupancy masks for t−29..t, as a ring indexed by `k % PAST`.
+    masks: [u64; PAST],
+    prev_action: Option<Action>,
+    steps: u32,
+}
+
+impl Env {
+    /// An environment over `scenario`.
+    pub fn new(scenario: Arc<Scenario>, cfg: EnvConfig) -> Env {
+        let lanes = cfg.road_lanes.unwrap_or_else(|| scenario.ds.location.road_lanes());
+        let road_width = f64::from(lanes) * LANE_WIDTH_M;
+        Env { scenario, cfg, road_width, state: None, others: Vec::with_capacity(64) }
+    }
+
+    /// The scenario this environment replays.
+    pub fn scenario(&self) -> &Arc<Scenario> {
+        &self.scenario
+    }
+
+    /// The configuration.
+    pub fn config(&self) -> &EnvConfig {
+        &self.cfg
+    }
+
+    /// Road width for the off-road test, metres.
+    pub fn road_width(&self) -> f64 {
+        self.road_width
+    }
+
+    /// Starts the episode of track `episode` (an index into `Dataset::tracks`) and writes the
+    /// first observation into `obs`.
+    pub fn reset(&mut self, episode: u32, obs: &mut ContextGrid) -> Result<()> {
+        let ds = &self.scenario.ds;
+        let t = *ds.tracks.get(episode as usize).ok_or_else(|| {
+            Error::invalid("episode", format!("{episode} is not a track of {} ({} tracks)", ds.name, ds.tracks.len()))
+        })?;
+        if (t.len as usize) <= PAST + 1 {
+            return Err(Error::invalid(
+                "episode",
+                format!("vehicle {} has {} frames; an episode needs more than {}", t.vehicle, t.len, PAST + 1),
+            ));
+        }
+        let k = (PAST - 1) as u32;
+        let mut masks = [0u64; PAST];
+        for j in 0..PAST as u32 {
+            let row = (t.offset + j) as usize;
+            let ego = (f64::from(ds.x[row]), f64::from(ds.y[row]));
+            masks[(j as usize) % PAST] =
+                grid::occupancy_mask(ds, t.first_frame + j, ego, Some(episode), &self.cfg.grid);
+        }
+        let row = (t.offset + k) as usize;
+        let pos = (f64::from(ds.x[row]), f64::from(ds.y[row]));
+        let prev = (f64::from(ds.x[row - 1]), f64::from(ds.y[row - 1]));
+        let yaw = (pos.0 - prev.0).atan2(pos.1 - prev.1);
+        self.state = Some(EgoState { track: episode, k, pos, prev, yaw, masks, prev_action: None, steps: 0 });
+        self.observe(obs);
+        Ok(())
+    }
+
+    /// Whether an episode is running.
+    pub fn running(&self) -> bool {
+        self.state.is_some()
+    }
+
+    /// Track index of the running episode.
+    pub fn episode(&self) -> Option<u32> {
+        self.state.as_ref().map(|s| s.track)
+    }
+
+    /// The ego's current position (x, y) in metres.
+    pub fn ego_position(&self) -> Option<(f64, f64)> {
+        self.state.as_ref().map(|s| s.pos)
+    }
+
+    /// The ego's current speed (m/s) and yaw (rad), from its last displacement.
+    pub fn ego_kinematics(&self) -> Option<(f64, f64)> {
+        self.state.as_ref().map(|s| self.speed_yaw(s))
+    }
+
+    /// Current frame of the running episode.
+    pub fn frame(&self) -> Option<u32> {
+        let s = self.state.as_ref()?;
+        Some(self.scenario.ds.tracks[s.track as usize].first_frame + s.k)
+    }
+
+    /// Dataset row of the recorded vehicle at the current step.
+    pub fn row(&self) -> Option<usize> {
+        let s = self.state.as_ref()?;
+        Some((self.scenario.ds.tracks[s.track as usize].offset + s.k) as usize)
+    }
+
+    fn speed_yaw(&self, s: &EgoState) -> (f64, f64) {
+        let (dx, dy) = (s.pos.0 - s.prev.0, s.pos.1 - s.prev.1);
+        let d = dx.hypot(dy);
+        let yaw = if d < self.cfg.min_displacement { s.yaw } else { dx.atan2(dy) };
+        (d / DT, yaw)
+    }
+
+    /// Writes the observation of the current state into `obs`.
+    pub fn observe(&self, obs: &mut ContextGrid) {
+        let Some(s) = self.state.as_ref() else {
+            obs.clear();
+            return;
+        };
+        // Ring → oldest-first array.
+        let mut masks = [0u64; PAST];
+        for (j, m) in masks.iter_mut().enumerate() {
+            let age = PAST - 1 - j; // j = 0 is t−29
+            let k = s.k as usize - age;
+            *m = s.masks[k % PAST];
+        }
+        let (v, yaw) = self.speed_yaw(s);
+        let (vx, vy) = (v * yaw.sin(), v * yaw.cos());
+        let mut ego_future = [(0.0, 0.0); FUTURE];
+        for (tau, e) in ego_future.iter_mut().enumerate() {
+            let dt = (tau + 1) as f64 * DT;
+            *e = (s.pos.0 + vx * dt, s.pos.1 + vy * dt);
+        }
+        let frame = self.scenario.ds.tracks[s.track as usize].first_frame + s.k;
+        let future = FutureInput {
+            ds: &self.scenario.ds,
+            preds: &self.scenario.preds,
+            frame,
+            ego_future: &ego_future,
+            exclude_track: Some(s.track),
+        };
+        let fut = if self.cfg.mode == GridMode::PMP { Some(&future) } else { None };
+        grid::build(&masks, fut, self.cfg.mode, &self.cfg.grid, obs);
+    }
+
+    /// Applies `action` for one step; writes the next observation into `obs` unless the episode
+    /// ended (then `obs` is left as it was).
+    pub fn step(&mut self, action: Action, obs: &mut ContextGrid) -> Result<Step> {
+        let mut s = self.state.take().ok_or_else(|| Error::invalid("step", "no running episode: call reset first"))?;
+        let sc = Arc::clone(&self.scenario);
+        let ds = &sc.ds;
+        let t = ds.tracks[s.track as usize];
+        let row = (t.offset + s.k) as usize;
+
+        let (v, yaw) = self.speed_yaw(&s);
+        let (dv, dphi) = self.cfg.actions.control(action);
+        let v_up = (v + dv).clamp(0.0, self.cfg.max_speed);
+        let yaw_up = yaw + dphi;
+        let next = (s.pos.0 + v_up * yaw_up.sin() * DT, s.pos.1 + v_up * yaw_up.cos() * DT);
+        let next_frame = t.first_frame + s.k + 1;
+        let actual = (f64::from(ds.x[row + 1]), f64::from(ds.y[row + 1]));
+
+        self.others.clear();
+        let reach = crate::units::ft_to_m(self.cfg.reward.sensor_range_long_ft);
+        for o in ds.near(next_frame, next.1 as f32, reach as f32) {
+            if o.track != s.track {
+                self.others.push((f64::from(o.x), f64::from(o.y)));
+            }
+        }
+        let terms = reward::reward(&self.cfg.reward, next, actual, &self.others, self.road_width);
+        let jerk = s.prev_action.is_some_and(|p| action.is_jerk_after(p));
+        let labels = &sc.labels;
+        let outcome = StepOutcome {
+            consensus: labels.consensus(row),
+            accel: (v_up - v) / DT,
+            jerk,
+            near_collision: terms.n_count > 0,
+            off_road: terms.r_off_road != 0.0,
+            reward: terms.total,
+        };
+
+        s.prev = s.pos;
+        s.pos = next;
+        s.yaw = yaw_up;
+        s.k += 1;
+        s.steps += 1;
+        s.prev_action = Some(action);
+        let done = (s.k + 1) as usize >= t.len as usize;
+        let mask = grid::occupancy_mask(ds, next_frame, next, Some(s.track), &self.cfg.grid);
+        s.masks[s.k as usize % PAST] = mask;
+        let step = Step { reward: terms, done, outcome, rule: labels.rule[row], human: labels.human[row] };
+        if !done {
+            self.state = Some(s);
+            self.observe(obs);
+        }
+        Ok(step)
+    }
+}
+
+/// Many environments over one scenario stepped together, each taking episodes in turn from a
+/// shared, seeded shuffle of all episodes; an environment whose episode ends starts the next
+/// one at once (its observation is then the new episode's first).
+#[derive(Debug)]
+pub struct VecEnv {
+    envs: Vec<Env>,
+    queue: Vec<u32>,
+    next: usize,
+    /// Observations, one per environment.
+    pub obs: Vec<ContextGrid>,
+    /// Episodes completed so far.
+    pub episodes_done: u64,
+}
+
+impl VecEnv {
+    /// `n` environments over `scenario`, episodes shuffled by `seed` and cycled.
+    pub fn new(scenario: Arc<Scenario>, cfg: EnvConfig, n: usize, seed: u64) -> Result<VecEnv> {
+        let mut queue = scenario.episodes();
+        if queue.is_empty() {
+            return Err(Error::invalid("scenario", format!("window {} has no track long enough for an episode", scenario.ds.name)));
+        }
+        queue.shuffle(&mut rand::rngs::StdRng::seed_from_u64(seed));
+        let envs: Vec<Env> = (0..n.max(1)).map(|_| Env::new(Arc::clone(&scenario), cfg.clone())).collect();
+        let obs = (0..envs.len()).map(|_| ContextGrid::new()).collect();
+        let mut v = VecEnv { envs, queue, next: 0, obs, episodes_done: 0 };
+        for i in 0..v.envs.len() {
+            let ep = v.next_episode();
+            v.envs[i].reset(ep, &mut v.obs[i])?;
+        }
+        Ok(v)
+    }
+
+    fn next_episode(&mut self) -> u32 {
+        let ep = self.queue[self.next % self.queue.len()];
+        self.next += 1;
+        ep
+    }
+
+    /// Number of environments.
+    pub fn len(&self) -> usize {
+        self.envs.len()
+    }
+
+    /// Whether there are no environments (never: at least one is made).
+    pub fn is_empty(&self) -> bool {
+        self.envs.is_empty()
+    }
+
+    /// The environments.
+    pub fn envs(&self) -> &[Env] {
+        &self.envs
+    }
+
+    /// Steps every environment with its action; `out[i]` receives environment i's step.
+    pub fn step(&mut self, actions: &[Action], out: &mut Vec<Step>) -> Result<()> {
+        if actions.len() != self.envs.len() {
+            return Err(Error::invalid("actions", format!("{} actions for {} environments", actions.len(), self.envs.len())));
+        }
+        out.clear();
+        for i in 0..self.envs.len() {
+            let step = self.envs[i].step(actions[i], &mut self.obs[i])?;
+            if step.done {
+                self.episodes_done += 1;
+                let ep = self.next_episode();
+                self.envs[i].reset(ep, &mut self.obs[i])?;
+            }
+            out.push(step);
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::action::{Lateral, Longitudinal};
+    use crate::ngsim::{Location, ParseReport, RawRow};
+    use crate::predict::ConstantVelocity;
+
+    /// Two vehicles on a straight road at 10 m/s: vehicle 1 in lane 2, vehicle 2 ahead of it
+    /// by 20 m in lane 3, both 200 frames long.
+    fn scenario() -> Arc<Scenario> {
+        let mut rows = Vec::new();
+        for (vehicle, x, y0) in [(1u32, 5.49f32, 0.0f32), (2, 9.15, 20.0)] {
+            for i in 0..200u32 {
+                rows.push(RawRow {
+                    vehicle,
+                    frame: 1 + i,
+                    time_ms: 100 * i64::from(1 + i),
+                    x,
+                    y: y0 + i as f32,
+                    length: 4.5,
+                    width: 2.0,
+                    speed: 10.0,
+                    accel: 0.0,
+                    class: 2,
+                    lane: (x / 3.6576).ceil() as u8,
+                    file: 0,
+                    line: 1 + i,
+                });
+            }
+        }
+        let ds = Dataset::from_rows(Location::Us101, 0, rows, &mut ParseReport::default(), false)
+            .unwrap();
+        let preds = PredictionCache::build(&ds, &ConstantVelocity::default()).unwrap();
+        Arc::new(
+            Scenario::new(ds, preds, &LabelConfig::default(), &ActionConfig::default()).unwrap(),
+        )
+    }
+
+    #[test]
+    fn an_episode_runs_from_three_seconds_in_to_the_end_of_the_track() {
+        let sc = scenario();
+        let mut env = Env::new(Arc::clone(&sc), EnvConfig::default());
+        let mut obs = ContextGrid::new();
+        env.reset(0, &mut obs).unwrap();
+        assert_eq!(env.frame(), Some(30));
+        let mut steps = 0;
+        loop {
+            let s = env.step(Action::CRUISE, &mut obs).unwrap();
+            steps += 1;
+            // Cruising replays the log exactly on a straight constant-speed track.
+            assert!(s.reward.r_imit.abs() < 1e-3, "step {steps}: {:?}", s.reward);
+            assert!(s.outcome.accel.abs() < 1e-3);
+            assert!(!s.outcome.near_collision && !s.outcome.off_road);
+            if s.done {
+                break;
+            }
+        }
+        assert_eq!(steps, 200 - 30);
+        assert!(env.step(Action::CRUISE, &mut obs).is_err(), "stepping a finished episode fails");
+    }
+
+    #[test]
+    fn the_unicycle_follows_the_update_equation() {
+        let sc = scenario();
+        let mut env = Env::new(Arc::clone(&sc), EnvConfig::default());
+        let mut obs = ContextGrid::new();
+        env.reset(0, &mut obs).unwrap();
+        let (x0, y0) = env.ego_position().unwrap();
+        let a = Action::new(Lateral::SoftRight, Longitudinal::Accelerate);
+        env.step(a, &mut obs).unwrap();
+        // v = 10 (1 m per 0.1 s), φ = 0; v_up = 10.1, φ_up = 0.01.
+        let (x1, y1) = env.ego_position().unwrap();
+        assert!((x1 - (x0 + 10.1 * 0.01f64.sin() * 0.1)).abs() < 1e-9);
+        assert!((y1 - (y0 + 10.1 * 0.01f64.cos() * 0.1)).abs() < 1e-9);
+        let (v, yaw) = env.ego_kinematics().unwrap();
+        assert!((v - 10.1).abs() < 1e-6 && (yaw - 0.01).abs() < 1e-9);
+        // A jerk: soft right → soft left moves the lateral index by two.
+        let s = env.step(Action::new(Lateral::SoftLeft, Longitudinal::Accelerate), &mut obs).unwrap();
+        assert!(s.outcome.jerk);
+        assert!((s.outcome.accel - 1.0).abs() < 1e-6);
+    }
+
+    #[test]
+    fn the_grid_sees_the_other_vehicle_ahead_right() {
+        let sc = scenario();
+        let mut env = Env::new(Arc::clone(&sc), EnvConfig::default());
+        let mut obs = ContextGrid::new();
+        env.reset(0, &mut obs).unwrap();
+        // Vehicle 2 is 20 m (65.6 ft) ahead, one lane right: row 6 − round(65.6/15) = 2.
+        assert_eq!(obs.get(29, 2, 2), 1.0);
+        assert_eq!(obs.values()[..30 * 39].iter().filter(|&&v| v == 1.0).count(), 30);
+        // Its predicted future stays 20 m ahead relative to the ego's projection.
+        assert_eq!(obs.get(30, 2, 2), crate::grid::pom(1));
+    }
+
+    #[test]
+    fn steering_off_the_road_is_penalised() {
+        let sc = scenario();
+        let mut env = Env::new(Arc::clone(&sc), EnvConfig::default());
+        let mut obs = ContextGrid::new();
+        env.reset(0, &mut obs).unwrap();
+        let mut off = false;
+        for _ in 0..60 {
+            let s = env.step(Action::new(Lateral::HardLeft, Longitudinal::Cruise), &mut obs).unwrap();
+            if s.outcome.off_road {
+                assert_eq!(s.reward.r_off_road, -6.0);
+                off = true;
+                break;
+            }
+        }
+        assert!(off, "hard left for 6 s leaves the road");
+    }
+
+    #[test]
+    fn vec_env_restarts_finished_episodes() {
+        let sc = scenario();
+        let mut v = VecEnv::new(sc, EnvConfig::default(), 3, 1).unwrap();
+        let mut out = Vec::new();
+        for _ in 0..400 {
+            v.step(&[Action::CRUISE; 3], &mut out).unwrap();
+        }
+        assert_eq!(out.len(), 3);
+        assert!(v.episodes_done >= 6, "{}", v.episodes_done);
+    }
+}

@@ -71,3 +71,49 @@ pub fn human_near_collision(
         conflict_pct: pct(hit_f, n - nc),
     }
 }
+
+/// Runs `make_policy()`'s policy greedily on every episode of `scenario` (in parallel over
+/// episodes, one environment and policy per worker) and accumulates the metrics in episode
+/// order, so the result does not depend on the number of threads.
+pub fn evaluate_policy<P, F>(
+    scenario: &std::sync::Arc<crate::env::Scenario>,
+    cfg: &crate::env::EnvConfig,
+    make_policy: F,
+) -> crate::Result<crate::metrics::MetricsAccumulator>
+where
+    P: crate::policy::Policy,
+    F: Fn() -> P + Sync,
+{
+    use rayon::prelude::*;
+
+    use crate::env::Env;
+    use crate::grid::ContextGrid;
+    use crate::metrics::MetricsAccumulator;
+
+    let episodes = scenario.episodes();
+    let per_episode: Vec<crate::Result<MetricsAccumulator>> = episodes
+        .par_iter()
+        .map_init(
+            || (Env::new(std::sync::Arc::clone(scenario), cfg.clone()), make_policy(), ContextGrid::new()),
+            |(env, policy, obs), &ep| {
+                let mut acc = MetricsAccumulator::new();
+                env.reset(ep, obs)?;
+                loop {
+                    let action = policy.act(env);
+                    let step = env.step(action, obs)?;
+                    acc.add(&step.outcome);
+                    if step.done {
+                        break;
+                    }
+                }
+                acc.end_episode();
+                Ok(acc)
+            },
+        )
+        .collect();
+    let mut total = MetricsAccumulator::new();
+    for acc in per_episode {
+        total.merge(&acc?);
+    }
+    Ok(total)
+}

@@ -18,6 +18,7 @@
 pub mod action;
 pub mod env;
 pub mod error;
+pub mod evaluate;
 pub mod grid;
 pub mod labels;
 pub mod metrics;

@@ -1,1 +1,211 @@
-//! (in progress)
+//! Non-learned policies: the paper's rule-based policy (an oracle of the labels) and a fair
+//! reactive rule planner that looks only at the present.
+
+use serde::{Deserialize, Serialize};
+
+use crate::action::{Action, Lateral, Longitudinal};
+use crate::env::Env;
+use crate::units::{DT, LANE_WIDTH_M};
+
+/// Something that picks an action for an environment's current state.
+pub trait Policy {
+    /// A short name for reports.
+    fn name(&self) -> &str;
+    /// The action for `env`'s current state. `env` has a running episode.
+    fn act(&mut self, env: &Env) -> Action;
+}
+
+/// The paper's "Rule based" row: plays the rule-based decision of the recorded vehicle at each
+/// step. It reads the recorded future (the rules look 4–5 s ahead), so it is an oracle of the
+/// labels, not a fair planner.
+#[derive(Debug, Default, Clone)]
+pub struct RuleBased;
+
+impl Policy for RuleBased {
+    fn name(&self) -> &str {
+        "rule"
+    }
+
+    fn act(&mut self, env: &Env) -> Action {
+        env.row().map(|r| env.scenario().labels.rule[r]).unwrap_or(Action::CRUISE)
+    }
+}
+
+/// Parameters of the reactive planner.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ReactiveConfig {
+    /// Desired time gap to the leader, s. Default 1.5.
+    pub time_gap: f64,
+    /// Standstill gap, m. Default 2.
+    pub min_gap: f64,
+    /// Time to collision below which it brakes, s. Default 2.5.
+    pub brake_ttc: f64,
+    /// Free-road desired speed, m/s. Default 25.
+    pub desired_speed: f64,
+    /// Speed advantage (m/s) an adjacent lane's leader must offer before a lane change.
+    /// Default 2.
+    pub change_advantage: f64,
+    /// Heading gain: desired yaw (rad) per metre of lateral error to the target lane centre.
+    /// Default 0.04.
+    pub heading_gain: f64,
+    /// Largest desired yaw, rad. Default 0.12.
+    pub max_heading: f64,
+}
+
+impl Default for ReactiveConfig {
+    fn default() -> Self {
+        ReactiveConfig {
+            time_gap: 1.5,
+            min_gap: 2.0,
+            brake_ttc: 2.5,
+            desired_speed: 25.0,
+            change_advantage: 2.0,
+            heading_gain: 0.04,
+            max_heading: 0.12,
+        }
+    }
+}
+
+/// A reactive planner: keeps a safe gap to the leader in its lane (IDM-like thresholds),
+/// changes lanes only into gaps that are safe ahead and behind and offer a faster leader, and
+/// steers to the target lane centre. It sees only the present frame.
+#[derive(Debug, Clone, Default)]
+pub struct Reactive {
+    /// Parameters.
+    pub cfg: ReactiveConfig,
+    target_lane: Option<i32>,
+    episode: Option<u32>,
+}
+
+impl Reactive {
+    /// A planner with `cfg`.
+    pub fn new(cfg: ReactiveConfig) -> Reactive {
+        Reactive { cfg, target_lane: None, episode: None }
+    }
+}
+
+/// Nearest vehicle ahead and behind in a lane: (gap ahead, leader speed, gap behind, follower
+/// speed); gaps are bumper-free distances between reference points minus a car length.
+#[derive(Debug, Clone, Copy)]
+struct LaneView {
+    gap_ahead: f64,
+    speed_ahead: f64,
+    gap_behind: f64,
+    speed_behind: f64,
+}
+
+fn lane_view(env: &Env, lane: i32, ego: (f64, f64)) -> LaneView {
+    let sc = env.scenario();
+    let ds = &sc.ds;
+    let mut view = LaneView {
+        gap_ahead: f64::INFINITY,
+        speed_ahead: f64::INFINITY,
+        gap_behind: f64::INFINITY,
+        speed_behind: 0.0,
+    };
+    let (Some(frame), Some(me)) = (env.frame(), env.episode()) else { return view };
+    for o in ds.near(frame, ego.1 as f32, 80.0) {
+        if o.track == me {
+            continue;
+        }
+        let lane_o = (f64::from(o.x) / LANE_WIDTH_M).floor() as i32;
+        if lane_o != lane {
+            continue;
+        }
+        let t = &ds.tracks[o.track as usize];
+        let row = o.row as usize;
+        // Speed from the last recorded displacement (present information only).
+        let speed = if row > t.offset as usize {
+            let (dx, dy) = (o.x - ds.x[row - 1], o.y - ds.y[row - 1]);
+            f64::from(dx.hypot(dy)) / DT
+        } else {
+            f64::from(ds.speed[row])
+        };
+        let dy = f64::from(o.y) - ego.1;
+        if dy >= 0.0 {
+            let gap = dy - f64::from(t.length);
+            if gap < view.gap_ahead {
+                view.gap_ahead = gap;
+                view.speed_ahead = speed;
+            }
+        } else {
+            let gap = -dy - 4.5;
+            if gap < view.gap_behind {
+                view.gap_behind = gap;
+                view.speed_behind = speed;
+            }
+        }
+    }
+    view
+}
+
+impl Policy for Reactive {
+    fn name(&self) -> &str {
+        "reactive"
+    }
+
+    fn act(&mut self, env: &Env) -> Action {
+        let (Some(ego), Some((v, yaw))) = (env.ego_position(), env.ego_kinematics()) else {
+            return Action::CRUISE;
+        };
+        if self.episode != env.episode() {
+            self.episode = env.episode();
+            self.target_lane = None;
+        }
+        let c = &self.cfg;
+        let lanes = (env.road_width() / LANE_WIDTH_M).round() as i32;
+        let lane = ((ego.0 / LANE_WIDTH_M).floor() as i32).clamp(0, lanes - 1);
+        let here = lane_view(env, lane, ego);
+        let desired_gap = c.min_gap + v * c.time_gap;
+
+        // Lane choice: only when the current lane is slow and a neighbour is safe and faster.
+        if self.target_lane.is_none_or(|t| t == lane) && here.gap_ahead < 2.0 * desired_gap {
+            let mut best: Option<(i32, f64)> = None;
+            for cand in [lane - 1, lane + 1] {
+                if cand < 0 || cand >= lanes {
+                    continue;
+                }
+                let view = lane_view(env, cand, ego);
+                let safe_ahead = view.gap_ahead > desired_gap;
+                let safe_behind = view.gap_behind > c.min_gap + view.speed_behind * 1.0;
+                let gain = view.speed_ahead.min(c.desired_speed) - here.speed_ahead.min(c.desired_speed);
+                if safe_ahead && safe_behind && gain > c.change_advantage && best.is_none_or(|b| gain > b.1) {
+                    best = Some((cand, gain));
+                }
+            }
+            self.target_lane = Some(best.map_or(lane, |b| b.0));
+        }
+        let target = self.target_lane.unwrap_or(lane);
+
+        let longitudinal = {
+            let closing = v - here.speed_ahead;
+            let ttc = if closing > 0.0 { here.gap_ahead / closing } else { f64::INFINITY };
+            if here.gap_ahead < c.min_gap || ttc < c.brake_ttc {
+                Longitudinal::Brake
+            } else if here.gap_ahead < desired_gap || v > c.desired_speed + 1.0 {
+                Longitudinal::Decelerate
+            } else if here.gap_ahead > 1.5 * desired_gap && v < c.desired_speed {
+                Longitudinal::Accelerate
+            } else {
+                Longitudinal::Cruise
+            }
+        };
+
+        // Steer so that the yaw after the step is closest to the yaw that closes the lateral
+        // error to the target lane centre.
+        let centre = (f64::from(target) + 0.5) * LANE_WIDTH_M;
+        let desired_yaw = (c.heading_gain * (centre - ego.0)).clamp(-c.max_heading, c.max_heading);
+        let dphi = &env.config().actions.dphi;
+        let mut lateral = Lateral::SameLane;
+        let mut best = f64::INFINITY;
+        for l in Lateral::ALL {
+            let err = (yaw + dphi[l as usize] - desired_yaw).abs();
+            if err < best - 1e-12 {
+                best = err;
+                lateral = l;
+            }
+        }
+        Action::new(lateral, longitudinal)
+    }
+}
