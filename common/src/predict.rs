@@ -1,1 +1,800 @@
-//! (in progress)
+//! Trajectory predictors and the on-disk prediction cache.
+//!
+//! Other vehicles replay their logs and never react to the ego, so the prediction of a
+//! (vehicle, frame) is the same in every episode. [`PredictionCache::build`] therefore predicts
+//! every row of a [`Dataset`] once, in large parallel batches, and stores the [`HORIZON`]
+//! future offsets of each row compactly (`i16` centimetres). Actors read predictions from the
+//! cache instead of running a network per step.
+//!
+//! - [`Predictor`]: the interface of a trajectory predictor (the MNN of the paper, or the
+//!   [`ConstantVelocity`] baseline).
+//! - [`PredictionCache`]: all rows of one dataset, keyed on disk by the data fingerprint and
+//!   the model id ([`PredictionCache::load_or_build`]).
+//! - [`rmse_by_horizon`]: displacement RMSE against the recorded future, per horizon.
+//!
+//! Offsets are relative to the vehicle's position at the predicted row, in metres, on the
+//! dataset's axes (`x` lateral growing to the right, `y` longitudinal in the direction of
+//! travel); offset `τ` is the displacement at frame `t + τ` (`τ` in `1..=HORIZON`).
+
+use std::fs::File;
+use std::io::{BufReader, BufWriter, Read, Write};
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use rayon::prelude::*;
+
+use crate::ngsim::Dataset;
+use crate::units::DT;
+use crate::{Error, Result};
+
+/// Prediction horizon in frames (3 s at 10 Hz).
+pub const HORIZON: usize = 30;
+
+/// Rows per batch handed to [`Predictor::predict`] by [`PredictionCache::build`].
+pub const BATCH_ROWS: usize = 4096;
+
+/// Centimetres per metre: the cache stores offsets as `i16` centimetres, so an offset must lie
+/// within ±327.67 m and is rounded to the nearest centimetre (error ≤ 5 mm).
+pub const CM_PER_M: f64 = 100.0;
+
+/// Largest offset magnitude the cache can hold, metres (`i16::MAX` centimetres).
+pub const MAX_OFFSET_M: f64 = i16::MAX as f64 / CM_PER_M;
+
+/// A trajectory predictor: from a vehicle's history up to a row, its next [`HORIZON`] offsets.
+pub trait Predictor: Send + Sync {
+    /// Stable identity of the model and its weights (e.g. `cv-h5`, or an MNN name with a hash
+    /// of its weights). It is part of the prediction cache's key, so it must change whenever
+    /// the predictions would.
+    fn id(&self) -> String;
+
+    /// For each row index `r` of `rows` (one (vehicle, frame) of the dataset arrays), writes
+    /// [`HORIZON`] offsets `[dx, dy]` in metres relative to the vehicle's position at `r`, for
+    /// frames `t + 1 ..= t + HORIZON`, to `out[i * HORIZON .. (i + 1) * HORIZON]` where `i` is
+    /// the position of `r` in `rows`. `out.len()` must be `rows.len() * HORIZON`. A predictor
+    /// may use the vehicle's history up to and including row `r`, never its future.
+    fn predict(&self, ds: &Dataset, rows: &[u32], out: &mut [[f32; 2]]) -> Result<()>;
+}
+
+/// Checks the arguments of [`Predictor::predict`]: every row inside the dataset and
+/// `out_len == rows.len() * HORIZON`. For predictor implementations.
+pub fn check_batch(ds: &Dataset, rows: &[u32], out_len: usize) -> Result<()> {
+    if out_len != rows.len() * HORIZON {
+        return Err(Error::invalid(
+            "prediction batch",
+            format!(
+                "output holds {out_len} offsets, expected {} rows × {HORIZON} = {}",
+                rows.len(),
+                rows.len() * HORIZON
+            ),
+        ));
+    }
+    if let Some(&r) = rows.iter().find(|&&r| r as usize >= ds.rows()) {
+        return Err(Error::invalid(
+            "prediction batch",
+            format!("row {r} is outside dataset `{}` ({} rows)", ds.name, ds.rows()),
+        ));
+    }
+    Ok(())
+}
+
+/// Constant-velocity baseline: the mean displacement per frame over the last `history` frames
+/// of the track (fewer at a track's start), extrapolated. A vehicle's first row has no
+/// displacement yet and uses its recorded speed straight ahead: `(0, v_Vel · Δt)` per frame.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct ConstantVelocity {
+    /// Frames of history the velocity is averaged over (at least 1; default 5).
+    pub history: usize,
+}
+
+impl Default for ConstantVelocity {
+    fn default() -> Self {
+        ConstantVelocity { history: 5 }
+    }
+}
+
+impl ConstantVelocity {
+    /// The velocity estimate at `row` in metres per frame, `(dx, dy)`.
+    ///
+    /// # Panics
+    /// If `row >= ds.rows()`.
+    pub fn velocity(&self, ds: &Dataset, row: usize) -> (f64, f64) {
+        let track = &ds.tracks[ds.track_of_row[row] as usize];
+        let back = (row - track.offset as usize).min(self.history);
+        if back == 0 {
+            (0.0, f64::from(ds.speed[row]) * DT)
+        } else {
+            let n = back as f64;
+            (
+                (f64::from(ds.x[row]) - f64::from(ds.x[row - back])) / n,
+                (f64::from(ds.y[row]) - f64::from(ds.y[row - back])) / n,
+            )
+        }
+    }
+}
+
+impl Predictor for ConstantVelocity {
+    fn id(&self) -> String {
+        format!("cv-h{}", self.history)
+    }
+
+    fn predict(&self, ds: &Dataset, rows: &[u32], out: &mut [[f32; 2]]) -> Result<()> {
+        if self.history == 0 {
+            return Err(Error::invalid("constant velocity history", "must be at least 1 frame"));
+        }
+        check_batch(ds, rows, out.len())?;
+        for (&r, chunk) in rows.iter().zip(out.chunks_exact_mut(HORIZON)) {
+            let (vx, vy) = self.velocity(ds, r as usize);
+            for (k, o) in chunk.iter_mut().enumerate() {
+                let tau = (k + 1) as f64;
+                *o = [(vx * tau) as f32, (vy * tau) as f32];
+            }
+        }
+        Ok(())
+    }
+}
+
+/// Converts one offset in metres to centimetres, or says why it cannot be stored.
+#[inline]
+fn to_cm(v: f32) -> Option<i16> {
+    let c = (f64::from(v) * CM_PER_M).round();
+    (c.is_finite() && c >= f64::from(i16::MIN) && c <= f64::from(i16::MAX)).then_some(c as i16)
+}
+
+/// Centimetres back to metres: the f32 nearest to `c / 100` (the one formula every reader of
+/// the public accessors uses).
+#[inline]
+fn from_cm(c: i16) -> f32 {
+    f32::from(c) / 100.0
+}
+
+/// Magic bytes opening a prediction cache file.
+const MAGIC: [u8; 8] = *b"PMPPRED\0";
+/// Version of the on-disk format.
+const FORMAT_VERSION: u32 = 1;
+/// Bytes of the fixed part of the header.
+const HEADER_LEN: usize = 8 + 4 + 8 + 8 + 4 + 8 + 4;
+/// Longest model id a file may carry.
+const MAX_MODEL_ID: usize = 4096;
+
+/// Every row of one dataset predicted by one model: [`HORIZON`] offsets per row, stored as
+/// `i16` centimetres (range ±327.67 m, rounding error ≤ 5 mm).
+///
+/// On disk (all little endian): magic `PMPPRED\0`, format version `u32`, data fingerprint
+/// `u64` ([`Dataset::fingerprint`]), rows `u64`, horizon `u32`, xxh3-64 of the payload `u64`,
+/// model id length `u32` and the model id (UTF-8), then the payload: for each row, for
+/// `τ = 1..=HORIZON`, `dx` and `dy` as `i16` centimetres.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct PredictionCache {
+    fingerprint: u64,
+    model_id: String,
+    rows: usize,
+    /// `rows * HORIZON` offsets `[dx, dy]` in centimetres, row-major.
+    data: Vec<[i16; 2]>,
+}
+
+impl PredictionCache {
+    /// Predicts every row of `ds` with `p`, in parallel batches of [`BATCH_ROWS`] rows.
+    /// Fails if the predictor fails or returns an offset that is not finite or beyond
+    /// ±[`MAX_OFFSET_M`] (never clamped).
+    pub fn build(ds: &Dataset, p: &dyn Predictor) -> Result<Self> {
+        let rows = ds.rows();
+        let model_id = p.id();
+        let mut data = vec![[0i16; 2]; rows * HORIZON];
+        data.par_chunks_mut(BATCH_ROWS * HORIZON).enumerate().try_for_each_init(
+            || (Vec::<u32>::with_capacity(BATCH_ROWS), Vec::<[f32; 2]>::new()),
+            |(batch, buf), (b, chunk)| -> Result<()> {
+                let first = b * BATCH_ROWS;
+                let n = chunk.len() / HORIZON;
+                batch.clear();
+                batch.extend((first..first + n).map(|r| r as u32));
+                buf.clear();
+                buf.resize(n * HORIZON, [0.0; 2]);
+                p.predict(ds, batch, buf)?;
+                for (i, (src, dst)) in buf.iter().zip(chunk.iter_mut()).enumerate() {
+                    match (to_cm(src[0]), to_cm(src[1])) {
+                        (Some(cx), Some(cy)) => *dst = [cx, cy],
+                        _ => {
+                            let row = first + i / HORIZON;
+                            let track = &ds.tracks[ds.track_of_row[row] as usize];
+                            return Err(Error::invalid(
+                                format!("prediction of model `{model_id}`"),
+                                format!(
+                                    "dataset `{}` row {row} (vehicle {}, frame {}), τ = {}: \
+                                     offset ({}, {}) m is not finite or beyond ±{MAX_OFFSET_M} m",
+                                    ds.name,
+                                    track.vehicle,
+                                    track.first_frame as usize + row - track.offset as usize,
+                                    i % HORIZON + 1,
+                                    src[0],
+                                    src[1]
+                                ),
+                            ));
+                        }
+                    }
+                }
+                Ok(())
+            },
+        )?;
+        Ok(PredictionCache { fingerprint: ds.fingerprint(), model_id, rows, data })
+    }
+
+    /// Offset `(dx, dy)` in metres of `row` at `tau` frames ahead (`tau` in `1..=HORIZON`).
+    ///
+    /// # Panics
+    /// If `row >= self.len()` or `tau` is outside `1..=HORIZON`.
+    #[inline]
+    pub fn offset(&self, row: usize, tau: usize) -> (f32, f32) {
+        assert!((1..=HORIZON).contains(&tau), "prediction horizon τ = {tau} outside 1..={HORIZON}");
+        let [cx, cy] = self.data[row * HORIZON + tau - 1];
+        (from_cm(cx), from_cm(cy))
+    }
+
+    /// All [`HORIZON`] offsets of `row` in metres, `τ = 1` first.
+    ///
+    /// # Panics
+    /// If `row >= self.len()`.
+    pub fn future(&self, row: usize) -> [(f32, f32); HORIZON] {
+        let src = self.offsets_cm(row);
+        std::array::from_fn(|k| (from_cm(src[k][0]), from_cm(src[k][1])))
+    }
+
+    /// The raw offsets of `row` in centimetres (`[dx, dy]`, `τ = 1` first); metres are
+    /// `cm / 100` ([`PredictionCache::offset`] returns the nearest `f32`).
+    ///
+    /// # Panics
+    /// If `row >= self.len()`.
+    #[inline]
+    pub fn offsets_cm(&self, row: usize) -> &[[i16; 2]; HORIZON] {
+        &self.data.as_chunks::<HORIZON>().0[row]
+    }
+
+    /// Fingerprint of the dataset the cache was built for ([`Dataset::fingerprint`]).
+    pub fn data_fingerprint(&self) -> u64 {
+        self.fingerprint
+    }
+
+    /// Id of the model that made the predictions ([`Predictor::id`]).
+    pub fn model_id(&self) -> &str {
+        &self.model_id
+    }
+
+    /// Number of rows (equal to the dataset's [`Dataset::rows`]).
+    pub fn len(&self) -> usize {
+        self.rows
+    }
+
+    /// Whether the cache holds no rows.
+    pub fn is_empty(&self) -> bool {
+        self.rows == 0
+    }
+
+    /// The payload in its on-disk byte order, in pieces of at most `piece` offsets.
+    fn payload_chunks(&self, piece: usize) -> impl Iterator<Item = Vec<u8>> + '_ {
+        self.data.chunks(piece).map(|c| {
+            let mut bytes = Vec::with_capacity(c.len() * 4);
+            for [x, y] in c {
+                bytes.extend_from_slice(&x.to_le_bytes());
+                bytes.extend_from_slice(&y.to_le_bytes());
+            }
+            bytes
+        })
+    }
+
+    /// Writes the cache to `path` atomically: a temporary file in the same directory, flushed
+    /// and synced, then renamed over `path`.
+    pub fn save(&self, path: &Path) -> Result<()> {
+        const PIECE: usize = 1 << 14;
+        let mut hasher = xxhash_rust::xxh3::Xxh3::new();
+        for bytes in self.payload_chunks(PIECE) {
+            hasher.update(&bytes);
+        }
+        let checksum = hasher.digest();
+        let id = self.model_id.as_bytes();
+
+        let dir = match path.parent() {
+            Some(d) if !d.as_os_str().is_empty() => d.to_path_buf(),
+            _ => PathBuf::from("."),
+        };
+        let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).ok_or_else(|| {
+            Error::invalid(
+                "prediction cache path",
+                format!("`{}` has no file name", path.display()),
+            )
+        })?;
+        let tmp = dir.join(format!(".{name}.tmp-{}", std::process::id()));
+        let write = || -> std::io::Result<()> {
+            let file = File::create(&tmp)?;
+            let mut w = BufWriter::with_capacity(1 << 16, file);
+            w.write_all(&MAGIC)?;
+            w.write_all(&FORMAT_VERSION.to_le_bytes())?;
+            w.write_all(&self.fingerprint.to_le_bytes())?;
+            w.write_all(&(self.rows as u64).to_le_bytes())?;
+            w.write_all(&(HORIZON as u32).to_le_bytes())?;
+            w.write_all(&checksum.to_le_bytes())?;
+            w.write_all(&(id.len() as u32).to_le_bytes())?;
+            w.write_all(id)?;
+            for bytes in self.payload_chunks(PIECE) {
+                w.write_all(&bytes)?;
+            }
+            let file = w.into_inner().map_err(|e| e.into_error())?;
+            file.sync_all()
+        };
+        if let Err(e) = write() {
+            let _ = std::fs::remove_file(&tmp);
+            return Err(Error::io(&tmp, e));
+        }
+        if let Err(e) = std::fs::rename(&tmp, path) {
+            let _ = std::fs::remove_file(&tmp);
+            return Err(Error::io(path, e));
+        }
+        // Make the rename durable; not every platform can sync a directory.
+        if let Ok(d) = File::open(&dir) {
+            let _ = d.sync_all();
+        }
+        Ok(())
+    }
+
+    /// Reads a cache written by [`PredictionCache::save`] and checks that it belongs to `ds`
+    /// and to the model `model_id`. Errors ([`Error::Format`]) name the file and what did not
+    /// match: magic, version, horizon, model id, data fingerprint, rows, length (truncated or
+    /// trailing bytes) or checksum.
+    pub fn load(path: &Path, ds: &Dataset, model_id: &str) -> Result<Self> {
+        Self::load_with(path, ds.fingerprint(), ds, model_id)
+    }
+
+    fn load_with(path: &Path, fingerprint: u64, ds: &Dataset, model_id: &str) -> Result<Self> {
+        let bad = |message: String| Error::Format { path: path.to_path_buf(), message };
+        let io = |e: std::io::Error| Error::io(path, e);
+        let file = File::open(path).map_err(io)?;
+        let file_len = file.metadata().map_err(io)?.len();
+        let mut r = BufReader::with_capacity(1 << 16, file);
+        let mut head = [0u8; HEADER_LEN];
+        if file_len < HEADER_LEN as u64 {
+            return Err(bad(format!(
+                "truncated: {file_len} bytes, shorter than the {HEADER_LEN}-byte header"
+            )));
+        }
+        r.read_exact(&mut head).map_err(io)?;
+        let u32_at =
+            |o: usize| u32::from_le_bytes([head[o], head[o + 1], head[o + 2], head[o + 3]]);
+        let u64_at = |o: usize| {
+            let mut b = [0u8; 8];
+            b.copy_from_slice(&head[o..o + 8]);
+            u64::from_le_bytes(b)
+        };
+        if head[..8] != MAGIC {
+            return Err(bad(format!(
+                "not a prediction cache: magic bytes {:02x?}, expected {:02x?}",
+                &head[..8],
+                MAGIC
+            )));
+        }
+        let version = u32_at(8);
+        if version != FORMAT_VERSION {
+            return Err(bad(format!(
+                "format version {version}, this build reads version {FORMAT_VERSION}"
+            )));
+        }
+        let (file_fp, rows, horizon, checksum, id_len) =
+            (u64_at(12), u64_at(20), u32_at(28), u64_at(32), u32_at(40) as usize);
+        if horizon as usize != HORIZON {
+            return Err(bad(format!("horizon {horizon} frames, expected {HORIZON}")));
+        }
+        if id_len > MAX_MODEL_ID {
+            return Err(bad(format!("model id length {id_len} exceeds {MAX_MODEL_ID} bytes")));
+        }
+        if file_len < (HEADER_LEN + id_len) as u64 {
+            return Err(bad(format!(
+                "truncated: {file_len} bytes, the header and model id need {}",
+                HEADER_LEN + id_len
+            )));
+        }
+        let mut id = vec![0u8; id_len];
+        r.read_exact(&mut id).map_err(io)?;
+        let id = String::from_utf8(id).map_err(|_| bad("model id is not UTF-8".into()))?;
+        if id != model_id {
+            return Err(bad(format!("made by model `{id}`, expected model `{model_id}`")));
+        }
+        if file_fp != fingerprint {
+            return Err(bad(format!(
+                "made for data fingerprint {file_fp:016x}, but dataset `{}` has fingerprint \
+                 {fingerprint:016x} (a different dataset or a changed file)",
+                ds.name
+            )));
+        }
+        if rows != ds.rows() as u64 {
+            return Err(bad(format!(
+                "holds {rows} rows, dataset `{}` has {} rows",
+                ds.name,
+                ds.rows()
+            )));
+        }
+        let payload = rows * HORIZON as u64 * 4;
+        let expected = (HEADER_LEN + id_len) as u64 + payload;
+        if file_len < expected {
+            return Err(bad(format!(
+                "truncated: {file_len} bytes, expected {expected} ({rows} rows × {HORIZON} \
+                 offsets)"
+            )));
+        }
+        if file_len > expected {
+            return Err(bad(format!(
+                "{} trailing bytes after the payload (expected {expected} bytes in all)",
+                file_len - expected
+            )));
+        }
+        let n = rows as usize * HORIZON;
+        let mut data = Vec::with_capacity(n);
+        let mut hasher = xxhash_rust::xxh3::Xxh3::new();
+        let mut buf = vec![0u8; 1 << 16];
+        while data.len() < n {
+            let take = ((n - data.len()) * 4).min(buf.len());
+            let piece = &mut buf[..take];
+            r.read_exact(piece).map_err(|e| {
+                if e.kind() == std::io::ErrorKind::UnexpectedEof {
+                    bad(format!("truncated while reading the payload (expected {expected} bytes)"))
+                } else {
+                    io(e)
+                }
+            })?;
+            hasher.update(piece);
+            data.extend(
+                piece
+                    .chunks_exact(4)
+                    .map(|b| [i16::from_le_bytes([b[0], b[1]]), i16::from_le_bytes([b[2], b[3]])]),
+            );
+        }
+        let actual = hasher.digest();
+        if actual != checksum {
+            return Err(bad(format!(
+                "payload checksum {actual:016x} does not match the header's {checksum:016x} \
+                 (corrupt file)"
+            )));
+        }
+        Ok(PredictionCache { fingerprint, model_id: id, rows: rows as usize, data })
+    }
+
+    /// The cache of `ds` by `p` from `dir` if present and valid, else built and saved there.
+    /// The file is `pred-{fingerprint:016x}-{model id}.bin` ([`cache_file_name`]). A file that
+    /// exists but does not load (corrupt, truncated, another version) is rebuilt and
+    /// overwritten, with a warning.
+    pub fn load_or_build(dir: &Path, ds: &Dataset, p: &dyn Predictor) -> Result<Self> {
+        let id = p.id();
+        let fingerprint = ds.fingerprint();
+        let path = dir.join(cache_file_name(fingerprint, &id));
+        if path.exists() {
+            match Self::load_with(&path, fingerprint, ds, &id) {
+                Ok(c) => {
+                    tracing::info!(
+                        path = %path.display(), dataset = %ds.name, model = %id, rows = c.rows,
+                        "prediction cache hit"
+                    );
+                    return Ok(c);
+                }
+                Err(e) => tracing::warn!(error = %e, "prediction cache unusable; rebuilding"),
+            }
+        }
+        let started = Instant::now();
+        let cache = Self::build(ds, p)?;
+        std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
+        cache.save(&path)?;
+        tracing::info!(
+            path = %path.display(), dataset = %ds.name, model = %id, rows = cache.rows,
+            seconds = started.elapsed().as_secs_f64(), "prediction cache built"
+        );
+        Ok(cache)
+    }
+}
+
+/// File name of the cache of data `fingerprint` by model `model_id`:
+/// `pred-{fingerprint:016x}-{model id}.bin`, the id reduced to `[A-Za-z0-9._-]` (other
+/// characters become `_`). When that changes the id or it is longer than 64 characters, the
+/// name keeps a prefix and adds a hash of the full id, so distinct ids never share a file.
+pub fn cache_file_name(fingerprint: u64, model_id: &str) -> String {
+    let clean: String = model_id
+        .chars()
+        .map(|c| if c.is_ascii_alphanumeric() || matches!(c, '.' | '_' | '-') { c } else { '_' })
+        .collect();
+    let id = if clean == model_id && !clean.is_empty() && clean.len() <= 64 {
+        clean
+    } else {
+        let prefix: String = clean.chars().take(48).collect();
+        format!("{prefix}-{:08x}", xxhash_rust::xxh3::xxh3_64(model_id.as_bytes()) as u32)
+    };
+    format!("pred-{fingerprint:016x}-{id}.bin")
+}
+
+/// Displacement RMSE in metres, `sqrt(mean(|predicted − recorded|²))`, of `cache` against the
+/// recorded positions of `ds`, for each horizon of `horizons` (in frames, `1..=HORIZON`; 10,
+/// 20, 30 are 1, 2, 3 s). Only rows whose track is still recorded `τ` frames later count.
+/// A horizon outside `1..=HORIZON`, one without any such row, or a cache of a different
+/// number of rows than `ds` gives `NaN`.
+pub fn rmse_by_horizon(ds: &Dataset, cache: &PredictionCache, horizons: &[usize]) -> Vec<f64> {
+    if cache.len() != ds.rows() {
+        tracing::error!(
+            cache_rows = cache.len(), dataset_rows = ds.rows(), dataset = %ds.name,
+            "rmse_by_horizon: cache does not belong to the dataset"
+        );
+        return vec![f64::NAN; horizons.len()];
+    }
+    let zero = || (vec![0.0f64; horizons.len()], vec![0u64; horizons.len()]);
+    let (sums, counts) = ds
+        .tracks
+        .par_iter()
+        .fold(zero, |(mut sums, mut counts), t| {
+            for (h, &tau) in horizons.iter().enumerate() {
+                if !(1..=HORIZON).contains(&tau) {
+                    continue;
+                }
+                let rows = t.rows();
+                if rows.len() <= tau {
+                    continue;
+                }
+                for r in rows.start..rows.end - tau {
+                    let (dx, dy) = cache.offset(r, tau);
+                    let ex = f64::from(ds.x[r]) + f64::from(dx) - f64::from(ds.x[r + tau]);
+                    let ey = f64::from(ds.y[r]) + f64::from(dy) - f64::from(ds.y[r + tau]);
+                    sums[h] += ex * ex + ey * ey;
+                    counts[h] += 1;
+                }
+            }
+            (sums, counts)
+        })
+        .reduce(zero, |(mut s1, mut c1), (s2, c2)| {
+            for h in 0..s1.len() {
+                s1[h] += s2[h];
+                c1[h] += c2[h];
+            }
+            (s1, c1)
+        });
+    sums.iter()
+        .zip(&counts)
+        .map(|(&s, &c)| if c == 0 { f64::NAN } else { (s / c as f64).sqrt() })
+        .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::ngsim::{Location, ParseOptions, ParseReport, RawRow};
+    use std::sync::LazyLock;
+
+    fn track(vehicle: u32, first: u32, pos: impl Fn(u32) -> (f32, f32), n: u32) -> Vec<RawRow> {
+        (0..n)
+            .map(|k| {
+                let (x, y) = pos(k);
+                RawRow {
+                    vehicle,
+                    frame: first + k,
+                    time_ms: 100 * i64::from(first + k),
+                    x,
+                    y,
+                    length: 4.5,
+                    width: 2.0,
+                    speed: 12.5,
+                    accel: 0.0,
+                    class: 2,
+                    lane: 2,
+                    file: 0,
+                    line: 1 + k,
+                }
+            })
+            .collect()
+    }
+
+    fn dataset(rows: Vec<RawRow>) -> Dataset {
+        Dataset::from_rows(Location::Us101, 0, rows, &mut ParseReport::default(), false).unwrap()
+    }
+
+    static REAL: LazyLock<Dataset> = LazyLock::new(|| {
+        let path = PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+            .join("../data/ngsim/us101-0750-0805-subset.csv.gz");
+        let (mut sets, _) = crate::ngsim::load(&[path], &ParseOptions::default()).unwrap();
+        assert_eq!(sets.len(), 1);
+        sets.remove(0)
+    });
+
+    #[test]
+    fn predict_cv_straight_track_is_exact() {
+        let ds = dataset(track(7, 10, |k| (3.0 + 0.25 * k as f32, 100.0 + 2.0 * k as f32), 40));
+        let cv = ConstantVelocity::default();
+        let rows: Vec<u32> = (5..40).collect();
+        let mut out = vec![[0.0f32; 2]; rows.len() * HORIZON];
+        cv.predict(&ds, &rows, &mut out).unwrap();
+        for (i, _) in rows.iter().enumerate() {
+            for k in 0..HORIZON {
+                let tau = (k + 1) as f32;
+                let [dx, dy] = out[i * HORIZON + k];
+                assert!((dx - 0.25 * tau).abs() < 1e-4, "dx {dx} at τ {tau}");
+                assert!((dy - 2.0 * tau).abs() < 1e-4, "dy {dy} at τ {tau}");
+            }
+        }
+        // And through the cache (centimetre rounding).
+        let cache = PredictionCache::build(&ds, &cv).unwrap();
+        assert_eq!(cache.len(), 40);
+        assert_eq!(cache.offset(20, 30), (7.5, 60.0));
+        assert_eq!(cache.future(20)[9], (2.5, 20.0));
+        assert_eq!(cache.model_id(), "cv-h5");
+        assert_eq!(cache.data_fingerprint(), ds.fingerprint());
+    }
+
+    #[test]
+    fn predict_cv_history_at_track_start() {
+        // y = k², so the mean displacement over the last n frames at row k is (k² − (k−n)²)/n.
+        let ds = dataset(track(3, 1, |k| (5.0, (k * k) as f32), 12));
+        let cv = ConstantVelocity::default();
+        let mut out = vec![[0.0f32; 2]; 4 * HORIZON];
+        cv.predict(&ds, &[0, 1, 2, 8], &mut out).unwrap();
+        // Row 0: no history, recorded speed 12.5 m/s → 1.25 m per frame straight ahead.
+        assert_eq!(out[0], [0.0, 1.25]);
+        assert_eq!(out[HORIZON - 1], [0.0, 37.5]);
+        // Row 1: one frame of history: 1 m per frame.
+        assert_eq!(out[HORIZON], [0.0, 1.0]);
+        // Row 2: two frames: (4 − 0) / 2 = 2 m per frame.
+        assert_eq!(out[2 * HORIZON + 1], [0.0, 4.0]);
+        // Row 8: five frames: (64 − 9) / 5 = 11 m per frame.
+        assert_eq!(out[3 * HORIZON], [0.0, 11.0]);
+        // Two tracks: the second track's first row must not use the first track's rows.
+        let mut rows = track(1, 1, |k| (1.0, k as f32), 5);
+        rows.extend(track(2, 1, |k| (9.0, 50.0 + 3.0 * k as f32), 5));
+        let ds = dataset(rows);
+        let mut out = vec![[0.0f32; 2]; 2 * HORIZON];
+        cv.predict(&ds, &[5, 6], &mut out).unwrap();
+        assert_eq!(out[0], [0.0, 1.25]);
+        assert_eq!(out[HORIZON], [0.0, 3.0]);
+        // Bad arguments are errors.
+        let err = cv.predict(&ds, &[5], &mut out).unwrap_err().to_string();
+        assert!(err.contains("expected 1 rows"), "{err}");
+        let err = cv.predict(&ds, &[99, 1], &mut out).unwrap_err().to_string();
+        assert!(err.contains("row 99"), "{err}");
+        let err = ConstantVelocity { history: 0 }.predict(&ds, &[5, 6], &mut out).unwrap_err();
+        assert!(err.to_string().contains("history"), "{err}");
+    }
+
+    struct Fixed(f32);
+    impl Predictor for Fixed {
+        fn id(&self) -> String {
+            format!("fixed {}", self.0)
+        }
+        fn predict(&self, ds: &Dataset, rows: &[u32], out: &mut [[f32; 2]]) -> Result<()> {
+            check_batch(ds, rows, out.len())?;
+            out.fill([0.0, self.0]);
+            Ok(())
+        }
+    }
+
+    #[test]
+    fn predict_cache_rejects_unrepresentable_offsets() {
+        let ds = dataset(track(4, 1, |k| (1.0, k as f32), 8));
+        let err = PredictionCache::build(&ds, &Fixed(400.0)).unwrap_err().to_string();
+        assert!(err.contains("vehicle 4") && err.contains("327.67"), "{err}");
+        let err = PredictionCache::build(&ds, &Fixed(f32::NAN)).unwrap_err().to_string();
+        assert!(err.contains("not finite"), "{err}");
+        let c = PredictionCache::build(&ds, &Fixed(-327.674)).unwrap();
+        assert_eq!(c.offset(0, 1), (0.0, -327.67));
+    }
+
+    #[test]
+    fn predict_cache_batches_cover_every_row() {
+        // More rows than one batch, so several parallel batches (and a partial last one).
+        let mut rows = Vec::new();
+        for v in 0..3u32 {
+            rows.extend(track(v + 1, 1, |k| (v as f32 * 3.7, (k as f32) * (1.0 + v as f32)), 2000));
+        }
+        let ds = dataset(rows);
+        let cache = PredictionCache::build(&ds, &ConstantVelocity::default()).unwrap();
+        assert_eq!(cache.len(), 6000);
+        for r in [0usize, 4095, 4096, 5999] {
+            let v = ds.track_of_row[r] as f32 + 1.0;
+            let first = ds.tracks[ds.track_of_row[r] as usize].offset as usize == r;
+            let expected = if first { 1.25 } else { v };
+            assert_eq!(cache.offset(r, 1), (0.0, expected), "row {r}");
+        }
+    }
+
+    #[test]
+    fn predict_cache_save_load_round_trip_and_rejections() {
+        let dir = tempfile::tempdir().unwrap();
+        let ds = dataset(track(7, 10, |k| (3.0 + 0.01 * k as f32, 100.0 + 1.7 * k as f32), 50));
+        let cv = ConstantVelocity::default();
+        let cache = PredictionCache::build(&ds, &cv).unwrap();
+        let path = dir.path().join(cache_file_name(ds.fingerprint(), &cv.id()));
+        cache.save(&path).unwrap();
+        let back = PredictionCache::load(&path, &ds, "cv-h5").unwrap();
+        assert_eq!(back, cache);
+        // No temporary file left behind.
+        assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 1);
+
+        let err = PredictionCache::load(&path, &ds, "cv-h3").unwrap_err().to_string();
+        assert!(err.contains("made by model `cv-h5`, expected model `cv-h3`"), "{err}");
+        assert!(err.contains(&path.display().to_string()), "{err}");
+
+        let other = dataset(track(8, 10, |k| (3.0, 100.0 + 1.7 * k as f32), 50));
+        let err = PredictionCache::load(&path, &other, "cv-h5").unwrap_err().to_string();
+        assert!(err.contains("fingerprint") && err.contains("different dataset"), "{err}");
+
+        let bytes = std::fs::read(&path).unwrap();
+        let cut = dir.path().join("cut.bin");
+        std::fs::write(&cut, &bytes[..bytes.len() - 10]).unwrap();
+        let err = PredictionCache::load(&cut, &ds, "cv-h5").unwrap_err().to_string();
+        assert!(err.contains("truncated") && err.contains("cut.bin"), "{err}");
+        std::fs::write(&cut, &bytes[..20]).unwrap();
+        let err = PredictionCache::load(&cut, &ds, "cv-h5").unwrap_err().to_string();
+        assert!(err.contains("truncated"), "{err}");
+
+        let mut junk = bytes.clone();
+        junk[0] = b'X';
+        std::fs::write(&cut, &junk).unwrap();
+        let err = PredictionCache::load(&cut, &ds, "cv-h5").unwrap_err().to_string();
+        assert!(err.contains("magic"), "{err}");
+
+        let mut junk = bytes.clone();
+        junk[8] = 9;
+        std::fs::write(&cut, &junk).unwrap();
+        let err = PredictionCache::load(&cut, &ds, "cv-h5").unwrap_err().to_string();
+        assert!(err.contains("version 9"), "{err}");
+
+        let mut junk = bytes.clone();
+        let last = junk.len() - 1;
+        junk[last] ^= 1;
+        std::fs::write(&cut, &junk).unwrap();
+        let err = PredictionCache::load(&cut, &ds, "cv-h5").unwrap_err().to_string();
+        assert!(err.contains("checksum"), "{err}");
+
+        let mut junk = bytes;
+        junk.push(0);
+        std::fs::write(&cut, &junk).unwrap();
+        let err = PredictionCache::load(&cut, &ds, "cv-h5").unwrap_err().to_string();
+        assert!(err.contains("trailing"), "{err}");
+    }
+
+    #[test]
+    fn predict_load_or_build_hits_and_rebuilds() {
+        let dir = tempfile::tempdir().unwrap();
+        let sub = dir.path().join("cache");
+        let ds = dataset(track(7, 10, |k| (3.0, 100.0 + 1.7 * k as f32), 50));
+        let cv = ConstantVelocity::default();
+        let built = PredictionCache::load_or_build(&sub, &ds, &cv).unwrap();
+        let path = sub.join(format!("pred-{:016x}-cv-h5.bin", ds.fingerprint()));
+        assert!(path.exists());
+        let hit = PredictionCache::load_or_build(&sub, &ds, &cv).unwrap();
+        assert_eq!(hit, built);
+        // A corrupt file is rebuilt.
+        std::fs::write(&path, b"garbage").unwrap();
+        let again = PredictionCache::load_or_build(&sub, &ds, &cv).unwrap();
+        assert_eq!(again, built);
+        assert_eq!(PredictionCache::load(&path, &ds, "cv-h5").unwrap(), built);
+    }
+
+    #[test]
+    fn predict_cache_file_names() {
+        assert_eq!(cache_file_name(0xab, "cv-h5"), "pred-00000000000000ab-cv-h5.bin");
+        let a = cache_file_name(1, "mnn/a b");
+        let b = cache_file_name(1, "mnn/a_b");
+        assert!(a.starts_with("pred-0000000000000001-mnn_a_b-") && a.ends_with(".bin"), "{a}");
+        assert_ne!(a, b);
+        assert!(cache_file_name(1, &"x".repeat(500)).len() < 100);
+    }
+
+    #[test]
+    fn predict_rmse_of_cv_on_real_excerpt() {
+        let ds = &*REAL;
+        let cache = PredictionCache::build(ds, &ConstantVelocity::default()).unwrap();
+        let rmse = rmse_by_horizon(ds, &cache, &[10, 20, 30, 0, 31]);
+        eprintln!(
+            "CV RMSE on {}: 1 s {:.3} m, 2 s {:.3} m, 3 s {:.3} m",
+            ds.name, rmse[0], rmse[1], rmse[2]
+        );
+        assert!(rmse[..3].iter().all(|r| r.is_finite()), "{rmse:?}");
+        assert!(rmse[0] < rmse[1] && rmse[1] < rmse[2], "{rmse:?}");
+        assert!(rmse[0] > 0.05 && rmse[0] < 1.5, "{rmse:?}");
+        assert!(rmse[2] < 6.0, "{rmse:?}");
+        assert!(rmse[3].is_nan() && rmse[4].is_nan());
+        // A perfect predictor (the recorded future) has zero error.
+        // (The first row predicts the recorded speed, 12.5 m/s = 1.25 m per frame.)
+        let small = dataset(track(7, 10, |k| (3.0, 100.0 + 1.25 * k as f32), 50));
+        let c = PredictionCache::build(&small, &ConstantVelocity::default()).unwrap();
+        let r = rmse_by_horizon(&small, &c, &[1, 30, 49, 50]);
+        assert!(r[0] < 1e-5 && r[1] < 1e-4 && r[2].is_nan() && r[3].is_nan(), "{r:?}");
+    }
+}
