@@ -17,6 +17,8 @@ pub enum DataCommand {
         #[arg(long)]
         json: bool,
     },
+    /// Synthetic traffic (IDM car following, MOBIL lane changes) written in an NGSIM layout.
+    Synth(SynthArgs),
     /// Near-collision share of the logged drivers (the paper's Table "Near collision scenarios
     /// inside test dataset"), for consensus and conflict steps.
     HumanNearCollision {
@@ -35,6 +37,32 @@ pub enum DataCommand {
         #[arg(long)]
         json: bool,
     },
+}
+
+/// Arguments of `pmp data synth`.
+#[derive(Debug, Args)]
+pub struct SynthArgs {
+    /// Site whose geometry is simulated: us-101 or i-80.
+    #[arg(long, env = "PMP_SYNTH_LOCATION", default_value = "us-101")]
+    pub location: String,
+    /// Congestion level: low, medium or high.
+    #[arg(long, env = "PMP_SYNTH_CONGESTION", default_value = "medium")]
+    pub congestion: String,
+    /// Minutes of traffic to record.
+    #[arg(long, env = "PMP_SYNTH_MINUTES", default_value_t = 15.0)]
+    pub minutes: f64,
+    /// Random seed; the same seed gives the same file.
+    #[arg(long, env = "PMP_SYNTH_SEED", default_value_t = 1)]
+    pub seed: u64,
+    /// Output file; gzip when it ends in `.gz`.
+    #[arg(long, env = "PMP_SYNTH_OUT")]
+    pub out: PathBuf,
+    /// Layout: export (CSV, 25 columns) or txt (research release, 18 columns).
+    #[arg(long, env = "PMP_SYNTH_FORMAT", default_value = "export")]
+    pub format: String,
+    /// Window start as HHMM local time (default: the site's first standard window).
+    #[arg(long, env = "PMP_SYNTH_WINDOW_START")]
+    pub window_start: Option<String>,
 }
 
 /// Which files and rows to read.
@@ -100,6 +128,7 @@ pub fn run(cmd: DataCommand) -> anyhow::Result<()> {
     match cmd {
         DataCommand::Inspect { input, json } => inspect(&input, json),
         DataCommand::Labels { input, json } => labels(&input, json),
+        DataCommand::Synth(args) => synth(&args),
         DataCommand::HumanNearCollision { input, json } => human_near_collision(&input, json),
     }
 }
@@ -199,5 +228,57 @@ fn human_near_collision(input: &Input, json: bool) -> anyhow::Result<()> {
     for (w, c, f) in HUMAN_NEAR_COLLISION_PAPER {
         println!("  {w:<20} {c:>11.3}% {f:>11.3}%");
     }
+    Ok(())
+}
+
+fn synth(args: &SynthArgs) -> anyhow::Result<()> {
+    use pmp_common::synth::{Congestion, SynthConfig, SynthFormat, write_file};
+    let location = ngsim::Location::parse(&args.location)
+        .with_context(|| format!("--location `{}`: expected us-101 or i-80", args.location))?;
+    let congestion = Congestion::parse(&args.congestion)
+        .with_context(|| format!("--congestion `{}`: expected low, medium or high", args.congestion))?;
+    let format = match args.format.to_ascii_lowercase().as_str() {
+        "export" | "csv" => SynthFormat::Export,
+        "txt" | "research" => SynthFormat::Research,
+        other => anyhow::bail!("--format `{other}`: expected export or txt"),
+    };
+    let window_start_minutes = match &args.window_start {
+        Some(hm) => {
+            let spec = WindowSpec::parse(&format!("{}:{hm}-2359", location.name()))
+                .with_context(|| format!("--window-start `{hm}`: expected HHMM"))?;
+            match spec.select {
+                ngsim::WindowSelect::Named(a, _) => Some(a),
+                ngsim::WindowSelect::Range { start_ms, .. } => {
+                    Some(((start_ms - location.local_midnight_ms()) / 60_000) as u32)
+                }
+                ngsim::WindowSelect::All => None,
+            }
+        }
+        None => None,
+    };
+    let cfg = SynthConfig {
+        location,
+        congestion,
+        minutes: args.minutes,
+        seed: args.seed,
+        window_start_minutes,
+        ..SynthConfig::default()
+    };
+    if let Some(dir) = args.out.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    }
+    let started = std::time::Instant::now();
+    eprintln!("simulating {} min of {} traffic at {} (seed {})…", args.minutes, congestion.name(), location, args.seed);
+    let summary = write_file(&cfg, format, &args.out)?;
+    eprintln!(
+        "wrote {}: {} rows, {} vehicles ({} change lanes), {} frames, mean speed {:.2} m/s, in {:.1} s",
+        args.out.display(),
+        summary.rows,
+        summary.vehicles,
+        summary.vehicles_changing_lanes,
+        summary.frames,
+        summary.mean_speed_mps,
+        started.elapsed().as_secs_f64()
+    );
     Ok(())
 }

@@ -28,5 +28,7 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
     std::fs::create_dir_all(&args.out)?;
     let input = super::data::Input { files, window: None, location: None, lenient: false };
     super::data::inspect(&input, false)?;
-    super::doctor()
+    let status = super::torch_process(["doctor"])?.status()?;
+    anyhow::ensure!(status.success(), "pmp-torch doctor failed");
+    Ok(())
 }

@@ -37,7 +37,7 @@ pub fn main() -> ExitCode {
     tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).init();
     let result = match cli.command {
         Command::Data(cmd) => data::run(cmd),
-        Command::Doctor => doctor(),
+        Command::Doctor => torch_command(),
         Command::Demo(args) => demo::run(args),
     };
     match result {
@@ -49,9 +49,26 @@ pub fn main() -> ExitCode {
     }
 }
 
-pub fn doctor() -> anyhow::Result<()> {
-    let rt = pmp_learner::torch::runtime();
-    println!("libtorch: ok (check value {}, {} threads, cuda: {})", rt.check_value, rt.threads, rt.cuda);
-    anyhow::ensure!(rt.check_value == 204.0, "libtorch computed a wrong value");
-    Ok(())
+/// Runs this invocation's subcommand in `pmp-torch`, the sibling executable that links
+/// libtorch, with the same arguments and exit status.
+pub fn torch_command() -> anyhow::Result<()> {
+    let status = torch_process(std::env::args_os().skip(1))?.status()?;
+    if status.success() {
+        Ok(())
+    } else {
+        std::process::exit(status.code().unwrap_or(1))
+    }
+}
+
+/// A command for `pmp-torch` (next to the running `pmp`, else on `PATH`) with `args`.
+pub fn torch_process<I, S>(args: I) -> anyhow::Result<std::process::Command>
+where
+    I: IntoIterator<Item = S>,
+    S: AsRef<std::ffi::OsStr>,
+{
+    let sibling = std::env::current_exe()?.with_file_name("pmp-torch");
+    let exe = if sibling.exists() { sibling } else { std::path::PathBuf::from("pmp-torch") };
+    let mut cmd = std::process::Command::new(exe);
+    cmd.args(args);
+    Ok(cmd)
 }

@@ -24,7 +24,9 @@ use crate::Result;
 /// Reads `paths` and returns one indexed [`Dataset`] per (site, window) found, ordered by site
 /// and time, with the report of what was read and skipped.
 pub fn load(paths: &[PathBuf], opts: &ParseOptions) -> Result<(Vec<Dataset>, ParseReport)> {
+    let started = std::time::Instant::now();
     let (groups, mut report) = read_rows(paths, opts)?;
+    let parsed = started.elapsed();
     let mut keys: Vec<_> = groups.keys().copied().collect();
     keys.sort();
     let mut groups = groups;
@@ -33,6 +35,13 @@ pub fn load(paths: &[PathBuf], opts: &ParseOptions) -> Result<(Vec<Dataset>, Par
         let rows = groups.remove(&key).unwrap_or_default();
         out.push(Dataset::from_rows(key.0, key.1, rows, &mut report, opts.lenient)?);
     }
+    tracing::debug!(
+        rows = report.rows_read,
+        windows = out.len(),
+        parse_ms = parsed.as_millis() as u64,
+        index_ms = (started.elapsed() - parsed).as_millis() as u64,
+        "loaded NGSIM data"
+    );
     Ok((out, report))
 }
 

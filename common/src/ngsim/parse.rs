@@ -187,7 +187,7 @@ pub fn read_rows(paths: &[PathBuf], opts: &ParseOptions) -> Result<(RowGroups, P
     Ok((groups, report))
 }
 
-fn open(path: &Path) -> Result<Box<dyn Read>> {
+fn open(path: &Path) -> Result<Box<dyn Read + Send>> {
     let mut file = File::open(path).map_err(|e| Error::io(path, e))?;
     let mut magic = [0u8; 2];
     let n = read_full(&mut file, &mut magic).map_err(|e| Error::io(path, e))?;
@@ -222,6 +222,101 @@ struct FileCtx<'a> {
     opts: &'a ParseOptions,
 }
 
+/// Rows and skips of one part of a file, parsed on one thread.
+#[derive(Default)]
+struct Part {
+    groups: Vec<((Location, i64), Vec<RawRow>)>,
+    last: usize,
+    rows_read: u64,
+    outside: u64,
+    skipped: Vec<(u64, String)>,
+}
+
+impl Part {
+    /// Appends a row to its (site, origin) group; consecutive rows almost always share one.
+    #[inline]
+    fn push(&mut self, key: (Location, i64), row: RawRow) {
+        if let Some(g) = self.groups.get_mut(self.last)
+            && g.0 == key
+        {
+            g.1.push(row);
+            return;
+        }
+        match self.groups.iter().position(|g| g.0 == key) {
+            Some(i) => self.last = i,
+            None => {
+                self.groups.push((key, Vec::with_capacity(1 << 14)));
+                self.last = self.groups.len() - 1;
+            }
+        }
+        self.groups[self.last].1.push(row);
+    }
+
+    fn merge_into(self, file: &Path, groups: &mut RowGroups, report: &mut ParseReport) {
+        report.rows_read += self.rows_read;
+        report.rows_outside_selection += self.outside;
+        for (line, reason) in self.skipped {
+            report.skip(file, line, reason);
+        }
+        for (key, rows) in self.groups {
+            let g = groups.entry(key).or_default();
+            if g.is_empty() {
+                *g = rows;
+            } else {
+                g.extend_from_slice(&rows);
+            }
+        }
+    }
+}
+
+/// Size of one read; each block is split at line ends and parsed on all cores.
+const BLOCK: usize = 4 << 20;
+/// Smallest part a block is split into.
+const MIN_PART: usize = 256 << 10;
+
+/// Reads `reader` on its own thread in blocks of whole lines (the last block may lack a final
+/// newline), so that reading and decompression overlap with parsing. At most two blocks wait
+/// in the channel, which bounds memory.
+fn spawn_block_reader(
+    mut reader: Box<dyn Read + Send>,
+) -> std::sync::mpsc::Receiver<std::io::Result<Vec<u8>>> {
+    let (tx, rx) = std::sync::mpsc::sync_channel(2);
+    std::thread::spawn(move || {
+        let mut carry: Vec<u8> = Vec::new();
+        loop {
+            let mut buf = Vec::with_capacity(BLOCK + carry.len());
+            buf.extend_from_slice(&carry);
+            let start = buf.len();
+            buf.resize(start + BLOCK, 0);
+            let n = match read_full(&mut reader, &mut buf[start..]) {
+                Ok(n) => n,
+                Err(e) => {
+                    let _ = tx.send(Err(e));
+                    return;
+                }
+            };
+            buf.truncate(start + n);
+            let eof = n < BLOCK;
+            if eof {
+                if !buf.is_empty() {
+                    let _ = tx.send(Ok(buf));
+                }
+                return;
+            }
+            let cut = match memchr::memrchr(b'\n', &buf) {
+                Some(p) => p + 1,
+                None => buf.len(), // one over-long line: the parser reports it
+            };
+            carry = buf[cut..].to_vec();
+            buf.truncate(cut);
+            if tx.send(Ok(buf)).is_err() {
+                return; // the parser stopped (an error); nothing more to read
+            }
+        }
+    });
+    rx
+}
+
 fn read_file(
     path: &Path,
     index: u16,
@@ -229,98 +324,143 @@ fn read_file(
     groups: &mut RowGroups,
     report: &mut ParseReport,
 ) -> Result<()> {
-    let mut reader = open(path)?;
+    use rayon::prelude::*;
+
+    let blocks = spawn_block_reader(open(path)?);
     report.files.push(path.to_path_buf());
     let research_location = opts
         .location
         .or(opts.window.as_ref().map(|w| w.location))
         .or_else(|| path.file_name().and_then(|n| n.to_str()).and_then(Location::from_file_name));
     let mut ctx = FileCtx { path, index, layout: None, research_location, opts };
-    let mut buf = vec![0u8; 4 << 20];
-    let mut filled = 0usize;
     let mut line_no: u64 = 0;
-    let mut eof = false;
-    while !eof {
-        let n = reader.read(&mut buf[filled..]).map_err(|e| Error::io(path, e))?;
-        if n == 0 {
-            eof = true;
-        }
-        report.bytes += n as u64;
-        filled += n;
+    for block in blocks {
+        let block = block.map_err(|e| Error::io(path, e))?;
+        report.bytes += block.len() as u64;
         let mut start = 0usize;
-        while let Some(pos) = memchr::memchr(b'\n', &buf[start..filled]) {
+        // Serial until the layout is known (header line, or the first data line).
+        while ctx.layout.is_none() && start < block.len() {
+            let end = memchr::memchr(b'\n', &block[start..]).map_or(block.len(), |p| start + p);
             line_no += 1;
-            handle_line(&mut ctx, &buf[start..start + pos], line_no, groups, report)?;
-            start += pos + 1;
+            let mut part = Part::default();
+            handle_line(&mut ctx, &block[start..end], line_no, &mut part)?;
+            part.merge_into(path, groups, report);
+            start = (end + 1).min(block.len());
         }
-        if eof && start < filled {
-            line_no += 1;
-            let end = filled;
-            handle_line(&mut ctx, &buf[start..end], line_no, groups, report)?;
-            start = end;
+        let rest = &block[start..];
+        if rest.is_empty() {
+            continue;
         }
-        buf.copy_within(start..filled, 0);
-        filled -= start;
-        if filled == buf.len() {
+        if rest.len() >= BLOCK && memchr::memchr(b'\n', rest).is_none() {
             return Err(Error::Row {
                 file: path.to_path_buf(),
                 line: line_no + 1,
-                message: format!("line longer than {} bytes", buf.len()),
+                message: format!("line longer than {BLOCK} bytes"),
             });
+        }
+        let parts = split_at_lines(rest, rayon::current_num_threads() * 2);
+        let mut bases = Vec::with_capacity(parts.len());
+        for p in &parts {
+            bases.push(line_no);
+            line_no += memchr::memchr_iter(b'\n', p).count() as u64;
+        }
+        if !rest.ends_with(b"\n") {
+            line_no += 1;
+        }
+        let ctx_ref = &ctx;
+        let results: Vec<Result<Part>> =
+            parts.par_iter().zip(bases).map(|(p, base)| parse_part(ctx_ref, p, base)).collect();
+        for r in results {
+            r?.merge_into(path, groups, report);
         }
     }
     report.layouts.push(ctx.layout.unwrap_or(Layout::Export));
     Ok(())
 }
 
-fn handle_line(
-    ctx: &mut FileCtx<'_>,
-    mut line: &[u8],
-    line_no: u64,
-    groups: &mut RowGroups,
-    report: &mut ParseReport,
-) -> Result<()> {
-    if let [rest @ .., b'\r'] = line {
-        line = rest;
+/// Splits `block` into about `n` parts, each ending at a line end (the last at the block end).
+fn split_at_lines(block: &[u8], n: usize) -> Vec<&[u8]> {
+    let n = n.clamp(1, (block.len() / MIN_PART).max(1));
+    let mut parts = Vec::with_capacity(n);
+    let mut start = 0;
+    for i in 1..n {
+        let target = (block.len() * i / n).max(start);
+        match memchr::memchr(b'\n', &block[target..]) {
+            Some(p) => {
+                let end = target + p + 1;
+                parts.push(&block[start..end]);
+                start = end;
+            }
+            None => break,
+        }
     }
+    parts.push(&block[start..]);
+    parts
+}
+
+/// Parses the lines of `part`, the first of which is line `base + 1`.
+fn parse_part(ctx: &FileCtx<'_>, part: &[u8], base: u64) -> Result<Part> {
+    let mut out = Part::default();
+    let mut line_no = base;
+    let mut start = 0;
+    for pos in memchr::memchr_iter(b'\n', part) {
+        line_no += 1;
+        data_line(ctx, &part[start..pos], line_no, &mut out)?;
+        start = pos + 1;
+    }
+    if start < part.len() {
+        data_line(ctx, &part[start..], line_no + 1, &mut out)?;
+    }
+    Ok(out)
+}
+
+/// Handles a line while the layout is still unknown: a header, or the first data line.
+fn handle_line(ctx: &mut FileCtx<'_>, line: &[u8], line_no: u64, part: &mut Part) -> Result<()> {
+    let line = line.strip_suffix(b"\r").unwrap_or(line);
     if line.iter().all(|b| b.is_ascii_whitespace()) {
         return Ok(());
     }
-    if ctx.layout.is_none() {
-        let first = line.iter().find(|b| !b.is_ascii_whitespace()).copied().unwrap_or(b'0');
-        if first.is_ascii_alphabetic() {
-            check_header(ctx, line, line_no)?;
-            return Ok(());
-        }
-        ctx.layout =
-            Some(if memchr::memchr(b',', line).is_some() { Layout::Export } else { Layout::Research });
-        if ctx.layout == Some(Layout::Research) && ctx.research_location.is_none() {
-            return Err(Error::Row {
-                file: ctx.path.to_path_buf(),
-                line: line_no,
-                message: "research-layout file without a Location column: name its site with \
-                          --window (e.g. us-101:0750-0805) or --location"
-                    .into(),
-            });
-        }
+    let first = line.iter().find(|b| !b.is_ascii_whitespace()).copied().unwrap_or(b'0');
+    if first.is_ascii_alphabetic() {
+        return check_header(ctx, line, line_no);
     }
-    report.rows_read += 1;
+    ctx.layout =
+        Some(if memchr::memchr(b',', line).is_some() { Layout::Export } else { Layout::Research });
+    if ctx.layout == Some(Layout::Research) && ctx.research_location.is_none() {
+        return Err(Error::Row {
+            file: ctx.path.to_path_buf(),
+            line: line_no,
+            message: "research-layout file without a Location column: name its site with \
+                      --window (e.g. us-101:0750-0805) or --location"
+                .into(),
+        });
+    }
+    data_line(ctx, line, line_no, part)
+}
+
+/// Parses one data line into `part` (or records it as skipped in lenient mode).
+#[inline]
+fn data_line(ctx: &FileCtx<'_>, line: &[u8], line_no: u64, part: &mut Part) -> Result<()> {
+    let line = line.strip_suffix(b"\r").unwrap_or(line);
+    if line.is_empty() || line.iter().all(|b| b.is_ascii_whitespace()) {
+        return Ok(());
+    }
+    part.rows_read += 1;
     match parse_row(ctx, line, line_no) {
-        Ok(row) => {
-            let (location, row) = row;
+        Ok((location, row)) => {
             let keep = match &ctx.opts.window {
                 Some(w) => w.selects(location, row.time_ms, row.origin_ms()),
                 None => true,
             };
             if keep {
-                groups.entry((location, row.origin_ms())).or_default().push(row);
+                part.push((location, row.origin_ms()), row);
             } else {
-                report.rows_outside_selection += 1;
+                part.outside += 1;
             }
             Ok(())
         }
         Err(message) if ctx.opts.lenient => {
-            report.skip(ctx.path, line_no, message);
+            part.skipped.push((line_no, message));
             Ok(())
         }
         Err(message) => Err(Error::Row { file: ctx.path.to_path_buf(), line: line_no, message }),
@@ -356,13 +496,16 @@ fn split_fields<'l>(line: &'l [u8], layout: Layout, out: &mut [&'l [u8]; 25]) ->
     let mut n = 0;
     match layout {
         Layout::Export => {
+            // A plain byte loop: lines are short, so memchr's set-up costs more than it saves.
             let mut start = 0;
-            for pos in memchr::memchr_iter(b',', line) {
-                if n < out.len() {
-                    out[n] = &line[start..pos];
+            for (pos, &b) in line.iter().enumerate() {
+                if b == b',' {
+                    if n < out.len() {
+                        out[n] = &line[start..pos];
+                    }
+                    n += 1;
+                    start = pos + 1;
                 }
-                n += 1;
-                start = pos + 1;
             }
             if n < out.len() {
                 out[n] = &line[start..];
@@ -473,8 +616,7 @@ fn parse_row(
     let location = match layout {
         Layout::Export => {
             let raw = f[24];
-            let name = std::str::from_utf8(raw).unwrap_or("").trim();
-            Location::parse(name).ok_or_else(|| {
+            Location::from_bytes(raw).ok_or_else(|| {
                 format!(
                     "field `Location` (column 25): `{}` is not an NGSIM site (us-101, i-80, \
                      lankershim, peachtree)",

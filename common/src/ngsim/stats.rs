@@ -30,15 +30,22 @@ impl Distribution {
         let n = values.len() as f64;
         let mean = values.iter().map(|&v| f64::from(v)).sum::<f64>() / n;
         let var = values.iter().map(|&v| (f64::from(v) - mean).powi(2)).sum::<f64>() / n;
-        let mut sorted: Vec<f32> = values.to_vec();
-        sorted.sort_unstable_by(f32::total_cmp);
-        let q = |p: f64| {
-            let pos = p * (sorted.len() - 1) as f64;
+        // Order statistics by selection (O(n)) rather than a full sort.
+        let mut work: Vec<f32> = values.to_vec();
+        let mut nth = |k: usize| -> f64 {
+            let (_, v, _) = work.select_nth_unstable_by(k, f32::total_cmp);
+            f64::from(*v)
+        };
+        let mut q = |p: f64| {
+            let pos = p * (values.len() - 1) as f64;
             let (lo, hi) = (pos.floor() as usize, pos.ceil() as usize);
             let w = pos - lo as f64;
-            f64::from(sorted[lo]) * (1.0 - w) + f64::from(sorted[hi]) * w
+            let a = nth(lo);
+            let b = if hi == lo { a } else { nth(hi) };
+            a * (1.0 - w) + b * w
         };
-        Distribution { mean, std: var.sqrt(), p25: q(0.25), p50: q(0.5), p75: q(0.75) }
+        let (p25, p50, p75) = (q(0.25), q(0.5), q(0.75));
+        Distribution { mean, std: var.sqrt(), p25, p50, p75 }
     }
 }
 

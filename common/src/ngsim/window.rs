@@ -56,6 +56,19 @@ impl Location {
         }
     }
 
+    /// Parses the export file's `Location` value; the exact lower-case names take a fast path
+    /// (this runs once per row).
+    #[inline]
+    pub fn from_bytes(raw: &[u8]) -> Option<Location> {
+        match raw {
+            b"us-101" => Some(Location::Us101),
+            b"i-80" => Some(Location::I80),
+            b"lankershim" => Some(Location::Lankershim),
+            b"peachtree" => Some(Location::Peachtree),
+            _ => std::str::from_utf8(raw).ok().and_then(Location::parse),
+        }
+    }
+
     /// Epoch milliseconds of local midnight on the recording day.
     pub fn local_midnight_ms(self) -> i64 {
         1000 * match self {

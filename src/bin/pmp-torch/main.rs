@@ -1,0 +1,53 @@
+//! `pmp-torch`: the subcommands of `pmp` that run neural networks on libtorch.
+//!
+//! `pmp` itself does not link libtorch, whose start-up (hundreds of milliseconds of operator
+//! registration) would otherwise tax every data command and the replay server; it hands these
+//! subcommands to this sibling executable with the same arguments.
+
+use std::process::ExitCode;
+
+use clap::{Parser, Subcommand};
+
+/// PMP-DRL commands that need libtorch (normally started through `pmp`).
+#[derive(Debug, Parser)]
+#[command(name = "pmp", version)]
+struct Cli {
+    /// Log filter (tracing's EnvFilter syntax), e.g. `info` or `pmp_learner=debug`.
+    #[arg(long, global = true, env = "PMP_LOG", default_value = "warn")]
+    log: String,
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+enum Command {
+    /// Report the linked libtorch and check that it computes.
+    Doctor,
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    let filter = tracing_subscriber::EnvFilter::try_new(&cli.log)
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn"));
+    tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).init();
+    let result = match cli.command {
+        Command::Doctor => doctor(),
+    };
+    match result {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            ExitCode::FAILURE
+        }
+    }
+}
+
+fn doctor() -> anyhow::Result<()> {
+    let rt = pmp_learner::torch::runtime();
+    println!(
+        "libtorch: ok (check value {}, {} threads, cuda: {})",
+        rt.check_value, rt.threads, rt.cuda
+    );
+    anyhow::ensure!(rt.check_value == 204.0, "libtorch computed a wrong value");
+    Ok(())
+}
