@@ -163,7 +163,7 @@ pub fn inspect(input: &Input, json: bool) -> anyhow::Result<()> {
     Ok(())
 }
 
-fn labels(input: &Input, json: bool) -> anyhow::Result<()> {
+pub fn labels(input: &Input, json: bool) -> anyhow::Result<()> {
     use pmp_common::action::ActionConfig;
     use pmp_common::labels::{Distribution, LabelConfig, Labels, PAPER_US101_0750};
     let (sets, _) = input.load()?;
