@@ -13,23 +13,29 @@
 //! - **Car following**: the Intelligent Driver Model (Treiber, Hennecke & Helbing 2000),
 //!   `a = a_max (1 − (v/v0)^4 − (s*/s)^2)`, `s* = s0 + v T + v Δv / (2 √(a_max b))`, with
 //!   per-driver desired speed `v0`, time gap `T`, minimum gap `s0`, acceleration `a_max` and
-//!   comfortable deceleration `b`, plus a small Ornstein–Uhlenbeck acceleration noise that
-//!   makes `v_Acc` look like measured data and seeds the small speed differences between
-//!   lanes that drive lane changes. Vehicles are updated in parallel, every 0.1 s (one NGSIM
-//!   frame), with ballistic integration; speeds never go negative and positions never go back,
-//!   which keeps every track monotone in `Local_Y`.
+//!   comfortable deceleration `b`, blended with the constant-acceleration heuristic as in the
+//!   ACC model (Kesting, Treiber & Helbing 2010) so that a driver who is cut in front of does
+//!   not brake at the limit when the newcomer is no slower. A small Ornstein–Uhlenbeck
+//!   acceleration noise makes `v_Acc` look measured rather than computed. Vehicles are updated
+//!   in parallel, every 0.1 s (one NGSIM frame), with ballistic integration; speeds never go
+//!   negative and positions never go back, which keeps every track monotone in `Local_Y`.
 //! - **Lane changes**: MOBIL (Kesting, Treiber & Helbing 2007): a driver changes lane when its
 //!   own acceleration gain plus `politeness ×` the gain of the old and new followers exceeds a
-//!   threshold, and the new follower would not have to brake harder than a safe deceleration.
-//!   The change is a smooth lateral motion (a quintic profile over 3–5 s), during which the
-//!   vehicle is an obstacle in both lanes and follows the nearer of both leaders. `Lane_ID`
-//!   is derived from `Local_X` as in NGSIM, so it switches halfway through the manoeuvre.
+//!   threshold, and neither it nor the new follower would have to brake harder than a safe
+//!   deceleration. Discretionary changes rarely pay inside a queue, so a share of drivers has
+//!   a *route* (a lane to reach by the end of the section, for an exit or a connecting road)
+//!   and adds a bias towards it that grows along the section; and the bottleneck slows the
+//!   right lanes more than the left ones, as a merge on the right would. The change is a
+//!   smooth lateral motion (a quintic profile over 3–5 s), during which the vehicle is an
+//!   obstacle in both lanes and follows the nearer of both leaders. `Lane_ID` is derived from
+//!   `Local_X` as in NGSIM, so it switches halfway through the manoeuvre.
 //! - **Demand and bottleneck**: vehicles arrive per lane as a Poisson stream whose rate
 //!   depends on the congestion level, and enter only where the gap at the entry is safe. For
 //!   medium and high congestion the desired speed drops to a lower "bottleneck" speed over the
-//!   last part of the section (think of a merge or a slow downstream queue). The demand then
-//!   exceeds the bottleneck's capacity and a queue forms and reaches back to the entry, as in
-//!   the morning NGSIM windows.
+//!   last part of the section (think of a merge or a slow downstream queue). In medium
+//!   congestion the demand stays below that zone's capacity: dense, slow traffic in the zone
+//!   with short-lived queues upstream. In high congestion the demand exceeds it, and a queue
+//!   forms that reaches back to the entry, as in the morning NGSIM windows.
 //! - **Vehicles**: mostly cars (class 2, 13.5–19 ft), a few motorcycles (class 1, ~7 ft) and
 //!   trucks (class 3, 30–60 ft), with per-driver parameters drawn around the level's means.
 //!   Lateral positions wander slowly within the lane (two slow sinusoids per driver), like the
@@ -71,8 +77,9 @@ pub const RUN_IN_M: f64 = 80.0;
 /// Road simulated beyond the recorded section, metres: the last recorded vehicles still have
 /// leaders, as in the real freeway.
 pub const RUN_OUT_M: f64 = 80.0;
-/// Longest simulation accepted, minutes (rows are held in memory, ~72 bytes each).
-pub const MAX_MINUTES: f64 = 240.0;
+/// Longest simulation accepted, minutes (rows are held in memory, ~72 bytes each, about
+/// 110 MB per high-congestion US-101 window).
+pub const MAX_MINUTES: f64 = 120.0;
 
 /// Hardest physically possible braking, m/s² (IDM emergencies are clipped to it).
 const MAX_DECEL: f64 = 9.0;
@@ -100,10 +107,10 @@ const WANDER_MARGIN_M: f64 = 0.15;
 pub enum Congestion {
     /// Light traffic: free flow at moderate speed, mean ≈ 10–14 m/s.
     Low,
-    /// A queue behind a moderate bottleneck, mean ≈ 7–10 m/s.
+    /// Dense, slow traffic through a bottleneck that is not quite saturated, mean ≈ 7–10 m/s.
     #[default]
     Medium,
-    /// A dense, slow queue behind a severe bottleneck, mean ≈ 3–7 m/s.
+    /// A queue behind a saturated bottleneck reaching back to the entry, mean ≈ 3–7 m/s.
     High,
 }
 
@@ -149,10 +156,11 @@ pub struct TrafficParams {
     /// Relative spread (standard deviation / mean) of the drivers' desired speeds; the same
     /// factor scales a driver's bottleneck speed (default 0.12 for every level).
     pub desired_speed_spread: f64,
-    /// Mean IDM time gap `T`, seconds (default 1.5 / 1.9 / 2.4). The congested levels use long
-    /// gaps so that the density matches NGSIM's (≈ 160 vehicles on US-101 at once).
+    /// Mean IDM time gap `T`, seconds (default 1.5 / 1.5 / 2.2). High congestion uses long
+    /// gaps so that the queue's density matches NGSIM's (≈ 160 vehicles on US-101 at once)
+    /// rather than the tighter packing a short `T` would give at 5 m/s.
     pub time_headway_s: f64,
-    /// Mean IDM minimum gap `s0` at standstill, metres (default 2.0 / 2.5 / 3.0).
+    /// Mean IDM minimum gap `s0` at standstill, metres (default 2.0 / 2.5 / 4.0).
     pub min_gap_m: f64,
     /// Mean IDM maximum acceleration `a`, m/s² (default 1.2 / 1.0 / 1.0).
     pub max_accel_mps2: f64,
@@ -163,11 +171,19 @@ pub struct TrafficParams {
     pub coolness: f64,
     /// MOBIL politeness factor `p` (default 0.3 for every level).
     pub politeness: f64,
-    /// MOBIL switching threshold `Δa_th`, m/s² (default 0.1 / 0.1 / 0.08).
+    /// MOBIL switching threshold `Δa_th`, m/s² (default 0.2 / 0.1 / 0.1).
     pub lane_change_threshold_mps2: f64,
     /// MOBIL safe deceleration `b_safe`: no lane change may force the new follower (or the
     /// changer) to brake harder, m/s² (default 3.0 for every level).
     pub safe_decel_mps2: f64,
+    /// Share of drivers with a route: they must reach a given lane (drawn uniformly) by the
+    /// end of the section, for an exit or a connecting road. They are what keeps lane
+    /// changes going inside queues, where discretionary changes rarely pay (default 0.15).
+    pub route_share: f64,
+    /// MOBIL bias towards a driver's route lane at the end of the section, m/s²; it grows
+    /// linearly from a fifth of that at the entry. It must outweigh the cost of squeezing into
+    /// a queue (default 3.0).
+    pub route_bias_mps2: f64,
     /// Shortest duration of a lane change's lateral motion, seconds (default 3.0).
     pub lane_change_min_s: f64,
     /// Longest duration of a lane change's lateral motion, seconds (default 5.0).
@@ -176,18 +192,18 @@ pub struct TrafficParams {
     /// 8.0).
     pub lane_change_cooldown_s: f64,
     /// Demand: Poisson arrival rate at the entry, vehicles per hour and lane (default 700 /
-    /// 1800 / 1800). Above the bottleneck's capacity the entry is limited by the safe gap.
+    /// 900 / 1800). Above the bottleneck's capacity the entry is limited by the safe gap.
     pub inflow_veh_per_h_per_lane: f64,
-    /// Where the bottleneck starts, as a fraction of the section length (default 0.55 /
-    /// 0.55 / 0.5); it lasts to the end of the simulated road.
+    /// Where the bottleneck starts, as a fraction of the section length (default 0.4 / 0.4 /
+    /// 0.5, unused without a bottleneck); it lasts to the end of the simulated road.
     pub bottleneck_start: f64,
     /// Mean desired speed inside the bottleneck, m/s; `None`: no bottleneck (default none /
-    /// 10.5 / 6.5).
+    /// 9.0 / 10.0). In high congestion the queue upstream, not this speed, sets the pace.
     pub bottleneck_speed_mps: Option<f64>,
     /// Relative difference of the bottleneck speed between the leftmost lane (`1 + spread`)
     /// and the rightmost (`1 − spread`), linear in between: the merge that causes the
-    /// bottleneck slows the right lanes most, and the resulting speed differences are what
-    /// drives lane changes in a queue (default 0.15 for every level).
+    /// bottleneck slows the right lanes most, and the resulting speed differences add
+    /// discretionary lane changes (default 0.15 for every level).
     pub bottleneck_lane_spread: f64,
     /// Standard deviation of the Ornstein–Uhlenbeck acceleration noise, m/s² (default 0.15 /
     /// 0.12 / 0.12).
@@ -215,7 +231,7 @@ impl TrafficParams {
         let common = TrafficParams {
             desired_speed_mps: 15.0,
             desired_speed_spread: 0.12,
-            time_headway_s: 1.9,
+            time_headway_s: 1.5,
             min_gap_m: 2.5,
             max_accel_mps2: 1.0,
             comfort_decel_mps2: 2.0,
@@ -223,12 +239,14 @@ impl TrafficParams {
             politeness: 0.3,
             lane_change_threshold_mps2: 0.1,
             safe_decel_mps2: 3.0,
+            route_share: 0.15,
+            route_bias_mps2: 3.0,
             lane_change_min_s: 3.0,
             lane_change_max_s: 5.0,
             lane_change_cooldown_s: 8.0,
-            inflow_veh_per_h_per_lane: 1800.0,
-            bottleneck_start: 0.55,
-            bottleneck_speed_mps: Some(10.5),
+            inflow_veh_per_h_per_lane: 900.0,
+            bottleneck_start: 0.4,
+            bottleneck_speed_mps: Some(9.0),
             bottleneck_lane_spread: 0.15,
             accel_noise_mps2: 0.12,
             lateral_wander_ft: 0.8,
@@ -239,9 +257,9 @@ impl TrafficParams {
         match c {
             Congestion::Low => TrafficParams {
                 desired_speed_mps: 14.0,
-                time_headway_s: 1.5,
                 min_gap_m: 2.0,
                 max_accel_mps2: 1.2,
+                lane_change_threshold_mps2: 0.2,
                 inflow_veh_per_h_per_lane: 700.0,
                 bottleneck_speed_mps: None,
                 accel_noise_mps2: 0.15,
@@ -251,11 +269,11 @@ impl TrafficParams {
             Congestion::Medium => common,
             Congestion::High => TrafficParams {
                 desired_speed_mps: 13.0,
-                time_headway_s: 2.4,
-                min_gap_m: 3.0,
-                lane_change_threshold_mps2: 0.08,
+                time_headway_s: 2.2,
+                min_gap_m: 4.0,
+                inflow_veh_per_h_per_lane: 1800.0,
                 bottleneck_start: 0.5,
-                bottleneck_speed_mps: Some(6.5),
+                bottleneck_speed_mps: Some(10.0),
                 ..common
             },
         }
@@ -282,6 +300,7 @@ impl TrafficParams {
             ("desired_speed_spread", self.desired_speed_spread),
             ("coolness", self.coolness),
             ("politeness", self.politeness),
+            ("route_bias_mps2", self.route_bias_mps2),
             ("lane_change_threshold_mps2", self.lane_change_threshold_mps2),
             ("lane_change_cooldown_s", self.lane_change_cooldown_s),
             ("inflow_veh_per_h_per_lane", self.inflow_veh_per_h_per_lane),
@@ -332,9 +351,11 @@ impl TrafficParams {
                 format!("must be a positive number, got {v}"),
             ));
         }
-        for (name, v) in
-            [("truck_share", self.truck_share), ("motorcycle_share", self.motorcycle_share)]
-        {
+        for (name, v) in [
+            ("truck_share", self.truck_share),
+            ("motorcycle_share", self.motorcycle_share),
+            ("route_share", self.route_share),
+        ] {
             if !(0.0..=1.0).contains(&v) {
                 return Err(invalid(name, format!("must be a fraction in 0..=1, got {v}")));
             }
@@ -579,6 +600,8 @@ struct Vehicle {
     lane: usize,
     lc: Option<LaneChange>,
     cooldown: f64,
+    /// Lane the driver must reach (an exit or a connecting road beyond the section).
+    route: Option<usize>,
     /// Lateral wander: (amplitude m, angular frequency rad/s, phase) of two sinusoids.
     wander: [(f64, f64, f64); 2],
     wander_max: f64,
@@ -606,7 +629,6 @@ fn lane_centre(lane: usize) -> f64 {
 }
 
 struct Sim {
-    dbg: std::cell::RefCell<[u64; 8]>,
     p: TrafficParams,
     lanes: usize,
     section: f64,
@@ -631,7 +653,9 @@ struct Sim {
     acc: Vec<f64>,
     y_new: Vec<f64>,
     v_new: Vec<f64>,
+    /// Per `Lane_ID`, the recorded vehicles: (index, y m, Local_X ft, Lane_ID).
     rec: Vec<Vec<(usize, f64, f64, u8)>>,
+    built: Vec<(usize, SynthRow)>,
 }
 
 impl Sim {
@@ -647,7 +671,6 @@ impl Sim {
             })
             .collect();
         Sim {
-            dbg: Default::default(),
             p,
             lanes,
             section,
@@ -669,6 +692,7 @@ impl Sim {
             y_new: Vec::new(),
             v_new: Vec::new(),
             rec: vec![Vec::new(); lanes],
+            built: Vec::new(),
         }
     }
 
@@ -695,6 +719,7 @@ impl Sim {
         );
         let v0_b_mean = p.bottleneck_speed_mps.unwrap_or(f64::INFINITY);
         let wander_ft = p.lateral_wander_ft;
+        let route_share = p.route_share;
         let u: f64 = self.rng.random();
         let class = if u < moto {
             1
@@ -729,6 +754,11 @@ impl Sim {
         let length = f64::from(length_ft) * M_PER_FT;
         let width = f64::from(width_ft) * M_PER_FT;
         let wander_max = ((LANE_WIDTH_M - width) / 2.0 - WANDER_MARGIN_M).max(0.0);
+        let route = if self.rng.random::<f64>() < route_share {
+            Some(self.rng.random_range(0..self.lanes))
+        } else {
+            None
+        };
         let mut wander = [(0.0, 0.0, 0.0); 2];
         for w in &mut wander {
             let amp = wander_ft * M_PER_FT * self.rng.random_range(0.3..1.0);
@@ -750,6 +780,7 @@ impl Sim {
             lane,
             lc: None,
             cooldown: 0.0,
+            route,
             wander,
             wander_max,
             noise: 0.0,
@@ -841,8 +872,7 @@ impl Sim {
         self.leaders.clear();
         self.leaders.resize(self.vehs.len(), [None, None]);
         for (lane, l) in self.lists.iter().enumerate() {
-            for k in 0..l.len() {
-                let i = l[k];
+            for (k, &i) in l.iter().enumerate() {
                 let slot = usize::from(self.vehs[i].lane != lane);
                 self.leaders[i][slot] = l.get(k + 1).copied();
             }
@@ -892,42 +922,43 @@ impl Sim {
         };
         let mut best: Option<(f64, usize, usize)> = None;
         let candidates = [me.lane.checked_sub(1), Some(me.lane + 1).filter(|&l| l < self.lanes)];
+        // Drivers with a route change only towards it, and more eagerly near the end.
+        let urgency = ((me.y - self.y_min) / (self.section - self.y_min)).clamp(0.2, 1.0);
         for target in candidates.into_iter().flatten() {
+            let bias = match me.route {
+                None => 0.0,
+                Some(r) if r.abs_diff(target) < r.abs_diff(me.lane) => p.route_bias_mps2 * urgency,
+                Some(_) => continue,
+            };
             let (nl, nf) = self.neighbours_in(target, i);
-            self.dbg.borrow_mut()[0] += 1;
             if let Some(l) = nl {
                 let o = &self.vehs[l];
                 if o.y - o.length - me.y < me.drv.s0 * 0.5 {
-                    self.dbg.borrow_mut()[1] += 1;
                     continue;
                 }
             }
             if let Some(f) = nf {
                 let o = &self.vehs[f];
                 if me.y - me.length - o.y < o.drv.s0 * 0.5 {
-                    self.dbg.borrow_mut()[2] += 1;
                     continue;
                 }
             }
             let a_new = self.idm(i, nl);
             if a_new < -p.safe_decel_mps2 {
-                self.dbg.borrow_mut()[3] += 1;
                 continue;
             }
             let new_follower_gain = match nf {
                 Some(f) => {
                     let after = self.idm(f, Some(i));
                     if after < -p.safe_decel_mps2 {
-                        self.dbg.borrow_mut()[4] += 1;
                         continue;
                     }
                     after - self.idm(f, nl)
                 }
                 None => 0.0,
             };
-            let incentive = a_new - a_me + p.politeness * (new_follower_gain + old_follower_gain);
-            self.dbg.borrow_mut()[5] += 1;
-            if incentive > 0.0 { self.dbg.borrow_mut()[6] += 1; }
+            let incentive =
+                a_new - a_me + p.politeness * (new_follower_gain + old_follower_gain) + bias;
             if incentive > p.lane_change_threshold_mps2
                 && best.is_none_or(|(b, _, _)| incentive > b)
             {
@@ -947,9 +978,8 @@ impl Sim {
             if v.lc.is_some()
                 || v.cooldown > 0.0
                 || v.v < 1.0
-                || v.y < self.y_min + 20.0
-                || v.y > self.section
-                || (self.step + u64::from(v.id)) % MOBIL_PERIOD != 0
+                || !(self.y_min + 20.0..=self.section).contains(&v.y)
+                || !(self.step + u64::from(v.id)).is_multiple_of(MOBIL_PERIOD)
             {
                 continue;
             }
@@ -964,11 +994,10 @@ impl Sim {
     }
 
     fn integrate(&mut self) {
-        let n = self.vehs.len();
         self.y_new.clear();
         self.v_new.clear();
-        for i in 0..n {
-            let (v, y, a) = (self.vehs[i].v, self.vehs[i].y, self.acc[i]);
+        for (veh, &a) in self.vehs.iter().zip(&self.acc) {
+            let (v, y) = (veh.v, veh.y);
             let v1 = v + a * DT;
             let (v1, dy) = if v1 >= 0.0 {
                 (v1, v * DT + 0.5 * a * DT * DT)
@@ -1062,27 +1091,39 @@ impl Sim {
     /// Fills the road with traffic near the level's steady state, so that a short warm-up
     /// suffices.
     fn prefill(&mut self) {
-        let free_flow = self.p.bottleneck_speed_mps.is_none();
-        let speed = match self.p.bottleneck_speed_mps {
-            Some(vb) => 0.8 * vb.min(self.p.desired_speed_mps),
-            None => 0.9 * self.p.desired_speed_mps,
+        let p = &self.p;
+        let rate = p.inflow_veh_per_h_per_lane / 3600.0;
+        let vb = p.bottleneck_speed_mps.unwrap_or(p.desired_speed_mps).min(p.desired_speed_mps);
+        // A demand above the bottleneck's (rough) capacity means a queue back to the entry:
+        // start with one everywhere. Otherwise start near the speeds drivers want, at the
+        // spacing the demand implies.
+        let queue_speed = 0.8 * vb;
+        // 5 m: a typical vehicle length.
+        let capacity = queue_speed / (p.min_gap_m + queue_speed * p.time_headway_s + 5.0);
+        let saturated = p.bottleneck_speed_mps.is_some() && rate > capacity;
+        // Only its desired speeds matter here.
+        let mean = Driver {
+            v0: p.desired_speed_mps,
+            v0_bottleneck: vb,
+            t: p.time_headway_s,
+            s0: p.min_gap_m,
+            a: p.max_accel_mps2,
+            b: p.comfort_decel_mps2,
+            two_sqrt_ab: 1.0,
         };
-        let rate = self.p.inflow_veh_per_h_per_lane / 3600.0;
         let mut placed: Vec<Vehicle> = Vec::new();
         for lane in 0..self.lanes {
             let mut y = self.y_max - 1.0;
-            loop {
+            while y >= self.y_min {
                 let mut v = self.draw_vehicle(lane);
+                let speed =
+                    if saturated { queue_speed } else { 0.9 * self.desired(&mean, y, lane) };
                 let spacing_eq = v.drv.s0 + speed * v.drv.t + v.length;
-                // In free flow the spacing follows the demand, not the car-following law.
-                let spacing = if free_flow && rate > 0.0 {
-                    spacing_eq.max(speed / rate * self.rng.random_range(0.5..1.5))
-                } else {
+                let spacing = if saturated || rate <= 0.0 {
                     spacing_eq * self.rng.random_range(1.0..1.3)
+                } else {
+                    spacing_eq.max(speed / rate * self.rng.random_range(0.6..1.4))
                 };
-                if y < self.y_min {
-                    break;
-                }
                 v.y = y;
                 v.v = speed.min(v.drv.v0);
                 placed.push(v);
@@ -1096,9 +1137,7 @@ impl Sim {
             self.next_id += 1;
             self.vehs.push(v);
         }
-        for lane in 0..self.lanes {
-            self.next_arrival[lane] = self.time;
-        }
+        self.next_arrival.fill(self.time);
     }
 
     fn record(&mut self, frame: u32, global_time: i64) {
@@ -1107,7 +1146,7 @@ impl Sim {
         }
         let lanes = self.lanes;
         for (i, v) in self.vehs.iter().enumerate() {
-            if v.y < 0.0 || v.y > self.section {
+            if !(0.0..=self.section).contains(&v.y) {
                 continue;
             }
             let x_ft = v.x / M_PER_FT;
@@ -1118,13 +1157,17 @@ impl Sim {
             l.sort_unstable_by(|a, b| a.1.total_cmp(&b.1).then(a.0.cmp(&b.0)));
         }
         // Rows are built from shared borrows first, then pushed to their vehicles.
-        for lane in 0..self.rec.len() {
-            for k in 0..self.rec[lane].len() {
-                let row = self.row_at(lane, k, frame, global_time);
-                let i = self.rec[lane][k].0;
-                self.vehs[i].rows.push(row);
+        let mut built = std::mem::take(&mut self.built);
+        built.clear();
+        for (lane, l) in self.rec.iter().enumerate() {
+            for (k, e) in l.iter().enumerate() {
+                built.push((e.0, self.row_at(lane, k, frame, global_time)));
             }
         }
+        for &(i, row) in &built {
+            self.vehs[i].rows.push(row);
+        }
+        self.built = built;
     }
 
     fn row_at(&self, lane: usize, k: usize, frame: u32, global_time: i64) -> SynthRow {
@@ -1211,11 +1254,11 @@ pub fn simulate(cfg: &SynthConfig) -> Result<Vec<SynthRow>> {
     for frame in 1..=frames {
         sim.step(Some((frame, origin + 100 * i64::from(frame))));
     }
-    eprintln!("dbg {:?}", sim.dbg.borrow());
     let mut tracks = std::mem::take(&mut sim.finished);
     for v in sim.vehs.drain(..) {
         Sim::finish_track(&mut tracks, v.rows);
     }
+    // `finish_track` keeps only non-empty tracks.
     tracks.sort_unstable_by_key(|t| t[0].vehicle);
     let total = tracks.iter().map(Vec::len).sum();
     let mut rows = Vec::with_capacity(total);
@@ -1366,49 +1409,291 @@ pub fn write_file(cfg: &SynthConfig, format: SynthFormat, path: &Path) -> Result
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::ngsim::{ParseOptions, load};
+    use crate::ngsim::{ParseOptions, load, window_name};
 
     fn cfg(congestion: Congestion, minutes: f64, seed: u64) -> SynthConfig {
         SynthConfig { congestion, minutes, seed, ..SynthConfig::default() }
     }
 
+    fn parse_opts() -> ParseOptions {
+        ParseOptions { window: None, location: Some(Location::Us101), lenient: false }
+    }
+
     #[test]
-    #[ignore = "explores parameters given as JSON in SYNTH_PARAMS; run in release"]
-    fn explore() {
-        let Ok(json) = std::env::var("SYNTH_PARAMS") else { return };
-        let base = TrafficParams::for_congestion(
-            std::env::var("SYNTH_LEVEL")
-                .ok()
-                .and_then(|l| Congestion::parse(&l))
-                .unwrap_or_default(),
+    fn both_layouts_parse_back_into_the_named_window() {
+        let c = cfg(Congestion::Medium, 2.0, 11);
+        let rows = simulate(&c).unwrap();
+        assert!(!rows.is_empty());
+        assert!(
+            rows.windows(2).all(|w| (w[0].vehicle, w[0].frame) < (w[1].vehicle, w[1].frame)),
+            "rows must be sorted by vehicle then frame, without duplicates"
         );
-        let mut v = serde_json::to_value(&base).unwrap();
-        let over: serde_json::Value = serde_json::from_str(&json).unwrap();
-        for (k, x) in over.as_object().unwrap() {
-            v[k] = x.clone();
-        }
-        let p: TrafficParams = serde_json::from_value(v).unwrap();
-        for seed in [1, 2] {
-            let c = SynthConfig {
-                params: Some(p.clone()),
-                minutes: 15.0,
-                seed,
-                ..SynthConfig::default()
-            };
-            let rows = simulate(&c).unwrap();
-            let s = summarize(&rows);
-            println!("{s:?}");
+        let start = Location::Us101.windows()[0].0;
+        let origin = nominal_start_ms(Location::Us101, start);
+        assert!(rows.iter().all(|r| r.global_time == origin + 100 * i64::from(r.frame)));
+        assert_eq!(window_name(Location::Us101, origin), "us-101:0750-0805");
+        let dir = tempfile::tempdir().unwrap();
+        for (format, name) in [
+            (SynthFormat::Export, "synth-us101.csv"),
+            (SynthFormat::Research, "trajectories-synth.txt.gz"),
+        ] {
+            let path = dir.path().join(name);
+            let summary = write_file(&c, format, &path).unwrap();
+            assert_eq!(summary.rows, rows.len(), "{name}");
+            // Strict mode: a duplicate frame or a gap in any track would be an error here.
+            let (sets, report) = load(&[path.clone()], &parse_opts()).unwrap();
+            assert_eq!(sets.len(), 1, "{name}");
+            let ds = &sets[0];
+            assert_eq!(ds.name, "us-101:0750-0805");
+            assert_eq!(ds.origin_ms, origin);
+            assert_eq!(ds.rows(), rows.len());
+            assert_eq!(report.rows_read as usize, rows.len());
+            assert_eq!(ds.tracks.len(), summary.vehicles);
+            for r in [&rows[0], &rows[rows.len() / 2], &rows[rows.len() - 1]] {
+                let t = &ds.tracks[ds.track_index(r.vehicle).unwrap()];
+                assert_eq!(t.len, r.total_frames);
+                let k = t.row(r.frame).unwrap();
+                assert!((f64::from(ds.y[k]) - r.local_y * M_PER_FT).abs() < 1e-3);
+                assert!((f64::from(ds.x[k]) - r.local_x * M_PER_FT).abs() < 1e-3);
+                assert!((f64::from(ds.speed[k]) - f64::from(r.v_vel) * M_PER_FT).abs() < 1e-3);
+                assert_eq!(ds.lane[k], r.lane_id);
+            }
         }
     }
 
     #[test]
-    #[ignore = "prints the calibration of every level; run in release"]
+    fn mean_speed_and_density_follow_the_congestion_level() {
+        let mut results = Vec::new();
+        for (c, lo, hi) in [
+            (Congestion::Low, 10.0, 14.0),
+            (Congestion::Medium, 7.0, 10.0),
+            (Congestion::High, 3.0, 7.0),
+        ] {
+            let s = summarize(&simulate(&cfg(c, 3.0, 3)).unwrap());
+            assert!(
+                (lo..=hi).contains(&s.mean_speed_mps),
+                "{c}: mean speed {:.2} m/s outside {lo}..{hi}",
+                s.mean_speed_mps
+            );
+            assert!(
+                s.vehicles_changing_lanes as f64 >= 0.02 * s.vehicles as f64,
+                "{c}: only {} of {} vehicles change lanes",
+                s.vehicles_changing_lanes,
+                s.vehicles
+            );
+            results.push((s.mean_speed_mps, s.rows as f64 / f64::from(s.frames)));
+        }
+        let (low, medium, high) = (results[0], results[1], results[2]);
+        assert!(low.0 > medium.0 && medium.0 > high.0, "{results:?}");
+        // 1.2–1.8 M rows per 15 minutes on US-101 (9,000 frames), like a full NGSIM window.
+        assert!((133.0..=200.0).contains(&high.1), "high: {:.0} vehicles per frame", high.1);
+        assert!(low.1 < medium.1 && medium.1 < high.1, "{results:?}");
+    }
+
+    #[test]
+    fn same_seed_same_rows_other_seed_other_rows() {
+        let a = simulate(&cfg(Congestion::Low, 1.0, 9)).unwrap();
+        let b = simulate(&cfg(Congestion::Low, 1.0, 9)).unwrap();
+        assert_eq!(a, b);
+        let c = simulate(&cfg(Congestion::Low, 1.0, 10)).unwrap();
+        assert_ne!(a, c);
+    }
+
+    #[test]
+    fn lane_changes_are_smooth_and_lane_id_follows_local_x() {
+        let rows = simulate(&cfg(Congestion::High, 2.0, 5)).unwrap();
+        let s = summarize(&rows);
+        assert!(s.vehicles_changing_lanes > 0);
+        let lanes = Location::Us101.road_lanes() as f64;
+        let mut switches = 0;
+        for (k, r) in rows.iter().enumerate() {
+            assert_eq!(f64::from(r.lane_id), (r.local_x / 12.0).ceil().clamp(1.0, lanes));
+            let Some(p) = k.checked_sub(1).map(|p| &rows[p]).filter(|p| p.vehicle == r.vehicle)
+            else {
+                continue;
+            };
+            assert_eq!(p.frame + 1, r.frame);
+            assert!((r.local_x - p.local_x).abs() < 1.0, "lateral jump at {r:?}");
+            // Around the switch of Lane_ID the vehicle is mid-manoeuvre: it has moved, but
+            // far less than a lane, within a second either side.
+            if p.lane_id != r.lane_id && k >= 6 && k + 5 < rows.len() {
+                let (a, b) = (&rows[k - 6], &rows[k + 5]);
+                if a.vehicle == r.vehicle && b.vehicle == r.vehicle {
+                    let dx = (b.local_x - a.local_x).abs();
+                    assert!((2.0..10.0).contains(&dx), "lane change over {dx:.2} ft in 1 s");
+                    switches += 1;
+                }
+            }
+        }
+        assert!(switches > 0);
+    }
+
+    #[test]
+    fn invalid_configs_are_rejected_naming_the_field() {
+        let with = |f: fn(&mut TrafficParams)| {
+            let mut p = TrafficParams::for_congestion(Congestion::Medium);
+            f(&mut p);
+            SynthConfig { params: Some(p), ..SynthConfig::default() }
+        };
+        let cases = [
+            (SynthConfig { minutes: 0.0, ..SynthConfig::default() }, "synth.minutes"),
+            (SynthConfig { minutes: -3.0, ..SynthConfig::default() }, "synth.minutes"),
+            (SynthConfig { minutes: f64::NAN, ..SynthConfig::default() }, "synth.minutes"),
+            (SynthConfig { minutes: 1e9, ..SynthConfig::default() }, "synth.minutes"),
+            (
+                SynthConfig { window_start_minutes: Some(1440), ..SynthConfig::default() },
+                "synth.window_start_minutes",
+            ),
+            (with(|p| p.time_headway_s = -1.0), "synth.time_headway_s"),
+            (with(|p| p.lane_change_max_s = 1.0), "synth.lane_change_max_s"),
+            (with(|p| p.bottleneck_speed_mps = Some(0.0)), "synth.bottleneck_speed_mps"),
+            (with(|p| p.truck_share = 1.5), "synth.truck_share"),
+        ];
+        for (c, field) in cases {
+            let e = simulate(&c).unwrap_err().to_string();
+            assert!(e.contains(field), "{e}");
+        }
+    }
+
+    #[test]
+    fn rows_are_written_in_both_layouts_with_ngsim_number_style() {
+        let mut b = Vec::new();
+        for v in [35.27, -0.0001, -1.5, 2099.9996, 0.0] {
+            push_fixed3(&mut b, v);
+            b.push(b' ');
+        }
+        push_i64(&mut b, 1_118_846_985_200);
+        assert_eq!(
+            String::from_utf8(b).unwrap(),
+            "35.270 0.000 -1.500 2100.000 0.000 1118846985200"
+        );
+
+        let row = SynthRow {
+            vehicle: 31,
+            frame: 63,
+            total_frames: 465,
+            global_time: 1_118_846_985_200,
+            local_x: 52.884,
+            local_y: 38.174,
+            v_length: 15.5,
+            v_width: 6.9,
+            v_class: 2,
+            v_vel: 35.27,
+            v_acc: 0.0,
+            lane_id: 5,
+            preceding: 0,
+            following: 12,
+            space_headway: 59.32,
+            time_headway: 1.68,
+        };
+        let mut out = Vec::new();
+        write(&[row], Location::Us101, SynthFormat::Export, &mut out).unwrap();
+        let text = String::from_utf8(out).unwrap();
+        let lines: Vec<&str> = text.lines().collect();
+        assert_eq!(lines[0], EXPORT_COLUMNS.join(","));
+        assert_eq!(
+            lines[1],
+            "31,63,465,1118846985200,52.884,38.174,,,15.500,6.900,2,35.270,0.000,5,,,,,,,0,12,\
+             59.320,1.680,us-101"
+        );
+        let mut out = Vec::new();
+        write(&[row], Location::Us101, SynthFormat::Research, &mut out).unwrap();
+        let text = String::from_utf8(out).unwrap();
+        let fields: Vec<&str> = text.split_whitespace().collect();
+        assert_eq!(fields.len(), crate::ngsim::RESEARCH_COLUMNS.len());
+        assert_eq!(fields[13..].join(" "), "5 0 12 59.320 1.680");
+    }
+
+    #[test]
+    fn config_names_and_defaults() {
+        assert_eq!(Congestion::parse(" HIGH "), Some(Congestion::High));
+        assert_eq!(Congestion::parse("jam"), None);
+        for c in Congestion::ALL {
+            assert_eq!(Congestion::parse(c.name()), Some(c));
+            assert_eq!(serde_json::to_string(&c).unwrap(), format!("\"{c}\""));
+        }
+        let c: SynthConfig =
+            serde_json::from_str(r#"{"congestion": "low", "minutes": 2}"#).unwrap();
+        assert_eq!(
+            (c.location, c.congestion, c.minutes, c.seed),
+            (Location::Us101, Congestion::Low, 2.0, 1)
+        );
+        assert_eq!(c.window_start(), 470);
+        assert_eq!(c.resolved_params(), TrafficParams::for_congestion(Congestion::Low));
+        assert_eq!(c.frames(), 1200);
+        assert!(serde_json::from_str::<SynthConfig>(r#"{"minute": 2}"#).is_err());
+        let i80 = SynthConfig { location: Location::I80, ..SynthConfig::default() };
+        assert_eq!(i80.window_start(), 960);
+    }
+
+    #[test]
+    #[ignore = "prints the calibration and timings of every level; run with --release"]
     fn print_levels() {
+        let dir = tempfile::tempdir().unwrap();
         for c in Congestion::ALL {
             let t = std::time::Instant::now();
             let rows = simulate(&cfg(c, 15.0, 7)).unwrap();
+            let sim_time = t.elapsed();
             let s = summarize(&rows);
-            println!("{c}: {s:?} in {:.2?}", t.elapsed());
+            println!("{c}: {s:?}, simulated in {sim_time:.2?}");
+            let mut per = vec![(0.0, 0usize); 15];
+            for r in &rows {
+                let m = ((r.frame - 1) / 600) as usize;
+                per[m].0 += f64::from(r.v_vel) * M_PER_FT;
+                per[m].1 += 1;
+            }
+            let line: Vec<String> =
+                per.iter().map(|(s, n)| format!("{:.1}/{}", s / *n as f64, n / 600)).collect();
+            println!("  per minute (m/s / vehicles on the section): {}", line.join(" "));
+            let n = rows.len() as f64;
+            let hard = rows.iter().filter(|r| f64::from(r.v_acc).abs() * M_PER_FT > 3.0).count();
+            let acc_sd =
+                (rows.iter().map(|r| (f64::from(r.v_acc) * M_PER_FT).powi(2)).sum::<f64>() / n)
+                    .sqrt();
+            let max_acc = rows.iter().map(|r| r.v_acc).fold(f32::NEG_INFINITY, f32::max);
+            let min_acc = rows.iter().map(|r| r.v_acc).fold(f32::INFINITY, f32::min);
+            let mut max_dx: f64 = 0.0;
+            let mut max_dy_err: f64 = 0.0;
+            for w in rows.windows(2) {
+                if w[0].vehicle == w[1].vehicle {
+                    max_dx = max_dx.max((w[1].local_x - w[0].local_x).abs());
+                    let pred = w[0].local_y + f64::from(w[0].v_vel) * 0.1;
+                    max_dy_err = max_dy_err.max((w[1].local_y - pred).abs());
+                }
+            }
+            let len: std::collections::HashMap<u32, f32> =
+                rows.iter().map(|r| (r.vehicle, r.v_length)).collect();
+            let min_gap = rows
+                .iter()
+                .filter(|r| r.preceding != 0)
+                .map(|r| r.space_headway - len[&r.preceding])
+                .fold(f32::INFINITY, f32::min);
+            let stopped = rows.iter().filter(|r| r.v_vel < 1.0).count() as f64 / n;
+            println!(
+                "  acc sd {acc_sd:.2} m/s2, |a|>3: {:.3}%, range {min_acc:.1}..{max_acc:.1} ft/s2, max |dx|/frame {max_dx:.3} ft, max y err {max_dy_err:.3} ft, min bumper gap {min_gap:.1} ft, stopped {:.1}%",
+                100.0 * hard as f64 / n,
+                100.0 * stopped
+            );
+            // Timing only the benchmark-sized window keeps the scratch disk use small.
+            let names: &[&str] =
+                if c == Congestion::High { &["w.csv", "w.txt", "w.csv.gz"] } else { &[] };
+            for &name in names {
+                let path = dir.path().join(name);
+                let format =
+                    if name.contains("txt") { SynthFormat::Research } else { SynthFormat::Export };
+                let file = std::io::BufWriter::new(std::fs::File::create(&path).unwrap());
+                let t = std::time::Instant::now();
+                if name.ends_with(".gz") {
+                    let mut enc = flate2::write::GzEncoder::new(file, flate2::Compression::fast());
+                    write(&rows, Location::Us101, format, &mut enc).unwrap();
+                    enc.finish().unwrap();
+                } else {
+                    let mut file = file;
+                    write(&rows, Location::Us101, format, &mut file).unwrap();
+                }
+                let size = std::fs::metadata(&path).unwrap().len();
+                println!("  wrote {name}: {:.0} MB in {:.2?}", size as f64 / 1e6, t.elapsed());
+            }
         }
     }
 }
