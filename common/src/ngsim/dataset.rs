@@ -124,7 +124,11 @@ impl Dataset {
         lenient: bool,
     ) -> Result<Dataset> {
         let name = window_name(location, origin_ms);
-        rows.sort_by_key(|r| (u64::from(r.vehicle) << 32) | u64::from(r.frame));
+        let key = |r: &RawRow| (u64::from(r.vehicle) << 32) | u64::from(r.frame);
+        // NGSIM files are mostly sorted by vehicle, then frame; check before sorting.
+        if !rows.windows(2).all(|w| key(&w[0]) <= key(&w[1])) {
+            rows.sort_by_key(key);
+        }
         let file_of = |r: &RawRow| report.files.get(usize::from(r.file)).cloned().unwrap_or_default();
 
         // Duplicates and gaps, per vehicle.
@@ -182,8 +186,11 @@ impl Dataset {
             report.vehicles_dropped.push((name.clone(), v, n));
         }
 
-        let kept: Vec<RawRow> =
-            rows.into_iter().zip(keep).filter_map(|(r, k)| k.then_some(r)).collect();
+        let kept: Vec<RawRow> = if keep.iter().all(|&k| k) {
+            rows
+        } else {
+            rows.into_iter().zip(keep).filter_map(|(r, k)| k.then_some(r)).collect()
+        };
         let n = kept.len();
         if n > u32::MAX as usize {
             return Err(Error::invalid("rows", "more than 2^32 rows in one window"));
@@ -205,28 +212,32 @@ impl Dataset {
             index: FrameIndex::default(),
             by_vehicle: HashMap::new(),
         };
-        for r in &kept {
-            let new_track = ds.tracks.last().is_none_or(|t| t.vehicle != r.vehicle);
-            if new_track {
+        for (i, r) in kept.iter().enumerate() {
+            if ds.tracks.last().is_none_or(|t| t.vehicle != r.vehicle) {
                 ds.tracks.push(Track {
                     vehicle: r.vehicle,
                     first_frame: r.frame,
                     len: 0,
-                    offset: ds.x.len() as u32,
+                    offset: i as u32,
                     length: r.length,
                     width: r.width,
                     class: r.class,
                 });
             }
-            let t = ds.tracks.len() - 1;
-            ds.tracks[t].len += 1;
-            ds.x.push(r.x);
-            ds.y.push(r.y);
-            ds.speed.push(r.speed);
-            ds.accel.push(r.accel);
-            ds.lane.push(r.lane);
-            ds.track_of_row.push(t as u32);
         }
+        let end = kept.len() as u32;
+        let mut track_of_row = Vec::with_capacity(n);
+        let offsets: Vec<u32> = ds.tracks.iter().map(|t| t.offset).chain([end]).collect();
+        for (ti, t) in ds.tracks.iter_mut().enumerate() {
+            t.len = offsets[ti + 1] - offsets[ti];
+            track_of_row.extend(std::iter::repeat_n(ti as u32, t.len as usize));
+        }
+        ds.track_of_row = track_of_row;
+        ds.x = kept.iter().map(|r| r.x).collect();
+        ds.y = kept.iter().map(|r| r.y).collect();
+        ds.speed = kept.iter().map(|r| r.speed).collect();
+        ds.accel = kept.iter().map(|r| r.accel).collect();
+        ds.lane = kept.iter().map(|r| r.lane).collect();
         ds.by_vehicle = ds.tracks.iter().enumerate().map(|(i, t)| (t.vehicle, i as u32)).collect();
         ds.build_index();
         Ok(ds)
@@ -246,29 +257,56 @@ impl Dataset {
             y_max = y_max.max(y);
         }
         let bins = (((y_max - y_min) / BIN_M).floor() as u32 + 1).max(1);
-        let cells = self.frame_count as usize * bins as usize;
-        let cell_of = |frame: u32, y: f32| -> usize {
-            (frame - first) as usize * bins as usize + ((y - y_min) / BIN_M) as usize
-        };
-        let mut counts = vec![0u32; cells + 1];
-        for t in &self.tracks {
-            for (k, row) in t.rows().enumerate() {
-                counts[cell_of(t.first_frame + k as u32, self.y[row]) + 1] += 1;
+        let nb = bins as usize;
+        // Frame-major sweep over the tracks active at each frame: each frame's entries are
+        // written contiguously (sorted by bin), and each track is read sequentially, which
+        // keeps the build cache-friendly (a row-major scatter misses the cache on every row).
+        let mut order: Vec<u32> = (0..self.tracks.len() as u32).collect();
+        order.sort_by_key(|&t| self.tracks[t as usize].first_frame);
+        let mut offsets = vec![0u32; self.frame_count as usize * nb + 1];
+        let mut entries: Vec<Occupant> = Vec::with_capacity(self.x.len());
+        let mut active: Vec<u32> = Vec::new();
+        let mut frame_entries: Vec<(u32, Occupant)> = Vec::new();
+        let mut bin_counts = vec![0u32; nb];
+        let mut next = 0usize;
+        for f in 0..self.frame_count {
+            let frame = first + f;
+            while next < order.len() && self.tracks[order[next] as usize].first_frame == frame {
+                active.push(order[next]);
+                next += 1;
+            }
+            active.retain(|&t| self.tracks[t as usize].end_frame() > frame);
+            frame_entries.clear();
+            for &t in &active {
+                let tr = &self.tracks[t as usize];
+                let row = (tr.offset + frame - tr.first_frame) as usize;
+                let (x, y) = (self.x[row], self.y[row]);
+                let bin = (((y - y_min) / BIN_M) as u32).min(bins - 1);
+                frame_entries.push((bin, Occupant { x, y, track: t, row: row as u32 }));
+            }
+            // Counting sort of this frame's entries by bin.
+            let base = f as usize * nb;
+            bin_counts.iter_mut().for_each(|c| *c = 0);
+            for e in &frame_entries {
+                bin_counts[e.0 as usize] += 1;
+            }
+            let start = entries.len() as u32;
+            let mut acc = start;
+            for b in 0..nb {
+                offsets[base + b] = acc;
+                let c = bin_counts[b];
+                bin_counts[b] = acc - start;
+                acc += c;
+            }
+            entries.resize(acc as usize, Occupant { x: 0.0, y: 0.0, track: 0, row: 0 });
+            for e in &frame_entries {
+                let slot = &mut bin_counts[e.0 as usize];
+                entries[(start + *slot) as usize] = e.1;
+                *slot += 1;
             }
         }
-        for c in 1..counts.len() {
-            counts[c] += counts[c - 1];
-        }
-        let mut fill = counts.clone();
-        let mut entries = vec![Occupant { x: 0.0, y: 0.0, track: 0, row: 0 }; self.x.len()];
-        for (ti, t) in self.tracks.iter().enumerate() {
-            for (k, row) in t.rows().enumerate() {
-                let cell = cell_of(t.first_frame + k as u32, self.y[row]);
-                entries[fill[cell] as usize] =
-                    Occupant { x: self.x[row], y: self.y[row], track: ti as u32, row: row as u32 };
-                fill[cell] += 1;
-            }
-        }
+        offsets[self.frame_count as usize * nb] = entries.len() as u32;
+        let counts = offsets;
         self.index = FrameIndex { y_min, bins, offsets: counts, entries };
     }
 
