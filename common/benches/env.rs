@@ -13,10 +13,26 @@ use pmp_common::labels::LabelConfig;
 use pmp_common::ngsim::{self, ParseOptions};
 use pmp_common::predict::{ConstantVelocity, PredictionCache};
 
-fn scenario() -> Arc<Scenario> {
+/// The real excerpt (about 22 vehicles per frame).
+fn excerpt() -> Arc<Scenario> {
     let path = PathBuf::from(env!("CARGO_MANIFEST_DIR"))
         .join("../data/ngsim/us101-0750-0805-subset.csv.gz");
-    let (ds, _) = ngsim::load_one(&[path], &ParseOptions::default()).expect("excerpt");
+    scenario(&path)
+}
+
+/// Full-density synthetic traffic: 3 minutes of high-congestion US-101 (about 170 vehicles
+/// on the section at once, as in a full NGSIM window).
+fn dense() -> Arc<Scenario> {
+    use pmp_common::synth::{Congestion, SynthConfig, SynthFormat, write_file};
+    let dir = tempfile::tempdir().expect("temp dir");
+    let path = dir.path().join("dense.csv");
+    let cfg = SynthConfig { congestion: Congestion::High, minutes: 3.0, seed: 3, ..SynthConfig::default() };
+    write_file(&cfg, SynthFormat::Export, &path).expect("synthetic data");
+    scenario(&path)
+}
+
+fn scenario(path: &std::path::Path) -> Arc<Scenario> {
+    let (ds, _) = ngsim::load_one(&[path.to_path_buf()], &ParseOptions::default()).expect("data");
     let preds = PredictionCache::build(&ds, &ConstantVelocity::default()).expect("cache");
     Arc::new(
         Scenario::new(ds, preds, &LabelConfig::default(), &ActionConfig::default())
@@ -25,7 +41,11 @@ fn scenario() -> Arc<Scenario> {
 }
 
 fn bench_env(c: &mut Criterion) {
-    let sc = scenario();
+    bench_scenario(c, "excerpt", excerpt());
+    bench_scenario(c, "dense_synthetic", dense());
+}
+
+fn bench_scenario(c: &mut Criterion, name: &str, sc: Arc<Scenario>) {
     let n = 64;
     let mut venv = VecEnv::new(Arc::clone(&sc), EnvConfig::default(), n, 7).expect("envs");
     // A fixed, varied action sequence: cruise mostly, some steering and speed changes.
@@ -44,7 +64,7 @@ fn bench_env(c: &mut Criterion) {
     let mut group = c.benchmark_group("env");
     group.throughput(Throughput::Elements(n as u64));
     let mut k = 0;
-    group.bench_function("vec_env_step_pmp_64", |b| {
+    group.bench_function(format!("{name}/vec_env_step_pmp_64"), |b| {
         b.iter(|| {
             venv.step(&actions[k % actions.len()], &mut out).expect("step");
             k += 1;

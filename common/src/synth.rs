@@ -751,8 +751,8 @@ impl Sim {
         let s0 = self.around(s0_mean, 0.15) * s0_k;
         let a = self.around(a_mean, 0.1) * a_k;
         let drv = Driver { v0, v0_bottleneck, t, s0, a, b, two_sqrt_ab: 2.0 * (a * b).sqrt() };
-        let length = f64::from(length_ft) * M_PER_FT;
-        let width = f64::from(width_ft) * M_PER_FT;
+        let length = length_ft * M_PER_FT;
+        let width = width_ft * M_PER_FT;
         let wander_max = ((LANE_WIDTH_M - width) / 2.0 - WANDER_MARGIN_M).max(0.0);
         let route = if self.rng.random::<f64>() < route_share {
             Some(self.rng.random_range(0..self.lanes))
