@@ -9,10 +9,11 @@
 //! - cols: 0 the left lane, 1 the ego's lane, 2 the right lane (`col = 1 + round(dx / 12 ft)`);
 //! - channels 0..=29: the past and present, frames `t − 29 ..= t`: 1.0 where a vehicle was,
 //!   relative to the ego at that same frame ([`occupancy_mask`]);
-//! - channels 30..=59: the predicted future, frames `t + 1 ..= t + 30`: [`pom`]`(τ)` in the cell
-//!   of a vehicle's predicted position relative to the ego's constant-velocity projection, and
-//!   [`pom_neighbour`]`(τ) = (1 − P(τ)) / 8` in each of its 8 neighbours; overlapping values
-//!   combine by maximum.
+//! - channels 30..=59: the predicted future, frames `t + 1 ..= t + 30`: for every vehicle within
+//!   [`FUTURE_REACH_M`] (longitudinally) of the ego at `t`, [`pom`]`(τ)` in the cell of its
+//!   predicted position (a [`PredictionCache`] offset) relative to the ego's constant-velocity
+//!   projection, and [`pom_neighbour`]`(τ) = (1 − P(τ)) / 8` in each of its 8 neighbours;
+//!   overlapping values combine by maximum.
 //!
 //! A vehicle whose predicted cell lies just outside the grid (one row beyond row 0 or row 12,
 //! or one lane beyond the left or right lane) still spreads its neighbour value into the grid
@@ -28,7 +29,12 @@
 //!
 //! Cost: the environment keeps the 30 past masks in a ring (one [`occupancy_mask`] per step)
 //! and calls [`build`] once per step; neither allocates, and both visit only the candidates
-//! that [`Dataset::near`] returns.
+//! that [`Dataset::near`] returns. The future channels first reject, from the 12-byte chord of
+//! each candidate's prediction, the vehicles that never come near the grid, then compute the
+//! 30 cells of the others in one branch-free (vectorised) pass and combine them as bit masks,
+//! one `u64` per channel. About 0.6 µs per step (mask + PMP build) on the US-101 excerpt and
+//! 4–5 µs in a synthetic jam denser than any NGSIM window (80 candidates), on one core;
+//! `benches/grid.rs` measures it.
 
 use std::fmt;
 use std::str::FromStr;
@@ -199,45 +205,73 @@ impl GridGeometry {
 
     /// The cell `(row, col)` of a vehicle at offset `(dx, dy)` from the ego, metres (`dx`
     /// lateral, positive to the right; `dy` longitudinal, positive ahead), or `None` outside
-    /// the grid. `row = 6 − floor(dy / row_length + 1/2)` (row 0 ahead), `col = 1 + round(dx /
-    /// lane_width)` with halves rounded away from zero.
+    /// the grid. Rows: `row = 6 − floor(dy / row_length + 1/2)`, so row 6 covers
+    /// `[−row_length/2, +row_length/2)` and row 0 is the furthest ahead. Columns: `col = 1 +
+    /// round(dx / lane_width)`, halves rounded away from zero (col 0 the left lane). A position
+    /// within 10⁻⁹ of a cell below a cell boundary counts as on the boundary, so boundaries
+    /// written in feet (`7.5 ft`, `−52.5 ft`) land in the same cell however they are computed.
     #[inline]
     pub fn cell(&self, dx: f64, dy: f64) -> Option<(usize, usize)> {
-        match self.locate(dx, dy) {
-            Some((r, c)) if (0..ROWS as i32).contains(&r) && (0..COLS as i32).contains(&c) => {
-                Some((r as usize, c as usize))
-            }
-            _ => None,
-        }
+        let (r, c) = self.locate(dx, dy)?;
+        ((0..ROWS as i32).contains(&r) && (0..COLS as i32).contains(&c))
+            .then_some((r as usize, c as usize))
     }
 
     /// Like [`GridGeometry::cell`] on the grid extended by one ring of cells: rows `−1..=13`,
     /// cols `−1..=3`.
-    #[inline]
     fn locate(&self, dx: f64, dy: f64) -> Option<(i32, i32)> {
-        // Rows counted from the back edge of row 12: u ∈ [k, k + 1) is row 12 − k.
-        let u = dy / self.row_length_m + ROWS as f64 / 2.0;
-        if !(u >= -1.0 && u < ROWS as f64 + 1.0) {
-            return None;
-        }
-        let k = if u < 0.0 { -1 } else { u as i32 };
-        let row = ROWS as i32 - 1 - k;
-        // Lanes from the ego's: round half away from zero, spelled out on (−2.5, 2.5).
-        let l = dx / self.lane_width_m;
-        if !(l > -2.5 && l < 2.5) {
-            return None;
-        }
-        let col = if l >= 0.5 {
-            if l >= 1.5 { 3 } else { 2 }
-        } else if l > -0.5 {
-            1
-        } else if l > -1.5 {
-            0
-        } else {
-            -1
-        };
-        Some((row, col))
+        let e = Lookup::new(self).ext_index(dx, dy);
+        (e < EXT_CELLS).then_some(((e / EXT_COLS) as i32 - 1, (e % EXT_COLS) as i32 - 1))
     }
+}
+
+/// Positions within this fraction of a cell below a cell boundary count as on it.
+const SNAP: f64 = 1e-9;
+
+/// A [`GridGeometry`] prepared for the hot loops: reciprocals instead of divisions.
+#[derive(Clone, Copy)]
+struct Lookup {
+    inv_row: f64,
+    inv_lane: f64,
+}
+
+impl Lookup {
+    #[inline]
+    fn new(geo: &GridGeometry) -> Lookup {
+        Lookup { inv_row: 1.0 / geo.row_length_m, inv_lane: 1.0 / geo.lane_width_m }
+    }
+
+    /// Index `(row + 1) * EXT_COLS + (col + 1)` of the extended-grid cell of offset
+    /// `(dx, dy)`, or `EXT_CELLS` outside the extended grid (and for NaN).
+    #[inline(always)]
+    fn ext_index(self, dx: f64, dy: f64) -> usize {
+        ext_index_scaled(dx * self.inv_lane, dy * self.inv_row + ROW_BIAS) as usize
+    }
+}
+
+/// `1.5 · 2⁵²`: adding it to an `f64` of magnitude below 2⁵¹ rounds it to an integer held in
+/// the low bits of the sum's mantissa.
+const ROUND: f64 = 6_755_399_441_055_744.0;
+/// Added to the rows ahead of the ego so that rounding gives the extended row counted from
+/// the back: `t + 1/2 ∈ [k, k + 1)` is extended row `13 − k`, and the snap moves positions just
+/// below a boundary onto it.
+const ROW_BIAS: f64 = ROWS as f64 / 2.0 + 0.5 + SNAP;
+
+/// The extended-grid cell index of a position `l` lanes right of the ego and `t − ROW_BIAS`
+/// rows ahead of it, or `EXT_CELLS` outside (and for NaN). Branch-free and free of
+/// float-to-integer casts, so the compiler vectorises loops over it.
+#[inline(always)]
+fn ext_index_scaled(l: f64, t: f64) -> u32 {
+    // k = round(t) (halves to even; with the snap no boundary is a half).
+    let k = (t + ROUND).to_bits().wrapping_sub(ROUND.to_bits()) as i32;
+    // Lanes away from the ego's, rounded half away from zero: m = floor(|l| + 1/2).
+    let v = l.abs() + (0.5 + SNAP);
+    let m = i32::from(v >= 1.0) + i32::from(v >= 2.0);
+    let inside = (t >= -0.5) & (t < ROWS as f64 + 1.5) & (v < (COLS / 2 + 2) as f64);
+    let row1 = ROWS as i32 + 1 - k; // extended row + 1, in 0..=14
+    let col1 = (COLS / 2 + 1) as i32 + if l < 0.0 { -m } else { m }; // extended col + 1
+    let e = row1 * EXT_COLS as i32 + col1;
+    if inside { e as u32 } else { EXT_CELLS as u32 }
 }
 
 /// One context-aware grid: [`LEN`] values, layout `[channel][row][col]`.
@@ -324,15 +358,12 @@ pub fn occupancy_mask(
     geo: &GridGeometry,
 ) -> u64 {
     let reach = geo.reach_m() + REACH_SLACK_M;
-    let half_width = 1.5 * geo.lane_width_m * (1.0 + 1e-9);
+    let lookup = Lookup::new(geo);
     let mut mask = 0u64;
     for o in ds.near(frame, ego.1 as f32, reach as f32) {
-        let dx = f64::from(o.x) - ego.0;
-        if dx.abs() > half_width || Some(o.track) == exclude_track {
-            continue;
-        }
-        if let Some((r, c)) = geo.cell(dx, f64::from(o.y) - ego.1) {
-            mask |= 1u64 << (r * COLS + c);
+        let e = lookup.ext_index(f64::from(o.x) - ego.0, f64::from(o.y) - ego.1);
+        if Some(o.track) != exclude_track {
+            mask |= SPLAT[e].0;
         }
     }
     mask
@@ -356,7 +387,8 @@ pub struct FutureInput<'a> {
     pub preds: &'a PredictionCache,
     /// The present frame `t`.
     pub frame: u32,
-    /// The ego's constant-velocity projection at `t + 1 ..= t + 30` ([`ego_projection`]).
+    /// The ego's constant-velocity projection at `t + 1 ..= t + 30` ([`ego_projection`]). The
+    /// ego's position at `t` is taken as one step back from it, `2 · [0] − [1]`.
     pub ego_future: &'a [(f64, f64); FUTURE],
     /// Track index ([`Dataset::tracks`]) of the ego's own recorded vehicle, left out.
     pub exclude_track: Option<u32>,
@@ -383,13 +415,10 @@ pub fn build(
 ) {
     out.clear();
     let v = &mut *out.values;
-    for k in mode.past_channels() {
-        let mut m = past_masks[k] & CELL_BITS;
-        let base = k * CELLS;
-        while m != 0 {
-            v[base + m.trailing_zeros() as usize] = 1.0;
-            m &= m - 1;
-        }
+    let past = mode.past_channels();
+    let channels = v[past.start * CELLS..past.end * CELLS].chunks_exact_mut(CELLS);
+    for (ch, &mask) in channels.zip(&past_masks[past]) {
+        set_bits(ch, mask & CELL_BITS, 1.0);
     }
     if let (true, Some(f)) = (mode.uses_future(), future) {
         fill_future(f, geo, v);
@@ -404,58 +433,102 @@ fn fill_future(f: &FutureInput<'_>, geo: &GridGeometry, v: &mut [f32; LEN]) {
         f.ds.name,
         f.ds.rows()
     );
+    let lookup = Lookup::new(geo);
+    let ego = f.ego_future;
     // Per future channel, the cells holding a predicted position and the cells next to one.
     // P(τ) > (1 − P(τ))/8 for every τ, so the maximum of the overlapping values is P(τ) where
     // any vehicle is predicted, else (1 − P(τ))/8 where any is adjacent, else 0.
     let mut centre = [0u64; FUTURE];
     let mut beside = [0u64; FUTURE];
-    // The ego at t, one constant-velocity step back from t + 1.
-    let ego_y = 2.0 * f.ego_future[0].1 - f.ego_future[1].1;
-    // Conservative bounds of the extended grid (one ring of cells beyond the edges), for a
-    // cheap rejection before the exact cell computation.
-    let y_lim = (ROWS as f64 / 2.0 + 1.0) * geo.row_length_m * (1.0 + 1e-9);
-    let x_lim = (COLS as f64 / 2.0 + 1.0) * geo.lane_width_m * (1.0 + 1e-9);
-    let (mut dxs, mut dys) = ([0.0f64; FUTURE], [0.0f64; FUTURE]);
-    for o in f.ds.near(f.frame, ego_y as f32, FUTURE_REACH_M as f32) {
-        if Some(o.track) == f.exclude_track {
-            continue;
+    // Quick rejection of vehicles that never come near the grid. A relative trajectory is its
+    // chord from τ = 1 to τ = 30 plus at most the vehicle's deviation from its own chord (kept
+    // by the cache) plus the ego's from its chord, so it stays within the chord's bounding box
+    // widened by both deviations. Bounds of the extended grid, with a margin for rounding:
+    let y_lim = (ROWS as f64 / 2.0 + 1.0) * geo.row_length_m * (1.0 + 1e-6);
+    let x_lim = (COLS as f64 / 2.0 + 1.0) * geo.lane_width_m * (1.0 + 1e-6);
+    let ego_dev = chord_deviation(ego);
+    // The ego at t, one constant-velocity step back from t + 1, and its projection relative
+    // to that in lanes and rows.
+    let ego_t = (2.0 * ego[0].0 - ego[1].0, 2.0 * ego[0].1 - ego[1].1);
+    let ego_l: [f64; FUTURE] = std::array::from_fn(|k| (ego[k].0 - ego_t.0) * lookup.inv_lane);
+    let ego_r: [f64; FUTURE] = std::array::from_fn(|k| (ego[k].1 - ego_t.1) * lookup.inv_row);
+    let cm_lanes = 0.01 * lookup.inv_lane;
+    let cm_rows = 0.01 * lookup.inv_row;
+    // Candidates go in batches: first the cheap rejection over the whole batch (a short loop,
+    // so the memory loads of many vehicles' predictions are in flight together), then the 30
+    // cells of each vehicle kept.
+    const BATCH: usize = 64;
+    let mut kept = [(0u32, 0.0f64, 0.0f64); BATCH];
+    let reach = (FUTURE_REACH_M + REACH_SLACK_M) as f32;
+    for batch in f.ds.near(f.frame, ego_t.1 as f32, reach).chunks(BATCH) {
+        let mut n = 0;
+        for o in batch {
+            let (x0, y0) = (f64::from(o.x), f64::from(o.y));
+            let chord = f.preds.chord(o.row as usize);
+            let rel = |off: [i16; 2], e: (f64, f64)| {
+                (x0 + f64::from(off[0]) * 0.01 - e.0, y0 + f64::from(off[1]) * 0.01 - e.1)
+            };
+            let (x1, y1) = rel(chord.first, ego[0]);
+            let (xn, yn) = rel(chord.last, ego[FUTURE - 1]);
+            let wx = f64::from(chord.deviation[0]) * 0.01 + ego_dev.0 + 1e-6;
+            let wy = f64::from(chord.deviation[1]) * 0.01 + ego_dev.1 + 1e-6;
+            let near_grid = (x1.min(xn) - wx <= x_lim)
+                & (x1.max(xn) + wx >= -x_lim)
+                & (y1.min(yn) - wy <= y_lim)
+                & (y1.max(yn) + wy >= -y_lim)
+                & ((y0 - ego_t.1).abs() <= FUTURE_REACH_M)
+                & (Some(o.track) != f.exclude_track);
+            kept[n] = (o.row, x0, y0);
+            n += usize::from(near_grid);
         }
-        let (x0, y0) = (f64::from(o.x), f64::from(o.y));
-        let offsets = f.preds.offsets_cm(o.row as usize);
-        // Branch-free first pass: relative positions, and whether any is near the grid.
-        let mut any = false;
-        for k in 0..FUTURE {
-            let dx = x0 + f64::from(offsets[k][0]) * 0.01 - f.ego_future[k].0;
-            let dy = y0 + f64::from(offsets[k][1]) * 0.01 - f.ego_future[k].1;
-            dxs[k] = dx;
-            dys[k] = dy;
-            any |= (dx.abs() <= x_lim) & (dy.abs() <= y_lim);
-        }
-        if !any {
-            continue;
-        }
-        for k in 0..FUTURE {
-            if let Some((r, c)) = geo.locate(dxs[k], dys[k]) {
-                let (own, around) = SPLAT[(r + 1) as usize * EXT_COLS + (c + 1) as usize];
-                centre[k] |= own;
-                beside[k] |= around;
+        for &(row, x0, y0) in &kept[..n] {
+            let offsets = f.preds.offsets_cm(row as usize);
+            // In lane and row units relative to the ego at t.
+            let bx = (x0 - ego_t.0) * lookup.inv_lane;
+            let by = (y0 - ego_t.1) * lookup.inv_row + ROW_BIAS;
+            // Cell indices first (straight-line arithmetic the compiler vectorises), then the
+            // table look-ups.
+            let mut cells = [0u32; FUTURE];
+            for (k, e) in cells.iter_mut().enumerate() {
+                let l = bx + f64::from(offsets[k][0]) * cm_lanes - ego_l[k];
+                let t = by + f64::from(offsets[k][1]) * cm_rows - ego_r[k];
+                *e = ext_index_scaled(l, t);
+            }
+            for ((c, b), &e) in centre.iter_mut().zip(beside.iter_mut()).zip(&cells) {
+                let (own, around) = SPLAT[e as usize];
+                *c |= own;
+                *b |= around;
             }
         }
     }
     let a = &*ALPHABET;
-    for k in 0..FUTURE {
-        let base = (PAST + k) * CELLS;
-        let mut m = centre[k];
-        while m != 0 {
-            v[base + m.trailing_zeros() as usize] = a.centre[k];
-            m &= m - 1;
-        }
-        let mut m = beside[k] & !centre[k];
-        while m != 0 {
-            v[base + m.trailing_zeros() as usize] = a.neighbour[k];
-            m &= m - 1;
-        }
+    let channels = v[PAST * CELLS..].chunks_exact_mut(CELLS);
+    for (k, (ch, (&c, &b))) in channels.zip(centre.iter().zip(&beside)).enumerate() {
+        set_bits(ch, c, a.centre[k]);
+        set_bits(ch, b & !c, a.neighbour[k]);
     }
+}
+
+/// Sets `ch[i] = value` for every set bit `i` of `mask`.
+#[inline]
+fn set_bits(ch: &mut [f32], mut mask: u64, value: f32) {
+    while mask != 0 {
+        ch[mask.trailing_zeros() as usize] = value;
+        mask &= mask - 1;
+    }
+}
+
+/// The largest distance, per axis, of a trajectory from its chord (the straight line from its
+/// first to its last point, by index).
+fn chord_deviation(p: &[(f64, f64); FUTURE]) -> (f64, f64) {
+    let (a, b) = (p[0], p[FUTURE - 1]);
+    let mut dev = (0.0f64, 0.0f64);
+    for (k, q) in p.iter().enumerate() {
+        let s = k as f64 / (FUTURE - 1) as f64;
+        dev.0 = dev.0.max((q.0 - (a.0 + (b.0 - a.0) * s)).abs());
+        dev.1 = dev.1.max((q.1 - (a.1 + (b.1 - a.1) * s)).abs());
+    }
+    dev
 }
 
 /// Columns of the grid extended by one ring of cells (rows likewise have `ROWS + 2`).
@@ -464,11 +537,12 @@ const EXT_COLS: usize = COLS + 2;
 const EXT_CELLS: usize = (ROWS + 2) * EXT_COLS;
 
 /// For each cell of the extended grid: the mask bit of the cell itself (0 outside the grid)
-/// and the mask bits of its 8 neighbours that are inside the grid.
-static SPLAT: [(u64, u64); EXT_CELLS] = splat_table();
+/// and the mask bits of its 8 neighbours that are inside the grid; entry `EXT_CELLS` (beyond
+/// the extended grid) is empty.
+static SPLAT: [(u64, u64); EXT_CELLS + 1] = splat_table();
 
-const fn splat_table() -> [(u64, u64); EXT_CELLS] {
-    let mut t = [(0u64, 0u64); EXT_CELLS];
+const fn splat_table() -> [(u64, u64); EXT_CELLS + 1] {
+    let mut t = [(0u64, 0u64); EXT_CELLS + 1];
     let mut e = 0;
     while e < EXT_CELLS {
         let (r, c) = ((e / EXT_COLS) as i32 - 1, (e % EXT_COLS) as i32 - 1);
@@ -623,7 +697,9 @@ impl CompactGrid {
         }
         let past_pad = bytes[FUTURE_AT - 1] >> (PAST_VALUES % 8);
         let future_pad = bytes[COMPACT_LEN - 1] >> (2 * (FUTURE_VALUES % 4));
-        if (PAST_VALUES % 8 != 0 && past_pad != 0) || (FUTURE_VALUES % 4 != 0 && future_pad != 0) {
+        if (!PAST_VALUES.is_multiple_of(8) && past_pad != 0)
+            || (!FUTURE_VALUES.is_multiple_of(4) && future_pad != 0)
+        {
             return Err(bad("unused padding bits are not zero".into()));
         }
         for (n, &byte) in bytes[FUTURE_AT..].iter().enumerate() {
@@ -776,6 +852,11 @@ mod tests {
         assert_eq!(g.locate(2.0 * W, -100.0 * FT), Some((13, 3)));
         assert_eq!(g.locate(-2.0 * W, 0.0), Some((6, -1)));
         assert_eq!(g.locate(0.0, 113.0 * FT), None);
+        assert_eq!(g.cell(0.0, -52.5 * FT), Some((9, 1)));
+        assert_eq!(g.cell(0.0, -67.5 * FT), Some((10, 1)));
+        assert_eq!(g.cell(2.5 * W, 0.0), None);
+        assert_eq!(g.locate(2.5 * W, 0.0), None);
+        assert_eq!(g.locate(-1.5 * W, 0.0), Some((6, -1)));
         assert_eq!(g.locate(2.6 * W, 0.0), None);
         // Other geometries.
         let g2 = GridGeometry { row_length_m: 5.0, lane_width_m: 3.5 };
@@ -797,7 +878,11 @@ mod tests {
         assert!((pom(30) - 0.810_588).abs() < 1e-6, "{}", pom(30));
         assert!((pom_neighbour(30) - (1.0 - 0.810_588) / 8.0).abs() < 1e-6);
         for t in 1..FUTURE {
-            assert!(pom(t) > pom(t + 1) && pom(t) > pom_neighbour(t));
+            assert!(pom(t) > pom(t + 1));
+        }
+        // The future channels rely on this to combine overlaps by maximum.
+        for t in 1..=FUTURE {
+            assert!(pom(t) > pom_neighbour(t) && pom_neighbour(t) > 0.0);
         }
         assert_eq!(pom(31), pom(30));
     }
@@ -840,7 +925,7 @@ mod tests {
         for ch in 0..CHANNELS {
             for r in 0..ROWS {
                 for c in 0..COLS {
-                    let set = ch < PAST && masks[ch] & bit(r, c) != 0;
+                    let set = masks.get(ch).is_some_and(|m| m & bit(r, c) != 0);
                     assert_eq!(grid.get(ch, r, c), if set { 1.0 } else { 0.0 }, "{ch} {r} {c}");
                 }
             }
@@ -903,7 +988,7 @@ mod tests {
     #[test]
     fn grid_future_overlaps_take_the_maximum() {
         let ego = |k: u32| (1.5 * W as f32, 100.0 + 1.2 * k as f32);
-        let mut rows = track(1, 1, |k| ego(k), 40);
+        let mut rows = track(1, 1, ego, 40);
         // Two vehicles in the ego lane, rows 1 and 2 (adjacent, so each one's centre is the
         // other's neighbour); one in the left lane at row 3 (its halo overlaps both).
         for (v, rows_ahead, lane) in [(2u32, 5.0f64, 0.0f64), (3, 4.0, 0.0), (4, 3.0, -1.0)] {
@@ -1090,6 +1175,78 @@ mod tests {
         assert_eq!(COMPACT_LEN, 441);
     }
 
+    /// The future channels the naive way: every vehicle at `frame` within [`FUTURE_REACH_M`]
+    /// of the ego, every τ, the `f64` cell of [`GridGeometry::cell`] (extended by one ring),
+    /// its 3 × 3 block written by maximum.
+    fn reference_future(f: &FutureInput<'_>, geo: &GridGeometry) -> Vec<f32> {
+        let mut v = vec![0.0f32; FUTURE * CELLS];
+        let ego_y = 2.0 * f.ego_future[0].1 - f.ego_future[1].1;
+        for o in f.ds.occupants(f.frame) {
+            if Some(o.track) == f.exclude_track || (f64::from(o.y) - ego_y).abs() > FUTURE_REACH_M {
+                continue;
+            }
+            for tau in 1..=FUTURE {
+                let (ox, oy) = f.preds.offset(o.row as usize, tau);
+                let dx = f64::from(o.x) + f64::from(ox) - f.ego_future[tau - 1].0;
+                let dy = f64::from(o.y) + f64::from(oy) - f.ego_future[tau - 1].1;
+                let Some((r, c)) = geo.locate(dx, dy) else { continue };
+                for rr in r - 1..=r + 1 {
+                    for cc in c - 1..=c + 1 {
+                        if (0..ROWS as i32).contains(&rr) && (0..COLS as i32).contains(&cc) {
+                            let val =
+                                if (rr, cc) == (r, c) { pom(tau) } else { pom_neighbour(tau) };
+                            let i = (tau - 1) * CELLS + rr as usize * COLS + cc as usize;
+                            v[i] = v[i].max(val);
+                        }
+                    }
+                }
+            }
+        }
+        v
+    }
+
+    fn check_against_reference(ds: &Dataset, every: usize) -> usize {
+        let preds = PredictionCache::build(ds, &ConstantVelocity::default()).unwrap();
+        let geo = GridGeometry::default();
+        let mut grid = ContextGrid::new();
+        let mut nonzero = 0;
+        for (ti, row) in real_samples(ds, every) {
+            let t = &ds.tracks[ti as usize];
+            let frame = t.first_frame + (row - t.offset as usize) as u32;
+            let (vx, vy) = ConstantVelocity::default().velocity(ds, row);
+            let pos = (f64::from(ds.x[row]), f64::from(ds.y[row]));
+            let ego_future = ego_projection(pos, (vx / DT, vy / DT));
+            let input = FutureInput {
+                ds,
+                preds: &preds,
+                frame,
+                ego_future: &ego_future,
+                exclude_track: Some(ti),
+            };
+            build(&[0; PAST], Some(&input), GridMode::PMP, &geo, &mut grid);
+            let want = reference_future(&input, &geo);
+            let got = &grid.values()[PAST * CELLS..];
+            if got != &want[..] {
+                let i = got.iter().zip(&want).position(|(a, b)| a != b).unwrap();
+                panic!(
+                    "vehicle {} frame {frame}: {} is {} but should be {}",
+                    t.vehicle,
+                    describe(PAST * CELLS + i),
+                    got[i],
+                    want[i]
+                );
+            }
+            nonzero += want.iter().filter(|v| **v != 0.0).count();
+        }
+        nonzero
+    }
+
+    #[test]
+    fn grid_future_matches_a_naive_reference() {
+        assert!(check_against_reference(real(), 37) > 10_000);
+        assert!(check_against_reference(&dense_scene(), 211) > 10_000);
+    }
+
     /// Congested synthetic traffic, denser than any NGSIM window: 6 lanes, a vehicle every
     /// 9 m in every lane, lane speeds 6..11 m/s, every fifth vehicle drifting sideways.
     fn dense_scene() -> Dataset {
@@ -1113,12 +1270,18 @@ mod tests {
     }
 
     fn time_steps(name: &str, ds: &Dataset, every: usize) {
+        time_steps_n(name, ds, every, usize::MAX)
+    }
+
+    fn time_steps_n(name: &str, ds: &Dataset, every: usize, limit: usize) {
         use std::time::Instant;
         let preds = PredictionCache::build(ds, &ConstantVelocity::default()).unwrap();
         let geo = GridGeometry::default();
         let mut grid = ContextGrid::new();
         let prepared: Vec<_> = real_samples(ds, every)
             .into_iter()
+            .skip(1000)
+            .take(limit)
             .map(|(ti, row)| {
                 let t = &ds.tracks[ti as usize];
                 let frame = t.first_frame + (row - t.offset as usize) as u32;
@@ -1132,40 +1295,50 @@ mod tests {
                 (ti, frame, pos, masks, ego_projection(pos, (vx / DT, vy / DT)))
             })
             .collect();
-        let reps = (200_000 / prepared.len()).max(1);
+        let reps = (50_000 / prepared.len()).max(1);
         let n = (reps * prepared.len()) as f64;
         let mut acc = 0u64;
-        let started = Instant::now();
-        for _ in 0..reps {
-            for (ti, frame, pos, masks, ego_future) in &prepared {
-                acc = acc.wrapping_add(occupancy_mask(ds, *frame, *pos, Some(*ti), &geo));
-                let input = FutureInput {
-                    ds,
-                    preds: &preds,
-                    frame: *frame,
-                    ego_future,
-                    exclude_track: Some(*ti),
-                };
-                build(masks, Some(&input), GridMode::PMP, &geo, &mut grid);
-                acc = acc.wrapping_add(u64::from(grid.values()[1000].to_bits()));
+        // Best of 3 runs of each: the machine is shared.
+        let best = |run: &mut dyn FnMut()| {
+            (0..3)
+                .map(|_| {
+                    let started = Instant::now();
+                    run();
+                    started.elapsed().as_secs_f64() / n * 1e9
+                })
+                .fold(f64::INFINITY, f64::min)
+        };
+        let step = best(&mut || {
+            for _ in 0..reps {
+                for (ti, frame, pos, masks, ego_future) in &prepared {
+                    acc = acc.wrapping_add(occupancy_mask(ds, *frame, *pos, Some(*ti), &geo));
+                    let input = FutureInput {
+                        ds,
+                        preds: &preds,
+                        frame: *frame,
+                        ego_future,
+                        exclude_track: Some(*ti),
+                    };
+                    build(masks, Some(&input), GridMode::PMP, &geo, &mut grid);
+                    acc = acc.wrapping_add(u64::from(grid.values()[1000].to_bits()));
+                }
             }
-        }
-        let step = started.elapsed().as_secs_f64() / n * 1e9;
-        let started = Instant::now();
-        for _ in 0..reps {
-            for (ti, frame, pos, _, _) in &prepared {
-                acc = acc.wrapping_add(occupancy_mask(ds, *frame, *pos, Some(*ti), &geo));
+        });
+        let mask = best(&mut || {
+            for _ in 0..reps {
+                for (ti, frame, pos, _, _) in &prepared {
+                    acc = acc.wrapping_add(occupancy_mask(ds, *frame, *pos, Some(*ti), &geo));
+                }
             }
-        }
-        let mask = started.elapsed().as_secs_f64() / n * 1e9;
-        let started = Instant::now();
-        for _ in 0..reps {
-            for (_, _, _, masks, _) in &prepared {
-                build(masks, None, GridMode::PP, &geo, &mut grid);
-                acc = acc.wrapping_add(u64::from(grid.values()[1000].to_bits()));
+        });
+        let pp = best(&mut || {
+            for _ in 0..reps {
+                for (_, _, _, masks, _) in &prepared {
+                    build(masks, None, GridMode::PP, &geo, &mut grid);
+                    acc = acc.wrapping_add(u64::from(grid.values()[1000].to_bits()));
+                }
             }
-        }
-        let pp = started.elapsed().as_secs_f64() / n * 1e9;
+        });
         let (mut past, mut future, mut cells) = (0usize, 0usize, 0usize);
         for (ti, frame, pos, masks, ego_future) in &prepared {
             past += ds.near(*frame, pos.1 as f32, (geo.reach_m() + REACH_SLACK_M) as f32).len();
@@ -1196,7 +1369,15 @@ mod tests {
     #[test]
     #[ignore = "timing; run in release mode"]
     fn grid_timing_release() {
-        time_steps("real excerpt", real(), 13);
-        time_steps("dense synthetic", &dense_scene(), 7);
+        // Every row in order (what an episode does: frame after frame), then a sparse sample
+        // (cold caches: each step far from the previous one).
+        if std::env::var_os("GRID_TIMING_DENSE_ONLY").is_none() {
+            time_steps("real excerpt, episode order", real(), 1);
+        }
+        time_steps("real excerpt, stride 13", real(), 13);
+        let dense = dense_scene();
+        time_steps("dense synthetic, episode order", &dense, 1);
+        time_steps("dense synthetic, stride 7", &dense, 7);
+        time_steps_n("dense synthetic, 200 steps (hot caches)", &dense, 1, 200);
     }
 }

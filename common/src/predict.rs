@@ -163,13 +163,57 @@ const MAX_MODEL_ID: usize = 4096;
 /// `u64` ([`Dataset::fingerprint`]), rows `u64`, horizon `u32`, xxh3-64 of the payload `u64`,
 /// model id length `u32` and the model id (UTF-8), then the payload: for each row, for
 /// `τ = 1..=HORIZON`, `dx` and `dy` as `i16` centimetres.
-#[derive(Debug, Clone, PartialEq, Eq)]
+#[derive(Clone, PartialEq, Eq)]
 pub struct PredictionCache {
     fingerprint: u64,
     model_id: String,
     rows: usize,
     /// `rows * HORIZON` offsets `[dx, dy]` in centimetres, row-major.
     data: Vec<[i16; 2]>,
+    /// Per row, derived from `data`: its chord (see [`Chord`]), 12 bytes per row kept apart
+    /// from the offsets so that the grid can reject the many vehicles that never come near the
+    /// ego while reading little memory.
+    chord: Vec<Chord>,
+}
+
+/// The chord of one row's predicted offsets: the straight line from the offset at `τ = 1` to
+/// the offset at `τ = HORIZON`, and how far (per axis) the offsets stray from it. Every offset
+/// lies within `deviation` of the chord, so a trajectory is bounded by the chord's box widened
+/// by `deviation`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub(crate) struct Chord {
+    /// Offset at `τ = 1`, centimetres.
+    pub(crate) first: [i16; 2],
+    /// Offset at `τ = HORIZON`, centimetres.
+    pub(crate) last: [i16; 2],
+    /// Largest distance of an offset from the chord per axis, centimetres rounded up plus one.
+    pub(crate) deviation: [u16; 2],
+}
+
+impl Chord {
+    fn of(o: &[[i16; 2]; HORIZON]) -> Chord {
+        let mut deviation = [0u16; 2];
+        for (axis, slot) in deviation.iter_mut().enumerate() {
+            let (a, b) = (f64::from(o[0][axis]), f64::from(o[HORIZON - 1][axis]));
+            let mut d = 0.0f64;
+            for (k, q) in o.iter().enumerate() {
+                let s = k as f64 / (HORIZON - 1) as f64;
+                d = d.max((f64::from(q[axis]) - (a + (b - a) * s)).abs());
+            }
+            *slot = (d.ceil() + 1.0).min(f64::from(u16::MAX)) as u16;
+        }
+        Chord { first: o[0], last: o[HORIZON - 1], deviation }
+    }
+}
+
+impl std::fmt::Debug for PredictionCache {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("PredictionCache")
+            .field("fingerprint", &format_args!("{:016x}", self.fingerprint))
+            .field("model_id", &self.model_id)
+            .field("rows", &self.rows)
+            .finish_non_exhaustive()
+    }
 }
 
 impl PredictionCache {
@@ -215,7 +259,12 @@ impl PredictionCache {
                 Ok(())
             },
         )?;
-        Ok(PredictionCache { fingerprint: ds.fingerprint(), model_id, rows, data })
+        Ok(Self::from_parts(ds.fingerprint(), model_id, rows, data))
+    }
+
+    fn from_parts(fingerprint: u64, model_id: String, rows: usize, data: Vec<[i16; 2]>) -> Self {
+        let chord = data.as_chunks::<HORIZON>().0.par_iter().map(Chord::of).collect();
+        PredictionCache { fingerprint, model_id, rows, data, chord }
     }
 
     /// Offset `(dx, dy)` in metres of `row` at `tau` frames ahead (`tau` in `1..=HORIZON`).
@@ -246,6 +295,12 @@ impl PredictionCache {
     #[inline]
     pub fn offsets_cm(&self, row: usize) -> &[[i16; 2]; HORIZON] {
         &self.data.as_chunks::<HORIZON>().0[row]
+    }
+
+    /// The chord of the offsets of `row` ([`Chord`]).
+    #[inline]
+    pub(crate) fn chord(&self, row: usize) -> &Chord {
+        &self.chord[row]
     }
 
     /// Fingerprint of the dataset the cache was built for ([`Dataset::fingerprint`]).
@@ -301,7 +356,11 @@ impl PredictionCache {
                 format!("`{}` has no file name", path.display()),
             )
         })?;
-        let tmp = dir.join(format!(".{name}.tmp-{}", std::process::id()));
+        // Unique per process and call, so that concurrent writers of one cache never share a
+        // temporary file (the last rename wins; every version is complete).
+        static SAVES: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+        let n = SAVES.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        let tmp = dir.join(format!(".{name}.tmp-{}-{n}", std::process::id()));
         let write = || -> std::io::Result<()> {
             let file = File::create(&tmp)?;
             let mut w = BufWriter::with_capacity(1 << 16, file);
@@ -451,7 +510,7 @@ impl PredictionCache {
                  (corrupt file)"
             )));
         }
-        Ok(PredictionCache { fingerprint, model_id: id, rows: rows as usize, data })
+        Ok(Self::from_parts(fingerprint, id, rows as usize, data))
     }
 
     /// The cache of `ds` by `p` from `dir` if present and valid, else built and saved there.
@@ -541,10 +600,8 @@ pub fn rmse_by_horizon(ds: &Dataset, cache: &PredictionCache, horizons: &[usize]
             (sums, counts)
         })
         .reduce(zero, |(mut s1, mut c1), (s2, c2)| {
-            for h in 0..s1.len() {
-                s1[h] += s2[h];
-                c1[h] += c2[h];
-            }
+            s1.iter_mut().zip(&s2).for_each(|(a, b)| *a += b);
+            c1.iter_mut().zip(&c2).for_each(|(a, b)| *a += b);
             (s1, c1)
         });
     sums.iter()
