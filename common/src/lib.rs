@@ -21,6 +21,7 @@ pub mod error;
 pub mod evaluate;
 pub mod grid;
 pub mod labels;
+pub mod mem;
 pub mod metrics;
 pub mod ngsim;
 pub mod policy;

@@ -201,12 +201,12 @@ impl Dataset {
             origin_ms,
             sources: report.files.clone(),
             tracks: Vec::new(),
-            x: Vec::with_capacity(n),
-            y: Vec::with_capacity(n),
-            speed: Vec::with_capacity(n),
-            accel: Vec::with_capacity(n),
-            lane: Vec::with_capacity(n),
-            track_of_row: Vec::with_capacity(n),
+            x: Vec::new(),
+            y: Vec::new(),
+            speed: Vec::new(),
+            accel: Vec::new(),
+            lane: Vec::new(),
+            track_of_row: Vec::new(),
             first_frame: 0,
             frame_count: 0,
             index: FrameIndex::default(),
@@ -226,18 +226,23 @@ impl Dataset {
             }
         }
         let end = kept.len() as u32;
-        let mut track_of_row = Vec::with_capacity(n);
+        let mut track_of_row = crate::mem::huge_vec(n);
         let offsets: Vec<u32> = ds.tracks.iter().map(|t| t.offset).chain([end]).collect();
         for (ti, t) in ds.tracks.iter_mut().enumerate() {
             t.len = offsets[ti + 1] - offsets[ti];
             track_of_row.extend(std::iter::repeat_n(ti as u32, t.len as usize));
         }
         ds.track_of_row = track_of_row;
-        ds.x = kept.iter().map(|r| r.x).collect();
-        ds.y = kept.iter().map(|r| r.y).collect();
-        ds.speed = kept.iter().map(|r| r.speed).collect();
-        ds.accel = kept.iter().map(|r| r.accel).collect();
-        ds.lane = kept.iter().map(|r| r.lane).collect();
+        fn column<T>(rows: &[RawRow], f: impl Fn(&RawRow) -> T) -> Vec<T> {
+            let mut v = crate::mem::huge_vec(rows.len());
+            v.extend(rows.iter().map(f));
+            v
+        }
+        ds.x = column(&kept, |r| r.x);
+        ds.y = column(&kept, |r| r.y);
+        ds.speed = column(&kept, |r| r.speed);
+        ds.accel = column(&kept, |r| r.accel);
+        ds.lane = column(&kept, |r| r.lane);
         ds.by_vehicle = ds.tracks.iter().enumerate().map(|(i, t)| (t.vehicle, i as u32)).collect();
         ds.build_index();
         Ok(ds)
@@ -264,7 +269,7 @@ impl Dataset {
         let mut order: Vec<u32> = (0..self.tracks.len() as u32).collect();
         order.sort_by_key(|&t| self.tracks[t as usize].first_frame);
         let mut offsets = vec![0u32; self.frame_count as usize * nb + 1];
-        let mut entries: Vec<Occupant> = Vec::with_capacity(self.x.len());
+        let mut entries: Vec<Occupant> = crate::mem::huge_vec(self.x.len());
         let mut active: Vec<u32> = Vec::new();
         let mut frame_entries: Vec<(u32, Occupant)> = Vec::new();
         let mut bin_counts = vec![0u32; nb];

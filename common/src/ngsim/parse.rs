@@ -187,6 +187,12 @@ pub fn read_rows(paths: &[PathBuf], opts: &ParseOptions) -> Result<(RowGroups, P
     Ok((groups, report))
 }
 
+fn is_gzip(path: &Path) -> bool {
+    let mut magic = [0u8; 2];
+    File::open(path).and_then(|mut f| read_full(&mut f, &mut magic)).is_ok_and(|n| n == 2)
+        && magic == [0x1f, 0x8b]
+}
+
 fn open(path: &Path) -> Result<Box<dyn Read + Send>> {
     let mut file = File::open(path).map_err(|e| Error::io(path, e))?;
     let mut magic = [0u8; 2];
@@ -252,19 +258,24 @@ impl Part {
         self.groups[self.last].1.push(row);
     }
 
-    fn merge_into(self, file: &Path, groups: &mut RowGroups, report: &mut ParseReport) {
+    /// Appends this part's rows to `groups`. A new group reserves `expected_rows` (an estimate
+    /// from the file size), so that one big window grows without repeated reallocation;
+    /// reserved but unused capacity is never touched, so it costs address space, not memory.
+    fn merge_into(
+        self,
+        file: &Path,
+        groups: &mut RowGroups,
+        report: &mut ParseReport,
+        expected_rows: usize,
+    ) {
         report.rows_read += self.rows_read;
         report.rows_outside_selection += self.outside;
         for (line, reason) in self.skipped {
             report.skip(file, line, reason);
         }
         for (key, rows) in self.groups {
-            let g = groups.entry(key).or_default();
-            if g.is_empty() {
-                *g = rows;
-            } else {
-                g.extend_from_slice(&rows);
-            }
+            let g = groups.entry(key).or_insert_with(|| crate::mem::huge_vec(expected_rows));
+            g.extend_from_slice(&rows);
         }
     }
 }
@@ -279,12 +290,16 @@ const MIN_PART: usize = 256 << 10;
 /// in the channel, which bounds memory.
 fn spawn_block_reader(
     mut reader: Box<dyn Read + Send>,
-) -> std::sync::mpsc::Receiver<std::io::Result<Vec<u8>>> {
+) -> (std::sync::mpsc::Receiver<std::io::Result<Vec<u8>>>, std::sync::mpsc::Sender<Vec<u8>>) {
     let (tx, rx) = std::sync::mpsc::sync_channel(2);
+    // Parsed blocks come back for reuse, which spares the kernel zeroing fresh pages.
+    let (give_back, returned) = std::sync::mpsc::channel::<Vec<u8>>();
     std::thread::spawn(move || {
         let mut carry: Vec<u8> = Vec::new();
         loop {
-            let mut buf = Vec::with_capacity(BLOCK + carry.len());
+            let mut buf = returned.try_recv().unwrap_or_default();
+            buf.clear();
+            buf.reserve(BLOCK + carry.len());
             buf.extend_from_slice(&carry);
             let start = buf.len();
             buf.resize(start + BLOCK, 0);
@@ -307,14 +322,15 @@ fn spawn_block_reader(
                 Some(p) => p + 1,
                 None => buf.len(), // one over-long line: the parser reports it
             };
-            carry = buf[cut..].to_vec();
+            carry.clear();
+            carry.extend_from_slice(&buf[cut..]);
             buf.truncate(cut);
             if tx.send(Ok(buf)).is_err() {
                 return; // the parser stopped (an error); nothing more to read
             }
         }
     });
-    rx
+    (rx, give_back)
 }
 
 fn read_file(
@@ -326,7 +342,10 @@ fn read_file(
 ) -> Result<()> {
     use rayon::prelude::*;
 
-    let blocks = spawn_block_reader(open(path)?);
+    let (blocks, give_back) = spawn_block_reader(open(path)?);
+    // About 110 bytes per export row; gzip shrinks NGSIM about 5 times.
+    let len = std::fs::metadata(path).map(|m| m.len()).unwrap_or(0) as usize;
+    let expected_rows = if is_gzip(path) { len * 5 / 100 } else { len / 100 };
     report.files.push(path.to_path_buf());
     let research_location = opts
         .location
@@ -344,7 +363,7 @@ fn read_file(
             line_no += 1;
             let mut part = Part::default();
             handle_line(&mut ctx, &block[start..end], line_no, &mut part)?;
-            part.merge_into(path, groups, report);
+            part.merge_into(path, groups, report, expected_rows);
             start = (end + 1).min(block.len());
         }
         let rest = &block[start..];
@@ -371,8 +390,9 @@ fn read_file(
         let results: Vec<Result<Part>> =
             parts.par_iter().zip(bases).map(|(p, base)| parse_part(ctx_ref, p, base)).collect();
         for r in results {
-            r?.merge_into(path, groups, report);
+            r?.merge_into(path, groups, report, expected_rows);
         }
+        let _ = give_back.send(block);
     }
     report.layouts.push(ctx.layout.unwrap_or(Layout::Export));
     Ok(())
