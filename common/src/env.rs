@@ -312,6 +312,59 @@ impl Env {
     }
 }
 
+/// Visits the observation the recorded vehicle of `track` itself had at every step of its
+/// episode (as if it were the ego: past masks relative to its logged positions, the future
+/// relative to its constant-velocity projection): `visit(k, row, grid)` for each row offset
+/// `k` from 29 to the last. These are the imitation network's training samples; masks slide,
+/// so each step costs one mask and one grid build.
+pub fn logged_observations(
+    sc: &Scenario,
+    track: u32,
+    mode: GridMode,
+    geo: &GridGeometry,
+    mut visit: impl FnMut(u32, usize, &ContextGrid),
+) -> Result<()> {
+    let ds = &sc.ds;
+    let t = *ds.tracks.get(track as usize).ok_or_else(|| {
+        Error::invalid("track", format!("{track} is not a track of {}", ds.name))
+    })?;
+    if (t.len as usize) < PAST {
+        return Ok(());
+    }
+    let pos = |k: u32| {
+        let r = (t.offset + k) as usize;
+        (f64::from(ds.x[r]), f64::from(ds.y[r]))
+    };
+    let mut ring = [0u64; PAST];
+    for k in 0..(PAST as u32 - 1) {
+        ring[k as usize % PAST] =
+            grid::occupancy_mask(ds, t.first_frame + k, pos(k), Some(track), geo);
+    }
+    let mut grid = ContextGrid::new();
+    let mut masks = [0u64; PAST];
+    for k in (PAST as u32 - 1)..t.len {
+        ring[k as usize % PAST] =
+            grid::occupancy_mask(ds, t.first_frame + k, pos(k), Some(track), geo);
+        for (j, m) in masks.iter_mut().enumerate() {
+            *m = ring[(k as usize + 1 + j) % PAST];
+        }
+        let (p, q) = (pos(k), pos(k - 1));
+        let vel = ((p.0 - q.0) / DT, (p.1 - q.1) / DT);
+        let ego_future = grid::ego_projection(p, vel);
+        let future = FutureInput {
+            ds,
+            preds: &sc.preds,
+            frame: t.first_frame + k,
+            ego_future: &ego_future,
+            exclude_track: Some(track),
+        };
+        let fut = if mode == GridMode::PMP { Some(&future) } else { None };
+        grid::build(&masks, fut, mode, geo, &mut grid);
+        visit(k, (t.offset + k) as usize, &grid);
+    }
+    Ok(())
+}
+
 /// Many environments over one scenario stepped together, each taking episodes in turn from a
 /// shared, seeded shuffle of all episodes; an environment whose episode ends starts the next
 /// one at once (its observation is then the new episode's first).
@@ -495,6 +548,24 @@ mod tests {
             }
         }
         assert!(off, "hard left for 6 s leaves the road");
+    }
+
+    #[test]
+    fn logged_observations_match_the_first_observation_of_an_episode() {
+        let sc = scenario();
+        let mut env = Env::new(Arc::clone(&sc), EnvConfig::default());
+        let mut obs = ContextGrid::new();
+        env.reset(0, &mut obs).unwrap();
+        let mut seen = 0;
+        logged_observations(&sc, 0, GridMode::PMP, &GridGeometry::default(), |k, row, g| {
+            if k == 29 {
+                assert_eq!(g.values(), obs.values());
+                assert_eq!(row, 29);
+            }
+            seen += 1;
+        })
+        .unwrap();
+        assert_eq!(seen, 200 - 29);
     }
 
     #[test]
