@@ -2,9 +2,11 @@
 //! actors and checkpoints for any gRPC client.
 //!
 //! - [`checkpoint`]: safetensors weights plus a JSON manifest, written atomically.
+//! - [`encoder`]: the 3-D convolutional state encoder over context grids.
 //! - [`torch`]: the libtorch runtime this process links against.
 
 pub mod checkpoint;
+pub mod encoder;
 mod error;
 pub mod torch;
 
