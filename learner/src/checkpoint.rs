@@ -192,6 +192,17 @@ pub fn load_manifest(dir: &Path) -> Result<Manifest> {
 /// Loads checkpoint `dir` into `vs`, which must hold exactly the checkpoint's variables with
 /// the same shapes; the manifest must be of `kind`. Mismatches are errors naming the tensor.
 pub fn load(dir: &Path, kind: ModelKind, vs: &mut VarStore) -> Result<Manifest> {
+    load_inner(dir, kind, vs, false)
+}
+
+/// Like [`load`], but the checkpoint may hold more tensors than `vs` (e.g. a DDQN store that
+/// takes only the `encoder.*` tensors of an imitation checkpoint); every variable of `vs`
+/// must be present with its shape.
+pub fn load_partial(dir: &Path, kind: ModelKind, vs: &mut VarStore) -> Result<Manifest> {
+    load_inner(dir, kind, vs, true)
+}
+
+fn load_inner(dir: &Path, kind: ModelKind, vs: &mut VarStore, partial: bool) -> Result<Manifest> {
     let manifest = load_manifest(dir)?;
     if manifest.kind != kind {
         return Err(Error::checkpoint(
@@ -217,7 +228,7 @@ pub fn load(dir: &Path, kind: ModelKind, vs: &mut VarStore) -> Result<Manifest> 
             ));
         }
     }
-    if let Some(extra) = stored.keys().find(|k| !vars.iter().any(|(n, _)| n == *k)) {
+    if let Some(extra) = stored.keys().find(|k| !partial && !vars.iter().any(|(n, _)| n == *k)) {
         return Err(Error::checkpoint(dir, format!("tensor `{extra}` is not part of this model")));
     }
     tch::no_grad(|| {
@@ -305,5 +316,12 @@ mod tests {
 
         let e = load(dir.path(), ModelKind::Ddqn, &mut wide).unwrap_err().to_string();
         assert!(e.contains("not a checkpoint directory"), "{e}");
+
+        // A store with only the first layer: an error for `load`, fine for `load_partial`.
+        let mut part = VarStore::new(tch::Device::Cpu);
+        let _fc1 = nn::linear(part.root() / "fc1", 4, 8, Default::default());
+        let e = load(&path, ModelKind::Ddqn, &mut part).unwrap_err().to_string();
+        assert!(e.contains("is not part of this model"), "{e}");
+        load_partial(&path, ModelKind::Ddqn, &mut part).unwrap();
     }
 }
