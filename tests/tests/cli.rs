@@ -35,3 +35,94 @@ fn doctor_runs_libtorch() {
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     assert!(String::from_utf8_lossy(&out.stdout).contains("libtorch: ok"));
 }
+
+fn run_ok(cmd: &mut Command) -> std::process::Output {
+    let out = cmd.output().expect("run pmp");
+    assert!(
+        out.status.success(),
+        "{:?} failed:\n{}\n{}",
+        cmd,
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    out
+}
+
+fn json(out: &std::process::Output) -> serde_json::Value {
+    serde_json::from_slice(&out.stdout).expect("json output")
+}
+
+#[test]
+fn synthetic_data_in_both_layouts_reads_back_like_ngsim() {
+    let dir = tempfile::tempdir().unwrap();
+    let csv = dir.path().join("i80.csv");
+    let txt = dir.path().join("traffic.txt.gz");
+    for (path, format) in [(&csv, "export"), (&txt, "txt")] {
+        run_ok(pmp().args(["data", "synth", "--location", "i-80", "--congestion", "low"]).args([
+            "--minutes", "2", "--seed", "5", "--format", format, "--out",
+        ]).arg(path));
+    }
+    let a = json(&run_ok(pmp().args(["data", "inspect", "--json"]).arg(&csv)));
+    // The research layout has no Location column: the site must be given.
+    let out = pmp().args(["data", "inspect"]).arg(&txt).output().unwrap();
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("--window"));
+    let b = json(&run_ok(pmp().args(["data", "inspect", "--json", "--window", "i-80:1600-1615"]).arg(&txt)));
+    let (wa, wb) = (&a["windows"][0], &b["windows"][0]);
+    assert_eq!(wa["window"], "i-80:1600-1615");
+    assert_eq!(wa["rows"], wb["rows"]);
+    assert_eq!(wa["vehicles"], wb["vehicles"]);
+    // Low congestion moves at free-flow speeds (the paper's velocity table: 7–12 m/s medians).
+    let mean = wa["velocity"]["mean"].as_f64().unwrap();
+    assert!((9.0..16.0).contains(&mean), "mean speed {mean}");
+
+    let labels = json(&run_ok(pmp().args(["data", "labels", "--json"]).arg(&csv)));
+    let rule = &labels["windows"][0]["rule"];
+    let lat: f64 = ["same_lane", "hard_left", "soft_left", "hard_right", "soft_right"]
+        .iter()
+        .map(|k| rule[k].as_f64().unwrap())
+        .sum();
+    assert!((lat - 100.0).abs() < 1e-6);
+    assert!(rule["soft_left"].as_f64().unwrap() + rule["soft_right"].as_f64().unwrap() > 0.0, "lane changes happen");
+    let hnc = json(&run_ok(pmp().args(["data", "human-near-collision", "--json"]).arg(&csv)));
+    assert!(hnc["windows"][0]["steps"].as_u64().unwrap() > 10_000);
+}
+
+#[test]
+fn the_real_excerpt_reports_the_paper_tables() {
+    let labels = json(&run_ok(pmp().args(["data", "labels", "--json"]).arg(excerpt())));
+    let rule = &labels["windows"][0]["rule"];
+    // Calibrated against the paper's US-101 07:50 column (README): brake near 0.36 %.
+    let brake = rule["brake"].as_f64().unwrap();
+    assert!((0.2..0.8).contains(&brake), "brake {brake}");
+    assert_eq!(rule["samples"], 155_604);
+    let hnc = json(&run_ok(pmp().args(["data", "human-near-collision", "--json"]).arg(excerpt())));
+    let w = &hnc["windows"][0];
+    assert_eq!(w["window"], "us-101:0750-0805");
+    assert!(w["consensus_steps"].as_u64().unwrap() > 0);
+}
+
+#[test]
+fn lenient_mode_reports_what_it_skipped() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("bad.csv");
+    let mut text = String::new();
+    let mut r = pmp_tests::gunzip(std::fs::File::open(excerpt()).unwrap());
+    std::io::Read::read_to_string(&mut r, &mut text).unwrap();
+    let mut lines: Vec<&str> = text.lines().take(2001).collect();
+    lines[10] = "garbage";
+    std::fs::write(&path, lines.join("\n")).unwrap();
+    let out = pmp().args(["data", "inspect"]).arg(&path).output().unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("bad.csv:11") && err.contains("1 columns"), "{err}");
+    let out = run_ok(pmp().args(["data", "inspect", "--lenient"]).arg(&path));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("skipped 1 malformed rows") && err.contains("bad.csv:11"), "{err}");
+    // The skipped row leaves a frame gap in its vehicle's track, which drops that vehicle.
+    assert!(err.contains("dropped vehicle") && err.contains("frame gap"), "{err}");
+    let kept = json(&run_ok(pmp().args(["data", "inspect", "--lenient", "--json"]).arg(&path)));
+    let rows = kept["windows"][0]["rows"].as_u64().unwrap();
+    let dropped = kept["report"]["vehicles_dropped"][0][2].as_u64().unwrap();
+    assert_eq!(rows + dropped + 1, 2000, "every row is kept, skipped or dropped with its vehicle");
+}
