@@ -302,15 +302,15 @@ fn spawn_block_reader(
             buf.reserve(BLOCK + carry.len());
             buf.extend_from_slice(&carry);
             let start = buf.len();
-            buf.resize(start + BLOCK, 0);
-            let n = match read_full(&mut reader, &mut buf[start..]) {
+            // read_to_end into reserved capacity: no zero-filling of the block.
+            let n = match (&mut reader).take(BLOCK as u64).read_to_end(&mut buf) {
                 Ok(n) => n,
                 Err(e) => {
                     let _ = tx.send(Err(e));
                     return;
                 }
             };
-            buf.truncate(start + n);
+            debug_assert_eq!(buf.len(), start + n);
             let eof = n < BLOCK;
             if eof {
                 if !buf.is_empty() {
@@ -591,6 +591,149 @@ fn parse_row(
     line_no: u64,
 ) -> std::result::Result<(Location, RawRow), String> {
     let layout = ctx.layout.unwrap_or(Layout::Export);
+    if layout == Layout::Export
+        && let Some((location, mut row)) = fast_export_row(line)
+    {
+        row.file = ctx.index;
+        row.line = u32::try_from(line_no).unwrap_or(u32::MAX);
+        return Ok((location, row));
+    }
+    parse_row_checked(ctx, line, line_no, layout)
+}
+
+/// A cursor over the fields of an export line for the fast path.
+struct Cursor<'l> {
+    s: &'l [u8],
+    i: usize,
+}
+
+impl<'l> Cursor<'l> {
+    /// Accumulates a run of digits from the cursor into `m`; returns how many there were.
+    #[inline(always)]
+    fn digits(&mut self, m: &mut u64) -> usize {
+        let rest = &self.s[self.i.min(self.s.len())..];
+        let mut n = 0;
+        for &b in rest {
+            let d = b.wrapping_sub(b'0');
+            if d > 9 {
+                break;
+            }
+            *m = m.wrapping_mul(10).wrapping_add(u64::from(d));
+            n += 1;
+        }
+        self.i += n;
+        n
+    }
+
+    /// Consumes `byte` if it is next.
+    #[inline(always)]
+    fn eat(&mut self, byte: u8) -> bool {
+        if self.s.get(self.i) == Some(&byte) {
+            self.i += 1;
+            true
+        } else {
+            false
+        }
+    }
+
+    /// A field of plain digits followed by a comma.
+    #[inline(always)]
+    fn uint(&mut self) -> Option<u64> {
+        let mut v = 0;
+        let n = self.digits(&mut v);
+        (n > 0 && n <= 18 && self.eat(b',')).then_some(v)
+    }
+
+    /// A field `-?digits(.digits)?` of at most 15 digits followed by a comma; exact (one
+    /// correctly rounded division of two exact values).
+    #[inline(always)]
+    fn dec(&mut self) -> Option<f64> {
+        let neg = self.eat(b'-');
+        let mut m = 0;
+        let mut digits = self.digits(&mut m);
+        let mut frac = 0;
+        if self.eat(b'.') {
+            frac = self.digits(&mut m);
+            digits += frac;
+        }
+        if digits == 0 || digits > 15 || !self.eat(b',') {
+            return None;
+        }
+        let v = m as f64 / POW10[frac];
+        Some(if neg { -v } else { v })
+    }
+
+    /// Skips a field (any content) and its comma.
+    #[inline(always)]
+    fn skip(&mut self) -> Option<()> {
+        let p = memchr::memchr(b',', self.s.get(self.i..)?)?;
+        self.i += p + 1;
+        Some(())
+    }
+}
+
+/// The export layout's common case in one pass: plain numbers, 25 columns, a known site.
+/// Anything unusual returns `None`, and the checked parser then reads the line (and names
+/// the field if it is bad), so this path never changes what is accepted.
+#[inline]
+fn fast_export_row(line: &[u8]) -> Option<(Location, RawRow)> {
+    // Counted 32 bytes at a time with byte-wide sums, which the compiler vectorises.
+    let mut chunks = line.chunks_exact(32);
+    let mut commas = 0usize;
+    for c in &mut chunks {
+        commas += usize::from(c.iter().map(|&b| u8::from(b == b',')).sum::<u8>());
+    }
+    commas += chunks.remainder().iter().filter(|&&b| b == b',').count();
+    if commas != EXPORT_COLUMNS.len() - 1 {
+        return None;
+    }
+    let mut c = Cursor { s: line, i: 0 };
+    let vehicle = u32::try_from(c.uint()?).ok()?;
+    let frame = c.uint()?;
+    if frame > u64::from(u32::MAX / 2) {
+        return None;
+    }
+    c.skip()?; // Total_Frames
+    let time_ms = i64::try_from(c.uint()?).ok()?;
+    let x = c.dec()?;
+    let y = c.dec()?;
+    c.skip()?; // Global_X
+    c.skip()?; // Global_Y
+    let length = c.dec()?;
+    let width = c.dec()?;
+    let class = u8::try_from(c.uint()?).ok()?;
+    let speed = c.dec()?;
+    let accel = c.dec()?;
+    let lane = u8::try_from(c.uint()?).ok()?;
+    let last = memchr::memrchr(b',', line)?;
+    let location = Location::from_bytes(&line[last + 1..])?;
+    let m = |v: f64| units::ft_to_m(v) as f32;
+    Some((
+        location,
+        RawRow {
+            vehicle,
+            frame: frame as u32,
+            time_ms,
+            x: m(x),
+            y: m(y),
+            length: m(length),
+            width: m(width),
+            speed: m(speed),
+            accel: m(accel),
+            class,
+            lane,
+            file: 0,
+            line: 0,
+        },
+    ))
+}
+
+fn parse_row_checked(
+    ctx: &FileCtx<'_>,
+    line: &[u8],
+    line_no: u64,
+    layout: Layout,
+) -> std::result::Result<(Location, RawRow), String> {
     let mut f: [&[u8]; 25] = [&[]; 25];
     let n = split_fields(line, layout, &mut f);
     let (expected, names): (usize, &[&str]) = match layout {
@@ -777,6 +920,47 @@ mod tests {
         assert_eq!(parse_int(b"5.5"), None);
         assert_eq!(parse_int(b""), None);
         assert_eq!(parse_int(b"x1"), None);
+    }
+
+    #[test]
+    fn the_fast_path_agrees_with_the_checked_parser() {
+        let opts = ParseOptions::default();
+        let ctx = FileCtx {
+            path: Path::new("t.csv"),
+            index: 0,
+            layout: Some(Layout::Export),
+            research_location: None,
+            opts: &opts,
+        };
+        let lines = [
+            "31,63,465,1118846985200,52.884,38.174,,,15.500,6.900,2,35.270,0.000,5,,,,,,,0,0,59.320,1.680,us-101",
+            "7,1,10,1113433200100,-1.5,0,1,2,14,6,3,0,-11.25,1,0,0,0,0,0,0,3,4,0,0,i-80",
+        ];
+        for l in lines {
+            let fast = fast_export_row(l.as_bytes()).expect("fast path");
+            let checked = parse_row_checked(&ctx, l.as_bytes(), 0, Layout::Export).unwrap();
+            assert_eq!(fast, checked, "{l}");
+        }
+        // Unusual but valid input leaves the fast path and is still read.
+        for l in [
+            "31,63,465,1118846985200, 52.884,38.174,,,15.500,6.900,2,35.270,0.000,5,,,,,,,0,0,59.320,1.680,us-101",
+            "31,63,465,1118846985200,5.2884e1,38.174,,,15.500,6.900,2,35.270,0.000,5,,,,,,,0,0,59.320,1.680,US-101",
+        ] {
+            assert!(fast_export_row(l.as_bytes()).is_none());
+            let (loc, row) = parse_row(&ctx, l.as_bytes(), 3).unwrap();
+            assert_eq!(loc, Location::Us101);
+            assert!((f64::from(row.x) - 52.884 * 0.3048).abs() < 1e-5);
+        }
+        // Bad input is never accepted by the fast path.
+        for l in [
+            "31,63,465,1118846985200,abc,38.174,,,15.500,6.900,2,35.270,0.000,5,,,,,,,0,0,59.320,1.680,us-101",
+            "31,63,465,1118846985200,52.884,38.174,,,15.500,6.900,2,35.270,0.000,5,,,,,,0,0,59.320,1.680,us-101",
+            "31,63,465,1118846985200,52.884,38.174,,,15.500,6.900,2,35.270,0.000,5,,,,,,,0,0,59.320,1.680,mars",
+            "31,,465,1118846985200,52.884,38.174,,,15.500,6.900,2,35.270,0.000,5,,,,,,,0,0,59.320,1.680,us-101",
+        ] {
+            assert!(fast_export_row(l.as_bytes()).is_none(), "{l}");
+            assert!(parse_row(&ctx, l.as_bytes(), 1).is_err(), "{l}");
+        }
     }
 
     #[test]
