@@ -30,23 +30,39 @@ impl Distribution {
         let n = values.len() as f64;
         let mean = values.iter().map(|&v| f64::from(v)).sum::<f64>() / n;
         let var = values.iter().map(|&v| (f64::from(v) - mean).powi(2)).sum::<f64>() / n;
-        // Order statistics by selection (O(n)) rather than a full sort.
+        // The order statistics the three quantiles interpolate between, by recursive
+        // selection: each split only searches the part that holds the remaining ranks.
+        let n = values.len();
+        let ranks_of = |p: f64| {
+            let pos = p * (n - 1) as f64;
+            (pos.floor() as usize, pos.ceil() as usize, pos - pos.floor())
+        };
+        let qs = [ranks_of(0.25), ranks_of(0.5), ranks_of(0.75)];
+        let mut ranks: Vec<usize> = qs.iter().flat_map(|q| [q.0, q.1]).collect();
+        ranks.sort_unstable();
+        ranks.dedup();
         let mut work: Vec<f32> = values.to_vec();
-        let mut nth = |k: usize| -> f64 {
-            let (_, v, _) = work.select_nth_unstable_by(k, f32::total_cmp);
-            f64::from(*v)
-        };
-        let mut q = |p: f64| {
-            let pos = p * (values.len() - 1) as f64;
-            let (lo, hi) = (pos.floor() as usize, pos.ceil() as usize);
-            let w = pos - lo as f64;
-            let a = nth(lo);
-            let b = if hi == lo { a } else { nth(hi) };
-            a * (1.0 - w) + b * w
-        };
-        let (p25, p50, p75) = (q(0.25), q(0.5), q(0.75));
+        let mut found = vec![0.0f64; ranks.len()];
+        select_ranks(&mut work, 0, &ranks, &mut found);
+        let value = |r: usize| found[ranks.binary_search(&r).unwrap_or(0)];
+        let q = |(lo, hi, w): (usize, usize, f64)| value(lo) * (1.0 - w) + value(hi) * w;
+        let (p25, p50, p75) = (q(qs[0]), q(qs[1]), q(qs[2]));
         Distribution { mean, std: var.sqrt(), p25, p50, p75 }
     }
+}
+
+/// Finds the values of the (sorted, distinct) `ranks` of `v`, whose first element has rank
+/// `base`, into `out` (parallel to `ranks`).
+fn select_ranks(v: &mut [f32], base: usize, ranks: &[usize], out: &mut [f64]) {
+    if ranks.is_empty() || v.is_empty() {
+        return;
+    }
+    let mid = ranks.len() / 2;
+    let k = ranks[mid] - base;
+    let (left, pivot, right) = v.select_nth_unstable_by(k, f32::total_cmp);
+    out[mid] = f64::from(*pivot);
+    select_ranks(left, base, &ranks[..mid], &mut out[..mid]);
+    select_ranks(right, base + k + 1, &ranks[mid + 1..], &mut out[mid + 1..]);
 }
 
 /// What `pmp data inspect` reports for one window.
@@ -103,5 +119,27 @@ pub fn summarize(ds: &Dataset) -> Summary {
         time_span: (clock(ds, t0), clock(ds, t1)),
         duration_s: (t1 - t0) as f64 / 1000.0,
         velocity: Distribution::of(&ds.speed),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn quantiles_match_a_sorted_reference() {
+        let values: Vec<f32> = (0..1001).map(|i| ((i * 7919) % 1001) as f32 * 0.5).collect();
+        let d = Distribution::of(&values);
+        let mut s = values.clone();
+        s.sort_by(f32::total_cmp);
+        let q = |p: f64| {
+            let pos = p * (s.len() - 1) as f64;
+            let (lo, hi) = (pos.floor() as usize, pos.ceil() as usize);
+            f64::from(s[lo]) * (1.0 - (pos - lo as f64)) + f64::from(s[hi]) * (pos - lo as f64)
+        };
+        assert_eq!((d.p25, d.p50, d.p75), (q(0.25), q(0.5), q(0.75)));
+        let even = Distribution::of(&[4.0, 1.0, 3.0, 2.0]);
+        assert_eq!((even.p25, even.p50, even.p75, even.mean), (1.75, 2.5, 3.25, 2.5));
+        assert_eq!(Distribution::of(&[]).mean, 0.0);
     }
 }
