@@ -7,6 +7,10 @@
 
 pub mod checkpoint;
 pub mod encoder;
+pub mod mnn;
+pub mod imitation;
+pub mod ddqn;
+pub mod local;
 mod error;
 pub mod torch;
 

@@ -2,3 +2,5 @@
 //! samples-per-insert rate limiter, served over gRPC (`pmp.v1.Replay`).
 
 pub use pmp_proto::v1::Transition;
+
+pub mod table;

@@ -25,6 +25,28 @@ enum Command {
     Data(data::DataCommand),
     /// Report the linked libtorch and check that it computes.
     Doctor,
+    /// Train a model: `pmp train predictor|imitation …` (see `pmp train --help`).
+    #[command(disable_help_flag = true)]
+    Train {
+        /// Arguments passed on to the training command.
+        #[arg(trailing_var_arg = true, allow_hyphen_values = true)]
+        args: Vec<std::ffi::OsString>,
+    },
+    /// Evaluate a model: `pmp eval predictor …` (see `pmp eval --help`).
+    #[command(disable_help_flag = true)]
+    Eval {
+        /// Arguments passed on to the evaluation command.
+        #[arg(trailing_var_arg = true, allow_hyphen_values = true)]
+        args: Vec<std::ffi::OsString>,
+    },
+    /// Single-process DDQN training: actor, replay and learner threads joined by in-memory
+    /// channels (see `pmp local --help`).
+    #[command(disable_help_flag = true)]
+    Local {
+        /// Arguments passed on to the trainer.
+        #[arg(trailing_var_arg = true, allow_hyphen_values = true)]
+        args: Vec<std::ffi::OsString>,
+    },
     /// The main job on the embedded default data (what `make run` runs).
     Demo(demo::DemoArgs),
 }
@@ -37,7 +59,9 @@ pub fn main() -> ExitCode {
     tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).init();
     let result = match cli.command {
         Command::Data(cmd) => data::run(cmd),
-        Command::Doctor => torch_command(),
+        Command::Doctor | Command::Train { .. } | Command::Eval { .. } | Command::Local { .. } => {
+            torch_command()
+        }
         Command::Demo(args) => demo::run(args),
     };
     match result {

@@ -4,6 +4,8 @@
 //! registration) would otherwise tax every data command and the replay server; it hands these
 //! subcommands to this sibling executable with the same arguments.
 
+mod train;
+
 use std::process::ExitCode;
 
 use clap::{Parser, Subcommand};
@@ -23,6 +25,21 @@ struct Cli {
 enum Command {
     /// Report the linked libtorch and check that it computes.
     Doctor,
+    /// Train a model.
+    #[command(subcommand)]
+    Train(train::TrainCommand),
+    /// Evaluate a model.
+    #[command(subcommand)]
+    Eval(EvalCommand),
+    /// Single-process DDQN training: actor, replay and learner threads joined by in-memory
+    /// channels.
+    Local(train::LocalArgs),
+}
+
+#[derive(Debug, Subcommand)]
+enum EvalCommand {
+    /// RMSE at 1, 2 and 3 s of the MNN and of constant velocity, side by side.
+    Predictor(train::EvalPredictorArgs),
 }
 
 fn main() -> ExitCode {
@@ -32,6 +49,10 @@ fn main() -> ExitCode {
     tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).init();
     let result = match cli.command {
         Command::Doctor => doctor(),
+        Command::Train(train::TrainCommand::Predictor(a)) => train::train_predictor(&a).map(drop),
+        Command::Train(train::TrainCommand::Imitation(a)) => train::train_imitation(&a).map(drop),
+        Command::Eval(EvalCommand::Predictor(a)) => train::eval_predictor(&a),
+        Command::Local(a) => train::run_local(&a).map(drop),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

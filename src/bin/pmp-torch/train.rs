@@ -1,0 +1,275 @@
+//! `pmp train …`, `pmp eval predictor`, `pmp local`: the learning commands.
+
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+use anyhow::Context;
+use clap::{Args, Subcommand};
+use indicatif::{ProgressBar, ProgressStyle};
+use pmp_common::action::ActionConfig;
+use pmp_common::env::Scenario;
+use pmp_common::grid::GridMode;
+use pmp_common::labels::LabelConfig;
+use pmp_common::ngsim::{self, Dataset, ParseOptions, WindowSpec};
+use pmp_common::predict::{ConstantVelocity, PredictionCache, Predictor};
+use pmp_learner::imitation::{self, ImitationConfig, LabelSource};
+use pmp_learner::local::{self, EncoderSource, LocalConfig};
+use pmp_learner::mnn::{self, MnnConfig, MnnModel};
+
+/// Which data to read.
+#[derive(Debug, Args, Clone)]
+pub struct DataArgs {
+    /// NGSIM files (export CSV or research .txt, plain or .gz); one window is used per file
+    /// set. Defaults to the embedded real US-101 excerpt.
+    #[arg(long, env = "PMP_DATA", value_delimiter = ',')]
+    pub data: Vec<PathBuf>,
+    /// Window to select, e.g. `us-101:0750-0805`.
+    #[arg(long, env = "PMP_WINDOW")]
+    pub window: Option<String>,
+}
+
+impl DataArgs {
+    /// The files, or the embedded default.
+    pub fn files(&self) -> Vec<PathBuf> {
+        if self.data.is_empty() { vec![embedded_data()] } else { self.data.clone() }
+    }
+
+    /// Loads the one selected window.
+    pub fn load(&self) -> anyhow::Result<Dataset> {
+        let window = self.window.as_deref().map(WindowSpec::parse).transpose()?;
+        let opts = ParseOptions { window, ..ParseOptions::default() };
+        Ok(ngsim::load_one(&self.files(), &opts)?.0)
+    }
+}
+
+/// The embedded default data: the real NGSIM US-101 excerpt shipped in `data/ngsim`.
+pub fn embedded_data() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("data/ngsim/us101-0750-0805-subset.csv.gz")
+}
+
+/// `pmp train …`.
+#[derive(Debug, Subcommand)]
+pub enum TrainCommand {
+    /// Train the Memory Neuron Network trajectory predictor.
+    Predictor(PredictorArgs),
+    /// Train the imitation network (its encoder becomes the DDQN's state encoder).
+    Imitation(ImitationArgs),
+}
+
+/// Arguments of `pmp train predictor`.
+#[derive(Debug, Args)]
+pub struct PredictorArgs {
+    #[command(flatten)]
+    pub data: DataArgs,
+    /// Checkpoint directory to write.
+    #[arg(long, env = "PMP_PREDICTOR_OUT", default_value = "runs/default/predictor")]
+    pub out: PathBuf,
+    /// Training epochs (default: MnnConfig's).
+    #[arg(long, env = "PMP_PREDICTOR_EPOCHS")]
+    pub epochs: Option<usize>,
+    /// Random seed.
+    #[arg(long, env = "PMP_SEED", default_value_t = 1)]
+    pub seed: u64,
+}
+
+/// Arguments of `pmp train imitation`.
+#[derive(Debug, Args)]
+pub struct ImitationArgs {
+    #[command(flatten)]
+    pub data: DataArgs,
+    /// Predictor checkpoint for the future channels; constant velocity when absent.
+    #[arg(long, env = "PMP_PREDICTOR")]
+    pub predictor: Option<PathBuf>,
+    /// Grid mode: p (present), pp (past + present) or pmp (past + predicted future).
+    #[arg(long, env = "PMP_GRID", default_value = "pmp")]
+    pub grid: String,
+    /// Labels to imitate: rule (the paper's) or human.
+    #[arg(long, env = "PMP_LABELS", default_value = "rule")]
+    pub labels: String,
+    /// Checkpoint directory to write.
+    #[arg(long, env = "PMP_IMITATION_OUT", default_value = "runs/default/imitation")]
+    pub out: PathBuf,
+    /// Training epochs (default: ImitationConfig's).
+    #[arg(long, env = "PMP_IMITATION_EPOCHS")]
+    pub epochs: Option<usize>,
+    /// Random seed.
+    #[arg(long, env = "PMP_SEED", default_value_t = 1)]
+    pub seed: u64,
+    /// Directory of the prediction cache.
+    #[arg(long, env = "PMP_CACHE", default_value = "runs/default/cache")]
+    pub cache: PathBuf,
+}
+
+/// Arguments of `pmp eval predictor`.
+#[derive(Debug, Args)]
+pub struct EvalPredictorArgs {
+    /// Predictor checkpoint.
+    #[arg(long, env = "PMP_PREDICTOR")]
+    pub model: PathBuf,
+    #[command(flatten)]
+    pub data: DataArgs,
+    /// Print JSON.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// Arguments of `pmp local`.
+#[derive(Debug, Args)]
+pub struct LocalArgs {
+    #[command(flatten)]
+    pub data: DataArgs,
+    /// Imitation checkpoint whose encoder is frozen into the DDQN; a random encoder if absent.
+    #[arg(long, env = "PMP_IMITATION")]
+    pub imitation: Option<PathBuf>,
+    /// Predictor checkpoint for the future channels; constant velocity when absent.
+    #[arg(long, env = "PMP_PREDICTOR")]
+    pub predictor: Option<PathBuf>,
+    /// Actor threads.
+    #[arg(long, env = "PMP_ACTORS", default_value_t = 2)]
+    pub actors: usize,
+    /// Environment steps to collect (all actors).
+    #[arg(long, env = "PMP_ENV_STEPS", default_value_t = 60_000)]
+    pub env_steps: u64,
+    /// Checkpoint directory to write.
+    #[arg(long, env = "PMP_DDQN_OUT", default_value = "runs/default/ddqn")]
+    pub out: PathBuf,
+    /// Directory of the prediction cache.
+    #[arg(long, env = "PMP_CACHE", default_value = "runs/default/cache")]
+    pub cache: PathBuf,
+    /// Random seed.
+    #[arg(long, env = "PMP_SEED", default_value_t = 1)]
+    pub seed: u64,
+}
+
+fn bar(len: u64, what: &str) -> ProgressBar {
+    let pb = ProgressBar::new(len);
+    pb.set_style(
+        ProgressStyle::with_template(&format!(
+            "{what:>10} [{{bar:30}}] {{pos}}/{{len}} {{msg}} (ETA {{eta}})"
+        ))
+        .unwrap_or_else(|_| ProgressStyle::default_bar()),
+    );
+    pb
+}
+
+/// Trains the MNN predictor and writes its checkpoint and report.
+pub fn train_predictor(args: &PredictorArgs) -> anyhow::Result<PathBuf> {
+    let ds = args.data.load()?;
+    let mut cfg = MnnConfig { seed: args.seed, ..MnnConfig::default() };
+    if let Some(e) = args.epochs {
+        cfg.epochs = e;
+    }
+    let pb = bar(cfg.epochs as u64, "predictor");
+    let (model, report) = mnn::train(&cfg, std::slice::from_ref(&ds), &mut |p| {
+        pb.set_position(p.epoch as u64);
+        pb.set_message(format!("batch {}/{} loss {:.4}", p.batch, p.batches, p.loss));
+    })?;
+    pb.finish_and_clear();
+    let path = model.save(&args.out, &report)?;
+    match &report.validation {
+        Some(v) => println!("{v}"),
+        None => println!("(no held-out vehicles to validate on)"),
+    }
+    println!("predictor checkpoint: {}  (report: {})", path.display(), path.join("report.json").display());
+    Ok(path)
+}
+
+/// `pmp eval predictor`: MNN against constant velocity at 1, 2 and 3 s.
+pub fn eval_predictor(args: &EvalPredictorArgs) -> anyhow::Result<()> {
+    let model = MnnModel::load(&args.model)?;
+    let ds = args.data.load()?;
+    let report = mnn::evaluate(&model, &ds, None)?;
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&report)?);
+    } else {
+        println!("{report}");
+    }
+    Ok(())
+}
+
+/// The predictor of a run: the MNN checkpoint if given, else constant velocity.
+fn predictor(path: Option<&Path>) -> anyhow::Result<Box<dyn Predictor>> {
+    Ok(match path {
+        Some(p) => Box::new(
+            MnnModel::load(p).with_context(|| format!("loading predictor {}", p.display()))?.predictor()?,
+        ),
+        None => Box::new(ConstantVelocity::default()),
+    })
+}
+
+/// A scenario with cached predictions.
+fn scenario(ds: Dataset, predictor_path: Option<&Path>, cache: &Path) -> anyhow::Result<Scenario> {
+    let p = predictor(predictor_path)?;
+    std::fs::create_dir_all(cache).with_context(|| format!("creating {}", cache.display()))?;
+    let t = std::time::Instant::now();
+    let preds = PredictionCache::load_or_build(cache, &ds, p.as_ref())?;
+    eprintln!("predictions ({}) for {} rows ready in {:.1} s", p.id(), preds.len(), t.elapsed().as_secs_f64());
+    Ok(Scenario::new(ds, preds, &LabelConfig::default(), &ActionConfig::default())?)
+}
+
+/// Trains the imitation network.
+pub fn train_imitation(args: &ImitationArgs) -> anyhow::Result<PathBuf> {
+    let grid: GridMode = args.grid.parse()?;
+    let labels: LabelSource = args.labels.parse()?;
+    let sc = scenario(args.data.load()?, args.predictor.as_deref(), &args.cache)?;
+    let mut cfg = ImitationConfig { seed: args.seed, ..ImitationConfig::default() };
+    cfg.grid_mode = grid;
+    cfg.label_source = labels;
+    if let Some(e) = args.epochs {
+        cfg.epochs = e;
+    }
+    let (train, val) = imitation::prepare(&cfg, &[&sc])?;
+    eprintln!("imitation samples: {} training, {} held-out", train.len(), val.len());
+    let pb = bar(cfg.epochs as u64, "imitation");
+    let (model, report) = imitation::train(&cfg, &train, &val, &mut |p| {
+        if let imitation::TrainProgress::Batch { epoch, batch, batches, loss, .. } = p {
+            pb.set_position(*epoch as u64);
+            pb.set_message(format!("batch {batch}/{batches} loss {loss:.4}"));
+        }
+    })?;
+    pb.finish_and_clear();
+    let path = model.save(&args.out, &report)?;
+    println!("{}", imitation::confusion_table(&report));
+    println!("imitation checkpoint: {}  (report: {})", path.display(), path.join("report.json").display());
+    Ok(path)
+}
+
+/// `pmp local`: the single-process DDQN trainer (actors, replay and learner on threads).
+pub fn run_local(args: &LocalArgs) -> anyhow::Result<PathBuf> {
+    let sc = Arc::new(scenario(args.data.load()?, args.predictor.as_deref(), &args.cache)?);
+    let sc_data = sc.ds.clone();
+    let mut cfg = LocalConfig { actors: args.actors, max_env_steps: Some(args.env_steps), ..LocalConfig::default() };
+    cfg.ddqn.seed = args.seed;
+    let encoder = match &args.imitation {
+        Some(p) => EncoderSource::Checkpoint(p.clone()),
+        None => EncoderSource::Random { seed: args.seed },
+    };
+    let pb = bar(args.env_steps, "ddqn");
+    let report = local::run(&cfg, sc, encoder, &mut |p| {
+        pb.set_position(p.env_steps);
+        pb.set_message(format!("{} updates", p.updates));
+    })?;
+    pb.finish_and_clear();
+    let data = vec![pmp_learner::checkpoint::DataFingerprint::of(&sc_data)];
+    let path = report.ddqn.save(&args.out, data, serde_json::to_value(&report.stats)?)?;
+    print_local_stats(&report.stats);
+    println!("ddqn checkpoint: {}", path.display());
+    Ok(path)
+}
+
+/// Prints a trainer run's throughput, loss and return by window, exploration and policy lag.
+pub fn print_local_stats(s: &local::LocalStats) {
+    println!(
+        "collected {} env steps ({:.0}/s), {} transitions kept ({} cruise dropped), {} updates ({:.0}/s), {} episodes, in {:.1} s",
+        s.env_steps, s.steps_per_s, s.transitions, s.cruise_dropped, s.updates, s.updates_per_s, s.episodes, s.elapsed_s
+    );
+    println!("policy lag: mean {:.1} updates, max {}; replay {} items", s.policy_lag.mean, s.policy_lag.max, s.replay_size);
+    println!("{:>12} {:>12} {:>10}", "update", "mean loss", "mean Q");
+    for w in &s.loss_windows {
+        println!("{:>12} {:>12.4} {:>10.3}", w.end_update, w.mean_loss, w.mean_q);
+    }
+    println!("{:>12} {:>10} {:>12}", "env steps", "episodes", "mean return");
+    for w in &s.return_windows {
+        println!("{:>12} {:>10} {:>12.2}", w.end_env_steps, w.episodes, w.mean_return);
+    }
+}
