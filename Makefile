@@ -35,11 +35,13 @@ build: $(VENV_STAMP)
 	$(CARGO) build --workspace --bins
 
 release: $(VENV_STAMP)
-	$(CARGO) build --release --bin pmp
+	$(CARGO) build --release --bins
 
-# The main job on the embedded default data.
+# The main job on the embedded default data: data, labels and baselines (demo), then the
+# learning pipeline (MNN predictor -> imitation network -> DDQN -> evaluation).
 run: release
 	./target/release/pmp demo --out $(RUN_DIR)
+	./target/release/pmp pipeline --out $(RUN_DIR)
 
 # The whole test suite.
 test: $(VENV_STAMP)

@@ -84,13 +84,26 @@ where
     P: crate::policy::Policy,
     F: Fn() -> P + Sync,
 {
+    evaluate_policy_on(scenario, cfg, &scenario.episodes(), make_policy)
+}
+
+/// [`evaluate_policy`] on the given episodes (track indices) only.
+pub fn evaluate_policy_on<P, F>(
+    scenario: &std::sync::Arc<crate::env::Scenario>,
+    cfg: &crate::env::EnvConfig,
+    episodes: &[u32],
+    make_policy: F,
+) -> crate::Result<crate::metrics::MetricsAccumulator>
+where
+    P: crate::policy::Policy,
+    F: Fn() -> P + Sync,
+{
     use rayon::prelude::*;
 
     use crate::env::Env;
     use crate::grid::ContextGrid;
     use crate::metrics::MetricsAccumulator;
 
-    let episodes = scenario.episodes();
     let per_episode: Vec<crate::Result<MetricsAccumulator>> = episodes
         .par_iter()
         .map_init(

@@ -959,7 +959,7 @@ mod tests {
         assert!(seen > 0);
 
         let all = sc.episodes();
-        let eps: Vec<u32> = all.iter().copied().step_by((all.len() / 100).max(1)).take(100).collect();
+        let eps: Vec<u32> = all.iter().copied().step_by((all.len() / 200).max(1)).take(200).collect();
         let mut net = report.ddqn.inference_network().unwrap();
         let trained = episode_returns(&sc, &cfg.env, &eps, Some(300), EvalPolicy::Greedy(&mut net)).unwrap();
         {

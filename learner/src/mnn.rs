@@ -90,20 +90,20 @@ pub struct MnnConfig {
     /// instead of purely random weights. Default true.
     pub cv_init: bool,
     /// Observed increments fed before the rollout, over which the memories warm up
-    /// (`history + 1` recorded positions). Default 10.
+    /// (`history + 1` recorded positions). Default 20.
     pub history: usize,
-    /// Passes over the training samples. Default 12.
+    /// Passes over the training samples. Default 40.
     pub epochs: usize,
-    /// Adam learning rate at the start. Default 0.003.
+    /// Adam learning rate at the start. Default 0.01.
     pub learning_rate: f64,
     /// Learning rate at the end, as a fraction of `learning_rate`: the rate follows a cosine
     /// from `learning_rate` down to `learning_rate · final_lr_fraction` over the batches of
     /// all epochs. Default 0.1.
     pub final_lr_fraction: f64,
-    /// Samples per gradient step. Default 256.
+    /// Samples per gradient step. Default 512.
     pub batch_size: usize,
     /// Most training start points (vehicle, frame), drawn uniformly from all candidates; 0
-    /// means all. Default 20000.
+    /// means all. Default 100000.
     pub max_samples: usize,
     /// Most validation start points for the per-epoch validation loss; 0 means all. The
     /// final report always evaluates every validation row. Default 5000.
@@ -114,9 +114,11 @@ pub struct MnnConfig {
     /// Seed of the vehicle split, the sample draw, the shuffles and the initial weights.
     /// Default 7.
     pub seed: u64,
-    /// Rollout frames in the loss (`1..=30`); the model always predicts all 30. Default 30.
+    /// Rollout frames in the loss (`1..=30`); the model always predicts all 30. Default 20:
+    /// on the US-101 excerpt a 2 s loss gives lower held-out errors at 1, 2 *and* 3 s than
+    /// the full 3 s (whose long-horizon errors dominate the loss), at less cost.
     pub loss_horizon: usize,
-    /// Largest global gradient norm (clipped above it); 0 disables clipping. Default 10.
+    /// Largest global gradient norm (clipped above it); 0 disables clipping. Default 1.
     pub grad_clip: f64,
 }
 
@@ -126,17 +128,17 @@ impl Default for MnnConfig {
             hidden: 32,
             hidden_layers: 1,
             cv_init: true,
-            history: 10,
-            epochs: 12,
-            learning_rate: 0.003,
+            history: 20,
+            epochs: 40,
+            learning_rate: 0.01,
             final_lr_fraction: 0.1,
-            batch_size: 256,
-            max_samples: 20_000,
+            batch_size: 512,
+            max_samples: 100_000,
             max_val_samples: 5_000,
             val_fraction: 0.2,
             seed: 7,
-            loss_horizon: HORIZON,
-            grad_clip: 10.0,
+            loss_horizon: 20,
+            grad_clip: 1.0,
         }
     }
 }
@@ -1152,15 +1154,7 @@ mod tests {
     /// The configuration of the tests' training run: small enough for about 20 s in the debug
     /// profile (libtorch does the math), enough to beat constant velocity clearly.
     fn test_config() -> MnnConfig {
-        MnnConfig {
-            history: 20,
-            epochs: 20,
-            learning_rate: 0.01,
-            batch_size: 512,
-            max_samples: 40_000,
-            loss_horizon: 20,
-            ..MnnConfig::default()
-        }
+        MnnConfig { epochs: 20, max_samples: 40_000, ..MnnConfig::default() }
     }
 
     /// One training run on the real excerpt, shared by the tests that need a trained model.

@@ -39,6 +39,13 @@ enum Command {
         #[arg(trailing_var_arg = true, allow_hyphen_values = true)]
         args: Vec<std::ffi::OsString>,
     },
+    /// Predictor → imitation → DDQN → evaluation on one window (see `pmp pipeline --help`).
+    #[command(disable_help_flag = true)]
+    Pipeline {
+        /// Arguments passed on to the pipeline.
+        #[arg(trailing_var_arg = true, allow_hyphen_values = true)]
+        args: Vec<std::ffi::OsString>,
+    },
     /// Single-process DDQN training: actor, replay and learner threads joined by in-memory
     /// channels (see `pmp local --help`).
     #[command(disable_help_flag = true)]
@@ -59,7 +66,11 @@ pub fn main() -> ExitCode {
     tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).init();
     let result = match cli.command {
         Command::Data(cmd) => data::run(cmd),
-        Command::Doctor | Command::Train { .. } | Command::Eval { .. } | Command::Local { .. } => {
+        Command::Doctor
+        | Command::Train { .. }
+        | Command::Eval { .. }
+        | Command::Local { .. }
+        | Command::Pipeline { .. } => {
             torch_command()
         }
         Command::Demo(args) => demo::run(args),

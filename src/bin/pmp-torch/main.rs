@@ -4,6 +4,7 @@
 //! registration) would otherwise tax every data command and the replay server; it hands these
 //! subcommands to this sibling executable with the same arguments.
 
+mod pipeline;
 mod train;
 
 use std::process::ExitCode;
@@ -34,6 +35,8 @@ enum Command {
     /// Single-process DDQN training: actor, replay and learner threads joined by in-memory
     /// channels.
     Local(train::LocalArgs),
+    /// Predictor → imitation → DDQN → evaluation on one window (what `make run` trains).
+    Pipeline(pipeline::PipelineArgs),
 }
 
 #[derive(Debug, Subcommand)]
@@ -53,6 +56,7 @@ fn main() -> ExitCode {
         Command::Train(train::TrainCommand::Imitation(a)) => train::train_imitation(&a).map(drop),
         Command::Eval(EvalCommand::Predictor(a)) => train::eval_predictor(&a),
         Command::Local(a) => train::run_local(&a).map(drop),
+        Command::Pipeline(a) => pipeline::run(&a),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -57,7 +57,7 @@ pub enum TrainCommand {
 }
 
 /// Arguments of `pmp train predictor`.
-#[derive(Debug, Args)]
+#[derive(Debug, Args, Clone)]
 pub struct PredictorArgs {
     #[command(flatten)]
     pub data: DataArgs,
@@ -198,7 +198,7 @@ fn predictor(path: Option<&Path>) -> anyhow::Result<Box<dyn Predictor>> {
 }
 
 /// A scenario with cached predictions.
-fn scenario(ds: Dataset, predictor_path: Option<&Path>, cache: &Path) -> anyhow::Result<Scenario> {
+pub fn scenario(ds: Dataset, predictor_path: Option<&Path>, cache: &Path) -> anyhow::Result<Scenario> {
     let p = predictor(predictor_path)?;
     std::fs::create_dir_all(cache).with_context(|| format!("creating {}", cache.display()))?;
     let t = std::time::Instant::now();

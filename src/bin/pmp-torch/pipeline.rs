@@ -1,0 +1,162 @@
+//! `pmp pipeline`: the whole learning job in one process on one window: MNN predictor →
+//! prediction cache → imitation network → DDQN (single-process trainer), then every policy
+//! evaluated with the paper's metrics. `make run` runs it on the embedded default.
+
+use std::path::PathBuf;
+use std::sync::{Arc, Mutex};
+
+use clap::Args;
+use pmp_common::action::Action;
+use pmp_common::env::{Env, EnvConfig};
+use pmp_common::evaluate::evaluate_policy_on;
+use pmp_common::grid::ContextGrid;
+use pmp_common::metrics::{Metrics, table};
+use pmp_common::policy::{Policy, Reactive, RuleBased};
+use pmp_learner::ddqn::Ddqn;
+use pmp_learner::imitation::ImitationModel;
+
+use crate::train::{self, DataArgs};
+
+/// Arguments of `pmp pipeline`.
+#[derive(Debug, Args)]
+pub struct PipelineArgs {
+    #[command(flatten)]
+    pub data: DataArgs,
+    /// Output directory: checkpoints, cache and reports.
+    #[arg(long, env = "PMP_OUT", default_value = "runs/default")]
+    pub out: PathBuf,
+    /// Predictor training epochs.
+    #[arg(long, env = "PMP_PREDICTOR_EPOCHS", default_value_t = 3)]
+    pub predictor_epochs: usize,
+    /// Imitation training epochs.
+    #[arg(long, env = "PMP_IMITATION_EPOCHS", default_value_t = 3)]
+    pub imitation_epochs: usize,
+    /// DDQN environment steps.
+    #[arg(long, env = "PMP_ENV_STEPS", default_value_t = 40_000)]
+    pub env_steps: u64,
+    /// Episodes the learned policies are evaluated on (every k-th episode of the window).
+    #[arg(long, env = "PMP_EVAL_EPISODES", default_value_t = 40)]
+    pub eval_episodes: usize,
+    /// Random seed.
+    #[arg(long, env = "PMP_SEED", default_value_t = 1)]
+    pub seed: u64,
+}
+
+/// Greedy DDQN actions on rebuilt observations (one network shared by the evaluation
+/// workers).
+struct DdqnPolicy {
+    net: Arc<Mutex<Ddqn>>,
+    grid: ContextGrid,
+}
+
+impl Policy for DdqnPolicy {
+    fn name(&self) -> &str {
+        "ddqn"
+    }
+
+    fn act(&mut self, env: &Env) -> Action {
+        env.observe(&mut self.grid);
+        match self.net.lock() {
+            Ok(mut net) => net.act_greedy_grids(std::iter::once(&self.grid)).first().copied().unwrap_or(Action::CRUISE),
+            Err(_) => Action::CRUISE,
+        }
+    }
+}
+
+/// Imitation actions on rebuilt observations (one network shared by the evaluation workers).
+struct SharedImitation {
+    net: Arc<Mutex<ImitationModel>>,
+    grid: ContextGrid,
+}
+
+impl Policy for SharedImitation {
+    fn name(&self) -> &str {
+        "imitation"
+    }
+
+    fn act(&mut self, env: &Env) -> Action {
+        env.observe(&mut self.grid);
+        match self.net.lock() {
+            Ok(net) => net.act(&self.grid),
+            Err(_) => Action::CRUISE,
+        }
+    }
+}
+
+/// Runs the pipeline.
+pub fn run(args: &PipelineArgs) -> anyhow::Result<()> {
+    let t0 = std::time::Instant::now();
+    let cache = args.out.join("cache");
+    println!("== 1/4 predictor (Memory Neuron Network)");
+    let predictor = train::train_predictor(&train::PredictorArgs {
+        data: args.data.clone(),
+        out: args.out.join("predictor"),
+        epochs: Some(args.predictor_epochs),
+        seed: args.seed,
+    })?;
+    println!("\n== 2/4 imitation network (PMP grids, rule-based labels)");
+    let imitation = train::train_imitation(&train::ImitationArgs {
+        data: args.data.clone(),
+        predictor: Some(predictor.clone()),
+        grid: "pmp".into(),
+        labels: "rule".into(),
+        out: args.out.join("imitation"),
+        epochs: Some(args.imitation_epochs),
+        seed: args.seed,
+        cache: cache.clone(),
+    })?;
+    println!("\n== 3/4 double DQN (single-process trainer, frozen imitation encoder)");
+    let ddqn_dir = train::run_local(&train::LocalArgs {
+        data: args.data.clone(),
+        imitation: Some(imitation.clone()),
+        predictor: Some(predictor.clone()),
+        actors: 2,
+        env_steps: args.env_steps,
+        out: args.out.join("ddqn"),
+        cache: cache.clone(),
+        seed: args.seed,
+    })?;
+
+    println!("\n== 4/4 evaluation");
+    let sc = Arc::new(train::scenario(args.data.load()?, Some(&predictor), &cache)?);
+    let cfg = EnvConfig::default();
+    let all = sc.episodes();
+    let step = (all.len() / args.eval_episodes.max(1)).max(1);
+    let episodes: Vec<u32> = all.iter().copied().step_by(step).collect();
+    let imitation_model = Arc::new(Mutex::new(ImitationModel::load(&imitation)?));
+    let ddqn = Arc::new(Mutex::new(Ddqn::load(&ddqn_dir)?));
+    let mut rows: Vec<(String, Metrics)> = Vec::new();
+    rows.push(("Rule based".into(), evaluate_policy_on(&sc, &cfg, &episodes, || RuleBased)?.finish()));
+    rows.push(("Reactive planner".into(), evaluate_policy_on(&sc, &cfg, &episodes, Reactive::default)?.finish()));
+    rows.push((
+        "Imitation".into(),
+        evaluate_policy_on(&sc, &cfg, &episodes, || SharedImitation {
+            net: Arc::clone(&imitation_model),
+            grid: ContextGrid::new(),
+        })?
+            .finish(),
+    ));
+    rows.push((
+        "PMP-DRL (DDQN)".into(),
+        evaluate_policy_on(&sc, &cfg, &episodes, || DdqnPolicy { net: Arc::clone(&ddqn), grid: ContextGrid::new() })?
+            .finish(),
+    ));
+    println!(
+        "{} of {} episodes of {} (the window the models were trained on: the embedded default has one)",
+        episodes.len(),
+        all.len(),
+        sc.ds.name
+    );
+    print!("{}", table(&rows));
+    let report = args.out.join("pipeline.json");
+    let json = serde_json::json!({
+        "window": sc.ds.name,
+        "episodes": episodes.len(),
+        "checkpoints": { "predictor": predictor, "imitation": imitation, "ddqn": ddqn_dir },
+        "policies": rows.iter().map(|(n, m)| serde_json::json!({ "policy": n, "metrics": m })).collect::<Vec<_>>(),
+    });
+    std::fs::write(&report, serde_json::to_string_pretty(&json)?)?;
+    println!("\ncheckpoints: {}, {}, {}", predictor.display(), imitation.display(), ddqn_dir.display());
+    println!("report: {}   (pipeline {:.0} s)", report.display(), t0.elapsed().as_secs_f64());
+    Ok(())
+}
