@@ -34,7 +34,29 @@
 //!
 //! Weights are initialised from the configuration's seed with this module's own generator
 //! (not libtorch's global one), so a training run is reproducible and independent of other
-//! threads using libtorch.
+//! threads using libtorch. By default ([`MnnConfig::cv_init`]) two hidden neurons start as
+//! near-linear copies of the input memories and the output reads them, so the untrained
+//! network is a smoothed constant-velocity predictor; the network stays a plain MNN, only its
+//! starting point is chosen.
+//!
+//! Choices, tuned on held-out vehicles of the US-101 excerpt: 20 frames of history (2 s; 10
+//! was slightly worse), a 2 s loss horizon (a 3 s loss lets the large late errors dominate and
+//! was worse at every horizon), Adam with a cosine learning-rate decay from 0.01 to 1e-4 and
+//! gradient-norm clipping at 1 (the rollout feeds its outputs back, so a large step can
+//! destabilise it for a while), batches of 512. More neurons (64) or a second hidden layer
+//! did not help. What does help is more gradient steps.
+//!
+//! # Results
+//!
+//! RMSE in metres on the 58 held-out vehicles (seed 7) of `us101-0750-0805-subset.csv.gz`,
+//! against [`ConstantVelocity::default`] on the same rows:
+//!
+//! | training                               | 1 s   | 2 s   | 3 s   |
+//! |----------------------------------------|-------|-------|-------|
+//! | constant velocity (5 frames)           | 0.841 | 2.044 | 3.637 |
+//! | MNN, default config (40 epochs × 100k) | 0.694 | 1.753 | 3.174 |
+//! | MNN, 80 epochs × 100k                  | 0.673 | 1.701 | 3.091 |
+//! | MNN, the unit test (20 epochs × 40k)   | 0.744 | 1.844 | 3.329 |
 //!
 //! # History at a track start
 //!
@@ -98,7 +120,7 @@ pub struct MnnConfig {
     pub learning_rate: f64,
     /// Learning rate at the end, as a fraction of `learning_rate`: the rate follows a cosine
     /// from `learning_rate` down to `learning_rate · final_lr_fraction` over the batches of
-    /// all epochs. Default 0.1.
+    /// all epochs. Default 0.01.
     pub final_lr_fraction: f64,
     /// Samples per gradient step. Default 512.
     pub batch_size: usize,
@@ -131,7 +153,7 @@ impl Default for MnnConfig {
             history: 20,
             epochs: 40,
             learning_rate: 0.01,
-            final_lr_fraction: 0.1,
+            final_lr_fraction: 0.01,
             batch_size: 512,
             max_samples: 100_000,
             max_val_samples: 5_000,
@@ -347,7 +369,11 @@ fn initial_values(cfg: &MnnConfig, rng: &mut StdRng) -> Vec<(String, Vec<i64>, V
             let mut v: Vec<f32> = if name == "input.alpha_logit" {
                 vec![logit(0.8); n]
             } else if name.ends_with("alpha_logit") {
-                (0..n).map(|i| logit(if n == 1 { 0.8 } else { 0.5 + 0.45 * i as f64 / (n - 1) as f64 })).collect()
+                (0..n)
+                    .map(|i| {
+                        logit(if n == 1 { 0.8 } else { 0.5 + 0.45 * i as f64 / (n - 1) as f64 })
+                    })
+                    .collect()
             } else if name.ends_with(".w") || name.ends_with(".v") {
                 let bound = 1.0 / ((2 * shape[0]) as f64).sqrt();
                 (0..n).map(|_| rng.random_range(-bound..bound) as f32).collect()
@@ -355,13 +381,22 @@ fn initial_values(cfg: &MnnConfig, rng: &mut StdRng) -> Vec<(String, Vec<i64>, V
                 vec![0.0; n]
             };
             let rows = shape[0] as usize;
-            if copies > 0 && name.starts_with("hidden") && (name.ends_with(".w") || name.ends_with(".v")) {
+            if copies > 0
+                && name.starts_with("hidden")
+                && (name.ends_with(".w") || name.ends_with(".v"))
+            {
                 let first_layer = name.starts_with("hidden0.");
                 for a in 0..copies {
                     for i in 0..rows {
                         // Layer 0 copies the input memory (`v`); deeper layers pass the copy on (`w`).
                         let on = i == a && (first_layer == name.ends_with(".v"));
-                        v[i * h + a] = if !on { 0.0 } else if first_layer { COPY_SLOPE } else { 1.0 };
+                        v[i * h + a] = if !on {
+                            0.0
+                        } else if first_layer {
+                            COPY_SLOPE
+                        } else {
+                            1.0
+                        };
                     }
                 }
             }
@@ -383,7 +418,11 @@ fn initial_values(cfg: &MnnConfig, rng: &mut StdRng) -> Vec<(String, Vec<i64>, V
 
 impl Net {
     /// Builds the network from a lookup of its parameters by name.
-    fn from_params(cfg: &MnnConfig, norm: &Normalisation, mut get: impl FnMut(&str) -> Tensor) -> Net {
+    fn from_params(
+        cfg: &MnnConfig,
+        norm: &Normalisation,
+        mut get: impl FnMut(&str) -> Tensor,
+    ) -> Net {
         let mut layer = |p: &str| Layer {
             w: get(&format!("{p}.w")),
             v: get(&format!("{p}.v")),
@@ -412,7 +451,8 @@ impl Net {
         let a_out = self.out.alpha_logit.sigmoid();
         // Per memory: (value of its neuron at t − 1, memory at t − 1).
         let mut mem_in: Option<(Tensor, Tensor)> = None;
-        let mut mem_hidden: Vec<Option<(Tensor, Tensor)>> = self.hidden.iter().map(|_| None).collect();
+        let mut mem_hidden: Vec<Option<(Tensor, Tensor)>> =
+            self.hidden.iter().map(|_| None).collect();
         let mut mem_out: Option<(Tensor, Tensor)> = None;
         let inputs = hist.unbind(1);
         let Some(first) = inputs.first().map(Tensor::shallow_clone).filter(|_| steps > 0) else {
@@ -429,7 +469,12 @@ impl Net {
                 below = h;
             }
             let my = memory(&mut mem_out, &a_out, &first);
-            let y = self.out.b.addmm(&below, &self.out.w).addmm(&below_m, &self.out.v).addcmul(&self.out_beta, &my);
+            let y = self
+                .out
+                .b
+                .addmm(&below, &self.out.w)
+                .addmm(&below_m, &self.out.v)
+                .addcmul(&self.out_beta, &my);
             mem_out = Some((y.shallow_clone(), my));
             if t + 1 >= n_hist {
                 outs.push(y.shallow_clone());
@@ -460,7 +505,12 @@ fn memory(slot: &mut Option<(Tensor, Tensor)>, alpha: &Tensor, start: &Tensor) -
 }
 
 /// [`memory`], then records `value` as the neuron's value at `t`.
-fn advance(slot: &mut Option<(Tensor, Tensor)>, value: &Tensor, alpha: &Tensor, start: &Tensor) -> Tensor {
+fn advance(
+    slot: &mut Option<(Tensor, Tensor)>,
+    value: &Tensor,
+    alpha: &Tensor,
+    start: &Tensor,
+) -> Tensor {
     let m = memory(slot, alpha, start);
     *slot = Some((value.shallow_clone(), m.shallow_clone()));
     m
@@ -514,7 +564,9 @@ impl MnnModel {
             vars.insert(name, var);
         }
         let net = Net::from_params(cfg, &norm, |n| {
-            vars.get(n).map(Tensor::shallow_clone).unwrap_or_else(|| Tensor::zeros([0], (Kind::Float, Device::Cpu)))
+            vars.get(n)
+                .map(Tensor::shallow_clone)
+                .unwrap_or_else(|| Tensor::zeros([0], (Kind::Float, Device::Cpu)))
         });
         Ok(MnnModel { vs, net, cfg: cfg.clone(), norm, data: Vec::new(), step: 0 })
     }
@@ -586,8 +638,9 @@ impl MnnModel {
     /// [`ModelKind::Predictor`]; configuration and normalisation in the manifest's config,
     /// the report's final validation in its metrics) and `report` as [`REPORT_FILE`] inside it.
     pub fn save(&self, dir: &Path, report: &TrainReport) -> Result<PathBuf> {
-        let config = serde_json::to_value(StoredConfig { mnn: self.cfg.clone(), normalisation: self.norm })
-            .map_err(|e| Error::checkpoint(dir, format!("config: {e}")))?;
+        let config =
+            serde_json::to_value(StoredConfig { mnn: self.cfg.clone(), normalisation: self.norm })
+                .map_err(|e| Error::checkpoint(dir, format!("config: {e}")))?;
         let mut manifest = Manifest::new(ModelKind::Predictor, self.step, config);
         manifest.data = self.data.clone();
         manifest.metrics = serde_json::to_value(&report.validation)
@@ -634,12 +687,22 @@ fn predict_with(net: &Net, cfg: &MnnConfig, hist: &[f32], n: usize) -> Result<Ve
 
 /// The MNN as a [`Predictor`]: a copy of a model's weights as plain `f32` values (so it is
 /// `Send + Sync` without a lock; see the module documentation).
-#[derive(Debug, Clone)]
+#[derive(Clone)]
 pub struct MnnPredictor {
     id: String,
     cfg: MnnConfig,
     norm: Normalisation,
     params: Vec<(String, Vec<i64>, Vec<f32>)>,
+}
+
+impl std::fmt::Debug for MnnPredictor {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("MnnPredictor")
+            .field("id", &self.id)
+            .field("norm", &self.norm)
+            .field("params", &self.params.len())
+            .finish_non_exhaustive()
+    }
 }
 
 impl MnnPredictor {
@@ -650,11 +713,17 @@ impl MnnPredictor {
         }
         for (name, _) in param_shapes(&self.cfg) {
             if !tensors.contains_key(name.as_str()) {
-                return Err(Error::invalid("mnn predictor", format!("parameter `{name}` is missing")));
+                return Err(Error::invalid(
+                    "mnn predictor",
+                    format!("parameter `{name}` is missing"),
+                ));
             }
         }
         Ok(Net::from_params(&self.cfg, &self.norm, |n| {
-            tensors.get(n).map(Tensor::shallow_clone).unwrap_or_else(|| Tensor::zeros([0], (Kind::Float, Device::Cpu)))
+            tensors
+                .get(n)
+                .map(Tensor::shallow_clone)
+                .unwrap_or_else(|| Tensor::zeros([0], (Kind::Float, Device::Cpu)))
         }))
     }
 
@@ -724,7 +793,7 @@ impl StableHasher {
 /// vehicle is in both. Deterministic: the choice depends only on `seed` and the vehicle ids.
 pub fn split_by_vehicle(ds: &Dataset, val_fraction: f64, seed: u64) -> (Vec<u32>, Vec<u32>) {
     let n = ds.tracks.len();
-    let n_val = if n < 2 || !(val_fraction > 0.0) {
+    let n_val = if n < 2 || val_fraction.is_nan() || val_fraction <= 0.0 {
         0
     } else {
         ((val_fraction.min(1.0) * n as f64).round() as usize).clamp(1, n - 1)
@@ -914,7 +983,9 @@ pub fn evaluate_predictor(
     let (ms, counts) = error_sums(ds, &rows, mnn)?;
     let (cs, _) = error_sums(ds, &rows, &cv)?;
     let rmse = |s: [f64; 3]| {
-        std::array::from_fn(|h| if counts[h] == 0 { f64::NAN } else { (s[h] / counts[h] as f64).sqrt() })
+        std::array::from_fn(|h| {
+            if counts[h] == 0 { f64::NAN } else { (s[h] / counts[h] as f64).sqrt() }
+        })
     };
     Ok(EvalReport {
         datasets: vec![ds.name.clone()],
@@ -991,14 +1062,13 @@ fn samples(
     let k = cfg.history;
     let mut hist = vec![0.0f32; n * k * 2];
     let mut target = vec![0.0f32; n * len * 2];
-    hist.par_chunks_mut(k * 2)
-        .zip(target.par_chunks_mut(len * 2))
-        .zip(&candidates)
-        .for_each(|((h, t), &(d, r))| {
+    hist.par_chunks_mut(k * 2).zip(target.par_chunks_mut(len * 2)).zip(&candidates).for_each(
+        |((h, t), &(d, r))| {
             let ds = sets[d as usize].0;
             fill_history(ds, r as usize, k, norm, h);
             fill_target(ds, r as usize, len, t);
-        });
+        },
+    );
     Ok(Samples { hist, target, n })
 }
 
@@ -1014,13 +1084,23 @@ impl Samples {
 
 /// Displacement RMSE of `net` on `(hist, target)`, `[]` tensor (with autograd if enabled).
 fn rmse_loss(net: &Net, hist: &Tensor, target: &Tensor, len: usize) -> Tensor {
-    (net.offsets(hist, len) - target).square().sum_dim_intlist([2i64].as_slice(), false, Kind::Float).mean(Kind::Float).sqrt()
+    (net.offsets(hist, len) - target)
+        .square()
+        .sum_dim_intlist([2i64].as_slice(), false, Kind::Float)
+        .mean(Kind::Float)
+        .sqrt()
 }
 
 /// Trains an MNN on the training vehicles of `datasets` (each split by
 /// [`split_by_vehicle`] with the configuration's fraction and seed) and evaluates it on their
-/// validation vehicles. `progress` is called after every batch. Runs on the calling thread
-/// (libtorch may use its intra-op threads); never call it from an async runtime.
+/// validation vehicles. `progress` is called after every batch. Runs on the calling thread;
+/// never call it from an async runtime.
+///
+/// The tensors are small (a batch × 32 neurons per step), so the run is bound by libtorch's
+/// per-operation overhead, and intra-op threads only add synchronisation: on a busy 2-core
+/// machine a run with libtorch's default threads took 14 times as long as with one
+/// (208 s against 15 s). This function leaves the setting alone (it is process-wide); a
+/// caller that trains the MNN may call `tch::set_num_threads(1)` first.
 pub fn train(
     cfg: &MnnConfig,
     datasets: &[Dataset],
@@ -1066,7 +1146,10 @@ pub fn train(
         for (b, idx) in order.chunks(cfg.batch_size).enumerate() {
             let done = ((epoch - 1) * batches + b) as f64 / (cfg.epochs * batches).max(1) as f64;
             let cosine = 0.5 * (1.0 + (std::f64::consts::PI * done).cos());
-            opt.set_lr(cfg.learning_rate * (cfg.final_lr_fraction + (1.0 - cfg.final_lr_fraction) * cosine));
+            opt.set_lr(
+                cfg.learning_rate
+                    * (cfg.final_lr_fraction + (1.0 - cfg.final_lr_fraction) * cosine),
+            );
             let idx_t = Tensor::from_slice(idx);
             let hist = train_hist.index_select(0, &idx_t);
             let target = train_target.index_select(0, &idx_t);
@@ -1080,7 +1163,10 @@ pub fn train(
             if !l.is_finite() {
                 return Err(Error::invalid(
                     "mnn training",
-                    format!("loss became {l} in epoch {epoch}, batch {}; lower the learning rate", b + 1),
+                    format!(
+                        "loss became {l} in epoch {epoch}, batch {}; lower the learning rate",
+                        b + 1
+                    ),
                 ));
             }
             sq += l * l * idx.len() as f64;
@@ -1260,7 +1346,10 @@ mod tests {
         for (i, chunk) in out.chunks_exact(HORIZON).enumerate() {
             for (k, o) in chunk.iter().enumerate() {
                 let tau = (k + 1) as f32;
-                assert!((o[0] - 0.1 * tau).abs() < 1e-4 && (o[1] - 1.5 * tau).abs() < 1e-4, "row {i} τ {tau}: {o:?}");
+                assert!(
+                    (o[0] - 0.1 * tau).abs() < 1e-4 && (o[1] - 1.5 * tau).abs() < 1e-4,
+                    "row {i} τ {tau}: {o:?}"
+                );
             }
         }
         // Bad arguments are errors of the trait's type.
@@ -1306,7 +1395,10 @@ mod tests {
         assert_eq!(v.vehicles, report.val_vehicles);
         assert!(v.counts.iter().all(|&c| c > 10_000), "{v:?}");
         // The baseline is the one of `ConstantVelocity::default()`, near its whole-file value.
-        assert!(v.cv_rmse_m.iter().zip([0.86, 2.04, 3.60]).all(|(c, w)| (c - w).abs() < 0.3), "{v:?}");
+        assert!(
+            v.cv_rmse_m.iter().zip([0.86, 2.04, 3.60]).all(|(c, w)| (c - w).abs() < 0.3),
+            "{v:?}"
+        );
         for h in 0..3 {
             assert!(
                 v.mnn_rmse_m[h] < v.cv_rmse_m[h],
@@ -1372,11 +1464,13 @@ mod tests {
         assert!(e.contains("holds a ddqn model, expected a predictor model"), "{e}");
         let mut m = checkpoint::load_manifest(&path).unwrap();
         m.config["mnn"]["hidden"] = serde_json::json!(16);
-        std::fs::write(path.join(checkpoint::MANIFEST_FILE), serde_json::to_vec(&m).unwrap()).unwrap();
+        std::fs::write(path.join(checkpoint::MANIFEST_FILE), serde_json::to_vec(&m).unwrap())
+            .unwrap();
         let e = MnnModel::load(&path).unwrap_err().to_string();
         assert!(e.contains("has shape") && e.contains("[32]") && e.contains("[16]"), "{e}");
         m.config = serde_json::json!({"mnn": {"hidden": "wide"}});
-        std::fs::write(path.join(checkpoint::MANIFEST_FILE), serde_json::to_vec(&m).unwrap()).unwrap();
+        std::fs::write(path.join(checkpoint::MANIFEST_FILE), serde_json::to_vec(&m).unwrap())
+            .unwrap();
         let e = MnnModel::load(&path).unwrap_err().to_string();
         assert!(e.contains("MNN configuration"), "{e}");
     }
@@ -1389,7 +1483,11 @@ mod tests {
         let started = Instant::now();
         let cache = PredictionCache::build(ds, &p).unwrap();
         let secs = started.elapsed().as_secs_f64();
-        eprintln!("cache of {} rows in {secs:.2} s: {:.0} predictions/s", ds.rows(), ds.rows() as f64 / secs);
+        eprintln!(
+            "cache of {} rows in {secs:.2} s: {:.0} predictions/s",
+            ds.rows(),
+            ds.rows() as f64 / secs
+        );
         assert_eq!(cache.model_id(), p.id());
         // The parallel batches of the cache agree with one serial call (centimetre rounding).
         let rows: Vec<u32> = (0..ds.rows() as u32).step_by(101).collect();
@@ -1398,7 +1496,11 @@ mod tests {
         for (&r, o) in rows.iter().zip(out.chunks_exact(HORIZON)) {
             for (k, &[dx, dy]) in o.iter().enumerate() {
                 let (cx, cy) = cache.offset(r as usize, k + 1);
-                assert!((cx - dx).abs() <= 0.0051 && (cy - dy).abs() <= 0.0051, "row {r} τ {}", k + 1);
+                assert!(
+                    (cx - dx).abs() <= 0.0051 && (cy - dy).abs() <= 0.0051,
+                    "row {r} τ {}",
+                    k + 1
+                );
             }
         }
         // `evaluate` on every track matches the cache's RMSE.
@@ -1407,7 +1509,11 @@ mod tests {
         for h in 0..3 {
             assert!((e.mnn_rmse_m[h] - r[h]).abs() < 0.01, "{e:?} vs {r:?}");
         }
-        let cv = rmse_by_horizon(ds, &PredictionCache::build(ds, &ConstantVelocity::default()).unwrap(), &EVAL_HORIZONS);
+        let cv = rmse_by_horizon(
+            ds,
+            &PredictionCache::build(ds, &ConstantVelocity::default()).unwrap(),
+            &EVAL_HORIZONS,
+        );
         for h in 0..3 {
             assert!((e.cv_rmse_m[h] - cv[h]).abs() < 0.01, "{e:?} vs {cv:?}");
         }
@@ -1422,7 +1528,9 @@ mod tests {
         // Straight tracks at 5, 10 and 15 m/s, with a slight lateral drift.
         let mut rows = Vec::new();
         for (i, v) in [0.5f32, 1.0, 1.5].into_iter().enumerate() {
-            rows.extend(raw_track(i as u32 + 1, 1, 60, |k| (5.0 + 0.01 * k as f32, 50.0 + v * k as f32)));
+            rows.extend(raw_track(i as u32 + 1, 1, 60, |k| {
+                (5.0 + 0.01 * k as f32, 50.0 + v * k as f32)
+            }));
         }
         let ds = dataset(rows);
         let want: Vec<u32> = vec![30, 90, 150];
@@ -1487,9 +1595,20 @@ mod tests {
         tch::set_num_threads(1);
         let (model, report) = train(&cfg, std::slice::from_ref(&*REAL), &mut |_| {}).unwrap();
         for e in &report.epochs {
-            eprintln!("epoch {:3} train {:.3} val {:.3} {:6.1} s", e.epoch, e.train_rmse_m, e.val_rmse_m.unwrap_or(f64::NAN), e.elapsed_s);
+            eprintln!(
+                "epoch {:3} train {:.3} val {:.3} {:6.1} s",
+                e.epoch,
+                e.train_rmse_m,
+                e.val_rmse_m.unwrap_or(f64::NAN),
+                e.elapsed_s
+            );
         }
         eprintln!("{}", report.validation.as_ref().unwrap());
-        eprintln!("training {:.1} s, {} samples; id {}", report.train_s, report.train_samples, model.predictor().unwrap().id());
+        eprintln!(
+            "training {:.1} s, {} samples; id {}",
+            report.train_s,
+            report.train_samples,
+            model.predictor().unwrap().id()
+        );
     }
 }

@@ -18,6 +18,10 @@ struct Cli {
     /// Log filter (tracing's EnvFilter syntax), e.g. `info` or `pmp_learner=debug`.
     #[arg(long, global = true, env = "PMP_LOG", default_value = "warn")]
     log: String,
+    /// libtorch intra-op threads of the main thread (the trainers set their own per thread).
+    /// One is fastest on small networks and on a busy machine.
+    #[arg(long, global = true, env = "PMP_TORCH_THREADS", default_value_t = 1)]
+    torch_threads: i32,
     #[command(subcommand)]
     command: Command,
 }
@@ -50,6 +54,7 @@ fn main() -> ExitCode {
     let filter = tracing_subscriber::EnvFilter::try_new(&cli.log)
         .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn"));
     tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).init();
+    tch::set_num_threads(cli.torch_threads.max(1));
     let result = match cli.command {
         Command::Doctor => doctor(),
         Command::Train(train::TrainCommand::Predictor(a)) => train::train_predictor(&a).map(drop),
