@@ -26,13 +26,13 @@ pub struct PipelineArgs {
     #[arg(long, env = "PMP_OUT", default_value = "runs/default")]
     pub out: PathBuf,
     /// Predictor training epochs.
-    #[arg(long, env = "PMP_PREDICTOR_EPOCHS", default_value_t = 3)]
+    #[arg(long, env = "PMP_PREDICTOR_EPOCHS", default_value_t = 10)]
     pub predictor_epochs: usize,
     /// Imitation training epochs.
     #[arg(long, env = "PMP_IMITATION_EPOCHS", default_value_t = 3)]
     pub imitation_epochs: usize,
     /// DDQN environment steps.
-    #[arg(long, env = "PMP_ENV_STEPS", default_value_t = 40_000)]
+    #[arg(long, env = "PMP_ENV_STEPS", default_value_t = 60_000)]
     pub env_steps: u64,
     /// Episodes the learned policies are evaluated on (every k-th episode of the window).
     #[arg(long, env = "PMP_EVAL_EPISODES", default_value_t = 40)]
