@@ -1,4 +1,5 @@
 //! Integration tests, one binary so libtorch links once.
 
 mod cli;
+mod learning;
 mod ngsim;
