@@ -24,7 +24,8 @@ fn random_batch(dim: usize, n: usize, seed: u64) -> Batch {
     let mut batch = Batch::new(dim);
     for _ in 0..n {
         // Embeddings are ReLU outputs: non-negative, many zeros.
-        let mut emb = || -> Vec<f32> { (0..dim).map(|_| rng.random::<f32>().max(0.5) - 0.5).collect() };
+        let mut emb =
+            || -> Vec<f32> { (0..dim).map(|_| rng.random::<f32>().max(0.5) - 0.5).collect() };
         let (s, s2) = (emb(), emb());
         let a = rng.random_range(0..20u8);
         let r = rng.random_range(-5.0f32..5.0);

@@ -104,13 +104,20 @@ impl EpsilonConfig {
     }
 
     fn validate(&self) -> Result<()> {
-        for (what, v) in [("epsilon.start", self.start), ("epsilon.end", self.end), ("epsilon.apex_base", self.apex_base)] {
+        for (what, v) in [
+            ("epsilon.start", self.start),
+            ("epsilon.end", self.end),
+            ("epsilon.apex_base", self.apex_base),
+        ] {
             if !(0.0..=1.0).contains(&v) {
                 return Err(Error::invalid(what, format!("must lie in [0, 1], got {v}")));
             }
         }
         if !(self.apex_alpha.is_finite() && self.apex_alpha >= 0.0) {
-            return Err(Error::invalid("epsilon.apex_alpha", format!("must be finite and ≥ 0, got {}", self.apex_alpha)));
+            return Err(Error::invalid(
+                "epsilon.apex_alpha",
+                format!("must be finite and ≥ 0, got {}", self.apex_alpha),
+            ));
         }
         Ok(())
     }
@@ -122,7 +129,7 @@ impl EpsilonConfig {
 pub struct DdqnConfig {
     /// Discount γ. Default 0.95 (a horizon of about 20 steps, 2 s; the paper gives none).
     pub gamma: f64,
-    /// Adam learning rate. Default 5e-4.
+    /// Adam learning rate. Default 1e-4.
     pub lr: f64,
     /// Transitions per update. Default 256.
     pub batch_size: usize,
@@ -160,7 +167,7 @@ impl Default for DdqnConfig {
     fn default() -> Self {
         DdqnConfig {
             gamma: 0.95,
-            lr: 5e-4,
+            lr: 1e-4,
             batch_size: 256,
             target_update_period: 500,
             huber_delta: 1.0,
@@ -181,7 +188,10 @@ impl DdqnConfig {
     /// Checks ranges.
     pub fn validate(&self) -> Result<()> {
         if !(0.0..=1.0).contains(&self.gamma) {
-            return Err(Error::invalid("ddqn.gamma", format!("must lie in [0, 1], got {}", self.gamma)));
+            return Err(Error::invalid(
+                "ddqn.gamma",
+                format!("must lie in [0, 1], got {}", self.gamma),
+            ));
         }
         if !(self.lr.is_finite() && self.lr > 0.0) {
             return Err(Error::invalid("ddqn.lr", format!("must be positive, got {}", self.lr)));
@@ -193,10 +203,16 @@ impl DdqnConfig {
             return Err(Error::invalid("ddqn.target_update_period", "must be at least 1 update"));
         }
         if !(self.huber_delta.is_finite() && self.huber_delta > 0.0) {
-            return Err(Error::invalid("ddqn.huber_delta", format!("must be positive, got {}", self.huber_delta)));
+            return Err(Error::invalid(
+                "ddqn.huber_delta",
+                format!("must be positive, got {}", self.huber_delta),
+            ));
         }
         if self.hidden.iter().any(|&h| h < 1) {
-            return Err(Error::invalid("ddqn.hidden", format!("widths must be at least 1, got {:?}", self.hidden)));
+            return Err(Error::invalid(
+                "ddqn.hidden",
+                format!("widths must be at least 1, got {:?}", self.hidden),
+            ));
         }
         if let Some(c) = self.grad_clip
             && !(c.is_finite() && c > 0.0)
@@ -204,10 +220,16 @@ impl DdqnConfig {
             return Err(Error::invalid("ddqn.grad_clip", format!("must be positive, got {c}")));
         }
         if !(1..=1000).contains(&self.n_step) {
-            return Err(Error::invalid("ddqn.n_step", format!("must lie in 1..=1000, got {}", self.n_step)));
+            return Err(Error::invalid(
+                "ddqn.n_step",
+                format!("must lie in 1..=1000, got {}", self.n_step),
+            ));
         }
         if !(self.reward_scale.is_finite() && self.reward_scale > 0.0) {
-            return Err(Error::invalid("ddqn.reward_scale", format!("must be positive, got {}", self.reward_scale)));
+            return Err(Error::invalid(
+                "ddqn.reward_scale",
+                format!("must be positive, got {}", self.reward_scale),
+            ));
         }
         if self.replay_capacity == 0 {
             return Err(Error::invalid("ddqn.replay_capacity", "must be at least 1"));
@@ -299,9 +321,9 @@ impl Weights {
         let vars = vs.variables();
         let mut pairs = Vec::with_capacity(self.tensors.len());
         for t in &self.tensors {
-            let var = vars
-                .get(&t.name)
-                .ok_or_else(|| Error::invalid("weights", format!("tensor `{}` is not part of this model", t.name)))?;
+            let var = vars.get(&t.name).ok_or_else(|| {
+                Error::invalid("weights", format!("tensor `{}` is not part of this model", t.name))
+            })?;
             let numel: i64 = t.shape.iter().product();
             if var.size() != t.shape || usize::try_from(numel).ok() != Some(t.data.len()) {
                 return Err(Error::invalid(
@@ -401,7 +423,10 @@ fn freeze_prefix(vs: &VarStore, prefix: &str) {
 }
 
 /// Copies grids into `buf` and views them as a `[N, 60, 13, 3]` tensor.
-fn grids_tensor<'a>(grids: impl ExactSizeIterator<Item = &'a ContextGrid>, buf: &mut Vec<f32>) -> Tensor {
+fn grids_tensor<'a>(
+    grids: impl ExactSizeIterator<Item = &'a ContextGrid>,
+    buf: &mut Vec<f32>,
+) -> Tensor {
     let n = grids.len();
     buf.clear();
     buf.reserve(n * LEN);
@@ -423,7 +448,7 @@ pub struct QNetwork {
 }
 
 impl QNetwork {
-    /// A network of the given architecture with zero-initialised-then-default weights (apply
+    /// A network of the given architecture with libtorch's default initial weights (apply
     /// [`Weights`] before use).
     pub fn new(encoder: &EncoderConfig, hidden: [i64; 2]) -> QNetwork {
         let vs = VarStore::new(Device::Cpu);
@@ -436,10 +461,15 @@ impl QNetwork {
     }
 
     /// A network loaded with `weights` (which must cover every variable: encoder and head).
-    pub fn from_weights(encoder: &EncoderConfig, hidden: [i64; 2], weights: &Weights) -> Result<QNetwork> {
+    pub fn from_weights(
+        encoder: &EncoderConfig,
+        hidden: [i64; 2],
+        weights: &Weights,
+    ) -> Result<QNetwork> {
         let mut net = QNetwork::new(encoder, hidden);
         let vars = net.vs.variables();
-        if let Some(missing) = vars.keys().find(|k| !weights.tensors.iter().any(|t| &t.name == *k)) {
+        if let Some(missing) = vars.keys().find(|k| !weights.tensors.iter().any(|t| &t.name == *k))
+        {
             return Err(Error::invalid("weights", format!("tensor `{missing}` is missing")));
         }
         net.apply(weights)?;
@@ -464,7 +494,10 @@ impl QNetwork {
     }
 
     /// Embeddings `[N, E]` and Q values `[N, 20]` of `grids` (no gradient).
-    pub fn forward<'a>(&mut self, grids: impl ExactSizeIterator<Item = &'a ContextGrid>) -> (Tensor, Tensor) {
+    pub fn forward<'a>(
+        &mut self,
+        grids: impl ExactSizeIterator<Item = &'a ContextGrid>,
+    ) -> (Tensor, Tensor) {
         let x = grids_tensor(grids, &mut self.input);
         tch::no_grad(|| {
             let e = self.encoder.forward(&x);
@@ -538,15 +571,30 @@ impl Batch {
     }
 
     /// Appends one transition given by parts; checks sizes, the action and finiteness.
-    pub fn push_parts(&mut self, s: &[f32], action: u8, reward: f32, s_next: &[f32], done: bool) -> Result<()> {
+    pub fn push_parts(
+        &mut self,
+        s: &[f32],
+        action: u8,
+        reward: f32,
+        s_next: &[f32],
+        done: bool,
+    ) -> Result<()> {
         if s.len() != self.dim || s_next.len() != self.dim {
             return Err(Error::invalid(
                 "transition",
-                format!("embeddings of {} and {} values, the model takes {}", s.len(), s_next.len(), self.dim),
+                format!(
+                    "embeddings of {} and {} values, the model takes {}",
+                    s.len(),
+                    s_next.len(),
+                    self.dim
+                ),
             ));
         }
         if i64::from(action) >= ACTIONS {
-            return Err(Error::invalid("transition", format!("action {action} is not in 0..{ACTIONS}")));
+            return Err(Error::invalid(
+                "transition",
+                format!("action {action} is not in 0..{ACTIONS}"),
+            ));
         }
         if !reward.is_finite() {
             return Err(Error::invalid("transition", format!("reward {reward} is not finite")));
@@ -628,14 +676,22 @@ impl Ddqn {
     /// A DDQN whose frozen encoder is the `encoder.*` tensors of imitation checkpoint `dir`.
     /// The encoder's architecture comes from the manifest's `config.encoder` when present,
     /// else `fallback`.
-    pub fn with_imitation_encoder(cfg: &DdqnConfig, dir: &Path, fallback: &EncoderConfig) -> Result<Ddqn> {
+    pub fn with_imitation_encoder(
+        cfg: &DdqnConfig,
+        dir: &Path,
+        fallback: &EncoderConfig,
+    ) -> Result<Ddqn> {
         let manifest = checkpoint::load_manifest(dir)?;
         let enc_cfg = encoder_config_of(&manifest, dir)?.unwrap_or_else(|| fallback.clone());
         // Load into a store holding only the encoder (what `load_partial` checks), then copy.
         let mut enc_vs = VarStore::new(Device::Cpu);
         let _enc = Encoder::new(&(enc_vs.root() / ENCODER_PREFIX), &enc_cfg);
         let manifest = checkpoint::load_partial(dir, ModelKind::Imitation, &mut enc_vs)?;
-        let origin = EncoderOrigin::Imitation { path: dir.to_path_buf(), step: manifest.step, data: manifest.data };
+        let origin = EncoderOrigin::Imitation {
+            path: dir.to_path_buf(),
+            step: manifest.step,
+            data: manifest.data,
+        };
         let d = Ddqn::build(cfg, &enc_cfg, origin)?;
         Weights::of(&enc_vs, &[ENCODER_PREFIX], 0).apply_to(&d.vs)?;
         tracing::info!(checkpoint = %dir.display(), step = manifest.step, "DDQN encoder loaded from imitation checkpoint");
@@ -645,7 +701,10 @@ impl Ddqn {
     fn build(cfg: &DdqnConfig, encoder_cfg: &EncoderConfig, origin: EncoderOrigin) -> Result<Ddqn> {
         cfg.validate()?;
         if encoder_cfg.embedding < 1 || encoder_cfg.time_out() < 1 {
-            return Err(Error::invalid("encoder", format!("configuration gives no output: {encoder_cfg:?}")));
+            return Err(Error::invalid(
+                "encoder",
+                format!("configuration gives no output: {encoder_cfg:?}"),
+            ));
         }
         let vs = VarStore::new(Device::Cpu);
         let encoder = Encoder::new(&(vs.root() / ENCODER_PREFIX), encoder_cfg);
@@ -654,7 +713,8 @@ impl Ddqn {
         // Small last layer: initial Q values near 0 rather than dominated by random features.
         seeded_init(&vs, HEAD_PREFIX, cfg.seed ^ 0x5EED_0F_4EAD, Some(("fc3", 0.1)));
         let target_vs = VarStore::new(Device::Cpu);
-        let target = QHead::new(&(target_vs.root() / HEAD_PREFIX), encoder_cfg.embedding, cfg.hidden);
+        let target =
+            QHead::new(&(target_vs.root() / HEAD_PREFIX), encoder_cfg.embedding, cfg.hidden);
         for (_, v) in target_vs.variables() {
             let _ = v.set_requires_grad(false);
         }
@@ -663,9 +723,9 @@ impl Ddqn {
         let mut tv: Vec<(String, Tensor)> = target_vs.variables().into_iter().collect();
         tv.sort_by(|a, b| a.0.cmp(&b.0));
         for (name, t) in tv {
-            let o = online_vars
-                .get(&name)
-                .ok_or_else(|| Error::invalid("ddqn", format!("target tensor `{name}` has no online twin")))?;
+            let o = online_vars.get(&name).ok_or_else(|| {
+                Error::invalid("ddqn", format!("target tensor `{name}` has no online twin"))
+            })?;
             sync_pairs.push((t, o.shallow_clone()));
         }
         // The encoder's tensors do not require gradients: they never get one, and Adam skips
@@ -756,7 +816,11 @@ impl Ddqn {
         if batch.dim() != self.embedding_dim() {
             return Err(Error::invalid(
                 "batch",
-                format!("embeddings of {} values, the model takes {}", batch.dim(), self.embedding_dim()),
+                format!(
+                    "embeddings of {} values, the model takes {}",
+                    batch.dim(),
+                    self.embedding_dim()
+                ),
             ));
         }
         Ok(())
@@ -784,9 +848,16 @@ impl Ddqn {
         }
         let loss = loss.double_value(&[]);
         if !loss.is_finite() {
-            return Err(Error::invalid("ddqn update", format!("loss became {loss} at update {}", self.updates)));
+            return Err(Error::invalid(
+                "ddqn update",
+                format!("loss became {loss} at update {}", self.updates),
+            ));
         }
-        Ok(UpdateStats { loss, mean_q: q.detach().mean(Kind::Float).double_value(&[]), target_synced })
+        Ok(UpdateStats {
+            loss,
+            mean_q: q.detach().mean(Kind::Float).double_value(&[]),
+            target_synced,
+        })
     }
 
     /// Online Q values `[N, 20]` of embeddings `[N, E]` (no gradient).
@@ -815,7 +886,10 @@ impl Ddqn {
     }
 
     /// Greedy actions of grids (encoder, then the online head).
-    pub fn act_greedy_grids<'a>(&mut self, grids: impl ExactSizeIterator<Item = &'a ContextGrid>) -> Vec<Action> {
+    pub fn act_greedy_grids<'a>(
+        &mut self,
+        grids: impl ExactSizeIterator<Item = &'a ContextGrid>,
+    ) -> Vec<Action> {
         let e = self.embed(grids);
         self.act_greedy(&e)
     }
@@ -824,6 +898,11 @@ impl Ddqn {
     /// their first, full copy.
     pub fn head_weights(&self) -> Weights {
         Weights::of(&self.vs, &[HEAD_PREFIX], self.updates)
+    }
+
+    /// The target head's weights (`q.*`).
+    pub fn target_weights(&self) -> Weights {
+        Weights::of(&self.target_vs, &[], self.updates)
     }
 
     /// Every weight of the Q network (`encoder.*` and `q.*`) at the current version.
@@ -860,7 +939,12 @@ impl Ddqn {
     /// Writes checkpoint `dir` ([`ModelKind::Ddqn`], step = version) with the encoder and the
     /// online head (the target head equals the online head after a load; the optimizer state
     /// is not kept).
-    pub fn save(&self, dir: &Path, data: Vec<DataFingerprint>, metrics: serde_json::Value) -> Result<PathBuf> {
+    pub fn save(
+        &self,
+        dir: &Path,
+        data: Vec<DataFingerprint>,
+        metrics: serde_json::Value,
+    ) -> Result<PathBuf> {
         let mut manifest = Manifest::new(ModelKind::Ddqn, self.updates, self.manifest_config());
         manifest.data = data;
         manifest.metrics = metrics;
@@ -872,8 +956,9 @@ impl Ddqn {
     /// Reads DDQN checkpoint `dir`: configuration from its manifest, weights, version = step.
     pub fn load(dir: &Path) -> Result<Ddqn> {
         let manifest = checkpoint::load_manifest(dir)?;
-        let cfg: DdqnConfig = serde_json::from_value(manifest.config.get("ddqn").cloned().unwrap_or_default())
-            .map_err(|e| Error::checkpoint(dir, format!("config.ddqn: {e}")))?;
+        let cfg: DdqnConfig =
+            serde_json::from_value(manifest.config.get("ddqn").cloned().unwrap_or_default())
+                .map_err(|e| Error::checkpoint(dir, format!("config.ddqn: {e}")))?;
         let enc_cfg = encoder_config_of(&manifest, dir)?
             .ok_or_else(|| Error::checkpoint(dir, "manifest has no config.encoder"))?;
         let inner: EncoderOrigin = manifest
@@ -908,11 +993,22 @@ mod tests {
     use super::*;
 
     fn tiny_encoder() -> EncoderConfig {
-        EncoderConfig { conv1_channels: 2, conv2_channels: 2, embedding: 2, ..EncoderConfig::default() }
+        EncoderConfig {
+            conv1_channels: 2,
+            conv2_channels: 2,
+            embedding: 2,
+            ..EncoderConfig::default()
+        }
     }
 
     fn tiny_cfg() -> DdqnConfig {
-        DdqnConfig { hidden: [2, 2], gamma: 0.9, reward_scale: 1.0, target_update_period: 3, ..DdqnConfig::default() }
+        DdqnConfig {
+            hidden: [2, 2],
+            gamma: 0.9,
+            reward_scale: 1.0,
+            target_update_period: 3,
+            ..DdqnConfig::default()
+        }
     }
 
     /// Sets a head (under `q.`) to `Q(s) = W s + b` for non-negative `s`: identity hidden
@@ -995,15 +1091,26 @@ mod tests {
             batch.push_parts(&[x, 1.0 - x], (i % 20) as u8, x, &[1.0 - x, x], i % 5 == 0).unwrap();
         }
         let probe = Tensor::from_slice(&[0.3f32, 0.7, 1.0, 0.2]).view([2, 2]);
-        let same = |d: &Ddqn| d.q_values(&probe).allclose(&d.target_q_values(&probe), 0.0, 0.0, false);
+        let same =
+            |d: &Ddqn| d.q_values(&probe).allclose(&d.target_q_values(&probe), 0.0, 0.0, false);
         assert!(same(&d), "target starts equal to online");
         for u in 1..=7u64 {
             let s = d.update(&batch).unwrap();
             assert_eq!(s.target_synced, u % 3 == 0, "update {u}");
-            assert_eq!(same(&d), u % 3 == 0, "after update {u} online and target should differ unless synced");
+            assert_eq!(
+                same(&d),
+                u % 3 == 0,
+                "after update {u} online and target should differ unless synced"
+            );
         }
         assert_eq!(d.version(), 7);
-        assert_eq!(Weights::of(&d.vs, &[ENCODER_PREFIX], 0), enc_before, "the encoder must not train");
+        d.sync_target();
+        assert_eq!(d.target_weights().tensors, d.head_weights().tensors);
+        assert_eq!(
+            Weights::of(&d.vs, &[ENCODER_PREFIX], 0),
+            enc_before,
+            "the encoder must not train"
+        );
         assert_ne!(d.head_weights().tensors, head_before.tensors, "the head must train");
     }
 
@@ -1050,7 +1157,10 @@ mod tests {
         let mut bad = d.head_weights();
         bad.tensors[0].name = "q.nope.weight".into();
         assert!(actor.apply(&bad).is_err());
-        assert!(QNetwork::from_weights(&enc, cfg.hidden, &d.head_weights()).is_err(), "encoder missing");
+        assert!(
+            QNetwork::from_weights(&enc, cfg.hidden, &d.head_weights()).is_err(),
+            "encoder missing"
+        );
 
         let path = d.save(&dir.path().join("ddqn-6"), vec![], serde_json::json!({"x": 1})).unwrap();
         let back = Ddqn::load(&path).unwrap();
@@ -1061,7 +1171,9 @@ mod tests {
         let m = checkpoint::load_manifest(&path).unwrap();
         assert_eq!(m.config["encoder"]["embedding"], 8);
         assert_eq!(m.config["encoder_origin"]["type"], "random");
-        assert!(matches!(back.encoder_origin(), EncoderOrigin::Ddqn { from, .. } if **from == EncoderOrigin::Random { seed: 3 }));
+        assert!(
+            matches!(back.encoder_origin(), EncoderOrigin::Ddqn { from, .. } if **from == EncoderOrigin::Random { seed: 3 })
+        );
     }
 
     #[test]
@@ -1078,13 +1190,20 @@ mod tests {
             &vs,
         )
         .unwrap();
-        let d = Ddqn::with_imitation_encoder(&DdqnConfig::default(), &path, &EncoderConfig::default()).unwrap();
+        let d =
+            Ddqn::with_imitation_encoder(&DdqnConfig::default(), &path, &EncoderConfig::default())
+                .unwrap();
         assert_eq!(d.embedding_dim(), 16);
-        assert_eq!(Weights::of(&d.vs, &[ENCODER_PREFIX], 0), Weights::of(&vs, &[ENCODER_PREFIX], 0));
+        assert_eq!(
+            Weights::of(&d.vs, &[ENCODER_PREFIX], 0),
+            Weights::of(&vs, &[ENCODER_PREFIX], 0)
+        );
         assert!(matches!(d.encoder_origin(), EncoderOrigin::Imitation { step: 9, .. }));
         // A DDQN checkpoint is not an imitation checkpoint.
         let ddqn = d.save(&dir.path().join("ddqn"), vec![], serde_json::Value::Null).unwrap();
-        let e = Ddqn::with_imitation_encoder(&DdqnConfig::default(), &ddqn, &enc).unwrap_err().to_string();
+        let e = Ddqn::with_imitation_encoder(&DdqnConfig::default(), &ddqn, &enc)
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("expected a imitation model") || e.contains("imitation"), "{e}");
     }
 
@@ -1182,40 +1301,5 @@ mod tests {
         assert!(d.targets(&Batch::new(2)).is_err(), "empty");
         let bad = DdqnConfig { gamma: 1.5, ..DdqnConfig::default() };
         assert!(Ddqn::new(&bad, &tiny_encoder(), 0).is_err());
-    }
-}
-
-#[cfg(test)]
-mod timing {
-    use super::*;
-
-    /// `cargo test -p pmp-learner --release --lib ddqn::timing -- --ignored --nocapture`
-    #[test]
-    #[ignore = "timing, run by hand"]
-    fn update_throughput() {
-        let threads: i32 = std::env::var("PMP_THREADS").ok().and_then(|v| v.parse().ok()).unwrap_or(2);
-        tch::set_num_threads(threads);
-        println!("tch threads {}", tch::get_num_threads());
-        for hidden in [[256, 256], [128, 128], [128, 64], [64, 64]] {
-            let cfg = DdqnConfig { hidden, ..DdqnConfig::default() };
-            let mut d = Ddqn::new(&cfg, &EncoderConfig::default(), 0).unwrap();
-            let mut rng = rand::rngs::StdRng::seed_from_u64(1);
-            let mut batch = Batch::new(64);
-            for _ in 0..256 {
-                let s: Vec<f32> = (0..64).map(|_| rng.random::<f32>()).collect();
-                let s2: Vec<f32> = (0..64).map(|_| rng.random::<f32>()).collect();
-                batch.push_parts(&s, rng.random_range(0..20), rng.random(), &s2, rng.random_bool(0.01)).unwrap();
-            }
-            for _ in 0..50 {
-                d.update(&batch).unwrap();
-            }
-            let n = 1000;
-            let t = std::time::Instant::now();
-            for _ in 0..n {
-                d.update(&batch).unwrap();
-            }
-            let dt = t.elapsed().as_secs_f64();
-            println!("hidden {hidden:?}: {:.0} updates/s ({:.1} µs)", n as f64 / dt, dt / n as f64 * 1e6);
-        }
     }
 }

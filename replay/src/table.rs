@@ -181,7 +181,11 @@ impl<T> ReplayTable<T> {
 
     /// Like [`ReplayTable::sample`], but hands each drawn item to `visit(key, item)` instead of
     /// collecting references (no allocation per call).
-    pub fn sample_with(&mut self, n: usize, mut visit: impl FnMut(u64, &T)) -> Result<(), TableError> {
+    pub fn sample_with(
+        &mut self,
+        n: usize,
+        mut visit: impl FnMut(u64, &T),
+    ) -> Result<(), TableError> {
         let size = self.items.len();
         if size == 0 {
             return Err(TableError::Empty { requested: n });
