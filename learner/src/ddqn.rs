@@ -10,6 +10,9 @@
 //! network picks `a′ = argmax_a Q_online(s′, a)` and the target network values it,
 //! `y = r + γ (1 − done) Q_target(s′, a′)`. Algorithm 3 of the paper prints the roles the other
 //! way round (`Q_θ(s′, argmax Q_θ′(s′, ·))`); that is not Double DQN, and is not what this does.
+//! With [`DdqnConfig::n_step`] = n > 1 (Ape-X style; the paper uses 1), `r` is the actor's
+//! n-step return `Σ_{k<n} γ^k r_{t+k}`, `s′` is `s_{t+n}` and the bootstrap discount is `γⁿ`.
+//! Rewards enter the target multiplied by [`DdqnConfig::reward_scale`].
 //!
 //! Parts:
 //! - [`DdqnConfig`]: hyper-parameters, exploration (ε schedule and Ape-X spread), replay sizes.

@@ -1231,8 +1231,9 @@ mod tests {
     /// shows only seconds later, through states that random convolutional features barely
     /// tell apart, and a test-sized run learns too little to show reliably (see
     /// `learning_with_the_default_actions`). With the larger steps an action's effect is
-    /// visible in the next grid and costly within a second. Over 13 runs of this set-up the
-    /// margin was 5 to 53 standard errors (4 are asked for). 10-step returns (Ape-X uses
+    /// visible in the next grid and costly within a second. In 4 runs of this set-up the
+    /// margin was 21 to 55 standard errors (4 are asked for; with lr 3e-4, 5 to 47 in 7
+    /// runs), and the run takes about 25 s. 10-step returns (Ape-X uses
     /// 3-step ones) carry the cost back to the action; `n_step = 1` (the paper) learns here
     /// too, but more slowly.
     #[test]
@@ -1247,8 +1248,9 @@ mod tests {
         assert!(last < first, "loss {first} → {last}");
     }
 
-    /// The same with the default action set (slower and less certain: about 30 s, and the
-    /// margin over random varies from about 2 to 7 standard errors between runs).
+    /// The same with the default action set: 20 000 updates, about 20–50 s, and a margin over
+    /// random that varies between runs (3.5 and 8.9 standard errors in two runs: +7 and +18
+    /// per 50-step episode, where always cruising gets +49 more than random).
     #[test]
     #[ignore = "long and less certain; run by hand"]
     fn learning_with_the_default_actions() {
@@ -1259,5 +1261,37 @@ mod tests {
             &learning_config(EnvConfig::default(), 1e-4, 20_000),
         );
         assert!(md > 2.0 * sed && last < first, "{md} ± {sed}, loss {first} → {last}");
+    }
+
+    /// Throughput of the default trainer on the whole excerpt (2 actors × 16 environments,
+    /// learner at 0.25 updates per step), and of the actors alone (a learner asking for few
+    /// updates). `cargo test -p pmp-learner --release --lib local::tests::throughput -- --ignored --nocapture`
+    #[test]
+    #[ignore = "timing, run by hand"]
+    fn throughput_of_the_default_trainer() {
+        let path = PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+            .join("../data/ngsim/us101-0750-0805-subset.csv.gz");
+        let (ds, _) = ngsim::load_one(&[path], &ParseOptions::default()).unwrap();
+        let preds = PredictionCache::build(&ds, &ConstantVelocity::default()).unwrap();
+        let sc = Arc::new(
+            Scenario::new(ds, preds, &LabelConfig::default(), &ActionConfig::default()).unwrap(),
+        );
+        for (name, ups) in [("default trainer", 0.25), ("actors alone", 0.005)] {
+            let mut cfg = LocalConfig { max_env_steps: Some(150_000), ..LocalConfig::default() };
+            cfg.ddqn.updates_per_step = ups;
+            let r =
+                run(&cfg, Arc::clone(&sc), EncoderSource::Random { seed: 1 }, &mut |_| {}).unwrap();
+            let st = &r.stats;
+            eprintln!(
+                "{name}: {} env steps in {:.1} s = {:.0} steps/s; {} updates, {:.0} updates/s; lag {:.1} mean / {} max",
+                st.env_steps,
+                st.elapsed_s,
+                st.steps_per_s,
+                st.updates,
+                st.updates_per_s,
+                st.policy_lag.mean,
+                st.policy_lag.max
+            );
+        }
     }
 }
