@@ -238,54 +238,62 @@ impl Dataset {
             v.extend(rows.iter().map(f));
             v
         }
-        ds.x = column(&kept, |r| r.x);
-        ds.y = column(&kept, |r| r.y);
-        ds.speed = column(&kept, |r| r.speed);
-        ds.accel = column(&kept, |r| r.accel);
-        ds.lane = column(&kept, |r| r.lane);
+        let (x, y) = rayon::join(|| column(&kept, |r| r.x), || column(&kept, |r| r.y));
+        // The frame index needs only tracks and positions: build it beside the other columns.
+        let ((speed, accel, lane), (first, frames, index)) = rayon::join(
+            || (column(&kept, |r| r.speed), column(&kept, |r| r.accel), column(&kept, |r| r.lane)),
+            || Self::frame_index(&ds.tracks, &x, &y),
+        );
+        ds.x = x;
+        ds.y = y;
+        ds.speed = speed;
+        ds.accel = accel;
+        ds.lane = lane;
+        ds.first_frame = first;
+        ds.frame_count = frames;
+        ds.index = index;
         ds.by_vehicle = ds.tracks.iter().enumerate().map(|(i, t)| (t.vehicle, i as u32)).collect();
-        ds.build_index();
         Ok(ds)
     }
 
-    fn build_index(&mut self) {
-        if self.tracks.is_empty() {
-            return;
+    /// The frame index of `tracks` over positions `x`, `y`: (first frame, frame count, index).
+    fn frame_index(tracks: &[Track], x: &[f32], y: &[f32]) -> (u32, u32, FrameIndex) {
+        if tracks.is_empty() {
+            return (0, 0, FrameIndex::default());
         }
-        let first = self.tracks.iter().map(|t| t.first_frame).min().unwrap_or(0);
-        let end = self.tracks.iter().map(|t| t.end_frame()).max().unwrap_or(0);
-        self.first_frame = first;
-        self.frame_count = end - first;
+        let first = tracks.iter().map(|t| t.first_frame).min().unwrap_or(0);
+        let end = tracks.iter().map(|t| t.end_frame()).max().unwrap_or(0);
+        let frame_count = end - first;
         let (mut y_min, mut y_max) = (f32::INFINITY, f32::NEG_INFINITY);
-        for &y in &self.y {
-            y_min = y_min.min(y);
-            y_max = y_max.max(y);
+        for &v in y {
+            y_min = y_min.min(v);
+            y_max = y_max.max(v);
         }
         let bins = (((y_max - y_min) / BIN_M).floor() as u32 + 1).max(1);
         let nb = bins as usize;
         // Frame-major sweep over the tracks active at each frame: each frame's entries are
         // written contiguously (sorted by bin), and each track is read sequentially, which
         // keeps the build cache-friendly (a row-major scatter misses the cache on every row).
-        let mut order: Vec<u32> = (0..self.tracks.len() as u32).collect();
-        order.sort_by_key(|&t| self.tracks[t as usize].first_frame);
-        let mut offsets = vec![0u32; self.frame_count as usize * nb + 1];
-        let mut entries: Vec<Occupant> = crate::mem::huge_vec(self.x.len());
+        let mut order: Vec<u32> = (0..tracks.len() as u32).collect();
+        order.sort_by_key(|&t| tracks[t as usize].first_frame);
+        let mut offsets = vec![0u32; frame_count as usize * nb + 1];
+        let mut entries: Vec<Occupant> = crate::mem::huge_vec(x.len());
         let mut active: Vec<u32> = Vec::new();
         let mut frame_entries: Vec<(u32, Occupant)> = Vec::new();
         let mut bin_counts = vec![0u32; nb];
         let mut next = 0usize;
-        for f in 0..self.frame_count {
+        for f in 0..frame_count {
             let frame = first + f;
-            while next < order.len() && self.tracks[order[next] as usize].first_frame == frame {
+            while next < order.len() && tracks[order[next] as usize].first_frame == frame {
                 active.push(order[next]);
                 next += 1;
             }
-            active.retain(|&t| self.tracks[t as usize].end_frame() > frame);
+            active.retain(|&t| tracks[t as usize].end_frame() > frame);
             frame_entries.clear();
             for &t in &active {
-                let tr = &self.tracks[t as usize];
+                let tr = &tracks[t as usize];
                 let row = (tr.offset + frame - tr.first_frame) as usize;
-                let (x, y) = (self.x[row], self.y[row]);
+                let (x, y) = (x[row], y[row]);
                 let bin = (((y - y_min) / BIN_M) as u32).min(bins - 1);
                 frame_entries.push((bin, Occupant { x, y, track: t, row: row as u32 }));
             }
@@ -310,9 +318,9 @@ impl Dataset {
                 *slot += 1;
             }
         }
-        offsets[self.frame_count as usize * nb] = entries.len() as u32;
+        offsets[frame_count as usize * nb] = entries.len() as u32;
         let counts = offsets;
-        self.index = FrameIndex { y_min, bins, offsets: counts, entries };
+        (first, frame_count, FrameIndex { y_min, bins, offsets: counts, entries })
     }
 
     /// Number of rows.
