@@ -6,10 +6,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let out = std::path::PathBuf::from(std::env::var("OUT_DIR")?);
     tonic_prost_build::configure()
         .file_descriptor_set_path(out.join("pmp_v1_descriptor.bin"))
-        .compile_protos(
-            &["proto/pmp/v1/replay.proto", "proto/pmp/v1/learner.proto"],
-            &["proto"],
-        )?;
+        .compile_protos(&["proto/pmp/v1/replay.proto", "proto/pmp/v1/learner.proto"], &["proto"])?;
     println!("cargo:rerun-if-changed=proto");
     Ok(())
 }

@@ -26,7 +26,12 @@ fn dense() -> Arc<Scenario> {
     use pmp_common::synth::{Congestion, SynthConfig, SynthFormat, write_file};
     let dir = tempfile::tempdir().expect("temp dir");
     let path = dir.path().join("dense.csv");
-    let cfg = SynthConfig { congestion: Congestion::High, minutes: 3.0, seed: 3, ..SynthConfig::default() };
+    let cfg = SynthConfig {
+        congestion: Congestion::High,
+        minutes: 3.0,
+        seed: 3,
+        ..SynthConfig::default()
+    };
     write_file(&cfg, SynthFormat::Export, &path).expect("synthetic data");
     scenario(&path)
 }
@@ -54,7 +59,13 @@ fn bench_scenario(c: &mut Criterion, name: &str, sc: Arc<Scenario>) {
             (0..n)
                 .map(|i| {
                     let lon = if (i + k) % 5 == 0 { 0 } else { 1 };
-                    let lat = if (i * 7 + k) % 11 == 0 { 1 } else if (i * 3 + k) % 13 == 0 { 3 } else { 2 };
+                    let lat = if (i * 7 + k) % 11 == 0 {
+                        1
+                    } else if (i * 3 + k) % 13 == 0 {
+                        3
+                    } else {
+                        2
+                    };
                     Action::from_index(lat * 4 + lon).unwrap_or(Action::CRUISE)
                 })
                 .collect()

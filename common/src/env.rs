@@ -75,7 +75,12 @@ pub struct Scenario {
 
 impl Scenario {
     /// Bundles a window with its predictions, computing its labels.
-    pub fn new(ds: Dataset, preds: PredictionCache, labels_cfg: &LabelConfig, actions: &ActionConfig) -> Result<Scenario> {
+    pub fn new(
+        ds: Dataset,
+        preds: PredictionCache,
+        labels_cfg: &LabelConfig,
+        actions: &ActionConfig,
+    ) -> Result<Scenario> {
         if preds.len() != ds.rows() {
             return Err(Error::invalid(
                 "predictions",
@@ -162,12 +167,20 @@ impl Env {
     pub fn reset(&mut self, episode: u32, obs: &mut ContextGrid) -> Result<()> {
         let ds = &self.scenario.ds;
         let t = *ds.tracks.get(episode as usize).ok_or_else(|| {
-            Error::invalid("episode", format!("{episode} is not a track of {} ({} tracks)", ds.name, ds.tracks.len()))
+            Error::invalid(
+                "episode",
+                format!("{episode} is not a track of {} ({} tracks)", ds.name, ds.tracks.len()),
+            )
         })?;
         if (t.len as usize) <= PAST + 1 {
             return Err(Error::invalid(
                 "episode",
-                format!("vehicle {} has {} frames; an episode needs more than {}", t.vehicle, t.len, PAST + 1),
+                format!(
+                    "vehicle {} has {} frames; an episode needs more than {}",
+                    t.vehicle,
+                    t.len,
+                    PAST + 1
+                ),
             ));
         }
         let k = (PAST - 1) as u32;
@@ -182,7 +195,16 @@ impl Env {
         let pos = (f64::from(ds.x[row]), f64::from(ds.y[row]));
         let prev = (f64::from(ds.x[row - 1]), f64::from(ds.y[row - 1]));
         let yaw = (pos.0 - prev.0).atan2(pos.1 - prev.1);
-        self.state = Some(EgoState { track: episode, k, pos, prev, yaw, masks, prev_action: None, steps: 0 });
+        self.state = Some(EgoState {
+            track: episode,
+            k,
+            pos,
+            prev,
+            yaw,
+            masks,
+            prev_action: None,
+            steps: 0,
+        });
         self.observe(obs);
         Ok(())
     }
@@ -261,7 +283,10 @@ impl Env {
     /// Applies `action` for one step; writes the next observation into `obs` unless the episode
     /// ended (then `obs` is left as it was).
     pub fn step(&mut self, action: Action, obs: &mut ContextGrid) -> Result<Step> {
-        let mut s = self.state.take().ok_or_else(|| Error::invalid("step", "no running episode: call reset first"))?;
+        let mut s = self
+            .state
+            .take()
+            .ok_or_else(|| Error::invalid("step", "no running episode: call reset first"))?;
         let sc = Arc::clone(&self.scenario);
         let ds = &sc.ds;
         let t = ds.tracks[s.track as usize];
@@ -303,7 +328,8 @@ impl Env {
         let done = (s.k + 1) as usize >= t.len as usize;
         let mask = grid::occupancy_mask(ds, next_frame, next, Some(s.track), &self.cfg.grid);
         s.masks[s.k as usize % PAST] = mask;
-        let step = Step { reward: terms, done, outcome, rule: labels.rule[row], human: labels.human[row] };
+        let step =
+            Step { reward: terms, done, outcome, rule: labels.rule[row], human: labels.human[row] };
         if !done {
             self.state = Some(s);
             self.observe(obs);
@@ -325,9 +351,10 @@ pub fn logged_observations(
     mut visit: impl FnMut(u32, usize, &ContextGrid),
 ) -> Result<()> {
     let ds = &sc.ds;
-    let t = *ds.tracks.get(track as usize).ok_or_else(|| {
-        Error::invalid("track", format!("{track} is not a track of {}", ds.name))
-    })?;
+    let t = *ds
+        .tracks
+        .get(track as usize)
+        .ok_or_else(|| Error::invalid("track", format!("{track} is not a track of {}", ds.name)))?;
     if (t.len as usize) < PAST {
         return Ok(());
     }
@@ -384,10 +411,14 @@ impl VecEnv {
     pub fn new(scenario: Arc<Scenario>, cfg: EnvConfig, n: usize, seed: u64) -> Result<VecEnv> {
         let mut queue = scenario.episodes();
         if queue.is_empty() {
-            return Err(Error::invalid("scenario", format!("window {} has no track long enough for an episode", scenario.ds.name)));
+            return Err(Error::invalid(
+                "scenario",
+                format!("window {} has no track long enough for an episode", scenario.ds.name),
+            ));
         }
         queue.shuffle(&mut rand::rngs::StdRng::seed_from_u64(seed));
-        let envs: Vec<Env> = (0..n.max(1)).map(|_| Env::new(Arc::clone(&scenario), cfg.clone())).collect();
+        let envs: Vec<Env> =
+            (0..n.max(1)).map(|_| Env::new(Arc::clone(&scenario), cfg.clone())).collect();
         let obs = (0..envs.len()).map(|_| ContextGrid::new()).collect();
         let mut v = VecEnv { envs, queue, next: 0, obs, episodes_done: 0 };
         for i in 0..v.envs.len() {
@@ -421,7 +452,10 @@ impl VecEnv {
     /// Steps every environment with its action; `out[i]` receives environment i's step.
     pub fn step(&mut self, actions: &[Action], out: &mut Vec<Step>) -> Result<()> {
         if actions.len() != self.envs.len() {
-            return Err(Error::invalid("actions", format!("{} actions for {} environments", actions.len(), self.envs.len())));
+            return Err(Error::invalid(
+                "actions",
+                format!("{} actions for {} environments", actions.len(), self.envs.len()),
+            ));
         }
         out.clear();
         for i in 0..self.envs.len() {
@@ -514,7 +548,8 @@ mod tests {
         let (v, yaw) = env.ego_kinematics().unwrap();
         assert!((v - 10.1).abs() < 1e-6 && (yaw - 0.01).abs() < 1e-9);
         // A jerk: soft right → soft left moves the lateral index by two.
-        let s = env.step(Action::new(Lateral::SoftLeft, Longitudinal::Accelerate), &mut obs).unwrap();
+        let s =
+            env.step(Action::new(Lateral::SoftLeft, Longitudinal::Accelerate), &mut obs).unwrap();
         assert!(s.outcome.jerk);
         assert!((s.outcome.accel - 1.0).abs() < 1e-6);
     }
@@ -540,7 +575,8 @@ mod tests {
         env.reset(0, &mut obs).unwrap();
         let mut off = false;
         for _ in 0..60 {
-            let s = env.step(Action::new(Lateral::HardLeft, Longitudinal::Cruise), &mut obs).unwrap();
+            let s =
+                env.step(Action::new(Lateral::HardLeft, Longitudinal::Cruise), &mut obs).unwrap();
             if s.outcome.off_road {
                 assert_eq!(s.reward.r_off_road, -6.0);
                 off = true;

@@ -107,7 +107,13 @@ where
     let per_episode: Vec<crate::Result<MetricsAccumulator>> = episodes
         .par_iter()
         .map_init(
-            || (Env::new(std::sync::Arc::clone(scenario), cfg.clone()), make_policy(), ContextGrid::new()),
+            || {
+                (
+                    Env::new(std::sync::Arc::clone(scenario), cfg.clone()),
+                    make_policy(),
+                    ContextGrid::new(),
+                )
+            },
             |(env, policy, obs), &ep| {
                 let mut acc = MetricsAccumulator::new();
                 env.reset(ep, obs)?;

@@ -127,11 +127,8 @@ pub fn rule_decisions(ds: &Dataset, cfg: &LabelConfig) -> Vec<Action> {
                 Lateral::SameLane
             } else {
                 let (lo, hi) = (i.saturating_sub(sm), (i + sm).min(n - 1));
-                let vx = if hi > lo {
-                    f64::from(x[hi] - x[lo]) / ((hi - lo) as f64 * DT)
-                } else {
-                    0.0
-                };
+                let vx =
+                    if hi > lo { f64::from(x[hi] - x[lo]) / ((hi - lo) as f64 * DT) } else { 0.0 };
                 let hard = vx.abs() >= cfg.hard_lateral_speed;
                 match (future < past, hard) {
                     (true, true) => Lateral::HardLeft,
@@ -142,8 +139,11 @@ pub fn rule_decisions(ds: &Dataset, cfg: &LabelConfig) -> Vec<Action> {
             };
             let end = (i + fw).min(n - 1);
             let current = f64::from(v[i]).max(cfg.min_speed);
-            let mean_future =
-                if end > i { (prefix[end + 1] - prefix[i + 1]) / (end - i) as f64 } else { f64::from(v[i]) };
+            let mean_future = if end > i {
+                (prefix[end + 1] - prefix[i + 1]) / (end - i) as f64
+            } else {
+                f64::from(v[i])
+            };
             let ratio = mean_future.max(0.0) / current;
             let longitudinal = if end == i {
                 Longitudinal::Cruise
@@ -174,7 +174,8 @@ pub(crate) fn smoothed_kinematics(x: &[f32], y: &[f32], half: usize) -> (Vec<f64
     for i in 0..n {
         let lo = i.saturating_sub(half);
         let hi = (i + half).min(n - 1);
-        let (lo, hi) = if hi == lo { (lo.saturating_sub(1), (hi + 1).min(n - 1)) } else { (lo, hi) };
+        let (lo, hi) =
+            if hi == lo { (lo.saturating_sub(1), (hi + 1).min(n - 1)) } else { (lo, hi) };
         let span = (hi - lo) as f64 * DT;
         let dx = f64::from(x[hi] - x[lo]) / span;
         let dy = f64::from(y[hi] - y[lo]) / span;

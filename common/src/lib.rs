@@ -30,5 +30,4 @@ pub mod reward;
 pub mod synth;
 pub mod units;
 
-
 pub use error::{Error, Result};

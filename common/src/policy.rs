@@ -169,8 +169,13 @@ impl Policy for Reactive {
                 let view = lane_view(env, cand, ego);
                 let safe_ahead = view.gap_ahead > desired_gap;
                 let safe_behind = view.gap_behind > c.min_gap + view.speed_behind * 1.0;
-                let gain = view.speed_ahead.min(c.desired_speed) - here.speed_ahead.min(c.desired_speed);
-                if safe_ahead && safe_behind && gain > c.change_advantage && best.is_none_or(|b| gain > b.1) {
+                let gain =
+                    view.speed_ahead.min(c.desired_speed) - here.speed_ahead.min(c.desired_speed);
+                if safe_ahead
+                    && safe_behind
+                    && gain > c.change_advantage
+                    && best.is_none_or(|b| gain > b.1)
+                {
                     best = Some((cand, gain));
                 }
             }

@@ -617,26 +617,7 @@ mod tests {
     use std::sync::LazyLock;
 
     fn track(vehicle: u32, first: u32, pos: impl Fn(u32) -> (f32, f32), n: u32) -> Vec<RawRow> {
-        (0..n)
-            .map(|k| {
-                let (x, y) = pos(k);
-                RawRow {
-                    vehicle,
-                    frame: first + k,
-                    time_ms: 100 * i64::from(first + k),
-                    x,
-                    y,
-                    length: 4.5,
-                    width: 2.0,
-                    speed: 12.5,
-                    accel: 0.0,
-                    class: 2,
-                    lane: 2,
-                    file: 0,
-                    line: 1 + k,
-                }
-            })
-            .collect()
+        RawRow::track(vehicle, first, n, 12.5, pos)
     }
 
     fn dataset(rows: Vec<RawRow>) -> Dataset {

@@ -224,7 +224,11 @@ fn load_inner(dir: &Path, kind: ModelKind, vs: &mut VarStore, partial: bool) -> 
         if t.size() != var.size() {
             return Err(Error::checkpoint(
                 dir,
-                format!("tensor `{name}` has shape {:?}, the model expects {:?}", t.size(), var.size()),
+                format!(
+                    "tensor `{name}` has shape {:?}, the model expects {:?}",
+                    t.size(),
+                    var.size()
+                ),
             ));
         }
     }
@@ -281,7 +285,8 @@ mod tests {
         let m = model(&vs, 8);
         let x = Tensor::randn([3, 4], (Kind::Float, tch::Device::Cpu));
         let y = m.forward(&x);
-        let mut manifest = Manifest::new(ModelKind::Imitation, 42, serde_json::json!({"hidden": 8}));
+        let mut manifest =
+            Manifest::new(ModelKind::Imitation, 42, serde_json::json!({"hidden": 8}));
         manifest.metrics = serde_json::json!({"accuracy": 0.5});
         let path = save(&dir.path().join("imitation-42"), manifest, &vs).unwrap();
 
@@ -302,7 +307,12 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let vs = VarStore::new(tch::Device::Cpu);
         let _m = model(&vs, 8);
-        let path = save(&dir.path().join("c"), Manifest::new(ModelKind::Ddqn, 1, serde_json::Value::Null), &vs).unwrap();
+        let path = save(
+            &dir.path().join("c"),
+            Manifest::new(ModelKind::Ddqn, 1, serde_json::Value::Null),
+            &vs,
+        )
+        .unwrap();
 
         let mut other = VarStore::new(tch::Device::Cpu);
         let _m2 = model(&other, 8);

@@ -6,8 +6,8 @@
 //! sized for speed: the actors run it on every step (about 1.2 M multiply-adds per state).
 
 use serde::{Deserialize, Serialize};
-use tch::nn::{self, Module};
 use tch::Tensor;
+use tch::nn::{self, Module};
 
 use pmp_common::grid::{CHANNELS, COLS, ROWS};
 

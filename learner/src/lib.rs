@@ -6,12 +6,12 @@
 //! - [`torch`]: the libtorch runtime this process links against.
 
 pub mod checkpoint;
-pub mod encoder;
-pub mod mnn;
-pub mod imitation;
 pub mod ddqn;
-pub mod local;
+pub mod encoder;
 mod error;
+pub mod imitation;
+pub mod local;
+pub mod mnn;
 pub mod torch;
 
 pub use error::{Error, Result};

@@ -151,14 +151,20 @@ pub fn inspect(input: &Input, json: bool) -> anyhow::Result<()> {
     );
     for s in &summaries {
         println!();
-        println!("window {}  ({} to {}, {:.1} s)", s.window, s.time_span.0, s.time_span.1, s.duration_s);
+        println!(
+            "window {}  ({} to {}, {:.1} s)",
+            s.window, s.time_span.0, s.time_span.1, s.duration_s
+        );
         println!("  rows      {:>10}", s.rows);
         println!("  vehicles  {:>10}", s.vehicles);
         println!("  frames    {:>10}  ({}..={})", s.frames, s.frame_range.0, s.frame_range.1);
         let lanes: Vec<String> = s.lanes.iter().map(|(l, n)| format!("{l}:{n}")).collect();
         println!("  lanes     {}", lanes.join("  "));
         let v = &s.velocity;
-        println!("  velocity (m/s)   mean {:.3}  std {:.3}  p25 {:.3}  p50 {:.3}  p75 {:.3}", v.mean, v.std, v.p25, v.p50, v.p75);
+        println!(
+            "  velocity (m/s)   mean {:.3}  std {:.3}  p25 {:.3}  p50 {:.3}  p75 {:.3}",
+            v.mean, v.std, v.p25, v.p50, v.p75
+        );
     }
     Ok(())
 }
@@ -196,8 +202,14 @@ pub fn labels(input: &Input, json: bool) -> anyhow::Result<()> {
         {
             println!("  {name:<22} {p:>13.2}% {r:>11.2}% {h:>11.2}%");
         }
-        println!("  {:<22} {:>14} {:>12} {:>12}", "Total samples", PAPER_US101_0750.samples, rule.samples, human.samples);
-        println!("  consensus steps (human = rule): {:.2}%", o["consensus_pct"].as_f64().unwrap_or(0.0));
+        println!(
+            "  {:<22} {:>14} {:>12} {:>12}",
+            "Total samples", PAPER_US101_0750.samples, rule.samples, human.samples
+        );
+        println!(
+            "  consensus steps (human = rule): {:.2}%",
+            o["consensus_pct"].as_f64().unwrap_or(0.0)
+        );
     }
     Ok(())
 }
@@ -210,14 +222,29 @@ fn human_near_collision(input: &Input, json: bool) -> anyhow::Result<()> {
     let (sets, _) = input.load()?;
     let rows: Vec<_> = sets
         .iter()
-        .map(|ds| human_near_collision(ds, &LabelConfig::default(), &ActionConfig::default(), &RewardConfig::default()))
+        .map(|ds| {
+            human_near_collision(
+                ds,
+                &LabelConfig::default(),
+                &ActionConfig::default(),
+                &RewardConfig::default(),
+            )
+        })
         .collect();
     if json {
-        println!("{}", serde_json::to_string_pretty(&serde_json::json!({ "windows": rows, "paper": HUMAN_NEAR_COLLISION_PAPER }))?);
+        println!(
+            "{}",
+            serde_json::to_string_pretty(
+                &serde_json::json!({ "windows": rows, "paper": HUMAN_NEAR_COLLISION_PAPER })
+            )?
+        );
         return Ok(());
     }
     println!("Near collision scenarios of the logged drivers (ego = each recorded vehicle)");
-    println!("  {:<20} {:>12} {:>12} {:>12} {:>12}", "window", "consensus %", "conflict %", "steps", "consensus");
+    println!(
+        "  {:<20} {:>12} {:>12} {:>12} {:>12}",
+        "window", "consensus %", "conflict %", "steps", "consensus"
+    );
     for r in &rows {
         println!(
             "  {:<20} {:>11.3}% {:>11.3}% {:>12} {:>12}",
@@ -235,8 +262,9 @@ fn synth(args: &SynthArgs) -> anyhow::Result<()> {
     use pmp_common::synth::{Congestion, SynthConfig, SynthFormat, write_file};
     let location = ngsim::Location::parse(&args.location)
         .with_context(|| format!("--location `{}`: expected us-101 or i-80", args.location))?;
-    let congestion = Congestion::parse(&args.congestion)
-        .with_context(|| format!("--congestion `{}`: expected low, medium or high", args.congestion))?;
+    let congestion = Congestion::parse(&args.congestion).with_context(|| {
+        format!("--congestion `{}`: expected low, medium or high", args.congestion)
+    })?;
     let format = match args.format.to_ascii_lowercase().as_str() {
         "export" | "csv" => SynthFormat::Export,
         "txt" | "research" => SynthFormat::Research,
@@ -268,7 +296,13 @@ fn synth(args: &SynthArgs) -> anyhow::Result<()> {
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     }
     let started = std::time::Instant::now();
-    eprintln!("simulating {} min of {} traffic at {} (seed {})…", args.minutes, congestion.name(), location, args.seed);
+    eprintln!(
+        "simulating {} min of {} traffic at {} (seed {})…",
+        args.minutes,
+        congestion.name(),
+        location,
+        args.seed
+    );
     let summary = write_file(&cfg, format, &args.out)?;
     eprintln!(
         "wrote {}: {} rows, {} vehicles ({} change lanes), {} frames, mean speed {:.2} m/s, in {:.1} s",

@@ -53,15 +53,27 @@ impl Policy for HumanDecisions {
 /// Runs the demo.
 pub fn run(args: DemoArgs) -> anyhow::Result<()> {
     let files = if args.data.is_empty() { vec![embedded_data()] } else { args.data.clone() };
-    std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
+    std::fs::create_dir_all(&args.out)
+        .with_context(|| format!("creating {}", args.out.display()))?;
     let t0 = Instant::now();
     let (ds, report) = ngsim::load_one(&files, &ParseOptions::default())?;
     let summary = stats::summarize(&ds);
-    println!("== data: {} ({} rows, {} vehicles, {:.0} s) from {}", ds.name, summary.rows, summary.vehicles, summary.duration_s, files.iter().map(|f| f.display().to_string()).collect::<Vec<_>>().join(", "));
+    println!(
+        "== data: {} ({} rows, {} vehicles, {:.0} s) from {}",
+        ds.name,
+        summary.rows,
+        summary.vehicles,
+        summary.duration_s,
+        files.iter().map(|f| f.display().to_string()).collect::<Vec<_>>().join(", ")
+    );
     let v = &summary.velocity;
-    println!("   velocity m/s: mean {:.3}  std {:.3}  p25 {:.3}  p50 {:.3}  p75 {:.3}", v.mean, v.std, v.p25, v.p50, v.p75);
+    println!(
+        "   velocity m/s: mean {:.3}  std {:.3}  p25 {:.3}  p50 {:.3}  p75 {:.3}",
+        v.mean, v.std, v.p25, v.p50, v.p75
+    );
 
-    let input = super::data::Input { files: files.clone(), window: None, location: None, lenient: false };
+    let input =
+        super::data::Input { files: files.clone(), window: None, location: None, lenient: false };
     println!("\n== decision labels");
     super::data::labels(&input, false)?;
 
@@ -93,8 +105,14 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
     let mut rows: Vec<(String, Metrics)> = Vec::new();
     let t = Instant::now();
     rows.push(("Rule based".into(), evaluate_policy(&scenario, &cfg, || RuleBased)?.finish()));
-    rows.push(("Reactive planner".into(), evaluate_policy(&scenario, &cfg, Reactive::default)?.finish()));
-    rows.push(("Human decisions".into(), evaluate_policy(&scenario, &cfg, || HumanDecisions)?.finish()));
+    rows.push((
+        "Reactive planner".into(),
+        evaluate_policy(&scenario, &cfg, Reactive::default)?.finish(),
+    ));
+    rows.push((
+        "Human decisions".into(),
+        evaluate_policy(&scenario, &cfg, || HumanDecisions)?.finish(),
+    ));
     let steps: u64 = rows.iter().map(|r| r.1.all.steps).sum();
     println!(
         "\n== policies on every episode ({} episodes, {} steps in {:.2} s)",

@@ -70,9 +70,7 @@ pub fn main() -> ExitCode {
         | Command::Train { .. }
         | Command::Eval { .. }
         | Command::Local { .. }
-        | Command::Pipeline { .. } => {
-            torch_command()
-        }
+        | Command::Pipeline { .. } => torch_command(),
         Command::Demo(args) => demo::run(args),
     };
     match result {
@@ -88,11 +86,7 @@ pub fn main() -> ExitCode {
 /// libtorch, with the same arguments and exit status.
 pub fn torch_command() -> anyhow::Result<()> {
     let status = torch_process(std::env::args_os().skip(1))?.status()?;
-    if status.success() {
-        Ok(())
-    } else {
-        std::process::exit(status.code().unwrap_or(1))
-    }
+    if status.success() { Ok(()) } else { std::process::exit(status.code().unwrap_or(1)) }
 }
 
 /// A command for `pmp-torch` (next to the running `pmp`, else on `PATH`) with `args`.

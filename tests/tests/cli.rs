@@ -58,16 +58,21 @@ fn synthetic_data_in_both_layouts_reads_back_like_ngsim() {
     let csv = dir.path().join("i80.csv");
     let txt = dir.path().join("traffic.txt.gz");
     for (path, format) in [(&csv, "export"), (&txt, "txt")] {
-        run_ok(pmp().args(["data", "synth", "--location", "i-80", "--congestion", "low"]).args([
-            "--minutes", "2", "--seed", "5", "--format", format, "--out",
-        ]).arg(path));
+        run_ok(
+            pmp()
+                .args(["data", "synth", "--location", "i-80", "--congestion", "low"])
+                .args(["--minutes", "2", "--seed", "5", "--format", format, "--out"])
+                .arg(path),
+        );
     }
     let a = json(&run_ok(pmp().args(["data", "inspect", "--json"]).arg(&csv)));
     // The research layout has no Location column: the site must be given.
     let out = pmp().args(["data", "inspect"]).arg(&txt).output().unwrap();
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("--window"));
-    let b = json(&run_ok(pmp().args(["data", "inspect", "--json", "--window", "i-80:1600-1615"]).arg(&txt)));
+    let b = json(&run_ok(
+        pmp().args(["data", "inspect", "--json", "--window", "i-80:1600-1615"]).arg(&txt),
+    ));
     let (wa, wb) = (&a["windows"][0], &b["windows"][0]);
     assert_eq!(wa["window"], "i-80:1600-1615");
     assert_eq!(wa["rows"], wb["rows"]);
@@ -83,7 +88,10 @@ fn synthetic_data_in_both_layouts_reads_back_like_ngsim() {
         .map(|k| rule[k].as_f64().unwrap())
         .sum();
     assert!((lat - 100.0).abs() < 1e-6);
-    assert!(rule["soft_left"].as_f64().unwrap() + rule["soft_right"].as_f64().unwrap() > 0.0, "lane changes happen");
+    assert!(
+        rule["soft_left"].as_f64().unwrap() + rule["soft_right"].as_f64().unwrap() > 0.0,
+        "lane changes happen"
+    );
     let hnc = json(&run_ok(pmp().args(["data", "human-near-collision", "--json"]).arg(&csv)));
     assert!(hnc["windows"][0]["steps"].as_u64().unwrap() > 10_000);
 }

@@ -23,10 +23,17 @@ fn a_trained_predictor_is_evaluated_and_loads_in_python() {
     assert!(run.status.success(), "{}", String::from_utf8_lossy(&run.stderr));
     assert!(out.join("weights.safetensors").exists() && out.join("manifest.json").exists());
 
-    let eval = pmp().args(["eval", "predictor", "--json", "--model"]).arg(&out).arg("--data").arg(excerpt()).output().unwrap();
+    let eval = pmp()
+        .args(["eval", "predictor", "--json", "--model"])
+        .arg(&out)
+        .arg("--data")
+        .arg(excerpt())
+        .output()
+        .unwrap();
     assert!(eval.status.success(), "{}", String::from_utf8_lossy(&eval.stderr));
     let v: serde_json::Value = serde_json::from_slice(&eval.stdout).unwrap();
-    let mnn: Vec<f64> = v["mnn_rmse_m"].as_array().unwrap().iter().map(|x| x.as_f64().unwrap()).collect();
+    let mnn: Vec<f64> =
+        v["mnn_rmse_m"].as_array().unwrap().iter().map(|x| x.as_f64().unwrap()).collect();
     assert_eq!(mnn.len(), 3);
     assert!(mnn[0] < mnn[1] && mnn[1] < mnn[2] && mnn[2] < 10.0, "{mnn:?}");
 
@@ -45,10 +52,21 @@ fn a_trained_predictor_is_evaluated_and_loads_in_python() {
     assert_eq!(String::from_utf8_lossy(&py.stdout).trim(), format!("{n_tensors} True"));
 
     // A checkpoint of the wrong kind is a clear error, not a panic.
-    let wrong = pmp().args(["local", "--env-steps", "10", "--imitation"]).arg(&out).arg("--data").arg(excerpt())
-        .arg("--out").arg(dir.path().join("ddqn")).arg("--cache").arg(dir.path().join("cache"))
-        .output().unwrap();
+    let wrong = pmp()
+        .args(["local", "--env-steps", "10", "--imitation"])
+        .arg(&out)
+        .arg("--data")
+        .arg(excerpt())
+        .arg("--out")
+        .arg(dir.path().join("ddqn"))
+        .arg("--cache")
+        .arg(dir.path().join("cache"))
+        .output()
+        .unwrap();
     assert!(!wrong.status.success());
     let err = String::from_utf8_lossy(&wrong.stderr);
-    assert!(err.contains("predictor") && err.contains("imitation") && !err.contains("panicked"), "{err}");
+    assert!(
+        err.contains("predictor") && err.contains("imitation") && !err.contains("panicked"),
+        "{err}"
+    );
 }

@@ -67,8 +67,10 @@ fn research_layout_parses_like_the_export() {
     let mut txt = String::new();
     for line in excerpt_text().lines().skip(1).take(5000) {
         let f: Vec<&str> = line.split(',').collect();
-        let cols: Vec<&str> = f[..13].iter().chain(&[f[13], f[20], f[21], f[22], f[23]]).copied().collect();
-        let cols: Vec<&str> = cols.into_iter().map(|c| if c.is_empty() { "0" } else { c }).collect();
+        let cols: Vec<&str> =
+            f[..13].iter().chain(&[f[13], f[20], f[21], f[22], f[23]]).copied().collect();
+        let cols: Vec<&str> =
+            cols.into_iter().map(|c| if c.is_empty() { "0" } else { c }).collect();
         txt.push_str(&cols.join("   "));
         txt.push('\n');
     }
@@ -108,7 +110,10 @@ fn malformed_rows_are_errors_naming_file_line_and_field() {
     let dir = tempfile::tempdir().unwrap();
     let p = broken(dir.path(), 7, |f| f[4] = "abc".into());
     let msg = err_of(&p, &strict());
-    assert!(msg.contains("broken7.csv:8") && msg.contains("Local_X") && msg.contains("abc"), "{msg}");
+    assert!(
+        msg.contains("broken7.csv:8") && msg.contains("Local_X") && msg.contains("abc"),
+        "{msg}"
+    );
 
     let p = broken(dir.path(), 9, |f| f[11] = "NaN".into());
     let msg = err_of(&p, &strict());
@@ -148,7 +153,8 @@ fn frame_gaps_and_duplicates_are_errors_naming_the_lines() {
     let (before, after) = (find(&lines, 31, 89) + 1, find(&lines, 31, 91) + 1);
     let p = write(dir.path(), "gap.csv", &(lines.join("\n") + "\n"));
     let msg = err_of(&p, &strict());
-    let want = format!("frame gap: frame 89 (line {before}) is followed by frame 91 (line {after})");
+    let want =
+        format!("frame gap: frame 89 (line {before}) is followed by frame 91 (line {after})");
     assert!(msg.contains("gap.csv") && msg.contains("vehicle 31") && msg.contains(&want), "{msg}");
 
     let mut lines = head(400);
@@ -206,7 +212,9 @@ fn windows_select_by_name_or_range_and_split_by_origin() {
     let (second, rep) = ngsim::load_one(&[p.clone()], &opts("us-101:0805-0820")).unwrap();
     assert_eq!(second.rows(), 20_000);
     assert_eq!(rep.rows_outside_selection, 155_604);
-    assert!(ngsim::load_one(&[p.clone()], &strict()).unwrap_err().to_string().contains("2 windows"));
+    assert!(
+        ngsim::load_one(&[p.clone()], &strict()).unwrap_err().to_string().contains("2 windows")
+    );
     assert!(ngsim::load_one(&[p.clone()], &opts("i-80")).is_err());
     // A clock range: 07:55 to 08:00 local time.
     let (part, _) = ngsim::load_one(&[excerpt()], &opts("us-101:0755-0800")).unwrap();
@@ -223,10 +231,16 @@ fn frame_index_finds_every_neighbour() {
         for row in t.rows().step_by(97) {
             let frame = t.first_frame + (row - t.rows().start) as u32;
             let (y, reach) = (ds.y[row], 30.0f32);
-            let mut fast: Vec<u32> =
-                ds.near(frame, y, reach).iter().filter(|o| (o.y - y).abs() <= reach).map(|o| o.track).collect();
+            let mut fast: Vec<u32> = ds
+                .near(frame, y, reach)
+                .iter()
+                .filter(|o| (o.y - y).abs() <= reach)
+                .map(|o| o.track)
+                .collect();
             let mut slow: Vec<u32> = (0..ds.tracks.len() as u32)
-                .filter(|&k| ds.tracks[k as usize].row(frame).is_some_and(|r| (ds.y[r] - y).abs() <= reach))
+                .filter(|&k| {
+                    ds.tracks[k as usize].row(frame).is_some_and(|r| (ds.y[r] - y).abs() <= reach)
+                })
                 .collect();
             fast.sort_unstable();
             slow.sort_unstable();

@@ -129,7 +129,8 @@ impl Dataset {
         if !rows.windows(2).all(|w| key(&w[0]) <= key(&w[1])) {
             rows.sort_by_key(key);
         }
-        let file_of = |r: &RawRow| report.files.get(usize::from(r.file)).cloned().unwrap_or_default();
+        let file_of =
+            |r: &RawRow| report.files.get(usize::from(r.file)).cloned().unwrap_or_default();
 
         // Duplicates and gaps, per vehicle.
         let mut keep = vec![true; rows.len()];
@@ -143,15 +144,17 @@ impl Dataset {
             while j + 1 < rows.len() && rows[j + 1].vehicle == v {
                 let (a, b) = (&rows[j], &rows[j + 1]);
                 if b.frame == a.frame {
-                    let message = format!(
-                        "duplicate frame {} (lines {} and {})",
-                        a.frame, a.line, b.line
-                    );
+                    let message =
+                        format!("duplicate frame {} (lines {} and {})", a.frame, a.line, b.line);
                     if !lenient {
                         return Err(Error::Track { file: file_of(b), vehicle: v, message });
                     }
                     keep[j + 1] = false;
-                    skipped.push((file_of(b), u64::from(b.line), format!("vehicle {v}: {message}")));
+                    skipped.push((
+                        file_of(b),
+                        u64::from(b.line),
+                        format!("vehicle {v}: {message}"),
+                    ));
                     // Compare the next row with the kept one.
                     rows.swap(j, j + 1);
                     keep.swap(j, j + 1);

@@ -119,6 +119,37 @@ pub struct RawRow {
 }
 
 impl RawRow {
+    /// Rows of a made-up track (a car of 4.5 × 2 m in lane 2 at `speed` m/s, window origin 0),
+    /// for tests and examples: frames `first .. first + n`, positions `pos(k)` in metres.
+    pub fn track(
+        vehicle: u32,
+        first: u32,
+        n: u32,
+        speed: f32,
+        pos: impl Fn(u32) -> (f32, f32),
+    ) -> Vec<RawRow> {
+        (0..n)
+            .map(|k| {
+                let (x, y) = pos(k);
+                RawRow {
+                    vehicle,
+                    frame: first + k,
+                    time_ms: 100 * i64::from(first + k),
+                    x,
+                    y,
+                    length: 4.5,
+                    width: 2.0,
+                    speed,
+                    accel: 0.0,
+                    class: 2,
+                    lane: 2,
+                    file: 0,
+                    line: 1 + k,
+                }
+            })
+            .collect()
+    }
+
     /// The window origin of this row: `Global_Time − 100 ms × Frame_ID`.
     #[inline]
     pub fn origin_ms(&self) -> i64 {

@@ -57,7 +57,11 @@ impl Policy for DdqnPolicy {
     fn act(&mut self, env: &Env) -> Action {
         env.observe(&mut self.grid);
         match self.net.lock() {
-            Ok(mut net) => net.act_greedy_grids(std::iter::once(&self.grid)).first().copied().unwrap_or(Action::CRUISE),
+            Ok(mut net) => net
+                .act_greedy_grids(std::iter::once(&self.grid))
+                .first()
+                .copied()
+                .unwrap_or(Action::CRUISE),
             Err(_) => Action::CRUISE,
         }
     }
@@ -126,20 +130,29 @@ pub fn run(args: &PipelineArgs) -> anyhow::Result<()> {
     let imitation_model = Arc::new(Mutex::new(ImitationModel::load(&imitation)?));
     let ddqn = Arc::new(Mutex::new(Ddqn::load(&ddqn_dir)?));
     let mut rows: Vec<(String, Metrics)> = Vec::new();
-    rows.push(("Rule based".into(), evaluate_policy_on(&sc, &cfg, &episodes, || RuleBased)?.finish()));
-    rows.push(("Reactive planner".into(), evaluate_policy_on(&sc, &cfg, &episodes, Reactive::default)?.finish()));
+    rows.push((
+        "Rule based".into(),
+        evaluate_policy_on(&sc, &cfg, &episodes, || RuleBased)?.finish(),
+    ));
+    rows.push((
+        "Reactive planner".into(),
+        evaluate_policy_on(&sc, &cfg, &episodes, Reactive::default)?.finish(),
+    ));
     rows.push((
         "Imitation".into(),
         evaluate_policy_on(&sc, &cfg, &episodes, || SharedImitation {
             net: Arc::clone(&imitation_model),
             grid: ContextGrid::new(),
         })?
-            .finish(),
+        .finish(),
     ));
     rows.push((
         "PMP-DRL (DDQN)".into(),
-        evaluate_policy_on(&sc, &cfg, &episodes, || DdqnPolicy { net: Arc::clone(&ddqn), grid: ContextGrid::new() })?
-            .finish(),
+        evaluate_policy_on(&sc, &cfg, &episodes, || DdqnPolicy {
+            net: Arc::clone(&ddqn),
+            grid: ContextGrid::new(),
+        })?
+        .finish(),
     ));
     println!(
         "{} of {} episodes of {} (the window the models were trained on: the embedded default has one)",
@@ -156,7 +169,12 @@ pub fn run(args: &PipelineArgs) -> anyhow::Result<()> {
         "policies": rows.iter().map(|(n, m)| serde_json::json!({ "policy": n, "metrics": m })).collect::<Vec<_>>(),
     });
     std::fs::write(&report, serde_json::to_string_pretty(&json)?)?;
-    println!("\ncheckpoints: {}, {}, {}", predictor.display(), imitation.display(), ddqn_dir.display());
+    println!(
+        "\ncheckpoints: {}, {}, {}",
+        predictor.display(),
+        imitation.display(),
+        ddqn_dir.display()
+    );
     println!("report: {}   (pipeline {:.0} s)", report.display(), t0.elapsed().as_secs_f64());
     Ok(())
 }

@@ -170,7 +170,11 @@ pub fn train_predictor(args: &PredictorArgs) -> anyhow::Result<PathBuf> {
         Some(v) => println!("{v}"),
         None => println!("(no held-out vehicles to validate on)"),
     }
-    println!("predictor checkpoint: {}  (report: {})", path.display(), path.join("report.json").display());
+    println!(
+        "predictor checkpoint: {}  (report: {})",
+        path.display(),
+        path.join("report.json").display()
+    );
     Ok(path)
 }
 
@@ -191,19 +195,30 @@ pub fn eval_predictor(args: &EvalPredictorArgs) -> anyhow::Result<()> {
 fn predictor(path: Option<&Path>) -> anyhow::Result<Box<dyn Predictor>> {
     Ok(match path {
         Some(p) => Box::new(
-            MnnModel::load(p).with_context(|| format!("loading predictor {}", p.display()))?.predictor()?,
+            MnnModel::load(p)
+                .with_context(|| format!("loading predictor {}", p.display()))?
+                .predictor()?,
         ),
         None => Box::new(ConstantVelocity::default()),
     })
 }
 
 /// A scenario with cached predictions.
-pub fn scenario(ds: Dataset, predictor_path: Option<&Path>, cache: &Path) -> anyhow::Result<Scenario> {
+pub fn scenario(
+    ds: Dataset,
+    predictor_path: Option<&Path>,
+    cache: &Path,
+) -> anyhow::Result<Scenario> {
     let p = predictor(predictor_path)?;
     std::fs::create_dir_all(cache).with_context(|| format!("creating {}", cache.display()))?;
     let t = std::time::Instant::now();
     let preds = PredictionCache::load_or_build(cache, &ds, p.as_ref())?;
-    eprintln!("predictions ({}) for {} rows ready in {:.1} s", p.id(), preds.len(), t.elapsed().as_secs_f64());
+    eprintln!(
+        "predictions ({}) for {} rows ready in {:.1} s",
+        p.id(),
+        preds.len(),
+        t.elapsed().as_secs_f64()
+    );
     Ok(Scenario::new(ds, preds, &LabelConfig::default(), &ActionConfig::default())?)
 }
 
@@ -230,7 +245,11 @@ pub fn train_imitation(args: &ImitationArgs) -> anyhow::Result<PathBuf> {
     pb.finish_and_clear();
     let path = model.save(&args.out, &report)?;
     println!("{}", imitation::confusion_table(&report));
-    println!("imitation checkpoint: {}  (report: {})", path.display(), path.join("report.json").display());
+    println!(
+        "imitation checkpoint: {}  (report: {})",
+        path.display(),
+        path.join("report.json").display()
+    );
     Ok(path)
 }
 
@@ -238,7 +257,11 @@ pub fn train_imitation(args: &ImitationArgs) -> anyhow::Result<PathBuf> {
 pub fn run_local(args: &LocalArgs) -> anyhow::Result<PathBuf> {
     let sc = Arc::new(scenario(args.data.load()?, args.predictor.as_deref(), &args.cache)?);
     let sc_data = sc.ds.clone();
-    let mut cfg = LocalConfig { actors: args.actors, max_env_steps: Some(args.env_steps), ..LocalConfig::default() };
+    let mut cfg = LocalConfig {
+        actors: args.actors,
+        max_env_steps: Some(args.env_steps),
+        ..LocalConfig::default()
+    };
     cfg.ddqn.seed = args.seed;
     let encoder = match &args.imitation {
         Some(p) => EncoderSource::Checkpoint(p.clone()),
@@ -261,9 +284,19 @@ pub fn run_local(args: &LocalArgs) -> anyhow::Result<PathBuf> {
 pub fn print_local_stats(s: &local::LocalStats) {
     println!(
         "collected {} env steps ({:.0}/s), {} transitions kept ({} cruise dropped), {} updates ({:.0}/s), {} episodes, in {:.1} s",
-        s.env_steps, s.steps_per_s, s.transitions, s.cruise_dropped, s.updates, s.updates_per_s, s.episodes, s.elapsed_s
+        s.env_steps,
+        s.steps_per_s,
+        s.transitions,
+        s.cruise_dropped,
+        s.updates,
+        s.updates_per_s,
+        s.episodes,
+        s.elapsed_s
     );
-    println!("policy lag: mean {:.1} updates, max {}; replay {} items", s.policy_lag.mean, s.policy_lag.max, s.replay_size);
+    println!(
+        "policy lag: mean {:.1} updates, max {}; replay {} items",
+        s.policy_lag.mean, s.policy_lag.max, s.replay_size
+    );
     println!("{:>12} {:>12} {:>10}", "update", "mean loss", "mean Q");
     for w in &s.loss_windows {
         println!("{:>12} {:>12.4} {:>10.3}", w.end_update, w.mean_loss, w.mean_q);
