@@ -50,6 +50,7 @@ test: $(VENV_STAMP)
 
 bench: $(VENV_STAMP)
 	$(CARGO) bench -p pmp-common
+	$(CARGO) bench -p pmp-learner
 
 # Parse + index of a full-density 15-minute window against pandas.read_csv, whole process.
 bench-parse: release
