@@ -483,23 +483,12 @@ mod tests {
     fn scenario() -> Arc<Scenario> {
         let mut rows = Vec::new();
         for (vehicle, x, y0) in [(1u32, 5.49f32, 0.0f32), (2, 9.15, 20.0)] {
-            for i in 0..200u32 {
-                rows.push(RawRow {
-                    vehicle,
-                    frame: 1 + i,
-                    time_ms: 100 * i64::from(1 + i),
-                    x,
-                    y: y0 + i as f32,
-                    length: 4.5,
-                    width: 2.0,
-                    speed: 10.0,
-                    accel: 0.0,
-                    class: 2,
-                    lane: (x / 3.6576).ceil() as u8,
-                    file: 0,
-                    line: 1 + i,
-                });
-            }
+            let lane = (x / 3.6576).ceil() as u8;
+            rows.extend(
+                RawRow::track(vehicle, 1, 200, 10.0, |i| (x, y0 + i as f32))
+                    .into_iter()
+                    .map(|r| RawRow { lane, ..r }),
+            );
         }
         let ds = Dataset::from_rows(Location::Us101, 0, rows, &mut ParseReport::default(), false)
             .unwrap();
