@@ -1,7 +1,14 @@
-//! Generated gRPC code for the `pmp.v1` protocol.
+//! Generated gRPC code for the `pmp.v1` protocol, and the plumbing every PMP-DRL server shares.
 //!
 //! - [`v1`]: messages and the `Replay` and `Learner` services (clients and servers).
 //! - [`FILE_DESCRIPTOR_SET`]: the encoded descriptors, for gRPC server reflection.
+//! - [`serve`]: binding, health checking, reflection, the Prometheus endpoint, shutdown
+//!   signals.
+//! - [`client`]: connecting with retries and backoff.
+
+pub mod client;
+pub mod metrics;
+pub mod serve;
 
 /// Version 1 of the protocol (`package pmp.v1`).
 #[allow(missing_docs, clippy::all)]
@@ -11,3 +18,7 @@ pub mod v1 {
 
 /// Encoded `FileDescriptorSet` of every `pmp.v1` file, served by gRPC reflection.
 pub const FILE_DESCRIPTOR_SET: &[u8] = tonic::include_file_descriptor_set!("pmp_v1_descriptor");
+
+/// Largest gRPC message the servers and clients accept (weights and sample batches fit well
+/// below it).
+pub const MAX_MESSAGE_BYTES: usize = 64 << 20;

@@ -2,6 +2,7 @@
 
 mod data;
 mod demo;
+mod replay;
 
 use std::process::ExitCode;
 
@@ -56,6 +57,8 @@ enum Command {
     },
     /// The main job on the embedded default data (what `make run` runs).
     Demo(demo::DemoArgs),
+    /// Run the replay server (`pmp.v1.Replay`).
+    Replay(replay::ReplayArgs),
 }
 
 /// Parses the command line, runs the command, and maps errors to a message and exit code 1.
@@ -72,6 +75,7 @@ pub fn main() -> ExitCode {
         | Command::Local { .. }
         | Command::Pipeline { .. } => torch_command(),
         Command::Demo(args) => demo::run(args),
+        Command::Replay(args) => replay::run(args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

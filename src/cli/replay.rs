@@ -1,0 +1,88 @@
+//! `pmp replay`: runs the replay server until SIGTERM or Ctrl-C.
+
+use std::path::PathBuf;
+
+use clap::Args;
+use pmp_replay::limiter::RateLimiterConfig;
+use pmp_replay::server::{self, ReplayConfig};
+use pmp_replay::store::SamplerKind;
+
+/// Arguments of `pmp replay` (defaults: [`ReplayConfig`]'s).
+#[derive(Debug, Args)]
+pub struct ReplayArgs {
+    /// gRPC listen address (port 0 picks a free port, printed at start).
+    #[arg(long, env = "PMP_LISTEN", default_value = "0.0.0.0:50051")]
+    pub listen: String,
+    /// Prometheus endpoint address (`/metrics`); `off` disables it.
+    #[arg(long, env = "PMP_METRICS_LISTEN", default_value = "0.0.0.0:9101")]
+    pub metrics_listen: String,
+    /// Maximum live transitions (FIFO eviction beyond).
+    #[arg(long, env = "PMP_REPLAY_CAPACITY", default_value_t = 1_000_000)]
+    pub capacity: usize,
+    /// Sampler: uniform or prioritized.
+    #[arg(long, env = "PMP_REPLAY_SAMPLER", default_value = "uniform")]
+    pub sampler: SamplerKind,
+    /// α of prioritized sampling.
+    #[arg(long, env = "PMP_REPLAY_PRIORITY_EXPONENT", default_value_t = 0.6)]
+    pub priority_exponent: f64,
+    /// Samples per inserted item the rate limiter holds (0: no ratio).
+    #[arg(long, env = "PMP_REPLAY_SAMPLES_PER_INSERT", default_value_t = 0.0)]
+    pub samples_per_insert: f64,
+    /// Items needed before the first sample.
+    #[arg(long, env = "PMP_REPLAY_MIN_SIZE", default_value_t = 1)]
+    pub min_size: u64,
+    /// Slack of the samples-per-insert ratio, in samples.
+    #[arg(long, env = "PMP_REPLAY_ERROR_BUFFER", default_value_t = 1000.0)]
+    pub error_buffer: f64,
+    /// Timeout of a blocked call that sets none, milliseconds.
+    #[arg(long, env = "PMP_REPLAY_TIMEOUT_MS", default_value_t = 30_000)]
+    pub timeout_ms: u32,
+    /// Snapshot file: loaded at start, written at shutdown and periodically.
+    #[arg(long, env = "PMP_REPLAY_SNAPSHOT")]
+    pub snapshot: Option<PathBuf>,
+    /// Seconds between periodic snapshots (0: only at shutdown).
+    #[arg(long, env = "PMP_REPLAY_SNAPSHOT_EVERY_S", default_value_t = 60)]
+    pub snapshot_every_s: u64,
+    /// Seed of the sampler.
+    #[arg(long, env = "PMP_SEED", default_value_t = 0)]
+    pub seed: u64,
+}
+
+impl ReplayArgs {
+    /// The server configuration.
+    pub fn config(&self) -> ReplayConfig {
+        ReplayConfig {
+            listen: self.listen.clone(),
+            metrics_listen: (self.metrics_listen != "off").then(|| self.metrics_listen.clone()),
+            capacity: self.capacity,
+            sampler: self.sampler,
+            priority_exponent: self.priority_exponent,
+            rate_limiter: RateLimiterConfig {
+                samples_per_insert: self.samples_per_insert,
+                min_size_to_sample: self.min_size,
+                error_buffer: self.error_buffer,
+            },
+            default_timeout_ms: self.timeout_ms,
+            snapshot: self.snapshot.clone(),
+            snapshot_every_s: self.snapshot_every_s,
+            seed: self.seed,
+            ..ReplayConfig::default()
+        }
+    }
+}
+
+/// Runs the server until a signal.
+pub fn run(args: ReplayArgs) -> anyhow::Result<()> {
+    let rt = tokio::runtime::Builder::new_multi_thread().enable_all().build()?;
+    rt.block_on(async move {
+        let handle = server::spawn(args.config(), true).await?;
+        // One line on stdout that launchers and tests read for the bound addresses.
+        println!(
+            "pmp replay listening on {} (metrics {})",
+            handle.addr,
+            handle.metrics_addr.map_or_else(|| "off".to_string(), |a| a.to_string())
+        );
+        handle.wait().await?;
+        Ok(())
+    })
+}
