@@ -17,7 +17,7 @@ export CARGO_TERM_COLOR ?= never
 CARGO ?= cargo
 RUN_DIR ?= runs/default
 
-.PHONY: all build release run test test-fast bench bench-parse fmt clippy clean venv
+.PHONY: all build release run test test-fast bench bench-parse bench-replay fmt clippy clean venv
 
 all: build
 
@@ -64,3 +64,8 @@ clippy: $(VENV_STAMP)
 
 clean:
 	$(CARGO) clean
+
+# Replay service against DeepMind Reverb (PyPI dm-reverb in .venv-reverb, set up on first use):
+# same item size and client count, loopback, inserts/s and samples/s side by side with ratios.
+bench-replay: release
+	scripts/bench-replay.sh

@@ -863,6 +863,62 @@ impl Ddqn {
         })
     }
 
+    /// [`update`](Self::update) with importance-sampling weights (prioritized replay): the
+    /// loss is the weighted mean of the per-item Huber losses (`weights` of `None` weighs
+    /// all equally, which is the plain update). Returns the stats and each item's absolute TD
+    /// error `|y − Q(s, a)|`, the new priorities.
+    pub fn update_weighted(
+        &mut self,
+        batch: &Batch,
+        weights: Option<&[f32]>,
+    ) -> Result<(UpdateStats, Vec<f32>)> {
+        self.check_batch(batch)?;
+        if let Some(w) = weights
+            && w.len() != batch.len()
+        {
+            return Err(Error::invalid(
+                "importance weights",
+                format!("{} weights for {} transitions", w.len(), batch.len()),
+            ));
+        }
+        let (s, a, r, s2, done) = batch.tensors();
+        let y = self.targets_of(&r, &s2, &done);
+        let q = self.online.forward(&s).gather(1, &a.unsqueeze(1), false).squeeze_dim(1);
+        let per_item = q.f_huber_loss(&y, Reduction::None, self.cfg.huber_delta)?;
+        let loss = match weights {
+            Some(w) => (per_item * Tensor::from_slice(w)).mean(Kind::Float),
+            None => per_item.mean(Kind::Float),
+        };
+        self.opt.zero_grad();
+        loss.backward();
+        if let Some(c) = self.cfg.grad_clip {
+            self.opt.clip_grad_norm(c);
+        }
+        self.opt.step();
+        self.updates += 1;
+        let target_synced = self.updates % self.cfg.target_update_period == 0;
+        if target_synced {
+            self.sync_target();
+        }
+        let loss_v = loss.double_value(&[]);
+        if !loss_v.is_finite() {
+            return Err(Error::invalid(
+                "ddqn update",
+                format!("loss became {loss_v} at update {}", self.updates),
+            ));
+        }
+        let td = (q.detach() - y).abs();
+        let n = td.numel();
+        let mut td_abs = vec![0f32; n];
+        td.to_kind(Kind::Float).copy_data(&mut td_abs, n);
+        let stats = UpdateStats {
+            loss: loss_v,
+            mean_q: q.detach().mean(Kind::Float).double_value(&[]),
+            target_synced,
+        };
+        Ok((stats, td_abs))
+    }
+
     /// Online Q values `[N, 20]` of embeddings `[N, E]` (no gradient).
     pub fn q_values(&self, embeddings: &Tensor) -> Tensor {
         tch::no_grad(|| self.online.forward(embeddings))

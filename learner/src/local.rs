@@ -456,6 +456,7 @@ fn join_actors(handles: Vec<std::thread::JoinHandle<Result<()>>>) -> Result<()> 
 }
 
 /// One step waiting in an environment's n-step window.
+#[derive(Debug)]
 struct Pending {
     embedding: Box<[f32]>,
     action: u8,
@@ -466,15 +467,17 @@ struct Pending {
 
 /// One environment's last (up to n) steps, whose transitions wait for `s_{t+n}`. A
 /// transition gets reward `Σ_{k<n} γ^k r_{t+k}` and `s′ = s_{t+n}`, or, when the episode ends
-/// first, the rewards up to the end and `done`.
-struct NStepWindow {
+/// first, the rewards up to the end and `done`. Actors of the distributed service use it too.
+#[derive(Debug)]
+pub struct NStepWindow {
     n: usize,
     gamma: f64,
     steps: std::collections::VecDeque<Pending>,
 }
 
 impl NStepWindow {
-    fn new(n: usize, gamma: f64) -> Self {
+    /// An empty window of `n` steps (at least 1) discounted by `gamma`.
+    pub fn new(n: usize, gamma: f64) -> Self {
         NStepWindow {
             n: n.max(1),
             gamma,
@@ -494,7 +497,7 @@ impl NStepWindow {
     /// Called with the embedding of the state about to be acted on: completes the oldest
     /// step's transition when the window is full (`None` when it is not, or when cruise
     /// sub-sampling dropped it).
-    fn observe(&mut self, s: &[f32]) -> Option<Item> {
+    pub fn observe(&mut self, s: &[f32]) -> Option<Item> {
         if self.steps.len() < self.n {
             return None;
         }
@@ -510,13 +513,13 @@ impl NStepWindow {
     }
 
     /// Records the step just taken from state `s`.
-    fn push(&mut self, s: &[f32], action: u8, reward: f32, keep: bool) {
+    pub fn push(&mut self, s: &[f32], action: u8, reward: f32, keep: bool) {
         self.steps.push_back(Pending { embedding: s.into(), action, reward, keep });
     }
 
     /// The episode ended: every waiting transition ends with the rewards it has (there is no
     /// final observation; `s′` is unused under `done` and set to `s`).
-    fn finish(&mut self, out: &mut Vec<Item>) {
+    pub fn finish(&mut self, out: &mut Vec<Item>) {
         while !self.steps.is_empty() {
             let reward = self.discounted();
             if let Some(p) = self.steps.pop_front()

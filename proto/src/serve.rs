@@ -41,9 +41,18 @@ pub async fn bind(addr: &str) -> Result<(TcpListener, SocketAddr), ServeError> {
     Ok((l, local))
 }
 
-/// The incoming-connection stream tonic serves from a bound listener.
-pub fn incoming(l: TcpListener) -> tokio_stream::wrappers::TcpListenerStream {
-    tokio_stream::wrappers::TcpListenerStream::new(l)
+/// The incoming-connection stream tonic serves from a bound listener, with TCP_NODELAY on
+/// every accepted socket (tonic applies its own `tcp_nodelay` only to listeners it binds;
+/// with Nagle's algorithm on, small responses wait for delayed ACKs, about 40 ms each).
+pub fn incoming(
+    l: TcpListener,
+) -> impl tokio_stream::Stream<Item = std::io::Result<tokio::net::TcpStream>> {
+    use tokio_stream::StreamExt;
+    tokio_stream::wrappers::TcpListenerStream::new(l).map(|s| {
+        let s = s?;
+        s.set_nodelay(true)?;
+        Ok(s)
+    })
 }
 
 /// The standard gRPC health service (`grpc.health.v1.Health`) with `services` marked serving
@@ -102,5 +111,33 @@ pub async fn shutdown_signal() {
     tokio::select! {
         _ = ctrl_c => tracing::info!("Ctrl-C: shutting down"),
         _ = term => tracing::info!("SIGTERM: shutting down"),
+    }
+}
+
+/// Seconds open connections get to finish after shutdown starts.
+pub const GRACE: std::time::Duration = std::time::Duration::from_secs(3);
+
+/// Runs `serve` (a server future with graceful shutdown) until it ends, or until [`GRACE`]
+/// after `started` fires: clients that keep streams open (actors, weight subscribers) then
+/// have their connections closed instead of holding the process.
+pub async fn with_grace<F, T>(serve: F, started: tokio::sync::oneshot::Receiver<()>) -> Result<T, tonic::transport::Error>
+where
+    F: std::future::Future<Output = Result<T, tonic::transport::Error>>,
+    T: Default,
+{
+    tokio::pin!(serve);
+    let grace = async {
+        if started.await.is_ok() {
+            tokio::time::sleep(GRACE).await;
+        } else {
+            std::future::pending::<()>().await;
+        }
+    };
+    tokio::select! {
+        r = &mut serve => r,
+        _ = grace => {
+            tracing::info!(grace_s = GRACE.as_secs(), "closing connections still open after the grace period");
+            Ok(T::default())
+        }
     }
 }

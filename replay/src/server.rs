@@ -106,12 +106,21 @@ pub enum ReplayError {
     Store(#[from] StoreError),
 }
 
+/// What the table remembers of one insert stream.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct ActorRecord {
+    /// Last acknowledged sequence number.
+    pub last_sequence: u64,
+    /// Transitions acknowledged (stored, or dropped as stale).
+    pub transitions: u64,
+}
+
 /// Everything behind the mutex.
 #[derive(Debug)]
 pub(crate) struct State {
     pub(crate) store: TransitionStore,
     pub(crate) limiter: RateLimiter,
-    pub(crate) actors: HashMap<String, u64>,
+    pub(crate) actors: HashMap<String, ActorRecord>,
     pub(crate) phase: u32,
     pub(crate) duplicate_batches: u64,
     pub(crate) stale_dropped: u64,
@@ -133,6 +142,8 @@ struct Metrics {
 pub struct Shared {
     state: Mutex<State>,
     changed: Notify,
+    /// Becomes true when the server shuts down: streams end, waiting calls fail.
+    closing: tokio::sync::watch::Sender<bool>,
     cfg: ReplayConfig,
     metrics: Metrics,
 }
@@ -173,7 +184,11 @@ fn stats_of(st: &State) -> ReplayStats {
     let mut actors: Vec<ActorSequence> = st
         .actors
         .iter()
-        .map(|(a, s)| ActorSequence { actor_id: a.clone(), last_sequence: *s })
+        .map(|(a, r)| ActorSequence {
+            actor_id: a.clone(),
+            last_sequence: r.last_sequence,
+            transitions: r.transitions,
+        })
         .collect();
     actors.sort_by(|a, b| a.actor_id.cmp(&b.actor_id));
     ReplayStats {
@@ -254,7 +269,13 @@ impl ReplayService {
             sample_calls: registry.counter("pmp_replay_sample_calls_total", "Sample calls answered."),
             duplicates: registry.counter("pmp_replay_duplicate_batches_total", "Retried batches acknowledged without storing."),
         };
-        let shared = Arc::new(Shared { state: Mutex::new(state), changed: Notify::new(), cfg, metrics });
+        let shared = Arc::new(Shared {
+            state: Mutex::new(state),
+            changed: Notify::new(),
+            closing: tokio::sync::watch::channel(false).0,
+            cfg,
+            metrics,
+        });
         let gauges: [(&str, &str, fn(&ReplayStats) -> f64); 8] = [
             ("pmp_replay_size", "Live transitions.", |s| s.size as f64),
             ("pmp_replay_capacity", "Maximum live transitions.", |s| s.capacity as f64),
@@ -317,7 +338,7 @@ impl ReplayService {
             notified.as_mut().enable();
             {
                 let mut st = self.shared.lock()?;
-                let last = st.actors.get(&batch.actor_id).copied();
+                let last = st.actors.get(&batch.actor_id).map(|r| r.last_sequence);
                 if let Some(last) = last {
                     if batch.sequence <= last {
                         st.duplicate_batches += 1;
@@ -340,7 +361,9 @@ impl ReplayService {
                     }
                 }
                 if batch.phase < st.phase {
-                    st.actors.insert(batch.actor_id.clone(), batch.sequence);
+                    let rec = st.actors.entry(batch.actor_id.clone()).or_default();
+                    rec.last_sequence = batch.sequence;
+                    rec.transitions += batch.transitions.len() as u64;
                     st.stale_dropped += batch.transitions.len() as u64;
                     break Ok(InsertAck {
                         actor_id: batch.actor_id.clone(),
@@ -368,7 +391,9 @@ impl ReplayService {
                     st.store.insert_validated(&batch.transitions);
                     let n = batch.transitions.len() as u64;
                     st.limiter.inserts += n;
-                    st.actors.insert(batch.actor_id.clone(), batch.sequence);
+                    let rec = st.actors.entry(batch.actor_id.clone()).or_default();
+                    rec.last_sequence = batch.sequence;
+                    rec.transitions += n;
                     if counted_blocked {
                         st.blocked_inserts -= 1;
                     }
@@ -404,6 +429,9 @@ impl ReplayService {
                     counted_blocked = true;
                 }
             }
+            if *self.shared.closing.borrow() {
+                break Err(Status::unavailable("Insert: the replay server is shutting down"));
+            }
             let _ = tokio::time::timeout_at(deadline.into(), notified).await;
         };
         if counted_blocked && let Ok(mut st) = self.shared.lock() {
@@ -426,9 +454,17 @@ impl Replay for ReplayService {
         let mut inbound = request.into_inner();
         let (tx, rx) = tokio::sync::mpsc::channel(64);
         let svc = self.clone();
+        let mut closing = self.shared.closing.subscribe();
         tokio::spawn(async move {
             loop {
-                let batch = match inbound.message().await {
+                let next = tokio::select! {
+                    m = inbound.message() => m,
+                    _ = async { let _ = closing.wait_for(|c| *c).await; } => {
+                        let _ = tx.send(Err(Status::unavailable("Insert: the replay server is shutting down"))).await;
+                        break;
+                    }
+                };
+                let batch = match next {
                     Ok(Some(b)) => b,
                     Ok(None) => break,
                     Err(e) => {
@@ -505,6 +541,14 @@ impl Replay for ReplayService {
                         }
                     }
                 }
+            }
+            if *self.shared.closing.borrow() {
+                if let Ok(mut st) = self.shared.lock()
+                    && counted_blocked
+                {
+                    st.blocked_samples -= 1;
+                }
+                return Err(Status::unavailable("Sample: the replay server is shutting down"));
             }
             let _ = tokio::time::timeout_at(deadline.into(), notified).await;
         }
@@ -624,6 +668,8 @@ pub async fn spawn(cfg: ReplayConfig, on_signal: bool) -> Result<ReplayHandle, R
     });
     tracing::info!(%addr, metrics = ?metrics_addr, capacity = cfg.capacity, sampler = cfg.sampler.name(), "replay server listening");
     let task = tokio::spawn(async move {
+        let (fired_tx, fired_rx) = tokio::sync::oneshot::channel::<()>();
+        let closing = Arc::clone(&snap_shared);
         let stop = async move {
             if on_signal {
                 tokio::select! {
@@ -633,13 +679,17 @@ pub async fn spawn(cfg: ReplayConfig, on_signal: bool) -> Result<ReplayHandle, R
             } else {
                 let _ = stop_rx.await;
             }
+            // End the open streams and waiting calls so that the server can drain.
+            closing.closing.send_replace(true);
+            closing.changed.notify_waiters();
+            let _ = fired_tx.send(());
         };
-        let served = tonic::transport::Server::builder()
+        let serve = tonic::transport::Server::builder()
             .add_service(health)
             .add_service(reflection)
             .add_service(svc.into_server())
-            .serve_with_incoming_shutdown(pmp_proto::serve::incoming(listener), stop)
-            .await;
+            .serve_with_incoming_shutdown(pmp_proto::serve::incoming(listener), stop);
+        let served = pmp_proto::serve::with_grace(serve, fired_rx).await;
         let _ = mstop_tx.send(());
         if let Some(p) = periodic {
             p.abort();
@@ -657,4 +707,137 @@ pub async fn spawn(cfg: ReplayConfig, on_signal: bool) -> Result<ReplayHandle, R
         Ok(())
     });
     Ok(ReplayHandle { addr, metrics_addr, shared, stop: Some(stop_tx), task })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use pmp_proto::v1::replay_client::ReplayClient;
+    use pmp_proto::v1::Transition;
+
+    fn t(v: f32) -> Transition {
+        let b: Vec<u8> = (0..4).flat_map(|_| v.to_le_bytes()).collect();
+        Transition { embedding: b.clone(), action: 1, reward: v, next_embedding: b, done: false, priority: 0.0 }
+    }
+
+    fn batch(actor: &str, sequence: u64, n: usize) -> InsertBatch {
+        InsertBatch {
+            actor_id: actor.into(),
+            sequence,
+            phase: 0,
+            transitions: (0..n).map(|i| t(i as f32)).collect(),
+            timeout_ms: 200,
+        }
+    }
+
+    async fn server(cfg: ReplayConfig) -> (ReplayHandle, ReplayClient<tonic::transport::Channel>) {
+        let cfg = ReplayConfig { listen: "127.0.0.1:0".into(), metrics_listen: None, ..cfg };
+        let h = spawn(cfg, false).await.unwrap();
+        let c = ReplayClient::connect(format!("http://{}", h.addr)).await.unwrap();
+        (h, c)
+    }
+
+    /// Sends `batches` on one stream and collects the answers.
+    async fn send(
+        c: &mut ReplayClient<tonic::transport::Channel>,
+        batches: Vec<InsertBatch>,
+    ) -> Vec<Result<InsertAck, Status>> {
+        let n = batches.len();
+        let mut acks = c.insert(tokio_stream::iter(batches)).await.unwrap().into_inner();
+        let mut out = Vec::new();
+        while out.len() < n {
+            match acks.message().await {
+                Ok(Some(a)) => out.push(Ok(a)),
+                Ok(None) => break,
+                Err(e) => {
+                    out.push(Err(e));
+                    break;
+                }
+            }
+        }
+        out
+    }
+
+    #[tokio::test]
+    async fn retried_batches_are_stored_once_and_gaps_are_refused() {
+        let (h, mut c) = server(ReplayConfig::default()).await;
+        let acks = send(&mut c, vec![batch("a", 1, 3), batch("a", 2, 2), batch("a", 2, 2), batch("a", 1, 3)]).await;
+        let acks: Vec<InsertAck> = acks.into_iter().map(|a| a.unwrap()).collect();
+        assert_eq!(acks.iter().map(|a| (a.sequence, a.stored, a.duplicate)).collect::<Vec<_>>(), vec![
+            (1, 3, false),
+            (2, 2, false),
+            (2, 0, true),
+            (1, 0, true)
+        ]);
+        let acks = send(&mut c, vec![batch("a", 4, 1)]).await;
+        let e = acks[0].as_ref().unwrap_err();
+        assert_eq!(e.code(), tonic::Code::FailedPrecondition);
+        assert!(e.message().contains("expected 3"), "{}", e.message());
+        let s = c.stats(StatsRequest {}).await.unwrap().into_inner();
+        assert_eq!((s.size, s.inserts, s.duplicate_batches), (5, 5, 2));
+        assert_eq!(s.actors[0].transitions, 5);
+        // A bad batch names the field.
+        let mut bad = batch("b", 1, 2);
+        bad.transitions[1].embedding.truncate(3);
+        let e = send(&mut c, vec![bad]).await.remove(0).unwrap_err();
+        assert_eq!(e.code(), tonic::Code::InvalidArgument);
+        assert!(e.message().contains("transitions[1].embedding: 3 bytes"), "{}", e.message());
+        h.shutdown().await.unwrap();
+    }
+
+    #[tokio::test]
+    async fn the_rate_limiter_blocks_the_side_ahead_and_times_out_clearly() {
+        let rl = RateLimiterConfig { samples_per_insert: 1.0, min_size_to_sample: 2, error_buffer: 2.0 };
+        let (h, mut c) = server(ReplayConfig { rate_limiter: rl, ..ReplayConfig::default() }).await;
+        send(&mut c, vec![batch("a", 1, 1)]).await[0].as_ref().unwrap();
+        let e = c.sample(SampleRequest { batch_size: 1, timeout_ms: 100 }).await.unwrap_err();
+        assert_eq!(e.code(), tonic::Code::DeadlineExceeded);
+        assert!(e.message().contains("table holds 1 items, sampling needs 2"), "{}", e.message());
+        // Inserts run ahead: diff = inserts − samples may reach 2·1 + 2 = 4.
+        let acks = send(&mut c, (2..=6).map(|s| batch("a", s, 1)).collect()).await;
+        assert!(acks[..4].iter().all(|a| a.is_ok()), "{acks:?}");
+        let e = acks[4].as_ref().unwrap_err();
+        assert_eq!(e.code(), tonic::Code::DeadlineExceeded);
+        assert!(e.message().contains("waiting for the learner"), "{}", e.message());
+        // A sample unblocks the inserts: a waiting insert goes through as soon as it can.
+        let mut c2 = c.clone();
+        let waiting = tokio::spawn(async move { send(&mut c2, vec![batch("a", 6, 1)]).await });
+        tokio::time::sleep(Duration::from_millis(50)).await;
+        let blocked = c.stats(StatsRequest {}).await.unwrap().into_inner().rate_limiter.unwrap();
+        assert_eq!(blocked.blocked_inserts, 1);
+        c.sample(SampleRequest { batch_size: 2, timeout_ms: 100 }).await.unwrap();
+        let acks = waiting.await.unwrap();
+        assert_eq!(acks[0].as_ref().unwrap().stored, 1);
+        h.shutdown().await.unwrap();
+    }
+
+    #[tokio::test]
+    async fn a_snapshot_restores_items_and_sequences_after_a_restart() {
+        let dir = tempfile::tempdir().unwrap();
+        let snap = dir.path().join("replay.snap");
+        let cfg = ReplayConfig { snapshot: Some(snap.clone()), capacity: 4, ..ReplayConfig::default() };
+        let (h, mut c) = server(cfg.clone()).await;
+        send(&mut c, vec![batch("a", 1, 3), batch("a", 2, 3)]).await;
+        c.reset(ResetRequest { phase: 0 }).await.unwrap();
+        h.shutdown().await.unwrap();
+        let (h, mut c) = server(cfg).await;
+        let s = c.stats(StatsRequest {}).await.unwrap().into_inner();
+        assert_eq!((s.size, s.inserts, s.evictions), (4, 6, 2));
+        assert_eq!(s.actors[0].last_sequence, 2);
+        let acks = send(&mut c, vec![batch("a", 2, 3), batch("a", 3, 1)]).await;
+        assert!(acks[0].as_ref().unwrap().duplicate);
+        assert_eq!(acks[1].as_ref().unwrap().stored, 1);
+        let d = c.sample(SampleRequest { batch_size: 50, timeout_ms: 100 }).await.unwrap().into_inner();
+        assert!(d.keys.iter().all(|k| (3..7).contains(k)), "{:?}", d.keys);
+        // A damaged snapshot is a clear error, not a silent empty table.
+        h.shutdown().await.unwrap();
+        let mut bytes = std::fs::read(&snap).unwrap();
+        let n = bytes.len();
+        bytes[n / 2] ^= 0xff;
+        std::fs::write(&snap, bytes).unwrap();
+        let e = spawn(ReplayConfig { listen: "127.0.0.1:0".into(), metrics_listen: None, snapshot: Some(snap), ..ReplayConfig::default() }, false)
+            .await
+            .unwrap_err();
+        assert!(e.to_string().contains("checksum mismatch"), "{e}");
+    }
 }

@@ -14,7 +14,7 @@ use std::path::{Path, PathBuf};
 use serde::{Deserialize, Serialize};
 
 use crate::limiter::RateLimiter;
-use crate::server::State;
+use crate::server::{ActorRecord, State};
 use crate::store::StoreCounters;
 
 const MAGIC: &[u8; 8] = b"PMPRPL01";
@@ -49,7 +49,7 @@ struct Header {
     counters: StoreCounters,
     limiter_inserts: u64,
     limiter_samples: u64,
-    actors: HashMap<String, u64>,
+    actors: HashMap<String, ActorRecord>,
     duplicate_batches: u64,
     stale_dropped: u64,
 }
@@ -136,12 +136,13 @@ pub(crate) fn load(path: &Path, st: &mut State) -> Result<(), SnapshotError> {
             h.items
         )));
     }
-    st.store.restore_keys(h.counters.inserts.saturating_sub(h.items as u64), h.counters);
+    // A smaller capacity than the snapshot's keeps the newest items.
+    let skip = h.items.saturating_sub(st.store.capacity());
+    let counters = StoreCounters { evictions: h.counters.evictions + skip as u64, ..h.counters };
+    st.store.restore_keys(h.counters.inserts.saturating_sub((h.items - skip) as u64), counters);
     let f32s = |b: &[u8]| -> Vec<f32> {
         b.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect()
     };
-    // A smaller capacity than the snapshot's keeps the newest items.
-    let skip = h.items.saturating_sub(st.store.capacity());
     for r in items.chunks_exact(rec).skip(skip) {
         let d = h.dim * 4;
         let s = f32s(&r[..d]);

@@ -181,6 +181,9 @@ pub struct TransitionStore {
     max_priority: f64,
     /// Key of the oldest live item.
     front: u64,
+    /// Key stored in slot 0 when the arrays started filling (0, or the first key restored
+    /// from a snapshot): key `k` lives in slot `(k − origin) % capacity`.
+    origin: u64,
     counters: StoreCounters,
     rng: SmallRng,
 }
@@ -227,6 +230,7 @@ impl TransitionStore {
             tree: (sampler == SamplerKind::Prioritized).then(|| SumTree::new(capacity)),
             max_priority: 1.0,
             front: 0,
+            origin: 0,
             counters: StoreCounters::default(),
             rng: SmallRng::seed_from_u64(seed),
         })
@@ -351,7 +355,7 @@ impl TransitionStore {
     }
 
     fn slot(&self, key: u64) -> usize {
-        (key % self.capacity as u64) as usize
+        ((key - self.origin) % self.capacity as u64) as usize
     }
 
     /// Stores one item given as little-endian embedding bytes (lengths already checked).
@@ -365,7 +369,8 @@ impl TransitionStore {
         let d = self.dim;
         if slot == self.action.len() {
             // Growing: the arrays are filled in slot order before the ring wraps.
-            let want = (self.capacity - slot).min(GROW_STEP.max(slot / 8));
+            // Roughly doubling while small, then steps of GROW_STEP or an eighth.
+            let want = (slot / 2).clamp(4096, GROW_STEP.max(slot / 8)).min(self.capacity - slot);
             if self.action.capacity() == slot {
                 self.states.reserve_exact(want * 2 * d);
                 self.action.reserve_exact(want);
@@ -448,7 +453,7 @@ impl TransitionStore {
                     let mut slot = tree.find(self.rng.random::<f64>() * total);
                     // Guard against rounding landing on an empty leaf at the far end.
                     if slot >= self.action.len() || tree.get(slot) <= 0.0 {
-                        slot = (uniform % self.capacity as u64) as usize;
+                        slot = ((uniform - self.origin) % self.capacity as u64) as usize;
                     }
                     let off = (slot + self.capacity - front_slot) % self.capacity;
                     (self.front + off as u64, tree.get(slot) / total)
@@ -529,15 +534,14 @@ impl TransitionStore {
         n
     }
 
-    /// Restores the key counter (snapshots): the next insert gets key `next`. Only on an empty
-    /// store.
-    pub fn restore_keys(&mut self, next: u64, counters: StoreCounters) {
-        if self.is_empty() {
-            // Slots are filled from 0 in order; keep that invariant by aligning `next` to
-            // a multiple of the capacity.
-            let aligned = next.div_ceil(self.capacity as u64) * self.capacity as u64;
-            self.front = aligned;
-            self.counters = StoreCounters { inserts: aligned, ..counters };
+    /// Prepares an empty store for restoring a snapshot: the next insert gets key `first`,
+    /// and the counters continue from `counters` (their `inserts` is the key after the last
+    /// restored item). Does nothing on a store that holds items.
+    pub fn restore_keys(&mut self, first: u64, counters: StoreCounters) {
+        if self.is_empty() && self.action.is_empty() {
+            self.front = first;
+            self.origin = first;
+            self.counters = StoreCounters { inserts: first, ..counters };
         }
     }
 }

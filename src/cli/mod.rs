@@ -1,7 +1,9 @@
 //! Command-line interface: clap types and the dispatch to the library crates.
 
+mod client;
 mod data;
 mod demo;
+mod local;
 mod replay;
 
 use std::process::ExitCode;
@@ -26,7 +28,7 @@ enum Command {
     Data(data::DataCommand),
     /// Report the linked libtorch and check that it computes.
     Doctor,
-    /// Train a model: `pmp train predictor|imitation …` (see `pmp train --help`).
+    /// Train a model: `pmp train predictor|imitation|ddqn …` (see `pmp train --help`).
     #[command(disable_help_flag = true)]
     Train {
         /// Arguments passed on to the training command.
@@ -47,14 +49,30 @@ enum Command {
         #[arg(trailing_var_arg = true, allow_hyphen_values = true)]
         args: Vec<std::ffi::OsString>,
     },
-    /// Single-process DDQN training: actor, replay and learner threads joined by in-memory
-    /// channels (see `pmp local --help`).
+    /// The distributed system on this machine: replay, learner and N actors as separate
+    /// processes (see `pmp local --help`).
+    Local(local::LocalArgs),
+    /// Run the learner service (`pmp.v1.Learner`; see `pmp learner --help`).
     #[command(disable_help_flag = true)]
-    Local {
-        /// Arguments passed on to the trainer.
+    Learner {
+        /// Arguments passed on to the learner.
         #[arg(trailing_var_arg = true, allow_hyphen_values = true)]
         args: Vec<std::ffi::OsString>,
     },
+    /// Run an actor (see `pmp actor --help`).
+    #[command(disable_help_flag = true)]
+    Actor {
+        /// Arguments passed on to the actor.
+        #[arg(trailing_var_arg = true, allow_hyphen_values = true)]
+        args: Vec<std::ffi::OsString>,
+    },
+    /// Check a server's gRPC health (exit status 0 when SERVING).
+    Health(client::HealthArgs),
+    /// The learner's training status.
+    Status(client::StatusArgs),
+    /// The learner's checkpoints: list, show, download, act.
+    #[command(subcommand)]
+    Checkpoints(client::CheckpointsCommand),
     /// The main job on the embedded default data (what `make run` runs).
     Demo(demo::DemoArgs),
     /// Run the replay server (`pmp.v1.Replay`).
@@ -72,8 +90,13 @@ pub fn main() -> ExitCode {
         Command::Doctor
         | Command::Train { .. }
         | Command::Eval { .. }
-        | Command::Local { .. }
+        | Command::Learner { .. }
+        | Command::Actor { .. }
         | Command::Pipeline { .. } => torch_command(),
+        Command::Local(args) => local::run(args),
+        Command::Health(args) => client::health(args),
+        Command::Status(args) => client::status(args),
+        Command::Checkpoints(cmd) => client::checkpoints(cmd),
         Command::Demo(args) => demo::run(args),
         Command::Replay(args) => replay::run(args),
     };
@@ -87,10 +110,21 @@ pub fn main() -> ExitCode {
 }
 
 /// Runs this invocation's subcommand in `pmp-torch`, the sibling executable that links
-/// libtorch, with the same arguments and exit status.
+/// libtorch, with the same arguments. On Unix the process image is replaced (`exec`), so the
+/// service's pid, signals (SIGTERM, Ctrl-C) and exit status are pmp-torch's own.
 pub fn torch_command() -> anyhow::Result<()> {
-    let status = torch_process(std::env::args_os().skip(1))?.status()?;
-    if status.success() { Ok(()) } else { std::process::exit(status.code().unwrap_or(1)) }
+    let mut cmd = torch_process(std::env::args_os().skip(1))?;
+    #[cfg(unix)]
+    {
+        use std::os::unix::process::CommandExt;
+        let err = cmd.exec();
+        Err(anyhow::anyhow!("cannot run {:?}: {err}", cmd.get_program()))
+    }
+    #[cfg(not(unix))]
+    {
+        let status = cmd.status()?;
+        if status.success() { Ok(()) } else { std::process::exit(status.code().unwrap_or(1)) }
+    }
 }
 
 /// A command for `pmp-torch` (next to the running `pmp`, else on `PATH`) with `args`.

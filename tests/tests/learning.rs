@@ -53,7 +53,7 @@ fn a_trained_predictor_is_evaluated_and_loads_in_python() {
 
     // A checkpoint of the wrong kind is a clear error, not a panic.
     let wrong = pmp()
-        .args(["local", "--env-steps", "10", "--imitation"])
+        .args(["train", "ddqn", "--env-steps", "10", "--imitation"])
         .arg(&out)
         .arg("--data")
         .arg(excerpt())

@@ -3,3 +3,4 @@
 mod cli;
 mod learning;
 mod ngsim;
+mod services;

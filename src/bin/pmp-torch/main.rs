@@ -5,6 +5,7 @@
 //! subcommands to this sibling executable with the same arguments.
 
 mod pipeline;
+mod serve;
 mod train;
 
 use std::process::ExitCode;
@@ -36,9 +37,10 @@ enum Command {
     /// Evaluate a model.
     #[command(subcommand)]
     Eval(EvalCommand),
-    /// Single-process DDQN training: actor, replay and learner threads joined by in-memory
-    /// channels.
-    Local(train::LocalArgs),
+    /// Run the learner service (`pmp.v1.Learner`).
+    Learner(serve::LearnerArgs),
+    /// Run an actor.
+    Actor(serve::ActorArgs),
     /// Predictor → imitation → DDQN → evaluation on one window (what `make run` trains).
     Pipeline(pipeline::PipelineArgs),
 }
@@ -59,8 +61,10 @@ fn main() -> ExitCode {
         Command::Doctor => doctor(),
         Command::Train(train::TrainCommand::Predictor(a)) => train::train_predictor(&a).map(drop),
         Command::Train(train::TrainCommand::Imitation(a)) => train::train_imitation(&a).map(drop),
+        Command::Train(train::TrainCommand::Ddqn(a)) => train::run_local(&a).map(drop),
+        Command::Learner(a) => serve::learner(a),
+        Command::Actor(a) => serve::actor(a),
         Command::Eval(EvalCommand::Predictor(a)) => train::eval_predictor(&a),
-        Command::Local(a) => train::run_local(&a).map(drop),
         Command::Pipeline(a) => pipeline::run(&a),
     };
     match result {

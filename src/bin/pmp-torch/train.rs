@@ -54,6 +54,9 @@ pub enum TrainCommand {
     Predictor(PredictorArgs),
     /// Train the imitation network (its encoder becomes the DDQN's state encoder).
     Imitation(ImitationArgs),
+    /// Train a DDQN in one process: actor, replay and learner threads joined by in-memory
+    /// channels (`pmp local` runs the same as separate services).
+    Ddqn(LocalArgs),
 }
 
 /// Arguments of `pmp train predictor`.
@@ -113,7 +116,7 @@ pub struct EvalPredictorArgs {
     pub json: bool,
 }
 
-/// Arguments of `pmp local`.
+/// Arguments of `pmp train ddqn`.
 #[derive(Debug, Args)]
 pub struct LocalArgs {
     #[command(flatten)]

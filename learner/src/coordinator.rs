@@ -1,0 +1,577 @@
+//! The coordinator: hands episodes to actors in leases, takes leases back when they expire,
+//! and walks the curriculum.
+//!
+//! A phase is one dataset (a window and split, see [`crate::data::DatasetName`]), driven
+//! `passes` times over its episodes, with an update budget. Actors lease up to
+//! `lease_episodes` episodes at a time; a lease not completed within `lease_timeout_s` goes
+//! back to the pool (its episodes are handed out again), and a late completion of it is
+//! acknowledged as expired and not counted. A phase is done when all its passes are completed
+//! *and* the learner has made its update budget in the phase; while the updates are still
+//! owed, the pool refills with further passes so that actors keep collecting. The learner then
+//! checkpoints, evaluates, resets the replay and moves on; after the last phase the run is
+//! finished and leases answer `finished`.
+//!
+//! Everything here is plain state driven by the learner's service with explicit times, so it
+//! is tested without servers or clocks.
+
+use std::collections::{HashMap, VecDeque};
+use std::time::{Duration, Instant};
+
+use serde::{Deserialize, Serialize};
+
+use crate::{Error, Result};
+
+/// One phase of the curriculum.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PhaseConfig {
+    /// Dataset name (`WINDOW[@train|@test]`, or `default`).
+    pub dataset: String,
+    /// Times every episode is driven. Default 1.
+    #[serde(default = "one")]
+    pub passes: u32,
+    /// Updates the learner makes in this phase before it may end. Default 0.
+    #[serde(default)]
+    pub updates: u64,
+    /// Use at most this many episodes of the dataset (the first in track order). Default all.
+    #[serde(default)]
+    pub max_episodes: Option<usize>,
+}
+
+fn one() -> u32 {
+    1
+}
+
+/// The curriculum and the lease settings.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct CurriculumConfig {
+    /// Phases in order. Default: one phase over the train split of the embedded window.
+    pub phases: Vec<PhaseConfig>,
+    /// Datasets evaluated after each phase. Default: the embedded window's test split.
+    pub test: Vec<String>,
+    /// Clear the replay at each phase change (the paper trains per dataset). Default true.
+    pub reset_replay: bool,
+    /// Episodes per lease at most. Default 8.
+    pub lease_episodes: u32,
+    /// Seconds before an uncompleted lease returns to the pool. Default 300.
+    pub lease_timeout_s: f64,
+    /// Episodes evaluated per test dataset at most (evenly spread). Default 40.
+    pub eval_episodes: usize,
+}
+
+impl Default for CurriculumConfig {
+    fn default() -> Self {
+        CurriculumConfig {
+            phases: vec![PhaseConfig {
+                dataset: "default@train".into(),
+                passes: 1,
+                updates: 2_000,
+                max_episodes: None,
+            }],
+            test: vec!["default@test".into()],
+            reset_replay: true,
+            lease_episodes: 8,
+            lease_timeout_s: 300.0,
+            eval_episodes: 40,
+        }
+    }
+}
+
+impl CurriculumConfig {
+    /// The paper's training sequence on the full NGSIM files (DESIGN.md): US-101 07:50, I-80
+    /// 17:15, I-80 16:00, US-101 08:20; tested on I-80 17:00 and US-101 08:05.
+    pub fn paper(updates_per_phase: u64) -> CurriculumConfig {
+        let phase = |d: &str| PhaseConfig {
+            dataset: d.into(),
+            passes: 1,
+            updates: updates_per_phase,
+            max_episodes: None,
+        };
+        CurriculumConfig {
+            phases: vec![
+                phase("us-101:0750-0805"),
+                phase("i-80:1715-1730"),
+                phase("i-80:1600-1615"),
+                phase("us-101:0820-0835"),
+            ],
+            test: vec!["i-80:1700-1715".into(), "us-101:0805-0820".into()],
+            ..CurriculumConfig::default()
+        }
+    }
+
+    /// Checks ranges.
+    pub fn validate(&self) -> Result<()> {
+        if self.phases.is_empty() {
+            return Err(Error::invalid("curriculum.phases", "needs at least one phase"));
+        }
+        for (i, p) in self.phases.iter().enumerate() {
+            if p.passes == 0 {
+                return Err(Error::invalid(format!("curriculum.phases[{i}].passes"), "must be ≥ 1"));
+            }
+            crate::data::DatasetName::parse(&p.dataset)
+                .map_err(|e| Error::invalid(format!("curriculum.phases[{i}].dataset"), e.to_string()))?;
+        }
+        if self.lease_episodes == 0 {
+            return Err(Error::invalid("curriculum.lease_episodes", "must be ≥ 1"));
+        }
+        if !(self.lease_timeout_s.is_finite() && self.lease_timeout_s > 0.0) {
+            return Err(Error::invalid("curriculum.lease_timeout_s", "must be positive"));
+        }
+        Ok(())
+    }
+}
+
+/// Progress of one phase.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct PhaseProgress {
+    /// Phase index.
+    pub phase: u32,
+    /// Its dataset.
+    pub dataset: String,
+    /// Episodes of one pass.
+    pub episodes: u64,
+    /// Episode runs needed (episodes × passes).
+    pub required: u64,
+    /// Episode runs completed.
+    pub completed: u64,
+    /// Updates made in the phase.
+    pub updates: u64,
+    /// Update budget.
+    pub update_budget: u64,
+    /// Mean return of the completed episodes (exploration included).
+    pub mean_return: f64,
+}
+
+#[derive(Debug)]
+struct Phase {
+    cfg: PhaseConfig,
+    episodes: Vec<u32>,
+    pool: VecDeque<u32>,
+    completed: u64,
+    return_sum: f64,
+    updates_at_start: u64,
+    updates_at_end: Option<u64>,
+}
+
+#[derive(Debug, Clone)]
+struct LeaseState {
+    actor: String,
+    phase: u32,
+    episodes: Vec<u32>,
+    deadline: Instant,
+}
+
+/// A granted lease.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Granted {
+    /// Lease id (≥ 1).
+    pub id: u64,
+    /// Phase index.
+    pub phase: u32,
+    /// Dataset of the phase.
+    pub dataset: String,
+    /// Episodes to drive.
+    pub episodes: Vec<u32>,
+    /// Time left.
+    pub timeout: Duration,
+}
+
+/// The answer to a lease request.
+#[derive(Debug, Clone, PartialEq)]
+pub enum LeaseAnswer {
+    /// Episodes to drive.
+    Granted(Granted),
+    /// Nothing free now; ask again later.
+    Wait,
+    /// The curriculum is over.
+    Finished,
+}
+
+/// The answer to a completion.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Completion {
+    /// Counted.
+    Counted,
+    /// Completed before: acknowledged, not counted again.
+    Duplicate,
+    /// The lease had expired (its episodes went back to the pool): not counted.
+    Expired,
+    /// No such lease was granted.
+    Unknown,
+}
+
+/// The coordinator's state.
+#[derive(Debug)]
+pub struct Coordinator {
+    cfg: CurriculumConfig,
+    phases: Vec<Phase>,
+    current: usize,
+    finished: bool,
+    next_lease: u64,
+    leases: HashMap<u64, LeaseState>,
+    /// Leases completed or expired, to answer retries: id → counted?
+    closed: HashMap<u64, bool>,
+    requests: HashMap<(String, u64), u64>,
+    actors: HashMap<String, u32>,
+    expired: u64,
+}
+
+impl Coordinator {
+    /// A coordinator over `episodes[i]`, the episode (track) indices of phase `i`'s dataset.
+    pub fn new(cfg: CurriculumConfig, episodes: Vec<Vec<u32>>) -> Result<Coordinator> {
+        cfg.validate()?;
+        if episodes.len() != cfg.phases.len() {
+            return Err(Error::invalid(
+                "curriculum",
+                format!("{} episode lists for {} phases", episodes.len(), cfg.phases.len()),
+            ));
+        }
+        let mut phases = Vec::with_capacity(episodes.len());
+        for (i, (pc, mut eps)) in cfg.phases.iter().zip(episodes).enumerate() {
+            if let Some(m) = pc.max_episodes {
+                eps.truncate(m);
+            }
+            if eps.is_empty() {
+                return Err(Error::invalid(
+                    format!("curriculum.phases[{i}]"),
+                    format!("dataset `{}` has no episodes", pc.dataset),
+                ));
+            }
+            phases.push(Phase {
+                cfg: pc.clone(),
+                episodes: eps,
+                pool: VecDeque::new(),
+                completed: 0,
+                return_sum: 0.0,
+                updates_at_start: 0,
+                updates_at_end: None,
+            });
+        }
+        let mut c = Coordinator {
+            cfg,
+            phases,
+            current: 0,
+            finished: false,
+            next_lease: 1,
+            leases: HashMap::new(),
+            closed: HashMap::new(),
+            requests: HashMap::new(),
+            actors: HashMap::new(),
+            expired: 0,
+        };
+        c.fill_pool(0);
+        Ok(c)
+    }
+
+    fn fill_pool(&mut self, phase: usize) {
+        let p = &mut self.phases[phase];
+        for _ in 0..p.cfg.passes {
+            p.pool.extend(p.episodes.iter().copied());
+        }
+    }
+
+    /// The settings.
+    pub fn config(&self) -> &CurriculumConfig {
+        &self.cfg
+    }
+
+    /// Index of the current phase.
+    pub fn phase(&self) -> u32 {
+        self.current as u32
+    }
+
+    /// Dataset of the current phase.
+    pub fn dataset(&self) -> &str {
+        &self.phases[self.current].cfg.dataset
+    }
+
+    /// Whether the curriculum is over.
+    pub fn finished(&self) -> bool {
+        self.finished
+    }
+
+    /// Registers an actor (idempotent); returns its index.
+    pub fn register(&mut self, actor: &str) -> u32 {
+        let n = self.actors.len() as u32;
+        *self.actors.entry(actor.to_string()).or_insert(n)
+    }
+
+    /// Registered actors.
+    pub fn actors(&self) -> usize {
+        self.actors.len()
+    }
+
+    /// Leases outstanding.
+    pub fn outstanding(&self) -> usize {
+        self.leases.len()
+    }
+
+    /// Leases expired so far.
+    pub fn expired(&self) -> u64 {
+        self.expired
+    }
+
+    /// Returns expired leases' episodes to their phase's pool; returns how many leases expired.
+    pub fn expire(&mut self, now: Instant) -> usize {
+        let gone: Vec<u64> =
+            self.leases.iter().filter(|(_, l)| l.deadline <= now).map(|(&id, _)| id).collect();
+        for id in &gone {
+            if let Some(l) = self.leases.remove(id) {
+                tracing::warn!(lease = id, actor = %l.actor, episodes = l.episodes.len(), "lease expired; episodes go back to the pool");
+                if let Some(p) = self.phases.get_mut(l.phase as usize)
+                    && l.phase as usize == self.current
+                {
+                    for e in l.episodes.into_iter().rev() {
+                        p.pool.push_front(e);
+                    }
+                }
+                self.closed.insert(*id, false);
+                self.expired += 1;
+            }
+        }
+        self.requests.retain(|_, id| !self.closed.contains_key(id));
+        gone.len()
+    }
+
+    /// Extends the deadlines of `actor`'s open leases among `ids`; returns those extended.
+    pub fn renew(&mut self, actor: &str, ids: &[u64], now: Instant) -> Vec<u64> {
+        self.expire(now);
+        let timeout = Duration::from_secs_f64(self.cfg.lease_timeout_s);
+        ids.iter()
+            .copied()
+            .filter(|id| match self.leases.get_mut(id) {
+                Some(l) if l.actor == actor => {
+                    l.deadline = now + timeout;
+                    true
+                }
+                _ => false,
+            })
+            .collect()
+    }
+
+    /// Answers a lease request; a retried `(actor, request_id)` gets the lease it got before
+    /// while that lease is open.
+    pub fn lease(&mut self, actor: &str, request_id: u64, max: u32, now: Instant) -> LeaseAnswer {
+        self.expire(now);
+        if self.finished {
+            return LeaseAnswer::Finished;
+        }
+        if let Some(id) = self.requests.get(&(actor.to_string(), request_id))
+            && let Some(l) = self.leases.get(id)
+        {
+            return LeaseAnswer::Granted(Granted {
+                id: *id,
+                phase: l.phase,
+                dataset: self.phases[l.phase as usize].cfg.dataset.clone(),
+                episodes: l.episodes.clone(),
+                timeout: l.deadline.saturating_duration_since(now),
+            });
+        }
+        let max = max.clamp(1, self.cfg.lease_episodes) as usize;
+        let p = &mut self.phases[self.current];
+        if p.pool.is_empty() {
+            return LeaseAnswer::Wait;
+        }
+        let n = max.min(p.pool.len());
+        let episodes: Vec<u32> = p.pool.drain(..n).collect();
+        let id = self.next_lease;
+        self.next_lease += 1;
+        let timeout = Duration::from_secs_f64(self.cfg.lease_timeout_s);
+        self.leases.insert(
+            id,
+            LeaseState {
+                actor: actor.to_string(),
+                phase: self.current as u32,
+                episodes: episodes.clone(),
+                deadline: now + timeout,
+            },
+        );
+        self.requests.insert((actor.to_string(), request_id), id);
+        LeaseAnswer::Granted(Granted {
+            id,
+            phase: self.current as u32,
+            dataset: p.cfg.dataset.clone(),
+            episodes,
+            timeout,
+        })
+    }
+
+    /// Records a completed lease with the returns of its episodes.
+    pub fn complete(&mut self, lease: u64, returns: &[f64], now: Instant) -> Completion {
+        self.expire(now);
+        if let Some(&counted) = self.closed.get(&lease) {
+            return if counted { Completion::Duplicate } else { Completion::Expired };
+        }
+        let Some(l) = self.leases.remove(&lease) else { return Completion::Unknown };
+        self.closed.insert(lease, true);
+        self.requests.retain(|_, id| *id != lease);
+        if let Some(p) = self.phases.get_mut(l.phase as usize) {
+            p.completed += l.episodes.len() as u64;
+            p.return_sum += returns.iter().sum::<f64>();
+        }
+        Completion::Counted
+    }
+
+    /// Whether the current phase may end, given the learner's total updates; refills the
+    /// pool with another pass when the episodes are done but updates are still owed.
+    pub fn phase_done(&mut self, updates: u64) -> bool {
+        if self.finished {
+            return false;
+        }
+        let p = &self.phases[self.current];
+        let required = p.episodes.len() as u64 * u64::from(p.cfg.passes);
+        let episodes_done = p.completed >= required;
+        let updates_done = updates.saturating_sub(p.updates_at_start) >= p.cfg.updates;
+        if episodes_done && !updates_done && p.pool.is_empty() && self.leases.is_empty() {
+            let c = self.current;
+            self.fill_pool(c);
+        }
+        episodes_done && updates_done
+    }
+
+    /// Ends the current phase at `updates`; moves to the next or finishes. Leases of the old
+    /// phase stay valid (their completions are counted to it) but its pool is dropped.
+    pub fn advance(&mut self, updates: u64) {
+        let c = self.current;
+        self.phases[c].updates_at_end = Some(updates);
+        self.phases[c].pool.clear();
+        if c + 1 < self.phases.len() {
+            self.current = c + 1;
+            self.phases[c + 1].updates_at_start = updates;
+            self.fill_pool(c + 1);
+        } else {
+            self.finished = true;
+        }
+    }
+
+    /// Progress of every phase.
+    pub fn progress(&self, updates: u64) -> Vec<PhaseProgress> {
+        self.phases
+            .iter()
+            .enumerate()
+            .map(|(i, p)| {
+                let upd = match (i.cmp(&self.current), p.updates_at_end) {
+                    (_, Some(end)) => end - p.updates_at_start,
+                    (std::cmp::Ordering::Equal, None) => updates.saturating_sub(p.updates_at_start),
+                    _ => 0,
+                };
+                PhaseProgress {
+                    phase: i as u32,
+                    dataset: p.cfg.dataset.clone(),
+                    episodes: p.episodes.len() as u64,
+                    required: p.episodes.len() as u64 * u64::from(p.cfg.passes),
+                    completed: p.completed,
+                    updates: upd,
+                    update_budget: p.cfg.updates,
+                    mean_return: if p.completed > 0 { p.return_sum / p.completed as f64 } else { 0.0 },
+                }
+            })
+            .collect()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn cfg(updates: u64) -> CurriculumConfig {
+        CurriculumConfig {
+            phases: vec![
+                PhaseConfig { dataset: "default@train".into(), passes: 1, updates, max_episodes: None },
+                PhaseConfig { dataset: "default".into(), passes: 2, updates: 0, max_episodes: Some(2) },
+            ],
+            lease_episodes: 2,
+            lease_timeout_s: 10.0,
+            ..CurriculumConfig::default()
+        }
+    }
+
+    fn granted(a: LeaseAnswer) -> Granted {
+        match a {
+            LeaseAnswer::Granted(g) => g,
+            other => panic!("expected a lease, got {other:?}"),
+        }
+    }
+
+    #[test]
+    fn leases_cover_the_phase_then_the_curriculum_advances() {
+        let t0 = Instant::now();
+        let mut c = Coordinator::new(cfg(5), vec![vec![1, 2, 3], vec![7, 8, 9]]).unwrap();
+        assert_eq!(c.register("a"), 0);
+        assert_eq!(c.register("b"), 1);
+        assert_eq!(c.register("a"), 0, "registering again keeps the index");
+        let l1 = granted(c.lease("a", 1, 8, t0));
+        assert_eq!(l1.episodes, vec![1, 2], "at most lease_episodes");
+        // A retried request returns the same lease.
+        assert_eq!(granted(c.lease("a", 1, 8, t0)), l1);
+        let l2 = granted(c.lease("b", 1, 8, t0));
+        assert_eq!(l2.episodes, vec![3]);
+        assert_eq!(c.lease("b", 2, 8, t0), LeaseAnswer::Wait);
+        assert_eq!(c.complete(l1.id, &[1.0, 3.0], t0), Completion::Counted);
+        assert_eq!(c.complete(l1.id, &[1.0, 3.0], t0), Completion::Duplicate);
+        assert_eq!(c.complete(l2.id, &[2.0], t0), Completion::Counted);
+        assert_eq!(c.complete(999, &[], t0), Completion::Unknown);
+        // Episodes done, updates owed: not done, and another pass is offered.
+        assert!(!c.phase_done(3));
+        assert_eq!(granted(c.lease("a", 2, 8, t0)).episodes, vec![1, 2]);
+        assert!(c.phase_done(5));
+        let p = &c.progress(5)[0];
+        assert_eq!((p.completed, p.required, p.updates), (3, 3, 5));
+        assert!((p.mean_return - 2.0).abs() < 1e-12);
+        c.advance(5);
+        assert_eq!(c.phase(), 1);
+        // Phase 1: two episodes (max_episodes), two passes.
+        let l = granted(c.lease("a", 3, 8, t0));
+        assert_eq!((l.phase, l.episodes.clone()), (1, vec![7, 8]));
+        let l2 = granted(c.lease("b", 3, 8, t0));
+        assert_eq!(l2.episodes, vec![7, 8]);
+        c.complete(l.id, &[0.0, 0.0], t0);
+        c.complete(l2.id, &[0.0, 0.0], t0);
+        assert!(c.phase_done(5));
+        c.advance(5);
+        assert!(c.finished());
+        assert_eq!(c.lease("a", 9, 8, t0), LeaseAnswer::Finished);
+    }
+
+    #[test]
+    fn an_expired_lease_returns_its_episodes_and_is_not_counted() {
+        let t0 = Instant::now();
+        let mut c = Coordinator::new(cfg(0), vec![vec![1, 2], vec![3]]).unwrap();
+        let l = granted(c.lease("a", 1, 2, t0));
+        assert_eq!(c.lease("b", 1, 2, t0), LeaseAnswer::Wait);
+        let later = t0 + Duration::from_secs(11);
+        let again = granted(c.lease("b", 2, 2, later));
+        assert_eq!(again.episodes, vec![1, 2], "the expired lease's episodes are handed out again");
+        assert_eq!(c.expired(), 1);
+        assert_eq!(c.complete(l.id, &[5.0, 5.0], later), Completion::Expired);
+        assert_eq!(c.progress(0)[0].completed, 0);
+        assert_eq!(c.complete(again.id, &[1.0, 1.0], later), Completion::Counted);
+        assert!(c.phase_done(0));
+    }
+
+    #[test]
+    fn renewed_leases_outlive_their_timeout() {
+        let t0 = Instant::now();
+        let mut c = Coordinator::new(cfg(0), vec![vec![1, 2, 3], vec![3]]).unwrap();
+        let l = granted(c.lease("a", 1, 2, t0));
+        let other = granted(c.lease("b", 1, 2, t0));
+        let t1 = t0 + Duration::from_secs(8);
+        assert_eq!(c.renew("a", &[l.id, other.id, 77], t1), vec![l.id], "only a's own open lease");
+        let t2 = t0 + Duration::from_secs(15);
+        assert_eq!(c.renew("a", &[l.id], t2), vec![l.id]);
+        assert_eq!(c.expired(), 1, "b's lease expired, a's did not");
+        assert_eq!(c.complete(l.id, &[0.0, 0.0], t2), Completion::Counted);
+    }
+
+    #[test]
+    fn bad_curricula_are_refused() {
+        let mut bad = cfg(0);
+        bad.phases[0].passes = 0;
+        assert!(Coordinator::new(bad, vec![vec![1], vec![1]]).unwrap_err().to_string().contains("passes"));
+        assert!(Coordinator::new(cfg(0), vec![vec![], vec![1]]).unwrap_err().to_string().contains("no episodes"));
+        let mut bad = cfg(0);
+        bad.phases[0].dataset = "nowhere:1".into();
+        assert!(bad.validate().is_err());
+    }
+}

@@ -1,0 +1,353 @@
+//! The distributed system as real processes on 127.0.0.1: replay, learner and two actors,
+//! a short training, the checkpoint API, and faults (a replay restart, an actor killed).
+
+use std::io::{BufRead, BufReader};
+use std::path::Path;
+use std::process::{Child, Command, Stdio};
+use std::sync::mpsc;
+use std::time::{Duration, Instant};
+
+use pmp_proto::v1::learner_client::LearnerClient;
+use pmp_proto::v1::replay_client::ReplayClient;
+use pmp_proto::v1::{ReplayStats, StatsRequest, StatusRequest};
+
+use crate::cli::{excerpt, pmp};
+
+/// A child process killed when dropped, with its output collected.
+struct Proc {
+    name: String,
+    child: Child,
+    addr: Option<String>,
+    lines: mpsc::Receiver<String>,
+    log: Vec<String>,
+}
+
+impl Proc {
+    fn start(name: &str, mut cmd: Command) -> Proc {
+        cmd.stdout(Stdio::piped()).stderr(Stdio::piped()).env("NO_COLOR", "1");
+        let mut child = cmd.spawn().unwrap_or_else(|e| panic!("starting {name}: {e}"));
+        let (tx, rx) = mpsc::channel();
+        for pipe in [child.stdout.take().map(|p| Box::new(p) as Box<dyn std::io::Read + Send>), child.stderr.take().map(|p| Box::new(p) as Box<dyn std::io::Read + Send>)].into_iter().flatten() {
+            let tx = tx.clone();
+            std::thread::spawn(move || {
+                for l in BufReader::new(pipe).lines().map_while(|l| l.ok()) {
+                    let _ = tx.send(l);
+                }
+            });
+        }
+        Proc { name: name.into(), child, addr: None, lines: rx, log: Vec::new() }
+    }
+
+    fn drain(&mut self) {
+        while let Ok(l) = self.lines.try_recv() {
+            if self.addr.is_none()
+                && let Some(rest) = l.split(" listening on ").nth(1)
+            {
+                self.addr = rest.split_whitespace().next().map(str::to_string);
+            }
+            self.log.push(l);
+        }
+    }
+
+    fn wait_addr(&mut self, within: Duration) -> String {
+        let t0 = Instant::now();
+        loop {
+            self.drain();
+            if let Some(a) = &self.addr {
+                return a.clone();
+            }
+            if let Ok(Some(st)) = self.child.try_wait() {
+                self.drain();
+                panic!("{} exited ({st}) before listening:\n{}", self.name, self.log.join("\n"));
+            }
+            assert!(t0.elapsed() < within, "{} did not listen in time:\n{}", self.name, self.log.join("\n"));
+            std::thread::sleep(Duration::from_millis(50));
+        }
+    }
+
+    fn term(&mut self) {
+        // SIGTERM through the standard `kill` tool: the graceful path the services implement.
+        let _ = Command::new("kill").arg("-TERM").arg(self.child.id().to_string()).status();
+    }
+
+    fn wait_exit(&mut self, within: Duration) -> std::process::ExitStatus {
+        let t0 = Instant::now();
+        loop {
+            if let Ok(Some(st)) = self.child.try_wait() {
+                std::thread::sleep(Duration::from_millis(100));
+                self.drain();
+                return st;
+            }
+            if t0.elapsed() > within {
+                self.drain();
+                panic!("{} did not exit in {within:?}:\n{}", self.name, self.log.join("\n"));
+            }
+            std::thread::sleep(Duration::from_millis(50));
+        }
+    }
+
+    fn text(&mut self) -> String {
+        self.drain();
+        self.log.join("\n")
+    }
+}
+
+impl Drop for Proc {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+fn replay_cmd(listen: &str, snapshot: &Path) -> Command {
+    let mut c = pmp();
+    c.args(["replay", "--listen", listen, "--metrics-listen", "127.0.0.1:0", "--capacity", "100000"])
+        .args(["--samples-per-insert", "8", "--min-size", "300", "--error-buffer", "20000"])
+        .arg("--snapshot")
+        .arg(snapshot)
+        .env("PMP_LOG", "info");
+    c
+}
+
+fn learner_cmd(replay: &str, out: &Path, cache: &Path, updates: u64, lease_timeout_s: f64) -> Command {
+    let mut c = pmp();
+    c.args(["learner", "--listen", "127.0.0.1:0", "--metrics-listen", "127.0.0.1:0"])
+        .arg("--replay")
+        .arg(format!("http://{replay}"))
+        .arg("--out")
+        .arg(out)
+        .arg("--data")
+        .arg(excerpt())
+        .arg("--cache")
+        .arg(cache)
+        .args(["--updates-per-phase", &updates.to_string(), "--max-episodes", "24", "--eval-episodes", "6"])
+        .args(["--min-replay", "300", "--publish-every", "20", "--checkpoint-every", "100", "--batch-size", "64"])
+        .args(["--expected-actors", "2", "--epsilon-decay-steps", "2000"])
+        .args(["--lease-timeout-s", &lease_timeout_s.to_string()])
+        .env("PMP_LOG", "info");
+    c
+}
+
+fn actor_cmd(id: &str, replay: &str, learner: &str, cache: &Path) -> Command {
+    let mut c = pmp();
+    c.args(["actor", "--id", id, "--envs", "4", "--json"])
+        .arg("--replay")
+        .arg(format!("http://{replay}"))
+        .arg("--learner")
+        .arg(format!("http://{learner}"))
+        .arg("--data")
+        .arg(excerpt())
+        .arg("--cache")
+        .arg(cache)
+        .env("PMP_LOG", "info");
+    c
+}
+
+fn rt() -> tokio::runtime::Runtime {
+    tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap()
+}
+
+fn replay_stats(rt: &tokio::runtime::Runtime, addr: &str) -> ReplayStats {
+    rt.block_on(async {
+        let mut c = ReplayClient::connect(format!("http://{addr}")).await.unwrap();
+        c.stats(StatsRequest {}).await.unwrap().into_inner()
+    })
+}
+
+fn learner_status(rt: &tokio::runtime::Runtime, addr: &str) -> Option<pmp_proto::v1::LearnerStatus> {
+    rt.block_on(async {
+        let mut c = LearnerClient::connect(format!("http://{addr}")).await.ok()?;
+        Some(c.status(StatusRequest {}).await.ok()?.into_inner())
+    })
+}
+
+/// Waits until the learner's curriculum is finished and every phase evaluated.
+fn wait_done(rt: &tokio::runtime::Runtime, addr: &str, procs: &mut [&mut Proc], within: Duration) -> pmp_proto::v1::LearnerStatus {
+    let t0 = Instant::now();
+    loop {
+        if let Some(s) = learner_status(rt, addr)
+            && s.finished
+            && s.phases.iter().all(|p| !p.evaluation_json.is_empty())
+        {
+            return s;
+        }
+        if t0.elapsed() > within {
+            let logs: Vec<String> = procs
+                .iter_mut()
+                .map(|p| {
+                    let text = p.text();
+                    format!("--- {}\n{text}", p.name)
+                })
+                .collect();
+            panic!("training did not finish in {within:?}:\n{}", logs.join("\n"));
+        }
+        std::thread::sleep(Duration::from_millis(300));
+    }
+}
+
+fn http_get(addr: &str, path: &str) -> String {
+    use std::io::{Read, Write};
+    let mut s = std::net::TcpStream::connect(addr).unwrap();
+    write!(s, "GET {path} HTTP/1.1\r\nHost: x\r\n\r\n").unwrap();
+    let mut out = String::new();
+    s.read_to_string(&mut out).unwrap();
+    out
+}
+
+fn metrics_addr(p: &mut Proc) -> String {
+    let text = p.text();
+    let line = text.lines().find(|l| l.contains(" listening on ")).unwrap().to_string();
+    line.split("(metrics ").nth(1).unwrap().trim_end_matches(')').to_string()
+}
+
+fn actor_report(p: &mut Proc) -> serde_json::Value {
+    let text = p.text();
+    let line = text
+        .lines()
+        .rev()
+        .find(|l| l.starts_with('{'))
+        .unwrap_or_else(|| panic!("{} printed no report:\n{text}", p.name));
+    serde_json::from_str(line).unwrap()
+}
+
+#[test]
+fn replay_learner_and_two_actors_train_and_serve_checkpoints() {
+    let dir = tempfile::tempdir().unwrap();
+    let cache = dir.path().join("cache");
+    let rt = rt();
+    let mut replay = Proc::start("replay", replay_cmd("127.0.0.1:0", &dir.path().join("replay.snap")));
+    let raddr = replay.wait_addr(Duration::from_secs(30));
+    let mut learner = Proc::start("learner", learner_cmd(&raddr, &dir.path().join("learner"), &cache, 300, 300.0));
+    let laddr = learner.wait_addr(Duration::from_secs(120));
+    let mut a0 = Proc::start("actor-0", actor_cmd("a0", &raddr, &laddr, &cache));
+    let mut a1 = Proc::start("actor-1", actor_cmd("a1", &raddr, &laddr, &cache));
+    let st = wait_done(&rt, &laddr, &mut [&mut replay, &mut learner, &mut a0, &mut a1], Duration::from_secs(400));
+    assert!(st.updates >= 300, "{st:?}");
+    assert_eq!(st.actors, 2);
+    assert!(st.weights_version >= 300 - 20, "published weights follow the updates: {st:?}");
+    // The actors end by themselves once the curriculum is over.
+    for a in [&mut a0, &mut a1] {
+        a.term();
+        assert!(a.wait_exit(Duration::from_secs(30)).success(), "{}", a.text());
+    }
+    let r0 = actor_report(&mut a0);
+    let r1 = actor_report(&mut a1);
+    for r in [&r0, &r1] {
+        assert!(r["weights_applied"].as_u64().unwrap() >= 3, "weights versions advance at the actors: {r}");
+        assert!(r["final_version"].as_u64().unwrap() > 0, "{r}");
+        assert!(r["env_steps"].as_u64().unwrap() > 0, "{r}");
+    }
+    // Exactly once: every acknowledged transition is in the replay's count, none twice.
+    let stats = replay_stats(&rt, &raddr);
+    let acked = r0["transitions_acked"].as_u64().unwrap() + r1["transitions_acked"].as_u64().unwrap();
+    assert_eq!(stats.inserts + stats.stale_dropped, acked, "{stats:?}");
+    assert_eq!(stats.duplicate_batches, 0);
+    assert!(stats.bytes_per_item < 1536.0, "{} bytes per item", stats.bytes_per_item);
+
+    // The checkpoint API: list, then act on the phase checkpoint.
+    let out = pmp().args(["checkpoints", "list", "--json", "--learner"]).arg(format!("http://{laddr}")).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let list: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let phase_ckpt = list
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|c| c["name"].as_str().unwrap().starts_with("ddqn-p0-"))
+        .unwrap_or_else(|| panic!("no phase checkpoint in {list}"));
+    assert!(phase_ckpt["metrics"]["evaluation"]["default@test"]["metrics"]["all"]["steps"].as_u64().unwrap() > 0, "{phase_ckpt}");
+    let name = phase_ckpt["name"].as_str().unwrap();
+    let out = pmp()
+        .args(["checkpoints", "act", name, "--json", "--episode", "3", "--learner"])
+        .arg(format!("http://{laddr}"))
+        .arg("--data")
+        .arg(excerpt())
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let act: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let results = act["results"].as_array().unwrap();
+    assert!(!results.is_empty());
+    for r in results {
+        assert_eq!(r["q_values"].as_array().unwrap().len(), 20);
+        assert!(r["action"].as_u64().unwrap() < 20);
+    }
+    // A bad name is a clear error.
+    let out = pmp().args(["checkpoints", "act", "../etc", "--learner"]).arg(format!("http://{laddr}")).output().unwrap();
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("plain directory name"));
+    // Download streams every file.
+    let dl = dir.path().join("dl");
+    let out = pmp().args(["checkpoints", "download", name, "--learner"]).arg(format!("http://{laddr}")).arg("--to").arg(&dl).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let original = dir.path().join("learner/checkpoints").join(name).join("weights.safetensors");
+    assert_eq!(std::fs::read(dl.join("weights.safetensors")).unwrap(), std::fs::read(original).unwrap());
+
+    // Health and metrics.
+    let out = pmp().args(["health", &laddr, "--service", "pmp.v1.Learner"]).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stdout));
+    let m = http_get(&metrics_addr(&mut learner), "/metrics");
+    let v: f64 = m
+        .lines()
+        .find_map(|l| l.strip_prefix("pmp_learner_weights_version "))
+        .unwrap_or_else(|| panic!("{m}"))
+        .parse()
+        .unwrap();
+    assert!(v > 0.0);
+    let m = http_get(&metrics_addr(&mut replay), "/metrics");
+    assert!(m.contains("pmp_replay_size "), "{m}");
+
+    // Clean shutdown on SIGTERM; the replay leaves a snapshot.
+    learner.term();
+    assert!(learner.wait_exit(Duration::from_secs(30)).success(), "{}", learner.text());
+    replay.term();
+    assert!(replay.wait_exit(Duration::from_secs(30)).success(), "{}", replay.text());
+    assert!(dir.path().join("replay.snap").exists());
+}
+
+#[test]
+fn a_replay_restart_and_a_killed_actor_lose_nothing_and_count_nothing_twice() {
+    let dir = tempfile::tempdir().unwrap();
+    let cache = dir.path().join("cache");
+    let snap = dir.path().join("replay.snap");
+    let rt = rt();
+    let mut replay = Proc::start("replay", replay_cmd("127.0.0.1:0", &snap));
+    let raddr = replay.wait_addr(Duration::from_secs(30));
+    let mut learner = Proc::start("learner", learner_cmd(&raddr, &dir.path().join("learner"), &cache, 400, 3.0));
+    let laddr = learner.wait_addr(Duration::from_secs(120));
+    let mut a0 = Proc::start("actor-0", actor_cmd("a0", &raddr, &laddr, &cache));
+    let mut victim = Proc::start("actor-1", actor_cmd("a1", &raddr, &laddr, &cache));
+    // Let both stream for a while, then kill one actor outright: its lease must expire and
+    // its episodes go to the other actor.
+    let t0 = Instant::now();
+    while replay_stats(&rt, &raddr).inserts < 400 {
+        assert!(t0.elapsed() < Duration::from_secs(120), "no inserts:\n{}\n{}", a0.text(), victim.text());
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    victim.child.kill().unwrap();
+    let _ = victim.child.wait();
+    // Restart the replay on the same port (graceful: its snapshot holds what it acknowledged).
+    let before = replay_stats(&rt, &raddr);
+    replay.term();
+    assert!(replay.wait_exit(Duration::from_secs(30)).success(), "{}", replay.text());
+    let mut replay2 = Proc::start("replay-2", replay_cmd(&raddr, &snap));
+    assert_eq!(replay2.wait_addr(Duration::from_secs(30)), raddr);
+    let after = replay_stats(&rt, &raddr);
+    assert!(after.inserts >= before.inserts, "the snapshot restored the table: {before:?} {after:?}");
+    let st = wait_done(&rt, &laddr, &mut [&mut replay2, &mut learner, &mut a0], Duration::from_secs(400));
+    assert!(st.leases_expired >= 1, "the killed actor's lease expired: {st:?}");
+    assert!(st.phases[0].episodes_done >= st.phases[0].episodes, "{st:?}");
+    a0.term();
+    assert!(a0.wait_exit(Duration::from_secs(30)).success(), "{}", a0.text());
+    let r0 = actor_report(&mut a0);
+    assert!(r0["insert_reconnects"].as_u64().unwrap() >= 1, "the actor reconnected: {r0}");
+    let stats = replay_stats(&rt, &raddr);
+    // Every sequence the replay acknowledged to a0 was stored once: a0's stream id appears
+    // with a last sequence, and nothing it resent after the restart was stored twice.
+    let a0_rec = stats.actors.iter().find(|a| a.actor_id.starts_with("a0#")).expect("a0 in the table");
+    assert!(a0_rec.last_sequence > 0);
+    assert_eq!(a0_rec.transitions, r0["transitions_acked"].as_u64().unwrap(), "{stats:?} {r0}");
+    learner.term();
+    replay2.term();
+    assert!(learner.wait_exit(Duration::from_secs(30)).success());
+    assert!(replay2.wait_exit(Duration::from_secs(30)).success());
+}
