@@ -8,6 +8,15 @@ VENV := $(CURDIR)/.venv
 TORCH_VERSION := 2.13.0
 VENV_STAMP := $(VENV)/.pmp-torch-$(TORCH_VERSION)
 PY_PACKAGES := torch==$(TORCH_VERSION) numpy pandas safetensors
+# Python gRPC tools: the test suite's grpcio client (scripts/pmp_client.py) generates its stubs
+# from proto/ with grpc_tools.protoc.
+GRPC_VERSION := 1.85.1
+GRPC_PACKAGES := grpcio==$(GRPC_VERSION) grpcio-tools==$(GRPC_VERSION) grpcio-health-checking==$(GRPC_VERSION) grpcio-reflection==$(GRPC_VERSION) protobuf==7.37.0
+GRPC_STAMP := $(VENV)/.pmp-grpc-$(GRPC_VERSION)
+# Validators of deploy/ used by the test suite (tests/tests/deploy.rs): Debian's docker-compose
+# (v1; `config` needs no engine) and PyPI's kubernetes-validate in the venv.
+K8S_VALIDATE_VERSION := 1.37.0
+K8S_VALIDATE_STAMP := $(VENV)/.pmp-kubernetes-validate-$(K8S_VALIDATE_VERSION)
 
 # .cargo/config.toml points tch at .venv/torch (a link to the wheel's package directory);
 # build.rs files embed its lib directory as an rpath, so nothing needs LD_LIBRARY_PATH.
@@ -17,7 +26,7 @@ export CARGO_TERM_COLOR ?= never
 CARGO ?= cargo
 RUN_DIR ?= runs/default
 
-.PHONY: all build release run test test-fast bench bench-parse bench-replay fmt clippy clean venv
+.PHONY: all build release run test test-fast bench bench-parse fmt clippy clean venv deploy-tools test-compose bench-replay
 
 all: build
 
@@ -29,6 +38,24 @@ $(VENV_STAMP):
 	$(VENV)/bin/pip install --quiet --disable-pip-version-check $(PY_PACKAGES)
 	$(VENV)/bin/python -c "import torch; assert torch.__version__.startswith('$(TORCH_VERSION)'), torch.__version__"
 	ln -sfn "$$($(VENV)/bin/python -c 'import torch, os; print(os.path.dirname(torch.__file__))')" $(VENV)/torch
+	@touch $@
+
+# Installed on first use; `make deploy-tools` again after removing either.
+deploy-tools: /usr/bin/docker-compose $(K8S_VALIDATE_STAMP)
+
+/usr/bin/docker-compose:
+	@echo "==> installing docker-compose (Debian package, first use only)"
+	apt-get update -qq
+	DEBIAN_FRONTEND=noninteractive apt-get install -y -qq docker-compose
+
+$(K8S_VALIDATE_STAMP): $(VENV_STAMP)
+	@echo "==> installing kubernetes-validate $(K8S_VALIDATE_VERSION) into $(VENV) (first use only)"
+	$(VENV)/bin/pip install --quiet --disable-pip-version-check kubernetes-validate==$(K8S_VALIDATE_VERSION)
+	@touch $@
+
+$(GRPC_STAMP): $(VENV_STAMP)
+	@echo "==> installing the Python gRPC tools into $(VENV) (first use only)"
+	$(VENV)/bin/pip install --quiet --disable-pip-version-check $(GRPC_PACKAGES)
 	@touch $@
 
 build: $(VENV_STAMP)
@@ -44,9 +71,14 @@ run: release
 	./target/release/pmp pipeline --out $(RUN_DIR)
 
 # The whole test suite.
-test: $(VENV_STAMP)
+test: $(VENV_STAMP) $(GRPC_STAMP)
 	$(CARGO) build --workspace --bins
 	$(CARGO) test --workspace --no-fail-fast
+
+# deploy/docker-compose.yml run for real under podman: image, replay, learner, two actors
+# (installs podman, runc, debootstrap and podman-compose on first use; needs root for apt).
+test-compose: $(VENV_STAMP)
+	scripts/compose-test.sh
 
 bench: $(VENV_STAMP)
 	$(CARGO) bench -p pmp-common

@@ -5,7 +5,7 @@ use std::path::PathBuf;
 
 use crate::cli::{excerpt, pmp};
 
-fn python() -> PathBuf {
+pub(crate) fn python() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../.venv/bin/python")
 }
 

@@ -282,6 +282,17 @@ fn replay_learner_and_two_actors_train_and_serve_checkpoints() {
     let original = dir.path().join("learner/checkpoints").join(name).join("weights.safetensors");
     assert_eq!(std::fs::read(dl.join("weights.safetensors")).unwrap(), std::fs::read(original).unwrap());
 
+    // A stock Python grpcio client, its stubs generated from proto/ at start: health,
+    // reflection, ListCheckpoints and Act.
+    let py = std::process::Command::new(crate::learning::python())
+        .arg(concat!(env!("CARGO_MANIFEST_DIR"), "/../scripts/pmp_client.py"))
+        .args(["--json-only", "--learner", &laddr])
+        .output()
+        .expect("the project's Python (make test installs grpcio into it)");
+    assert!(py.status.success(), "{}\n{}", String::from_utf8_lossy(&py.stdout), String::from_utf8_lossy(&py.stderr));
+    let pyv: serde_json::Value = serde_json::from_slice(&py.stdout).unwrap();
+    assert!(pyv.to_string().contains("ddqn-"), "{pyv}");
+
     // Health and metrics.
     let out = pmp().args(["health", &laddr, "--service", "pmp.v1.Learner"]).output().unwrap();
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stdout));
