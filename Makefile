@@ -64,11 +64,14 @@ build: $(VENV_STAMP)
 release: $(VENV_STAMP)
 	$(CARGO) build --release --bins
 
-# The main job on the embedded default data: data, labels and baselines (demo), then the
-# learning pipeline (MNN predictor -> imitation network -> DDQN -> evaluation).
+# The main job on the embedded default data: data, labels and baselines (demo), the learning
+# pipeline in one process (MNN predictor -> imitation network -> DDQN -> evaluation), then the
+# distributed system on this machine (replay, learner and two actors as processes) training a
+# DDQN on the pipeline's predictor and frozen imitation encoder.
 run: release
 	./target/release/pmp demo --out $(RUN_DIR)
 	./target/release/pmp pipeline --out $(RUN_DIR)
+	./target/release/pmp local --out $(RUN_DIR)/local --predictor $(RUN_DIR)/predictor --imitation $(RUN_DIR)/imitation
 
 # The whole test suite.
 test: $(VENV_STAMP) $(GRPC_STAMP)

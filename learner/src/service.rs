@@ -1178,6 +1178,7 @@ pub async fn spawn(
             let _ = fired_tx.send(());
         };
         let serve = tonic::transport::Server::builder()
+            .trace_fn(pmp_proto::serve::request_span)
             .add_service(health)
             .add_service(reflection)
             .add_service(

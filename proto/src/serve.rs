@@ -141,3 +141,9 @@ where
         }
     }
 }
+
+/// The tracing span of one gRPC request (`grpc` with the method path), for
+/// `Server::builder().trace_fn(…)`: log lines of a handler carry the call they belong to.
+pub fn request_span(req: &http::Request<()>) -> tracing::Span {
+    tracing::debug_span!("grpc", method = %req.uri().path())
+}

@@ -685,6 +685,7 @@ pub async fn spawn(cfg: ReplayConfig, on_signal: bool) -> Result<ReplayHandle, R
             let _ = fired_tx.send(());
         };
         let serve = tonic::transport::Server::builder()
+            .trace_fn(pmp_proto::serve::request_span)
             .add_service(health)
             .add_service(reflection)
             .add_service(svc.into_server())
