@@ -26,7 +26,7 @@ export CARGO_TERM_COLOR ?= never
 CARGO ?= cargo
 RUN_DIR ?= runs/default
 
-.PHONY: all build release run test test-fast bench bench-parse fmt clippy clean venv deploy-tools test-compose bench-replay
+.PHONY: all build release run test test-fast bench bench-parse fmt clippy clean venv deploy-tools test-compose bench-replay bench-loop
 
 all: build
 
@@ -74,7 +74,7 @@ run: release
 	./target/release/pmp local --out $(RUN_DIR)/local --predictor $(RUN_DIR)/predictor --imitation $(RUN_DIR)/imitation
 
 # The whole test suite.
-test: $(VENV_STAMP) $(GRPC_STAMP)
+test: $(VENV_STAMP) $(GRPC_STAMP) deploy-tools
 	$(CARGO) build --workspace --bins
 	$(CARGO) test --workspace --no-fail-fast
 
@@ -104,3 +104,8 @@ clean:
 # same item size and client count, loopback, inserts/s and samples/s side by side with ratios.
 bench-replay: release
 	scripts/bench-replay.sh
+
+# The whole distributed loop (pmp local: replay, learner, two actors) on 2 cores: env steps/s
+# collected and updates/s learned together, medians of 3 runs, limiter on and off.
+bench-loop: release
+	scripts/bench-loop.sh

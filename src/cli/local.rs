@@ -304,6 +304,9 @@ fn monitor(
     let mut learner = LearnerClient::new(ch_l);
     let mut replay = ReplayClient::new(ch_r);
     let mut last_print = Instant::now() - Duration::from_secs(3600);
+    // The training interval: from the first environment step to the end of the curriculum.
+    let mut first_step: Option<(Instant, u64)> = None;
+    let mut trained: Option<(Instant, u64, u64)> = None;
     loop {
         if sig_rx.try_recv().is_ok() {
             bail!("interrupted; stopping every process");
@@ -326,6 +329,12 @@ fn monitor(
             continue;
         };
         let st = st.into_inner();
+        if first_step.is_none() && st.env_steps > 0 {
+            first_step = Some((Instant::now(), st.env_steps));
+        }
+        if st.finished && trained.is_none() {
+            trained = Some((Instant::now(), st.env_steps, st.updates));
+        }
         if last_print.elapsed().as_secs_f64() >= args.progress_every {
             last_print = Instant::now();
             let rs = rt
@@ -359,7 +368,14 @@ fn monitor(
                 .block_on(async { learner.list_checkpoints(ListCheckpointsRequest {}).await })
                 .map(|r| r.into_inner().checkpoints)
                 .unwrap_or_default();
-            report(args, &st, &list, t0)?;
+            let train = match (first_step, trained) {
+                (Some((t1, s1)), Some((t2, s2, u2))) => {
+                    let dt = t2.duration_since(t1).as_secs_f64().max(1e-9);
+                    Some(((s2 - s1) as f64 / dt, u2 as f64 / dt, dt))
+                }
+                _ => None,
+            };
+            report(args, &st, &list, t0, train)?;
             return Ok(());
         }
         std::thread::sleep(Duration::from_millis(500));
@@ -371,6 +387,7 @@ fn report(
     st: &pmp_proto::v1::LearnerStatus,
     list: &[pmp_proto::v1::CheckpointInfo],
     t0: Instant,
+    train: Option<(f64, f64, f64)>,
 ) -> anyhow::Result<()> {
     let secs = t0.elapsed().as_secs_f64();
     println!();
@@ -399,9 +416,15 @@ fn report(
         }
         phases.push(serde_json::json!({"phase": p.phase, "dataset": p.dataset, "updates": p.updates, "episodes_done": p.episodes_done, "evaluation": ev}));
     }
+    if let Some((steps, updates, dt)) = train {
+        println!("training: {steps:.0} env steps/s and {updates:.0} updates/s together over {dt:.1} s");
+    }
     println!("checkpoints: {}", list.iter().map(|c| c.name.as_str()).collect::<Vec<_>>().join(", "));
     let summary = serde_json::json!({
         "seconds": secs,
+        "train_seconds": train.map(|t| t.2),
+        "train_env_steps_per_s": train.map(|t| t.0),
+        "train_updates_per_s": train.map(|t| t.1),
         "actors": args.actors,
         "envs_per_actor": args.envs,
         "updates": st.updates,

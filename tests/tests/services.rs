@@ -362,3 +362,45 @@ fn a_replay_restart_and_a_killed_actor_lose_nothing_and_count_nothing_twice() {
     assert!(learner.wait_exit(Duration::from_secs(30)).success());
     assert!(replay2.wait_exit(Duration::from_secs(30)).success());
 }
+
+#[test]
+fn pmp_local_runs_every_role_as_a_process_and_stops_them_all_on_ctrl_c() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut cmd = pmp();
+    cmd.args(["local", "--envs", "4", "--updates-per-phase", "1000000", "--progress-every", "1", "--min-replay", "300"])
+        .arg("--out")
+        .arg(dir.path())
+        .arg("--data")
+        .arg(excerpt());
+    let mut local = Proc::start("local", cmd);
+    let t0 = Instant::now();
+    loop {
+        let text = local.text();
+        let stepping = text
+            .lines()
+            .filter(|l| l.starts_with("[local]") && l.contains("env steps"))
+            .any(|l| !l.contains("env steps 0 "));
+        let prefixed = ["[replay] ", "[learner] ", "[actor-0] ", "[actor-1] "].iter().all(|p| text.contains(p));
+        if stepping && prefixed {
+            break;
+        }
+        assert!(t0.elapsed() < Duration::from_secs(120), "pmp local did not get going:\n{text}");
+        std::thread::sleep(Duration::from_millis(200));
+    }
+    let children: Vec<u32> = String::from_utf8(
+        Command::new("pgrep").arg("-P").arg(local.child.id().to_string()).output().unwrap().stdout,
+    )
+    .unwrap()
+    .split_whitespace()
+    .map(|p| p.parse().unwrap())
+    .collect();
+    assert_eq!(children.len(), 4, "replay, learner and two actors: {children:?}");
+    let _ = Command::new("kill").arg("-INT").arg(local.child.id().to_string()).status();
+    let st = local.wait_exit(Duration::from_secs(60));
+    let text = local.text();
+    assert!(!st.success() && text.contains("interrupted"), "{st}\n{text}");
+    for pid in children {
+        assert!(!Path::new(&format!("/proc/{pid}")).exists(), "process {pid} outlived pmp local:\n{text}");
+    }
+    assert!(text.contains("[replay]") && text.contains("replay server stopped"), "{text}");
+}

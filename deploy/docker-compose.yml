@@ -1,0 +1,95 @@
+# PMP-DRL on one machine: the replay service, the learner and any number of actors.
+#
+#   docker compose -f deploy/docker-compose.yml up -d --build          # replay, learner, 1 actor
+#   docker compose -f deploy/docker-compose.yml up -d --scale actor=3  # 3 actors
+#   docker compose -f deploy/docker-compose.yml down                   # keeps the volumes
+#
+# The CPU limits add up to the two cores of the reference machine with one actor; more actors
+# share what the machine has. Settings are the services' environment variables (`pmp replay
+# --help`, `pmp learner --help`, `pmp actor --help` list them all). See deploy/README.md.
+
+# Healthchecks run `pmp health` against the port of the service's own PMP_LISTEN (`$$` is a
+# literal `$` for the container's shell), so an override that moves a port needs no new check.
+x-pmp: &pmp
+  image: ${PMP_IMAGE:-pmp-drl:latest}
+  build:
+    context: ..
+    dockerfile: deploy/Dockerfile
+    args:
+      # explicit for podman-compose: buildah 1.28 does not see a stage named by an ARG default
+      BINARIES: source
+  restart: unless-stopped
+  # SIGTERM starts a graceful shutdown: the replay writes its snapshot, the learner a checkpoint.
+  stop_grace_period: 30s
+
+services:
+  replay:
+    <<: *pmp
+    command: ["replay"]
+    environment:
+      PMP_LISTEN: 0.0.0.0:50051
+      PMP_METRICS_LISTEN: 0.0.0.0:9101
+      PMP_REPLAY_CAPACITY: "100000"
+      PMP_REPLAY_SNAPSHOT: /var/lib/pmp/replay/snapshot
+    volumes:
+      - replay-data:/var/lib/pmp/replay
+    ports:
+      - "50051:50051"
+      - "9101:9101"
+    healthcheck:
+      test: ["CMD-SHELL", "pmp health http://127.0.0.1:$${PMP_LISTEN##*:}"]
+      interval: 5s
+      timeout: 3s
+      retries: 12
+      start_period: 10s
+    cpus: 0.25
+
+  learner:
+    <<: *pmp
+    command: ["learner"]
+    environment:
+      PMP_LISTEN: 0.0.0.0:50052
+      PMP_METRICS_LISTEN: 0.0.0.0:9102
+      PMP_REPLAY_ADDR: http://replay:50051
+      PMP_OUT: /var/lib/pmp/learner
+      PMP_CACHE: /var/lib/pmp/learner/cache
+      PMP_TORCH_THREADS: "1"
+    volumes:
+      - learner-data:/var/lib/pmp/learner
+    ports:
+      - "50052:50052"
+      - "9102:9102"
+    depends_on:
+      replay:
+        condition: service_healthy
+    healthcheck:
+      test: ["CMD-SHELL", "pmp health http://127.0.0.1:$${PMP_LISTEN##*:}"]
+      interval: 5s
+      timeout: 3s
+      retries: 12
+      start_period: 20s
+    cpus: 1.0
+
+  # Scalable: no container_name and no published host port. Each actor's id defaults to its
+  # hostname (the container id here) and pid; its metrics are on port 9103 inside the network.
+  actor:
+    <<: *pmp
+    command: ["actor"]
+    environment:
+      PMP_REPLAY_ADDR: http://replay:50051
+      PMP_LEARNER_ADDR: http://learner:50052
+      PMP_ENVS: "16"
+      PMP_METRICS_LISTEN: 0.0.0.0:9103
+      PMP_TORCH_THREADS: "1"
+    expose:
+      - "9103"
+    depends_on:
+      replay:
+        condition: service_healthy
+      learner:
+        condition: service_healthy
+    cpus: 0.75
+
+volumes:
+  replay-data:
+  learner-data:

@@ -1,0 +1,234 @@
+//! `deploy/`: the compose files and the Kubernetes manifests pass their validators, and each
+//! validator catches a broken copy (so these tests can fail).
+//!
+//! The validators are at fixed places and are installed by `make deploy-tools`, a prerequisite
+//! of `make test`: Debian's `docker-compose` (v1, whose `config` needs no engine) and PyPI's
+//! `kubernetes-validate` in the project's `.venv`. A missing tool fails the test; nothing is
+//! skipped. The real run of the compose file under podman is `make test-compose`.
+
+use std::collections::BTreeSet;
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+const DOCKER_COMPOSE: &str = "/usr/bin/docker-compose";
+/// The Kubernetes version the manifests are validated against (kubernetes-validate bundles
+/// the schemas of 1.25 to 1.37).
+const KUBERNETES_VERSION: &str = "1.33.0";
+
+fn root() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..").canonicalize().expect("repository root")
+}
+
+fn deploy() -> PathBuf {
+    root().join("deploy")
+}
+
+fn tool(path: &Path) -> PathBuf {
+    assert!(
+        path.is_file(),
+        "{} is missing: run `make deploy-tools` (a prerequisite of `make test`), which installs \
+         docker-compose (apt) and kubernetes-validate (pip, into .venv)",
+        path.display()
+    );
+    path.to_path_buf()
+}
+
+fn text(out: &Output) -> String {
+    format!("{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr))
+}
+
+fn read(path: &Path) -> String {
+    std::fs::read_to_string(path).unwrap_or_else(|e| panic!("read {}: {e}", path.display()))
+}
+
+/// `docker-compose -f A [-f B] ARGS…`, run in the repository root.
+fn docker_compose(files: &[PathBuf], args: &[&str]) -> Output {
+    let mut cmd = Command::new(tool(Path::new(DOCKER_COMPOSE)));
+    for f in files {
+        cmd.arg("-f").arg(f);
+    }
+    cmd.args(args).current_dir(root()).env_remove("PMP_IMAGE");
+    cmd.output().unwrap_or_else(|e| panic!("run {DOCKER_COMPOSE}: {e}"))
+}
+
+fn services(files: &[PathBuf]) -> BTreeSet<String> {
+    let out = docker_compose(files, &["config", "--services"]);
+    assert!(out.status.success(), "docker-compose config --services failed:\n{}", text(&out));
+    String::from_utf8_lossy(&out.stdout).lines().map(str::to_owned).collect()
+}
+
+fn set(names: &[&str]) -> BTreeSet<String> {
+    names.iter().map(|s| s.to_string()).collect()
+}
+
+#[test]
+fn compose_file_is_valid() {
+    let base = deploy().join("docker-compose.yml");
+    let out = docker_compose(std::slice::from_ref(&base), &["config", "--quiet"]);
+    assert!(
+        out.status.success(),
+        "docker-compose config rejects {}:\n{}",
+        base.display(),
+        text(&out)
+    );
+    assert_eq!(services(&[base]), set(&["actor", "learner", "replay"]));
+}
+
+#[test]
+fn compose_test_override_is_valid() {
+    let files = [deploy().join("docker-compose.yml"), deploy().join("compose.test.yml")];
+    let out = docker_compose(&files, &["config"]);
+    assert!(
+        out.status.success(),
+        "docker-compose config rejects the test override:\n{}",
+        text(&out)
+    );
+    let merged = String::from_utf8_lossy(&out.stdout);
+    assert_eq!(services(&files), set(&["actor", "actor-2", "learner", "replay"]));
+    assert_eq!(
+        merged.matches("network_mode: host").count(),
+        4,
+        "every service of the test runs on the host's network:\n{merged}"
+    );
+    // Two actors on one host need ids and metrics ports of their own.
+    for needle in [
+        "PMP_ACTOR_ID: test-actor-1",
+        "PMP_ACTOR_ID: test-actor-2",
+        "127.0.0.1:59103",
+        "127.0.0.1:59104",
+    ] {
+        assert!(merged.contains(needle), "{needle} missing from the merged config:\n{merged}");
+    }
+    assert!(!merged.contains("container_name"), "a scalable service has no container_name");
+}
+
+#[test]
+fn compose_validator_catches_a_broken_file() {
+    let original = read(&deploy().join("docker-compose.yml"));
+    let dir = tempfile::tempdir().unwrap();
+    for (from, to, expect) in [
+        ("condition: service_healthy", "condition: service_happy", "service_happy"),
+        ("cpus: 0.25", "cpus: lots", "cpus"),
+    ] {
+        let broken = original.replace(from, to);
+        assert_ne!(broken, original, "the broken copy must differ: {from:?} not found");
+        let file = dir.path().join("docker-compose.yml");
+        std::fs::write(&file, broken).unwrap();
+        let out = docker_compose(&[file], &["config", "--quiet"]);
+        assert!(!out.status.success(), "docker-compose config accepted {to:?}:\n{}", text(&out));
+        assert!(text(&out).contains(expect), "the error names {expect:?}:\n{}", text(&out));
+    }
+}
+
+/// The manifests under deploy/k8s (everything but kustomization.yaml).
+fn manifests() -> Vec<PathBuf> {
+    let mut files: Vec<PathBuf> = std::fs::read_dir(deploy().join("k8s"))
+        .expect("deploy/k8s")
+        .map(|e| e.expect("deploy/k8s entry").path())
+        .filter(|p| p.extension().is_some_and(|x| x == "yaml" || x == "yml"))
+        .filter(|p| p.file_name().is_some_and(|n| n != "kustomization.yaml"))
+        .collect();
+    files.sort();
+    assert!(files.len() >= 5, "namespace, config, replay, learner, actor: {files:?}");
+    files
+}
+
+/// kubernetes-validate in strict mode (unknown fields are errors) on `files`. Passing means:
+/// exit status 0, no warning (an unknown kind or apiVersion is only a warning to the tool) and
+/// one "passed" line for every document.
+fn kubernetes_validate(files: &[PathBuf]) -> Result<(), String> {
+    let exe = tool(&root().join(".venv/bin/kubernetes-validate"));
+    let out = Command::new(&exe)
+        .args(["--kubernetes-version", KUBERNETES_VERSION, "--strict"])
+        .args(files)
+        .output()
+        .unwrap_or_else(|e| panic!("run {}: {e}", exe.display()));
+    let report = text(&out);
+    let documents: usize =
+        files.iter().map(|f| read(f).lines().filter(|l| l.starts_with("kind:")).count()).sum();
+    let passed = report.matches("passed for resource").count();
+    if !out.status.success() {
+        return Err(format!("kubernetes-validate exited with {}:\n{report}", out.status));
+    }
+    if report.contains("WARN") || report.contains("ERROR") {
+        return Err(format!("kubernetes-validate warned:\n{report}"));
+    }
+    if passed != documents {
+        return Err(format!("{passed} of {documents} documents passed:\n{report}"));
+    }
+    Ok(())
+}
+
+#[test]
+fn k8s_manifests_are_valid() {
+    if let Err(e) = kubernetes_validate(&manifests()) {
+        panic!("deploy/k8s against Kubernetes {KUBERNETES_VERSION}: {e}");
+    }
+}
+
+#[test]
+fn k8s_validator_catches_broken_manifests() {
+    let actor = read(&deploy().join("k8s/actor.yaml"));
+    let dir = tempfile::tempdir().unwrap();
+    for (from, to, expect) in [
+        // a wrong type
+        ("  replicas: 2\n", "  replicas: two\n", "replicas"),
+        // an unknown field (strict mode)
+        ("  replicas: 2\n", "  replicaz: 2\n", "replicaz"),
+        // a misspelled kind, which the tool itself only warns about
+        ("kind: Deployment\n", "kind: Deploymnet\n", "Deploymnet"),
+        // a probe port of the wrong type
+        ("              port: metrics\n", "              port: [9103]\n", "port"),
+    ] {
+        let broken = actor.replacen(from, to, 1);
+        assert_ne!(broken, actor, "the broken copy must differ: {from:?} not found");
+        let file = dir.path().join("actor.yaml");
+        std::fs::write(&file, broken).unwrap();
+        match kubernetes_validate(&[file]) {
+            Ok(()) => panic!("kubernetes-validate accepted {to:?}"),
+            Err(e) => assert!(e.contains(expect), "the report names {expect:?}: {e}"),
+        }
+    }
+}
+
+#[test]
+fn kustomization_lists_every_manifest() {
+    let kustomization = read(&deploy().join("k8s/kustomization.yaml"));
+    let mut listed = BTreeSet::new();
+    let mut in_resources = false;
+    for line in kustomization.lines() {
+        if !line.starts_with(' ') && !line.starts_with('-') {
+            in_resources = line.trim_end() == "resources:";
+            continue;
+        }
+        if in_resources && let Some(item) = line.trim().strip_prefix("- ") {
+            listed.insert(item.trim().to_owned());
+        }
+    }
+    let present: BTreeSet<String> =
+        manifests().iter().map(|p| p.file_name().unwrap().to_string_lossy().into_owned()).collect();
+    assert_eq!(listed, present, "kustomization.yaml's resources are the manifests of deploy/k8s");
+}
+
+#[test]
+fn dockerfile_builds_against_the_makefiles_torch() {
+    let makefile = read(&root().join("Makefile"));
+    let dockerfile = read(&deploy().join("Dockerfile"));
+    let make_version = makefile
+        .lines()
+        .find_map(|l| l.strip_prefix("TORCH_VERSION := "))
+        .expect("TORCH_VERSION in the Makefile")
+        .trim();
+    let docker_version = dockerfile
+        .lines()
+        .find_map(|l| l.strip_prefix("ARG TORCH_VERSION="))
+        .expect("ARG TORCH_VERSION in deploy/Dockerfile")
+        .trim();
+    assert_eq!(docker_version, make_version, "deploy/Dockerfile's torch is the Makefile's");
+    // The build context is the repository root: the ignore file keeps the 5 GB venv and the
+    // build outputs out of it.
+    let ignore = read(&root().join(".dockerignore"));
+    for entry in [".venv", "target"] {
+        assert!(ignore.lines().any(|l| l.trim() == entry), ".dockerignore excludes {entry}");
+    }
+}
