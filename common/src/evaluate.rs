@@ -98,6 +98,22 @@ where
     P: crate::policy::Policy,
     F: Fn() -> P + Sync,
 {
+    evaluate_policy_with_progress(scenario, cfg, episodes, make_policy, &|| {})
+}
+
+/// [`evaluate_policy_on`] calling `on_episode` (from the worker threads) after each episode,
+/// for progress bars. The result is the same.
+pub fn evaluate_policy_with_progress<P, F>(
+    scenario: &std::sync::Arc<crate::env::Scenario>,
+    cfg: &crate::env::EnvConfig,
+    episodes: &[u32],
+    make_policy: F,
+    on_episode: &(dyn Fn() + Sync),
+) -> crate::Result<crate::metrics::MetricsAccumulator>
+where
+    P: crate::policy::Policy,
+    F: Fn() -> P + Sync,
+{
     use rayon::prelude::*;
 
     use crate::env::Env;
@@ -126,6 +142,7 @@ where
                     }
                 }
                 acc.end_episode();
+                on_episode();
                 Ok(acc)
             },
         )

@@ -59,6 +59,13 @@ enum Command {
         #[arg(trailing_var_arg = true, allow_hyphen_values = true)]
         args: Vec<std::ffi::OsString>,
     },
+    /// Evaluate a policy with the paper's metrics and bootstrap CIs (see `pmp evaluate --help`).
+    #[command(disable_help_flag = true)]
+    Evaluate {
+        /// Arguments passed on to the evaluation.
+        #[arg(trailing_var_arg = true, allow_hyphen_values = true)]
+        args: Vec<std::ffi::OsString>,
+    },
     /// Run an actor (see `pmp actor --help`).
     #[command(disable_help_flag = true)]
     Actor {
@@ -92,6 +99,7 @@ pub fn main() -> ExitCode {
         | Command::Eval { .. }
         | Command::Learner { .. }
         | Command::Actor { .. }
+        | Command::Evaluate { .. }
         | Command::Pipeline { .. } => torch_command(),
         Command::Local(args) => local::run(args),
         Command::Health(args) => client::health(args),

@@ -260,6 +260,9 @@ struct FileCtx<'a> {
 }
 
 /// Rows and skips of one part of a file, parsed on one thread.
+///
+/// Line numbers in a part parsed on its own (rows' `line` and `skipped`) count from the
+/// part's start; [`Part::merge_into`] adds the number of lines before the part.
 #[derive(Default)]
 struct Part {
     groups: Vec<((Location, i64), Vec<RawRow>)>,
@@ -267,9 +270,25 @@ struct Part {
     rows_read: u64,
     outside: u64,
     skipped: Vec<(u64, String)>,
+    /// Lines in the part (a last line without a newline included).
+    lines: u64,
 }
 
 impl Part {
+    /// Keeps a parsed row if the window selects it.
+    #[inline]
+    fn select(&mut self, ctx: &FileCtx<'_>, location: Location, row: RawRow) {
+        let keep = match &ctx.opts.window {
+            Some(w) => w.selects(location, row.time_ms, row.origin_ms()),
+            None => true,
+        };
+        if keep {
+            self.push((location, row.origin_ms()), row);
+        } else {
+            self.outside += 1;
+        }
+    }
+
     /// Appends a row to its (site, origin) group; consecutive rows almost always share one.
     #[inline]
     fn push(&mut self, key: (Location, i64), row: RawRow) {
@@ -292,9 +311,12 @@ impl Part {
     /// Appends this part's rows to `groups`. A new group reserves `expected_rows` (an estimate
     /// from the file size), so that one big window grows without repeated reallocation;
     /// reserved but unused capacity is never touched, so it costs address space, not memory.
+    /// `base` is the number of lines before the part (0 when its lines are numbered from the
+    /// start of the file already).
     fn merge_into(
         self,
         file: &Path,
+        base: u64,
         groups: &mut RowGroups,
         report: &mut ParseReport,
         expected_rows: usize,
@@ -302,11 +324,16 @@ impl Part {
         report.rows_read += self.rows_read;
         report.rows_outside_selection += self.outside;
         for (line, reason) in self.skipped {
-            report.skip(file, line, reason);
+            report.skip(file, base + line, reason);
         }
         for (key, rows) in self.groups {
             let g = groups.entry(key).or_insert_with(|| crate::mem::huge_vec(expected_rows));
-            g.extend_from_slice(&rows);
+            if base == 0 {
+                g.extend_from_slice(&rows);
+            } else {
+                let line = |l: u32| u32::try_from(base + u64::from(l)).unwrap_or(u32::MAX);
+                g.extend(rows.iter().map(|r| RawRow { line: line(r.line), ..*r }));
+            }
         }
     }
 }
@@ -394,7 +421,7 @@ fn read_file(
             line_no += 1;
             let mut part = Part::default();
             handle_line(&mut ctx, &block[start..end], line_no, &mut part)?;
-            part.merge_into(path, groups, report, expected_rows);
+            part.merge_into(path, 0, groups, report, expected_rows);
             start = (end + 1).min(block.len());
         }
         let rest = &block[start..];
@@ -409,19 +436,26 @@ fn read_file(
             });
         }
         let parts = split_at_lines(rest, rayon::current_num_threads() * 2);
-        let mut bases = Vec::with_capacity(parts.len());
-        for p in &parts {
-            bases.push(line_no);
-            line_no += memchr::memchr_iter(b'\n', p).count() as u64;
-        }
-        if !rest.ends_with(b"\n") {
-            line_no += 1;
-        }
         let ctx_ref = &ctx;
-        let results: Vec<Result<Part>> =
-            parts.par_iter().zip(bases).map(|(p, base)| parse_part(ctx_ref, p, base)).collect();
+        // Each part numbers its lines from its own start; the merge, in order, adds the
+        // lines before it.
+        let results: Vec<std::result::Result<Part, (u64, String)>> =
+            parts.par_iter().map(|p| parse_part(ctx_ref, p)).collect();
         for r in results {
-            r?.merge_into(path, groups, report, expected_rows);
+            match r {
+                Ok(part) => {
+                    let lines = part.lines;
+                    part.merge_into(path, line_no, groups, report, expected_rows);
+                    line_no += lines;
+                }
+                Err((line, message)) => {
+                    return Err(Error::Row {
+                        file: path.to_path_buf(),
+                        line: line_no + line,
+                        message,
+                    });
+                }
+            }
         }
         let _ = give_back.send(block);
     }
@@ -449,19 +483,31 @@ fn split_at_lines(block: &[u8], n: usize) -> Vec<&[u8]> {
     parts
 }
 
-/// Parses the lines of `part`, the first of which is line `base + 1`.
-fn parse_part(ctx: &FileCtx<'_>, part: &[u8], base: u64) -> Result<Part> {
+/// Parses the lines of `part`, numbering them from 1; an error is (line, message).
+fn parse_part(ctx: &FileCtx<'_>, part: &[u8]) -> std::result::Result<Part, (u64, String)> {
     let mut out = Part::default();
-    let mut line_no = base;
+    let mut line_no = 0u64;
     let mut start = 0;
-    for pos in memchr::memchr_iter(b'\n', part) {
+    let swar = ctx.layout == Some(Layout::Export);
+    while start < part.len() {
         line_no += 1;
-        data_line(ctx, &part[start..pos], line_no, &mut out)?;
-        start = pos + 1;
+        let rest = &part[start..];
+        if swar && let Some((location, mut row, end)) = swar_export_line(rest) {
+            row.file = ctx.index;
+            row.line = u32::try_from(line_no).unwrap_or(u32::MAX);
+            out.rows_read += 1;
+            out.select(ctx, location, row);
+            start += end + 1;
+            continue;
+        }
+        let end = memchr::memchr(b'\n', rest).unwrap_or(rest.len());
+        data_line(ctx, &rest[..end], line_no, &mut out).map_err(|e| match e {
+            Error::Row { line, message, .. } => (line, message),
+            other => (line_no, other.to_string()),
+        })?;
+        start += end + 1;
     }
-    if start < part.len() {
-        data_line(ctx, &part[start..], line_no + 1, &mut out)?;
-    }
+    out.lines = line_no;
     Ok(out)
 }
 
@@ -499,15 +545,7 @@ fn data_line(ctx: &FileCtx<'_>, line: &[u8], line_no: u64, part: &mut Part) -> R
     part.rows_read += 1;
     match parse_row(ctx, line, line_no) {
         Ok((location, row)) => {
-            let keep = match &ctx.opts.window {
-                Some(w) => w.selects(location, row.time_ms, row.origin_ms()),
-                None => true,
-            };
-            if keep {
-                part.push((location, row.origin_ms()), row);
-            } else {
-                part.outside += 1;
-            }
+            part.select(ctx, location, row);
             Ok(())
         }
         Err(message) if ctx.opts.lenient => {
@@ -759,6 +797,282 @@ fn fast_export_row(line: &[u8]) -> Option<(Location, RawRow)> {
     ))
 }
 
+// ---- Word-at-a-time (SWAR) export-line parser ----------------------------------------------
+//
+// NGSIM's export rows are short fields of plain digits: integers of at most 8 digits (16 for
+// `Global_Time`) and decimals `-?d*.d*` with a few digits each side. [`swar_export_line`]
+// reads each field as one or two little-endian 8-byte words: a field's digit count is the
+// position of its first non-digit byte, its value comes from three multiplications, and the
+// delimiter after it is a byte of the same word. It finds the end of the line itself, so a
+// line is read once. Anything it does not expect returns `None` and the line goes through
+// the checked parser, so it never changes what is accepted or the value produced.
+
+const ONES: u64 = 0x0101_0101_0101_0101;
+const LOW7: u64 = 0x7f7f_7f7f_7f7f_7f7f;
+const HIGH: u64 = 0x8080_8080_8080_8080;
+
+/// Powers of ten as integers, for joining the two halves of a decimal.
+const POW10_U64: [u64; 9] =
+    [1, 10, 100, 1_000, 10_000, 100_000, 1_000_000, 10_000_000, 100_000_000];
+
+/// The 8 bytes at `p` as a little-endian word (the first byte lowest).
+#[inline(always)]
+fn load8(s: &[u8], p: usize) -> Option<u64> {
+    let bytes: [u8; 8] = s.get(p..p.checked_add(8)?)?.try_into().ok()?;
+    Some(u64::from_le_bytes(bytes))
+}
+
+/// `w` with ASCII digits turned into their values 0..=9 (other bytes become 10 or more).
+#[inline(always)]
+fn digit_values(w: u64) -> u64 {
+    w ^ (ONES * u64::from(b'0'))
+}
+
+/// The high bit of bytes of `d` (from [`digit_values`]) that are not digits. Exact up to and
+/// including the first non-digit byte, and the second one too when the first is a `.`: a
+/// carry can only come out of a non-digit byte other than `.`, and only goes upwards.
+#[inline(always)]
+fn non_digits(d: u64) -> u64 {
+    (d.wrapping_add(ONES * 0x76) | d) & HIGH
+}
+
+/// The high bit of every byte of `w` equal to `byte` (exact).
+#[inline(always)]
+fn bytes_equal(w: u64, byte: u8) -> u64 {
+    let x = w ^ (ONES * u64::from(byte));
+    !(((x & LOW7) + LOW7) | x) & HIGH
+}
+
+/// Number of leading digits of `d` (from [`digit_values`]; 8 when all are digits).
+#[inline(always)]
+fn leading_digits(d: u64) -> usize {
+    (non_digits(d).trailing_zeros() / 8) as usize
+}
+
+/// Value of the first `n` bytes of `d`, which are digit values (0..=9); `n` in `1..=8`.
+#[inline(always)]
+fn digits_value(d: u64, n: usize) -> u64 {
+    debug_assert!((1..=8).contains(&n));
+    // Right-align the digits in the word (leading zero digits below; the other bytes shift
+    // out), then combine pairs, quads and halves: 8 digits in three multiplications.
+    let v = d << (8 * (8 - n));
+    let v = (v.wrapping_mul(10 << 8 | 1) >> 8) & 0x00ff_00ff_00ff_00ff;
+    let v = (v.wrapping_mul(100 << 16 | 1) >> 16) & 0x0000_ffff_0000_ffff;
+    v.wrapping_mul(10_000 << 32 | 1) >> 32
+}
+
+/// Byte `n` (`0..8`) of `d` (from [`digit_values`]) as the original ASCII byte.
+#[inline(always)]
+fn byte_of(d: u64, n: usize) -> u8 {
+    (d >> (8 * n)) as u8 ^ b'0'
+}
+
+/// An 8-byte word at `p` as digit values (see [`digit_values`]).
+#[inline(always)]
+fn load_digits(s: &[u8], p: usize) -> Option<u64> {
+    load8(s, p).map(digit_values)
+}
+
+/// An unsigned integer field of 1 to 7 digits at `p`, followed by a comma: (value, start of
+/// the next field).
+#[inline(always)]
+fn swar_uint(s: &[u8], p: usize) -> Option<(u64, usize)> {
+    let w = load_digits(s, p)?;
+    let n = leading_digits(w);
+    if n == 0 || n == 8 || byte_of(w, n) != b',' {
+        return None;
+    }
+    Some((digits_value(w, n), p + n + 1))
+}
+
+/// An unsigned integer field of 1 to 15 digits at `p` (`Global_Time`), followed by a comma.
+#[inline(always)]
+fn swar_long_uint(s: &[u8], p: usize) -> Option<(u64, usize)> {
+    let w = load_digits(s, p)?;
+    let n = leading_digits(w);
+    if n < 8 {
+        if n == 0 || byte_of(w, n) != b',' {
+            return None;
+        }
+        return Some((digits_value(w, n), p + n + 1));
+    }
+    let w2 = load_digits(s, p + 8)?;
+    let n2 = leading_digits(w2);
+    if n2 == 8 || byte_of(w2, n2) != b',' {
+        return None;
+    }
+    let high = digits_value(w, 8);
+    let v = if n2 == 0 { high } else { high * POW10_U64[n2] + digits_value(w2, n2) };
+    Some((v, p + 8 + n2 + 1))
+}
+
+/// A decimal field `-?d{0,7}(.d{0,7})?` with at least one digit at `p`, followed by a comma:
+/// the value exactly as [`parse_f64`] computes it, and the start of the next field.
+#[inline(always)]
+fn swar_dec(s: &[u8], p: usize) -> Option<(f64, usize)> {
+    let mut p = p;
+    let mut w = load_digits(s, p)?;
+    let neg = byte_of(w, 0) == b'-';
+    if neg {
+        p += 1;
+        w = load_digits(s, p)?;
+    }
+    let nd = non_digits(w);
+    let a = (nd.trailing_zeros() / 8) as usize;
+    if a == 8 {
+        return None;
+    }
+    let (m, frac, next) = match byte_of(w, a) {
+        b',' if a > 0 => (digits_value(w, a), 0, p + a + 1),
+        b'.' => {
+            let rest = nd & (nd - 1);
+            if rest != 0 {
+                // The whole field is in this word: drop the point and convert once.
+                let e = (rest.trailing_zeros() / 8) as usize;
+                let n = e - 1;
+                if byte_of(w, e) != b',' || n == 0 {
+                    return None;
+                }
+                let low = w & ((1u64 << (8 * a)) - 1);
+                let joined = low | ((w >> (8 * (a + 1))) << (8 * a));
+                (digits_value(joined, n), e - a - 1, p + e + 1)
+            } else {
+                let q = p + a + 1;
+                let w2 = load_digits(s, q)?;
+                let f = leading_digits(w2);
+                if f == 8 || byte_of(w2, f) != b',' {
+                    return None;
+                }
+                let int = if a == 0 { 0 } else { digits_value(w, a) };
+                let m = if f == 0 { int } else { int * POW10_U64[f] + digits_value(w2, f) };
+                if a + f == 0 {
+                    return None;
+                }
+                (m, f, q + f + 1)
+            }
+        }
+        _ => return None,
+    };
+    // `m` < 2^53: the signed conversion is the same and cheaper.
+    let v = m as i64 as f64 / POW10[frac];
+    Some((if neg { -v } else { v }, next))
+}
+
+/// Skips `k ≥ 1` fields starting at `p` (any content but a line end): the start of the field
+/// after them.
+#[inline(always)]
+fn swar_skip(s: &[u8], mut p: usize, mut k: u32) -> Option<usize> {
+    loop {
+        let w = load8(s, p)?;
+        let nl = bytes_equal(w, b'\n');
+        // Commas before the first line end of this word.
+        let mut commas = bytes_equal(w, b',') & (nl & nl.wrapping_neg()).wrapping_sub(1);
+        while commas != 0 {
+            k -= 1;
+            if k == 0 {
+                return Some(p + (commas.trailing_zeros() / 8) as usize + 1);
+            }
+            commas &= commas - 1;
+        }
+        if nl != 0 {
+            return None;
+        }
+        p += 8;
+    }
+}
+
+/// Skips one field of digits (the common case) or anything else but a line end.
+#[inline(always)]
+fn swar_skip_one(s: &[u8], p: usize) -> Option<usize> {
+    let w = load_digits(s, p)?;
+    let n = leading_digits(w);
+    if n < 8 && byte_of(w, n) == b',' {
+        return Some(p + n + 1);
+    }
+    swar_skip(s, p, 1)
+}
+
+/// The last `k` fields from `p` to the line end, the last of which is `Location`: its site,
+/// when it is one of the exact names, and the position of the line's `\n`. Exactly `k − 1`
+/// commas must come before the `\n`.
+#[inline(always)]
+fn swar_tail(s: &[u8], mut p: usize, k: u32) -> Option<(Location, usize)> {
+    let mut commas_seen = 0u32;
+    let mut last_comma = p.checked_sub(1)?;
+    loop {
+        let w = load8(s, p)?;
+        let nl = bytes_equal(w, b'\n');
+        let commas = bytes_equal(w, b',') & (nl & nl.wrapping_neg()).wrapping_sub(1);
+        if commas != 0 {
+            // One flag per comma byte, summed by a multiplication (at most 8, no overflow).
+            commas_seen += (((commas >> 7).wrapping_mul(ONES)) >> 56) as u32;
+            last_comma = p + (63 - commas.leading_zeros() as usize) / 8;
+        }
+        if nl != 0 {
+            if commas_seen != k - 1 {
+                return None;
+            }
+            let end = p + (nl.trailing_zeros() / 8) as usize;
+            let field = s.get(last_comma + 1..end)?;
+            let field = field.strip_suffix(b"\r").unwrap_or(field);
+            let location = match field {
+                b"us-101" => Location::Us101,
+                b"i-80" => Location::I80,
+                b"lankershim" => Location::Lankershim,
+                b"peachtree" => Location::Peachtree,
+                _ => return None,
+            };
+            return Some((location, end));
+        }
+        p += 8;
+    }
+}
+
+/// Parses the export line at the start of `s` (which holds at least the whole line and its
+/// `\n`) when it has NGSIM's usual shape: the row (with `file` and `line` unset), its site and
+/// the position of the line's `\n`. `None` when anything is unusual, including a line that
+/// does not end inside `s`; the checked parser then reads the line.
+#[inline]
+fn swar_export_line(s: &[u8]) -> Option<(Location, RawRow, usize)> {
+    let (vehicle, p) = swar_uint(s, 0)?;
+    let (frame, p) = swar_uint(s, p)?;
+    let p = swar_skip_one(s, p)?; // Total_Frames
+    let (time_ms, p) = swar_long_uint(s, p)?;
+    let (x, p) = swar_dec(s, p)?;
+    let (y, p) = swar_dec(s, p)?;
+    let p = swar_skip(s, p, 2)?; // Global_X, Global_Y
+    let (length, p) = swar_dec(s, p)?;
+    let (width, p) = swar_dec(s, p)?;
+    let (class, p) = swar_uint(s, p)?;
+    let (speed, p) = swar_dec(s, p)?;
+    let (accel, p) = swar_dec(s, p)?;
+    let (lane, p) = swar_uint(s, p)?;
+    let (location, end) = swar_tail(s, p, 11)?; // O_Zone .. Time_Headway, Location
+    // At most 7 digits: `vehicle` and `frame` are in range (frame ≤ u32::MAX / 2).
+    let class = u8::try_from(class).ok()?;
+    let lane = u8::try_from(lane).ok()?;
+    let m = |v: f64| units::ft_to_m(v) as f32;
+    Some((
+        location,
+        RawRow {
+            vehicle: vehicle as u32,
+            frame: frame as u32,
+            time_ms: time_ms as i64,
+            x: m(x),
+            y: m(y),
+            length: m(length),
+            width: m(width),
+            speed: m(speed),
+            accel: m(accel),
+            class,
+            lane,
+            file: 0,
+            line: 0,
+        },
+        end,
+    ))
+}
+
 fn parse_row_checked(
     ctx: &FileCtx<'_>,
     line: &[u8],
@@ -991,6 +1305,267 @@ mod tests {
         ] {
             assert!(fast_export_row(l.as_bytes()).is_none(), "{l}");
             assert!(parse_row(&ctx, l.as_bytes(), 1).is_err(), "{l}");
+        }
+    }
+
+    /// A small deterministic generator for the randomised comparisons.
+    struct XorShift(u64);
+    impl XorShift {
+        fn next(&mut self) -> u64 {
+            self.0 ^= self.0 << 13;
+            self.0 ^= self.0 >> 7;
+            self.0 ^= self.0 << 17;
+            self.0
+        }
+        fn below(&mut self, n: usize) -> usize {
+            (self.next() % n as u64) as usize
+        }
+    }
+
+    /// Field values: the shapes NGSIM uses and the edge cases around them.
+    fn field_cases() -> Vec<String> {
+        let mut cases: Vec<String> = [
+            "0",
+            "7",
+            "42",
+            "007",
+            "0000000",
+            "1234567",
+            "12345678",
+            "123456789",
+            "52.884",
+            "-3.5",
+            "-0.000",
+            "0.000",
+            "-0",
+            "+5",
+            "+5.5",
+            "12.",
+            ".5",
+            "-.5",
+            ".",
+            "-",
+            "-.",
+            "",
+            "1e3",
+            "2.5E-2",
+            "1.2.3",
+            "1,5",
+            " 5",
+            "5 ",
+            "\"5\"",
+            "5\t",
+            "abc",
+            "NaN",
+            "inf",
+            "2061.841",
+            "-2061.841",
+            "12345.678",
+            "1234567.1234567",
+            "0.12345678",
+            "12345678.5",
+            "1.23456789",
+            "9999999.9999999",
+            "-9999999.9999999",
+            "1118846985200",
+            "111884698520012",
+            "1118846985200123",
+            "11188469852001234",
+            "5.000",
+            "5.5",
+            "--5",
+            "5-",
+            "0x10",
+            "1_000",
+            "\r",
+            "6451137.641",
+            "0.0000001",
+            "00000000.0000000",
+            "\u{e9}",
+            "9\u{e9}",
+        ]
+        .iter()
+        .map(|s| s.to_string())
+        .collect();
+        let mut rng = XorShift(0x9e37_79b9_7f4a_7c15);
+        let alphabet = b"0123456789012345678901234567890123456789..--+eE ,x\r";
+        for _ in 0..20_000 {
+            let n = rng.below(19);
+            cases.push((0..n).map(|_| alphabet[rng.below(alphabet.len())] as char).collect());
+        }
+        cases
+    }
+
+    #[test]
+    fn word_digit_values_match_a_digit_loop() {
+        let mut rng = XorShift(12345);
+        for _ in 0..10_000 {
+            let digits: Vec<u8> = (0..8).map(|_| b'0' + rng.below(10) as u8).collect();
+            let w = digit_values(u64::from_le_bytes(digits.clone().try_into().unwrap()));
+            for n in 1..=8 {
+                let expected = digits[..n].iter().fold(0u64, |v, &d| v * 10 + u64::from(d - b'0'));
+                assert_eq!(digits_value(w, n), expected, "{:?} {n}", digits);
+            }
+        }
+    }
+
+    #[test]
+    fn word_number_parsers_agree_with_the_checked_parsers() {
+        let mut accepted = 0;
+        for case in field_cases() {
+            // The field, its comma, then more bytes (as the rest of a line would be); a case
+            // with a comma is the field before it.
+            let buf = format!("{case},9,x.-,\n0000000000000000");
+            let case = case.split(',').next().unwrap_or_default();
+            let b = buf.as_bytes();
+            let checked_f = parse_f64(case.as_bytes()).filter(|v| v.is_finite());
+            if let Some((v, next)) = swar_dec(b, 0) {
+                accepted += 1;
+                assert_eq!(next, case.len() + 1, "`{case}`");
+                let c = checked_f.unwrap_or_else(|| panic!("`{case}` accepted, checked rejects"));
+                assert_eq!(v.to_bits(), c.to_bits(), "`{case}`");
+            }
+            let checked_i = parse_int(case.as_bytes());
+            for (fast, name) in [(swar_uint(b, 0), "uint"), (swar_long_uint(b, 0), "long")] {
+                if let Some((v, next)) = fast {
+                    assert_eq!(next, case.len() + 1, "{name} `{case}`");
+                    assert_eq!(Some(v as i64), checked_i, "{name} `{case}`");
+                }
+            }
+            if let Some(p) = swar_skip_one(b, 0) {
+                assert_eq!(&b[..p], format!("{case},").as_bytes(), "skip `{case}`");
+            }
+            // Too close to the end of the buffer to read a word: never a panic, only `None`.
+            let short = format!("{case},");
+            if short.len() < 8 {
+                assert!(swar_dec(short.as_bytes(), 0).is_none());
+                assert!(swar_uint(short.as_bytes(), 0).is_none());
+            }
+        }
+        assert!(accepted > 1000, "the word parser should take the common shapes ({accepted})");
+        // The shapes NGSIM uses all take the word path.
+        for case in
+            ["0", "1234567", "52.884", "-3.5", "2061.841", "-2061.841", "0.261", ".5", "12."]
+        {
+            let buf = format!("{case},0000000000000000");
+            assert!(swar_dec(buf.as_bytes(), 0).is_some(), "{case}");
+        }
+        for case in ["1118846985200", "1", "123456789012345"] {
+            let buf = format!("{case},0000000000000000");
+            assert!(swar_long_uint(buf.as_bytes(), 0).is_some(), "{case}");
+        }
+    }
+
+    #[test]
+    fn word_line_parser_agrees_with_the_checked_parser() {
+        let opts = ParseOptions::default();
+        let ctx = FileCtx {
+            path: Path::new("t.csv"),
+            index: 0,
+            layout: Some(Layout::Export),
+            research_location: None,
+            opts: &opts,
+        };
+        let template = "170,1,20,1118847000100,65.822,2061.841,,,14.500,6.400,2,19.191,0.261,6,,,,,,,0,176,0.000,0.000,us-101";
+        let real = "515,2330,1123,1118848075000,30.034,188.062,6451203.729,1873252.549,13,6.5,2,34.8,-7.86,2,101,210,0,0,0,0,0,2324,0,0,i-80";
+        let mut lines: Vec<String> = vec![template.into(), real.into()];
+        for loc in ["us-101", "i-80", "lankershim", "peachtree", "US-101", "us-101\r", "mars", ""] {
+            lines.push(format!("{}{loc}", &template[..template.len() - 6]));
+        }
+        let mut rng = XorShift(777);
+        let alphabet = b"0123456789.-,+ e\r\"x";
+        for _ in 0..50_000 {
+            let mut l: Vec<u8> = if rng.below(2) == 0 { template } else { real }.bytes().collect();
+            for _ in 0..1 + rng.below(3) {
+                let at = rng.below(l.len());
+                let c = alphabet[rng.below(alphabet.len())];
+                match rng.below(3) {
+                    0 => l[at] = c,
+                    1 => l.insert(at, c),
+                    _ => {
+                        l.remove(at);
+                    }
+                }
+            }
+            lines.push(String::from_utf8(l).unwrap());
+        }
+        let mut fast = 0;
+        for line in &lines {
+            let buf = format!("{line}\n1,2,3\n00000000000000000000000000000000");
+            let Some((loc, row, end)) = swar_export_line(buf.as_bytes()) else {
+                continue;
+            };
+            fast += 1;
+            assert_eq!(end, line.len(), "{line:?}");
+            let stripped = line.strip_suffix('\r').unwrap_or(line);
+            let checked = parse_row_checked(&ctx, stripped.as_bytes(), 0, Layout::Export)
+                .unwrap_or_else(|e| panic!("{line:?} accepted, checked parser says {e}"));
+            assert_eq!((loc, row), checked, "{line:?}");
+            // Bit for bit, signed zeros included.
+            let bits =
+                |r: &RawRow| [r.x, r.y, r.length, r.width, r.speed, r.accel].map(f32::to_bits);
+            assert_eq!(bits(&row), bits(&checked.1), "{line:?}");
+        }
+        assert!(fast > 1000, "the word parser should take most lines ({fast})");
+        // The line must end inside the buffer.
+        assert!(swar_export_line(template.as_bytes()).is_none());
+    }
+
+    #[test]
+    fn line_numbers_and_reports_across_parallel_parts() {
+        use std::io::Write;
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("w.csv");
+        let mut f = std::io::BufWriter::new(File::create(&path).unwrap());
+        writeln!(f, "{}", EXPORT_COLUMNS.join(",")).unwrap();
+        let mut line = 1u64;
+        let mut bad = Vec::new();
+        for v in 1..=400u32 {
+            for frame in 1..=60u32 {
+                line += 1;
+                let t = 1_118_847_000_000u64 + 100 * u64::from(frame);
+                if (v * 60 + frame) % 997 == 0 {
+                    writeln!(
+                        f,
+                        "{v},{frame},60,{t},1.5,abc,,,14.5,6.4,2,19.1,0.2,3,,,,,,,0,0,0,0,us-101"
+                    )
+                    .unwrap();
+                    bad.push(line);
+                } else if frame % 7 == 0 {
+                    // Leaves the word path (a space), still valid.
+                    writeln!(f, "{v},{frame},60,{t}, 1.5,{}.25,,,14.5,6.4,2,19.1,0.2,3,,,,,,,0,0,0,0,us-101", frame * 2).unwrap();
+                } else {
+                    writeln!(
+                        f,
+                        "{v},{frame},60,{t},1.5,{}.25,,,14.5,6.4,2,19.1,0.2,3,,,,,,,0,0,0,0,us-101",
+                        frame * 2
+                    )
+                    .unwrap();
+                }
+                if frame == 30 {
+                    line += 1;
+                    writeln!(f).unwrap(); // blank lines count as lines
+                }
+            }
+        }
+        drop(f);
+        assert!(std::fs::metadata(&path).unwrap().len() > 4 * MIN_PART as u64);
+        let err = read_rows(std::slice::from_ref(&path), &ParseOptions::default()).unwrap_err();
+        match err {
+            Error::Row { line, .. } => assert_eq!(line, bad[0]),
+            other => panic!("{other}"),
+        }
+        let opts = ParseOptions { lenient: true, ..Default::default() };
+        let (groups, report) = read_rows(std::slice::from_ref(&path), &opts).unwrap();
+        assert_eq!(report.skipped.iter().map(|s| s.line).collect::<Vec<_>>(), bad);
+        assert_eq!(report.rows_read, 400 * 60);
+        let rows: Vec<RawRow> = groups.into_values().flatten().collect();
+        assert_eq!(rows.len(), 400 * 60 - bad.len());
+        for r in &rows {
+            // Line of (vehicle, frame): header, 61 lines per vehicle (with the blank one).
+            let expected = 1 + 61 * (r.vehicle - 1) + r.frame + u32::from(r.frame > 30);
+            assert_eq!(r.line, expected, "{r:?}");
+            assert_eq!(r.y, units::ft_to_m(f64::from(r.frame * 2) + 0.25) as f32);
         }
     }
 

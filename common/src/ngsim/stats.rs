@@ -100,10 +100,12 @@ pub fn clock(ds: &Dataset, epoch_ms: i64) -> String {
 
 /// Summarises a window.
 pub fn summarize(ds: &Dataset) -> Summary {
-    let mut lanes = BTreeMap::new();
+    // Counted in an array (one increment per row), then listed in lane order.
+    let mut counts = [0usize; 256];
     for &l in &ds.lane {
-        *lanes.entry(l).or_insert(0usize) += 1;
+        counts[usize::from(l)] += 1;
     }
+    let lanes: BTreeMap<u8, usize> = (0..=u8::MAX).zip(counts).filter(|&(_, n)| n > 0).collect();
     let first = ds.first_frame;
     let last = (first + ds.frame_count).saturating_sub(1);
     let t0 = ds.origin_ms + 100 * i64::from(first);

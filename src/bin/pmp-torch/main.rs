@@ -4,7 +4,9 @@
 //! registration) would otherwise tax every data command and the replay server; it hands these
 //! subcommands to this sibling executable with the same arguments.
 
+mod evaluate;
 mod pipeline;
+mod policies;
 mod serve;
 mod train;
 
@@ -37,6 +39,9 @@ enum Command {
     /// Evaluate a model.
     #[command(subcommand)]
     Eval(EvalCommand),
+    /// Evaluate one policy on every episode of a window: the paper's metrics with bootstrap
+    /// confidence intervals.
+    Evaluate(evaluate::EvaluateArgs),
     /// Run the learner service (`pmp.v1.Learner`).
     Learner(serve::LearnerArgs),
     /// Run an actor.
@@ -62,6 +67,7 @@ fn main() -> ExitCode {
         Command::Train(train::TrainCommand::Predictor(a)) => train::train_predictor(&a).map(drop),
         Command::Train(train::TrainCommand::Imitation(a)) => train::train_imitation(&a).map(drop),
         Command::Train(train::TrainCommand::Ddqn(a)) => train::run_local(&a).map(drop),
+        Command::Evaluate(a) => evaluate::run(&a),
         Command::Learner(a) => serve::learner(a),
         Command::Actor(a) => serve::actor(a),
         Command::Eval(EvalCommand::Predictor(a)) => train::eval_predictor(&a),

@@ -6,15 +6,15 @@ use std::path::PathBuf;
 use std::sync::{Arc, Mutex};
 
 use clap::Args;
-use pmp_common::action::Action;
-use pmp_common::env::{Env, EnvConfig};
+use pmp_common::env::EnvConfig;
 use pmp_common::evaluate::evaluate_policy_on;
 use pmp_common::grid::ContextGrid;
 use pmp_common::metrics::{Metrics, table};
-use pmp_common::policy::{Policy, Reactive, RuleBased};
+use pmp_common::policy::{Reactive, RuleBased};
 use pmp_learner::ddqn::Ddqn;
 use pmp_learner::imitation::ImitationModel;
 
+use crate::policies::{DdqnPolicy, SharedImitation};
 use crate::train::{self, DataArgs};
 
 /// Arguments of `pmp pipeline`.
@@ -40,51 +40,6 @@ pub struct PipelineArgs {
     /// Random seed.
     #[arg(long, env = "PMP_SEED", default_value_t = 1)]
     pub seed: u64,
-}
-
-/// Greedy DDQN actions on rebuilt observations (one network shared by the evaluation
-/// workers).
-struct DdqnPolicy {
-    net: Arc<Mutex<Ddqn>>,
-    grid: ContextGrid,
-}
-
-impl Policy for DdqnPolicy {
-    fn name(&self) -> &str {
-        "ddqn"
-    }
-
-    fn act(&mut self, env: &Env) -> Action {
-        env.observe(&mut self.grid);
-        match self.net.lock() {
-            Ok(mut net) => net
-                .act_greedy_grids(std::iter::once(&self.grid))
-                .first()
-                .copied()
-                .unwrap_or(Action::CRUISE),
-            Err(_) => Action::CRUISE,
-        }
-    }
-}
-
-/// Imitation actions on rebuilt observations (one network shared by the evaluation workers).
-struct SharedImitation {
-    net: Arc<Mutex<ImitationModel>>,
-    grid: ContextGrid,
-}
-
-impl Policy for SharedImitation {
-    fn name(&self) -> &str {
-        "imitation"
-    }
-
-    fn act(&mut self, env: &Env) -> Action {
-        env.observe(&mut self.grid);
-        match self.net.lock() {
-            Ok(net) => net.act(&self.grid),
-            Err(_) => Action::CRUISE,
-        }
-    }
 }
 
 /// Runs the pipeline.

@@ -1,0 +1,186 @@
+//! `pmp evaluate`: one policy driven greedily on every episode of a window (in parallel, with a
+//! progress bar), reported with the paper's metrics for consensus and conflict steps, each with
+//! a bootstrap confidence interval over episodes.
+
+use std::path::PathBuf;
+use std::sync::Arc;
+
+use anyhow::bail;
+use clap::Args;
+use indicatif::{ProgressBar, ProgressStyle};
+use pmp_common::env::EnvConfig;
+use pmp_common::evaluate::evaluate_policy_with_progress;
+use pmp_common::grid::GridMode;
+use pmp_common::metrics::{Metrics, Stat, Subset, bootstrap_ci};
+use pmp_learner::data::{DataSource, DatasetName};
+
+use crate::policies::{Boxed, Named};
+use crate::train::DataArgs;
+
+/// Arguments of `pmp evaluate`.
+#[derive(Debug, Args)]
+pub struct EvaluateArgs {
+    /// Policy: rule, reactive, human, imitation or ddqn.
+    #[arg(long, env = "PMP_POLICY")]
+    pub policy: String,
+    /// Checkpoint directory of a learned policy.
+    #[arg(long, env = "PMP_CHECKPOINT")]
+    pub checkpoint: Option<PathBuf>,
+    #[command(flatten)]
+    pub data: DataArgs,
+    /// Predictor (MNN) checkpoint for the future channels; constant velocity when absent.
+    #[arg(long, env = "PMP_PREDICTOR")]
+    pub predictor: Option<PathBuf>,
+    /// Directory of the prediction cache.
+    #[arg(long, env = "PMP_CACHE", default_value = "runs/cache")]
+    pub cache: PathBuf,
+    /// Grid mode of the environment: p, pp or pmp (default: the imitation checkpoint's, else
+    /// pmp).
+    #[arg(long, env = "PMP_GRID")]
+    pub grid: Option<String>,
+    /// Episodes: all, or the train or test split (one vehicle in five held out).
+    #[arg(long, env = "PMP_SPLIT", default_value = "all")]
+    pub split: String,
+    /// Evaluate at most this many episodes, evenly spread (0: all).
+    #[arg(long, env = "PMP_EVAL_EPISODES", default_value_t = 0)]
+    pub episodes: usize,
+    /// Bootstrap resamples of the confidence intervals.
+    #[arg(long, default_value_t = 1000)]
+    pub resamples: usize,
+    /// Seed of the bootstrap.
+    #[arg(long, env = "PMP_SEED", default_value_t = 1)]
+    pub seed: u64,
+    /// Print JSON.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// One metric with its interval.
+fn with_ci(m: &Metrics, eps: &[pmp_common::metrics::EpisodeMetrics], stat: Stat, subset: Subset, args: &EvaluateArgs) -> serde_json::Value {
+    let set = match subset {
+        Subset::Consensus => m.consensus,
+        Subset::Conflict => m.conflict,
+        Subset::All => m.all,
+    };
+    let (lo, hi) = bootstrap_ci(eps, stat, subset, args.resamples, args.seed, 0.95);
+    serde_json::json!({ "value": stat.of(&set), "ci95": [lo, hi] })
+}
+
+/// Runs the evaluation.
+pub fn run(args: &EvaluateArgs) -> anyhow::Result<()> {
+    let policy = Named::load(&args.policy, args.checkpoint.as_deref())?;
+    let mut env = EnvConfig::default();
+    env.mode = match (&args.grid, policy.grid_mode()) {
+        (Some(g), trained) => {
+            let g: GridMode = g.parse()?;
+            if let Some(t) = trained
+                && t != g
+            {
+                bail!("--grid {g} differs from the imitation checkpoint's grid mode {t}");
+            }
+            g
+        }
+        (None, Some(t)) => t,
+        (None, None) => GridMode::PMP,
+    };
+    let split = match args.split.as_str() {
+        "all" => String::new(),
+        "train" => "@train".into(),
+        "test" => "@test".into(),
+        other => bail!("--split {other}: expected all, train or test"),
+    };
+    let name = DatasetName::parse(&format!("{}{split}", args.data.window.as_deref().unwrap_or("default")))?;
+    let source = DataSource::new(args.data.files(), args.predictor.clone(), args.cache.clone());
+    let sc = source.scenario(&name)?;
+    let all = name.episodes(&sc);
+    let episodes: Vec<u32> = if args.episodes == 0 || args.episodes >= all.len() {
+        all.clone()
+    } else {
+        let step = all.len() as f64 / args.episodes as f64;
+        (0..args.episodes).map(|i| all[(i as f64 * step) as usize]).collect()
+    };
+    if episodes.is_empty() {
+        bail!("no episodes to evaluate in {} ({})", sc.ds.name, args.split);
+    }
+    let pb = if args.json { ProgressBar::hidden() } else { ProgressBar::new(episodes.len() as u64) };
+    pb.set_style(
+        ProgressStyle::with_template("evaluate [{bar:30}] {pos}/{len} episodes ({per_sec}, ETA {eta})")
+            .unwrap_or_else(|_| ProgressStyle::default_bar()),
+    );
+    let t0 = std::time::Instant::now();
+    let acc = evaluate_policy_with_progress(&Arc::clone(&sc), &env, &episodes, || Boxed(policy.make()), &|| pb.inc(1))?;
+    pb.finish_and_clear();
+    let m = acc.finish();
+    let eps = acc.episodes();
+    let mut subsets = serde_json::Map::new();
+    for (key, subset, steps) in [
+        ("consensus", Subset::Consensus, m.consensus.steps),
+        ("conflict", Subset::Conflict, m.conflict.steps),
+        ("all", Subset::All, m.all.steps),
+    ] {
+        subsets.insert(
+            key.into(),
+            serde_json::json!({
+                "steps": steps,
+                "avg_accel": with_ci(&m, eps, Stat::AvgAccel, subset, args),
+                "uncomfortable_pct": with_ci(&m, eps, Stat::UncomfortablePct, subset, args),
+                "near_collision_pct": with_ci(&m, eps, Stat::NearCollisionPct, subset, args),
+                "off_road_pct": with_ci(&m, eps, Stat::OffRoadPct, subset, args),
+            }),
+        );
+    }
+    let report = serde_json::json!({
+        "policy": args.policy,
+        "checkpoint": args.checkpoint,
+        "window": sc.ds.name,
+        "split": args.split,
+        "grid": env.mode.to_string(),
+        "predictor": args.predictor,
+        "episodes": episodes.len(),
+        "episodes_available": all.len(),
+        "seconds": t0.elapsed().as_secs_f64(),
+        "seed": args.seed,
+        "metrics": subsets,
+    });
+    if args.json {
+        println!("{report}");
+        return Ok(());
+    }
+    println!(
+        "{} on {} ({} split: {} of {} episodes), grid {}, predictor {}, {:.1} s",
+        args.policy,
+        sc.ds.name,
+        args.split,
+        episodes.len(),
+        all.len(),
+        env.mode,
+        args.predictor.as_ref().map_or_else(|| "constant velocity".to_string(), |p| p.display().to_string()),
+        t0.elapsed().as_secs_f64()
+    );
+    println!(
+        "{:<10} {:>8}  {:>26}  {:>24}  {:>24}  {:>18}",
+        "", "steps", "avg accel m/s² [95% CI]", "uncomfortable % [CI]", "near collision % [CI]", "off road % [CI]"
+    );
+    for key in ["consensus", "conflict", "all"] {
+        let v = &report["metrics"][key];
+        let cell = |k: &str, d: usize| {
+            let x = &v[k];
+            format!(
+                "{:.d$} [{:.d$}, {:.d$}]",
+                x["value"].as_f64().unwrap_or(f64::NAN),
+                x["ci95"][0].as_f64().unwrap_or(f64::NAN),
+                x["ci95"][1].as_f64().unwrap_or(f64::NAN),
+            )
+        };
+        println!(
+            "{:<10} {:>8}  {:>26}  {:>24}  {:>24}  {:>18}",
+            key,
+            v["steps"],
+            cell("avg_accel", 3),
+            cell("uncomfortable_pct", 1),
+            cell("near_collision_pct", 1),
+            cell("off_road_pct", 1)
+        );
+    }
+    Ok(())
+}

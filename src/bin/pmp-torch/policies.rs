@@ -1,0 +1,150 @@
+//! The policies by name, as `pmp evaluate` (and the pipeline) run them: the rule-based
+//! decisions, the reactive planner, the logged human decisions, the imitation network and the
+//! DDQN (greedy). Learned models are shared by the evaluation workers behind a mutex.
+
+use std::path::Path;
+use std::sync::{Arc, Mutex};
+
+use anyhow::{Context, bail};
+use pmp_common::action::Action;
+use pmp_common::env::Env;
+use pmp_common::grid::{ContextGrid, GridMode};
+use pmp_common::policy::{Policy, Reactive, RuleBased};
+use pmp_learner::ddqn::Ddqn;
+use pmp_learner::imitation::ImitationModel;
+
+/// Plays the logged driver's human decision at each step.
+#[derive(Debug, Default, Clone)]
+pub struct HumanDecisions;
+
+impl Policy for HumanDecisions {
+    fn name(&self) -> &str {
+        "human"
+    }
+
+    fn act(&mut self, env: &Env) -> Action {
+        env.row().map(|r| env.scenario().labels.human[r]).unwrap_or(Action::CRUISE)
+    }
+}
+
+/// Greedy DDQN actions on rebuilt observations.
+pub struct DdqnPolicy {
+    /// The shared network.
+    pub net: Arc<Mutex<Ddqn>>,
+    /// Observation buffer.
+    pub grid: ContextGrid,
+}
+
+impl Policy for DdqnPolicy {
+    fn name(&self) -> &str {
+        "ddqn"
+    }
+
+    fn act(&mut self, env: &Env) -> Action {
+        env.observe(&mut self.grid);
+        match self.net.lock() {
+            Ok(mut net) => net
+                .act_greedy_grids(std::iter::once(&self.grid))
+                .first()
+                .copied()
+                .unwrap_or(Action::CRUISE),
+            Err(_) => Action::CRUISE,
+        }
+    }
+}
+
+/// Imitation actions on rebuilt observations.
+pub struct SharedImitation {
+    /// The shared network.
+    pub net: Arc<Mutex<ImitationModel>>,
+    /// Observation buffer.
+    pub grid: ContextGrid,
+}
+
+impl Policy for SharedImitation {
+    fn name(&self) -> &str {
+        "imitation"
+    }
+
+    fn act(&mut self, env: &Env) -> Action {
+        env.observe(&mut self.grid);
+        match self.net.lock() {
+            Ok(net) => net.act(&self.grid),
+            Err(_) => Action::CRUISE,
+        }
+    }
+}
+
+/// A policy chosen by name, with its model loaded.
+pub enum Named {
+    /// `rule`.
+    Rule,
+    /// `reactive`.
+    Reactive,
+    /// `human`.
+    Human,
+    /// `imitation` with its checkpoint's grid mode.
+    Imitation(Arc<Mutex<ImitationModel>>, GridMode),
+    /// `ddqn`.
+    Ddqn(Arc<Mutex<Ddqn>>),
+}
+
+impl Named {
+    /// Loads `name` (`rule|reactive|human|imitation|ddqn`); learned policies need `checkpoint`.
+    pub fn load(name: &str, checkpoint: Option<&Path>) -> anyhow::Result<Named> {
+        let need = || {
+            checkpoint.with_context(|| format!("--policy {name} needs --checkpoint DIR"))
+        };
+        Ok(match name {
+            "rule" => Named::Rule,
+            "reactive" => Named::Reactive,
+            "human" => Named::Human,
+            "imitation" => {
+                let dir = need()?;
+                let m = ImitationModel::load(dir)
+                    .with_context(|| format!("loading imitation checkpoint {}", dir.display()))?;
+                let mode = m.config().grid_mode;
+                Named::Imitation(Arc::new(Mutex::new(m)), mode)
+            }
+            "ddqn" => {
+                let dir = need()?;
+                Named::Ddqn(Arc::new(Mutex::new(
+                    Ddqn::load(dir).with_context(|| format!("loading DDQN checkpoint {}", dir.display()))?,
+                )))
+            }
+            other => bail!("unknown policy `{other}` (expected rule, reactive, human, imitation or ddqn)"),
+        })
+    }
+
+    /// The grid mode the policy was trained on, if it has one.
+    pub fn grid_mode(&self) -> Option<GridMode> {
+        match self {
+            Named::Imitation(_, m) => Some(*m),
+            _ => None,
+        }
+    }
+
+    /// A fresh per-worker policy.
+    pub fn make(&self) -> Box<dyn Policy + Send> {
+        match self {
+            Named::Rule => Box::new(RuleBased),
+            Named::Reactive => Box::new(Reactive::default()),
+            Named::Human => Box::new(HumanDecisions),
+            Named::Imitation(m, _) => Box::new(SharedImitation { net: Arc::clone(m), grid: ContextGrid::new() }),
+            Named::Ddqn(m) => Box::new(DdqnPolicy { net: Arc::clone(m), grid: ContextGrid::new() }),
+        }
+    }
+}
+
+/// A boxed policy as a [`Policy`].
+pub struct Boxed(pub Box<dyn Policy + Send>);
+
+impl Policy for Boxed {
+    fn name(&self) -> &str {
+        self.0.name()
+    }
+
+    fn act(&mut self, env: &Env) -> Action {
+        self.0.act(env)
+    }
+}
