@@ -177,16 +177,28 @@ impl Metrics {
         Metrics {
             env_steps: r.counter("pmp_actor_env_steps_total", "Environment steps."),
             episodes: r.counter("pmp_actor_episodes_total", "Episodes finished."),
-            sent: r.counter("pmp_actor_transitions_sent_total", "Transitions handed to the insert stream."),
-            acked: r.counter("pmp_actor_transitions_acked_total", "Transitions acknowledged by the replay."),
-            cruise_dropped: r.counter("pmp_actor_cruise_dropped_total", "Cruise transitions dropped by sub-sampling."),
+            sent: r.counter(
+                "pmp_actor_transitions_sent_total",
+                "Transitions handed to the insert stream.",
+            ),
+            acked: r.counter(
+                "pmp_actor_transitions_acked_total",
+                "Transitions acknowledged by the replay.",
+            ),
+            cruise_dropped: r.counter(
+                "pmp_actor_cruise_dropped_total",
+                "Cruise transitions dropped by sub-sampling.",
+            ),
             weights_version: r.gauge("pmp_actor_weights_version", "Weights version acted with."),
-            announced_version: r.gauge("pmp_actor_announced_version", "Newest weights version received."),
+            announced_version: r
+                .gauge("pmp_actor_announced_version", "Newest weights version received."),
             policy_lag: r.gauge("pmp_actor_policy_lag", "Announced minus acted-with version."),
             in_flight: r.gauge("pmp_actor_insert_in_flight", "Unacknowledged insert batches."),
             epsilon: r.gauge("pmp_actor_epsilon", "Current ε."),
-            insert_reconnects: r.counter("pmp_actor_insert_reconnects_total", "Insert stream reconnections."),
-            weights_reconnects: r.counter("pmp_actor_weights_reconnects_total", "Weights stream resubscriptions."),
+            insert_reconnects: r
+                .counter("pmp_actor_insert_reconnects_total", "Insert stream reconnections."),
+            weights_reconnects: r
+                .counter("pmp_actor_weights_reconnects_total", "Weights stream resubscriptions."),
             leases: r.counter("pmp_actor_leases_total", "Leases granted."),
         }
     }
@@ -217,7 +229,12 @@ fn rpc(rpc: &'static str) -> impl Fn(tonic::Status) -> ActorError {
 
 /// Calls `f` until it succeeds, retrying UNAVAILABLE and transport errors with backoff (a
 /// restarting server), at most `attempts` times.
-async fn retry<T, F, Fut>(name: &'static str, attempts: u32, stop: &AtomicBool, mut f: F) -> Result<T>
+async fn retry<T, F, Fut>(
+    name: &'static str,
+    attempts: u32,
+    stop: &AtomicBool,
+    mut f: F,
+) -> Result<T>
 where
     F: FnMut() -> Fut,
     Fut: std::future::Future<Output = std::result::Result<T, tonic::Status>>,
@@ -228,8 +245,10 @@ where
         match f().await {
             Ok(v) => return Ok(v),
             Err(s)
-                if matches!(s.code(), tonic::Code::Unavailable | tonic::Code::Unknown | tonic::Code::Cancelled)
-                    && n + 1 < attempts
+                if matches!(
+                    s.code(),
+                    tonic::Code::Unavailable | tonic::Code::Unknown | tonic::Code::Cancelled
+                ) && n + 1 < attempts
                     && !stop.load(Ordering::Acquire) =>
             {
                 n += 1;
@@ -295,7 +314,11 @@ async fn weights_task(sh: Arc<Shared>, mut client: LearnerClient<Channel>, actor
                         buf.clear();
                     }
                     if c.offset as usize != buf.len() {
-                        tracing::warn!(offset = c.offset, have = buf.len(), "weights chunk out of order; resubscribing");
+                        tracing::warn!(
+                            offset = c.offset,
+                            have = buf.len(),
+                            "weights chunk out of order; resubscribing"
+                        );
                         break;
                     }
                     buf.extend_from_slice(&c.data);
@@ -354,12 +377,18 @@ async fn sender_task(
             // Shutting down: a few seconds to deliver what is in flight, then give up.
             let d = *drain_deadline.get_or_insert_with(|| Instant::now() + Duration::from_secs(5));
             if Instant::now() >= d {
-                tracing::warn!(unacked = unacked.len(), "insert batches not acknowledged at shutdown");
+                tracing::warn!(
+                    unacked = unacked.len(),
+                    "insert batches not acknowledged at shutdown"
+                );
                 return (acked, reconnects);
             }
         }
         let (req_tx, req_rx) = tokio::sync::mpsc::channel::<InsertBatch>(max_in_flight + 1);
-        let mut acks = match client.insert(tokio_stream::wrappers::ReceiverStream::new(req_rx)).await {
+        let mut acks = match client
+            .insert(tokio_stream::wrappers::ReceiverStream::new(req_rx))
+            .await
+        {
             Ok(r) => r.into_inner(),
             Err(e) => {
                 failures += 1;
@@ -527,7 +556,11 @@ impl EnvLoop {
         // Wait for the first, full weights.
         let mut net: QNetwork = loop {
             if self.sh.stop.load(Ordering::Acquire) {
-                return Ok(ActorReport { index: self.index, stopped_by: "shutdown".into(), ..Default::default() });
+                return Ok(ActorReport {
+                    index: self.index,
+                    stopped_by: "shutdown".into(),
+                    ..Default::default()
+                });
             }
             if let Some(w) = lock(&self.sh.inbox).full.take() {
                 break QNetwork::from_weights(&s.encoder, s.hidden, &w)?;
@@ -550,7 +583,9 @@ impl EnvLoop {
             })
             .collect();
         let mut leases: Vec<OpenLease> = Vec::new();
-        let mut rng = rand::rngs::StdRng::seed_from_u64(cfg.seed ^ (0x9E37_79B9 * (u64::from(self.index) + 1)));
+        let mut rng = rand::rngs::StdRng::seed_from_u64(
+            cfg.seed ^ (0x9E37_79B9 * (u64::from(self.index) + 1)),
+        );
         let (mut emb, mut greedy) = (Vec::new(), Vec::new());
         let mut out: Vec<Transition> = Vec::with_capacity(s.send_batch * 2);
         let mut out_phase = 0u32;
@@ -592,30 +627,38 @@ impl EnvLoop {
             let renew_due = !leases.is_empty() && last_renewal.elapsed() >= renew_every;
             if renew_due || (waiting < n && Instant::now() >= next_lease_at) {
                 request_id += 1;
-                let want = if waiting < n && Instant::now() >= next_lease_at { n as u32 } else { 0 };
+                let want =
+                    if waiting < n && Instant::now() >= next_lease_at { n as u32 } else { 0 };
                 let req = LeaseRequest {
                     actor_id: cfg.id.clone(),
                     request_id,
                     max_episodes: want,
-                    renew: if renew_due { leases.iter().map(|l| l.id).collect() } else { Vec::new() },
+                    renew: if renew_due {
+                        leases.iter().map(|l| l.id).collect()
+                    } else {
+                        Vec::new()
+                    },
                 };
                 if renew_due {
                     last_renewal = Instant::now();
                 }
                 let lc = self.learner.clone();
-                let lease = self.rt.block_on(retry("LeaseEpisodes", 60, &self.sh.stop, || {
-                    let mut c = lc.clone();
-                    let req = req.clone();
-                    async move { c.lease_episodes(req).await }
-                }))?
-                .into_inner();
+                let lease = self
+                    .rt
+                    .block_on(retry("LeaseEpisodes", 60, &self.sh.stop, || {
+                        let mut c = lc.clone();
+                        let req = req.clone();
+                        async move { c.lease_episodes(req).await }
+                    }))?
+                    .into_inner();
                 if lease.finished {
                     // The curriculum is over: running episodes are of no use any more.
                     break "finished";
                 } else if want == 0 {
                     // A renewal only.
                 } else if lease.lease_id == 0 {
-                    next_lease_at = Instant::now() + Duration::from_millis(lease.retry_after_ms.max(50));
+                    next_lease_at =
+                        Instant::now() + Duration::from_millis(lease.retry_after_ms.max(50));
                 } else {
                     self.sh.metrics.leases.inc();
                     leases.push(OpenLease {
@@ -809,7 +852,11 @@ impl ActorHandle {
 /// Starts an actor on the current tokio runtime: registers with the learner (waiting for it
 /// with backoff), then runs until the curriculum is finished, its step budget is spent, or
 /// it is stopped (with `on_signal`, also on SIGTERM / Ctrl-C).
-pub async fn spawn(cfg: ActorConfig, data: Arc<DataSource>, on_signal: bool) -> Result<ActorHandle> {
+pub async fn spawn(
+    cfg: ActorConfig,
+    data: Arc<DataSource>,
+    on_signal: bool,
+) -> Result<ActorHandle> {
     if cfg.id.is_empty() || cfg.id.len() > 100 {
         return Err(ActorError::Config(format!("id must have 1..=100 bytes, got `{}`", cfg.id)));
     }
@@ -863,8 +910,9 @@ pub async fn spawn(cfg: ActorConfig, data: Arc<DataSource>, on_signal: bool) -> 
         })
         .await?
         .into_inner();
-        let settings: ActorSettings = serde_json::from_str(&reg.settings_json)
-            .map_err(|e| ActorError::Config(format!("learner sent settings that do not parse: {e}")))?;
+        let settings: ActorSettings = serde_json::from_str(&reg.settings_json).map_err(|e| {
+            ActorError::Config(format!("learner sent settings that do not parse: {e}"))
+        })?;
         tracing::info!(id = %cfg.id, index = reg.actor_index, epsilon = reg.epsilon, "registered with the learner");
         let start_ms = std::time::SystemTime::now()
             .duration_since(std::time::UNIX_EPOCH)

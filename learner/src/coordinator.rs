@@ -107,10 +107,14 @@ impl CurriculumConfig {
         }
         for (i, p) in self.phases.iter().enumerate() {
             if p.passes == 0 {
-                return Err(Error::invalid(format!("curriculum.phases[{i}].passes"), "must be ≥ 1"));
+                return Err(Error::invalid(
+                    format!("curriculum.phases[{i}].passes"),
+                    "must be ≥ 1",
+                ));
             }
-            crate::data::DatasetName::parse(&p.dataset)
-                .map_err(|e| Error::invalid(format!("curriculum.phases[{i}].dataset"), e.to_string()))?;
+            crate::data::DatasetName::parse(&p.dataset).map_err(|e| {
+                Error::invalid(format!("curriculum.phases[{i}].dataset"), e.to_string())
+            })?;
         }
         if self.lease_episodes == 0 {
             return Err(Error::invalid("curriculum.lease_episodes", "must be ≥ 1"));
@@ -464,7 +468,11 @@ impl Coordinator {
                     completed: p.completed,
                     updates: upd,
                     update_budget: p.cfg.updates,
-                    mean_return: if p.completed > 0 { p.return_sum / p.completed as f64 } else { 0.0 },
+                    mean_return: if p.completed > 0 {
+                        p.return_sum / p.completed as f64
+                    } else {
+                        0.0
+                    },
                 }
             })
             .collect()
@@ -478,8 +486,18 @@ mod tests {
     fn cfg(updates: u64) -> CurriculumConfig {
         CurriculumConfig {
             phases: vec![
-                PhaseConfig { dataset: "default@train".into(), passes: 1, updates, max_episodes: None },
-                PhaseConfig { dataset: "default".into(), passes: 2, updates: 0, max_episodes: Some(2) },
+                PhaseConfig {
+                    dataset: "default@train".into(),
+                    passes: 1,
+                    updates,
+                    max_episodes: None,
+                },
+                PhaseConfig {
+                    dataset: "default".into(),
+                    passes: 2,
+                    updates: 0,
+                    max_episodes: Some(2),
+                },
             ],
             lease_episodes: 2,
             lease_timeout_s: 10.0,
@@ -568,8 +586,18 @@ mod tests {
     fn bad_curricula_are_refused() {
         let mut bad = cfg(0);
         bad.phases[0].passes = 0;
-        assert!(Coordinator::new(bad, vec![vec![1], vec![1]]).unwrap_err().to_string().contains("passes"));
-        assert!(Coordinator::new(cfg(0), vec![vec![], vec![1]]).unwrap_err().to_string().contains("no episodes"));
+        assert!(
+            Coordinator::new(bad, vec![vec![1], vec![1]])
+                .unwrap_err()
+                .to_string()
+                .contains("passes")
+        );
+        assert!(
+            Coordinator::new(cfg(0), vec![vec![], vec![1]])
+                .unwrap_err()
+                .to_string()
+                .contains("no episodes")
+        );
         let mut bad = cfg(0);
         bad.phases[0].dataset = "nowhere:1".into();
         assert!(bad.validate().is_err());

@@ -53,7 +53,8 @@ impl DatasetName {
         let window = match w {
             "" | "default" => None,
             w => {
-                WindowSpec::parse(w).map_err(|e| Error::invalid("dataset", format!("`{s}`: {e}")))?;
+                WindowSpec::parse(w)
+                    .map_err(|e| Error::invalid("dataset", format!("`{s}`: {e}")))?;
                 Some(w.to_string())
             }
         };
@@ -104,7 +105,8 @@ impl DataSource {
         };
         std::fs::create_dir_all(&self.cache).map_err(|e| Error::io(&self.cache, e))?;
         let preds = PredictionCache::load_or_build(&self.cache, &ds, p.as_ref())?;
-        let sc = Arc::new(Scenario::new(ds, preds, &LabelConfig::default(), &ActionConfig::default())?);
+        let sc =
+            Arc::new(Scenario::new(ds, preds, &LabelConfig::default(), &ActionConfig::default())?);
         if let Ok(mut m) = self.loaded.lock() {
             m.insert(name.window.clone(), Arc::clone(&sc));
         }
@@ -123,7 +125,10 @@ mod tests {
 
     #[test]
     fn names_parse_with_splits() {
-        assert_eq!(DatasetName::parse("default").unwrap(), DatasetName { window: None, test: None });
+        assert_eq!(
+            DatasetName::parse("default").unwrap(),
+            DatasetName { window: None, test: None }
+        );
         let n = DatasetName::parse("us-101:0750-0805@test").unwrap();
         assert_eq!(n.window.as_deref(), Some("us-101:0750-0805"));
         assert_eq!(n.test, Some(true));

@@ -39,7 +39,7 @@ use pmp_proto::v1::replay_client::ReplayClient;
 use pmp_proto::v1::{
     ActRequest, ActResponse, ActResult, CheckpointFile, CheckpointInfo, CheckpointList,
     CheckpointMeta, CompleteLeaseRequest, CompleteLeaseResponse, DownloadRequest, FileChunk,
-    GetCheckpointRequest, Lease, LeaseRequest, LearnerStatus, ListCheckpointsRequest, PhaseStatus,
+    GetCheckpointRequest, LearnerStatus, Lease, LeaseRequest, ListCheckpointsRequest, PhaseStatus,
     RegisterRequest, RegisterResponse, ResetRequest, SampleRequest, StatusRequest,
     UpdatePrioritiesRequest, WeightsChunk, WeightsRequest,
 };
@@ -512,11 +512,7 @@ pub struct LearnerService {
 type ChunkStream<T> = Pin<Box<dyn Stream<Item = std::result::Result<T, Status>> + Send>>;
 
 fn checkpoint_name_ok(name: &str) -> std::result::Result<(), Status> {
-    if name.is_empty()
-        || name.len() > 200
-        || name.contains(['/', '\\'])
-        || name.starts_with('.')
-    {
+    if name.is_empty() || name.len() > 200 || name.contains(['/', '\\']) || name.starts_with('.') {
         return Err(Status::invalid_argument(format!(
             "checkpoint name `{name}` must be a plain directory name as ListCheckpoints gives it"
         )));
@@ -580,7 +576,8 @@ impl LearnerService {
             {
                 return Ok((*v, Arc::clone(n)));
             }
-            let w = wire::weights_from_safetensors(&cur.full).map_err(|e| Status::internal(e.to_string()))?;
+            let w = wire::weights_from_safetensors(&cur.full)
+                .map_err(|e| Status::internal(e.to_string()))?;
             let net = QNetwork::from_weights(&sh.settings.encoder, sh.settings.hidden, &w)
                 .map_err(|e| Status::internal(e.to_string()))?;
             let net = Arc::new(Mutex::new(net));
@@ -599,7 +596,9 @@ impl LearnerService {
             )));
         }
         let d = Ddqn::load(&dir).map_err(|e| Status::internal(e.to_string()))?;
-        let net = Arc::new(Mutex::new(d.inference_network().map_err(|e| Status::internal(e.to_string()))?));
+        let net = Arc::new(Mutex::new(
+            d.inference_network().map_err(|e| Status::internal(e.to_string()))?,
+        ));
         let mut nets = lock(&sh.nets);
         if nets.len() > 8 {
             nets.retain(|k, _| k.is_empty());
@@ -693,7 +692,12 @@ impl Learner for LearnerService {
         let renewed = c.renew(&req.actor_id, &req.renew, now);
         let timeout = c.config().lease_timeout_s;
         if req.max_episodes == 0 {
-            return Ok(Response::new(Lease { renewed, lease_timeout_s: timeout, finished: c.finished(), ..Lease::default() }));
+            return Ok(Response::new(Lease {
+                renewed,
+                lease_timeout_s: timeout,
+                finished: c.finished(),
+                ..Lease::default()
+            }));
         }
         let answer = c.lease(&req.actor_id, req.request_id, req.max_episodes, now);
         drop(c);
@@ -801,8 +805,10 @@ impl Learner for LearnerService {
         &self,
         _: Request<ListCheckpointsRequest>,
     ) -> std::result::Result<Response<CheckpointList>, Status> {
-        let list = checkpoint::list(&self.sh.checkpoints).map_err(|e| Status::internal(e.to_string()))?;
-        let mut checkpoints: Vec<CheckpointInfo> = list.iter().map(|(d, m)| info_of(d, m)).collect();
+        let list =
+            checkpoint::list(&self.sh.checkpoints).map_err(|e| Status::internal(e.to_string()))?;
+        let mut checkpoints: Vec<CheckpointInfo> =
+            list.iter().map(|(d, m)| info_of(d, m)).collect();
         checkpoints.sort_by_key(|c| (c.created_unix_ms, c.step));
         Ok(Response::new(CheckpointList { checkpoints }))
     }
@@ -838,14 +844,22 @@ impl Learner for LearnerService {
                 let bytes = match tokio::fs::read(dir.join(&f.path)).await {
                     Ok(b) => b,
                     Err(e) => {
-                        let _ = tx.send(Err(Status::internal(format!("reading {}: {e}", f.path)))).await;
+                        let _ = tx
+                            .send(Err(Status::internal(format!("reading {}: {e}", f.path))))
+                            .await;
                         return;
                     }
                 };
                 let n = bytes.len().div_ceil(CHUNK_BYTES).max(1);
                 for i in 0..n {
-                    let data = bytes[i * CHUNK_BYTES..((i + 1) * CHUNK_BYTES).min(bytes.len())].to_vec();
-                    let msg = FileChunk { path: f.path.clone(), offset: (i * CHUNK_BYTES) as u64, data, last: i + 1 == n };
+                    let data =
+                        bytes[i * CHUNK_BYTES..((i + 1) * CHUNK_BYTES).min(bytes.len())].to_vec();
+                    let msg = FileChunk {
+                        path: f.path.clone(),
+                        offset: (i * CHUNK_BYTES) as u64,
+                        data,
+                        last: i + 1 == n,
+                    };
                     if tx.send(Ok(msg)).await.is_err() {
                         return;
                     }
@@ -855,7 +869,10 @@ impl Learner for LearnerService {
         Ok(Response::new(Box::pin(tokio_stream::wrappers::ReceiverStream::new(out))))
     }
 
-    async fn act(&self, request: Request<ActRequest>) -> std::result::Result<Response<ActResponse>, Status> {
+    async fn act(
+        &self,
+        request: Request<ActRequest>,
+    ) -> std::result::Result<Response<ActResponse>, Status> {
         let req = request.into_inner();
         if req.grids.is_empty() || req.grids.len() > MAX_ACT_GRIDS {
             return Err(Status::invalid_argument(format!(
@@ -882,10 +899,10 @@ impl Learner for LearnerService {
             let results = vals
                 .chunks_exact(20)
                 .map(|qv| {
-                    let (best, _) = qv
-                        .iter()
-                        .enumerate()
-                        .fold((0, f32::NEG_INFINITY), |acc, (i, &v)| if v > acc.1 { (i, v) } else { acc });
+                    let (best, _) =
+                        qv.iter().enumerate().fold((0, f32::NEG_INFINITY), |acc, (i, &v)| {
+                            if v > acc.1 { (i, v) } else { acc }
+                        });
                     let a = Action::from_index(best).unwrap_or(Action::CRUISE);
                     ActResult {
                         q_values: qv.to_vec(),
@@ -901,7 +918,10 @@ impl Learner for LearnerService {
         .map_err(|e| Status::internal(format!("Act: {e}")))?
     }
 
-    async fn status(&self, _: Request<StatusRequest>) -> std::result::Result<Response<LearnerStatus>, Status> {
+    async fn status(
+        &self,
+        _: Request<StatusRequest>,
+    ) -> std::result::Result<Response<LearnerStatus>, Status> {
         Ok(Response::new(LearnerService::status(self)))
     }
 }
@@ -969,15 +989,13 @@ pub async fn spawn(
 
     // The DDQN is made on its own thread (libtorch state stays there); it reports its
     // encoder and first weights back.
-    let (init_tx, init_rx) = std::sync::mpsc::channel::<Result<(EncoderConfig, Published, usize)>>();
+    let (init_tx, init_rx) =
+        std::sync::mpsc::channel::<Result<(EncoderConfig, Published, usize)>>();
     let (ddqn_tx, ddqn_rx) = std::sync::mpsc::channel::<Arc<Shared>>();
     let ddqn_cfg = cfg.ddqn.clone();
     let enc_cfg = cfg.encoder.clone();
     let threads = cfg.threads;
-    type Spawned = (
-        Arc<Shared>,
-        Ddqn,
-    );
+    type Spawned = (Arc<Shared>, Ddqn);
     let (run_tx, run_rx) = std::sync::mpsc::channel::<Spawned>();
     let builder = std::thread::Builder::new().name("pmp-learner-init".into());
     let init = builder
@@ -985,7 +1003,9 @@ pub async fn spawn(
             tch::set_num_threads(threads.max(1));
             let made = match &encoder {
                 EncoderSource::Random { seed } => Ddqn::new(&ddqn_cfg, &enc_cfg, *seed),
-                EncoderSource::Checkpoint(dir) => Ddqn::with_imitation_encoder(&ddqn_cfg, dir, &enc_cfg),
+                EncoderSource::Checkpoint(dir) => {
+                    Ddqn::with_imitation_encoder(&ddqn_cfg, dir, &enc_cfg)
+                }
             };
             let d = match made {
                 Ok(d) => d,
@@ -1023,18 +1043,35 @@ pub async fn spawn(
     let registry = Registry::new();
     let metrics = Metrics {
         updates: registry.counter("pmp_learner_updates_total", "DDQN updates."),
-        weights_version: registry.gauge("pmp_learner_weights_version", "Version of the published weights."),
-        updates_per_s: registry.gauge("pmp_learner_updates_per_second", "Updates per second (last 2 s)."),
+        weights_version: registry
+            .gauge("pmp_learner_weights_version", "Version of the published weights."),
+        updates_per_s: registry
+            .gauge("pmp_learner_updates_per_second", "Updates per second (last 2 s)."),
         loss: registry.gauge("pmp_learner_loss", "Huber loss (moving average)."),
-        mean_q: registry.gauge("pmp_learner_mean_q", "Mean Q(s, a) of sampled batches (moving average)."),
-        env_steps: registry.counter("pmp_learner_env_steps_total", "Environment steps reported by completed leases."),
-        transitions: registry.counter("pmp_learner_transitions_total", "Transitions actors sent for completed leases."),
+        mean_q: registry
+            .gauge("pmp_learner_mean_q", "Mean Q(s, a) of sampled batches (moving average)."),
+        env_steps: registry.counter(
+            "pmp_learner_env_steps_total",
+            "Environment steps reported by completed leases.",
+        ),
+        transitions: registry.counter(
+            "pmp_learner_transitions_total",
+            "Transitions actors sent for completed leases.",
+        ),
         episodes: registry.counter("pmp_learner_episodes_total", "Episodes completed."),
-        policy_lag: registry.gauge("pmp_learner_policy_lag", "Updates between the learner and the weights of the last completed lease."),
-        prefetch_depth: registry.gauge("pmp_learner_prefetch_depth", "Sampled batches waiting for an update."),
-        replay_size: registry.gauge("pmp_learner_replay_size", "Replay size seen by the last sample."),
+        policy_lag: registry.gauge(
+            "pmp_learner_policy_lag",
+            "Updates between the learner and the weights of the last completed lease.",
+        ),
+        prefetch_depth: registry
+            .gauge("pmp_learner_prefetch_depth", "Sampled batches waiting for an update."),
+        replay_size: registry
+            .gauge("pmp_learner_replay_size", "Replay size seen by the last sample."),
         phase: registry.gauge("pmp_learner_phase", "Curriculum phase."),
-        sample_waits: registry.counter("pmp_learner_sample_waits_total", "Sample calls that returned no batch (rate limited, replay down)."),
+        sample_waits: registry.counter(
+            "pmp_learner_sample_waits_total",
+            "Sample calls that returned no batch (rate limited, replay down).",
+        ),
     };
     metrics.weights_version.set(first.version as f64);
     let settings = ActorSettings {
@@ -1068,11 +1105,15 @@ pub async fn spawn(
     });
     {
         let s = Arc::clone(&sh);
-        registry.gauge_fn("pmp_learner_actors", "Registered actors.", move || lock(&s.coord).actors() as f64);
-        let s = Arc::clone(&sh);
-        registry.gauge_fn("pmp_learner_leases_outstanding", "Leases granted and not completed.", move || {
-            lock(&s.coord).outstanding() as f64
+        registry.gauge_fn("pmp_learner_actors", "Registered actors.", move || {
+            lock(&s.coord).actors() as f64
         });
+        let s = Arc::clone(&sh);
+        registry.gauge_fn(
+            "pmp_learner_leases_outstanding",
+            "Leases granted and not completed.",
+            move || lock(&s.coord).outstanding() as f64,
+        );
     }
 
     // The replay: connected lazily (it may start after us); calls retry.
@@ -1099,7 +1140,9 @@ pub async fn spawn(
         let mut r = replay.clone();
         tokio::spawn(async move {
             while let Some((keys, priorities)) = prio_rx.recv().await {
-                if let Err(e) = r.update_priorities(UpdatePrioritiesRequest { keys, priorities }).await {
+                if let Err(e) =
+                    r.update_priorities(UpdatePrioritiesRequest { keys, priorities }).await
+                {
                     tracing::debug!(status = %e.message(), "priority update failed");
                 }
             }
@@ -1115,7 +1158,9 @@ pub async fn spawn(
             .spawn(move || prefetch_loop(sh, rt, r, btx, dim, prioritized))
             .map_err(|e| Error::io("thread", e))?
     };
-    ddqn_tx.send(Arc::clone(&sh)).map_err(|_| Error::invalid("learner", "the DDQN thread ended"))?;
+    ddqn_tx
+        .send(Arc::clone(&sh))
+        .map_err(|_| Error::invalid("learner", "the DDQN thread ended"))?;
     let (sh_u, d) = tokio::task::spawn_blocking(move || run_rx.recv())
         .await
         .map_err(|e| Error::invalid("learner", e.to_string()))?
@@ -1152,7 +1197,8 @@ pub async fn spawn(
         None => None,
     };
     let (_reporter, health) = pmp_proto::serve::health(&["pmp.v1.Learner"]).await;
-    let reflection = pmp_proto::serve::reflection().map_err(|e| Error::invalid("learner", e.to_string()))?;
+    let reflection =
+        pmp_proto::serve::reflection().map_err(|e| Error::invalid("learner", e.to_string()))?;
     let svc = LearnerService { sh: Arc::clone(&sh) };
     let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
     tracing::info!(%addr, metrics = ?metrics_addr, out = %cfg.out.display(), "learner listening");

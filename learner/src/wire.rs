@@ -16,11 +16,8 @@ const VERSION_KEY: &str = "pmp.version";
 
 /// Encodes `w` as a safetensors file (f32 tensors, the version in the metadata).
 pub fn weights_to_safetensors(w: &Weights) -> Result<Vec<u8>> {
-    let bytes: Vec<Vec<u8>> = w
-        .tensors
-        .iter()
-        .map(|t| t.data.iter().flat_map(|x| x.to_le_bytes()).collect())
-        .collect();
+    let bytes: Vec<Vec<u8>> =
+        w.tensors.iter().map(|t| t.data.iter().flat_map(|x| x.to_le_bytes()).collect()).collect();
     let mut views = Vec::with_capacity(w.tensors.len());
     for (t, b) in w.tensors.iter().zip(&bytes) {
         let shape: Vec<usize> = t.shape.iter().map(|&d| d.max(0) as usize).collect();
@@ -159,7 +156,11 @@ mod tests {
         let w = Weights {
             version: 42,
             tensors: vec![
-                NamedTensor { name: "a.weight".into(), shape: vec![2, 3], data: (0..6).map(|i| i as f32).collect() },
+                NamedTensor {
+                    name: "a.weight".into(),
+                    shape: vec![2, 3],
+                    data: (0..6).map(|i| i as f32).collect(),
+                },
                 NamedTensor { name: "b.bias".into(), shape: vec![1], data: vec![-0.5] },
             ],
         };
@@ -170,7 +171,9 @@ mod tests {
 
     #[test]
     fn grids_are_checked() {
-        assert!(grid_from_bytes(&[0u8; 7], 3).unwrap_err().to_string().contains("ActRequest.grids[3]"));
+        assert!(
+            grid_from_bytes(&[0u8; 7], 3).unwrap_err().to_string().contains("ActRequest.grids[3]")
+        );
         let mut raw = vec![0u8; 4 * LEN];
         raw[..4].copy_from_slice(&2.0f32.to_le_bytes());
         assert!(grid_from_bytes(&raw, 0).unwrap_err().to_string().contains("outside [0, 1]"));

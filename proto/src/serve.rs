@@ -35,9 +35,8 @@ pub async fn bind(addr: &str) -> Result<(TcpListener, SocketAddr), ServeError> {
     let l = TcpListener::bind(addr)
         .await
         .map_err(|source| ServeError::Bind { addr: addr.to_string(), source })?;
-    let local = l
-        .local_addr()
-        .map_err(|source| ServeError::Bind { addr: addr.to_string(), source })?;
+    let local =
+        l.local_addr().map_err(|source| ServeError::Bind { addr: addr.to_string(), source })?;
     Ok((l, local))
 }
 
@@ -120,7 +119,10 @@ pub const GRACE: std::time::Duration = std::time::Duration::from_secs(3);
 /// Runs `serve` (a server future with graceful shutdown) until it ends, or until [`GRACE`]
 /// after `started` fires: clients that keep streams open (actors, weight subscribers) then
 /// have their connections closed instead of holding the process.
-pub async fn with_grace<F, T>(serve: F, started: tokio::sync::oneshot::Receiver<()>) -> Result<T, tonic::transport::Error>
+pub async fn with_grace<F, T>(
+    serve: F,
+    started: tokio::sync::oneshot::Receiver<()>,
+) -> Result<T, tonic::transport::Error>
 where
     F: std::future::Future<Output = Result<T, tonic::transport::Error>>,
     T: Default,

@@ -82,7 +82,10 @@ impl std::fmt::Display for Blocked {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         match self {
             Blocked::BelowMinSize { size, min_size } => {
-                write!(f, "table holds {size} items, sampling needs {min_size} (min_size_to_sample)")
+                write!(
+                    f,
+                    "table holds {size} items, sampling needs {min_size} (min_size_to_sample)"
+                )
             }
             Blocked::SamplesAhead { diff, min_diff } => write!(
                 f,
@@ -194,7 +197,8 @@ mod tests {
 
     #[test]
     fn validation_asks_for_a_buffer_of_at_least_one_insert() {
-        let bad = RateLimiterConfig { samples_per_insert: 8.0, min_size_to_sample: 1, error_buffer: 4.0 };
+        let bad =
+            RateLimiterConfig { samples_per_insert: 8.0, min_size_to_sample: 1, error_buffer: 4.0 };
         assert!(bad.validate().unwrap_err().contains("error_buffer"));
         assert!(RateLimiterConfig::default().validate().is_ok());
     }

@@ -228,7 +228,9 @@ impl ReplayService {
     pub fn new(cfg: ReplayConfig, registry: &Registry) -> Result<ReplayService, ReplayError> {
         cfg.rate_limiter.validate().map_err(ReplayError::Config)?;
         if cfg.max_sample_batch == 0 || cfg.max_insert_batch == 0 {
-            return Err(ReplayError::Config("max_sample_batch and max_insert_batch must be ≥ 1".into()));
+            return Err(ReplayError::Config(
+                "max_sample_batch and max_insert_batch must be ≥ 1".into(),
+            ));
         }
         let mut state = State {
             store: TransitionStore::new(
@@ -264,10 +266,16 @@ impl ReplayService {
         }
         let metrics = Metrics {
             inserted: registry.counter("pmp_replay_inserted_total", "Transitions stored."),
-            sampled: registry.counter("pmp_replay_sampled_total", "Transitions handed out by Sample."),
-            insert_batches: registry.counter("pmp_replay_insert_batches_total", "Insert batches acknowledged."),
-            sample_calls: registry.counter("pmp_replay_sample_calls_total", "Sample calls answered."),
-            duplicates: registry.counter("pmp_replay_duplicate_batches_total", "Retried batches acknowledged without storing."),
+            sampled: registry
+                .counter("pmp_replay_sampled_total", "Transitions handed out by Sample."),
+            insert_batches: registry
+                .counter("pmp_replay_insert_batches_total", "Insert batches acknowledged."),
+            sample_calls: registry
+                .counter("pmp_replay_sample_calls_total", "Sample calls answered."),
+            duplicates: registry.counter(
+                "pmp_replay_duplicate_batches_total",
+                "Retried batches acknowledged without storing.",
+            ),
         };
         let shared = Arc::new(Shared {
             state: Mutex::new(state),
@@ -279,7 +287,9 @@ impl ReplayService {
         let gauges: [(&str, &str, fn(&ReplayStats) -> f64); 8] = [
             ("pmp_replay_size", "Live transitions.", |s| s.size as f64),
             ("pmp_replay_capacity", "Maximum live transitions.", |s| s.capacity as f64),
-            ("pmp_replay_fill_ratio", "size / capacity.", |s| s.size as f64 / s.capacity.max(1) as f64),
+            ("pmp_replay_fill_ratio", "size / capacity.", |s| {
+                s.size as f64 / s.capacity.max(1) as f64
+            }),
             ("pmp_replay_bytes_per_item", "Bytes held per live transition.", |s| s.bytes_per_item),
             ("pmp_replay_phase", "Curriculum phase of the table.", |s| f64::from(s.phase)),
             ("pmp_replay_blocked_inserts", "Insert calls waiting on the rate limiter.", |s| {
@@ -289,7 +299,9 @@ impl ReplayService {
                 s.rate_limiter.as_ref().map_or(0.0, |r| r.blocked_samples as f64)
             }),
             ("pmp_replay_timeouts", "Calls that timed out on the rate limiter.", |s| {
-                s.rate_limiter.as_ref().map_or(0.0, |r| (r.insert_timeouts + r.sample_timeouts) as f64)
+                s.rate_limiter
+                    .as_ref()
+                    .map_or(0.0, |r| (r.insert_timeouts + r.sample_timeouts) as f64)
             }),
         ];
         for (name, help, f) in gauges {
@@ -312,7 +324,11 @@ impl ReplayService {
     }
 
     fn timeout(&self, ms: u32) -> Duration {
-        Duration::from_millis(u64::from(if ms == 0 { self.shared.cfg.default_timeout_ms } else { ms }))
+        Duration::from_millis(u64::from(if ms == 0 {
+            self.shared.cfg.default_timeout_ms
+        } else {
+            ms
+        }))
     }
 
     /// Stores one batch (or acknowledges a duplicate), waiting on the limiter.
@@ -383,7 +399,11 @@ impl ReplayService {
                     if batch.phase > st.phase {
                         // The actor is in a newer phase than the table (this server restarted
                         // without a snapshot): follow it.
-                        tracing::info!(from = st.phase, to = batch.phase, "phase advanced by an insert");
+                        tracing::info!(
+                            from = st.phase,
+                            to = batch.phase,
+                            "phase advanced by an insert"
+                        );
                         st.store.clear();
                         st.limiter.reset();
                         st.phase = batch.phase;
@@ -485,7 +505,10 @@ impl Replay for ReplayService {
         Ok(Response::new(Box::pin(tokio_stream::wrappers::ReceiverStream::new(rx))))
     }
 
-    async fn sample(&self, request: Request<SampleRequest>) -> Result<Response<SampledBatch>, Status> {
+    async fn sample(
+        &self,
+        request: Request<SampleRequest>,
+    ) -> Result<Response<SampledBatch>, Status> {
         let req = request.into_inner();
         if req.batch_size == 0 || req.batch_size > self.shared.cfg.max_sample_batch {
             return Err(Status::invalid_argument(format!(
@@ -506,7 +529,10 @@ impl Replay for ReplayService {
                 match st.limiter.sample_blocked(size) {
                     None => {
                         let n = req.batch_size as usize;
-                        let drawn = st.store.sample(n).map_err(|e| Status::internal(format!("Sample: {e}")))?;
+                        let drawn = st
+                            .store
+                            .sample(n)
+                            .map_err(|e| Status::internal(format!("Sample: {e}")))?;
                         st.limiter.samples += n as u64;
                         if counted_blocked {
                             st.blocked_samples -= 1;
@@ -567,7 +593,10 @@ impl Replay for ReplayService {
         Ok(Response::new(UpdatePrioritiesResponse { updated, missing }))
     }
 
-    async fn reset(&self, request: Request<ResetRequest>) -> Result<Response<ResetResponse>, Status> {
+    async fn reset(
+        &self,
+        request: Request<ResetRequest>,
+    ) -> Result<Response<ResetResponse>, Status> {
         let req = request.into_inner();
         let mut st = self.shared.lock()?;
         if req.phase < st.phase {
@@ -713,12 +742,19 @@ pub async fn spawn(cfg: ReplayConfig, on_signal: bool) -> Result<ReplayHandle, R
 #[cfg(test)]
 mod tests {
     use super::*;
-    use pmp_proto::v1::replay_client::ReplayClient;
     use pmp_proto::v1::Transition;
+    use pmp_proto::v1::replay_client::ReplayClient;
 
     fn t(v: f32) -> Transition {
         let b: Vec<u8> = (0..4).flat_map(|_| v.to_le_bytes()).collect();
-        Transition { embedding: b.clone(), action: 1, reward: v, next_embedding: b, done: false, priority: 0.0 }
+        Transition {
+            embedding: b.clone(),
+            action: 1,
+            reward: v,
+            next_embedding: b,
+            done: false,
+            priority: 0.0,
+        }
     }
 
     fn batch(actor: &str, sequence: u64, n: usize) -> InsertBatch {
@@ -762,14 +798,16 @@ mod tests {
     #[tokio::test]
     async fn retried_batches_are_stored_once_and_gaps_are_refused() {
         let (h, mut c) = server(ReplayConfig::default()).await;
-        let acks = send(&mut c, vec![batch("a", 1, 3), batch("a", 2, 2), batch("a", 2, 2), batch("a", 1, 3)]).await;
+        let acks = send(
+            &mut c,
+            vec![batch("a", 1, 3), batch("a", 2, 2), batch("a", 2, 2), batch("a", 1, 3)],
+        )
+        .await;
         let acks: Vec<InsertAck> = acks.into_iter().map(|a| a.unwrap()).collect();
-        assert_eq!(acks.iter().map(|a| (a.sequence, a.stored, a.duplicate)).collect::<Vec<_>>(), vec![
-            (1, 3, false),
-            (2, 2, false),
-            (2, 0, true),
-            (1, 0, true)
-        ]);
+        assert_eq!(
+            acks.iter().map(|a| (a.sequence, a.stored, a.duplicate)).collect::<Vec<_>>(),
+            vec![(1, 3, false), (2, 2, false), (2, 0, true), (1, 0, true)]
+        );
         let acks = send(&mut c, vec![batch("a", 4, 1)]).await;
         let e = acks[0].as_ref().unwrap_err();
         assert_eq!(e.code(), tonic::Code::FailedPrecondition);
@@ -788,7 +826,8 @@ mod tests {
 
     #[tokio::test]
     async fn the_rate_limiter_blocks_the_side_ahead_and_times_out_clearly() {
-        let rl = RateLimiterConfig { samples_per_insert: 1.0, min_size_to_sample: 2, error_buffer: 2.0 };
+        let rl =
+            RateLimiterConfig { samples_per_insert: 1.0, min_size_to_sample: 2, error_buffer: 2.0 };
         let (h, mut c) = server(ReplayConfig { rate_limiter: rl, ..ReplayConfig::default() }).await;
         send(&mut c, vec![batch("a", 1, 1)]).await[0].as_ref().unwrap();
         let e = c.sample(SampleRequest { batch_size: 1, timeout_ms: 100 }).await.unwrap_err();
@@ -816,7 +855,8 @@ mod tests {
     async fn a_snapshot_restores_items_and_sequences_after_a_restart() {
         let dir = tempfile::tempdir().unwrap();
         let snap = dir.path().join("replay.snap");
-        let cfg = ReplayConfig { snapshot: Some(snap.clone()), capacity: 4, ..ReplayConfig::default() };
+        let cfg =
+            ReplayConfig { snapshot: Some(snap.clone()), capacity: 4, ..ReplayConfig::default() };
         let (h, mut c) = server(cfg.clone()).await;
         send(&mut c, vec![batch("a", 1, 3), batch("a", 2, 3)]).await;
         c.reset(ResetRequest { phase: 0 }).await.unwrap();
@@ -828,7 +868,8 @@ mod tests {
         let acks = send(&mut c, vec![batch("a", 2, 3), batch("a", 3, 1)]).await;
         assert!(acks[0].as_ref().unwrap().duplicate);
         assert_eq!(acks[1].as_ref().unwrap().stored, 1);
-        let d = c.sample(SampleRequest { batch_size: 50, timeout_ms: 100 }).await.unwrap().into_inner();
+        let d =
+            c.sample(SampleRequest { batch_size: 50, timeout_ms: 100 }).await.unwrap().into_inner();
         assert!(d.keys.iter().all(|k| (3..7).contains(k)), "{:?}", d.keys);
         // A damaged snapshot is a clear error, not a silent empty table.
         h.shutdown().await.unwrap();
@@ -836,9 +877,17 @@ mod tests {
         let n = bytes.len();
         bytes[n / 2] ^= 0xff;
         std::fs::write(&snap, bytes).unwrap();
-        let e = spawn(ReplayConfig { listen: "127.0.0.1:0".into(), metrics_listen: None, snapshot: Some(snap), ..ReplayConfig::default() }, false)
-            .await
-            .unwrap_err();
+        let e = spawn(
+            ReplayConfig {
+                listen: "127.0.0.1:0".into(),
+                metrics_listen: None,
+                snapshot: Some(snap),
+                ..ReplayConfig::default()
+            },
+            false,
+        )
+        .await
+        .unwrap_err();
         assert!(e.to_string().contains("checksum mismatch"), "{e}");
     }
 }

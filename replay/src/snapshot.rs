@@ -107,7 +107,8 @@ pub(crate) fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), SnapshotErro
 }
 
 pub(crate) fn load(path: &Path, st: &mut State) -> Result<(), SnapshotError> {
-    let bytes = std::fs::read(path).map_err(|source| SnapshotError::Io { path: path.into(), source })?;
+    let bytes =
+        std::fs::read(path).map_err(|source| SnapshotError::Io { path: path.into(), source })?;
     let corrupt = |what: String| SnapshotError::Corrupt { path: path.into(), what };
     if bytes.len() < 20 || &bytes[..8] != MAGIC {
         return Err(corrupt("not a replay snapshot (bad magic)".into()));
@@ -155,7 +156,8 @@ pub(crate) fn load(path: &Path, st: &mut State) -> Result<(), SnapshotError> {
         st.store.push_values(&s, &s2, a, reward, done, f64::from_le_bytes(p));
     }
     st.phase = h.phase;
-    st.limiter = RateLimiter { cfg: st.limiter.cfg, inserts: h.limiter_inserts, samples: h.limiter_samples };
+    st.limiter =
+        RateLimiter { cfg: st.limiter.cfg, inserts: h.limiter_inserts, samples: h.limiter_samples };
     st.actors = h.actors;
     st.duplicate_batches = h.duplicate_batches;
     st.stale_dropped = h.stale_dropped;

@@ -295,7 +295,8 @@ impl TransitionStore {
                     });
                 }
             }
-            for (name, bytes) in [("embedding", &t.embedding), ("next_embedding", &t.next_embedding)]
+            for (name, bytes) in
+                [("embedding", &t.embedding), ("next_embedding", &t.next_embedding)]
             {
                 if bytes.len() != 4 * dim {
                     return Err(StoreError::EmbeddingSize {
@@ -377,8 +378,10 @@ impl TransitionStore {
                 self.reward.reserve_exact(want);
                 self.done.reserve_exact(want);
             }
-            self.states.extend(s.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])));
-            self.states.extend(s2.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])));
+            self.states
+                .extend(s.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])));
+            self.states
+                .extend(s2.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])));
             self.action.push(action);
             self.reward.push(reward);
             self.done.push(done);

@@ -59,7 +59,8 @@ pub fn health(args: HealthArgs) -> anyhow::Result<()> {
             .await
             .map_err(|s| status_err("Health/Check", s))?
             .into_inner();
-        let serving = r.status == tonic_health::pb::health_check_response::ServingStatus::Serving as i32;
+        let serving =
+            r.status == tonic_health::pb::health_check_response::ServingStatus::Serving as i32;
         println!("{}: {}", args.addr, if serving { "SERVING" } else { "NOT SERVING" });
         if !serving {
             bail!("{} is not serving", args.addr);
@@ -83,7 +84,10 @@ pub struct StatusArgs {
 pub fn status(args: StatusArgs) -> anyhow::Result<()> {
     let s = runtime()?.block_on(async {
         let mut c = learner(&args.learner).await?;
-        c.status(StatusRequest {}).await.map_err(|s| status_err("Status", s)).map(|r| r.into_inner())
+        c.status(StatusRequest {})
+            .await
+            .map_err(|s| status_err("Status", s))
+            .map(|r| r.into_inner())
     })?;
     if args.json {
         let phases: Vec<serde_json::Value> = s
@@ -280,7 +284,8 @@ pub fn checkpoints(cmd: CheckpointsCommand) -> anyhow::Result<()> {
 }
 
 fn act(rt: &tokio::runtime::Runtime, a: ActArgs) -> anyhow::Result<()> {
-    let files = if a.data.is_empty() { vec![crate::cli::demo::embedded_data()] } else { a.data.clone() };
+    let files =
+        if a.data.is_empty() { vec![crate::cli::demo::embedded_data()] } else { a.data.clone() };
     let (ds, _) = ngsim::load_one(&files, &ParseOptions::default())?;
     let preds = PredictionCache::build(&ds, &ConstantVelocity::default())?;
     let sc = Scenario::new(ds, preds, &LabelConfig::default(), &ActionConfig::default())?;
@@ -314,11 +319,20 @@ fn act(rt: &tokio::runtime::Runtime, a: ActArgs) -> anyhow::Result<()> {
             .collect();
         println!("{}", serde_json::json!({"version": r.version, "results": v}));
     } else {
-        println!("checkpoint {} (version {}), episode {} of {}", a.name, r.version, a.episode, sc.ds.name);
-        println!("{:>6} {:>7} {:<22} {:<12} {:>8}", "step", "action", "lateral", "longitudinal", "max Q");
+        println!(
+            "checkpoint {} (version {}), episode {} of {}",
+            a.name, r.version, a.episode, sc.ds.name
+        );
+        println!(
+            "{:>6} {:>7} {:<22} {:<12} {:>8}",
+            "step", "action", "lateral", "longitudinal", "max Q"
+        );
         for (x, k) in r.results.iter().zip(&frames) {
             let q = x.q_values.iter().copied().fold(f32::NEG_INFINITY, f32::max);
-            println!("{:>6} {:>7} {:<22} {:<12} {:>8.3}", k, x.action, x.lateral, x.longitudinal, q);
+            println!(
+                "{:>6} {:>7} {:<22} {:<12} {:>8.3}",
+                k, x.action, x.lateral, x.longitudinal, q
+            );
         }
     }
     Ok(())

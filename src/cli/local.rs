@@ -127,7 +127,11 @@ fn start(name: &str, mut cmd: Command) -> anyhow::Result<(Proc, mpsc::Receiver<S
     Ok((Proc { name: name.to_string(), child }, rx))
 }
 
-fn wait_addr(p: &mut Proc, rx: &mpsc::Receiver<String>, within: Duration) -> anyhow::Result<String> {
+fn wait_addr(
+    p: &mut Proc,
+    rx: &mpsc::Receiver<String>,
+    within: Duration,
+) -> anyhow::Result<String> {
     let t0 = Instant::now();
     loop {
         if let Ok(a) = rx.recv_timeout(Duration::from_millis(100)) {
@@ -181,7 +185,8 @@ pub fn run(args: LocalArgs) -> anyhow::Result<()> {
     if args.actors == 0 {
         bail!("--actors must be at least 1");
     }
-    std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
+    std::fs::create_dir_all(&args.out)
+        .with_context(|| format!("creating {}", args.out.display()))?;
     let exe = std::env::current_exe()?;
     let cache = args.out.join("cache");
     let data: Vec<String> = args.data.iter().map(|p| p.display().to_string()).collect();
@@ -215,7 +220,8 @@ pub fn run(args: LocalArgs) -> anyhow::Result<()> {
             .env("PMP_LOG", std::env::var("PMP_LOG").unwrap_or_else(|_| "info".into()));
         let (p, rx) = start("replay", replay)?;
         procs.push(p);
-        let replay_addr = wait_addr(procs.last_mut().context("replay")?, &rx, Duration::from_secs(30))?;
+        let replay_addr =
+            wait_addr(procs.last_mut().context("replay")?, &rx, Duration::from_secs(30))?;
         let mut learner = crate::cli::torch_process(["learner"])?;
         learner
             .args(["--listen", "127.0.0.1:0", "--metrics-listen", "127.0.0.1:0"])
@@ -248,7 +254,8 @@ pub fn run(args: LocalArgs) -> anyhow::Result<()> {
         common(&mut learner);
         let (p, rx) = start("learner", learner)?;
         procs.push(p);
-        let learner_addr = wait_addr(procs.last_mut().context("learner")?, &rx, Duration::from_secs(600))?;
+        let learner_addr =
+            wait_addr(procs.last_mut().context("learner")?, &rx, Duration::from_secs(600))?;
         for i in 0..args.actors {
             let mut actor = crate::cli::torch_process(["actor"])?;
             actor
@@ -338,7 +345,10 @@ fn monitor(
         if last_print.elapsed().as_secs_f64() >= args.progress_every {
             last_print = Instant::now();
             let rs = rt
-                .block_on(async { tokio::time::timeout(Duration::from_secs(5), replay.stats(StatsRequest {})).await })
+                .block_on(async {
+                    tokio::time::timeout(Duration::from_secs(5), replay.stats(StatsRequest {}))
+                        .await
+                })
                 .ok()
                 .and_then(|r| r.ok())
                 .map(|r| r.into_inner());
@@ -391,10 +401,19 @@ fn report(
 ) -> anyhow::Result<()> {
     let secs = t0.elapsed().as_secs_f64();
     println!();
-    println!("[local] done in {secs:.0} s: {} updates, {} env steps, {} episodes, {} transitions", st.updates, st.env_steps, st.episodes, st.transitions);
+    println!(
+        "[local] done in {secs:.0} s: {} updates, {} env steps, {} episodes, {} transitions",
+        st.updates, st.env_steps, st.episodes, st.transitions
+    );
     println!(
         "{:<6} {:<20} {:<22} {:>9} {:>13} {:>15} {:>16}",
-        "phase", "trained on", "evaluated on", "episodes", "avg acc m/s²", "uncomfortable %", "near collision %"
+        "phase",
+        "trained on",
+        "evaluated on",
+        "episodes",
+        "avg acc m/s²",
+        "uncomfortable %",
+        "near collision %"
     );
     let mut phases = Vec::new();
     for p in &st.phases {
@@ -417,9 +436,14 @@ fn report(
         phases.push(serde_json::json!({"phase": p.phase, "dataset": p.dataset, "updates": p.updates, "episodes_done": p.episodes_done, "evaluation": ev}));
     }
     if let Some((steps, updates, dt)) = train {
-        println!("training: {steps:.0} env steps/s and {updates:.0} updates/s together over {dt:.1} s");
+        println!(
+            "training: {steps:.0} env steps/s and {updates:.0} updates/s together over {dt:.1} s"
+        );
     }
-    println!("checkpoints: {}", list.iter().map(|c| c.name.as_str()).collect::<Vec<_>>().join(", "));
+    println!(
+        "checkpoints: {}",
+        list.iter().map(|c| c.name.as_str()).collect::<Vec<_>>().join(", ")
+    );
     let summary = serde_json::json!({
         "seconds": secs,
         "train_seconds": train.map(|t| t.2),
@@ -437,7 +461,8 @@ fn report(
         "checkpoints": list.iter().map(|c| c.name.clone()).collect::<Vec<_>>(),
     });
     let path = args.out.join("summary.json");
-    std::fs::write(&path, serde_json::to_vec_pretty(&summary)?).with_context(|| format!("writing {}", path.display()))?;
+    std::fs::write(&path, serde_json::to_vec_pretty(&summary)?)
+        .with_context(|| format!("writing {}", path.display()))?;
     println!("summary: {}", path.display());
     Ok(())
 }

@@ -49,6 +49,14 @@ enum Command {
         #[arg(trailing_var_arg = true, allow_hyphen_values = true)]
         args: Vec<std::ffi::OsString>,
     },
+    /// Draw one vehicle's episode under a policy: a bird's-eye GIF, or one frame as a PNG
+    /// (see `pmp render --help`).
+    #[command(disable_help_flag = true)]
+    Render {
+        /// Arguments passed on to the render command.
+        #[arg(trailing_var_arg = true, allow_hyphen_values = true)]
+        args: Vec<std::ffi::OsString>,
+    },
     /// The distributed system on this machine: replay, learner and N actors as separate
     /// processes (see `pmp local --help`).
     Local(local::LocalArgs),
@@ -100,7 +108,8 @@ pub fn main() -> ExitCode {
         | Command::Learner { .. }
         | Command::Actor { .. }
         | Command::Evaluate { .. }
-        | Command::Pipeline { .. } => torch_command(),
+        | Command::Pipeline { .. }
+        | Command::Render { .. } => torch_command(),
         Command::Local(args) => local::run(args),
         Command::Health(args) => client::health(args),
         Command::Status(args) => client::status(args),

@@ -27,7 +27,13 @@ impl Proc {
         cmd.stdout(Stdio::piped()).stderr(Stdio::piped()).env("NO_COLOR", "1");
         let mut child = cmd.spawn().unwrap_or_else(|e| panic!("starting {name}: {e}"));
         let (tx, rx) = mpsc::channel();
-        for pipe in [child.stdout.take().map(|p| Box::new(p) as Box<dyn std::io::Read + Send>), child.stderr.take().map(|p| Box::new(p) as Box<dyn std::io::Read + Send>)].into_iter().flatten() {
+        for pipe in [
+            child.stdout.take().map(|p| Box::new(p) as Box<dyn std::io::Read + Send>),
+            child.stderr.take().map(|p| Box::new(p) as Box<dyn std::io::Read + Send>),
+        ]
+        .into_iter()
+        .flatten()
+        {
             let tx = tx.clone();
             std::thread::spawn(move || {
                 for l in BufReader::new(pipe).lines().map_while(|l| l.ok()) {
@@ -60,7 +66,12 @@ impl Proc {
                 self.drain();
                 panic!("{} exited ({st}) before listening:\n{}", self.name, self.log.join("\n"));
             }
-            assert!(t0.elapsed() < within, "{} did not listen in time:\n{}", self.name, self.log.join("\n"));
+            assert!(
+                t0.elapsed() < within,
+                "{} did not listen in time:\n{}",
+                self.name,
+                self.log.join("\n")
+            );
             std::thread::sleep(Duration::from_millis(50));
         }
     }
@@ -101,15 +112,29 @@ impl Drop for Proc {
 
 fn replay_cmd(listen: &str, snapshot: &Path) -> Command {
     let mut c = pmp();
-    c.args(["replay", "--listen", listen, "--metrics-listen", "127.0.0.1:0", "--capacity", "100000"])
-        .args(["--samples-per-insert", "8", "--min-size", "300", "--error-buffer", "20000"])
-        .arg("--snapshot")
-        .arg(snapshot)
-        .env("PMP_LOG", "info");
+    c.args([
+        "replay",
+        "--listen",
+        listen,
+        "--metrics-listen",
+        "127.0.0.1:0",
+        "--capacity",
+        "100000",
+    ])
+    .args(["--samples-per-insert", "8", "--min-size", "300", "--error-buffer", "20000"])
+    .arg("--snapshot")
+    .arg(snapshot)
+    .env("PMP_LOG", "info");
     c
 }
 
-fn learner_cmd(replay: &str, out: &Path, cache: &Path, updates: u64, lease_timeout_s: f64) -> Command {
+fn learner_cmd(
+    replay: &str,
+    out: &Path,
+    cache: &Path,
+    updates: u64,
+    lease_timeout_s: f64,
+) -> Command {
     let mut c = pmp();
     c.args(["learner", "--listen", "127.0.0.1:0", "--metrics-listen", "127.0.0.1:0"])
         .arg("--replay")
@@ -120,8 +145,24 @@ fn learner_cmd(replay: &str, out: &Path, cache: &Path, updates: u64, lease_timeo
         .arg(excerpt())
         .arg("--cache")
         .arg(cache)
-        .args(["--updates-per-phase", &updates.to_string(), "--max-episodes", "24", "--eval-episodes", "6"])
-        .args(["--min-replay", "300", "--publish-every", "20", "--checkpoint-every", "100", "--batch-size", "64"])
+        .args([
+            "--updates-per-phase",
+            &updates.to_string(),
+            "--max-episodes",
+            "24",
+            "--eval-episodes",
+            "6",
+        ])
+        .args([
+            "--min-replay",
+            "300",
+            "--publish-every",
+            "20",
+            "--checkpoint-every",
+            "100",
+            "--batch-size",
+            "64",
+        ])
         .args(["--expected-actors", "2", "--epsilon-decay-steps", "2000"])
         .args(["--lease-timeout-s", &lease_timeout_s.to_string()])
         .env("PMP_LOG", "info");
@@ -154,7 +195,10 @@ fn replay_stats(rt: &tokio::runtime::Runtime, addr: &str) -> ReplayStats {
     })
 }
 
-fn learner_status(rt: &tokio::runtime::Runtime, addr: &str) -> Option<pmp_proto::v1::LearnerStatus> {
+fn learner_status(
+    rt: &tokio::runtime::Runtime,
+    addr: &str,
+) -> Option<pmp_proto::v1::LearnerStatus> {
     rt.block_on(async {
         let mut c = LearnerClient::connect(format!("http://{addr}")).await.ok()?;
         Some(c.status(StatusRequest {}).await.ok()?.into_inner())
@@ -162,7 +206,12 @@ fn learner_status(rt: &tokio::runtime::Runtime, addr: &str) -> Option<pmp_proto:
 }
 
 /// Waits until the learner's curriculum is finished and every phase evaluated.
-fn wait_done(rt: &tokio::runtime::Runtime, addr: &str, procs: &mut [&mut Proc], within: Duration) -> pmp_proto::v1::LearnerStatus {
+fn wait_done(
+    rt: &tokio::runtime::Runtime,
+    addr: &str,
+    procs: &mut [&mut Proc],
+    within: Duration,
+) -> pmp_proto::v1::LearnerStatus {
     let t0 = Instant::now();
     loop {
         if let Some(s) = learner_status(rt, addr)
@@ -215,13 +264,22 @@ fn replay_learner_and_two_actors_train_and_serve_checkpoints() {
     let dir = tempfile::tempdir().unwrap();
     let cache = dir.path().join("cache");
     let rt = rt();
-    let mut replay = Proc::start("replay", replay_cmd("127.0.0.1:0", &dir.path().join("replay.snap")));
+    let mut replay =
+        Proc::start("replay", replay_cmd("127.0.0.1:0", &dir.path().join("replay.snap")));
     let raddr = replay.wait_addr(Duration::from_secs(30));
-    let mut learner = Proc::start("learner", learner_cmd(&raddr, &dir.path().join("learner"), &cache, 300, 300.0));
+    let mut learner = Proc::start(
+        "learner",
+        learner_cmd(&raddr, &dir.path().join("learner"), &cache, 300, 300.0),
+    );
     let laddr = learner.wait_addr(Duration::from_secs(120));
     let mut a0 = Proc::start("actor-0", actor_cmd("a0", &raddr, &laddr, &cache));
     let mut a1 = Proc::start("actor-1", actor_cmd("a1", &raddr, &laddr, &cache));
-    let st = wait_done(&rt, &laddr, &mut [&mut replay, &mut learner, &mut a0, &mut a1], Duration::from_secs(400));
+    let st = wait_done(
+        &rt,
+        &laddr,
+        &mut [&mut replay, &mut learner, &mut a0, &mut a1],
+        Duration::from_secs(400),
+    );
     assert!(st.updates >= 300, "{st:?}");
     assert_eq!(st.actors, 2);
     assert!(st.weights_version >= 300 - 20, "published weights follow the updates: {st:?}");
@@ -233,19 +291,27 @@ fn replay_learner_and_two_actors_train_and_serve_checkpoints() {
     let r0 = actor_report(&mut a0);
     let r1 = actor_report(&mut a1);
     for r in [&r0, &r1] {
-        assert!(r["weights_applied"].as_u64().unwrap() >= 3, "weights versions advance at the actors: {r}");
+        assert!(
+            r["weights_applied"].as_u64().unwrap() >= 3,
+            "weights versions advance at the actors: {r}"
+        );
         assert!(r["final_version"].as_u64().unwrap() > 0, "{r}");
         assert!(r["env_steps"].as_u64().unwrap() > 0, "{r}");
     }
     // Exactly once: every acknowledged transition is in the replay's count, none twice.
     let stats = replay_stats(&rt, &raddr);
-    let acked = r0["transitions_acked"].as_u64().unwrap() + r1["transitions_acked"].as_u64().unwrap();
+    let acked =
+        r0["transitions_acked"].as_u64().unwrap() + r1["transitions_acked"].as_u64().unwrap();
     assert_eq!(stats.inserts + stats.stale_dropped, acked, "{stats:?}");
     assert_eq!(stats.duplicate_batches, 0);
     assert!(stats.bytes_per_item < 1536.0, "{} bytes per item", stats.bytes_per_item);
 
     // The checkpoint API: list, then act on the phase checkpoint.
-    let out = pmp().args(["checkpoints", "list", "--json", "--learner"]).arg(format!("http://{laddr}")).output().unwrap();
+    let out = pmp()
+        .args(["checkpoints", "list", "--json", "--learner"])
+        .arg(format!("http://{laddr}"))
+        .output()
+        .unwrap();
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let list: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     let phase_ckpt = list
@@ -254,7 +320,13 @@ fn replay_learner_and_two_actors_train_and_serve_checkpoints() {
         .iter()
         .find(|c| c["name"].as_str().unwrap().starts_with("ddqn-p0-"))
         .unwrap_or_else(|| panic!("no phase checkpoint in {list}"));
-    assert!(phase_ckpt["metrics"]["evaluation"]["default@test"]["metrics"]["all"]["steps"].as_u64().unwrap() > 0, "{phase_ckpt}");
+    assert!(
+        phase_ckpt["metrics"]["evaluation"]["default@test"]["metrics"]["all"]["steps"]
+            .as_u64()
+            .unwrap()
+            > 0,
+        "{phase_ckpt}"
+    );
     let name = phase_ckpt["name"].as_str().unwrap();
     let out = pmp()
         .args(["checkpoints", "act", name, "--json", "--episode", "3", "--learner"])
@@ -272,15 +344,28 @@ fn replay_learner_and_two_actors_train_and_serve_checkpoints() {
         assert!(r["action"].as_u64().unwrap() < 20);
     }
     // A bad name is a clear error.
-    let out = pmp().args(["checkpoints", "act", "../etc", "--learner"]).arg(format!("http://{laddr}")).output().unwrap();
+    let out = pmp()
+        .args(["checkpoints", "act", "../etc", "--learner"])
+        .arg(format!("http://{laddr}"))
+        .output()
+        .unwrap();
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("plain directory name"));
     // Download streams every file.
     let dl = dir.path().join("dl");
-    let out = pmp().args(["checkpoints", "download", name, "--learner"]).arg(format!("http://{laddr}")).arg("--to").arg(&dl).output().unwrap();
+    let out = pmp()
+        .args(["checkpoints", "download", name, "--learner"])
+        .arg(format!("http://{laddr}"))
+        .arg("--to")
+        .arg(&dl)
+        .output()
+        .unwrap();
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let original = dir.path().join("learner/checkpoints").join(name).join("weights.safetensors");
-    assert_eq!(std::fs::read(dl.join("weights.safetensors")).unwrap(), std::fs::read(original).unwrap());
+    assert_eq!(
+        std::fs::read(dl.join("weights.safetensors")).unwrap(),
+        std::fs::read(original).unwrap()
+    );
 
     // A stock Python grpcio client, its stubs generated from proto/ at start: health,
     // reflection, ListCheckpoints and Act.
@@ -289,7 +374,12 @@ fn replay_learner_and_two_actors_train_and_serve_checkpoints() {
         .args(["--json-only", "--learner", &laddr])
         .output()
         .expect("the project's Python (make test installs grpcio into it)");
-    assert!(py.status.success(), "{}\n{}", String::from_utf8_lossy(&py.stdout), String::from_utf8_lossy(&py.stderr));
+    assert!(
+        py.status.success(),
+        "{}\n{}",
+        String::from_utf8_lossy(&py.stdout),
+        String::from_utf8_lossy(&py.stderr)
+    );
     let pyv: serde_json::Value = serde_json::from_slice(&py.stdout).unwrap();
     assert!(pyv.to_string().contains("ddqn-"), "{pyv}");
 
@@ -323,7 +413,8 @@ fn a_replay_restart_and_a_killed_actor_lose_nothing_and_count_nothing_twice() {
     let rt = rt();
     let mut replay = Proc::start("replay", replay_cmd("127.0.0.1:0", &snap));
     let raddr = replay.wait_addr(Duration::from_secs(30));
-    let mut learner = Proc::start("learner", learner_cmd(&raddr, &dir.path().join("learner"), &cache, 400, 3.0));
+    let mut learner =
+        Proc::start("learner", learner_cmd(&raddr, &dir.path().join("learner"), &cache, 400, 3.0));
     let laddr = learner.wait_addr(Duration::from_secs(120));
     let mut a0 = Proc::start("actor-0", actor_cmd("a0", &raddr, &laddr, &cache));
     let mut victim = Proc::start("actor-1", actor_cmd("a1", &raddr, &laddr, &cache));
@@ -331,7 +422,12 @@ fn a_replay_restart_and_a_killed_actor_lose_nothing_and_count_nothing_twice() {
     // its episodes go to the other actor.
     let t0 = Instant::now();
     while replay_stats(&rt, &raddr).inserts < 400 {
-        assert!(t0.elapsed() < Duration::from_secs(120), "no inserts:\n{}\n{}", a0.text(), victim.text());
+        assert!(
+            t0.elapsed() < Duration::from_secs(120),
+            "no inserts:\n{}\n{}",
+            a0.text(),
+            victim.text()
+        );
         std::thread::sleep(Duration::from_millis(100));
     }
     victim.child.kill().unwrap();
@@ -343,8 +439,16 @@ fn a_replay_restart_and_a_killed_actor_lose_nothing_and_count_nothing_twice() {
     let mut replay2 = Proc::start("replay-2", replay_cmd(&raddr, &snap));
     assert_eq!(replay2.wait_addr(Duration::from_secs(30)), raddr);
     let after = replay_stats(&rt, &raddr);
-    assert!(after.inserts >= before.inserts, "the snapshot restored the table: {before:?} {after:?}");
-    let st = wait_done(&rt, &laddr, &mut [&mut replay2, &mut learner, &mut a0], Duration::from_secs(400));
+    assert!(
+        after.inserts >= before.inserts,
+        "the snapshot restored the table: {before:?} {after:?}"
+    );
+    let st = wait_done(
+        &rt,
+        &laddr,
+        &mut [&mut replay2, &mut learner, &mut a0],
+        Duration::from_secs(400),
+    );
     assert!(st.leases_expired >= 1, "the killed actor's lease expired: {st:?}");
     assert!(st.phases[0].episodes_done >= st.phases[0].episodes, "{st:?}");
     a0.term();
@@ -354,7 +458,8 @@ fn a_replay_restart_and_a_killed_actor_lose_nothing_and_count_nothing_twice() {
     let stats = replay_stats(&rt, &raddr);
     // Every sequence the replay acknowledged to a0 was stored once: a0's stream id appears
     // with a last sequence, and nothing it resent after the restart was stored twice.
-    let a0_rec = stats.actors.iter().find(|a| a.actor_id.starts_with("a0#")).expect("a0 in the table");
+    let a0_rec =
+        stats.actors.iter().find(|a| a.actor_id.starts_with("a0#")).expect("a0 in the table");
     assert!(a0_rec.last_sequence > 0);
     assert_eq!(a0_rec.transitions, r0["transitions_acked"].as_u64().unwrap(), "{stats:?} {r0}");
     learner.term();
@@ -367,11 +472,21 @@ fn a_replay_restart_and_a_killed_actor_lose_nothing_and_count_nothing_twice() {
 fn pmp_local_runs_every_role_as_a_process_and_stops_them_all_on_ctrl_c() {
     let dir = tempfile::tempdir().unwrap();
     let mut cmd = pmp();
-    cmd.args(["local", "--envs", "4", "--updates-per-phase", "1000000", "--progress-every", "1", "--min-replay", "300"])
-        .arg("--out")
-        .arg(dir.path())
-        .arg("--data")
-        .arg(excerpt());
+    cmd.args([
+        "local",
+        "--envs",
+        "4",
+        "--updates-per-phase",
+        "1000000",
+        "--progress-every",
+        "1",
+        "--min-replay",
+        "300",
+    ])
+    .arg("--out")
+    .arg(dir.path())
+    .arg("--data")
+    .arg(excerpt());
     let mut local = Proc::start("local", cmd);
     let t0 = Instant::now();
     loop {
@@ -380,7 +495,9 @@ fn pmp_local_runs_every_role_as_a_process_and_stops_them_all_on_ctrl_c() {
             .lines()
             .filter(|l| l.starts_with("[local]") && l.contains("env steps"))
             .any(|l| !l.contains("env steps 0 "));
-        let prefixed = ["[replay] ", "[learner] ", "[actor-0] ", "[actor-1] "].iter().all(|p| text.contains(p));
+        let prefixed = ["[replay] ", "[learner] ", "[actor-0] ", "[actor-1] "]
+            .iter()
+            .all(|p| text.contains(p));
         if stepping && prefixed {
             break;
         }
@@ -400,7 +517,10 @@ fn pmp_local_runs_every_role_as_a_process_and_stops_them_all_on_ctrl_c() {
     let text = local.text();
     assert!(!st.success() && text.contains("interrupted"), "{st}\n{text}");
     for pid in children {
-        assert!(!Path::new(&format!("/proc/{pid}")).exists(), "process {pid} outlived pmp local:\n{text}");
+        assert!(
+            !Path::new(&format!("/proc/{pid}")).exists(),
+            "process {pid} outlived pmp local:\n{text}"
+        );
     }
     assert!(text.contains("[replay]") && text.contains("replay server stopped"), "{text}");
 }

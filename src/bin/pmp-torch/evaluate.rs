@@ -56,7 +56,13 @@ pub struct EvaluateArgs {
 }
 
 /// One metric with its interval.
-fn with_ci(m: &Metrics, eps: &[pmp_common::metrics::EpisodeMetrics], stat: Stat, subset: Subset, args: &EvaluateArgs) -> serde_json::Value {
+fn with_ci(
+    m: &Metrics,
+    eps: &[pmp_common::metrics::EpisodeMetrics],
+    stat: Stat,
+    subset: Subset,
+    args: &EvaluateArgs,
+) -> serde_json::Value {
     let set = match subset {
         Subset::Consensus => m.consensus,
         Subset::Conflict => m.conflict,
@@ -89,7 +95,10 @@ pub fn run(args: &EvaluateArgs) -> anyhow::Result<()> {
         "test" => "@test".into(),
         other => bail!("--split {other}: expected all, train or test"),
     };
-    let name = DatasetName::parse(&format!("{}{split}", args.data.window.as_deref().unwrap_or("default")))?;
+    let name = DatasetName::parse(&format!(
+        "{}{split}",
+        args.data.window.as_deref().unwrap_or("default")
+    ))?;
     let source = DataSource::new(args.data.files(), args.predictor.clone(), args.cache.clone());
     let sc = source.scenario(&name)?;
     let all = name.episodes(&sc);
@@ -102,13 +111,22 @@ pub fn run(args: &EvaluateArgs) -> anyhow::Result<()> {
     if episodes.is_empty() {
         bail!("no episodes to evaluate in {} ({})", sc.ds.name, args.split);
     }
-    let pb = if args.json { ProgressBar::hidden() } else { ProgressBar::new(episodes.len() as u64) };
+    let pb =
+        if args.json { ProgressBar::hidden() } else { ProgressBar::new(episodes.len() as u64) };
     pb.set_style(
-        ProgressStyle::with_template("evaluate [{bar:30}] {pos}/{len} episodes ({per_sec}, ETA {eta})")
-            .unwrap_or_else(|_| ProgressStyle::default_bar()),
+        ProgressStyle::with_template(
+            "evaluate [{bar:30}] {pos}/{len} episodes ({per_sec}, ETA {eta})",
+        )
+        .unwrap_or_else(|_| ProgressStyle::default_bar()),
     );
     let t0 = std::time::Instant::now();
-    let acc = evaluate_policy_with_progress(&Arc::clone(&sc), &env, &episodes, || Boxed(policy.make()), &|| pb.inc(1))?;
+    let acc = evaluate_policy_with_progress(
+        &Arc::clone(&sc),
+        &env,
+        &episodes,
+        || Boxed(policy.make()),
+        &|| pb.inc(1),
+    )?;
     pb.finish_and_clear();
     let m = acc.finish();
     let eps = acc.episodes();
@@ -154,12 +172,19 @@ pub fn run(args: &EvaluateArgs) -> anyhow::Result<()> {
         episodes.len(),
         all.len(),
         env.mode,
-        args.predictor.as_ref().map_or_else(|| "constant velocity".to_string(), |p| p.display().to_string()),
+        args.predictor
+            .as_ref()
+            .map_or_else(|| "constant velocity".to_string(), |p| p.display().to_string()),
         t0.elapsed().as_secs_f64()
     );
     println!(
         "{:<10} {:>8}  {:>26}  {:>24}  {:>24}  {:>18}",
-        "", "steps", "avg accel m/s² [95% CI]", "uncomfortable % [CI]", "near collision % [CI]", "off road % [CI]"
+        "",
+        "steps",
+        "avg accel m/s² [95% CI]",
+        "uncomfortable % [CI]",
+        "near collision % [CI]",
+        "off road % [CI]"
     );
     for key in ["consensus", "conflict", "all"] {
         let v = &report["metrics"][key];

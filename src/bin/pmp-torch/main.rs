@@ -7,6 +7,7 @@
 mod evaluate;
 mod pipeline;
 mod policies;
+mod render;
 mod serve;
 mod train;
 
@@ -48,6 +49,8 @@ enum Command {
     Actor(serve::ActorArgs),
     /// Predictor → imitation → DDQN → evaluation on one window (what `make run` trains).
     Pipeline(pipeline::PipelineArgs),
+    /// Draw one vehicle's episode under a policy: a bird's-eye GIF, or one frame as a PNG.
+    Render(render::RenderArgs),
 }
 
 #[derive(Debug, Subcommand)]
@@ -72,6 +75,7 @@ fn main() -> ExitCode {
         Command::Actor(a) => serve::actor(a),
         Command::Eval(EvalCommand::Predictor(a)) => train::eval_predictor(&a),
         Command::Pipeline(a) => pipeline::run(&a),
+        Command::Render(a) => render::run(&a),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -92,9 +92,7 @@ pub enum Named {
 impl Named {
     /// Loads `name` (`rule|reactive|human|imitation|ddqn`); learned policies need `checkpoint`.
     pub fn load(name: &str, checkpoint: Option<&Path>) -> anyhow::Result<Named> {
-        let need = || {
-            checkpoint.with_context(|| format!("--policy {name} needs --checkpoint DIR"))
-        };
+        let need = || checkpoint.with_context(|| format!("--policy {name} needs --checkpoint DIR"));
         Ok(match name {
             "rule" => Named::Rule,
             "reactive" => Named::Reactive,
@@ -109,10 +107,13 @@ impl Named {
             "ddqn" => {
                 let dir = need()?;
                 Named::Ddqn(Arc::new(Mutex::new(
-                    Ddqn::load(dir).with_context(|| format!("loading DDQN checkpoint {}", dir.display()))?,
+                    Ddqn::load(dir)
+                        .with_context(|| format!("loading DDQN checkpoint {}", dir.display()))?,
                 )))
             }
-            other => bail!("unknown policy `{other}` (expected rule, reactive, human, imitation or ddqn)"),
+            other => bail!(
+                "unknown policy `{other}` (expected rule, reactive, human, imitation or ddqn)"
+            ),
         })
     }
 
@@ -130,7 +131,9 @@ impl Named {
             Named::Rule => Box::new(RuleBased),
             Named::Reactive => Box::new(Reactive::default()),
             Named::Human => Box::new(HumanDecisions),
-            Named::Imitation(m, _) => Box::new(SharedImitation { net: Arc::clone(m), grid: ContextGrid::new() }),
+            Named::Imitation(m, _) => {
+                Box::new(SharedImitation { net: Arc::clone(m), grid: ContextGrid::new() })
+            }
             Named::Ddqn(m) => Box::new(DdqnPolicy { net: Arc::clone(m), grid: ContextGrid::new() }),
         }
     }

@@ -105,7 +105,8 @@ fn curriculum(args: &LearnerArgs) -> anyhow::Result<CurriculumConfig> {
         "default" => CurriculumConfig::default(),
         "paper" => CurriculumConfig::paper(20_000),
         file => {
-            let text = std::fs::read_to_string(file).with_context(|| format!("reading curriculum {file}"))?;
+            let text = std::fs::read_to_string(file)
+                .with_context(|| format!("reading curriculum {file}"))?;
             serde_json::from_str(&text).with_context(|| format!("curriculum {file}"))?
         }
     };

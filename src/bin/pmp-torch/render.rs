@@ -1,0 +1,245 @@
+//! `pmp render`: one vehicle's episode played by a policy, drawn as a bird's-eye animation
+//! (GIF) or a single frame (PNG) with `pmp-viz`.
+//!
+//! ```sh
+//! # docs/images/render-rule.gif: every 2nd step of vehicle 1612's rule-based episode
+//! pmp render --vehicle 1612 --policy rule --every 2 --max-frames 100 --out render-rule.gif
+//! # one frame (default: the episode's middle step) of a DDQN episode with MNN predictions
+//! pmp render --vehicle 1612 --policy ddqn --checkpoint runs/default/ddqn \
+//!     --predictor runs/default/predictor --out ddqn.png
+//! ```
+
+use std::path::PathBuf;
+use std::sync::Arc;
+
+use anyhow::{Context, bail};
+use clap::{Args, ValueEnum};
+use pmp_common::action::{Action, ActionConfig};
+use pmp_common::env::{Env, EnvConfig, Scenario};
+use pmp_common::grid::{ContextGrid, GridMode};
+use pmp_common::labels::LabelConfig;
+use pmp_common::policy::{Policy, Reactive, RuleBased};
+use pmp_common::predict::{ConstantVelocity, PredictionCache};
+use pmp_learner::ddqn::Ddqn;
+use pmp_learner::imitation::ImitationModel;
+use pmp_viz::{RecordOptions, RenderOptions};
+
+use crate::train::{self, DataArgs};
+
+/// Which policy drives the ego.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum PolicyKind {
+    /// The paper's rule-based policy (plays the rule-based labels: an oracle).
+    Rule,
+    /// The reactive planner (present frame only).
+    Reactive,
+    /// The logged driver's human decisions.
+    Human,
+    /// An imitation network checkpoint (`--checkpoint`).
+    Imitation,
+    /// A DDQN checkpoint (`--checkpoint`), greedy.
+    Ddqn,
+}
+
+impl PolicyKind {
+    fn name(self) -> &'static str {
+        match self {
+            PolicyKind::Rule => "rule",
+            PolicyKind::Reactive => "reactive",
+            PolicyKind::Human => "human",
+            PolicyKind::Imitation => "imitation",
+            PolicyKind::Ddqn => "ddqn",
+        }
+    }
+
+    fn label(self) -> &'static str {
+        match self {
+            PolicyKind::Rule => "rule-based policy",
+            PolicyKind::Reactive => "reactive planner",
+            PolicyKind::Human => "human decisions",
+            PolicyKind::Imitation => "imitation network",
+            PolicyKind::Ddqn => "DDQN (greedy)",
+        }
+    }
+}
+
+/// Arguments of `pmp render`.
+#[derive(Debug, Args)]
+pub struct RenderArgs {
+    #[command(flatten)]
+    pub data: DataArgs,
+    /// NGSIM Vehicle_ID whose episode is played.
+    #[arg(long)]
+    pub vehicle: u32,
+    /// Policy driving the ego.
+    #[arg(long, value_enum, default_value = "rule")]
+    pub policy: PolicyKind,
+    /// Checkpoint directory of the imitation or DDQN policy.
+    #[arg(long)]
+    pub checkpoint: Option<PathBuf>,
+    /// MNN predictor checkpoint for the future channels; constant velocity when absent.
+    #[arg(long, env = "PMP_PREDICTOR")]
+    pub predictor: Option<PathBuf>,
+    /// Grid mode: p, pp or pmp. Default: the imitation checkpoint's mode, else pmp.
+    #[arg(long)]
+    pub grid: Option<String>,
+    /// Output file: `.gif` for the episode, `.png` for one frame.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Frames per second of the GIF.
+    #[arg(long, default_value_t = 10.0)]
+    pub fps: f64,
+    /// Keep every K-th step in the GIF.
+    #[arg(long, default_value_t = 1)]
+    pub every: usize,
+    /// Stop the GIF after N frames.
+    #[arg(long)]
+    pub max_frames: Option<usize>,
+    /// Step (0-based) drawn into a PNG; default the episode's middle step.
+    #[arg(long)]
+    pub frame: Option<usize>,
+    /// Metres of road shown ahead of and behind the ego.
+    #[arg(long, default_value_t = 60.0)]
+    pub view: f64,
+    /// Image width, pixels.
+    #[arg(long, default_value_t = 1000)]
+    pub width: u32,
+    /// Directory of the prediction cache (MNN predictions). Default: `cache` next to `--out`;
+    /// constant-velocity predictions are computed in memory unless this is given.
+    #[arg(long, env = "PMP_CACHE")]
+    pub cache: Option<PathBuf>,
+}
+
+/// Runs `pmp render`.
+pub fn run(args: &RenderArgs) -> anyhow::Result<()> {
+    let ext = args.out.extension().and_then(|e| e.to_str()).map(str::to_ascii_lowercase);
+    let gif = match ext.as_deref() {
+        Some("gif") => true,
+        Some("png") => false,
+        _ => bail!("--out {}: expected a .gif or .png file", args.out.display()),
+    };
+    let needs_checkpoint = matches!(args.policy, PolicyKind::Imitation | PolicyKind::Ddqn);
+    if needs_checkpoint && args.checkpoint.is_none() {
+        bail!("--policy {} needs --checkpoint DIR", args.policy.name());
+    }
+    if args.every == 0 {
+        bail!("--every must be at least 1");
+    }
+
+    // The policy's network first: an imitation checkpoint decides the default grid mode.
+    let imitation = match (args.policy, &args.checkpoint) {
+        (PolicyKind::Imitation, Some(dir)) => Some(
+            ImitationModel::load(dir)
+                .with_context(|| format!("loading imitation checkpoint {}", dir.display()))?,
+        ),
+        _ => None,
+    };
+    let mut ddqn = match (args.policy, &args.checkpoint) {
+        (PolicyKind::Ddqn, Some(dir)) => Some(
+            Ddqn::load(dir)
+                .with_context(|| format!("loading DDQN checkpoint {}", dir.display()))?,
+        ),
+        _ => None,
+    };
+    let mode: GridMode = match (&args.grid, &imitation) {
+        (Some(g), _) => g.parse()?,
+        (None, Some(m)) => m.config().grid_mode,
+        (None, None) => GridMode::PMP,
+    };
+    let mut cfg = EnvConfig { mode, ..EnvConfig::default() };
+    if let Some(m) = &imitation {
+        cfg.grid = m.config().grid;
+    }
+
+    let ds = args.data.load()?;
+    let track = ds.track_index(args.vehicle).with_context(|| {
+        format!(
+            "vehicle {} is not in window {} ({} vehicles)",
+            args.vehicle,
+            ds.name,
+            ds.tracks.len()
+        )
+    })? as u32;
+    let sc = match (&args.predictor, &args.cache) {
+        (None, None) => {
+            let preds = PredictionCache::build(&ds, &ConstantVelocity::default())?;
+            Scenario::new(ds, preds, &LabelConfig::default(), &ActionConfig::default())?
+        }
+        (p, cache) => {
+            let dir = cache.clone().unwrap_or_else(|| {
+                args.out.parent().unwrap_or(std::path::Path::new(".")).join("cache")
+            });
+            train::scenario(ds, p.as_deref(), &dir)?
+        }
+    };
+    let sc = Arc::new(sc);
+    let mut env = Env::new(Arc::clone(&sc), cfg.clone());
+    let total = pmp_viz::episode::episode_steps(&env, track)
+        .with_context(|| format!("vehicle {} has too few frames for an episode", args.vehicle))?;
+
+    let title = format!("vehicle {} · {} · {}", args.vehicle, args.policy.label(), sc.ds.name);
+    let opts = if gif {
+        RecordOptions { every: args.every, max_frames: args.max_frames, only_step: None, title }
+    } else {
+        let k = args.frame.unwrap_or(total / 2);
+        if k >= total {
+            bail!("--frame {k}: the episode has {total} steps (0 to {})", total - 1);
+        }
+        RecordOptions { every: 1, max_frames: None, only_step: Some(k), title }
+    };
+
+    if let Some(m) = &imitation
+        && m.config().grid_mode != cfg.mode
+    {
+        bail!(
+            "--grid {}: the imitation checkpoint was trained on {} grids",
+            cfg.mode,
+            m.config().grid_mode
+        );
+    }
+    let mut reactive = Reactive::default();
+    let mut rule = RuleBased;
+    let kind = args.policy;
+    let rec =
+        pmp_viz::record_episode(
+            &mut env,
+            track,
+            &opts,
+            |env: &Env, grid: &ContextGrid| match kind {
+                PolicyKind::Rule => rule.act(env),
+                PolicyKind::Reactive => reactive.act(env),
+                PolicyKind::Human => {
+                    env.row().map(|r| env.scenario().labels.human[r]).unwrap_or(Action::CRUISE)
+                }
+                PolicyKind::Imitation => imitation.as_ref().map_or(Action::CRUISE, |m| m.act(grid)),
+                PolicyKind::Ddqn => ddqn
+                    .as_mut()
+                    .and_then(|net| net.act_greedy_grids(std::iter::once(grid)).first().copied())
+                    .unwrap_or(Action::CRUISE),
+            },
+        )?;
+
+    let ropts =
+        RenderOptions { width: args.width, half_window_m: args.view, ..RenderOptions::default() };
+    if gif {
+        pmp_viz::render_gif_with(&rec.frames, &ropts, &args.out, args.fps)?;
+    } else {
+        let f = rec.frames.first().context("no frame recorded")?;
+        pmp_viz::render_png_with(f, &ropts, &args.out)?;
+    }
+    let size = std::fs::metadata(&args.out).map(|m| m.len()).unwrap_or(0);
+    println!(
+        "wrote {} ({} frame{}, {:.0} KiB): vehicle {} in {}, {} of {} steps played, {} near-collision and {} off-road steps",
+        args.out.display(),
+        rec.frames.len(),
+        if rec.frames.len() == 1 { "" } else { "s" },
+        size as f64 / 1024.0,
+        args.vehicle,
+        sc.ds.name,
+        rec.steps,
+        total,
+        rec.near_collisions,
+        rec.off_road
+    );
+    Ok(())
+}
