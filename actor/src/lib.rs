@@ -211,9 +211,14 @@ struct Inbox {
     head: Option<Weights>,
 }
 
+/// Longest a stopping actor takes before its watchdog ends the process.
+pub const SHUTDOWN_LIMIT: Duration = Duration::from_secs(15);
+
 struct Shared {
     cfg: ActorConfig,
     stop: AtomicBool,
+    /// Shutdown progress, for the watchdog's message.
+    stage: std::sync::atomic::AtomicU8,
     inbox: Mutex<Inbox>,
     announced: AtomicU64,
     metrics: Metrics,
@@ -877,6 +882,7 @@ pub async fn spawn(
     let sh = Arc::new(Shared {
         cfg: cfg.clone(),
         stop: AtomicBool::new(false),
+        stage: std::sync::atomic::AtomicU8::new(0),
         inbox: Mutex::new(Inbox::default()),
         announced: AtomicU64::new(0),
         metrics,
@@ -900,6 +906,19 @@ pub async fn spawn(
                     watch.await;
                 }
                 sh.stop.store(true, Ordering::Release);
+                // A watchdog for the process (`on_signal`: the `pmp actor` command): whatever
+                // a peer does, a stopping actor is gone within SHUTDOWN_LIMIT (what was not
+                // acknowledged by then is reported and dropped).
+                let stage = Arc::clone(&sh);
+                on_signal.then(|| std::thread::spawn(move || {
+                    std::thread::sleep(SHUTDOWN_LIMIT);
+                    tracing::warn!(
+                        stage = stage.stage.load(Ordering::Acquire),
+                        limit_s = SHUTDOWN_LIMIT.as_secs(),
+                        "shutdown did not finish in time (stage 0: environments, 1: insert stream, 2: weights stream, 3: done); exiting"
+                    );
+                    std::process::exit(0);
+                }));
             });
         }
         let reg = RegisterRequest { actor_id: cfg.id.clone(), envs: cfg.envs as u32 };
@@ -942,9 +961,14 @@ pub async fn spawn(
         .await
         .map_err(|e| ActorError::Config(format!("environment thread failed: {e}")))?;
         // The sender drains what is left (its input is closed now), then the weights task ends.
+        sh.stage.store(1, Ordering::Release);
+        tracing::debug!("environments stopped; draining the insert stream");
         let (acked, reconnects) = sender.await.unwrap_or((0, 0));
         sh.stop.store(true, Ordering::Release);
+        sh.stage.store(2, Ordering::Release);
+        tracing::debug!("insert stream closed; ending the weights stream");
         let _ = weights.await;
+        sh.stage.store(3, Ordering::Release);
         let mut report = report?;
         report.transitions_acked = acked;
         report.insert_reconnects = reconnects;
