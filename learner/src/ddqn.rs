@@ -833,34 +833,7 @@ impl Ddqn {
     /// and the double-Q target, gradient norm clip, Adam; the target head is synchronised every
     /// [`DdqnConfig::target_update_period`] updates.
     pub fn update(&mut self, batch: &Batch) -> Result<UpdateStats> {
-        self.check_batch(batch)?;
-        let (s, a, r, s2, done) = batch.tensors();
-        let y = self.targets_of(&r, &s2, &done);
-        let q = self.online.forward(&s).gather(1, &a.unsqueeze(1), false).squeeze_dim(1);
-        let loss = q.f_huber_loss(&y, Reduction::Mean, self.cfg.huber_delta)?;
-        self.opt.zero_grad();
-        loss.backward();
-        if let Some(c) = self.cfg.grad_clip {
-            self.opt.clip_grad_norm(c);
-        }
-        self.opt.step();
-        self.updates += 1;
-        let target_synced = self.updates % self.cfg.target_update_period == 0;
-        if target_synced {
-            self.sync_target();
-        }
-        let loss = loss.double_value(&[]);
-        if !loss.is_finite() {
-            return Err(Error::invalid(
-                "ddqn update",
-                format!("loss became {loss} at update {}", self.updates),
-            ));
-        }
-        Ok(UpdateStats {
-            loss,
-            mean_q: q.detach().mean(Kind::Float).double_value(&[]),
-            target_synced,
-        })
+        self.update_weighted(batch, None).map(|(stats, _)| stats)
     }
 
     /// [`update`](Self::update) with importance-sampling weights (prioritized replay): the
