@@ -350,6 +350,8 @@ for name in $(podman ps -a --filter "label=io.podman.compose.project=$PROJECT" -
     echo "  $name exited with $code"
     # 137: SIGKILL after the grace period, i.e. SIGTERM did not stop it.
     if [[ $code == 137 ]]; then bad=1; fi
+    # How the shutdown went (an actor's watchdog names the stage it waited in).
+    podman logs --tail 400 "$name" 2>&1 | grep -E 'SIGTERM|shutdown did not finish|actor finished|stopped' | sed 's/^/      /' | cut -c1-220 || true
 done
 ((bad == 0)) || fail "a service did not stop on SIGTERM within its grace period"
 # What the volumes keep across a restart: the replay's snapshot and the learner's checkpoints.

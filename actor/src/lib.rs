@@ -305,12 +305,14 @@ async fn weights_task(sh: Arc<Shared>, mut client: LearnerClient<Channel>, actor
         };
         let mut buf: Vec<u8> = Vec::new();
         loop {
+            // Checked on every message too: while the learner publishes faster than the
+            // tick below, the tick never fires.
+            if sh.stop.load(Ordering::Acquire) {
+                return;
+            }
             let msg = tokio::select! {
                 m = stream.message() => m,
-                _ = tokio::time::sleep(Duration::from_millis(500)) => {
-                    if sh.stop.load(Ordering::Acquire) { return; }
-                    continue;
-                }
+                _ = tokio::time::sleep(Duration::from_millis(500)) => continue,
             };
             match msg {
                 Ok(Some(c)) => {

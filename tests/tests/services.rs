@@ -513,7 +513,17 @@ fn pmp_local_runs_every_role_as_a_process_and_stops_them_all_on_ctrl_c() {
     .collect();
     assert_eq!(children.len(), 4, "replay, learner and two actors: {children:?}");
     let _ = Command::new("kill").arg("-INT").arg(local.child.id().to_string()).status();
+    let stopping = Instant::now();
     let st = local.wait_exit(Duration::from_secs(60));
+    // Actors stop first while the learner still publishes weights; none may need its
+    // shutdown watchdog (15 s).
+    assert!(
+        stopping.elapsed() < Duration::from_secs(12),
+        "stopping took {:?}:\n{}",
+        stopping.elapsed(),
+        local.text()
+    );
+    assert!(!local.text().contains("shutdown did not finish"), "{}", local.text());
     let text = local.text();
     assert!(!st.success() && text.contains("interrupted"), "{st}\n{text}");
     for pid in children {
