@@ -24,6 +24,7 @@ pub mod labels;
 pub mod mem;
 pub mod metrics;
 pub mod ngsim;
+pub mod paper;
 pub mod policy;
 pub mod predict;
 pub mod reward;

@@ -406,11 +406,13 @@ fn update_loop(
 ) -> Result<()> {
     tch::set_num_threads(sh.cfg.threads.max(1));
     let mut evals: Vec<std::thread::JoinHandle<()>> = Vec::new();
+    let mut log = TrainingLog::open(&sh.cfg.out.join(TRAINING_LOG));
     let result = (|| -> Result<()> {
         loop {
             if sh.stop.load(Ordering::Acquire) {
                 return Ok(());
             }
+            log.maybe_write(&sh);
             let updates = ddqn.version();
             let phase_end = {
                 let mut c = lock(&sh.coord);
@@ -496,11 +498,88 @@ fn update_loop(
             }
         }
     })();
+    log.write(&sh);
     for e in evals {
         let _ = e.join();
     }
     sh.done.store(true, Ordering::Release);
     result
+}
+
+/// File name of the training log under the learner's output directory.
+pub const TRAINING_LOG: &str = "training.jsonl";
+
+/// Seconds between two lines of the training log.
+const TRAINING_LOG_EVERY: Duration = Duration::from_secs(1);
+
+/// The training curves: one JSON object per line, every [`TRAINING_LOG_EVERY`], with the
+/// seconds since the learner started (`t_s`), `phase`, `updates`, `env_steps`,
+/// `transitions`, `episodes`, the moving averages `loss`, `mean_q` and `mean_return`,
+/// `updates_per_s`, the mean `policy_lag` (updates) since the previous line, and `epsilon`:
+/// the actors' mean ε from the schedule at their mean step count. Appended across restarts.
+struct TrainingLog {
+    file: Option<std::io::BufWriter<std::fs::File>>,
+    t0: Instant,
+    last: Option<Instant>,
+    lag: (f64, u64),
+}
+
+impl TrainingLog {
+    fn open(path: &Path) -> TrainingLog {
+        let file = std::fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(path)
+            .map_err(|e| {
+                tracing::warn!(path = %path.display(), error = %e, "no training log: cannot open it");
+            })
+            .ok()
+            .map(std::io::BufWriter::new);
+        TrainingLog { file, t0: Instant::now(), last: None, lag: (0.0, 0) }
+    }
+
+    fn maybe_write(&mut self, sh: &Shared) {
+        if self.last.is_none_or(|t| t.elapsed() >= TRAINING_LOG_EVERY) {
+            self.write(sh);
+        }
+    }
+
+    fn write(&mut self, sh: &Shared) {
+        use std::io::Write;
+        self.last = Some(Instant::now());
+        let Some(f) = self.file.as_mut() else { return };
+        let env_steps = sh.metrics.env_steps.get();
+        let actors = sh.settings.expected_actors.max(1);
+        let per_actor = env_steps / actors as u64;
+        let epsilon =
+            (0..actors).map(|i| sh.settings.epsilon.epsilon(i, actors, per_actor)).sum::<f64>()
+                / actors as f64;
+        let phase = lock(&sh.coord).phase();
+        let line = {
+            let p = lock(&sh.progress);
+            let (sum, n) = (p.lag_sum - self.lag.0, p.lag_n - self.lag.1);
+            self.lag = (p.lag_sum, p.lag_n);
+            serde_json::json!({
+                "t_s": self.t0.elapsed().as_secs_f64(),
+                "phase": phase,
+                "updates": sh.updates.load(Ordering::Relaxed),
+                "env_steps": env_steps,
+                "transitions": sh.metrics.transitions.get(),
+                "episodes": sh.metrics.episodes.get(),
+                "loss": p.loss_ema,
+                "mean_q": p.q_ema,
+                "mean_return": p.return_ema,
+                "updates_per_s": p.rate,
+                "policy_lag": if n > 0 { sum / n as f64 } else { f64::NAN },
+                "epsilon": epsilon,
+            })
+        };
+        let ok = writeln!(f, "{line}").and_then(|()| f.flush());
+        if let Err(e) = ok {
+            tracing::warn!(error = %e, "training log write failed; no further lines");
+            self.file = None;
+        }
+    }
 }
 
 /// The gRPC service.

@@ -49,6 +49,14 @@ enum Command {
         #[arg(trailing_var_arg = true, allow_hyphen_values = true)]
         args: Vec<std::ffi::OsString>,
     },
+    /// The paper's whole study from raw NGSIM files or the embedded synthetic default:
+    /// tables, ablation, plots and a Markdown/HTML report (see `pmp reproduce --help`).
+    #[command(disable_help_flag = true)]
+    Reproduce {
+        /// Arguments passed on to the study.
+        #[arg(trailing_var_arg = true, allow_hyphen_values = true)]
+        args: Vec<std::ffi::OsString>,
+    },
     /// Draw one vehicle's episode under a policy: a bird's-eye GIF, or one frame as a PNG
     /// (see `pmp render --help`).
     #[command(disable_help_flag = true)]
@@ -109,6 +117,7 @@ pub fn main() -> ExitCode {
         | Command::Actor { .. }
         | Command::Evaluate { .. }
         | Command::Pipeline { .. }
+        | Command::Reproduce { .. }
         | Command::Render { .. } => torch_command(),
         Command::Local(args) => local::run(args),
         Command::Health(args) => client::health(args),

@@ -8,6 +8,8 @@ mod evaluate;
 mod pipeline;
 mod policies;
 mod render;
+mod report;
+mod reproduce;
 mod serve;
 mod train;
 
@@ -49,6 +51,9 @@ enum Command {
     Actor(serve::ActorArgs),
     /// Predictor → imitation → DDQN → evaluation on one window (what `make run` trains).
     Pipeline(pipeline::PipelineArgs),
+    /// The paper's whole study: predictor, imitation P/PP/PMP, the DDQN curriculum over
+    /// several seeds, every baseline, and a report in the paper's layout.
+    Reproduce(reproduce::ReproduceArgs),
     /// Draw one vehicle's episode under a policy: a bird's-eye GIF, or one frame as a PNG.
     Render(render::RenderArgs),
 }
@@ -76,6 +81,7 @@ fn main() -> ExitCode {
         Command::Eval(EvalCommand::Predictor(a)) => train::eval_predictor(&a),
         Command::Pipeline(a) => pipeline::run(&a),
         Command::Render(a) => render::run(&a),
+        Command::Reproduce(a) => reproduce::run(&a),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,
