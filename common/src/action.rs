@@ -136,6 +136,23 @@ impl std::fmt::Display for Action {
     }
 }
 
+/// How a lateral action turns into the Δφ of a step.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Steering {
+    /// Δφ is the action's fixed `dphi`, added to the yaw every step. The yaw persists:
+    /// "same lane" holds whatever heading the ego has, so played open loop (labels, logged
+    /// decisions) a small heading error drifts the ego off the road.
+    YawRate,
+    /// The action asks for a lateral speed (`lateral_speed`, m/s, relative to the road);
+    /// the yaw steers toward the heading giving that speed at the current speed, turning at
+    /// most `max_yaw_rate` per step. "Same lane" steers back to the road's direction (the
+    /// paper's "follow same lane"), soft and hard left/right move across lanes at the label
+    /// rules' soft and hard lateral speeds. The default.
+    #[default]
+    LateralSpeed,
+}
+
 /// The (Δv, Δφ) each action applies per 0.1 s step.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -144,21 +161,72 @@ pub struct ActionConfig {
     /// `[+0.1, 0, −0.1, −0.3]`: +1, 0, −1 and −3 m/s² over one 0.1 s step.
     pub dv: [f64; 4],
     /// Yaw change per step in radians for hard left, soft left, same lane, soft right, hard
-    /// right. Default `[−0.03, −0.01, 0, 0.01, 0.03]`: holding soft steer for about 2 s and
-    /// counter-steering as long moves a car at 10 m/s one 3.66 m lane over.
+    /// right under [`Steering::YawRate`]. Default `[−0.03, −0.01, 0, 0.01, 0.03]`: holding
+    /// soft steer for about 2 s and counter-steering as long moves a car at 10 m/s one
+    /// 3.66 m lane over.
     pub dphi: [f64; 5],
+    /// Lateral speed in m/s (negative: left) that each lateral action asks for under
+    /// [`Steering::LateralSpeed`]. Default `[−1.8, −0.7, 0, 0.7, 1.8]`: soft is a typical
+    /// NGSIM lane change (one lane in about 5 s), hard lies beyond the labels' 1.4 m/s
+    /// hard threshold.
+    pub lateral_speed: [f64; 5],
+    /// Largest yaw change per step under [`Steering::LateralSpeed`], radians. Default 0.03
+    /// (the hard `dphi`).
+    pub max_yaw_rate: f64,
+    /// Largest yaw the lateral-speed controller aims for, radians. Default 0.35 (20°).
+    pub max_yaw: f64,
+    /// The steering model. Default [`Steering::LateralSpeed`].
+    pub steering: Steering,
 }
 
 impl Default for ActionConfig {
     fn default() -> Self {
-        ActionConfig { dv: [0.1, 0.0, -0.1, -0.3], dphi: [-0.03, -0.01, 0.0, 0.01, 0.03] }
+        ActionConfig {
+            dv: [0.1, 0.0, -0.1, -0.3],
+            dphi: [-0.03, -0.01, 0.0, 0.01, 0.03],
+            lateral_speed: [-1.8, -0.7, 0.0, 0.7, 1.8],
+            max_yaw_rate: 0.03,
+            max_yaw: 0.35,
+            steering: Steering::LateralSpeed,
+        }
     }
 }
 
 impl ActionConfig {
-    /// (Δv m/s, Δφ rad) of an action for one step.
+    /// (Δv m/s, nominal Δφ rad) of an action for one step: the `dphi` table, which is the
+    /// step's Δφ under [`Steering::YawRate`]; [`ActionConfig::steer`] gives the Δφ in effect.
     pub fn control(&self, a: Action) -> (f64, f64) {
         (self.dv[a.longitudinal as usize], self.dphi[a.lateral as usize])
+    }
+
+    /// (Δv m/s, Δφ rad) of action `a` for one step from speed `v` (m/s) and yaw `yaw`
+    /// (rad, from the road's direction), under the configured [`Steering`].
+    pub fn steer(&self, a: Action, v: f64, yaw: f64) -> (f64, f64) {
+        let dv = self.dv[a.longitudinal as usize];
+        let dphi = match self.steering {
+            Steering::YawRate => self.dphi[a.lateral as usize],
+            Steering::LateralSpeed => {
+                let want = self.lateral_speed[a.lateral as usize];
+                let target = if v > 0.5 {
+                    (want / v).clamp(-1.0, 1.0).asin()
+                } else {
+                    want.signum() * self.max_yaw
+                };
+                let target = target.clamp(-self.max_yaw, self.max_yaw);
+                (target - yaw).clamp(-self.max_yaw_rate, self.max_yaw_rate)
+            }
+        };
+        (dv, dphi)
+    }
+
+    /// The lateral action a logged step belongs to, from its yaw change `dphi` (rad per step)
+    /// and its lateral speed `lateral_speed` (m/s): nearest by `dphi` under
+    /// [`Steering::YawRate`], nearest by lateral speed under [`Steering::LateralSpeed`].
+    pub fn nearest_lateral_of(&self, dphi: f64, lateral_speed: f64) -> Lateral {
+        match self.steering {
+            Steering::YawRate => self.nearest_lateral(dphi),
+            Steering::LateralSpeed => Lateral::ALL[nearest(&self.lateral_speed, lateral_speed)],
+        }
     }
 
     /// The lateral action whose Δφ is nearest to `dphi`.

@@ -293,7 +293,7 @@ impl Env {
         let row = (t.offset + s.k) as usize;
 
         let (v, yaw) = self.speed_yaw(&s);
-        let (dv, dphi) = self.cfg.actions.control(action);
+        let (dv, dphi) = self.cfg.actions.steer(action, v, yaw);
         let v_up = (v + dv).clamp(0.0, self.cfg.max_speed);
         let yaw_up = yaw + dphi;
         let next = (s.pos.0 + v_up * yaw_up.sin() * DT, s.pos.1 + v_up * yaw_up.cos() * DT);
@@ -524,7 +524,9 @@ mod tests {
     #[test]
     fn the_unicycle_follows_the_update_equation() {
         let sc = scenario();
-        let mut env = Env::new(Arc::clone(&sc), EnvConfig::default());
+        let mut cfg = EnvConfig::default();
+        cfg.actions.steering = crate::action::Steering::YawRate;
+        let mut env = Env::new(Arc::clone(&sc), cfg);
         let mut obs = ContextGrid::new();
         env.reset(0, &mut obs).unwrap();
         let (x0, y0) = env.ego_position().unwrap();

@@ -185,8 +185,9 @@ pub(crate) fn smoothed_kinematics(x: &[f32], y: &[f32], half: usize) -> (Vec<f64
     (speed, heading)
 }
 
-/// Human decisions for every row of `ds`: the logged (Δv, Δφ) from `t` to `t + 1`, smoothed,
-/// mapped to the nearest action.
+/// Human decisions for every row of `ds`: the logged (Δv, Δφ) from `t` to `t + 1` and the
+/// lateral speed at `t`, smoothed, mapped to the nearest action (the lateral part by Δφ or by
+/// lateral speed, as the action set's [`crate::action::Steering`] reads lateral actions).
 pub fn human_decisions(ds: &Dataset, cfg: &LabelConfig, actions: &ActionConfig) -> Vec<Action> {
     let mut out = vec![Action::CRUISE; ds.rows()];
     for t in &ds.tracks {
@@ -204,8 +205,11 @@ pub fn human_decisions(ds: &Dataset, cfg: &LabelConfig, actions: &ActionConfig) 
             } else {
                 wrap_angle(heading[j] - heading[k])
             };
-            out[a + i] =
-                Action::new(actions.nearest_lateral(dphi), actions.nearest_longitudinal(dv));
+            let lateral_speed = speed[i] * heading[i].sin();
+            out[a + i] = Action::new(
+                actions.nearest_lateral_of(dphi, lateral_speed),
+                actions.nearest_longitudinal(dv),
+            );
         }
     }
     out

@@ -201,11 +201,12 @@ impl Policy for Reactive {
         // error to the target lane centre.
         let centre = (f64::from(target) + 0.5) * LANE_WIDTH_M;
         let desired_yaw = (c.heading_gain * (centre - ego.0)).clamp(-c.max_heading, c.max_heading);
-        let dphi = &env.config().actions.dphi;
+        let actions = &env.config().actions;
         let mut lateral = Lateral::SameLane;
         let mut best = f64::INFINITY;
         for l in Lateral::ALL {
-            let err = (yaw + dphi[l as usize] - desired_yaw).abs();
+            let (_, dphi) = actions.steer(Action::new(l, longitudinal), v, yaw);
+            let err = (yaw + dphi - desired_yaw).abs();
             if err < best - 1e-12 {
                 best = err;
                 lateral = l;
