@@ -189,7 +189,8 @@ impl Env {
             let row = (t.offset + j) as usize;
             let ego = (f64::from(ds.x[row]), f64::from(ds.y[row]));
             masks[(j as usize) % PAST] =
-                grid::occupancy_mask(ds, t.first_frame + j, ego, Some(episode), &self.cfg.grid);
+                grid::occupancy_mask(ds, t.first_frame + j, ego, Some(episode), &self.cfg.grid)
+                    | grid::road_edge_mask(ego.0, self.road_width, &self.cfg.grid);
         }
         let row = (t.offset + k) as usize;
         let pos = (f64::from(ds.x[row]), f64::from(ds.y[row]));
@@ -326,7 +327,8 @@ impl Env {
         s.steps += 1;
         s.prev_action = Some(action);
         let done = (s.k + 1) as usize >= t.len as usize;
-        let mask = grid::occupancy_mask(ds, next_frame, next, Some(s.track), &self.cfg.grid);
+        let mask = grid::occupancy_mask(ds, next_frame, next, Some(s.track), &self.cfg.grid)
+            | grid::road_edge_mask(next.0, self.road_width, &self.cfg.grid);
         s.masks[s.k as usize % PAST] = mask;
         let step =
             Step { reward: terms, done, outcome, rule: labels.rule[row], human: labels.human[row] };
@@ -362,16 +364,19 @@ pub fn logged_observations(
         let r = (t.offset + k) as usize;
         (f64::from(ds.x[r]), f64::from(ds.y[r]))
     };
+    let road_width = f64::from(ds.location.road_lanes()) * LANE_WIDTH_M;
+    let mask_at = |k: u32| {
+        grid::occupancy_mask(ds, t.first_frame + k, pos(k), Some(track), geo)
+            | grid::road_edge_mask(pos(k).0, road_width, geo)
+    };
     let mut ring = [0u64; PAST];
     for k in 0..(PAST as u32 - 1) {
-        ring[k as usize % PAST] =
-            grid::occupancy_mask(ds, t.first_frame + k, pos(k), Some(track), geo);
+        ring[k as usize % PAST] = mask_at(k);
     }
     let mut grid = ContextGrid::new();
     let mut masks = [0u64; PAST];
     for k in (PAST as u32 - 1)..t.len {
-        ring[k as usize % PAST] =
-            grid::occupancy_mask(ds, t.first_frame + k, pos(k), Some(track), geo);
+        ring[k as usize % PAST] = mask_at(k);
         for (j, m) in masks.iter_mut().enumerate() {
             *m = ring[(k as usize + 1 + j) % PAST];
         }

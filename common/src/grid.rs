@@ -175,11 +175,17 @@ pub struct GridGeometry {
     pub row_length_m: f64,
     /// Width of one column (a lane), metres (default 12 ft = 3.6576 m).
     pub lane_width_m: f64,
+    /// Mark the road's edges: in the past and present channels, a column whose centre lies
+    /// off the road reads as occupied in every row ([`road_edge_mask`]), so a network sees
+    /// that there is no lane to change into. The paper's grids hold vehicles only; without
+    /// the edges nothing in the observation tells the leftmost lane from a middle one.
+    /// Default true.
+    pub road_edges: bool,
 }
 
 impl Default for GridGeometry {
     fn default() -> Self {
-        GridGeometry { row_length_m: 15.0 * M_PER_FT, lane_width_m: LANE_WIDTH_M }
+        GridGeometry { row_length_m: 15.0 * M_PER_FT, lane_width_m: LANE_WIDTH_M, road_edges: true }
     }
 }
 
@@ -364,6 +370,25 @@ pub fn occupancy_mask(
         let e = lookup.ext_index(f64::from(o.x) - ego.0, f64::from(o.y) - ego.1);
         if Some(o.track) != exclude_track {
             mask |= SPLAT[e].0;
+        }
+    }
+    mask
+}
+
+/// The cells (bits as in [`occupancy_mask`]) of every column whose centre, for an ego at
+/// lateral position `ego_x`, lies off a road `road_width_m` wide (`x ≤ 0` or `x ≥` the
+/// width); 0 when `geo.road_edges` is off. Past and present masks are OR-ed with it.
+pub fn road_edge_mask(ego_x: f64, road_width_m: f64, geo: &GridGeometry) -> u64 {
+    if !geo.road_edges {
+        return 0;
+    }
+    let mut mask = 0u64;
+    for col in 0..COLS {
+        let xc = ego_x + (col as f64 - 1.0) * geo.lane_width_m;
+        if xc <= 0.0 || xc >= road_width_m {
+            for row in 0..ROWS {
+                mask |= 1u64 << (row * COLS + col);
+            }
         }
     }
     mask
@@ -717,6 +742,33 @@ impl CompactGrid {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn road_edges_fill_the_columns_beyond_the_road() {
+        let geo = GridGeometry::default();
+        let w = geo.lane_width_m;
+        let road = 5.0 * w;
+        let col = |c: usize| (0..ROWS).fold(0u64, |m, r| m | 1u64 << (r * COLS + c));
+        // Middle of the leftmost lane: the left column's centre is off the road.
+        assert_eq!(road_edge_mask(0.5 * w, road, &geo), col(0));
+        // Middle lane: nothing.
+        assert_eq!(road_edge_mask(2.5 * w, road, &geo), 0);
+        // Rightmost lane: the right column.
+        assert_eq!(road_edge_mask(4.5 * w, road, &geo), col(2));
+        // Off the road to the left: the ego's column and the left one.
+        assert_eq!(road_edge_mask(-0.2, road, &geo), col(0) | col(1));
+        // Turned off: nothing, anywhere.
+        let off = GridGeometry { road_edges: false, ..geo };
+        assert_eq!(road_edge_mask(-0.2, road, &off), 0);
+        // The built grid carries them in the past channels only, at 1.0.
+        let mut masks = [0u64; PAST];
+        masks.fill(road_edge_mask(0.5 * w, road, &geo));
+        let mut g = ContextGrid::new();
+        build(&masks, None, GridMode::PMP, &geo, &mut g);
+        assert_eq!(g.values[29 * CELLS], 1.0);
+        assert_eq!(g.values[29 * CELLS + 1], 0.0);
+        assert!(g.values[30 * CELLS..].iter().all(|&v| v == 0.0));
+    }
     use crate::ngsim::{Location, ParseOptions, ParseReport, RawRow};
     use crate::predict::{ConstantVelocity, PredictionCache};
     use rand::{Rng, SeedableRng};
@@ -840,11 +892,13 @@ mod tests {
         assert_eq!(g.locate(-1.5 * W, 0.0), Some((6, -1)));
         assert_eq!(g.locate(2.6 * W, 0.0), None);
         // Other geometries.
-        let g2 = GridGeometry { row_length_m: 5.0, lane_width_m: 3.5 };
+        let g2 = GridGeometry { row_length_m: 5.0, lane_width_m: 3.5, road_edges: true };
         assert_eq!(g2.cell(-3.5, 31.0), Some((0, 0)));
         assert_eq!(g2.cell(0.0, 32.5), None);
         assert!(g2.validate().is_ok());
-        let err = GridGeometry { row_length_m: 0.0, lane_width_m: 3.5 }.validate().unwrap_err();
+        let err = GridGeometry { row_length_m: 0.0, lane_width_m: 3.5, road_edges: true }
+            .validate()
+            .unwrap_err();
         assert!(err.to_string().contains("row_length_m"), "{err}");
         assert!((g.reach_m() - 97.5 * FT).abs() < 1e-12);
         let json: GridGeometry = serde_json::from_str(r#"{"lane_width_m": 3.5}"#).unwrap();

@@ -70,3 +70,104 @@ fn a_trained_predictor_is_evaluated_and_loads_in_python() {
         "{err}"
     );
 }
+
+/// Settings of a small but complete study: every stage runs, on one minute of synthetic
+/// traffic per window.
+const TINY_STUDY: [&str; 20] = [
+    "--synth-minutes",
+    "1",
+    "--seeds",
+    "2",
+    "--predictor-epochs",
+    "1",
+    "--imitation-epochs",
+    "1",
+    "--imitation-samples",
+    "2000",
+    "--updates-per-phase",
+    "60",
+    "--max-episodes",
+    "12",
+    "--eval-episodes",
+    "6",
+    "--resamples",
+    "50",
+    "--actors",
+    "1",
+];
+
+#[test]
+fn reproduce_runs_the_whole_study_and_resumes() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("study");
+    let run = pmp().arg("reproduce").args(TINY_STUDY).arg("--out").arg(&out).output().unwrap();
+    let log = String::from_utf8_lossy(&run.stdout).into_owned();
+    assert!(run.status.success(), "{log}\n{}", String::from_utf8_lossy(&run.stderr));
+    assert!(log.contains("== 8/8 report"), "{log}");
+
+    let report: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.join("report.json")).unwrap()).unwrap();
+    assert_eq!(report["plan"]["provenance"], "synthetic");
+    assert_eq!(report["plan"]["train"].as_array().unwrap().len(), 4);
+    assert_eq!(report["data_tables"].as_array().unwrap().len(), 6);
+    // Two DDQN seeds, each through the four phases, each phase evaluated on both tests.
+    let runs = report["ddqn_runs"].as_array().unwrap();
+    assert_eq!(runs.len(), 2);
+    for r in runs {
+        let phases = r["summary"]["phases"].as_array().unwrap();
+        assert_eq!(phases.len(), 4, "{r}");
+        for p in phases {
+            assert_eq!(p["evaluation"].as_object().unwrap().len(), 2, "{p}");
+        }
+        assert!(!r["curve"].as_array().unwrap().is_empty(), "the learner logged no curve");
+    }
+    // 2 test windows + the real excerpt, × (rule, reactive, human, 3 grids × 2 seeds of
+    // imitation, 2 DDQN seeds).
+    let evals = report["evaluations"].as_array().unwrap();
+    assert_eq!(evals.len(), 3 * (3 + 6 + 2));
+    for e in evals {
+        let ci = &e["metrics"]["all"]["uncomfortable_pct"]["ci95"];
+        let v = e["metrics"]["all"]["uncomfortable_pct"]["value"].as_f64().unwrap();
+        assert!(ci[0].as_f64().unwrap() <= v + 1e-9 && v <= ci[1].as_f64().unwrap() + 1e-9, "{e}");
+    }
+
+    let md = std::fs::read_to_string(out.join("report.md")).unwrap();
+    for needle in [
+        "DATA: SYNTHETIC",
+        "Details of NGSIM traffic dataset",
+        "PMP-DRL performance during training sequence",
+        "Comparative results",
+        "Comparisons of the effectiveness of prediction",
+        "real NGSIM excerpt",
+        "figures/training-loss.png",
+    ] {
+        assert!(md.contains(needle), "report.md lacks `{needle}`");
+    }
+    // The paper's numbers sit beside ours: its US-101 07:50 same-lane share, its
+    // PMP-DRL I-80 consensus uncomfortable share.
+    assert!(md.contains("90.45%") && md.contains("37.481"), "paper numbers missing");
+    let html = std::fs::read_to_string(out.join("report.html")).unwrap();
+    assert!(html.contains("<table>") && html.contains("DATA: SYNTHETIC"));
+    for fig in ["training-loss", "metrics-uncomfortable-pct", "prediction-rmse"] {
+        for ext in ["png", "svg"] {
+            let p = out.join(format!("figures/{fig}.{ext}"));
+            assert!(std::fs::metadata(&p).map(|m| m.len() > 1000).unwrap_or(false), "{p:?}");
+        }
+    }
+
+    // A rerun reuses every finished stage.
+    let again = pmp().arg("reproduce").args(TINY_STUDY).arg("--out").arg(&out).output().unwrap();
+    let log = String::from_utf8_lossy(&again.stdout).into_owned();
+    assert!(again.status.success(), "{log}");
+    assert!(log.contains("resuming the study") && log.contains("reusing"), "{log}");
+    assert!(!log.contains("pmp local") && !log.contains("curriculum phase done"), "{log}");
+
+    // Other settings in the same directory are refused, not mixed in.
+    let mut changed = TINY_STUDY;
+    changed[15] = "7";
+    assert_eq!(changed[14], "--eval-episodes");
+    let other = pmp().arg("reproduce").args(changed).arg("--out").arg(&out).output().unwrap();
+    assert!(!other.status.success());
+    let err = String::from_utf8_lossy(&other.stderr);
+    assert!(err.contains("holds a study with other data or settings"), "{err}");
+}
