@@ -26,7 +26,9 @@ export CARGO_TERM_COLOR ?= never
 CARGO ?= cargo
 RUN_DIR ?= runs/default
 
-.PHONY: all build release run test test-fast bench bench-parse fmt clippy clean venv deploy-tools test-compose bench-replay bench-loop
+REPRODUCE_DIR ?= runs/reproduce
+
+.PHONY: all build release run reproduce test test-fast bench bench-parse fmt clippy clean venv deploy-tools test-compose bench-replay bench-loop
 
 all: build
 
@@ -72,6 +74,14 @@ run: release
 	./target/release/pmp demo --out $(RUN_DIR)
 	./target/release/pmp pipeline --out $(RUN_DIR)
 	./target/release/pmp local --out $(RUN_DIR)/local --predictor $(RUN_DIR)/predictor --imitation $(RUN_DIR)/imitation
+
+# The paper's whole study on the embedded synthetic default (about 15 minutes on 2 cores),
+# then its report, JSON and figures copied to docs/reproduce (the checked-in example).
+reproduce: release
+	./target/release/pmp reproduce --out $(REPRODUCE_DIR)
+	mkdir -p docs/reproduce/figures
+	cp $(REPRODUCE_DIR)/report.md $(REPRODUCE_DIR)/report.html $(REPRODUCE_DIR)/report.json docs/reproduce/
+	cp $(REPRODUCE_DIR)/figures/*.png $(REPRODUCE_DIR)/figures/*.svg docs/reproduce/figures/
 
 # The whole test suite.
 test: $(VENV_STAMP) $(GRPC_STAMP) deploy-tools

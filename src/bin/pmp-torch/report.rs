@@ -296,7 +296,7 @@ pub fn write(report: &Value, out: &Path) -> anyhow::Result<Vec<PathBuf>> {
 
     // 1. Labels.
     doc.h(2, "1. Decision distribution (Table \"Details of NGSIM traffic dataset\")");
-    doc.p("Rule-based decisions of every (vehicle, frame), in percent of samples.");
+    doc.p("Rule-based decisions of every (vehicle, frame), in percent of samples: the training windows, then the test windows.");
     let mut tables: Vec<&Value> =
         report["data_tables"].as_array().map(|a| a.iter().collect()).unwrap_or_default();
     if let Some(x) = report["excerpt_tables"].as_object().map(|_| &report["excerpt_tables"]) {
@@ -309,72 +309,95 @@ pub fn write(report: &Value, out: &Path) -> anyhow::Result<Vec<PathBuf>> {
         let w = t["window"].as_str().unwrap_or("");
         if is_excerpt(t) { format!("{w} (real NGSIM excerpt)") } else { window_label(report, w) }
     };
-    {
-        let mut head = vec!["Decision".to_string()];
-        for t in &tables {
-            head.push(col_name(t));
-            head.push("paper".into());
-        }
-        let names = pmp_common::labels::Distribution::default().rows().map(|r| r.0);
-        let mut rows = Vec::new();
-        for (i, name) in names.iter().enumerate() {
-            let mut r = vec![name.to_string()];
-            for t in &tables {
-                let d: pmp_common::labels::Distribution =
-                    serde_json::from_value(t["rule"].clone()).unwrap_or_default();
-                r.push(pct(d.rows()[i].1));
+    let in_train = |t: &Value| {
+        plan["train"]
+            .as_array()
+            .into_iter()
+            .flatten()
+            .any(|d| d.as_str().and_then(|d| d.split('@').next()) == t["window"].as_str())
+            && !is_excerpt(t)
+    };
+    let groups: Vec<Vec<&Value>> = vec![
+        tables.iter().copied().filter(|t| in_train(t)).collect(),
+        tables.iter().copied().filter(|t| !in_train(t)).collect(),
+    ];
+    let groups: Vec<Vec<&Value>> = groups.into_iter().filter(|g| !g.is_empty()).collect();
+    for tables in &groups {
+        {
+            let mut head = vec!["Decision".to_string()];
+            for t in tables.iter() {
+                head.push(col_name(t));
+                head.push("paper".into());
+            }
+            let names = pmp_common::labels::Distribution::default().rows().map(|r| r.0);
+            let mut rows = Vec::new();
+            for (i, name) in names.iter().enumerate() {
+                let mut r = vec![name.to_string()];
+                for t in tables.iter() {
+                    let d: pmp_common::labels::Distribution =
+                        serde_json::from_value(t["rule"].clone()).unwrap_or_default();
+                    r.push(pct(d.rows()[i].1));
+                    let w = t["window"].as_str().unwrap_or("");
+                    r.push(
+                        paper::lookup(&paper::LABELS, w)
+                            .map_or("–".into(), |p| pct(p.rows()[i].1)),
+                    );
+                }
+                rows.push(r);
+            }
+            let mut r = vec!["Total samples".to_string()];
+            for t in tables.iter() {
+                r.push(t["rows"].to_string());
                 let w = t["window"].as_str().unwrap_or("");
-                r.push(paper::lookup(&paper::LABELS, w).map_or("–".into(), |p| pct(p.rows()[i].1)));
+                r.push(
+                    paper::lookup(&paper::LABELS, w)
+                        .map_or("–".into(), |p| p.samples.to_string()),
+                );
             }
             rows.push(r);
+            let mut r = vec!["Consensus (human = rule)".to_string()];
+            for t in tables.iter() {
+                r.push(pct(f(&t["consensus_pct"])));
+                r.push("–".into());
+            }
+            rows.push(r);
+            doc.table(head, rows);
         }
-        let mut r = vec!["Total samples".to_string()];
-        for t in &tables {
-            r.push(t["rows"].to_string());
-            let w = t["window"].as_str().unwrap_or("");
-            r.push(paper::lookup(&paper::LABELS, w).map_or("–".into(), |p| p.samples.to_string()));
-        }
-        rows.push(r);
-        let mut r = vec!["Consensus (human = rule)".to_string()];
-        for t in &tables {
-            r.push(pct(f(&t["consensus_pct"])));
-            r.push("–".into());
-        }
-        rows.push(r);
-        doc.table(head, rows);
     }
 
     // 2. Velocities.
     doc.h(2, "2. Vehicle velocities (Table \"Details of vehicle velocities for NGSIM dataset\")");
-    {
-        let mut head = vec!["m/s".to_string()];
-        for t in &tables {
-            head.push(col_name(t));
-            head.push("paper".into());
-        }
-        let mut rows = Vec::new();
-        for (i, (name, key)) in [
-            ("Mean", "mean"),
-            ("Std", "std"),
-            ("25 percentile", "p25"),
-            ("50 percentile", "p50"),
-            ("75 percentile", "p75"),
-        ]
-        .iter()
-        .enumerate()
+    for tables in &groups {
         {
-            let mut r = vec![name.to_string()];
-            for t in &tables {
-                r.push(format!("{:.3}", f(&t["velocity"][key])));
-                let w = t["window"].as_str().unwrap_or("");
-                r.push(
-                    paper::lookup(&paper::VELOCITY, w)
-                        .map_or("–".into(), |p| format!("{:.3}", p[i])),
-                );
+            let mut head = vec!["m/s".to_string()];
+            for t in tables.iter() {
+                head.push(col_name(t));
+                head.push("paper".into());
             }
-            rows.push(r);
+            let mut rows = Vec::new();
+            for (i, (name, key)) in [
+                ("Mean", "mean"),
+                ("Std", "std"),
+                ("25 percentile", "p25"),
+                ("50 percentile", "p50"),
+                ("75 percentile", "p75"),
+            ]
+            .iter()
+            .enumerate()
+            {
+                let mut r = vec![name.to_string()];
+                for t in tables.iter() {
+                    r.push(format!("{:.3}", f(&t["velocity"][key])));
+                    let w = t["window"].as_str().unwrap_or("");
+                    r.push(
+                        paper::lookup(&paper::VELOCITY, w)
+                            .map_or("–".into(), |p| format!("{:.3}", p[i])),
+                    );
+                }
+                rows.push(r);
+            }
+            doc.table(head, rows);
         }
-        doc.table(head, rows);
     }
 
     // 3. Human near collisions.
@@ -473,9 +496,11 @@ pub fn write(report: &Value, out: &Path) -> anyhow::Result<Vec<PathBuf>> {
             runs.first().and_then(|r| r["summary"]["phases"].as_array()).map_or(0, |a| a.len());
         for (si, subset) in ["consensus", "conflict"].iter().enumerate() {
             let mut head = vec![format!("{} cases: after", capital(subset))];
-            for (_, name, _) in &STATS[..3] {
+            for (stat, name, _) in &STATS {
                 head.push(name.to_string());
-                head.push("paper".into());
+                if *stat != "off_road_pct" {
+                    head.push("paper".into());
+                }
             }
             let mut rows = Vec::new();
             for k in 0..phases {
@@ -486,7 +511,7 @@ pub fn write(report: &Value, out: &Path) -> anyhow::Result<Vec<PathBuf>> {
                     .filter(|t| dataset.starts_with(t.0))
                     .map(|t| if si == 0 { t.1 } else { t.2 });
                 let mut r = vec![format!("phase {}: {}", k + 1, window_label(report, &dataset))];
-                for (stat, _, d) in &STATS[..3] {
+                for (stat, _, d) in &STATS {
                     let per_seed: Vec<f64> = runs
                         .iter()
                         .filter_map(|run| {
@@ -500,11 +525,13 @@ pub fn write(report: &Value, out: &Path) -> anyhow::Result<Vec<PathBuf>> {
                         })
                         .collect();
                     r.push(spread_cell(&per_seed, *d));
-                    r.push(
-                        paper_row
-                            .and_then(|p| paper_value(&p, stat))
-                            .map_or("–".into(), |v| format!("{v:.d$}")),
-                    );
+                    if *stat != "off_road_pct" {
+                        r.push(
+                            paper_row
+                                .and_then(|p| paper_value(&p, stat))
+                                .map_or("–".into(), |v| format!("{v:.d$}")),
+                        );
+                    }
                 }
                 rows.push(r);
             }
@@ -577,7 +604,7 @@ pub fn write(report: &Value, out: &Path) -> anyhow::Result<Vec<PathBuf>> {
     let mut datasets: Vec<(String, String)> =
         tests.iter().map(|d| (d.clone(), d.clone())).collect();
     if report["excerpt_tables"].is_object() {
-        datasets.push(("excerpt".into(), "real excerpt".into()));
+        datasets.push(("excerpt".into(), "excerpt".into()));
     }
     for (stat, title, _) in &STATS {
         let mut groups: Vec<BarGroup> = Vec::new();
@@ -609,7 +636,8 @@ pub fn write(report: &Value, out: &Path) -> anyhow::Result<Vec<PathBuf>> {
                         ));
                     }
                 }
-                groups.push((format!("{} {subset}", short_label(label)), bars));
+                let sub = if subset == "consensus" { "cons." } else { "confl." };
+                groups.push((format!("{} {sub}", short_label(label)), bars));
             }
         }
         let stem = figs.join(format!("metrics-{}", stat.replace('_', "-")));
@@ -736,8 +764,15 @@ pub fn write(report: &Value, out: &Path) -> anyhow::Result<Vec<PathBuf>> {
     Ok(written)
 }
 
+/// `i-80:1700-1715@test` → `I-80 17:00`; other names unchanged.
 fn short_label(d: &str) -> String {
-    d.split('@').next().unwrap_or(d).to_string()
+    let w = d.split('@').next().unwrap_or(d);
+    match w.split_once(':') {
+        Some((site, range)) if range.len() == 9 && range.as_bytes()[4] == b'-' => {
+            format!("{} {}:{}", site.to_uppercase(), &range[..2], &range[2..4])
+        }
+        _ => w.to_string(),
+    }
 }
 
 fn spread_cell(v: &[f64], d: usize) -> String {

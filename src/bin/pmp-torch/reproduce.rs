@@ -122,8 +122,40 @@ const SYNTHETIC_WINDOWS: [(&str, u32, Congestion, bool); 6] = [
     ("us-101", 805, Congestion::Medium, false),
 ];
 
-fn step(n: usize, total: usize, what: &str) {
-    println!("\n== {n}/{total} {what}");
+/// Prints a stage's header, and adds the time since the previous header to the study's
+/// `timing.json` (seconds per stage, summed over every invocation, so a resumed study still
+/// reports what it cost in all).
+struct Stages {
+    path: PathBuf,
+    seconds: std::collections::BTreeMap<String, f64>,
+    current: Option<(String, Instant)>,
+}
+
+impl Stages {
+    fn new(out: &Path) -> Stages {
+        let path = out.join("timing.json");
+        let seconds = read_json(&path).unwrap_or_default();
+        Stages { path, seconds, current: None }
+    }
+
+    fn step(&mut self, n: usize, total: usize, what: &str) -> anyhow::Result<()> {
+        self.finish()?;
+        println!("\n== {n}/{total} {what}");
+        self.current = Some((format!("{n} {what}"), Instant::now()));
+        Ok(())
+    }
+
+    fn finish(&mut self) -> anyhow::Result<()> {
+        if let Some((k, t)) = self.current.take() {
+            *self.seconds.entry(k).or_default() += t.elapsed().as_secs_f64();
+            write_json(&self.path, &self.seconds)?;
+        }
+        Ok(())
+    }
+
+    fn total(&self) -> f64 {
+        self.seconds.values().sum()
+    }
 }
 
 fn bar(len: u64, what: &str) -> ProgressBar {
@@ -160,8 +192,9 @@ pub fn run(args: &ReproduceArgs) -> anyhow::Result<()> {
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("creating {}", args.out.display()))?;
     const STEPS: usize = 8;
+    let mut stages = Stages::new(&args.out);
 
-    step(1, STEPS, "data");
+    stages.step(1, STEPS, "data")?;
     let plan = make_plan(args)?;
     let plan_path = args.out.join("plan.json");
     if plan_path.exists() {
@@ -179,7 +212,7 @@ pub fn run(args: &ReproduceArgs) -> anyhow::Result<()> {
     println!("curriculum: {}", plan.train.join(" → "));
     println!("test: {}", plan.test.join(", "));
 
-    step(2, STEPS, "label, velocity and near-collision tables");
+    stages.step(2, STEPS, "label, velocity and near-collision tables")?;
     let windows: Vec<String> = {
         let mut w: Vec<String> = Vec::new();
         for n in plan.train.iter().chain(&plan.test) {
@@ -203,7 +236,7 @@ pub fn run(args: &ReproduceArgs) -> anyhow::Result<()> {
     };
     let excerpt_tables = excerpt_ds.as_ref().map(|ds| window_tables(ds, &plan));
 
-    step(3, STEPS, "trajectory predictor (Memory Neuron Network)");
+    stages.step(3, STEPS, "trajectory predictor (Memory Neuron Network)")?;
     let train_sets: Vec<Dataset> = plan
         .train
         .iter()
@@ -237,7 +270,7 @@ pub fn run(args: &ReproduceArgs) -> anyhow::Result<()> {
     }
     drop(train_sets);
 
-    step(4, STEPS, "prediction caches");
+    stages.step(4, STEPS, "prediction caches")?;
     let cache = args.out.join("cache");
     let source =
         Arc::new(DataSource::new(plan.files.clone(), Some(predictor_dir.clone()), cache.clone()));
@@ -254,7 +287,7 @@ pub fn run(args: &ReproduceArgs) -> anyhow::Result<()> {
         None => None,
     };
 
-    step(5, STEPS, "imitation networks: P, PP and PMP grids, one per seed");
+    stages.step(5, STEPS, "imitation networks: P, PP and PMP grids, one per seed")?;
     let train_scs: Vec<Arc<Scenario>> = plan
         .train
         .iter()
@@ -305,7 +338,11 @@ pub fn run(args: &ReproduceArgs) -> anyhow::Result<()> {
     }
     drop(train_scs);
 
-    step(6, STEPS, "DDQN curriculum (pmp local: replay, learner and actors as processes)");
+    stages.step(
+        6,
+        STEPS,
+        "DDQN curriculum (pmp local: replay, learner and actors as processes)",
+    )?;
     let curriculum = CurriculumConfig {
         phases: plan
             .train
@@ -345,7 +382,7 @@ pub fn run(args: &ReproduceArgs) -> anyhow::Result<()> {
         }));
     }
 
-    step(7, STEPS, "every policy on the test windows");
+    stages.step(7, STEPS, "every policy on the test windows")?;
     let mut evaluations = Vec::new();
     let ddqn_checkpoints: Vec<(u64, PathBuf)> = runs
         .iter()
@@ -382,11 +419,15 @@ pub fn run(args: &ReproduceArgs) -> anyhow::Result<()> {
     }
     write_json(&eval_path, &evaluations)?;
 
-    step(8, STEPS, "report");
+    stages.step(8, STEPS, "report")?;
     let report = json!({
         "generated_by": format!("pmp {} reproduce", env!("CARGO_PKG_VERSION")),
-        "command": std::env::args().collect::<Vec<_>>().join(" "),
-        "seconds": t0.elapsed().as_secs_f64(),
+        "command": std::iter::once("pmp".to_string())
+            .chain(std::env::args().skip(1))
+            .collect::<Vec<_>>()
+            .join(" "),
+        "seconds": stages.total() + stages.current.as_ref().map_or(0.0, |c| c.1.elapsed().as_secs_f64()),
+        "stage_seconds": stages.seconds,
         "plan": plan,
         "data_tables": data_tables,
         "excerpt_tables": excerpt_tables,
@@ -400,9 +441,11 @@ pub fn run(args: &ReproduceArgs) -> anyhow::Result<()> {
     for f in files {
         println!("  {}", f.display());
     }
+    stages.finish()?;
     println!(
-        "\nstudy done in {:.0} s: {}",
+        "\nstudy done in {:.0} s ({:.0} s in all its runs): {}",
         t0.elapsed().as_secs_f64(),
+        stages.total(),
         args.out.join("report.md").display()
     );
     Ok(())
@@ -738,7 +781,7 @@ fn evaluate_one(
         }
         other => bail!("unknown policy kind {other}"),
     };
-    let pb = bar(eps.len() as u64, &format!("{} on {}", p.key, short(dataset)));
+    let pb = bar(eps.len() as u64, &format!("{} on {dataset}", p.key));
     let t = Instant::now();
     let acc = evaluate_policy_with_progress(sc, &env, eps, || Boxed(make()), &|| pb.inc(1))?;
     pb.finish_and_clear();
@@ -766,7 +809,7 @@ fn evaluate_one(
     println!(
         "  {:<24} {:<22} uncomfortable {:5.1} %  near collision {:5.1} %  off road {:5.1} %  ({:.1} s)",
         p.key,
-        short(dataset),
+        dataset,
         m.all.uncomfortable_pct,
         m.all.near_collision_pct,
         m.all.off_road_pct,
@@ -785,8 +828,4 @@ fn evaluate_one(
         "episodes": eps.len(),
         "metrics": subsets,
     }))
-}
-
-fn short(dataset: &str) -> &str {
-    dataset
 }
