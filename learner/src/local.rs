@@ -1232,6 +1232,7 @@ mod tests {
     fn ddqn_learns_to_beat_a_random_policy_on_real_traffic() {
         let sc = chunked_excerpt(80);
         let mut env = EnvConfig::default();
+        env.actions.steering = pmp_common::action::Steering::YawRate;
         env.actions.dphi.iter_mut().for_each(|v| *v *= 10.0);
         env.actions.dv.iter_mut().for_each(|v| *v *= 5.0);
         let (md, sed, first, last) =

@@ -144,6 +144,11 @@ pub fn run(args: &EvaluateArgs) -> anyhow::Result<()> {
                 "uncomfortable_pct": with_ci(&m, eps, Stat::UncomfortablePct, subset, args),
                 "near_collision_pct": with_ci(&m, eps, Stat::NearCollisionPct, subset, args),
                 "off_road_pct": with_ci(&m, eps, Stat::OffRoadPct, subset, args),
+                "mean_reward": match subset {
+                    Subset::Consensus => m.consensus.mean_reward,
+                    Subset::Conflict => m.conflict.mean_reward,
+                    Subset::All => m.all.mean_reward,
+                },
             }),
         );
     }

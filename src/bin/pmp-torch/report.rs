@@ -294,6 +294,61 @@ pub fn write(report: &Value, out: &Path) -> anyhow::Result<Vec<PathBuf>> {
         }
     ));
 
+    // Headline.
+    doc.h(2, "Headline: every policy on the test windows, all steps");
+    doc.p("Mean over seeds for learned policies (their range over seeds in the detailed tables below). Mean reward is Algorithm 2's per step; higher is better.");
+    {
+        let tests: Vec<String> = plan["test"]
+            .as_array()
+            .map(|a| a.iter().filter_map(|v| v.as_str().map(String::from)).collect())
+            .unwrap_or_default();
+        let mut datasets: Vec<(String, String)> =
+            tests.iter().map(|d| (d.clone(), window_label(report, d))).collect();
+        if report["excerpt_tables"].is_object() {
+            datasets.push(("excerpt".into(), "real NGSIM excerpt".into()));
+        }
+        let mut head = vec!["Policy".to_string()];
+        for (_, label) in &datasets {
+            for what in ["uncomfortable %", "near collision %", "off road %", "mean reward"] {
+                head.push(format!("{label}: {what}"));
+            }
+        }
+        let mut rows = Vec::new();
+        for row in [
+            "Rule based",
+            "Reactive planner",
+            "Human (logged)",
+            "Imitation (P)",
+            "Imitation (PP)",
+            "Imitation (PMP)",
+            "PMP-DRL",
+        ] {
+            let mut r = vec![row.to_string()];
+            let mut any = false;
+            for (d, _) in &datasets {
+                let es = entries(report, d, row);
+                any |= !es.is_empty();
+                for stat in ["uncomfortable_pct", "near_collision_pct", "off_road_pct"] {
+                    r.push(format!("{:.1}", mean_of(&es, "all", stat)));
+                }
+                let rw: Vec<f64> = es
+                    .iter()
+                    .map(|e| f(&e["metrics"]["all"]["mean_reward"]))
+                    .filter(|x| x.is_finite())
+                    .collect();
+                r.push(if rw.is_empty() {
+                    "–".into()
+                } else {
+                    format!("{:.2}", rw.iter().sum::<f64>() / rw.len() as f64)
+                });
+            }
+            if any {
+                rows.push(r);
+            }
+        }
+        doc.table(head, rows);
+    }
+
     // 1. Labels.
     doc.h(2, "1. Decision distribution (Table \"Details of NGSIM traffic dataset\")");
     doc.p("Rule-based decisions of every (vehicle, frame), in percent of samples: the training windows, then the test windows.");

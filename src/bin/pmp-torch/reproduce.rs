@@ -795,6 +795,7 @@ fn evaluate_one(
     ] {
         let mut o = serde_json::Map::new();
         o.insert("steps".into(), json!(set.steps));
+        o.insert("mean_reward".into(), json!(set.mean_reward));
         for (name, stat) in [
             ("avg_accel", Stat::AvgAccel),
             ("uncomfortable_pct", Stat::UncomfortablePct),
