@@ -160,7 +160,7 @@ fn reproduce_runs_the_whole_study_and_resumes() {
     let log = String::from_utf8_lossy(&again.stdout).into_owned();
     assert!(again.status.success(), "{log}");
     assert!(log.contains("resuming the study") && log.contains("reusing"), "{log}");
-    assert!(!log.contains("pmp local") && !log.contains("curriculum phase done"), "{log}");
+    assert!(!log.contains(" local --out") && !log.contains("curriculum phase done"), "{log}");
 
     // Other settings in the same directory are refused, not mixed in.
     let mut changed = TINY_STUDY;

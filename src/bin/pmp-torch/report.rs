@@ -180,12 +180,7 @@ fn cell(es: &[&Value], subset: &str, stat: &str, d: usize) -> String {
             let ci = &es[0]["metrics"][subset][stat]["ci95"];
             format!("{:.d$} [{:.d$}, {:.d$}]", vals[0], f(&ci[0]), f(&ci[1]))
         }
-        n => {
-            let mean = vals.iter().sum::<f64>() / n as f64;
-            let lo = vals.iter().copied().fold(f64::INFINITY, f64::min);
-            let hi = vals.iter().copied().fold(f64::NEG_INFINITY, f64::max);
-            format!("{mean:.d$} ({lo:.d$}–{hi:.d$}, {n} seeds)")
-        }
+        n => spread_cell(&vals, d, &format!(", {n} seeds")),
     }
 }
 
@@ -242,7 +237,7 @@ fn comparison(
                     r.push(
                         p.as_ref()
                             .and_then(|p| paper_value(p, stat))
-                            .map_or_else(|| "–".into(), |v| format!("{v:.d$}")),
+                            .map_or_else(|| "–".into(), |v| format!("{v:.3}")),
                     );
                 }
             }
@@ -277,7 +272,7 @@ pub fn write(report: &Value, out: &Path) -> anyhow::Result<Vec<PathBuf>> {
         "Curriculum: {}. Test: {}. Learned policies are trained {} time(s) with different \
          seeds; their rows give the mean over seeds with the range. Rows of one run give the \
          value with a bootstrap 95 % interval over episodes. \"paper\" columns are the \
-         published numbers for the window of the same name{}.",
+         published numbers, as printed, for the window of the same name{}.",
         plan["train"]
             .as_array()
             .map(|a| a.iter().filter_map(|v| v.as_str()).collect::<Vec<_>>().join(" → "))
@@ -579,12 +574,12 @@ pub fn write(report: &Value, out: &Path) -> anyhow::Result<Vec<PathBuf>> {
                             (!v.is_empty()).then(|| v.iter().sum::<f64>() / v.len() as f64)
                         })
                         .collect();
-                    r.push(spread_cell(&per_seed, *d));
+                    r.push(spread_cell(&per_seed, *d, ""));
                     if *stat != "off_road_pct" {
                         r.push(
                             paper_row
                                 .and_then(|p| paper_value(&p, stat))
-                                .map_or("–".into(), |v| format!("{v:.d$}")),
+                                .map_or("–".into(), |v| format!("{v:.3}")),
                         );
                     }
                 }
@@ -830,7 +825,8 @@ fn short_label(d: &str) -> String {
     }
 }
 
-fn spread_cell(v: &[f64], d: usize) -> String {
+/// The mean of `v` with its range, `mean (lo–hi<suffix>)`; a single value alone.
+fn spread_cell(v: &[f64], d: usize, suffix: &str) -> String {
     match v.len() {
         0 => "–".into(),
         1 => format!("{:.d$}", v[0]),
@@ -838,7 +834,7 @@ fn spread_cell(v: &[f64], d: usize) -> String {
             let mean = v.iter().sum::<f64>() / n as f64;
             let lo = v.iter().copied().fold(f64::INFINITY, f64::min);
             let hi = v.iter().copied().fold(f64::NEG_INFINITY, f64::max);
-            format!("{mean:.d$} ({lo:.d$}–{hi:.d$})")
+            format!("{mean:.d$} ({lo:.d$}–{hi:.d$}{suffix})")
         }
     }
 }

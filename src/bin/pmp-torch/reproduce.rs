@@ -21,7 +21,6 @@ use std::time::Instant;
 
 use anyhow::{Context, bail};
 use clap::Args;
-use indicatif::{ProgressBar, ProgressStyle};
 use pmp_common::action::ActionConfig;
 use pmp_common::env::{EnvConfig, Scenario};
 use pmp_common::evaluate::{evaluate_policy_with_progress, human_near_collision};
@@ -40,7 +39,7 @@ use serde::{Deserialize, Serialize};
 use serde_json::{Value, json};
 
 use crate::policies::{Boxed, DdqnPolicy, HumanDecisions, SharedImitation};
-use crate::train::embedded_data;
+use crate::train::{bar, embedded_data};
 
 /// Arguments of `pmp reproduce`.
 #[derive(Debug, Args)]
@@ -156,17 +155,6 @@ impl Stages {
     fn total(&self) -> f64 {
         self.seconds.values().sum()
     }
-}
-
-fn bar(len: u64, what: &str) -> ProgressBar {
-    let pb = ProgressBar::new(len);
-    pb.set_style(
-        ProgressStyle::with_template(&format!(
-            "{what:>24} [{{bar:30}}] {{pos}}/{{len}} {{msg}} (ETA {{eta}})"
-        ))
-        .unwrap_or_else(|_| ProgressStyle::default_bar()),
-    );
-    pb
 }
 
 fn write_json(path: &Path, v: &impl Serialize) -> anyhow::Result<()> {

@@ -144,7 +144,8 @@ pub struct LocalArgs {
     pub seed: u64,
 }
 
-fn bar(len: u64, what: &str) -> ProgressBar {
+/// A progress bar labelled `what`.
+pub fn bar(len: u64, what: &str) -> ProgressBar {
     let pb = ProgressBar::new(len);
     pb.set_style(
         ProgressStyle::with_template(&format!(
