@@ -13,7 +13,7 @@
 //!     [--gif-frame-png FILE]
 //! ```
 //!
-//! The GIF is the same file as `pmp render --vehicle 1612 --policy rule --every 2
+//! The GIF is the same file as `pmp render --vehicle 1597 --policy rule --every 2
 //! --max-frames 100 --out docs/images/render-rule.gif` writes (the vehicle is picked: its
 //! first 200 rule-based steps stay on the road, change lanes and have the most neighbours).
 //! `--gif-frame-png` also writes the GIF's middle frame, decoded, as a PNG to look at.

@@ -2,10 +2,10 @@
 //! (GIF) or a single frame (PNG) with `pmp-viz`.
 //!
 //! ```sh
-//! # docs/images/render-rule.gif: every 2nd step of vehicle 1612's rule-based episode
-//! pmp render --vehicle 1612 --policy rule --every 2 --max-frames 100 --out render-rule.gif
+//! # docs/images/render-rule.gif: every 2nd step of vehicle 1597's rule-based episode
+//! pmp render --vehicle 1597 --policy rule --every 2 --max-frames 100 --out render-rule.gif
 //! # one frame (default: the episode's middle step) of a DDQN episode with MNN predictions
-//! pmp render --vehicle 1612 --policy ddqn --checkpoint runs/default/ddqn \
+//! pmp render --vehicle 1597 --policy ddqn --checkpoint runs/default/ddqn \
 //!     --predictor runs/default/predictor --out ddqn.png
 //! ```
 
