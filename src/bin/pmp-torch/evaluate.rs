@@ -11,7 +11,7 @@ use indicatif::{ProgressBar, ProgressStyle};
 use pmp_common::env::EnvConfig;
 use pmp_common::evaluate::evaluate_policy_with_progress;
 use pmp_common::grid::GridMode;
-use pmp_common::metrics::{Metrics, Stat, Subset, bootstrap_ci};
+use pmp_common::metrics::{MetricsAccumulator, Stat, Subset, bootstrap_ci};
 use pmp_learner::data::{DataSource, DatasetName};
 
 use crate::policies::{Boxed, Named};
@@ -55,21 +55,43 @@ pub struct EvaluateArgs {
     pub json: bool,
 }
 
-/// One metric with its interval.
-fn with_ci(
-    m: &Metrics,
-    eps: &[pmp_common::metrics::EpisodeMetrics],
-    stat: Stat,
-    subset: Subset,
-    args: &EvaluateArgs,
-) -> serde_json::Value {
-    let set = match subset {
-        Subset::Consensus => m.consensus,
-        Subset::Conflict => m.conflict,
-        Subset::All => m.all,
-    };
-    let (lo, hi) = bootstrap_ci(eps, stat, subset, args.resamples, args.seed, 0.95);
-    serde_json::json!({ "value": stat.of(&set), "ci95": [lo, hi] })
+/// `count` episodes of `all`, evenly spread (all of them when `count` is 0 or not smaller).
+pub fn spread(all: &[u32], count: usize) -> Vec<u32> {
+    if count == 0 || count >= all.len() {
+        return all.to_vec();
+    }
+    let step = all.len() as f64 / count as f64;
+    (0..count).map(|i| all[(i as f64 * step) as usize]).collect()
+}
+
+/// The paper's metrics of an evaluation as JSON: for `consensus`, `conflict` and `all`
+/// steps, `steps`, `mean_reward`, and `avg_accel`, `uncomfortable_pct`,
+/// `near_collision_pct`, `off_road_pct`, each `{value, ci95: [lo, hi]}` with a bootstrap
+/// interval over episodes (`resamples` draws seeded by `seed`).
+pub fn metrics_json(acc: &MetricsAccumulator, resamples: usize, seed: u64) -> serde_json::Value {
+    let m = acc.finish();
+    let eps = acc.episodes();
+    let mut subsets = serde_json::Map::new();
+    for (key, subset, set) in [
+        ("consensus", Subset::Consensus, m.consensus),
+        ("conflict", Subset::Conflict, m.conflict),
+        ("all", Subset::All, m.all),
+    ] {
+        let mut o = serde_json::Map::new();
+        o.insert("steps".into(), serde_json::json!(set.steps));
+        o.insert("mean_reward".into(), serde_json::json!(set.mean_reward));
+        for (name, stat) in [
+            ("avg_accel", Stat::AvgAccel),
+            ("uncomfortable_pct", Stat::UncomfortablePct),
+            ("near_collision_pct", Stat::NearCollisionPct),
+            ("off_road_pct", Stat::OffRoadPct),
+        ] {
+            let (lo, hi) = bootstrap_ci(eps, stat, subset, resamples, seed, 0.95);
+            o.insert(name.into(), serde_json::json!({ "value": stat.of(&set), "ci95": [lo, hi] }));
+        }
+        subsets.insert(key.into(), serde_json::Value::Object(o));
+    }
+    serde_json::Value::Object(subsets)
 }
 
 /// Runs the evaluation.
@@ -102,12 +124,7 @@ pub fn run(args: &EvaluateArgs) -> anyhow::Result<()> {
     let source = DataSource::new(args.data.files(), args.predictor.clone(), args.cache.clone());
     let sc = source.scenario(&name)?;
     let all = name.episodes(&sc);
-    let episodes: Vec<u32> = if args.episodes == 0 || args.episodes >= all.len() {
-        all.clone()
-    } else {
-        let step = all.len() as f64 / args.episodes as f64;
-        (0..args.episodes).map(|i| all[(i as f64 * step) as usize]).collect()
-    };
+    let episodes = spread(&all, args.episodes);
     if episodes.is_empty() {
         bail!("no episodes to evaluate in {} ({})", sc.ds.name, args.split);
     }
@@ -128,30 +145,7 @@ pub fn run(args: &EvaluateArgs) -> anyhow::Result<()> {
         &|| pb.inc(1),
     )?;
     pb.finish_and_clear();
-    let m = acc.finish();
-    let eps = acc.episodes();
-    let mut subsets = serde_json::Map::new();
-    for (key, subset, steps) in [
-        ("consensus", Subset::Consensus, m.consensus.steps),
-        ("conflict", Subset::Conflict, m.conflict.steps),
-        ("all", Subset::All, m.all.steps),
-    ] {
-        subsets.insert(
-            key.into(),
-            serde_json::json!({
-                "steps": steps,
-                "avg_accel": with_ci(&m, eps, Stat::AvgAccel, subset, args),
-                "uncomfortable_pct": with_ci(&m, eps, Stat::UncomfortablePct, subset, args),
-                "near_collision_pct": with_ci(&m, eps, Stat::NearCollisionPct, subset, args),
-                "off_road_pct": with_ci(&m, eps, Stat::OffRoadPct, subset, args),
-                "mean_reward": match subset {
-                    Subset::Consensus => m.consensus.mean_reward,
-                    Subset::Conflict => m.conflict.mean_reward,
-                    Subset::All => m.all.mean_reward,
-                },
-            }),
-        );
-    }
+    let subsets = metrics_json(&acc, args.resamples, args.seed);
     let report = serde_json::json!({
         "policy": args.policy,
         "checkpoint": args.checkpoint,

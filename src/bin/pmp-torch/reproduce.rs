@@ -16,7 +16,7 @@
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
-use std::sync::{Arc, Mutex};
+use std::sync::Arc;
 use std::time::Instant;
 
 use anyhow::{Context, bail};
@@ -24,22 +24,21 @@ use clap::Args;
 use pmp_common::action::ActionConfig;
 use pmp_common::env::{EnvConfig, Scenario};
 use pmp_common::evaluate::{evaluate_policy_with_progress, human_near_collision};
-use pmp_common::grid::{ContextGrid, GridMode};
+use pmp_common::grid::GridMode;
 use pmp_common::labels::{Distribution, LabelConfig, Labels};
-use pmp_common::metrics::{Stat, Subset, bootstrap_ci};
 use pmp_common::ngsim::{self, Dataset, Location, ParseOptions, WindowSpec, stats};
 use pmp_common::reward::RewardConfig;
 use pmp_common::synth::{Congestion, SynthConfig, SynthFormat};
 use pmp_learner::coordinator::{CurriculumConfig, PhaseConfig};
 use pmp_learner::data::{DataSource, DatasetName};
-use pmp_learner::ddqn::Ddqn;
 use pmp_learner::imitation::{self, ImitationConfig, ImitationModel};
 use pmp_learner::mnn::{self, MnnConfig, MnnModel};
 use serde::{Deserialize, Serialize};
 use serde_json::{Value, json};
 
-use crate::policies::{Boxed, DdqnPolicy, HumanDecisions, SharedImitation};
-use crate::train::{bar, embedded_data};
+use crate::evaluate::{metrics_json, spread};
+use crate::policies::{Boxed, Named};
+use crate::train::{bar, embedded_data, fit_imitation};
 
 /// Arguments of `pmp reproduce`.
 #[derive(Debug, Args)]
@@ -299,14 +298,8 @@ pub fn run(args: &ReproduceArgs) -> anyhow::Result<()> {
                 };
                 let refs: Vec<&Scenario> = train_scs.iter().map(|s| s.as_ref()).collect();
                 let (train, val) = imitation::prepare(&cfg, &refs)?;
-                let pb = bar(cfg.epochs as u64, &format!("imitation {mode} seed {seed}"));
-                let (model, report) = imitation::train(&cfg, &train, &val, &mut |p| {
-                    if let imitation::TrainProgress::Batch { epoch, batch, batches, loss, .. } = p {
-                        pb.set_position(*epoch as u64);
-                        pb.set_message(format!("batch {batch}/{batches} loss {loss:.4}"));
-                    }
-                })?;
-                pb.finish_and_clear();
+                let (model, report) =
+                    fit_imitation(&cfg, &train, &val, &format!("imitation {mode} seed {seed}"))?;
                 model.save(&dir, &report)?;
                 report
             };
@@ -454,15 +447,6 @@ fn load_window(files: &[PathBuf], window: &str) -> anyhow::Result<Dataset> {
 
 fn imitation_dir(args: &ReproduceArgs, mode: GridMode, seed: u64) -> PathBuf {
     args.out.join(format!("imitation/{mode}-seed-{seed}"))
-}
-
-/// Every `k`-th of `all` so that about `n` remain (all when `n` is 0 or larger).
-fn spread(all: &[u32], n: usize) -> Vec<u32> {
-    if n == 0 || n >= all.len() {
-        return all.to_vec();
-    }
-    let step = all.len() as f64 / n as f64;
-    (0..n).map(|i| all[(i as f64 * step) as usize]).collect()
 }
 
 fn make_plan(args: &ReproduceArgs) -> anyhow::Result<Plan> {
@@ -749,52 +733,13 @@ fn evaluate_one(
     eps: &[u32],
 ) -> anyhow::Result<Value> {
     let env = EnvConfig { mode: p.grid, ..EnvConfig::default() };
-    let make: Box<dyn Fn() -> Box<dyn pmp_common::policy::Policy + Send> + Sync> = match p.kind {
-        "rule" => Box::new(|| Box::new(pmp_common::policy::RuleBased)),
-        "reactive" => Box::new(|| Box::new(pmp_common::policy::Reactive::default())),
-        "human" => Box::new(|| Box::new(HumanDecisions)),
-        "imitation" => {
-            let dir = p.checkpoint.as_deref().context("imitation checkpoint")?;
-            let net = Arc::new(Mutex::new(ImitationModel::load(dir)?));
-            Box::new(move || {
-                Box::new(SharedImitation { net: Arc::clone(&net), grid: ContextGrid::new() })
-            })
-        }
-        "ddqn" => {
-            let dir = p.checkpoint.as_deref().context("ddqn checkpoint")?;
-            let net = Arc::new(Mutex::new(Ddqn::load(dir)?));
-            Box::new(move || {
-                Box::new(DdqnPolicy { net: Arc::clone(&net), grid: ContextGrid::new() })
-            })
-        }
-        other => bail!("unknown policy kind {other}"),
-    };
+    let policy = Named::load(p.kind, p.checkpoint.as_deref())?;
     let pb = bar(eps.len() as u64, &format!("{} on {dataset}", p.key));
     let t = Instant::now();
-    let acc = evaluate_policy_with_progress(sc, &env, eps, || Boxed(make()), &|| pb.inc(1))?;
+    let acc = evaluate_policy_with_progress(sc, &env, eps, || Boxed(policy.make()), &|| pb.inc(1))?;
     pb.finish_and_clear();
     let m = acc.finish();
-    let per_episode = acc.episodes();
-    let mut subsets = serde_json::Map::new();
-    for (key, subset, set) in [
-        ("consensus", Subset::Consensus, m.consensus),
-        ("conflict", Subset::Conflict, m.conflict),
-        ("all", Subset::All, m.all),
-    ] {
-        let mut o = serde_json::Map::new();
-        o.insert("steps".into(), json!(set.steps));
-        o.insert("mean_reward".into(), json!(set.mean_reward));
-        for (name, stat) in [
-            ("avg_accel", Stat::AvgAccel),
-            ("uncomfortable_pct", Stat::UncomfortablePct),
-            ("near_collision_pct", Stat::NearCollisionPct),
-            ("off_road_pct", Stat::OffRoadPct),
-        ] {
-            let (lo, hi) = bootstrap_ci(per_episode, stat, subset, args.resamples, 1, 0.95);
-            o.insert(name.into(), json!({ "value": stat.of(&set), "ci95": [lo, hi] }));
-        }
-        subsets.insert(key.into(), Value::Object(o));
-    }
+    let subsets = metrics_json(&acc, args.resamples, 1);
     println!(
         "  {:<24} {:<22} uncomfortable {:5.1} %  near collision {:5.1} %  off road {:5.1} %  ({:.1} s)",
         p.key,

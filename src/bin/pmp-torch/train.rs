@@ -12,7 +12,7 @@ use pmp_common::grid::GridMode;
 use pmp_common::labels::LabelConfig;
 use pmp_common::ngsim::{self, Dataset, ParseOptions, WindowSpec};
 use pmp_common::predict::{ConstantVelocity, PredictionCache, Predictor};
-use pmp_learner::imitation::{self, ImitationConfig, LabelSource};
+use pmp_learner::imitation::{self, ImitationConfig, ImitationModel, LabelSource};
 use pmp_learner::local::{self, EncoderSource, LocalConfig};
 use pmp_learner::mnn::{self, MnnConfig, MnnModel};
 
@@ -239,14 +239,7 @@ pub fn train_imitation(args: &ImitationArgs) -> anyhow::Result<PathBuf> {
     }
     let (train, val) = imitation::prepare(&cfg, &[&sc])?;
     eprintln!("imitation samples: {} training, {} held-out", train.len(), val.len());
-    let pb = bar(cfg.epochs as u64, "imitation");
-    let (model, report) = imitation::train(&cfg, &train, &val, &mut |p| {
-        if let imitation::TrainProgress::Batch { epoch, batch, batches, loss, .. } = p {
-            pb.set_position(*epoch as u64);
-            pb.set_message(format!("batch {batch}/{batches} loss {loss:.4}"));
-        }
-    })?;
-    pb.finish_and_clear();
+    let (model, report) = fit_imitation(&cfg, &train, &val, "imitation")?;
     let path = model.save(&args.out, &report)?;
     println!("{}", imitation::confusion_table(&report));
     println!(
@@ -255,6 +248,24 @@ pub fn train_imitation(args: &ImitationArgs) -> anyhow::Result<PathBuf> {
         path.join("report.json").display()
     );
     Ok(path)
+}
+
+/// Trains an imitation network on prepared samples behind a progress bar labelled `what`.
+pub fn fit_imitation(
+    cfg: &ImitationConfig,
+    train: &imitation::SampleSet,
+    val: &imitation::SampleSet,
+    what: &str,
+) -> anyhow::Result<(ImitationModel, imitation::ImitationReport)> {
+    let pb = bar(cfg.epochs as u64, what);
+    let out = imitation::train(cfg, train, val, &mut |p| {
+        if let imitation::TrainProgress::Batch { epoch, batch, batches, loss, .. } = p {
+            pb.set_position(*epoch as u64);
+            pb.set_message(format!("batch {batch}/{batches} loss {loss:.4}"));
+        }
+    })?;
+    pb.finish_and_clear();
+    Ok(out)
 }
 
 /// `pmp local`: the single-process DDQN trainer (actors, replay and learner on threads).
