@@ -212,11 +212,17 @@ pub fn run(args: &ReproduceArgs) -> anyhow::Result<()> {
         w
     };
     let mut data_tables = Vec::new();
+    let mut datasets: Vec<(String, Dataset)> = Vec::new();
     for w in &windows {
         let ds = load_window(&plan.files, w)?;
         data_tables.push(window_tables(&ds, &plan));
         println!("  {w}: {} rows, {} vehicles", ds.rows(), ds.tracks.len());
+        datasets.push((w.clone(), ds));
     }
+    let dataset = |name: &str| -> anyhow::Result<&Dataset> {
+        let w = DatasetName::parse(name)?.window.unwrap_or_else(|| "default".into());
+        datasets.iter().find(|d| d.0 == w).map(|d| &d.1).with_context(|| format!("window {w}"))
+    };
     let excerpt_ds = match &plan.excerpt {
         Some(f) => Some(ngsim::load_one(std::slice::from_ref(f), &ParseOptions::default())?.0),
         None => None,
@@ -224,17 +230,14 @@ pub fn run(args: &ReproduceArgs) -> anyhow::Result<()> {
     let excerpt_tables = excerpt_ds.as_ref().map(|ds| window_tables(ds, &plan));
 
     stages.step(3, STEPS, "trajectory predictor (Memory Neuron Network)")?;
-    let train_sets: Vec<Dataset> = plan
-        .train
-        .iter()
-        .map(|n| load_window(&plan.files, &window_of(n)))
-        .collect::<anyhow::Result<_>>()?;
     let predictor_dir = args.out.join("predictor");
     let predictor = if predictor_dir.join("report.json").exists() {
         println!("  reusing {}", predictor_dir.display());
         MnnModel::load(&predictor_dir)?
     } else {
         let cfg = MnnConfig { seed: 1, epochs: args.predictor_epochs, ..MnnConfig::default() };
+        let train_sets: Vec<Dataset> =
+            plan.train.iter().map(|n| dataset(n).cloned()).collect::<anyhow::Result<_>>()?;
         let pb = bar(cfg.epochs as u64, "predictor epochs");
         let (model, report) = mnn::train(&cfg, &train_sets, &mut |p| {
             pb.set_position(p.epoch as u64);
@@ -246,8 +249,8 @@ pub fn run(args: &ReproduceArgs) -> anyhow::Result<()> {
     };
     let mut rmse = Vec::new();
     for n in &plan.test {
-        let ds = load_window(&plan.files, &window_of(n))?;
-        let r = mnn::evaluate(&predictor, &ds, None)?;
+        let ds = dataset(n)?;
+        let r = mnn::evaluate(&predictor, ds, None)?;
         println!("  {}: MNN {:?} m, constant velocity {:?} m", ds.name, r.mnn_rmse_m, r.cv_rmse_m);
         rmse.push(json!({ "window": ds.name, "data": plan.provenance, "report": r }));
     }
@@ -255,7 +258,7 @@ pub fn run(args: &ReproduceArgs) -> anyhow::Result<()> {
         let r = mnn::evaluate(&predictor, ds, None)?;
         rmse.push(json!({ "window": ds.name, "data": "ngsim-excerpt", "report": r }));
     }
-    drop(train_sets);
+    drop(datasets);
 
     stages.step(4, STEPS, "prediction caches")?;
     let cache = args.out.join("cache");
@@ -430,10 +433,6 @@ pub fn run(args: &ReproduceArgs) -> anyhow::Result<()> {
         args.out.join("report.md").display()
     );
     Ok(())
-}
-
-fn window_of(dataset: &str) -> String {
-    dataset.split('@').next().unwrap_or(dataset).to_string()
 }
 
 fn load_window(files: &[PathBuf], window: &str) -> anyhow::Result<Dataset> {
