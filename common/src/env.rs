@@ -463,6 +463,7 @@ impl VecEnv {
             ));
         }
         out.clear();
+        #[allow(clippy::needless_range_loop)] // `next_episode` borrows `self` inside the loop
         for i in 0..self.envs.len() {
             let step = self.envs[i].step(actions[i], &mut self.obs[i])?;
             if step.done {

@@ -1441,7 +1441,7 @@ mod tests {
             let summary = write_file(&c, format, &path).unwrap();
             assert_eq!(summary.rows, rows.len(), "{name}");
             // Strict mode: a duplicate frame or a gap in any track would be an error here.
-            let (sets, report) = load(&[path.clone()], &parse_opts()).unwrap();
+            let (sets, report) = load(std::slice::from_ref(&path), &parse_opts()).unwrap();
             assert_eq!(sets.len(), 1, "{name}");
             let ds = &sets[0];
             assert_eq!(ds.name, "us-101:0750-0805");

@@ -8,7 +8,7 @@
 use std::collections::HashMap;
 use std::path::PathBuf;
 
-use super::parse::{ParseReport, RawRow};
+use super::parse::{ParseReport, RawRow, Rows};
 use super::window::{Location, window_name};
 use crate::{Error, Result};
 
@@ -116,16 +116,74 @@ struct FrameIndex {
 impl Dataset {
     /// Validates and indexes the rows of one window. `report` receives lenient-mode drops;
     /// in strict mode a duplicate (vehicle, frame) or a frame gap is an error naming both lines.
+    ///
+    /// Rows sorted by vehicle, then frame, with gap-free tracks (NGSIM's own order) are indexed
+    /// straight from the parser's chunks; anything else is sorted and checked first.
     pub fn from_rows(
         location: Location,
         origin_ms: i64,
-        mut rows: Vec<RawRow>,
+        rows: impl Into<Rows>,
         report: &mut ParseReport,
         lenient: bool,
     ) -> Result<Dataset> {
+        let rows = rows.into();
         let name = window_name(location, origin_ms);
+        if rows.len() > u32::MAX as usize {
+            return Err(Error::invalid("rows", "more than 2^32 rows in one window"));
+        }
+        if let Some(tracks) = Self::tracks(&rows, true) {
+            return Ok(Self::build(name, location, origin_ms, report, &rows, tracks));
+        }
+        let kept = Rows::from(Self::validate(&name, rows.into_vec(), report, lenient)?);
+        // Validated rows are sorted and gap-free, so the tracks follow without checks.
+        let tracks = Self::tracks(&kept, false).unwrap_or_default();
+        Ok(Self::build(name, location, origin_ms, report, &kept, tracks))
+    }
+
+    /// The tracks of rows sorted by vehicle and frame. With `check`, `None` as soon as the rows
+    /// are out of order, repeat a frame or skip one.
+    fn tracks(rows: &Rows, check: bool) -> Option<Vec<Track>> {
+        let mut tracks: Vec<Track> = Vec::new();
+        let mut offset = 0u32;
+        for chunk in rows.chunks() {
+            for r in chunk {
+                match tracks.last_mut() {
+                    Some(t) if t.vehicle == r.vehicle => {
+                        if check && r.frame != t.end_frame() {
+                            return None;
+                        }
+                        t.len += 1;
+                    }
+                    last => {
+                        if check && last.is_some_and(|t| t.vehicle > r.vehicle) {
+                            return None;
+                        }
+                        tracks.push(Track {
+                            vehicle: r.vehicle,
+                            first_frame: r.frame,
+                            len: 1,
+                            offset,
+                            length: r.length,
+                            width: r.width,
+                            class: r.class,
+                        });
+                    }
+                }
+                offset += 1;
+            }
+        }
+        Some(tracks)
+    }
+
+    /// Sorts `rows` by vehicle and frame and checks each track: a duplicate frame or a gap is
+    /// an error, or in lenient mode a skipped row or a dropped vehicle (both reported).
+    fn validate(
+        name: &str,
+        mut rows: Vec<RawRow>,
+        report: &mut ParseReport,
+        lenient: bool,
+    ) -> Result<Vec<RawRow>> {
         let key = |r: &RawRow| (u64::from(r.vehicle) << 32) | u64::from(r.frame);
-        // NGSIM files are mostly sorted by vehicle, then frame; check before sorting.
         if !rows.windows(2).all(|w| key(&w[0]) <= key(&w[1])) {
             rows.sort_by_key(key);
         }
@@ -186,77 +244,73 @@ impl Dataset {
             }
         }
         for (v, n) in dropped {
-            report.vehicles_dropped.push((name.clone(), v, n));
+            report.vehicles_dropped.push((name.to_string(), v, n));
         }
 
-        let kept: Vec<RawRow> = if keep.iter().all(|&k| k) {
+        Ok(if keep.iter().all(|&k| k) {
             rows
         } else {
             rows.into_iter().zip(keep).filter_map(|(r, k)| k.then_some(r)).collect()
-        };
-        let n = kept.len();
-        if n > u32::MAX as usize {
-            return Err(Error::invalid("rows", "more than 2^32 rows in one window"));
+        })
+    }
+
+    /// Indexes validated rows with their `tracks`: the per-row columns, and the frame index
+    /// beside them.
+    fn build(
+        name: String,
+        location: Location,
+        origin_ms: i64,
+        report: &ParseReport,
+        rows: &Rows,
+        tracks: Vec<Track>,
+    ) -> Dataset {
+        fn column<T>(rows: &Rows, f: impl Fn(&RawRow) -> T) -> Vec<T> {
+            let mut v = crate::mem::huge_vec(rows.len());
+            for chunk in rows.chunks() {
+                v.extend(chunk.iter().map(&f));
+            }
+            v
         }
-        let mut ds = Dataset {
+        // Two halves of about equal work: positions and the frame index over them, and the
+        // other columns.
+        let ((x, y, (first_frame, frame_count, index)), (speed, accel, lane, track_of_row)) =
+            rayon::join(
+                || {
+                    let (x, y) = (column(rows, |r| r.x), column(rows, |r| r.y));
+                    let index = Self::frame_index(&tracks, &x, &y);
+                    (x, y, index)
+                },
+                || {
+                    let mut track_of_row = crate::mem::huge_vec(rows.len());
+                    for (ti, t) in tracks.iter().enumerate() {
+                        track_of_row.extend(std::iter::repeat_n(ti as u32, t.len as usize));
+                    }
+                    (
+                        column(rows, |r| r.speed),
+                        column(rows, |r| r.accel),
+                        column(rows, |r| r.lane),
+                        track_of_row,
+                    )
+                },
+            );
+        let by_vehicle = tracks.iter().enumerate().map(|(i, t)| (t.vehicle, i as u32)).collect();
+        Dataset {
             name,
             location,
             origin_ms,
             sources: report.files.clone(),
-            tracks: Vec::new(),
-            x: Vec::new(),
-            y: Vec::new(),
-            speed: Vec::new(),
-            accel: Vec::new(),
-            lane: Vec::new(),
-            track_of_row: Vec::new(),
-            first_frame: 0,
-            frame_count: 0,
-            index: FrameIndex::default(),
-            by_vehicle: HashMap::new(),
-        };
-        for (i, r) in kept.iter().enumerate() {
-            if ds.tracks.last().is_none_or(|t| t.vehicle != r.vehicle) {
-                ds.tracks.push(Track {
-                    vehicle: r.vehicle,
-                    first_frame: r.frame,
-                    len: 0,
-                    offset: i as u32,
-                    length: r.length,
-                    width: r.width,
-                    class: r.class,
-                });
-            }
+            tracks,
+            x,
+            y,
+            speed,
+            accel,
+            lane,
+            track_of_row,
+            first_frame,
+            frame_count,
+            index,
+            by_vehicle,
         }
-        let end = kept.len() as u32;
-        let mut track_of_row = crate::mem::huge_vec(n);
-        let offsets: Vec<u32> = ds.tracks.iter().map(|t| t.offset).chain([end]).collect();
-        for (ti, t) in ds.tracks.iter_mut().enumerate() {
-            t.len = offsets[ti + 1] - offsets[ti];
-            track_of_row.extend(std::iter::repeat_n(ti as u32, t.len as usize));
-        }
-        ds.track_of_row = track_of_row;
-        fn column<T>(rows: &[RawRow], f: impl Fn(&RawRow) -> T) -> Vec<T> {
-            let mut v = crate::mem::huge_vec(rows.len());
-            v.extend(rows.iter().map(f));
-            v
-        }
-        let (x, y) = rayon::join(|| column(&kept, |r| r.x), || column(&kept, |r| r.y));
-        // The frame index needs only tracks and positions: build it beside the other columns.
-        let ((speed, accel, lane), (first, frames, index)) = rayon::join(
-            || (column(&kept, |r| r.speed), column(&kept, |r| r.accel), column(&kept, |r| r.lane)),
-            || Self::frame_index(&ds.tracks, &x, &y),
-        );
-        ds.x = x;
-        ds.y = y;
-        ds.speed = speed;
-        ds.accel = accel;
-        ds.lane = lane;
-        ds.first_frame = first;
-        ds.frame_count = frames;
-        ds.index = index;
-        ds.by_vehicle = ds.tracks.iter().enumerate().map(|(i, t)| (t.vehicle, i as u32)).collect();
-        Ok(ds)
     }
 
     /// The frame index of `tracks` over positions `x`, `y`: (first frame, frame count, index).

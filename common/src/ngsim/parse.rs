@@ -1,8 +1,10 @@
 //! Streaming parser for both NGSIM layouts, plain or gzip.
 //!
-//! The reader keeps one fixed-size buffer and only the selected rows (as compact [`RawRow`]s in
-//! SI units), so memory follows what is kept, not the file size. Numbers are parsed by a
-//! fast path for NGSIM's plain decimals and by the standard library otherwise.
+//! A plain file is memory-mapped and parsed in place, a few parts per core, each part giving
+//! back the pages it has read; a gzip file is decompressed on a reader thread and parsed in
+//! fixed-size blocks. Either way only the selected rows are kept (as compact [`RawRow`]s in SI
+//! units), so memory follows what is kept, not the file size. Numbers are parsed by a
+//! word-at-a-time fast path for NGSIM's plain decimals and by the checked parser otherwise.
 
 use std::collections::HashMap;
 use std::fs::File;
@@ -202,40 +204,139 @@ impl ParseReport {
     }
 }
 
-/// Rows of one (site, window origin), not yet indexed.
-pub type RowGroups = HashMap<(Location, i64), Vec<RawRow>>;
+/// The rows of one (site, window origin) in file order, not yet indexed.
+///
+/// They are kept as the parser produced them: a few large chunks (one per part of a file that
+/// a thread parsed on its own), so nothing is copied into one buffer before indexing. Inside a
+/// chunk a row's `line` counts from the chunk's line base; [`Rows::iter`] and
+/// [`Rows::into_vec`] give the line in the file.
+#[derive(Debug, Clone, Default)]
+pub struct Rows {
+    chunks: Vec<RowChunk>,
+}
+
+#[derive(Debug, Clone)]
+struct RowChunk {
+    rows: Vec<RawRow>,
+    /// Lines of the file before the chunk's first line.
+    line_base: u32,
+}
+
+impl Rows {
+    /// Number of rows.
+    pub fn len(&self) -> usize {
+        self.chunks.iter().map(|c| c.rows.len()).sum()
+    }
+
+    /// Whether there are no rows.
+    pub fn is_empty(&self) -> bool {
+        self.chunks.iter().all(|c| c.rows.is_empty())
+    }
+
+    /// The rows in order, each with `line` the one-based line in its file.
+    pub fn iter(&self) -> impl Iterator<Item = RawRow> + '_ {
+        self.chunks.iter().flat_map(|c| {
+            c.rows.iter().map(move |r| RawRow { line: r.line.saturating_add(c.line_base), ..*r })
+        })
+    }
+
+    /// The rows in order as one vector, each with `line` the one-based line in its file.
+    pub fn into_vec(self) -> Vec<RawRow> {
+        if let [c] = self.chunks.as_slice()
+            && c.line_base == 0
+        {
+            return self.chunks.into_iter().next().map(|c| c.rows).unwrap_or_default();
+        }
+        let mut out = crate::mem::huge_vec(self.len());
+        out.extend(self.iter());
+        out
+    }
+
+    /// The chunks' rows in order (`line` relative to each chunk's base).
+    pub(crate) fn chunks(&self) -> impl Iterator<Item = &[RawRow]> + '_ {
+        self.chunks.iter().map(|c| c.rows.as_slice())
+    }
+
+    /// Appends a chunk whose rows' lines count from `line_base`.
+    fn push_chunk(&mut self, rows: Vec<RawRow>, line_base: u64) {
+        if !rows.is_empty() {
+            let line_base = u32::try_from(line_base).unwrap_or(u32::MAX);
+            self.chunks.push(RowChunk { rows, line_base });
+        }
+    }
+
+    /// Appends rows whose lines count from `line_base` to the last chunk (made with room for
+    /// `capacity` rows if needed), numbering them from the file's start: for small pieces of a
+    /// stream, which would otherwise make many small chunks.
+    fn extend_last(&mut self, rows: &[RawRow], line_base: u64, capacity: usize) {
+        if !matches!(self.chunks.last(), Some(c) if c.line_base == 0) {
+            self.chunks.push(RowChunk {
+                rows: crate::mem::huge_vec(capacity.max(rows.len())),
+                line_base: 0,
+            });
+        }
+        let Some(last) = self.chunks.last_mut() else { return };
+        if line_base == 0 {
+            last.rows.extend_from_slice(rows);
+        } else {
+            let line = |l: u32| u32::try_from(line_base + u64::from(l)).unwrap_or(u32::MAX);
+            last.rows.extend(rows.iter().map(|r| RawRow { line: line(r.line), ..*r }));
+        }
+    }
+}
+
+impl From<Vec<RawRow>> for Rows {
+    fn from(rows: Vec<RawRow>) -> Rows {
+        let mut out = Rows::default();
+        out.push_chunk(rows, 0);
+        out
+    }
+}
+
+/// Rows of each (site, window origin), not yet indexed.
+pub type RowGroups = HashMap<(Location, i64), Rows>;
 
 /// Reads `paths` and groups the selected rows by (site, window origin).
+///
+/// Plain files are memory-mapped and parsed in place on all cores (see [`crate::mem::Mapped`]
+/// for why such a file must not be written meanwhile); gzip files and anything that cannot be
+/// mapped are streamed through a reader thread in fixed-size blocks.
 pub fn read_rows(paths: &[PathBuf], opts: &ParseOptions) -> Result<(RowGroups, ParseReport)> {
+    read_rows_with(paths, opts, true)
+}
+
+fn read_rows_with(
+    paths: &[PathBuf],
+    opts: &ParseOptions,
+    map: bool,
+) -> Result<(RowGroups, ParseReport)> {
     let mut groups = RowGroups::new();
     let mut report = ParseReport::default();
     if paths.len() > usize::from(u16::MAX) {
         return Err(Error::invalid("files", format!("at most {} files per parse", u16::MAX)));
     }
     for (index, path) in paths.iter().enumerate() {
-        read_file(path, index as u16, opts, &mut groups, &mut report)?;
+        read_file(path, index as u16, opts, map, &mut groups, &mut report)?;
     }
     Ok((groups, report))
 }
 
-fn is_gzip(path: &Path) -> bool {
-    let mut magic = [0u8; 2];
-    File::open(path).and_then(|mut f| read_full(&mut f, &mut magic)).is_ok_and(|n| n == 2)
-        && magic == [0x1f, 0x8b]
-}
-
-fn open(path: &Path) -> Result<Box<dyn Read + Send>> {
-    let mut file = File::open(path).map_err(|e| Error::io(path, e))?;
+/// A reader of `file`'s content (decompressed if it is gzip), and whether it is gzip. The
+/// magic bytes read to tell are put back in front, so pipes work too.
+fn open(path: &Path, mut file: File) -> Result<(Box<dyn Read + Send>, bool)> {
     let mut magic = [0u8; 2];
     let n = read_full(&mut file, &mut magic).map_err(|e| Error::io(path, e))?;
-    let file = File::open(path).map_err(|e| Error::io(path, e))?;
+    let reader = std::io::Cursor::new(magic[..n].to_vec()).chain(file);
     if n == 2 && magic == [0x1f, 0x8b] {
-        Ok(Box::new(flate2::read::MultiGzDecoder::new(std::io::BufReader::with_capacity(
-            1 << 20,
-            file,
-        ))))
+        Ok((
+            Box::new(flate2::read::MultiGzDecoder::new(std::io::BufReader::with_capacity(
+                1 << 20,
+                reader,
+            ))),
+            true,
+        ))
     } else {
-        Ok(Box::new(file))
+        Ok((Box::new(reader), false))
     }
 }
 
@@ -261,20 +362,36 @@ struct FileCtx<'a> {
 
 /// Rows and skips of one part of a file, parsed on one thread.
 ///
-/// Line numbers in a part parsed on its own (rows' `line` and `skipped`) count from the
-/// part's start; [`Part::merge_into`] adds the number of lines before the part.
-#[derive(Default)]
+/// Line numbers in a part (rows' `line` and `skipped`) count from the part's start; the
+/// merge adds the number of lines before the part.
 struct Part {
     groups: Vec<((Location, i64), Vec<RawRow>)>,
     last: usize,
+    /// Room reserved for a new group's rows.
+    capacity: usize,
     rows_read: u64,
     outside: u64,
     skipped: Vec<(u64, String)>,
-    /// Lines in the part (a last line without a newline included).
+    /// Lines in the part so far (a last line without a newline included).
     lines: u64,
 }
 
 impl Part {
+    /// An empty part whose groups start with room for `capacity` rows: an estimate from the
+    /// part's size, so that a big group grows without reallocation. Reserved but unused room
+    /// is never touched, so it costs address space, not memory.
+    fn with_capacity(capacity: usize) -> Part {
+        Part {
+            groups: Vec::new(),
+            last: 0,
+            capacity,
+            rows_read: 0,
+            outside: 0,
+            skipped: Vec::new(),
+            lines: 0,
+        }
+    }
+
     /// Keeps a parsed row if the window selects it.
     #[inline]
     fn select(&mut self, ctx: &FileCtx<'_>, location: Location, row: RawRow) {
@@ -301,25 +418,24 @@ impl Part {
         match self.groups.iter().position(|g| g.0 == key) {
             Some(i) => self.last = i,
             None => {
-                self.groups.push((key, Vec::with_capacity(1 << 14)));
+                self.groups.push((key, crate::mem::huge_vec(self.capacity)));
                 self.last = self.groups.len() - 1;
             }
         }
         self.groups[self.last].1.push(row);
     }
 
-    /// Appends this part's rows to `groups`. A new group reserves `expected_rows` (an estimate
-    /// from the file size), so that one big window grows without repeated reallocation;
-    /// reserved but unused capacity is never touched, so it costs address space, not memory.
-    /// `base` is the number of lines before the part (0 when its lines are numbered from the
-    /// start of the file already).
+    /// Moves this part's counts and skips into `report` and its rows into `groups`. `base` is
+    /// the number of lines of the file before the part. A part of a mapped file becomes a
+    /// chunk of its own; a streamed part (`stream_capacity` is the room a new chunk reserves)
+    /// is appended to the group's last chunk, renumbered from the file's start.
     fn merge_into(
         self,
         file: &Path,
         base: u64,
         groups: &mut RowGroups,
         report: &mut ParseReport,
-        expected_rows: usize,
+        stream_capacity: Option<usize>,
     ) {
         report.rows_read += self.rows_read;
         report.rows_outside_selection += self.outside;
@@ -327,21 +443,26 @@ impl Part {
             report.skip(file, base + line, reason);
         }
         for (key, rows) in self.groups {
-            let g = groups.entry(key).or_insert_with(|| crate::mem::huge_vec(expected_rows));
-            if base == 0 {
-                g.extend_from_slice(&rows);
-            } else {
-                let line = |l: u32| u32::try_from(base + u64::from(l)).unwrap_or(u32::MAX);
-                g.extend(rows.iter().map(|r| RawRow { line: line(r.line), ..*r }));
+            let g = groups.entry(key).or_default();
+            match stream_capacity {
+                Some(capacity) => g.extend_last(&rows, base, capacity),
+                None => g.push_chunk(rows, base),
             }
         }
     }
 }
 
-/// Size of one read; each block is split at line ends and parsed on all cores.
+/// Size of one read of a streamed file; each block is split at line ends and parsed on all
+/// cores.
 const BLOCK: usize = 4 << 20;
-/// Smallest part a block is split into.
+/// Smallest part a block or a mapped file is split into.
 const MIN_PART: usize = 256 << 10;
+/// A thread parsing a part of a mapped file releases the pages behind it after each segment
+/// of about this size, so resident memory follows the segments in flight, not the file
+/// (unit tests use small segments, so that their files span several).
+const SEGMENT: usize = if cfg!(test) { 300 << 10 } else { 16 << 20 };
+/// Bytes per export row, about: the estimate behind the room a part reserves for its rows.
+const ROW_BYTES: usize = 100;
 
 /// Reads `reader` on its own thread in blocks of whole lines (the last block may lack a final
 /// newline), so that reading and decompression overlap with parsing. At most two blocks wait
@@ -391,39 +512,109 @@ fn spawn_block_reader(
     (rx, give_back)
 }
 
+/// Reads one file into `groups`: mapped and parsed in place when `map` allows and the file is
+/// a plain regular file, streamed otherwise.
 fn read_file(
     path: &Path,
     index: u16,
     opts: &ParseOptions,
+    map: bool,
     groups: &mut RowGroups,
     report: &mut ParseReport,
 ) -> Result<()> {
-    use rayon::prelude::*;
-
-    let (blocks, give_back) = spawn_block_reader(open(path)?);
-    // About 110 bytes per export row; gzip shrinks NGSIM about 5 times.
-    let len = std::fs::metadata(path).map(|m| m.len()).unwrap_or(0) as usize;
-    let expected_rows = if is_gzip(path) { len * 5 / 100 } else { len / 100 };
     report.files.push(path.to_path_buf());
     let research_location = opts
         .location
         .or(opts.window.as_ref().map(|w| w.location))
         .or_else(|| path.file_name().and_then(|n| n.to_str()).and_then(Location::from_file_name));
     let mut ctx = FileCtx { path, index, layout: None, research_location, opts };
+    let file = File::open(path).map_err(|e| Error::io(path, e))?;
+    let mapped = if map { crate::mem::Mapped::of(&file) } else { None };
+    match mapped {
+        Some(m) if !m.bytes().starts_with(&[0x1f, 0x8b]) => {
+            read_mapped(&mut ctx, &m, groups, report)?
+        }
+        _ => read_stream(&mut ctx, file, groups, report)?,
+    }
+    report.layouts.push(ctx.layout.unwrap_or(Layout::Export));
+    Ok(())
+}
+
+/// Handles lines one at a time until the layout is known (a header, or the first data line);
+/// returns where the rest of `data` starts. `line_no` counts the lines handled.
+fn detect_layout(
+    ctx: &mut FileCtx<'_>,
+    data: &[u8],
+    line_no: &mut u64,
+    groups: &mut RowGroups,
+    report: &mut ParseReport,
+) -> Result<usize> {
+    let mut start = 0usize;
+    while ctx.layout.is_none() && start < data.len() {
+        let end = memchr::memchr(b'\n', &data[start..]).map_or(data.len(), |p| start + p);
+        *line_no += 1;
+        let mut part = Part::with_capacity(1 << 10);
+        handle_line(ctx, &data[start..end], *line_no, &mut part)?;
+        part.merge_into(ctx.path, 0, groups, report, Some(1 << 10));
+        start = (end + 1).min(data.len());
+    }
+    Ok(start)
+}
+
+/// Parses a mapped file: the data after the header is split at line ends into a few parts per
+/// core, each parsed on its own into chunks of its own, so rows are written once and the
+/// file is never copied.
+fn read_mapped(
+    ctx: &mut FileCtx<'_>,
+    map: &crate::mem::Mapped,
+    groups: &mut RowGroups,
+    report: &mut ParseReport,
+) -> Result<()> {
+    use rayon::prelude::*;
+
+    let data = map.bytes();
+    report.bytes += data.len() as u64;
+    let mut line_no = 0u64;
+    let start = detect_layout(ctx, data, &mut line_no, groups, report)?;
+    let parts = split_at_lines(&data[start..], rayon::current_num_threads() * 2);
+    let ctx_ref = &*ctx;
+    let results: Vec<std::result::Result<Part, (u64, String)>> = parts
+        .par_iter()
+        .map(|range| {
+            let range = start + range.start..start + range.end;
+            let mut part = Part::with_capacity(range.len() / ROW_BYTES + 1024);
+            for seg in split_at_lines(&data[range.clone()], range.len().div_ceil(SEGMENT)) {
+                let seg = range.start + seg.start..range.start + seg.end;
+                parse_lines(ctx_ref, &data[seg.clone()], &mut part)?;
+                map.release(seg);
+            }
+            Ok(part)
+        })
+        .collect();
+    merge_parts(ctx.path, results, &mut line_no, groups, report, None)
+}
+
+/// Streams a file (gzip, or one that cannot be mapped) in blocks; each block is split at line
+/// ends and parsed on all cores while the reader thread fetches the next.
+fn read_stream(
+    ctx: &mut FileCtx<'_>,
+    file: File,
+    groups: &mut RowGroups,
+    report: &mut ParseReport,
+) -> Result<()> {
+    use rayon::prelude::*;
+
+    let path = ctx.path;
+    // About 100 bytes per export row; gzip shrinks NGSIM about 5 times.
+    let len = file.metadata().map(|m| m.len()).unwrap_or(0) as usize;
+    let (reader, gzip) = open(path, file)?;
+    let (blocks, give_back) = spawn_block_reader(reader);
+    let expected_rows = if gzip { len * 5 / ROW_BYTES } else { len / ROW_BYTES };
     let mut line_no: u64 = 0;
     for block in blocks {
         let block = block.map_err(|e| Error::io(path, e))?;
         report.bytes += block.len() as u64;
-        let mut start = 0usize;
-        // Serial until the layout is known (header line, or the first data line).
-        while ctx.layout.is_none() && start < block.len() {
-            let end = memchr::memchr(b'\n', &block[start..]).map_or(block.len(), |p| start + p);
-            line_no += 1;
-            let mut part = Part::default();
-            handle_line(&mut ctx, &block[start..end], line_no, &mut part)?;
-            part.merge_into(path, 0, groups, report, expected_rows);
-            start = (end + 1).min(block.len());
-        }
+        let start = detect_layout(ctx, &block, &mut line_no, groups, report)?;
         let rest = &block[start..];
         if rest.is_empty() {
             continue;
@@ -436,35 +627,53 @@ fn read_file(
             });
         }
         let parts = split_at_lines(rest, rayon::current_num_threads() * 2);
-        let ctx_ref = &ctx;
-        // Each part numbers its lines from its own start; the merge, in order, adds the
-        // lines before it.
-        let results: Vec<std::result::Result<Part, (u64, String)>> =
-            parts.par_iter().map(|p| parse_part(ctx_ref, p)).collect();
-        for r in results {
-            match r {
-                Ok(part) => {
-                    let lines = part.lines;
-                    part.merge_into(path, line_no, groups, report, expected_rows);
-                    line_no += lines;
-                }
-                Err((line, message)) => {
-                    return Err(Error::Row {
-                        file: path.to_path_buf(),
-                        line: line_no + line,
-                        message,
-                    });
-                }
-            }
-        }
+        let ctx_ref = &*ctx;
+        let results: Vec<std::result::Result<Part, (u64, String)>> = parts
+            .par_iter()
+            .map(|range| {
+                let mut part = Part::with_capacity(1 << 14);
+                parse_lines(ctx_ref, &rest[range.clone()], &mut part)?;
+                Ok(part)
+            })
+            .collect();
+        merge_parts(path, results, &mut line_no, groups, report, Some(expected_rows))?;
         let _ = give_back.send(block);
     }
-    report.layouts.push(ctx.layout.unwrap_or(Layout::Export));
     Ok(())
 }
 
-/// Splits `block` into about `n` parts, each ending at a line end (the last at the block end).
-fn split_at_lines(block: &[u8], n: usize) -> Vec<&[u8]> {
+/// Merges parsed parts in file order (`line_no` counts the lines before each), or returns the
+/// first part's error with its line in the file.
+fn merge_parts(
+    path: &Path,
+    results: Vec<std::result::Result<Part, (u64, String)>>,
+    line_no: &mut u64,
+    groups: &mut RowGroups,
+    report: &mut ParseReport,
+    stream_capacity: Option<usize>,
+) -> Result<()> {
+    for r in results {
+        match r {
+            Ok(part) => {
+                let lines = part.lines;
+                part.merge_into(path, *line_no, groups, report, stream_capacity);
+                *line_no += lines;
+            }
+            Err((line, message)) => {
+                return Err(Error::Row {
+                    file: path.to_path_buf(),
+                    line: *line_no + line,
+                    message,
+                });
+            }
+        }
+    }
+    Ok(())
+}
+
+/// Splits `block` into about `n` ranges, each ending at a line end (the last at the block
+/// end), none shorter than [`MIN_PART`] unless the block is.
+fn split_at_lines(block: &[u8], n: usize) -> Vec<std::ops::Range<usize>> {
     let n = n.clamp(1, (block.len() / MIN_PART).max(1));
     let mut parts = Vec::with_capacity(n);
     let mut start = 0;
@@ -473,25 +682,29 @@ fn split_at_lines(block: &[u8], n: usize) -> Vec<&[u8]> {
         match memchr::memchr(b'\n', &block[target..]) {
             Some(p) => {
                 let end = target + p + 1;
-                parts.push(&block[start..end]);
+                parts.push(start..end);
                 start = end;
             }
             None => break,
         }
     }
-    parts.push(&block[start..]);
+    parts.push(start..block.len());
     parts
 }
 
-/// Parses the lines of `part`, numbering them from 1; an error is (line, message).
-fn parse_part(ctx: &FileCtx<'_>, part: &[u8]) -> std::result::Result<Part, (u64, String)> {
-    let mut out = Part::default();
-    let mut line_no = 0u64;
+/// Parses the lines of `data` into `out`, numbering them on from `out.lines`; an error is
+/// (line, message).
+fn parse_lines(
+    ctx: &FileCtx<'_>,
+    data: &[u8],
+    out: &mut Part,
+) -> std::result::Result<(), (u64, String)> {
     let mut start = 0;
     let swar = ctx.layout == Some(Layout::Export);
-    while start < part.len() {
-        line_no += 1;
-        let rest = &part[start..];
+    while start < data.len() {
+        out.lines += 1;
+        let line_no = out.lines;
+        let rest = &data[start..];
         if swar && let Some((location, mut row, end)) = swar_export_line(rest) {
             row.file = ctx.index;
             row.line = u32::try_from(line_no).unwrap_or(u32::MAX);
@@ -501,14 +714,13 @@ fn parse_part(ctx: &FileCtx<'_>, part: &[u8]) -> std::result::Result<Part, (u64,
             continue;
         }
         let end = memchr::memchr(b'\n', rest).unwrap_or(rest.len());
-        data_line(ctx, &rest[..end], line_no, &mut out).map_err(|e| match e {
+        data_line(ctx, &rest[..end], line_no, out).map_err(|e| match e {
             Error::Row { line, message, .. } => (line, message),
             other => (line_no, other.to_string()),
         })?;
         start += end + 1;
     }
-    out.lines = line_no;
-    Ok(out)
+    Ok(())
 }
 
 /// Handles a line while the layout is still unknown: a header, or the first data line.
@@ -1549,24 +1761,71 @@ mod tests {
             }
         }
         drop(f);
-        assert!(std::fs::metadata(&path).unwrap().len() > 4 * MIN_PART as u64);
-        let err = read_rows(std::slice::from_ref(&path), &ParseOptions::default()).unwrap_err();
-        match err {
-            Error::Row { line, .. } => assert_eq!(line, bad[0]),
-            other => panic!("{other}"),
+        assert!(std::fs::metadata(&path).unwrap().len() > 4 * SEGMENT as u64);
+        let paths = std::slice::from_ref(&path);
+        // Mapped (parts of several segments each) and streamed (blocks) alike.
+        for map in [true, false] {
+            let err = read_rows_with(paths, &ParseOptions::default(), map).unwrap_err();
+            match err {
+                Error::Row { line, .. } => assert_eq!(line, bad[0], "map {map}"),
+                other => panic!("{other}"),
+            }
+            let opts = ParseOptions { lenient: true, ..Default::default() };
+            let (groups, report) = read_rows_with(paths, &opts, map).unwrap();
+            assert_eq!(report.skipped.iter().map(|s| s.line).collect::<Vec<_>>(), bad);
+            assert_eq!(report.rows_read, 400 * 60);
+            let rows: Vec<RawRow> = groups.into_values().flat_map(Rows::into_vec).collect();
+            assert_eq!(rows.len(), 400 * 60 - bad.len());
+            for r in &rows {
+                // Line of (vehicle, frame): header, 61 lines per vehicle (with the blank one).
+                let expected = 1 + 61 * (r.vehicle - 1) + r.frame + u32::from(r.frame > 30);
+                assert_eq!(r.line, expected, "map {map}: {r:?}");
+                assert_eq!(r.y, units::ft_to_m(f64::from(r.frame * 2) + 0.25) as f32);
+            }
         }
-        let opts = ParseOptions { lenient: true, ..Default::default() };
-        let (groups, report) = read_rows(std::slice::from_ref(&path), &opts).unwrap();
-        assert_eq!(report.skipped.iter().map(|s| s.line).collect::<Vec<_>>(), bad);
-        assert_eq!(report.rows_read, 400 * 60);
-        let rows: Vec<RawRow> = groups.into_values().flatten().collect();
-        assert_eq!(rows.len(), 400 * 60 - bad.len());
-        for r in &rows {
-            // Line of (vehicle, frame): header, 61 lines per vehicle (with the blank one).
-            let expected = 1 + 61 * (r.vehicle - 1) + r.frame + u32::from(r.frame > 30);
-            assert_eq!(r.line, expected, "{r:?}");
-            assert_eq!(r.y, units::ft_to_m(f64::from(r.frame * 2) + 0.25) as f32);
+    }
+
+    #[test]
+    fn mapped_chunks_index_like_one_vector() {
+        use std::io::Write;
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("w.csv");
+        let mut f = std::io::BufWriter::new(File::create(&path).unwrap());
+        writeln!(f, "{}", EXPORT_COLUMNS.join(",")).unwrap();
+        for v in 1..=300u32 {
+            for frame in v..v + 90 {
+                let t = 1_118_847_000_000u64 + 100 * u64::from(frame);
+                let y = 3 * frame + v;
+                writeln!(
+                    f,
+                    "{v},{frame},90,{t},1.5,{y}.5,,,14.5,6.4,2,19.1,0.2,3,,,,,,,0,0,0,0,us-101"
+                )
+                .unwrap();
+            }
         }
+        drop(f);
+        let (groups, mut report) =
+            read_rows(std::slice::from_ref(&path), &ParseOptions::default()).unwrap();
+        let ((location, origin), rows) = groups.into_iter().next().unwrap();
+        assert!(rows.chunks().count() > 1, "the file should span several parts");
+        let one = crate::ngsim::Dataset::from_rows(
+            location,
+            origin,
+            rows.clone().into_vec(),
+            &mut report,
+            false,
+        )
+        .unwrap();
+        let chunked =
+            crate::ngsim::Dataset::from_rows(location, origin, rows, &mut report, false).unwrap();
+        assert_eq!(chunked.tracks, one.tracks);
+        assert_eq!((chunked.x.clone(), chunked.y.clone()), (one.x.clone(), one.y.clone()));
+        assert_eq!(chunked.track_of_row, one.track_of_row);
+        assert_eq!(chunked.tracks.len(), 300);
+        for frame in [1, 150, 389] {
+            assert_eq!(chunked.occupants(frame), one.occupants(frame));
+        }
+        assert_eq!(chunked.occupants(150).len(), 90);
     }
 
     #[test]
