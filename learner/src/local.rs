@@ -975,7 +975,8 @@ mod tests {
             .join("../data/ngsim/us101-0750-0805-subset.csv.gz");
         let (groups, mut report) = ngsim::read_rows(&[path], &ParseOptions::default()).unwrap();
         assert_eq!(groups.len(), 1);
-        let ((loc, origin), mut rows) = groups.into_iter().next().unwrap();
+        let ((loc, origin), rows) = groups.into_iter().next().unwrap();
+        let mut rows = rows.into_vec();
         let mut first = std::collections::HashMap::new();
         for r in &rows {
             let f = first.entry(r.vehicle).or_insert(r.frame);
