@@ -113,6 +113,86 @@ struct FrameIndex {
     entries: Vec<Occupant>,
 }
 
+/// The frame and bin geometry of a frame index under construction.
+#[derive(Clone, Copy)]
+struct FrameGrid {
+    first: u32,
+    y_min: f32,
+    bins: u32,
+}
+
+impl FrameGrid {
+    /// Fills the frames `frames` (counted from `first`) of a frame index: `entries` are theirs,
+    /// starting at entry `base` of the whole index, and `offsets` their `frames.len() × bins`
+    /// bin offsets.
+    ///
+    /// A frame-major sweep over the tracks active at each frame: each frame's entries are
+    /// written contiguously (sorted by bin), and each track is read sequentially, which keeps
+    /// the build cache-friendly (a row-major scatter misses the cache on every row).
+    #[allow(clippy::too_many_arguments)]
+    fn fill(
+        self,
+        tracks: &[Track],
+        x: &[f32],
+        y: &[f32],
+        frames: std::ops::Range<u32>,
+        base: u32,
+        entries: &mut [Occupant],
+        offsets: &mut [u32],
+    ) {
+        let nb = self.bins as usize;
+        let frame0 = self.first + frames.start;
+        let mut active: Vec<u32> = (0..tracks.len() as u32)
+            .filter(|&t| {
+                let tr = &tracks[t as usize];
+                tr.first_frame <= frame0 && tr.end_frame() > frame0
+            })
+            .collect();
+        let mut order: Vec<u32> =
+            (0..tracks.len() as u32).filter(|&t| tracks[t as usize].first_frame > frame0).collect();
+        order.sort_by_key(|&t| tracks[t as usize].first_frame);
+        let mut next = 0usize;
+        let mut frame_entries: Vec<(u32, Occupant)> = Vec::new();
+        let mut bin_counts = vec![0u32; nb];
+        let mut pos = 0usize;
+        for f in frames.clone() {
+            let frame = self.first + f;
+            while next < order.len() && tracks[order[next] as usize].first_frame == frame {
+                active.push(order[next]);
+                next += 1;
+            }
+            active.retain(|&t| tracks[t as usize].end_frame() > frame);
+            frame_entries.clear();
+            for &t in &active {
+                let tr = &tracks[t as usize];
+                let row = (tr.offset + frame - tr.first_frame) as usize;
+                let (x, y) = (x[row], y[row]);
+                let bin = (((y - self.y_min) / BIN_M) as u32).min(self.bins - 1);
+                frame_entries.push((bin, Occupant { x, y, track: t, row: row as u32 }));
+            }
+            // Counting sort of this frame's entries by bin.
+            let local = (f - frames.start) as usize * nb;
+            bin_counts.iter_mut().for_each(|c| *c = 0);
+            for e in &frame_entries {
+                bin_counts[e.0 as usize] += 1;
+            }
+            let mut acc = pos;
+            for b in 0..nb {
+                offsets[local + b] = base + acc as u32;
+                let c = bin_counts[b] as usize;
+                bin_counts[b] = acc as u32;
+                acc += c;
+            }
+            for e in &frame_entries {
+                let slot = &mut bin_counts[e.0 as usize];
+                entries[*slot as usize] = e.1;
+                *slot += 1;
+            }
+            pos = acc;
+        }
+    }
+}
+
 impl Dataset {
     /// Validates and indexes the rows of one window. `report` receives lenient-mode drops;
     /// in strict mode a duplicate (vehicle, frame) or a frame gap is an error naming both lines.
@@ -314,13 +394,20 @@ impl Dataset {
     }
 
     /// The frame index of `tracks` over positions `x`, `y`: (first frame, frame count, index).
+    ///
+    /// Each frame's entry count is known from the tracks alone, so the frames are cut into a
+    /// few ranges of about equal entries, built in parallel, each into its own part of the
+    /// arrays.
     fn frame_index(tracks: &[Track], x: &[f32], y: &[f32]) -> (u32, u32, FrameIndex) {
+        use rayon::prelude::*;
+
         if tracks.is_empty() {
             return (0, 0, FrameIndex::default());
         }
         let first = tracks.iter().map(|t| t.first_frame).min().unwrap_or(0);
         let end = tracks.iter().map(|t| t.end_frame()).max().unwrap_or(0);
         let frame_count = end - first;
+        let fc = frame_count as usize;
         let (mut y_min, mut y_max) = (f32::INFINITY, f32::NEG_INFINITY);
         for &v in y {
             y_min = y_min.min(v);
@@ -328,56 +415,54 @@ impl Dataset {
         }
         let bins = (((y_max - y_min) / BIN_M).floor() as u32 + 1).max(1);
         let nb = bins as usize;
-        // Frame-major sweep over the tracks active at each frame: each frame's entries are
-        // written contiguously (sorted by bin), and each track is read sequentially, which
-        // keeps the build cache-friendly (a row-major scatter misses the cache on every row).
-        let mut order: Vec<u32> = (0..tracks.len() as u32).collect();
-        order.sort_by_key(|&t| tracks[t as usize].first_frame);
-        let mut offsets = vec![0u32; frame_count as usize * nb + 1];
-        let mut entries: Vec<Occupant> = crate::mem::huge_vec(x.len());
-        let mut active: Vec<u32> = Vec::new();
-        let mut frame_entries: Vec<(u32, Occupant)> = Vec::new();
-        let mut bin_counts = vec![0u32; nb];
-        let mut next = 0usize;
-        for f in 0..frame_count {
-            let frame = first + f;
-            while next < order.len() && tracks[order[next] as usize].first_frame == frame {
-                active.push(order[next]);
-                next += 1;
-            }
-            active.retain(|&t| tracks[t as usize].end_frame() > frame);
-            frame_entries.clear();
-            for &t in &active {
-                let tr = &tracks[t as usize];
-                let row = (tr.offset + frame - tr.first_frame) as usize;
-                let (x, y) = (x[row], y[row]);
-                let bin = (((y - y_min) / BIN_M) as u32).min(bins - 1);
-                frame_entries.push((bin, Occupant { x, y, track: t, row: row as u32 }));
-            }
-            // Counting sort of this frame's entries by bin.
-            let base = f as usize * nb;
-            bin_counts.iter_mut().for_each(|c| *c = 0);
-            for e in &frame_entries {
-                bin_counts[e.0 as usize] += 1;
-            }
-            let start = entries.len() as u32;
-            let mut acc = start;
-            for b in 0..nb {
-                offsets[base + b] = acc;
-                let c = bin_counts[b];
-                bin_counts[b] = acc - start;
-                acc += c;
-            }
-            entries.resize(acc as usize, Occupant { x: 0.0, y: 0.0, track: 0, row: 0 });
-            for e in &frame_entries {
-                let slot = &mut bin_counts[e.0 as usize];
-                entries[(start + *slot) as usize] = e.1;
-                *slot += 1;
+        // Vehicles present per frame (tracks are gap-free), then where each frame's entries
+        // start.
+        let mut starts = vec![0u32; fc + 1];
+        let mut ends = vec![0u32; fc + 1];
+        for t in tracks {
+            starts[(t.first_frame - first) as usize] += 1;
+            ends[(t.end_frame() - first) as usize] += 1;
+        }
+        let mut frame_start = Vec::with_capacity(fc + 1);
+        let (mut present, mut at) = (0u32, 0u32);
+        for f in 0..=fc {
+            frame_start.push(at);
+            present = present + starts[f] - ends[f];
+            at += present;
+        }
+        let total = frame_start[fc] as usize;
+
+        // Frame ranges of about equal entries, and their disjoint parts of the arrays.
+        let parts = (rayon::current_num_threads() * 2).clamp(1, fc.max(1));
+        let mut cuts = vec![0usize];
+        for i in 1..parts {
+            let target = (total * i / parts) as u32;
+            let f = frame_start.partition_point(|&s| s < target).min(fc);
+            if f > *cuts.last().unwrap_or(&0) {
+                cuts.push(f);
             }
         }
-        offsets[frame_count as usize * nb] = entries.len() as u32;
-        let counts = offsets;
-        (first, frame_count, FrameIndex { y_min, bins, offsets: counts, entries })
+        cuts.push(fc);
+        cuts.dedup();
+        let mut entries: Vec<Occupant> = crate::mem::huge_vec(total);
+        entries.resize(total, Occupant { x: 0.0, y: 0.0, track: 0, row: 0 });
+        let mut offsets = vec![0u32; fc * nb + 1];
+        offsets[fc * nb] = total as u32;
+        let mut jobs = Vec::with_capacity(cuts.len());
+        let (mut rest_e, mut rest_o) = (&mut entries[..], &mut offsets[..fc * nb]);
+        for w in cuts.windows(2) {
+            let (f0, f1) = (w[0], w[1]);
+            let n = (frame_start[f1] - frame_start[f0]) as usize;
+            let (e, re) = std::mem::take(&mut rest_e).split_at_mut(n);
+            let (o, ro) = std::mem::take(&mut rest_o).split_at_mut((f1 - f0) * nb);
+            (rest_e, rest_o) = (re, ro);
+            jobs.push((f0, f1, e, o));
+        }
+        let grid = FrameGrid { first, y_min, bins };
+        jobs.into_par_iter().for_each(|(f0, f1, e, o)| {
+            grid.fill(tracks, x, y, f0 as u32..f1 as u32, frame_start[f0], e, o);
+        });
+        (first, frame_count, FrameIndex { y_min, bins, offsets, entries })
     }
 
     /// Number of rows.

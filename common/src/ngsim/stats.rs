@@ -27,42 +27,82 @@ impl Distribution {
         if values.is_empty() {
             return Distribution::default();
         }
-        let n = values.len() as f64;
-        let mean = values.iter().map(|&v| f64::from(v)).sum::<f64>() / n;
-        let var = values.iter().map(|&v| (f64::from(v) - mean).powi(2)).sum::<f64>() / n;
-        // The order statistics the three quantiles interpolate between, by recursive
-        // selection: each split only searches the part that holds the remaining ranks.
         let n = values.len();
         let ranks_of = |p: f64| {
             let pos = p * (n - 1) as f64;
             (pos.floor() as usize, pos.ceil() as usize, pos - pos.floor())
         };
         let qs = [ranks_of(0.25), ranks_of(0.5), ranks_of(0.75)];
-        let mut ranks: Vec<usize> = qs.iter().flat_map(|q| [q.0, q.1]).collect();
-        ranks.sort_unstable();
-        ranks.dedup();
-        let mut work: Vec<f32> = values.to_vec();
-        let mut found = vec![0.0f64; ranks.len()];
-        select_ranks(&mut work, 0, &ranks, &mut found);
-        let value = |r: usize| found[ranks.binary_search(&r).unwrap_or(0)];
-        let q = |(lo, hi, w): (usize, usize, f64)| value(lo) * (1.0 - w) + value(hi) * w;
-        let (p25, p50, p75) = (q(qs[0]), q(qs[1]), q(qs[2]));
+        let ranks: Vec<usize> = qs.iter().flat_map(|q| [q.0, q.1]).collect();
+        let ((mean, var), found) = rayon::join(
+            || {
+                let n = n as f64;
+                let mean = values.iter().map(|&v| f64::from(v)).sum::<f64>() / n;
+                let var = values.iter().map(|&v| (f64::from(v) - mean).powi(2)).sum::<f64>() / n;
+                (mean, var)
+            },
+            || order_statistics(values, &ranks),
+        );
+        let q = |i: usize, (_, _, w): (usize, usize, f64)| {
+            found[2 * i] * (1.0 - w) + found[2 * i + 1] * w
+        };
+        let (p25, p50, p75) = (q(0, qs[0]), q(1, qs[1]), q(2, qs[2]));
         Distribution { mean, std: var.sqrt(), p25, p50, p75 }
     }
 }
 
-/// Finds the values of the (sorted, distinct) `ranks` of `v`, whose first element has rank
-/// `base`, into `out` (parallel to `ranks`).
-fn select_ranks(v: &mut [f32], base: usize, ranks: &[usize], out: &mut [f64]) {
-    if ranks.is_empty() || v.is_empty() {
-        return;
+/// An unsigned key of `v` that orders like [`f32::total_cmp`].
+#[inline]
+fn order_key(v: f32) -> u32 {
+    let b = v.to_bits();
+    if b >> 31 == 1 { !b } else { b | 1 << 31 }
+}
+
+/// The values of ranks `ranks` (0-based, in sorted order by [`f32::total_cmp`]; each below
+/// `values.len()`) of `values`, by a two-pass radix selection: one pass counts the values by
+/// the top 16 bits of their order key, a second collects the few buckets that hold the ranks,
+/// which are then sorted. Exact, and without copying the whole input.
+fn order_statistics(values: &[f32], ranks: &[usize]) -> Vec<f64> {
+    const SHIFT: u32 = 16;
+    let mut counts = vec![0u32; 1 << (32 - SHIFT)];
+    for &v in values {
+        counts[(order_key(v) >> SHIFT) as usize] += 1;
     }
-    let mid = ranks.len() / 2;
-    let k = ranks[mid] - base;
-    let (left, pivot, right) = v.select_nth_unstable_by(k, f32::total_cmp);
-    out[mid] = f64::from(*pivot);
-    select_ranks(left, base, &ranks[..mid], &mut out[..mid]);
-    select_ranks(right, base + k + 1, &ranks[mid + 1..], &mut out[mid + 1..]);
+    // The bucket of each rank, and the rank's position inside it.
+    let mut wanted: Vec<(usize, usize)> = Vec::with_capacity(ranks.len());
+    for &r in ranks {
+        let mut before = 0usize;
+        let mut bucket = counts.len() - 1;
+        for (b, &c) in counts.iter().enumerate() {
+            if before + c as usize > r {
+                bucket = b;
+                break;
+            }
+            before += c as usize;
+        }
+        wanted.push((bucket, r - before));
+    }
+    let mut buckets: Vec<usize> = wanted.iter().map(|w| w.0).collect();
+    buckets.sort_unstable();
+    buckets.dedup();
+    let mut members: Vec<Vec<f32>> =
+        buckets.iter().map(|&b| Vec::with_capacity(counts[b] as usize)).collect();
+    for &v in values {
+        let b = (order_key(v) >> SHIFT) as usize;
+        if let Ok(i) = buckets.binary_search(&b) {
+            members[i].push(v);
+        }
+    }
+    for m in &mut members {
+        m.sort_unstable_by(f32::total_cmp);
+    }
+    wanted
+        .iter()
+        .map(|&(b, k)| {
+            let i = buckets.binary_search(&b).unwrap_or(0);
+            members[i].get(k).map_or(f64::NAN, |&v| f64::from(v))
+        })
+        .collect()
 }
 
 /// What `pmp data inspect` reports for one window.
@@ -140,6 +180,19 @@ mod tests {
             f64::from(s[lo]) * (1.0 - (pos - lo as f64)) + f64::from(s[hi]) * (pos - lo as f64)
         };
         assert_eq!((d.p25, d.p50, d.p75), (q(0.25), q(0.5), q(0.75)));
+        // Negative values, ties and values spread over many buckets.
+        let spread: Vec<f32> =
+            (0..5000).map(|i| ((i * 7919) % 5000) as f32 * 0.37 - 600.0 + (i % 3) as f32).collect();
+        let d = Distribution::of(&spread);
+        let mut s = spread.clone();
+        s.sort_by(f32::total_cmp);
+        let q = |p: f64| {
+            let pos = p * (s.len() - 1) as f64;
+            let (lo, hi) = (pos.floor() as usize, pos.ceil() as usize);
+            f64::from(s[lo]) * (1.0 - (pos - lo as f64)) + f64::from(s[hi]) * (pos - lo as f64)
+        };
+        assert_eq!((d.p25, d.p50, d.p75), (q(0.25), q(0.5), q(0.75)));
+        assert_eq!(Distribution::of(&[-1.5]).p75, -1.5);
         let even = Distribution::of(&[4.0, 1.0, 3.0, 2.0]);
         assert_eq!((even.p25, even.p50, even.p75, even.mean), (1.75, 2.5, 3.25, 2.5));
         assert_eq!(Distribution::of(&[]).mean, 0.0);
