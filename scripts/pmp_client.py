@@ -196,8 +196,12 @@ def main(argv=None):
             chosen = max(of_kind, key=lambda c: (c.created_unix_ms, c.step, c.name))
 
         grid = bytes(4 * GRID_FLOATS)  # 60 x 13 x 3 float32 zeros, little endian
+        # The ego state beside it (centred in its lane, on the road's centre, straight ahead,
+        # at 20 m/s); networks trained without ego_state ignore it.
+        ego = [0.0] * 7
         try:
-            reply = stub.Act(pb2.ActRequest(checkpoint=chosen.name, grids=[grid]), timeout=args.timeout)
+            reply = stub.Act(pb2.ActRequest(checkpoint=chosen.name, grids=[grid], ego=ego),
+                             timeout=args.timeout)
         except Exception as e:
             raise rpc_failure(f"Act on {chosen.name}", e)
         if len(reply.results) != 1:

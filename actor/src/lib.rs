@@ -570,7 +570,7 @@ impl EnvLoop {
                 });
             }
             if let Some(w) = lock(&self.sh.inbox).full.take() {
-                break QNetwork::from_weights(&s.encoder, s.hidden, &w)?;
+                break QNetwork::from_weights(&s.encoder, s.hidden, s.ego_state, &w)?;
             }
             std::thread::sleep(Duration::from_millis(20));
         };

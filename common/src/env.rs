@@ -279,6 +279,19 @@ impl Env {
         };
         let fut = if self.cfg.mode == GridMode::PMP { Some(&future) } else { None };
         grid::build(&masks, fut, self.cfg.mode, &self.cfg.grid, obs);
+        let ds = &self.scenario.ds;
+        let row = (ds.tracks[s.track as usize].offset + s.k) as usize;
+        let pose = grid::EgoPose {
+            x: s.pos.0,
+            yaw,
+            speed: v,
+            from_log: (
+                s.pos.0 - f64::from(ds.x[row]),
+                s.pos.1 - f64::from(ds.y[row]),
+                v - f64::from(ds.speed[row]),
+            ),
+        };
+        obs.set_ego(grid::ego_state(&pose, self.cfg.grid.lane_width_m, self.road_width));
     }
 
     /// Applies `action` for one step; writes the next observation into `obs` unless the episode
@@ -392,6 +405,10 @@ pub fn logged_observations(
         };
         let fut = if mode == GridMode::PMP { Some(&future) } else { None };
         grid::build(&masks, fut, mode, geo, &mut grid);
+        let yaw = if vel.0.hypot(vel.1) * DT < 0.01 { 0.0 } else { vel.0.atan2(vel.1) };
+        let pose =
+            grid::EgoPose { x: p.0, yaw, speed: vel.0.hypot(vel.1), from_log: (0.0, 0.0, 0.0) };
+        grid.set_ego(grid::ego_state(&pose, geo.lane_width_m, road_width));
         visit(k, (t.offset + k) as usize, &grid);
     }
     Ok(())
@@ -549,6 +566,30 @@ mod tests {
             env.step(Action::new(Lateral::SoftLeft, Longitudinal::Accelerate), &mut obs).unwrap();
         assert!(s.outcome.jerk);
         assert!((s.outcome.accel - 1.0).abs() < 1e-6);
+    }
+
+    #[test]
+    fn observations_carry_the_ego_state() {
+        let sc = scenario();
+        let mut env = Env::new(Arc::clone(&sc), EnvConfig::default());
+        let mut obs = ContextGrid::new();
+        env.reset(0, &mut obs).unwrap();
+        // Vehicle 1 at x = 5.49 m: lane 1 (from 0) of 3.6576 m, 0.0 from its centre; left of
+        // the road's centre; straight at 10 m/s; on its log.
+        let e = obs.ego();
+        let on_road = 5.49 / env.road_width() - 0.5;
+        let want = [5.49 / 3.6576 - 1.5, on_road, 0.0, -0.5, 0.0, 0.0, 0.0];
+        for (got, want) in e.iter().zip(want) {
+            assert!((f64::from(*got) - want).abs() < 1e-3, "{e:?} vs {want:?}");
+        }
+        // Braking and steering left: behind and left of the log, slower, heading left.
+        for _ in 0..10 {
+            env.step(Action::new(Lateral::HardLeft, Longitudinal::Brake), &mut obs).unwrap();
+        }
+        let e = obs.ego();
+        assert!(e[0] < want[0] as f32 && e[1] < want[1] as f32, "{e:?}");
+        assert!(e[2] < 0.0 && e[3] < -0.5, "{e:?}");
+        assert!(e[4] < 0.0 && e[5] < 0.0 && e[6] < 0.0, "{e:?}");
     }
 
     #[test]

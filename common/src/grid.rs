@@ -280,10 +280,52 @@ fn ext_index_scaled(l: f64, t: f64) -> u32 {
     if inside { e as u32 } else { EXT_CELLS as u32 }
 }
 
-/// One context-aware grid: [`LEN`] values, layout `[channel][row][col]`.
+/// Ego-state features an observation carries beside its grid (see [`ContextGrid::ego`]).
+pub const EGO_FEATURES: usize = 7;
+
+/// Heading of one unit in the ego state's heading feature, radians (20°).
+pub const EGO_HEADING_UNIT: f64 = 0.35;
+
+/// Where the ego is and goes, for [`ego_state`].
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct EgoPose {
+    /// Lateral position, m from the left road edge.
+    pub x: f64,
+    /// Heading, rad (0 along the road, positive to the right).
+    pub yaw: f64,
+    /// Speed, m/s.
+    pub speed: f64,
+    /// The ego minus its recorded vehicle at the same frame: lateral and longitudinal
+    /// position (m) and speed (m/s). Zero for the recorded vehicle itself.
+    pub from_log: (f64, f64, f64),
+}
+
+/// The ego state ([`ContextGrid::ego`]) of `pose` on a road `road_width_m` wide with lanes
+/// `lane_width_m` wide.
+pub fn ego_state(pose: &EgoPose, lane_width_m: f64, road_width_m: f64) -> [f32; EGO_FEATURES] {
+    let lanes = pose.x / lane_width_m;
+    let in_lane = lanes - lanes.floor() - 0.5;
+    let on_road = (pose.x / road_width_m - 0.5).clamp(-1.0, 1.0);
+    let heading = (pose.yaw / EGO_HEADING_UNIT).clamp(-2.0, 2.0);
+    let speed = (pose.speed / 20.0 - 1.0).clamp(-1.0, 1.0);
+    let (dx, dy, dv) = pose.from_log;
+    [
+        in_lane as f32,
+        on_road as f32,
+        heading as f32,
+        speed as f32,
+        (dx / lane_width_m).tanh() as f32,
+        (dy / 20.0).tanh() as f32,
+        (dv / 5.0).tanh() as f32,
+    ]
+}
+
+/// One context-aware grid: [`LEN`] values, layout `[channel][row][col]`, and the ego's own
+/// state beside it.
 #[derive(Clone, PartialEq)]
 pub struct ContextGrid {
     values: Box<[f32; LEN]>,
+    ego: [f32; EGO_FEATURES],
 }
 
 impl Default for ContextGrid {
@@ -305,13 +347,35 @@ impl fmt::Debug for ContextGrid {
 impl ContextGrid {
     /// An all-zero grid (the one allocation; reuse it with [`ContextGrid::clear`]).
     pub fn new() -> Self {
-        ContextGrid { values: Box::new([0.0; LEN]) }
+        ContextGrid { values: Box::new([0.0; LEN]), ego: [0.0; EGO_FEATURES] }
     }
 
-    /// Sets every value to zero.
+    /// Sets every value (and the ego state) to zero.
     #[inline]
     pub fn clear(&mut self) {
         self.values.fill(0.0);
+        self.ego = [0.0; EGO_FEATURES];
+    }
+
+    /// The ego's own state at the grid's time, which the grid (lanes as columns, vehicles
+    /// as cells) does not show: its lateral offset from the centre of its lane (in lane widths,
+    /// −0.5 .. 0.5), its lateral position on the road (0 at the centre, ±0.5 at the edges,
+    /// beyond off the road, clamped to ±1), its heading (in [`EGO_HEADING_UNIT`]s, 0 along
+    /// the road, clamped to ±2), its speed (v / 20 m/s − 1, clamped to ±1), and how far it
+    /// is from its recorded vehicle, which Algorithm 2's imitation term measures: laterally
+    /// (tanh of lane widths), longitudinally (tanh of 20 m units) and in speed (tanh of 5 m/s
+    /// units); as [`ego_state`] computes them. Zero where unset. A Q
+    /// network with `ego_state` takes them beside the grid's embedding; the imitation network
+    /// and the compact encoding ignore them.
+    #[inline]
+    pub fn ego(&self) -> [f32; EGO_FEATURES] {
+        self.ego
+    }
+
+    /// Sets the ego state (see [`ContextGrid::ego`]).
+    #[inline]
+    pub fn set_ego(&mut self, ego: [f32; EGO_FEATURES]) {
+        self.ego = ego;
     }
 
     /// Index of `(ch, row, col)` in [`ContextGrid::values`].
@@ -1144,6 +1208,34 @@ mod tests {
             }
         }
         assert!(past > 100 && centres > 100 && halos > 100, "{past} {centres} {halos}");
+    }
+
+    #[test]
+    fn ego_state_features_by_hand() {
+        let lane = LANE_WIDTH_M;
+        let road = 5.0 * lane;
+        // Centre of lane 2 (of 5), on the road's centre line, straight, at 20 m/s, on its log.
+        let on_log = EgoPose { x: 2.5 * lane, yaw: 0.0, speed: 20.0, from_log: (0.0, 0.0, 0.0) };
+        assert!(ego_state(&on_log, lane, road).iter().all(|v| v.abs() < 1e-6));
+        // A quarter lane right of lane 0's centre, heading 0.35 rad right, 30 m/s, half a lane
+        // right of, 20 m ahead of and 5 m/s faster than its recorded vehicle.
+        let pose =
+            EgoPose { x: 0.75 * lane, yaw: 0.35, speed: 30.0, from_log: (0.5 * lane, 20.0, 5.0) };
+        let e = ego_state(&pose, lane, road);
+        let want = [0.25, 0.75 / 5.0 - 0.5, 1.0, 0.5, 0.5f64.tanh(), 1f64.tanh(), 1f64.tanh()];
+        for (got, want) in e.iter().zip(want) {
+            assert!((f64::from(*got) - want).abs() < 1e-6, "{e:?} vs {want:?}");
+        }
+        // Off the road to the left, clamped.
+        let off = EgoPose { x: -30.0, yaw: -2.0, speed: 80.0, from_log: (-30.0, -500.0, -40.0) };
+        let e = ego_state(&off, lane, road);
+        assert_eq!((e[1], e[2], e[3]), (-1.0, -2.0, 1.0));
+        assert!(e[4] < -0.99 && e[5] < -0.99 && e[6] < -0.99, "{e:?}");
+        // Clearing a grid clears its ego state.
+        let mut g = ContextGrid::new();
+        g.set_ego(e);
+        g.clear();
+        assert_eq!(g.ego(), [0.0; EGO_FEATURES]);
     }
 
     #[test]

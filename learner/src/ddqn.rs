@@ -32,7 +32,7 @@ use tch::nn::{self, Module, OptimizerConfig, VarStore};
 use tch::{Device, Kind, Reduction, Tensor};
 
 use pmp_common::action::Action;
-use pmp_common::grid::{CHANNELS, COLS, ContextGrid, LEN, ROWS};
+use pmp_common::grid::{CHANNELS, COLS, ContextGrid, EGO_FEATURES, LEN, ROWS};
 use pmp_replay::table::Item;
 
 use crate::checkpoint::{self, DataFingerprint, Manifest, ModelKind};
@@ -164,6 +164,11 @@ pub struct DdqnConfig {
     /// Seed of the head's initial weights, the replay's sampling and the actors' exploration
     /// (and of a random encoder's weights). Default 0.
     pub seed: u64,
+    /// Whether the Q head also takes the ego's own state ([`ContextGrid::ego`]: offset in its
+    /// lane, position on the road, heading, speed) beside the grid's embedding. The paper's
+    /// state is the grid alone, whose columns are whole lanes: it shows neither how far the
+    /// ego sits from its lane's centre or the road's edge nor where it heads. Default false.
+    pub ego_state: bool,
 }
 
 impl Default for DdqnConfig {
@@ -183,6 +188,7 @@ impl Default for DdqnConfig {
             min_replay: 5_000,
             updates_per_step: 0.25,
             seed: 0,
+            ego_state: false,
         }
     }
 }
@@ -439,6 +445,33 @@ fn grids_tensor<'a>(
     Tensor::from_slice(buf).view([n as i64, CHANNELS as i64, ROWS as i64, COLS as i64])
 }
 
+/// `[N, EGO_FEATURES]`: the ego states of `grids`.
+fn ego_tensor(grids: &[&ContextGrid]) -> Tensor {
+    let flat: Vec<f32> = grids.iter().flat_map(|g| g.ego()).collect();
+    Tensor::from_slice(&flat).view([grids.len() as i64, EGO_FEATURES as i64])
+}
+
+/// Width of the Q head's input: the encoder's embedding, and the ego state with `ego_state`.
+pub fn state_dim(encoder: &EncoderConfig, ego_state: bool) -> i64 {
+    encoder.embedding + if ego_state { EGO_FEATURES as i64 } else { 0 }
+}
+
+/// The Q head's input `[N, state_dim]` for `grids` (no gradient): their embeddings, and with
+/// `ego_state` their ego states beside them.
+fn state_of<'a>(
+    encoder: &Encoder,
+    grids: impl ExactSizeIterator<Item = &'a ContextGrid>,
+    buf: &mut Vec<f32>,
+    ego_state: bool,
+) -> Tensor {
+    let grids: Vec<&ContextGrid> = grids.collect();
+    let x = grids_tensor(grids.iter().copied(), buf);
+    tch::no_grad(|| {
+        let e = encoder.forward(&x);
+        if ego_state { Tensor::cat(&[e, ego_tensor(&grids)], 1) } else { e }
+    })
+}
+
 /// Encoder + Q head for inference (an actor's copy of the network). Its variables are named
 /// as the learner's, so [`Weights`] from [`Ddqn::weights`] apply directly.
 #[derive(Debug)]
@@ -446,30 +479,32 @@ pub struct QNetwork {
     vs: VarStore,
     encoder: Encoder,
     head: QHead,
+    ego_state: bool,
     version: u64,
     input: Vec<f32>,
 }
 
 impl QNetwork {
     /// A network of the given architecture with libtorch's default initial weights (apply
-    /// [`Weights`] before use).
-    pub fn new(encoder: &EncoderConfig, hidden: [i64; 2]) -> QNetwork {
+    /// [`Weights`] before use); `ego_state` as [`DdqnConfig::ego_state`].
+    pub fn new(encoder: &EncoderConfig, hidden: [i64; 2], ego_state: bool) -> QNetwork {
         let vs = VarStore::new(Device::Cpu);
         let enc = Encoder::new(&(vs.root() / ENCODER_PREFIX), encoder);
-        let head = QHead::new(&(vs.root() / HEAD_PREFIX), encoder.embedding, hidden);
+        let head = QHead::new(&(vs.root() / HEAD_PREFIX), state_dim(encoder, ego_state), hidden);
         for (_, v) in vs.variables() {
             let _ = v.set_requires_grad(false);
         }
-        QNetwork { vs, encoder: enc, head, version: 0, input: Vec::new() }
+        QNetwork { vs, encoder: enc, head, ego_state, version: 0, input: Vec::new() }
     }
 
     /// A network loaded with `weights` (which must cover every variable: encoder and head).
     pub fn from_weights(
         encoder: &EncoderConfig,
         hidden: [i64; 2],
+        ego_state: bool,
         weights: &Weights,
     ) -> Result<QNetwork> {
-        let mut net = QNetwork::new(encoder, hidden);
+        let mut net = QNetwork::new(encoder, hidden, ego_state);
         let vars = net.vs.variables();
         if let Some(missing) = vars.keys().find(|k| !weights.tensors.iter().any(|t| &t.name == *k))
         {
@@ -491,26 +526,29 @@ impl QNetwork {
         self.version
     }
 
-    /// Size of the embedding.
-    pub fn embedding_dim(&self) -> usize {
-        self.encoder.cfg.embedding as usize
+    /// Whether the head takes the ego state beside the embedding.
+    pub fn ego_state(&self) -> bool {
+        self.ego_state
     }
 
-    /// Embeddings `[N, E]` and Q values `[N, 20]` of `grids` (no gradient).
+    /// Width of the head's input (the state a transition carries): the embedding, and the
+    /// ego state with [`QNetwork::ego_state`].
+    pub fn embedding_dim(&self) -> usize {
+        state_dim(&self.encoder.cfg, self.ego_state) as usize
+    }
+
+    /// Head inputs `[N, E]` and Q values `[N, 20]` of `grids` (no gradient).
     pub fn forward<'a>(
         &mut self,
         grids: impl ExactSizeIterator<Item = &'a ContextGrid>,
     ) -> (Tensor, Tensor) {
-        let x = grids_tensor(grids, &mut self.input);
-        tch::no_grad(|| {
-            let e = self.encoder.forward(&x);
-            let q = self.head.forward(&e);
-            (e, q)
-        })
+        let e = state_of(&self.encoder, grids, &mut self.input, self.ego_state);
+        let q = tch::no_grad(|| self.head.forward(&e));
+        (e, q)
     }
 
     /// Encodes `grids` and picks the greedy action of each: `embeddings` receives `N × E`
-    /// values (row-major), `greedy` the `N` joint action indices.
+    /// head inputs (row-major), `greedy` the `N` joint action indices.
     pub fn embed_and_act<'a>(
         &mut self,
         grids: impl ExactSizeIterator<Item = &'a ContextGrid>,
@@ -712,12 +750,12 @@ impl Ddqn {
         let vs = VarStore::new(Device::Cpu);
         let encoder = Encoder::new(&(vs.root() / ENCODER_PREFIX), encoder_cfg);
         freeze_prefix(&vs, ENCODER_PREFIX);
-        let online = QHead::new(&(vs.root() / HEAD_PREFIX), encoder_cfg.embedding, cfg.hidden);
+        let input = state_dim(encoder_cfg, cfg.ego_state);
+        let online = QHead::new(&(vs.root() / HEAD_PREFIX), input, cfg.hidden);
         // Small last layer: initial Q values near 0 rather than dominated by random features.
         seeded_init(&vs, HEAD_PREFIX, cfg.seed ^ 0x5EED_0F_4EAD, Some(("fc3", 0.1)));
         let target_vs = VarStore::new(Device::Cpu);
-        let target =
-            QHead::new(&(target_vs.root() / HEAD_PREFIX), encoder_cfg.embedding, cfg.hidden);
+        let target = QHead::new(&(target_vs.root() / HEAD_PREFIX), input, cfg.hidden);
         for (_, v) in target_vs.variables() {
             let _ = v.set_requires_grad(false);
         }
@@ -767,9 +805,10 @@ impl Ddqn {
         &self.origin
     }
 
-    /// Size of the embedding.
+    /// Width of the head's input (the state a transition carries): the embedding, and the
+    /// ego state with [`DdqnConfig::ego_state`].
     pub fn embedding_dim(&self) -> usize {
-        self.encoder_cfg.embedding as usize
+        state_dim(&self.encoder_cfg, self.cfg.ego_state) as usize
     }
 
     /// Updates done so far: the weights version.
@@ -902,10 +941,10 @@ impl Ddqn {
         tch::no_grad(|| self.target.forward(embeddings))
     }
 
-    /// Embeddings `[N, E]` of grids (the frozen encoder, no gradient).
+    /// Head inputs `[N, E]` of grids: the frozen encoder's embeddings (and the ego states
+    /// with [`DdqnConfig::ego_state`]), no gradient.
     pub fn embed<'a>(&mut self, grids: impl ExactSizeIterator<Item = &'a ContextGrid>) -> Tensor {
-        let x = grids_tensor(grids, &mut self.input);
-        tch::no_grad(|| self.encoder.forward(&x))
+        state_of(&self.encoder, grids, &mut self.input, self.cfg.ego_state)
     }
 
     /// Greedy actions of embeddings `[N, E]`.
@@ -953,7 +992,12 @@ impl Ddqn {
 
     /// An inference copy of the current Q network (as an actor would hold it).
     pub fn inference_network(&self) -> Result<QNetwork> {
-        QNetwork::from_weights(&self.encoder_cfg, self.cfg.hidden, &self.weights())
+        QNetwork::from_weights(
+            &self.encoder_cfg,
+            self.cfg.hidden,
+            self.cfg.ego_state,
+            &self.weights(),
+        )
     }
 
     /// The manifest's `config`: DDQN and encoder configurations, the encoder's origin.
@@ -1147,6 +1191,38 @@ mod tests {
     }
 
     #[test]
+    fn the_ego_state_widens_the_head_input_and_reaches_the_q_values() {
+        let cfg = DdqnConfig { hidden: [16, 8], ego_state: true, ..DdqnConfig::default() };
+        let enc = EncoderConfig { embedding: 8, ..EncoderConfig::default() };
+        let mut d = Ddqn::new(&cfg, &enc, 3).unwrap();
+        assert_eq!(d.embedding_dim(), 8 + EGO_FEATURES);
+        // Two observations with the same grid and different ego states.
+        let (mut a, mut b) = (ContextGrid::new(), ContextGrid::new());
+        a.values_mut()[100] = 1.0;
+        b.values_mut()[100] = 1.0;
+        a.set_ego([0.1, -0.2, 0.0, 0.3, 0.0, 0.0, 0.0]);
+        b.set_ego([-0.4, 0.4, 1.0, -0.5, 0.9, -0.9, 0.5]);
+        let e = d.embed([&a, &b].into_iter());
+        assert_eq!(e.size(), vec![2, (8 + EGO_FEATURES) as i64]);
+        let mut tail = vec![0f32; 2 * EGO_FEATURES];
+        e.narrow(1, 8, EGO_FEATURES as i64).contiguous().copy_data(&mut tail, 2 * EGO_FEATURES);
+        assert_eq!(&tail[..EGO_FEATURES], &a.ego());
+        assert_eq!(&tail[EGO_FEATURES..], &b.ego());
+        let e8 = e.narrow(1, 0, 8);
+        assert!(e8.get(0).allclose(&e8.get(1), 0.0, 0.0, false), "same grid, same embedding");
+        let q = d.q_values(&e);
+        assert!(!q.get(0).allclose(&q.get(1), 1e-6, 1e-6, false), "the ego state moves Q");
+        // An actor's copy gives the same Q values; one built without the ego state refuses
+        // the weights (the head's first layer is wider).
+        let mut net = d.inference_network().unwrap();
+        assert!(net.ego_state());
+        let (_, q2) = net.forward([&a, &b].into_iter());
+        assert!(q.allclose(&q2, 1e-6, 1e-6, false));
+        let err = QNetwork::from_weights(&enc, cfg.hidden, false, &d.weights()).unwrap_err();
+        assert!(err.to_string().contains("shape"), "{err}");
+    }
+
+    #[test]
     fn weights_move_to_an_actor_network_and_checkpoints_round_trip() {
         let dir = tempfile::tempdir().unwrap();
         let cfg = DdqnConfig { hidden: [16, 8], ..DdqnConfig::default() };
@@ -1190,7 +1266,7 @@ mod tests {
         bad.tensors[0].name = "q.nope.weight".into();
         assert!(actor.apply(&bad).is_err());
         assert!(
-            QNetwork::from_weights(&enc, cfg.hidden, &d.head_weights()).is_err(),
+            QNetwork::from_weights(&enc, cfg.hidden, false, &d.head_weights()).is_err(),
             "encoder missing"
         );
 

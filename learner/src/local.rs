@@ -329,6 +329,7 @@ struct ActorShared {
     failed: Arc<AtomicBool>,
     global_steps: Arc<AtomicU64>,
     hidden: [i64; 2],
+    ego_state: bool,
     encoder: EncoderConfig,
 }
 
@@ -361,6 +362,7 @@ pub fn run(
         failed: Arc::new(AtomicBool::new(false)),
         global_steps: Arc::new(AtomicU64::new(0)),
         hidden: cfg.ddqn.hidden,
+        ego_state: cfg.ddqn.ego_state,
         encoder: ddqn.encoder_config().clone(),
     });
     // Whatever way this function is left (a learner panic included), the actors stop.
@@ -542,7 +544,8 @@ fn actor_loop(actor: usize, sh: &ActorShared, tx: Sender<ActorBatch>) -> Result<
     let cfg = &sh.cfg;
     tch::set_num_threads(cfg.actor_threads);
     let seed = cfg.ddqn.seed.wrapping_add(0x9E37_79B9 * (actor as u64 + 1));
-    let mut net = QNetwork::from_weights(&sh.encoder, sh.hidden, &*sh.published.latest()?)?;
+    let mut net =
+        QNetwork::from_weights(&sh.encoder, sh.hidden, sh.ego_state, &*sh.published.latest()?)?;
     let mut venv =
         VecEnv::new(Arc::clone(&sh.scenario), cfg.env.clone(), cfg.envs_per_actor, seed)?;
     let n = venv.len();
@@ -1254,6 +1257,20 @@ mod tests {
             &sc,
             &learning_config(EnvConfig::default(), 1e-4, 20_000),
         );
+        assert!(md > 2.0 * sed && last < first, "{md} ± {sed}, loss {first} → {last}");
+    }
+
+    /// The default action set with the ego state beside the embedding
+    /// ([`DdqnConfig::ego_state`]). By hand, with `learning_with_the_default_actions` as its
+    /// baseline: `cargo test -p pmp-learner --lib local::tests::learning_with -- --ignored
+    /// --nocapture`.
+    #[test]
+    #[ignore = "long and less certain; run by hand"]
+    fn learning_with_the_ego_state() {
+        let sc = chunked_excerpt(80);
+        let mut cfg = learning_config(EnvConfig::default(), 1e-4, 20_000);
+        cfg.ddqn.ego_state = true;
+        let (md, sed, first, last) = train_and_compare("ego state", &sc, &cfg);
         assert!(md > 2.0 * sed && last < first, "{md} ± {sed}, loss {first} → {last}");
     }
 

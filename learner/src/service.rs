@@ -31,7 +31,7 @@ use tonic::{Request, Response, Status};
 use pmp_common::action::{Action, Lateral, Longitudinal};
 use pmp_common::env::{Env, EnvConfig};
 use pmp_common::evaluate::evaluate_policy_on;
-use pmp_common::grid::ContextGrid;
+use pmp_common::grid::{ContextGrid, EGO_FEATURES};
 use pmp_common::policy::Policy;
 use pmp_proto::metrics::{Counter, Gauge, Registry};
 use pmp_proto::v1::learner_server::{Learner, LearnerServer};
@@ -139,6 +139,9 @@ pub struct ActorSettings {
     pub encoder: EncoderConfig,
     /// Q head widths.
     pub hidden: [i64; 2],
+    /// Whether the Q head takes the ego state beside the embedding.
+    #[serde(default)]
+    pub ego_state: bool,
     /// Environment settings.
     pub env: EnvConfig,
     /// n of the n-step return.
@@ -332,6 +335,7 @@ fn evaluate(sh: &Shared, weights: &Weights) -> Result<serde_json::Value> {
     let net = Arc::new(Mutex::new(QNetwork::from_weights(
         &sh.settings.encoder,
         sh.settings.hidden,
+        sh.settings.ego_state,
         weights,
     )?));
     let mut out = serde_json::Map::new();
@@ -657,8 +661,13 @@ impl LearnerService {
             }
             let w = wire::weights_from_safetensors(&cur.full)
                 .map_err(|e| Status::internal(e.to_string()))?;
-            let net = QNetwork::from_weights(&sh.settings.encoder, sh.settings.hidden, &w)
-                .map_err(|e| Status::internal(e.to_string()))?;
+            let net = QNetwork::from_weights(
+                &sh.settings.encoder,
+                sh.settings.hidden,
+                sh.settings.ego_state,
+                &w,
+            )
+            .map_err(|e| Status::internal(e.to_string()))?;
             let net = Arc::new(Mutex::new(net));
             lock(&sh.nets).insert(String::new(), (cur.version, Arc::clone(&net)));
             return Ok((cur.version, net));
@@ -959,18 +968,43 @@ impl Learner for LearnerService {
                 req.grids.len()
             )));
         }
-        let grids: Vec<ContextGrid> = req
+        let mut grids: Vec<ContextGrid> = req
             .grids
             .iter()
             .enumerate()
             .map(|(i, b)| wire::grid_from_bytes(b, i))
             .collect::<Result<_>>()
             .map_err(|e| Status::invalid_argument(format!("Act: {e}")))?;
+        let want = grids.len() * EGO_FEATURES;
+        if !req.ego.is_empty() && req.ego.len() != want {
+            return Err(Status::invalid_argument(format!(
+                "Act: ActRequest.ego must hold {EGO_FEATURES} values per grid ({want}), got {}",
+                req.ego.len()
+            )));
+        }
+        if let Some(i) = req.ego.iter().position(|v| !v.is_finite()) {
+            return Err(Status::invalid_argument(format!(
+                "Act: ActRequest.ego[{i}] is {}, not a finite number",
+                req.ego[i]
+            )));
+        }
+        for (g, e) in grids.iter_mut().zip(req.ego.chunks_exact(EGO_FEATURES)) {
+            let mut ego = [0.0; EGO_FEATURES];
+            ego.copy_from_slice(e);
+            g.set_ego(ego);
+        }
+        let has_ego = !req.ego.is_empty();
         let svc = self.clone();
         let name = req.checkpoint;
         tokio::task::spawn_blocking(move || {
             let (version, net) = svc.network(&name)?;
             let mut net = lock(&net);
+            if net.ego_state() && !has_ego {
+                return Err(Status::invalid_argument(format!(
+                    "Act: ActRequest.ego is empty, but this network takes the ego state beside \
+                     each grid ({EGO_FEATURES} values per grid)"
+                )));
+            }
             let (_, q) = net.forward(grids.iter());
             let n = grids.len();
             let mut vals = vec![0f32; n * 20];
@@ -1156,6 +1190,7 @@ pub async fn spawn(
     let settings = ActorSettings {
         encoder: encoder_cfg,
         hidden: cfg.ddqn.hidden,
+        ego_state: cfg.ddqn.ego_state,
         env: cfg.env.clone(),
         n_step: cfg.ddqn.n_step,
         gamma: cfg.ddqn.gamma,

@@ -291,12 +291,14 @@ fn act(rt: &tokio::runtime::Runtime, a: ActArgs) -> anyhow::Result<()> {
     let sc = Scenario::new(ds, preds, &LabelConfig::default(), &ActionConfig::default())?;
     let env = EnvConfig::default();
     let mut grids = Vec::new();
+    let mut ego = Vec::new();
     let mut frames = Vec::new();
     let every = a.every.max(1);
     logged_observations(&sc, a.episode, env.mode, &env.grid, |k, _, g| {
         if k % every == 0 {
             frames.push(k);
             grids.push(g.values().iter().flat_map(|v| v.to_le_bytes()).collect::<Vec<u8>>());
+            ego.extend(g.ego());
         }
     })?;
     if grids.is_empty() {
@@ -305,7 +307,7 @@ fn act(rt: &tokio::runtime::Runtime, a: ActArgs) -> anyhow::Result<()> {
     let name = if a.name == "current" { String::new() } else { a.name.clone() };
     let r = rt.block_on(async {
         let mut c = learner(&a.learner).await?;
-        c.act(ActRequest { checkpoint: name, grids })
+        c.act(ActRequest { checkpoint: name, grids, ego })
             .await
             .map_err(|s| status_err("Act", s))
             .map(|r| r.into_inner())

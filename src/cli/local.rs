@@ -67,6 +67,13 @@ pub struct LocalArgs {
     /// Environment steps of the ε decay.
     #[arg(long, env = "PMP_EPSILON_DECAY_STEPS", default_value_t = 30_000)]
     pub epsilon_decay_steps: u64,
+    /// n of the n-step return.
+    #[arg(long, env = "PMP_N_STEP", default_value_t = 1)]
+    pub n_step: usize,
+    /// Whether the Q head also takes the ego state (offset in its lane, position on the road,
+    /// heading, speed) beside the grid's embedding (`true` or `false`).
+    #[arg(long, env = "PMP_EGO_STATE", default_value_t = false, action = clap::ArgAction::Set)]
+    pub ego_state: bool,
     /// Seconds between progress lines.
     #[arg(long, default_value_t = 5.0)]
     pub progress_every: f64,
@@ -243,6 +250,10 @@ pub fn run(args: LocalArgs) -> anyhow::Result<()> {
             .arg(args.min_replay.to_string())
             .arg("--epsilon-decay-steps")
             .arg(args.epsilon_decay_steps.to_string())
+            .arg("--n-step")
+            .arg(args.n_step.to_string())
+            .arg("--ego-state")
+            .arg(args.ego_state.to_string())
             .arg("--seed")
             .arg(args.seed.to_string());
         if let Some(m) = args.max_episodes {

@@ -83,6 +83,10 @@ pub struct LearnerArgs {
     /// n of the n-step return.
     #[arg(long, env = "PMP_N_STEP", default_value_t = 1)]
     pub n_step: usize,
+    /// Whether the Q head also takes the ego state (offset in its lane, position on the road,
+    /// heading, speed) beside the grid's embedding (`true` or `false`).
+    #[arg(long, env = "PMP_EGO_STATE", default_value_t = false, action = clap::ArgAction::Set)]
+    pub ego_state: bool,
     /// Environment steps of the ε decay (per actor).
     #[arg(long, env = "PMP_EPSILON_DECAY_STEPS", default_value_t = 50_000)]
     pub epsilon_decay_steps: u64,
@@ -143,6 +147,7 @@ pub fn learner(args: LearnerArgs) -> anyhow::Result<()> {
     cfg.ddqn.batch_size = args.batch_size;
     cfg.ddqn.min_replay = args.min_replay;
     cfg.ddqn.n_step = args.n_step;
+    cfg.ddqn.ego_state = args.ego_state;
     cfg.ddqn.seed = args.seed;
     cfg.ddqn.epsilon.decay_steps = args.epsilon_decay_steps;
     let encoder = match &args.imitation {
