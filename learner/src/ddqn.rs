@@ -146,7 +146,8 @@ pub struct DdqnConfig {
     pub grad_clip: Option<f64>,
     /// Steps n of the n-step return an actor accumulates into each transition (Ape-X uses
     /// 3): `reward` is then `Σ_{k<n} γ^k r_{t+k}`, `s′` is `s_{t+n}`, and the target bootstraps
-    /// with `γ^n`. Default 1: the paper's one-step target.
+    /// with `γ^n`. Default 10, which carries an action's cost (a lane drift, a growing gap
+    /// to the recorded vehicle) back to it within the horizon; the paper's target is n = 1.
     pub n_step: usize,
     /// Factor on the environment's reward inside the target (Algorithm 2's rewards reach tens
     /// per step off the road; Q values of hundreds would take the linear part of the Huber loss
@@ -167,7 +168,10 @@ pub struct DdqnConfig {
     /// Whether the Q head also takes the ego's own state ([`ContextGrid::ego`]: offset in its
     /// lane, position on the road, heading, speed) beside the grid's embedding. The paper's
     /// state is the grid alone, whose columns are whole lanes: it shows neither how far the
-    /// ego sits from its lane's centre or the road's edge nor where it heads. Default false.
+    /// ego sits from its lane's centre or the road's edge nor where it heads, and Algorithm 2's
+    /// imitation term grows with a distance to the recorded vehicle that no grid holds: with
+    /// the grid alone (and n = 1) the DDQN scores far below a fixed "cruise" policy. Default
+    /// true; false is the paper's state.
     pub ego_state: bool,
 }
 
@@ -181,14 +185,14 @@ impl Default for DdqnConfig {
             huber_delta: 1.0,
             hidden: [128, 64],
             grad_clip: Some(10.0),
-            n_step: 1,
+            n_step: 10,
             reward_scale: 0.1,
             epsilon: EpsilonConfig::default(),
             replay_capacity: 200_000,
             min_replay: 5_000,
             updates_per_step: 0.25,
             seed: 0,
-            ego_state: false,
+            ego_state: true,
         }
     }
 }
@@ -1032,9 +1036,13 @@ impl Ddqn {
     /// Reads DDQN checkpoint `dir`: configuration from its manifest, weights, version = step.
     pub fn load(dir: &Path) -> Result<Ddqn> {
         let manifest = checkpoint::load_manifest(dir)?;
-        let cfg: DdqnConfig =
-            serde_json::from_value(manifest.config.get("ddqn").cloned().unwrap_or_default())
-                .map_err(|e| Error::checkpoint(dir, format!("config.ddqn: {e}")))?;
+        let mut ddqn = manifest.config.get("ddqn").cloned().unwrap_or_default();
+        // Checkpoints written before the ego state existed hold grid-only heads.
+        if let Some(o) = ddqn.as_object_mut() {
+            o.entry("ego_state").or_insert(serde_json::Value::Bool(false));
+        }
+        let cfg: DdqnConfig = serde_json::from_value(ddqn)
+            .map_err(|e| Error::checkpoint(dir, format!("config.ddqn: {e}")))?;
         let enc_cfg = encoder_config_of(&manifest, dir)?
             .ok_or_else(|| Error::checkpoint(dir, "manifest has no config.encoder"))?;
         let inner: EncoderOrigin = manifest
@@ -1083,6 +1091,8 @@ mod tests {
             gamma: 0.9,
             reward_scale: 1.0,
             target_update_period: 3,
+            n_step: 1,
+            ego_state: false,
             ..DdqnConfig::default()
         }
     }
@@ -1225,7 +1235,7 @@ mod tests {
     #[test]
     fn weights_move_to_an_actor_network_and_checkpoints_round_trip() {
         let dir = tempfile::tempdir().unwrap();
-        let cfg = DdqnConfig { hidden: [16, 8], ..DdqnConfig::default() };
+        let cfg = DdqnConfig { hidden: [16, 8], ego_state: false, ..DdqnConfig::default() };
         let enc = EncoderConfig { embedding: 8, ..EncoderConfig::default() };
         let mut d = Ddqn::new(&cfg, &enc, 3).unwrap();
         let mut batch = Batch::new(8);
@@ -1301,7 +1311,7 @@ mod tests {
         let d =
             Ddqn::with_imitation_encoder(&DdqnConfig::default(), &path, &EncoderConfig::default())
                 .unwrap();
-        assert_eq!(d.embedding_dim(), 16);
+        assert_eq!(d.embedding_dim(), 16 + EGO_FEATURES);
         assert_eq!(
             Weights::of(&d.vs, &[ENCODER_PREFIX], 0),
             Weights::of(&vs, &[ENCODER_PREFIX], 0)
@@ -1330,6 +1340,8 @@ mod tests {
             lr: 3e-3,
             batch_size: 128,
             target_update_period: 100,
+            n_step: 1,
+            ego_state: false,
             ..DdqnConfig::default()
         };
         let mut d = Ddqn::new(&cfg, &enc, 0).unwrap();

@@ -1029,6 +1029,7 @@ mod tests {
                 batch_size: 32,
                 min_replay: 200,
                 updates_per_step: 0.05,
+                n_step: 1,
                 ..DdqnConfig::default()
             },
             encoder: EncoderConfig {
@@ -1141,7 +1142,8 @@ mod tests {
     }
 
     /// The learning test's configuration: 2 actors × 16 environments, a head of 64 × 64,
-    /// 10-step returns, `updates` updates of batch 256 at 0.1 updates per step.
+    /// 10-step returns, the paper's state (the grid alone), `updates` updates of batch 256
+    /// at 0.1 updates per step.
     fn learning_config(env: EnvConfig, lr: f64, updates: u64) -> LocalConfig {
         let ddqn = DdqnConfig {
             lr,
@@ -1152,6 +1154,7 @@ mod tests {
             target_update_period: 250,
             epsilon: crate::ddqn::EpsilonConfig { decay_steps: 20_000, ..Default::default() },
             seed: 7,
+            ego_state: false,
             ..DdqnConfig::default()
         };
         LocalConfig {

@@ -67,12 +67,13 @@ pub struct LocalArgs {
     /// Environment steps of the ε decay.
     #[arg(long, env = "PMP_EPSILON_DECAY_STEPS", default_value_t = 30_000)]
     pub epsilon_decay_steps: u64,
-    /// n of the n-step return.
-    #[arg(long, env = "PMP_N_STEP", default_value_t = 1)]
+    /// n of the n-step return (the paper: 1).
+    #[arg(long, env = "PMP_N_STEP", default_value_t = 10)]
     pub n_step: usize,
     /// Whether the Q head also takes the ego state (offset in its lane, position on the road,
-    /// heading, speed) beside the grid's embedding (`true` or `false`).
-    #[arg(long, env = "PMP_EGO_STATE", default_value_t = false, action = clap::ArgAction::Set)]
+    /// heading, speed, differences from the recorded vehicle) beside the grid's embedding
+    /// (`true` or `false`; the paper: false).
+    #[arg(long, env = "PMP_EGO_STATE", default_value_t = true, action = clap::ArgAction::Set)]
     pub ego_state: bool,
     /// Seconds between progress lines.
     #[arg(long, default_value_t = 5.0)]
