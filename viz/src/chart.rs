@@ -177,7 +177,11 @@ pub fn bar_chart(groups: &[BarGroup], title: &str, y_label: &str, out: &Path) ->
     }
     let yr = padded_range(&values, 0.08);
     let y_lo = if values.iter().all(|&v| v >= 0.0) { 0.0 } else { yr.0 };
-    draw_to(out, CHART_SIZE, &BarPaint { groups, names, title, y_label, y_lo, y_hi: yr.1 })
+    // Headroom above the bars for the legend in the upper right (about 22 px per entry of a
+    // plot about 380 px high), so that it never covers the last group.
+    let legend_share = ((names.len() as f64 * 22.0 + 24.0) / 380.0).min(0.6);
+    let y_hi = y_lo + (yr.1 - y_lo) / (1.0 - legend_share);
+    draw_to(out, CHART_SIZE, &BarPaint { groups, names, title, y_label, y_lo, y_hi })
 }
 
 struct BarPaint<'a> {
