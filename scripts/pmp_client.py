@@ -197,7 +197,8 @@ def main(argv=None):
 
         grid = bytes(4 * GRID_FLOATS)  # 60 x 13 x 3 float32 zeros, little endian
         # The ego state beside it (centred in its lane, on the road's centre, straight ahead,
-        # at 20 m/s); networks trained without ego_state ignore it.
+        # at 20 m/s, on its recorded vehicle's track); networks trained without ego_state
+        # ignore it.
         ego = [0.0] * 7
         try:
             reply = stub.Act(pb2.ActRequest(checkpoint=chosen.name, grids=[grid], ego=ego),
