@@ -168,30 +168,28 @@ pub fn summarize(ds: &Dataset) -> Summary {
 mod tests {
     use super::*;
 
+    /// The quartiles of `values` by sorting, as [`Distribution::of`] defines them.
+    fn sorted_quartiles(values: &[f32]) -> (f64, f64, f64) {
+        let mut s = values.to_vec();
+        s.sort_by(f32::total_cmp);
+        let q = |p: f64| {
+            let pos = p * (s.len() - 1) as f64;
+            let (lo, hi) = (pos.floor() as usize, pos.ceil() as usize);
+            f64::from(s[lo]) * (1.0 - (pos - lo as f64)) + f64::from(s[hi]) * (pos - lo as f64)
+        };
+        (q(0.25), q(0.5), q(0.75))
+    }
+
     #[test]
     fn quantiles_match_a_sorted_reference() {
         let values: Vec<f32> = (0..1001).map(|i| ((i * 7919) % 1001) as f32 * 0.5).collect();
         let d = Distribution::of(&values);
-        let mut s = values.clone();
-        s.sort_by(f32::total_cmp);
-        let q = |p: f64| {
-            let pos = p * (s.len() - 1) as f64;
-            let (lo, hi) = (pos.floor() as usize, pos.ceil() as usize);
-            f64::from(s[lo]) * (1.0 - (pos - lo as f64)) + f64::from(s[hi]) * (pos - lo as f64)
-        };
-        assert_eq!((d.p25, d.p50, d.p75), (q(0.25), q(0.5), q(0.75)));
+        assert_eq!((d.p25, d.p50, d.p75), sorted_quartiles(&values));
         // Negative values, ties and values spread over many buckets.
         let spread: Vec<f32> =
             (0..5000).map(|i| ((i * 7919) % 5000) as f32 * 0.37 - 600.0 + (i % 3) as f32).collect();
         let d = Distribution::of(&spread);
-        let mut s = spread.clone();
-        s.sort_by(f32::total_cmp);
-        let q = |p: f64| {
-            let pos = p * (s.len() - 1) as f64;
-            let (lo, hi) = (pos.floor() as usize, pos.ceil() as usize);
-            f64::from(s[lo]) * (1.0 - (pos - lo as f64)) + f64::from(s[hi]) * (pos - lo as f64)
-        };
-        assert_eq!((d.p25, d.p50, d.p75), (q(0.25), q(0.5), q(0.75)));
+        assert_eq!((d.p25, d.p50, d.p75), sorted_quartiles(&spread));
         assert_eq!(Distribution::of(&[-1.5]).p75, -1.5);
         let even = Distribution::of(&[4.0, 1.0, 3.0, 2.0]);
         assert_eq!((even.p25, even.p50, even.p75, even.mean), (1.75, 2.5, 3.25, 2.5));
