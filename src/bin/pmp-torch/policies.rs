@@ -125,6 +125,14 @@ impl Named {
         }
     }
 
+    /// The grid geometry the policy was trained with, if it has one.
+    pub fn grid_geometry(&self) -> Option<pmp_common::grid::GridGeometry> {
+        match self {
+            Named::Imitation(m, _) => m.lock().ok().map(|m| m.config().grid.clone()),
+            _ => None,
+        }
+    }
+
     /// A fresh per-worker policy.
     pub fn make(&self) -> Box<dyn Policy + Send> {
         match self {

@@ -14,16 +14,14 @@ use std::sync::Arc;
 
 use anyhow::{Context, bail};
 use clap::{Args, ValueEnum};
-use pmp_common::action::{Action, ActionConfig};
+use pmp_common::action::ActionConfig;
 use pmp_common::env::{Env, EnvConfig, Scenario};
 use pmp_common::grid::{ContextGrid, GridMode};
 use pmp_common::labels::LabelConfig;
-use pmp_common::policy::{Policy, Reactive, RuleBased};
 use pmp_common::predict::{ConstantVelocity, PredictionCache};
-use pmp_learner::ddqn::Ddqn;
-use pmp_learner::imitation::ImitationModel;
 use pmp_viz::{RecordOptions, RenderOptions};
 
+use crate::policies::Named;
 use crate::train::{self, DataArgs};
 
 /// Which policy drives the ego.
@@ -118,37 +116,25 @@ pub fn run(args: &RenderArgs) -> anyhow::Result<()> {
         Some("png") => false,
         _ => bail!("--out {}: expected a .gif or .png file", args.out.display()),
     };
-    let needs_checkpoint = matches!(args.policy, PolicyKind::Imitation | PolicyKind::Ddqn);
-    if needs_checkpoint && args.checkpoint.is_none() {
-        bail!("--policy {} needs --checkpoint DIR", args.policy.name());
-    }
     if args.every == 0 {
         bail!("--every must be at least 1");
     }
 
-    // The policy's network first: an imitation checkpoint decides the default grid mode.
-    let imitation = match (args.policy, &args.checkpoint) {
-        (PolicyKind::Imitation, Some(dir)) => Some(
-            ImitationModel::load(dir)
-                .with_context(|| format!("loading imitation checkpoint {}", dir.display()))?,
-        ),
-        _ => None,
-    };
-    let mut ddqn = match (args.policy, &args.checkpoint) {
-        (PolicyKind::Ddqn, Some(dir)) => Some(
-            Ddqn::load(dir)
-                .with_context(|| format!("loading DDQN checkpoint {}", dir.display()))?,
-        ),
-        _ => None,
-    };
-    let mode: GridMode = match (&args.grid, &imitation) {
+    // The policy first: an imitation checkpoint decides the default grid mode and geometry.
+    let named = Named::load(args.policy.name(), args.checkpoint.as_deref())?;
+    let mode: GridMode = match (&args.grid, named.grid_mode()) {
         (Some(g), _) => g.parse()?,
-        (None, Some(m)) => m.config().grid_mode,
+        (None, Some(m)) => m,
         (None, None) => GridMode::PMP,
     };
+    if let Some(trained) = named.grid_mode()
+        && trained != mode
+    {
+        bail!("--grid {mode}: the imitation checkpoint was trained on {trained} grids");
+    }
     let mut cfg = EnvConfig { mode, ..EnvConfig::default() };
-    if let Some(m) = &imitation {
-        cfg.grid = m.config().grid;
+    if let Some(geo) = named.grid_geometry() {
+        cfg.grid = geo;
     }
 
     let ds = args.data.load()?;
@@ -188,36 +174,10 @@ pub fn run(args: &RenderArgs) -> anyhow::Result<()> {
         RecordOptions { every: 1, max_frames: None, only_step: Some(k), title }
     };
 
-    if let Some(m) = &imitation
-        && m.config().grid_mode != cfg.mode
-    {
-        bail!(
-            "--grid {}: the imitation checkpoint was trained on {} grids",
-            cfg.mode,
-            m.config().grid_mode
-        );
-    }
-    let mut reactive = Reactive::default();
-    let mut rule = RuleBased;
-    let kind = args.policy;
-    let rec =
-        pmp_viz::record_episode(
-            &mut env,
-            track,
-            &opts,
-            |env: &Env, grid: &ContextGrid| match kind {
-                PolicyKind::Rule => rule.act(env),
-                PolicyKind::Reactive => reactive.act(env),
-                PolicyKind::Human => {
-                    env.row().map(|r| env.scenario().labels.human[r]).unwrap_or(Action::CRUISE)
-                }
-                PolicyKind::Imitation => imitation.as_ref().map_or(Action::CRUISE, |m| m.act(grid)),
-                PolicyKind::Ddqn => ddqn
-                    .as_mut()
-                    .and_then(|net| net.act_greedy_grids(std::iter::once(grid)).first().copied())
-                    .unwrap_or(Action::CRUISE),
-            },
-        )?;
+    let mut policy = named.make();
+    let rec = pmp_viz::record_episode(&mut env, track, &opts, |env: &Env, _grid: &ContextGrid| {
+        policy.act(env)
+    })?;
 
     let ropts =
         RenderOptions { width: args.width, half_window_m: args.view, ..RenderOptions::default() };
