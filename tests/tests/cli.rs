@@ -134,3 +134,40 @@ fn lenient_mode_reports_what_it_skipped() {
     let dropped = kept["report"]["vehicles_dropped"][0][2].as_u64().unwrap();
     assert_eq!(rows + dropped + 1, 2000, "every row is kept, skipped or dropped with its vehicle");
 }
+
+#[test]
+fn render_draws_an_episode_and_names_what_is_missing() {
+    let dir = tempfile::tempdir().unwrap();
+    let png = dir.path().join("frame.png");
+    let out = run_ok(
+        pmp().args(["render", "--vehicle", "1597", "--policy", "reactive", "--out"]).arg(&png),
+    );
+    let said = String::from_utf8_lossy(&out.stdout);
+    assert!(said.contains("vehicle 1597 in us-101:0750-0805"), "{said}");
+    let bytes = std::fs::read(&png).unwrap();
+    assert!(bytes.len() > 10_000 && bytes.starts_with(b"\x89PNG"), "{} bytes", bytes.len());
+    let gif = dir.path().join("episode.gif");
+    let out = run_ok(
+        pmp()
+            .args(["render", "--vehicle", "1597", "--policy", "human", "--every", "5"])
+            .args(["--max-frames", "6", "--out"])
+            .arg(&gif),
+    );
+    assert!(String::from_utf8_lossy(&out.stdout).contains("(6 frames"), "{out:?}");
+    assert!(std::fs::read(&gif).unwrap().starts_with(b"GIF89a"));
+    for (args, needle) in [
+        (
+            ["--policy", "imitation", "--vehicle", "1597"],
+            "--policy imitation needs --checkpoint DIR",
+        ),
+        (["--policy", "rule", "--vehicle", "999999"], "vehicle 999999 is not in window"),
+    ] {
+        let mut cmd = pmp();
+        cmd.arg("render").args(args).arg("--out").arg(&png);
+        let out = cmd.output().unwrap();
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(!out.status.success() && err.contains(needle), "{args:?}: {err}");
+    }
+    let out = pmp().args(["render", "--vehicle", "1597", "--out", "x.bmp"]).output().unwrap();
+    assert!(String::from_utf8_lossy(&out.stderr).contains("expected a .gif or .png file"));
+}
