@@ -80,6 +80,12 @@ pub struct LearnerArgs {
     /// Replay size before the first update.
     #[arg(long, env = "PMP_MIN_REPLAY", default_value_t = 2_000)]
     pub min_replay: usize,
+    /// Adam learning rate of the Q head.
+    #[arg(long, env = "PMP_LR", default_value_t = 1e-4)]
+    pub lr: f64,
+    /// Updates between hard copies of the online head into the target head.
+    #[arg(long, env = "PMP_TARGET_UPDATE_PERIOD", default_value_t = 500)]
+    pub target_update_period: u64,
     /// n of the n-step return (the paper: 1).
     #[arg(long, env = "PMP_N_STEP", default_value_t = 10)]
     pub n_step: usize,
@@ -146,6 +152,8 @@ pub fn learner(args: LearnerArgs) -> anyhow::Result<()> {
         ..LearnerConfig::default()
     };
     cfg.ddqn.batch_size = args.batch_size;
+    cfg.ddqn.lr = args.lr;
+    cfg.ddqn.target_update_period = args.target_update_period;
     cfg.ddqn.min_replay = args.min_replay;
     cfg.ddqn.n_step = args.n_step;
     cfg.ddqn.ego_state = args.ego_state;
