@@ -912,7 +912,7 @@ impl Ddqn {
         }
         self.opt.step();
         self.updates += 1;
-        let target_synced = self.updates % self.cfg.target_update_period == 0;
+        let target_synced = self.updates.is_multiple_of(self.cfg.target_update_period);
         if target_synced {
             self.sync_target();
         }
@@ -1246,7 +1246,7 @@ mod tests {
         for _ in 0..5 {
             d.update(&batch).unwrap();
         }
-        let mut grids = vec![ContextGrid::new(), ContextGrid::new()];
+        let mut grids = [ContextGrid::new(), ContextGrid::new()];
         grids[1].values_mut()[29 * 39 + 7] = 1.0;
         let e = d.embed(grids.iter());
         let q = d.q_values(&e);

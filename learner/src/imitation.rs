@@ -399,7 +399,7 @@ impl SampleSet {
                 let mut out = Vec::new();
                 let mut failed: Option<Error> = None;
                 env::logged_observations(sc, track, spec.mode, &spec.grid, |k, row, grid| {
-                    if failed.is_some() || k as usize % spec.stride != 0 {
+                    if failed.is_some() || !(k as usize).is_multiple_of(spec.stride) {
                         return;
                     }
                     let (Some(&rule), Some(&human)) =
@@ -856,7 +856,7 @@ impl CruiseSampler {
         let mut out = Vec::with_capacity(order.len());
         for &i in order {
             if set.samples[i].is_cruise() {
-                let keep = self.k_cruise % self.every == 0;
+                let keep = self.k_cruise.is_multiple_of(self.every);
                 self.k_cruise += 1;
                 if !keep {
                     continue;

@@ -603,7 +603,7 @@ fn actor_loop(actor: usize, sh: &ActorShared, tx: Sender<ActorBatch>) -> Result<
             running_return[i] += st.reward.total;
             let keep = if st.rule == Action::CRUISE {
                 cruise_seen += 1;
-                cruise_seen % u64::from(cfg.cruise_keep_every) == 0
+                cruise_seen.is_multiple_of(u64::from(cfg.cruise_keep_every))
             } else {
                 true
             };

@@ -490,10 +490,10 @@ fn update_loop(
                     _ => {}
                 }
             }
-            if v % sh.cfg.publish_every == 0 {
+            if v.is_multiple_of(sh.cfg.publish_every) {
                 publish(&sh, &ddqn)?;
             }
-            if v % sh.cfg.checkpoint_every == 0 {
+            if v.is_multiple_of(sh.cfg.checkpoint_every) {
                 let phase = lock(&sh.coord).phase();
                 let dataset = lock(&sh.coord).dataset().to_string();
                 let dir = sh.checkpoints.join(format!("ddqn-u{v:09}"));

@@ -253,7 +253,7 @@ mod tests {
             action: (i % 20) as u8,
             reward: i as f32,
             next_embedding: vec![i as f32 + 1.0; 4].into_boxed_slice(),
-            done: i % 7 == 0,
+            done: i.is_multiple_of(7),
         }
     }
 

@@ -128,7 +128,7 @@ impl Named {
     /// The grid geometry the policy was trained with, if it has one.
     pub fn grid_geometry(&self) -> Option<pmp_common::grid::GridGeometry> {
         match self {
-            Named::Imitation(m, _) => m.lock().ok().map(|m| m.config().grid.clone()),
+            Named::Imitation(m, _) => m.lock().ok().map(|m| m.config().grid),
             _ => None,
         }
     }
