@@ -269,9 +269,11 @@ impl Env {
             let dt = (tau + 1) as f64 * DT;
             *e = (s.pos.0 + vx * dt, s.pos.1 + vy * dt);
         }
-        let frame = self.scenario.ds.tracks[s.track as usize].first_frame + s.k;
+        let ds = &self.scenario.ds;
+        let t = &ds.tracks[s.track as usize];
+        let frame = t.first_frame + s.k;
         let future = FutureInput {
-            ds: &self.scenario.ds,
+            ds,
             preds: &self.scenario.preds,
             frame,
             ego_future: &ego_future,
@@ -279,8 +281,7 @@ impl Env {
         };
         let fut = if self.cfg.mode == GridMode::PMP { Some(&future) } else { None };
         grid::build(&masks, fut, self.cfg.mode, &self.cfg.grid, obs);
-        let ds = &self.scenario.ds;
-        let row = (ds.tracks[s.track as usize].offset + s.k) as usize;
+        let row = (t.offset + s.k) as usize;
         let pose = grid::EgoPose {
             x: s.pos.0,
             yaw,
@@ -405,9 +406,10 @@ pub fn logged_observations(
         };
         let fut = if mode == GridMode::PMP { Some(&future) } else { None };
         grid::build(&masks, fut, mode, geo, &mut grid);
-        let yaw = if vel.0.hypot(vel.1) * DT < 0.01 { 0.0 } else { vel.0.atan2(vel.1) };
-        let pose =
-            grid::EgoPose { x: p.0, yaw, speed: vel.0.hypot(vel.1), from_log: (0.0, 0.0, 0.0) };
+        // As `Env` does by default: below 0.01 m per step a standing vehicle has no heading.
+        let speed = vel.0.hypot(vel.1);
+        let yaw = if speed * DT < 0.01 { 0.0 } else { vel.0.atan2(vel.1) };
+        let pose = grid::EgoPose { x: p.0, yaw, speed, from_log: (0.0, 0.0, 0.0) };
         grid.set_ego(grid::ego_state(&pose, geo.lane_width_m, road_width));
         visit(k, (t.offset + k) as usize, &grid);
     }

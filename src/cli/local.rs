@@ -67,20 +67,8 @@ pub struct LocalArgs {
     /// Environment steps of the ε decay.
     #[arg(long, env = "PMP_EPSILON_DECAY_STEPS", default_value_t = 30_000)]
     pub epsilon_decay_steps: u64,
-    /// Adam learning rate of the Q head.
-    #[arg(long, env = "PMP_LR", default_value_t = 1e-4)]
-    pub lr: f64,
-    /// Updates between hard copies of the online head into the target head.
-    #[arg(long, env = "PMP_TARGET_UPDATE_PERIOD", default_value_t = 500)]
-    pub target_update_period: u64,
-    /// n of the n-step return (the paper: 1).
-    #[arg(long, env = "PMP_N_STEP", default_value_t = 10)]
-    pub n_step: usize,
-    /// Whether the Q head also takes the ego state (offset in its lane, position on the road,
-    /// heading, speed, differences from the recorded vehicle) beside the grid's embedding
-    /// (`true` or `false`; the paper: false).
-    #[arg(long, env = "PMP_EGO_STATE", default_value_t = true, action = clap::ArgAction::Set)]
-    pub ego_state: bool,
+    #[command(flatten)]
+    pub ddqn: crate::ddqn_args::DdqnArgs,
     /// Seconds between progress lines.
     #[arg(long, default_value_t = 5.0)]
     pub progress_every: f64,
@@ -257,14 +245,7 @@ pub fn run(args: LocalArgs) -> anyhow::Result<()> {
             .arg(args.min_replay.to_string())
             .arg("--epsilon-decay-steps")
             .arg(args.epsilon_decay_steps.to_string())
-            .arg("--lr")
-            .arg(args.lr.to_string())
-            .arg("--target-update-period")
-            .arg(args.target_update_period.to_string())
-            .arg("--n-step")
-            .arg(args.n_step.to_string())
-            .arg("--ego-state")
-            .arg(args.ego_state.to_string())
+            .args(args.ddqn.to_args())
             .arg("--seed")
             .arg(args.seed.to_string());
         if let Some(m) = args.max_episodes {

@@ -4,6 +4,8 @@
 //! registration) would otherwise tax every data command and the replay server; it hands these
 //! subcommands to this sibling executable with the same arguments.
 
+#[path = "../../ddqn_args.rs"]
+mod ddqn_args;
 mod evaluate;
 mod pipeline;
 mod policies;

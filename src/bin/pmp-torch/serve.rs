@@ -80,20 +80,8 @@ pub struct LearnerArgs {
     /// Replay size before the first update.
     #[arg(long, env = "PMP_MIN_REPLAY", default_value_t = 2_000)]
     pub min_replay: usize,
-    /// Adam learning rate of the Q head.
-    #[arg(long, env = "PMP_LR", default_value_t = 1e-4)]
-    pub lr: f64,
-    /// Updates between hard copies of the online head into the target head.
-    #[arg(long, env = "PMP_TARGET_UPDATE_PERIOD", default_value_t = 500)]
-    pub target_update_period: u64,
-    /// n of the n-step return (the paper: 1).
-    #[arg(long, env = "PMP_N_STEP", default_value_t = 10)]
-    pub n_step: usize,
-    /// Whether the Q head also takes the ego state (offset in its lane, position on the road,
-    /// heading, speed, differences from the recorded vehicle) beside the grid's embedding
-    /// (`true` or `false`; the paper: false).
-    #[arg(long, env = "PMP_EGO_STATE", default_value_t = true, action = clap::ArgAction::Set)]
-    pub ego_state: bool,
+    #[command(flatten)]
+    pub ddqn: crate::ddqn_args::DdqnArgs,
     /// Environment steps of the ε decay (per actor).
     #[arg(long, env = "PMP_EPSILON_DECAY_STEPS", default_value_t = 50_000)]
     pub epsilon_decay_steps: u64,
@@ -152,11 +140,11 @@ pub fn learner(args: LearnerArgs) -> anyhow::Result<()> {
         ..LearnerConfig::default()
     };
     cfg.ddqn.batch_size = args.batch_size;
-    cfg.ddqn.lr = args.lr;
-    cfg.ddqn.target_update_period = args.target_update_period;
+    cfg.ddqn.lr = args.ddqn.lr;
+    cfg.ddqn.target_update_period = args.ddqn.target_update_period;
     cfg.ddqn.min_replay = args.min_replay;
-    cfg.ddqn.n_step = args.n_step;
-    cfg.ddqn.ego_state = args.ego_state;
+    cfg.ddqn.n_step = args.ddqn.n_step;
+    cfg.ddqn.ego_state = args.ddqn.ego_state;
     cfg.ddqn.seed = args.seed;
     cfg.ddqn.epsilon.decay_steps = args.epsilon_decay_steps;
     let encoder = match &args.imitation {

@@ -1,0 +1,41 @@
+//! The DDQN options that `pmp local` takes and hands on to `pmp learner`, defined once for
+//! both binaries (`pmp` forwards them to the learner process it starts; `pmp-torch` applies
+//! them to the learner's configuration).
+
+use clap::Args;
+
+/// DDQN options of `pmp local` and `pmp learner`.
+#[derive(Debug, Clone, Args)]
+pub struct DdqnArgs {
+    /// Adam learning rate of the Q head.
+    #[arg(long, env = "PMP_LR", default_value_t = 1e-4)]
+    pub lr: f64,
+    /// Updates between hard copies of the online head into the target head.
+    #[arg(long, env = "PMP_TARGET_UPDATE_PERIOD", default_value_t = 500)]
+    pub target_update_period: u64,
+    /// n of the n-step return (the paper: 1).
+    #[arg(long, env = "PMP_N_STEP", default_value_t = 10)]
+    pub n_step: usize,
+    /// Whether the Q head also takes the ego state (offset in its lane, position on the road,
+    /// heading, speed, differences from the recorded vehicle) beside the grid's embedding
+    /// (`true` or `false`; the paper: false).
+    #[arg(long, env = "PMP_EGO_STATE", default_value_t = true, action = clap::ArgAction::Set)]
+    pub ego_state: bool,
+}
+
+impl DdqnArgs {
+    /// The same options as command-line arguments of a child `pmp learner`.
+    #[allow(dead_code)] // `pmp-torch` parses these options and never forwards them
+    pub fn to_args(&self) -> Vec<String> {
+        vec![
+            "--lr".into(),
+            self.lr.to_string(),
+            "--target-update-period".into(),
+            self.target_update_period.to_string(),
+            "--n-step".into(),
+            self.n_step.to_string(),
+            "--ego-state".into(),
+            self.ego_state.to_string(),
+        ]
+    }
+}
