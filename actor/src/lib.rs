@@ -1,12 +1,15 @@
-//! The actor service: runs many environments over episodes leased from the learner, encodes
-//! their context grids in one batched forward pass, acts ε-greedily with its own ε (Ape-X
-//! spread), and streams cruise-subsampled n-step transitions to the replay server.
+//! The actor service: the actor–learner core's actor step ([`pmp_model::core::Rollout`], the
+//! same one the in-process trainer runs) plus gRPC. It drives episodes leased from the
+//! learner, encodes their context grids in one batched forward pass, acts ε-greedily on the
+//! run's one schedule (over all actors' environment steps, as the learner counts them in its
+//! lease answers plus this actor's own since; Ape-X spread of the final ε), and streams
+//! cruise-subsampled n-step transitions to the replay server.
 //!
 //! Three parts run concurrently:
 //!
 //! - the **environment thread** (libtorch runs here): leases episodes ahead of need, steps
-//!   every active environment, completes leases with their episode returns, and hands full
-//!   batches to the sender (a bounded channel: a replay that rate-limits slows the actor);
+//!   the rollout, completes leases with their episode returns, and hands full batches to the
+//!   sender (a bounded channel: a replay that rate-limits slows the actor);
 //! - the **sender** task: one `Insert` stream, batches numbered 1, 2, … per stream id, at most
 //!   `max_in_flight` unacknowledged; when the stream breaks (replay restart) it reconnects
 //!   with backoff and resends every unacknowledged batch with its sequence number, so the
@@ -25,18 +28,14 @@ use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
-use rand::{Rng, SeedableRng};
 use serde::{Deserialize, Serialize};
 use tonic::transport::Channel;
 
-use pmp_common::action::Action;
-use pmp_common::env::{Env, Scenario, Step};
-use pmp_common::grid::ContextGrid;
-use pmp_learner::data::{DataSource, DatasetName};
-use pmp_learner::ddqn::{QNetwork, Weights};
-use pmp_learner::local::NStepWindow;
-use pmp_learner::service::ActorSettings;
-use pmp_learner::wire;
+use pmp_common::env::Scenario;
+use pmp_model::core::{ActorSettings, Rollout};
+use pmp_model::data::{DataSource, DatasetName};
+use pmp_model::ddqn::{QNetwork, Weights};
+use pmp_model::wire;
 use pmp_proto::client::Backoff;
 use pmp_proto::metrics::{Counter, Gauge, Registry};
 use pmp_proto::v1::learner_client::LearnerClient;
@@ -62,7 +61,7 @@ pub enum ActorError {
     },
     /// The model, data or environment failed.
     #[error(transparent)]
-    Learner(#[from] pmp_learner::Error),
+    Model(#[from] pmp_model::Error),
     /// The environment failed.
     #[error(transparent)]
     Common(#[from] pmp_common::Error),
@@ -473,16 +472,11 @@ async fn sender_task(
     }
 }
 
-/// An environment slot: its env (over the lease's scenario), observation and episode.
-struct Slot {
-    env: Option<Env>,
-    obs: ContextGrid,
+/// The lease and phase each rollout slot drives.
+#[derive(Debug, Clone, Copy, Default)]
+struct SlotLease {
     lease: u64,
     phase: u32,
-    window: NStepWindow,
-    ret: f64,
-    steps: u32,
-    active: bool,
 }
 
 /// A lease's progress.
@@ -575,25 +569,11 @@ impl EnvLoop {
             std::thread::sleep(Duration::from_millis(20));
         };
         let mut applied = 1u64;
-        let dim = net.embedding_dim();
         let n = cfg.envs.max(1);
-        let mut slots: Vec<Slot> = (0..n)
-            .map(|_| Slot {
-                env: None,
-                obs: ContextGrid::new(),
-                lease: 0,
-                phase: 0,
-                window: NStepWindow::new(s.n_step, s.gamma),
-                ret: 0.0,
-                steps: 0,
-                active: false,
-            })
-            .collect();
+        let seed = cfg.seed ^ (0x9E37_79B9 * (u64::from(self.index) + 1));
+        let mut rollout = Rollout::new(s.rollout(self.index as usize, seed), s.env.clone(), n);
+        let mut slot_lease = vec![SlotLease::default(); n];
         let mut leases: Vec<OpenLease> = Vec::new();
-        let mut rng = rand::rngs::StdRng::seed_from_u64(
-            cfg.seed ^ (0x9E37_79B9 * (u64::from(self.index) + 1)),
-        );
-        let (mut emb, mut greedy) = (Vec::new(), Vec::new());
         let mut out: Vec<Transition> = Vec::with_capacity(s.send_batch * 2);
         let mut out_phase = 0u32;
         let mut request_id = 0u64;
@@ -601,11 +581,11 @@ impl EnvLoop {
         let mut last_renewal = Instant::now();
         let mut next_lease_at = Instant::now();
         let mut env_steps = 0u64;
-        let (mut episodes, mut cruise_seen, mut cruise_dropped) = (0u64, 0u64, 0u64);
+        // The exploration clock: all actors' environment steps as the learner last counted
+        // them, plus this actor's own since that answer.
+        let (mut clock_base, mut clock_own_at) = (0u64, 0u64);
+        let (mut episodes, mut cruise_dropped) = (0u64, 0u64);
         let (mut lag_sum, mut lag_n) = (0f64, 0u64);
-        let mut items = Vec::new();
-        let mut active_idx: Vec<usize> = Vec::with_capacity(n);
-        let mut steps_out: Vec<(usize, Step, Action)> = Vec::with_capacity(n);
         let stopped_by = 'run: loop {
             if self.sh.stop.load(Ordering::Acquire) {
                 break "shutdown";
@@ -658,6 +638,10 @@ impl EnvLoop {
                         async move { c.lease_episodes(req).await }
                     }))?
                     .into_inner();
+                if lease.env_steps > clock_base {
+                    clock_base = lease.env_steps;
+                    clock_own_at = env_steps;
+                }
                 if lease.finished {
                     // The curriculum is over: running episodes are of no use any more.
                     break "finished";
@@ -682,67 +666,31 @@ impl EnvLoop {
                 }
             }
             // Start episodes on idle slots.
-            for slot in slots.iter_mut().filter(|s| !s.active) {
+            while let Some(slot) = rollout.idle_slot() {
                 let Some(l) = leases.iter_mut().find(|l| !l.pending.is_empty()) else { break };
                 let Some(ep) = l.pending.pop_front() else { break };
                 let sc = self.scenario(&l.dataset)?;
-                let same = slot.env.as_ref().is_some_and(|e| Arc::ptr_eq(e.scenario(), &sc));
-                if !same {
-                    slot.env = Some(Env::new(sc, s.env.clone()));
-                }
-                if let Some(env) = slot.env.as_mut() {
-                    env.reset(ep, &mut slot.obs)?;
-                }
-                slot.lease = l.id;
-                slot.phase = l.phase;
-                slot.ret = 0.0;
-                slot.steps = 0;
-                slot.active = true;
+                rollout.start(slot, &sc, ep)?;
+                slot_lease[slot] = SlotLease { lease: l.id, phase: l.phase };
                 l.running += 1;
             }
-            active_idx.clear();
-            active_idx.extend((0..n).filter(|&i| slots[i].active));
-            if active_idx.is_empty() {
+            if rollout.active() == 0 {
                 std::thread::sleep(Duration::from_millis(20));
                 continue;
             }
-            net.embed_and_act(active_idx.iter().map(|&i| &slots[i].obs), &mut emb, &mut greedy);
-            let eps = s.epsilon.epsilon(self.index as usize, s.expected_actors, env_steps);
-            self.sh.metrics.epsilon.set(eps);
-            steps_out.clear();
-            for (k, &i) in active_idx.iter().enumerate() {
-                let e = &emb[k * dim..(k + 1) * dim];
-                if let Some(item) = slots[i].window.observe(e) {
-                    items.push((slots[i].phase, slots[i].lease, item));
-                }
-                let idx = if rng.random::<f64>() < eps {
-                    rng.random_range(0..Action::COUNT)
-                } else {
-                    greedy[k] as usize
-                };
-                let a = Action::from_index(idx).unwrap_or(Action::CRUISE);
-                let slot = &mut slots[i];
-                let Some(env) = slot.env.as_mut() else { continue };
-                let st = env.step(a, &mut slot.obs)?;
-                steps_out.push((k, st, a));
-            }
+            let clock = clock_base + (env_steps - clock_own_at);
+            let version = net.version();
+            let step = rollout.step(&mut net, clock)?;
+            self.sh.metrics.epsilon.set(step.epsilon);
             let announced = self.sh.announced.load(Ordering::Acquire);
-            let lag = announced.saturating_sub(net.version());
-            lag_sum += lag as f64 * steps_out.len() as f64;
-            lag_n += steps_out.len() as u64;
+            let lag = announced.saturating_sub(version);
+            lag_sum += lag as f64 * step.stepped.len() as f64;
+            lag_n += step.stepped.len() as u64;
             self.sh.metrics.policy_lag.set(lag as f64);
-            for (k, st, a) in steps_out.drain(..) {
-                let i = active_idx[k];
-                let e = &emb[k * dim..(k + 1) * dim];
+            for &(slot, keep) in &step.stepped {
                 env_steps += 1;
-                let keep = if st.rule == Action::CRUISE {
-                    cruise_seen += 1;
-                    cruise_seen % u64::from(s.cruise_keep_every.max(1)) == 0
-                } else {
-                    true
-                };
-                let slot = &mut slots[i];
-                if let Some(l) = leases.iter_mut().find(|l| l.id == slot.lease) {
+                let sl = slot_lease[slot];
+                if let Some(l) = leases.iter_mut().find(|l| l.id == sl.lease) {
                     l.env_steps += 1;
                     if !keep {
                         l.cruise_dropped += 1;
@@ -752,38 +700,33 @@ impl EnvLoop {
                     cruise_dropped += 1;
                     self.sh.metrics.cruise_dropped.inc();
                 }
-                slot.window.push(e, a.index() as u8, st.reward.total as f32, keep);
-                slot.ret += st.reward.total;
-                slot.steps += 1;
-                if st.done {
-                    let mut fin = Vec::new();
-                    slot.window.finish(&mut fin);
-                    items.extend(fin.into_iter().map(|it| (slot.phase, slot.lease, it)));
-                    slot.active = false;
-                    episodes += 1;
-                    self.sh.metrics.episodes.inc();
-                    if let Some(l) = leases.iter_mut().find(|l| l.id == slot.lease) {
-                        l.running -= 1;
-                        l.results.push(EpisodeResult {
-                            episode: slot.env.as_ref().and_then(|e| e.episode()).unwrap_or(0),
-                            episode_return: slot.ret,
-                            steps: slot.steps,
-                        });
-                    }
+            }
+            self.sh.metrics.env_steps.add(step.stepped.len() as u64);
+            for end in &step.ended {
+                episodes += 1;
+                self.sh.metrics.episodes.inc();
+                let sl = slot_lease[end.slot];
+                if let Some(l) = leases.iter_mut().find(|l| l.id == sl.lease) {
+                    l.running -= 1;
+                    l.results.push(EpisodeResult {
+                        episode: end.episode,
+                        episode_return: end.ret,
+                        steps: end.steps,
+                    });
                 }
             }
-            self.sh.metrics.env_steps.add(active_idx.len() as u64);
             // Transitions into the outgoing batch (one phase per batch).
-            for (phase, lease, it) in items.drain(..) {
-                if phase != out_phase && !out.is_empty() {
+            for (slot, it) in step.items.drain(..) {
+                let sl = slot_lease[slot];
+                if sl.phase != out_phase && !out.is_empty() {
                     let full = std::mem::take(&mut out);
                     self.sh.metrics.sent.add(full.len() as u64);
                     if !self.hand_over(out_phase, full)? {
                         break 'run "shutdown";
                     }
                 }
-                out_phase = phase;
-                if let Some(l) = leases.iter_mut().find(|l| l.id == lease) {
+                out_phase = sl.phase;
+                if let Some(l) = leases.iter_mut().find(|l| l.id == sl.lease) {
                     l.transitions += 1;
                 }
                 out.push(wire::item_to_transition(&it));

@@ -21,7 +21,7 @@ use crate::action::{Action, ActionConfig};
 use crate::grid::{self, ContextGrid, FUTURE, FutureInput, GridGeometry, GridMode, PAST};
 use crate::labels::{LabelConfig, Labels};
 use crate::metrics::StepOutcome;
-use crate::ngsim::Dataset;
+use crate::ngsim::{Dataset, Track};
 use crate::predict::PredictionCache;
 use crate::reward::{self, RewardConfig, RewardTerms};
 use crate::units::{DT, LANE_WIDTH_M};
@@ -106,6 +106,11 @@ pub struct Step {
     pub reward: RewardTerms,
     /// True when the episode ended with this step.
     pub done: bool,
+    /// True when it ended because the recording ended: a time limit (Gymnasium's
+    /// `truncated`), not a terminal state. The observation then holds the final state, and
+    /// value targets bootstrap from it. Every episode ends so today; `done && !truncated`
+    /// would be a real terminal (leaving the road or a collision, if chosen).
+    pub truncated: bool,
     /// What the metrics count for this step.
     pub outcome: StepOutcome,
     /// Rule-based decision of the recorded vehicle at this step (cruise sub-sampling uses it).
@@ -281,22 +286,19 @@ impl Env {
         };
         let fut = if self.cfg.mode == GridMode::PMP { Some(&future) } else { None };
         grid::build(&masks, fut, self.cfg.mode, &self.cfg.grid, obs);
-        let row = (t.offset + s.k) as usize;
+        let lw = self.cfg.grid.lane_width_m;
         let pose = grid::EgoPose {
             x: s.pos.0,
             yaw,
             speed: v,
-            from_log: (
-                s.pos.0 - f64::from(ds.x[row]),
-                s.pos.1 - f64::from(ds.y[row]),
-                v - f64::from(ds.speed[row]),
-            ),
+            route_lanes: route_lanes(ds, t, s.k, s.pos.0, lw),
+            lead: lead_vehicle(ds, frame, s.pos, vy, s.track, lw),
         };
         obs.set_ego(grid::ego_state(&pose, self.cfg.grid.lane_width_m, self.road_width));
     }
 
-    /// Applies `action` for one step; writes the next observation into `obs` unless the episode
-    /// ended (then `obs` is left as it was).
+    /// Applies `action` for one step and writes the next observation into `obs` (when the
+    /// episode ended by truncation, the final state's observation, for bootstrapping).
     pub fn step(&mut self, action: Action, obs: &mut ContextGrid) -> Result<Step> {
         let mut s = self
             .state
@@ -344,11 +346,20 @@ impl Env {
         let mask = grid::occupancy_mask(ds, next_frame, next, Some(s.track), &self.cfg.grid)
             | grid::road_edge_mask(next.0, self.road_width, &self.cfg.grid);
         s.masks[s.k as usize % PAST] = mask;
-        let step =
-            Step { reward: terms, done, outcome, rule: labels.rule[row], human: labels.human[row] };
-        if !done {
-            self.state = Some(s);
-            self.observe(obs);
+        let step = Step {
+            reward: terms,
+            done,
+            truncated: done,
+            outcome,
+            rule: labels.rule[row],
+            human: labels.human[row],
+        };
+        // The final state is observed too (a truncation bootstraps from it); the episode is
+        // over afterwards.
+        self.state = Some(s);
+        self.observe(obs);
+        if done {
+            self.state = None;
         }
         Ok(step)
     }
@@ -409,11 +420,97 @@ pub fn logged_observations(
         // As `Env` does by default: below 0.01 m per step a standing vehicle has no heading.
         let speed = vel.0.hypot(vel.1);
         let yaw = if speed * DT < 0.01 { 0.0 } else { vel.0.atan2(vel.1) };
-        let pose = grid::EgoPose { x: p.0, yaw, speed, from_log: (0.0, 0.0, 0.0) };
+        let pose = grid::EgoPose {
+            x: p.0,
+            yaw,
+            speed,
+            route_lanes: route_lanes(ds, &t, k, p.0, geo.lane_width_m),
+            lead: lead_vehicle(ds, t.first_frame + k, p, vel.1, track, geo.lane_width_m),
+        };
         grid.set_ego(grid::ego_state(&pose, geo.lane_width_m, road_width));
         visit(k, (t.offset + k) as usize, &grid);
     }
     Ok(())
+}
+
+/// The route command at row offset `k` of `track` for an ego at lateral position `x`: lanes
+/// from the ego's lane to the one the recorded vehicle is in [`grid::ROUTE_HORIZON_S`] later
+/// (its track's end when sooner). Whole lanes only: what a navigation system tells a driver.
+fn route_lanes(ds: &Dataset, t: &Track, k: u32, x: f64, lane_width: f64) -> i32 {
+    let ahead = (grid::ROUTE_HORIZON_S / DT).round() as u32;
+    let row = (t.offset + (k + ahead).min(t.len - 1)) as usize;
+    let target = f64::from(ds.x[row]);
+    ((target / lane_width).floor() - (x / lane_width).floor()) as i32
+}
+
+/// The nearest vehicle ahead of `pos` at `frame` in the same lane (lateral distance below half
+/// a lane) within [`grid::LEAD_RANGE_M`], other than `exclude`: its gap (m) and closing speed
+/// against the ego's longitudinal speed `ego_vy` (m/s), as a forward radar measures them.
+fn lead_vehicle(
+    ds: &Dataset,
+    frame: u32,
+    pos: (f64, f64),
+    ego_vy: f64,
+    exclude: u32,
+    lane_width: f64,
+) -> Option<(f64, f64)> {
+    let mut best: Option<(f64, f64)> = None;
+    for o in ds.near(frame, pos.1 as f32, grid::LEAD_RANGE_M as f32) {
+        let gap = f64::from(o.y) - pos.1;
+        if o.track == exclude
+            || gap <= 0.0
+            || gap > grid::LEAD_RANGE_M
+            || (f64::from(o.x) - pos.0).abs() >= lane_width / 2.0
+        {
+            continue;
+        }
+        if best.is_none_or(|(g, _)| gap < g) {
+            best = Some((gap, ego_vy - f64::from(ds.speed[o.row as usize])));
+        }
+    }
+    best
+}
+
+/// A scenario's episodes in a seeded shuffle, cycled: where [`VecEnv`] and the in-process
+/// trainer take their next episode from.
+#[derive(Debug, Clone)]
+pub struct EpisodeCycle {
+    queue: Vec<u32>,
+    next: usize,
+}
+
+impl EpisodeCycle {
+    /// Every episode of `scenario`, shuffled by `seed`; an error when it has none.
+    pub fn new(scenario: &Scenario, seed: u64) -> Result<EpisodeCycle> {
+        Self::of(scenario, scenario.episodes(), seed)
+    }
+
+    /// `episodes` of `scenario` (track indices; e.g. a training split), shuffled by `seed`; an
+    /// error when there are none or one is not an episode of `scenario`.
+    pub fn of(scenario: &Scenario, mut episodes: Vec<u32>, seed: u64) -> Result<EpisodeCycle> {
+        if episodes.is_empty() {
+            return Err(Error::invalid(
+                "scenario",
+                format!("window {} has no track long enough for an episode", scenario.ds.name),
+            ));
+        }
+        let all = scenario.episodes();
+        if let Some(bad) = episodes.iter().find(|e| all.binary_search(e).is_err()) {
+            return Err(Error::invalid(
+                "episodes",
+                format!("{bad} is not an episode of window {}", scenario.ds.name),
+            ));
+        }
+        episodes.shuffle(&mut rand::rngs::StdRng::seed_from_u64(seed));
+        Ok(EpisodeCycle { queue: episodes, next: 0 })
+    }
+
+    /// The next episode (after the last, the first again).
+    pub fn next_episode(&mut self) -> u32 {
+        let ep = self.queue[self.next % self.queue.len()];
+        self.next += 1;
+        ep
+    }
 }
 
 /// Many environments over one scenario stepped together, each taking episodes in turn from a
@@ -422,8 +519,7 @@ pub fn logged_observations(
 #[derive(Debug)]
 pub struct VecEnv {
     envs: Vec<Env>,
-    queue: Vec<u32>,
-    next: usize,
+    episodes: EpisodeCycle,
     /// Observations, one per environment.
     pub obs: Vec<ContextGrid>,
     /// Episodes completed so far.
@@ -433,29 +529,16 @@ pub struct VecEnv {
 impl VecEnv {
     /// `n` environments over `scenario`, episodes shuffled by `seed` and cycled.
     pub fn new(scenario: Arc<Scenario>, cfg: EnvConfig, n: usize, seed: u64) -> Result<VecEnv> {
-        let mut queue = scenario.episodes();
-        if queue.is_empty() {
-            return Err(Error::invalid(
-                "scenario",
-                format!("window {} has no track long enough for an episode", scenario.ds.name),
-            ));
-        }
-        queue.shuffle(&mut rand::rngs::StdRng::seed_from_u64(seed));
+        let episodes = EpisodeCycle::new(&scenario, seed)?;
         let envs: Vec<Env> =
             (0..n.max(1)).map(|_| Env::new(Arc::clone(&scenario), cfg.clone())).collect();
         let obs = (0..envs.len()).map(|_| ContextGrid::new()).collect();
-        let mut v = VecEnv { envs, queue, next: 0, obs, episodes_done: 0 };
+        let mut v = VecEnv { envs, episodes, obs, episodes_done: 0 };
         for i in 0..v.envs.len() {
-            let ep = v.next_episode();
+            let ep = v.episodes.next_episode();
             v.envs[i].reset(ep, &mut v.obs[i])?;
         }
         Ok(v)
-    }
-
-    fn next_episode(&mut self) -> u32 {
-        let ep = self.queue[self.next % self.queue.len()];
-        self.next += 1;
-        ep
     }
 
     /// Number of environments.
@@ -482,13 +565,11 @@ impl VecEnv {
             ));
         }
         out.clear();
-        #[allow(clippy::needless_range_loop)] // `next_episode` borrows `self` inside the loop
-        for i in 0..self.envs.len() {
-            let step = self.envs[i].step(actions[i], &mut self.obs[i])?;
+        for ((env, obs), &a) in self.envs.iter_mut().zip(self.obs.iter_mut()).zip(actions) {
+            let step = env.step(a, obs)?;
             if step.done {
                 self.episodes_done += 1;
-                let ep = self.next_episode();
-                self.envs[i].reset(ep, &mut self.obs[i])?;
+                env.reset(self.episodes.next_episode(), obs)?;
             }
             out.push(step);
         }
@@ -506,11 +587,28 @@ mod tests {
     /// Two vehicles on a straight road at 10 m/s: vehicle 1 in lane 2, vehicle 2 ahead of it
     /// by 20 m in lane 3, both 200 frames long.
     fn scenario() -> Arc<Scenario> {
+        scenario_of(&[(1, 5.49, 0.0), (2, 9.15, 20.0)])
+    }
+
+    /// Straight vehicles at 10 m/s, 200 frames long, each `(id, x, y at the first frame)`.
+    fn scenario_of(vehicles: &[(u32, f32, f32)]) -> Arc<Scenario> {
+        let tracks: Vec<(u32, f32, Box<dyn Fn(u32) -> f32>)> = vehicles
+            .iter()
+            .map(|&(v, x, y0)| {
+                (v, x, Box::new(move |i: u32| y0 + i as f32) as Box<dyn Fn(u32) -> f32>)
+            })
+            .collect();
+        scenario_with(&tracks)
+    }
+
+    /// Straight vehicles 200 frames long, each `(id, x, y of frame i)`.
+    fn scenario_with(vehicles: &[(u32, f32, Box<dyn Fn(u32) -> f32>)]) -> Arc<Scenario> {
         let mut rows = Vec::new();
-        for (vehicle, x, y0) in [(1u32, 5.49f32, 0.0f32), (2, 9.15, 20.0)] {
+        for (vehicle, x, y) in vehicles {
+            let (vehicle, x) = (*vehicle, *x);
             let lane = (x / 3.6576).ceil() as u8;
             rows.extend(
-                RawRow::track(vehicle, 1, 200, 10.0, |i| (x, y0 + i as f32))
+                RawRow::track(vehicle, 1, 200, 10.0, |i| (x, y(i)))
                     .into_iter()
                     .map(|r| RawRow { lane, ..r }),
             );
@@ -577,21 +675,74 @@ mod tests {
         let mut obs = ContextGrid::new();
         env.reset(0, &mut obs).unwrap();
         // Vehicle 1 at x = 5.49 m: lane 1 (from 0) of 3.6576 m, 0.0 from its centre; left of
-        // the road's centre; straight at 10 m/s; on its log.
+        // the road's centre; straight at 10 m/s; its route keeps the lane; the vehicle ahead
+        // drives in the lane to the right, so its own lane ahead is free.
         let e = obs.ego();
         let on_road = 5.49 / env.road_width() - 0.5;
-        let want = [5.49 / 3.6576 - 1.5, on_road, 0.0, -0.5, 0.0, 0.0, 0.0];
+        let want = [5.49 / 3.6576 - 1.5, on_road, 0.0, -0.5, 0.0, 1.0, 0.0];
         for (got, want) in e.iter().zip(want) {
             assert!((f64::from(*got) - want).abs() < 1e-3, "{e:?} vs {want:?}");
         }
-        // Braking and steering left: behind and left of the log, slower, heading left.
-        for _ in 0..10 {
+        // Braking and steering left into lane 0: slower, heading left, and the route (its
+        // recorded vehicle stays in lane 1) asks for one lane to the right.
+        for _ in 0..20 {
             env.step(Action::new(Lateral::HardLeft, Longitudinal::Brake), &mut obs).unwrap();
         }
+        let (x, _) = env.ego_position().unwrap();
+        assert!(x < 3.6576, "still in lane 1 at x = {x}");
         let e = obs.ego();
-        assert!(e[0] < want[0] as f32 && e[1] < want[1] as f32, "{e:?}");
+        assert!(e[1] < want[1] as f32, "{e:?}");
         assert!(e[2] < 0.0 && e[3] < -0.5, "{e:?}");
-        assert!(e[4] < 0.0 && e[5] < 0.0 && e[6] < 0.0, "{e:?}");
+        assert_eq!(e[4], 0.5, "{e:?}");
+    }
+
+    #[test]
+    fn the_ego_state_measures_the_lead_vehicle_not_the_log() {
+        // Vehicle 2 drives 20 m ahead of vehicle 1 in the same lane.
+        let sc = scenario_of(&[(1, 5.49, 0.0), (2, 5.49, 20.0)]);
+        let mut env = Env::new(Arc::clone(&sc), EnvConfig::default());
+        let mut obs = ContextGrid::new();
+        env.reset(0, &mut obs).unwrap();
+        let e = obs.ego();
+        assert!((f64::from(e[5]) - 20.0 / grid::LEAD_RANGE_M).abs() < 1e-3, "{e:?}");
+        assert!(e[6].abs() < 1e-3, "same speed, no closing: {e:?}");
+        // Braking: the gap opens and the lead pulls away (negative closing speed).
+        for _ in 0..5 {
+            env.step(Action::new(Lateral::SameLane, Longitudinal::Brake), &mut obs).unwrap();
+        }
+        let e2 = obs.ego();
+        assert!(e2[5] > e[5] && e2[6] < -0.1, "{e2:?}");
+    }
+
+    #[test]
+    fn the_policy_never_sees_where_the_recorded_driver_is() {
+        // Two scenes that differ only in the ego's own recorded track after frame 40: in one
+        // the recorded driver keeps 10 m/s, in the other it speeds up to 15 m/s (same lane).
+        // Driven by the same actions, the ego sees the same state in both.
+        let lead = || Box::new(|i: u32| 40.0 + i as f32) as Box<dyn Fn(u32) -> f32>;
+        let steady = scenario_with(&[(1, 5.49, Box::new(|i| i as f32)), (2, 5.49, lead())]);
+        let faster = scenario_with(&[
+            (1, 5.49, Box::new(|i| if i < 40 { i as f32 } else { 40.0 + 1.5 * (i - 40) as f32 })),
+            (2, 5.49, lead()),
+        ]);
+        let (mut a, mut b) =
+            (Env::new(steady, EnvConfig::default()), Env::new(faster, EnvConfig::default()));
+        let (mut oa, mut ob) = (ContextGrid::new(), ContextGrid::new());
+        a.reset(0, &mut oa).unwrap();
+        b.reset(0, &mut ob).unwrap();
+        for _ in 0..30 {
+            let act = Action::new(Lateral::SameLane, Longitudinal::Cruise);
+            let (sa, sb) = (a.step(act, &mut oa).unwrap(), b.step(act, &mut ob).unwrap());
+            assert_eq!(oa.ego(), ob.ego());
+            assert_eq!(oa.values(), ob.values());
+            // The reward still measures the recorded driver (Algorithm 2's imitation term).
+            let _ = (sa, sb);
+        }
+        assert_ne!(
+            a.step(Action::CRUISE, &mut oa).unwrap().reward.total,
+            b.step(Action::CRUISE, &mut ob).unwrap().reward.total,
+            "the scenes should differ in the reward"
+        );
     }
 
     #[test]

@@ -286,18 +286,32 @@ pub const EGO_FEATURES: usize = 7;
 /// Heading of one unit in the ego state's heading feature, radians (20°).
 pub const EGO_HEADING_UNIT: f64 = 0.35;
 
-/// Where the ego is and goes, for [`ego_state`].
+/// Seconds ahead of the route command ([`EgoPose::route_lanes`]): the lane a navigation
+/// system would ask for, read from where the recorded vehicle is this long after the present.
+pub const ROUTE_HORIZON_S: f64 = 3.0;
+
+/// Range of the lead-vehicle sensor ([`EgoPose::lead`]), m (the grid's reach ahead, 97.5 ft).
+pub const LEAD_RANGE_M: f64 = 29.72;
+
+/// What a vehicle observes of itself and its lane, for [`ego_state`]: nothing here comes from
+/// the recorded driver's position or speed, which an AV at test time does not have.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct EgoPose {
-    /// Lateral position, m from the left road edge.
+    /// Lateral position, m from the left road edge (what lane-marking and road-edge detection
+    /// gives).
     pub x: f64,
     /// Heading, rad (0 along the road, positive to the right).
     pub yaw: f64,
     /// Speed, m/s.
     pub speed: f64,
-    /// The ego minus its recorded vehicle at the same frame: lateral and longitudinal
-    /// position (m) and speed (m/s). Zero for the recorded vehicle itself.
-    pub from_log: (f64, f64, f64),
+    /// The route command: lanes to the right (negative: left) that the route asks for in
+    /// [`ROUTE_HORIZON_S`], as a navigation system gives (coarse, whole lanes, never a
+    /// position; documented in docs/design.md, "What the policy sees").
+    pub route_lanes: i32,
+    /// The nearest vehicle ahead in the ego's lane within [`LEAD_RANGE_M`], as a forward
+    /// radar sees it: gap (m, centre to centre) and closing speed (m/s, positive when
+    /// approaching). `None` when the lane ahead is free.
+    pub lead: Option<(f64, f64)>,
 }
 
 /// The ego state ([`ContextGrid::ego`]) of `pose` on a road `road_width_m` wide with lanes
@@ -308,15 +322,19 @@ pub fn ego_state(pose: &EgoPose, lane_width_m: f64, road_width_m: f64) -> [f32; 
     let on_road = (pose.x / road_width_m - 0.5).clamp(-1.0, 1.0);
     let heading = (pose.yaw / EGO_HEADING_UNIT).clamp(-2.0, 2.0);
     let speed = (pose.speed / 20.0 - 1.0).clamp(-1.0, 1.0);
-    let (dx, dy, dv) = pose.from_log;
+    let route = f64::from(pose.route_lanes.clamp(-2, 2)) / 2.0;
+    let (gap, closing) = match pose.lead {
+        Some((gap, closing)) => ((gap / LEAD_RANGE_M).clamp(0.0, 1.0), (closing / 5.0).tanh()),
+        None => (1.0, 0.0),
+    };
     [
         in_lane as f32,
         on_road as f32,
         heading as f32,
         speed as f32,
-        (dx / lane_width_m).tanh() as f32,
-        (dy / 20.0).tanh() as f32,
-        (dv / 5.0).tanh() as f32,
+        route as f32,
+        gap as f32,
+        closing as f32,
     ]
 }
 
@@ -361,10 +379,10 @@ impl ContextGrid {
     /// as cells) does not show: its lateral offset from the centre of its lane (in lane widths,
     /// −0.5 .. 0.5), its lateral position on the road (0 at the centre, ±0.5 at the edges,
     /// beyond off the road, clamped to ±1), its heading (in [`EGO_HEADING_UNIT`]s, 0 along
-    /// the road, clamped to ±2), its speed (v / 20 m/s − 1, clamped to ±1), and how far it
-    /// is from its recorded vehicle, which Algorithm 2's imitation term measures: laterally
-    /// (tanh of lane widths), longitudinally (tanh of 20 m units) and in speed (tanh of 5 m/s
-    /// units); as [`ego_state`] computes them. Zero where unset. A Q
+    /// the road, clamped to ±2), its speed (v / 20 m/s − 1, clamped to ±1), the route command
+    /// (lanes to change in [`ROUTE_HORIZON_S`], ±2 lanes as ±1), and the lead vehicle in its
+    /// lane (gap over [`LEAD_RANGE_M`], 1 when free; closing speed as tanh of 5 m/s units, 0
+    /// when free); as [`ego_state`] computes them ([`EgoPose`]). Zero where unset. A Q
     /// network with `ego_state` takes them beside the grid's embedding; the imitation network
     /// and the compact encoding ignore them.
     #[inline]
@@ -1214,23 +1232,38 @@ mod tests {
     fn ego_state_features_by_hand() {
         let lane = LANE_WIDTH_M;
         let road = 5.0 * lane;
-        // Centre of lane 2 (of 5), on the road's centre line, straight, at 20 m/s, on its log.
-        let on_log = EgoPose { x: 2.5 * lane, yaw: 0.0, speed: 20.0, from_log: (0.0, 0.0, 0.0) };
-        assert!(ego_state(&on_log, lane, road).iter().all(|v| v.abs() < 1e-6));
-        // A quarter lane right of lane 0's centre, heading 0.35 rad right, 30 m/s, half a lane
-        // right of, 20 m ahead of and 5 m/s faster than its recorded vehicle.
-        let pose =
-            EgoPose { x: 0.75 * lane, yaw: 0.35, speed: 30.0, from_log: (0.5 * lane, 20.0, 5.0) };
+        // Centre of lane 2 (of 5), on the road's centre line, straight, at 20 m/s, no lane
+        // change asked for, a free lane ahead.
+        let free = EgoPose { x: 2.5 * lane, yaw: 0.0, speed: 20.0, route_lanes: 0, lead: None };
+        let e = ego_state(&free, lane, road);
+        for (got, want) in e.iter().zip([0.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0]) {
+            assert!((got - want).abs() < 1e-6, "{e:?}");
+        }
+        // A quarter lane right of lane 0's centre, heading 0.35 rad right, 30 m/s, asked for
+        // one lane to the right, a leader 14.86 m ahead approached at 5 m/s.
+        let pose = EgoPose {
+            x: 0.75 * lane,
+            yaw: 0.35,
+            speed: 30.0,
+            route_lanes: 1,
+            lead: Some((LEAD_RANGE_M / 2.0, 5.0)),
+        };
         let e = ego_state(&pose, lane, road);
-        let want = [0.25, 0.75 / 5.0 - 0.5, 1.0, 0.5, 0.5f64.tanh(), 1f64.tanh(), 1f64.tanh()];
+        let want = [0.25, 0.75 / 5.0 - 0.5, 1.0, 0.5, 0.5, 0.5, 1f64.tanh()];
         for (got, want) in e.iter().zip(want) {
             assert!((f64::from(*got) - want).abs() < 1e-6, "{e:?} vs {want:?}");
         }
-        // Off the road to the left, clamped.
-        let off = EgoPose { x: -30.0, yaw: -2.0, speed: 80.0, from_log: (-30.0, -500.0, -40.0) };
+        // Off the road to the left, clamped; the route asks for five lanes left.
+        let off = EgoPose {
+            x: -30.0,
+            yaw: -2.0,
+            speed: 80.0,
+            route_lanes: -5,
+            lead: Some((-3.0, -40.0)),
+        };
         let e = ego_state(&off, lane, road);
-        assert_eq!((e[1], e[2], e[3]), (-1.0, -2.0, 1.0));
-        assert!(e[4] < -0.99 && e[5] < -0.99 && e[6] < -0.99, "{e:?}");
+        assert_eq!((e[1], e[2], e[3], e[4], e[5]), (-1.0, -2.0, 1.0, -1.0, 0.0));
+        assert!(e[6] < -0.99, "{e:?}");
         // Clearing a grid clears its ego state.
         let mut g = ContextGrid::new();
         g.set_ego(e);

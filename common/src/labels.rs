@@ -1,4 +1,4 @@
-//! Rule-based and human decisions per (vehicle, frame), as DESIGN.md reads the paper.
+//! Rule-based and human decisions per (vehicle, frame), as docs/design.md reads the paper.
 //!
 //! - **Rule-based** (the imitation targets, and the basis of cruise sub-sampling): lateral is a
 //!   lane change when the lane `lane_window_s` ahead differs from the lane `lane_window_s` back

@@ -110,7 +110,7 @@ pub const ABLATION: [(&str, &str, MetricsRow, MetricsRow); 6] = [
     ("us-101:0805-0820", "PMP-DRL", row(0.282, 37.553, 9.081), row(0.283, 37.474, 14.728)),
 ];
 
-/// Trajectory prediction RMSE references of DESIGN.md (the paper prints none of its own):
+/// Trajectory prediction RMSE references of docs/design.md (the paper prints none of its own):
 /// (name, RMSE in metres at 1, 2 and 3 s) on NGSIM, from Deo & Trivedi (2018).
 pub const PREDICTION_RMSE: [(&str, [f64; 3]); 2] = [
     ("CS-LSTM (Deo & Trivedi 2018)", [0.61, 1.27, 2.09]),

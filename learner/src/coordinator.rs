@@ -1,7 +1,7 @@
 //! The coordinator: hands episodes to actors in leases, takes leases back when they expire,
 //! and walks the curriculum.
 //!
-//! A phase is one dataset (a window and split, see [`crate::data::DatasetName`]), driven
+//! A phase is one dataset (a window and split, see [`pmp_model::data::DatasetName`]), driven
 //! `passes` times over its episodes, with an update budget. Actors lease up to
 //! `lease_episodes` episodes at a time; a lease not completed within `lease_timeout_s` goes
 //! back to the pool (its episodes are handed out again), and a late completion of it is
@@ -79,7 +79,7 @@ impl Default for CurriculumConfig {
 }
 
 impl CurriculumConfig {
-    /// The paper's training sequence on the full NGSIM files (DESIGN.md): US-101 07:50, I-80
+    /// The paper's training sequence on the full NGSIM files (docs/design.md): US-101 07:50, I-80
     /// 17:15, I-80 16:00, US-101 08:20; tested on I-80 17:00 and US-101 08:05.
     pub fn paper(updates_per_phase: u64) -> CurriculumConfig {
         let phase = |d: &str| PhaseConfig {
@@ -112,7 +112,7 @@ impl CurriculumConfig {
                     "must be ≥ 1",
                 ));
             }
-            crate::data::DatasetName::parse(&p.dataset).map_err(|e| {
+            pmp_model::data::DatasetName::parse(&p.dataset).map_err(|e| {
                 Error::invalid(format!("curriculum.phases[{i}].dataset"), e.to_string())
             })?;
         }

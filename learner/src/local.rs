@@ -1,15 +1,17 @@
-//! The single-process trainer: actors, replay and learner in one process, wired by channels.
+//! The in-process trainer: the actor–learner core's two sides in one process, joined by
+//! channels instead of gRPC.
 //!
-//! The same roles as the distributed service (DESIGN.md, "Services"), with crossbeam channels
-//! and shared memory instead of gRPC; it is the embedded default until the services exist.
+//! The same roles as the distributed service (docs/design.md, "Services"), with crossbeam
+//! channels and shared memory instead of the replay server:
 //!
-//! - **Actors** (`actors` threads): each steps a [`VecEnv`] of `envs_per_actor` environments,
-//!   encodes all observations in one batched forward pass (frozen encoder + Q head, no
-//!   gradient), acts ε-greedily with its own ε (Ape-X spread, [`EpsilonConfig`]), and sends
-//!   transitions — states as embeddings, rewards as n-step returns when
-//!   [`DdqnConfig::n_step`] > 1 — in batches over a bounded channel. Transitions whose
-//!   rule-based decision is "same lane & cruise" are kept 1 in `cruise_keep_every` (the paper
-//!   keeps 1 in 2). Between steps an actor applies newer published weights.
+//! - **Actors** (`actors` threads): each runs the core's [`Rollout`] (the actor service runs
+//!   the same one) over `envs_per_actor` slots fed from a seeded [`EpisodeCycle`]: one
+//!   batched forward pass per step (frozen encoder + Q head, no gradient), ε-greedy on the
+//!   one schedule over all actors' environment steps ([`EpsilonConfig`], Ape-X spread of the
+//!   final ε), cruise sub-sampling (`cruise_keep_every`; the paper keeps 1 in 2), n-step
+//!   returns, and truncation at the recording's end bootstrapped from the final state.
+//!   Transitions (states as embeddings) go in batches over a bounded channel. Between steps
+//!   an actor applies newer published weights.
 //! - **Learner** (the calling thread): owns the [`ReplayTable`], inserts what arrives, and
 //!   once the table holds `min_replay` transitions runs [`Ddqn::update`] at
 //!   `updates_per_step` updates per environment step. It drains the channel only while it is
@@ -26,7 +28,7 @@
 //! the learner on `learner_threads`; oversubscribing the cores with OpenMP threads that spin
 //! makes small matrix products tens of times slower.
 //!
-//! [`EpsilonConfig`]: crate::ddqn::EpsilonConfig
+//! [`EpsilonConfig`]: pmp_model::ddqn::EpsilonConfig
 
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
@@ -38,13 +40,13 @@ use rand::{Rng, SeedableRng};
 use serde::{Deserialize, Serialize};
 
 use pmp_common::action::Action;
-use pmp_common::env::{Env, EnvConfig, Scenario, Step, VecEnv};
+use pmp_common::env::{Env, EnvConfig, EpisodeCycle, Scenario};
 use pmp_common::grid::ContextGrid;
-use pmp_replay::table::{Item, ReplayTable};
+use pmp_model::core::{Item, ReplayTable, Rollout, RolloutConfig};
 
-use crate::ddqn::{Batch, Ddqn, DdqnConfig, QNetwork, Weights};
-use crate::encoder::EncoderConfig;
 use crate::{Error, Result};
+use pmp_model::ddqn::{Batch, Ddqn, DdqnConfig, QNetwork, Weights};
+use pmp_model::encoder::EncoderConfig;
 
 /// Configuration of a local training run.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -62,6 +64,9 @@ pub struct LocalConfig {
     /// Environments per actor, stepped together (one batched forward pass per step).
     /// Default 16.
     pub envs_per_actor: usize,
+    /// Episodes (track indices of the scenario) the actors drive, e.g. a training split;
+    /// `None` drives them all. Default `None`.
+    pub episodes: Option<Vec<u32>>,
     /// Stop after this many environment steps (all actors). Default `None`.
     pub max_env_steps: Option<u64>,
     /// Stop after this many updates. Default `None`. At least one budget must be set.
@@ -96,6 +101,7 @@ impl Default for LocalConfig {
             env: EnvConfig::default(),
             actors: 2,
             envs_per_actor: 16,
+            episodes: None,
             max_env_steps: None,
             max_updates: None,
             max_seconds: None,
@@ -457,108 +463,28 @@ fn join_actors(handles: Vec<std::thread::JoinHandle<Result<()>>>) -> Result<()> 
     first.map_or(Ok(()), Err)
 }
 
-/// One step waiting in an environment's n-step window.
-#[derive(Debug)]
-struct Pending {
-    embedding: Box<[f32]>,
-    action: u8,
-    reward: f32,
-    /// Whether cruise sub-sampling keeps the transition that starts here.
-    keep: bool,
-}
-
-/// One environment's last (up to n) steps, whose transitions wait for `s_{t+n}`. A
-/// transition gets reward `Σ_{k<n} γ^k r_{t+k}` and `s′ = s_{t+n}`, or, when the episode ends
-/// first, the rewards up to the end and `done`. Actors of the distributed service use it too.
-#[derive(Debug)]
-pub struct NStepWindow {
-    n: usize,
-    gamma: f64,
-    steps: std::collections::VecDeque<Pending>,
-}
-
-impl NStepWindow {
-    /// An empty window of `n` steps (at least 1) discounted by `gamma`.
-    pub fn new(n: usize, gamma: f64) -> Self {
-        NStepWindow {
-            n: n.max(1),
-            gamma,
-            steps: std::collections::VecDeque::with_capacity(n.max(1) + 1),
-        }
-    }
-
-    /// `Σ_k γ^k r_k` from the front.
-    fn discounted(&self) -> f32 {
-        let mut sum = 0.0f64;
-        for p in self.steps.iter().rev() {
-            sum = f64::from(p.reward) + self.gamma * sum;
-        }
-        sum as f32
-    }
-
-    /// Called with the embedding of the state about to be acted on: completes the oldest
-    /// step's transition when the window is full (`None` when it is not, or when cruise
-    /// sub-sampling dropped it).
-    pub fn observe(&mut self, s: &[f32]) -> Option<Item> {
-        if self.steps.len() < self.n {
-            return None;
-        }
-        let reward = self.discounted();
-        let p = self.steps.pop_front()?;
-        p.keep.then(|| Item {
-            embedding: p.embedding,
-            action: p.action,
-            reward,
-            next_embedding: s.into(),
-            done: false,
-        })
-    }
-
-    /// Records the step just taken from state `s`.
-    pub fn push(&mut self, s: &[f32], action: u8, reward: f32, keep: bool) {
-        self.steps.push_back(Pending { embedding: s.into(), action, reward, keep });
-    }
-
-    /// The episode ended: every waiting transition ends with the rewards it has (there is no
-    /// final observation; `s′` is unused under `done` and set to `s`).
-    pub fn finish(&mut self, out: &mut Vec<Item>) {
-        while !self.steps.is_empty() {
-            let reward = self.discounted();
-            if let Some(p) = self.steps.pop_front()
-                && p.keep
-            {
-                let next = p.embedding.clone();
-                out.push(Item {
-                    embedding: p.embedding,
-                    action: p.action,
-                    reward,
-                    next_embedding: next,
-                    done: true,
-                });
-            }
-        }
-    }
-}
-
 fn actor_loop(actor: usize, sh: &ActorShared, tx: Sender<ActorBatch>) -> Result<()> {
     let cfg = &sh.cfg;
     tch::set_num_threads(cfg.actor_threads);
     let seed = cfg.ddqn.seed.wrapping_add(0x9E37_79B9 * (actor as u64 + 1));
     let mut net =
         QNetwork::from_weights(&sh.encoder, sh.hidden, sh.ego_state, &*sh.published.latest()?)?;
-    let mut venv =
-        VecEnv::new(Arc::clone(&sh.scenario), cfg.env.clone(), cfg.envs_per_actor, seed)?;
-    let n = venv.len();
-    let dim = net.embedding_dim();
+    let rollout_cfg = RolloutConfig {
+        n_step: cfg.ddqn.n_step,
+        gamma: cfg.ddqn.gamma,
+        cruise_keep_every: cfg.cruise_keep_every,
+        epsilon: cfg.ddqn.epsilon.clone(),
+        actor,
+        actors: cfg.actors,
+        seed: seed ^ 0xAC70,
+    };
+    let mut rollout = Rollout::new(rollout_cfg, cfg.env.clone(), cfg.envs_per_actor);
+    let mut episodes = match &cfg.episodes {
+        Some(list) => EpisodeCycle::of(&sh.scenario, list.clone(), seed)?,
+        None => EpisodeCycle::new(&sh.scenario, seed)?,
+    };
     let n_step = cfg.ddqn.n_step.max(1);
-    let mut rng = rand::rngs::StdRng::seed_from_u64(seed ^ 0xAC70);
-    let (mut emb, mut greedy) = (Vec::with_capacity(n * dim), Vec::with_capacity(n));
-    let mut windows: Vec<NStepWindow> =
-        (0..n).map(|_| NStepWindow::new(n_step, cfg.ddqn.gamma)).collect();
-    let mut running_return = vec![0f64; n];
-    let mut actions = vec![Action::CRUISE; n];
-    let mut steps: Vec<Step> = Vec::with_capacity(n);
-    let mut cruise_seen = 0u64;
+    let n = rollout.len();
     let new_batch = |version, epsilon| ActorBatch {
         actor,
         version,
@@ -573,60 +499,22 @@ fn actor_loop(actor: usize, sh: &ActorShared, tx: Sender<ActorBatch>) -> Result<
         if sh.published.version.load(Ordering::Acquire) != net.version() {
             net.apply(&*sh.published.latest()?)?;
         }
-        net.embed_and_act(venv.obs.iter(), &mut emb, &mut greedy);
-        if emb.len() != n * dim || greedy.len() != n {
-            return Err(Error::invalid(
-                "actor",
-                format!("network gave {} values for {n} states", emb.len()),
-            ));
-        }
-        // This step's s is s_{t+n} of the oldest step of a full window.
-        for (i, w) in windows.iter_mut().enumerate() {
-            if let Some(item) = w.observe(&emb[i * dim..(i + 1) * dim]) {
-                out.items.push(item);
-            }
-        }
-        let eps =
-            cfg.ddqn.epsilon.epsilon(actor, cfg.actors, sh.global_steps.load(Ordering::Relaxed));
-        for (i, a) in actions.iter_mut().enumerate() {
-            let idx = if rng.random::<f64>() < eps {
-                rng.random_range(0..Action::COUNT)
-            } else {
-                greedy[i] as usize
-            };
-            *a = Action::from_index(idx).unwrap_or(Action::CRUISE);
+        while let Some(slot) = rollout.idle_slot() {
+            rollout.start(slot, &sh.scenario, episodes.next_episode())?;
         }
         let version = net.version();
-        venv.step(&actions, &mut steps)?;
-        sh.global_steps.fetch_add(n as u64, Ordering::Relaxed);
-        for (i, st) in steps.iter().enumerate() {
-            running_return[i] += st.reward.total;
-            let keep = if st.rule == Action::CRUISE {
-                cruise_seen += 1;
-                cruise_seen.is_multiple_of(u64::from(cfg.cruise_keep_every))
-            } else {
-                true
-            };
-            if !keep {
-                out.cruise_dropped += 1;
-            }
-            let w = &mut windows[i];
-            w.push(
-                &emb[i * dim..(i + 1) * dim],
-                actions[i].index() as u8,
-                st.reward.total as f32,
-                keep,
-            );
-            if st.done {
-                w.finish(&mut out.items);
-                out.returns.push(running_return[i]);
-                running_return[i] = 0.0;
-            }
-        }
-        out.env_steps += n as u64;
-        out.epsilon = eps;
+        let clock = sh.global_steps.load(Ordering::Relaxed);
+        let step = rollout.step(&mut net, clock)?;
+        let stepped = step.stepped.len() as u64;
+        sh.global_steps.fetch_add(stepped, Ordering::Relaxed);
+        out.items.extend(step.items.drain(..).map(|(_, item)| item));
+        out.cruise_dropped += step.cruise_dropped();
+        out.returns.extend(step.ended.iter().map(|e| e.ret));
+        out.env_steps += stepped;
+        out.epsilon = step.epsilon;
         out.version = version;
         if out.items.len() >= cfg.send_batch {
+            let eps = out.epsilon;
             let full = std::mem::replace(&mut out, new_batch(version, eps));
             if tx.send(full).is_err() {
                 break; // the learner has finished
@@ -1050,36 +938,6 @@ mod tests {
     }
 
     #[test]
-    fn n_step_windows_discount_and_end_with_the_episode() {
-        let mut w = NStepWindow::new(3, 0.5);
-        let s = |i: usize| vec![i as f32; 2];
-        let mut emitted = Vec::new();
-        for t in 0..4usize {
-            if let Some(item) = w.observe(&s(t)) {
-                emitted.push(item);
-            }
-            // Step 1 is dropped by cruise sub-sampling; its reward still counts for step 0.
-            w.push(&s(t), t as u8, (t + 1) as f32, t != 1);
-        }
-        // s3 completed step 0: r = 1 + 0.5·2 + 0.25·3, s′ = s3.
-        assert_eq!(emitted.len(), 1);
-        assert_eq!((emitted[0].action, emitted[0].reward, emitted[0].done), (0, 2.75, false));
-        assert_eq!(&*emitted[0].next_embedding, &s(3)[..]);
-        // The episode ends after step 3: step 1 is dropped, steps 2 and 3 end with what they have.
-        let mut rest = Vec::new();
-        w.finish(&mut rest);
-        let got: Vec<(u8, f32, bool)> = rest.iter().map(|i| (i.action, i.reward, i.done)).collect();
-        assert_eq!(got, vec![(2, 3.0 + 0.5 * 4.0, true), (3, 4.0, true)]);
-        assert!(w.steps.is_empty());
-        // n = 1 is the one-step transition.
-        let mut w = NStepWindow::new(1, 0.9);
-        assert!(w.observe(&s(0)).is_none());
-        w.push(&s(0), 5, -1.5, true);
-        let it = w.observe(&s(1)).unwrap();
-        assert_eq!((it.action, it.reward, &*it.next_embedding), (5, -1.5, &s(1)[..]));
-    }
-
-    #[test]
     fn a_run_stops_at_its_budget_with_consistent_counts() {
         let sc = straight_scenario(120);
         let cfg = LocalConfig { max_env_steps: Some(3_000), ..small_config() };
@@ -1152,7 +1010,7 @@ mod tests {
             min_replay: 2_000,
             updates_per_step: 0.1,
             target_update_period: 250,
-            epsilon: crate::ddqn::EpsilonConfig { decay_steps: 20_000, ..Default::default() },
+            epsilon: pmp_model::ddqn::EpsilonConfig { decay_steps: 20_000, ..Default::default() },
             seed: 7,
             ego_state: false,
             ..DdqnConfig::default()

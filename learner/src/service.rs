@@ -44,14 +44,15 @@ use pmp_proto::v1::{
     UpdatePrioritiesRequest, WeightsChunk, WeightsRequest,
 };
 
-use crate::checkpoint::{self, DataFingerprint, ModelKind};
 use crate::coordinator::{Completion, Coordinator, CurriculumConfig, LeaseAnswer};
-use crate::data::{DataSource, DatasetName};
-use crate::ddqn::{Batch, Ddqn, DdqnConfig, EpsilonConfig, QNetwork, Weights};
-use crate::encoder::EncoderConfig;
 use crate::local::EncoderSource;
-use crate::wire;
 use crate::{Error, Result};
+use pmp_model::checkpoint::{self, DataFingerprint, ModelKind};
+use pmp_model::core::ActorSettings;
+use pmp_model::data::{DataSource, DatasetName};
+use pmp_model::ddqn::{Batch, Ddqn, DdqnConfig, QNetwork, Weights};
+use pmp_model::encoder::EncoderConfig;
+use pmp_model::wire;
 
 /// Bytes per chunk of streamed weights and checkpoint files.
 pub const CHUNK_BYTES: usize = 1 << 20;
@@ -130,34 +131,6 @@ impl Default for LearnerConfig {
             threads: 1,
         }
     }
-}
-
-/// What an actor must share with the learner, sent as JSON at registration.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct ActorSettings {
-    /// Encoder architecture.
-    pub encoder: EncoderConfig,
-    /// Q head widths.
-    pub hidden: [i64; 2],
-    /// Whether the Q head takes the ego state beside the embedding.
-    #[serde(default)]
-    pub ego_state: bool,
-    /// Environment settings.
-    pub env: EnvConfig,
-    /// n of the n-step return.
-    pub n_step: usize,
-    /// Discount.
-    pub gamma: f64,
-    /// Exploration schedule.
-    pub epsilon: EpsilonConfig,
-    /// Actors expected (for the ε spread).
-    pub expected_actors: usize,
-    /// Keep 1 in this many cruise transitions.
-    pub cruise_keep_every: u32,
-    /// Transitions per insert batch.
-    pub send_batch: usize,
-    /// Seconds a lease lasts without renewal (actors renew every third of it).
-    pub lease_timeout_s: f64,
 }
 
 /// One published weights version, as safetensors files.
@@ -554,9 +527,9 @@ impl TrainingLog {
         let Some(f) = self.file.as_mut() else { return };
         let env_steps = sh.metrics.env_steps.get();
         let actors = sh.settings.expected_actors.max(1);
-        let per_actor = env_steps / actors as u64;
+        // Every actor follows the one schedule over all actors' environment steps.
         let epsilon =
-            (0..actors).map(|i| sh.settings.epsilon.epsilon(i, actors, per_actor)).sum::<f64>()
+            (0..actors).map(|i| sh.settings.epsilon.epsilon(i, actors, env_steps)).sum::<f64>()
                 / actors as f64;
         let phase = lock(&sh.coord).phase();
         let line = {
@@ -783,6 +756,7 @@ impl Learner for LearnerService {
             return Ok(Response::new(Lease {
                 renewed,
                 lease_timeout_s: timeout,
+                env_steps: self.sh.metrics.env_steps.get(),
                 finished: c.finished(),
                 ..Lease::default()
             }));
@@ -805,6 +779,7 @@ impl Learner for LearnerService {
         };
         lease.renewed = renewed;
         lease.lease_timeout_s = timeout;
+        lease.env_steps = self.sh.metrics.env_steps.get();
         Ok(Response::new(lease))
     }
 

@@ -6,7 +6,6 @@
 //! - [`limiter`]: Reverb's samples-per-insert rule.
 //! - [`server`]: the gRPC service, [`server::spawn`] to run one.
 //! - [`snapshot`]: the on-disk form.
-//! - [`table`]: a generic in-memory FIFO table for the single-process trainer.
 
 pub use pmp_proto::v1::Transition;
 
@@ -14,4 +13,3 @@ pub mod limiter;
 pub mod server;
 pub mod snapshot;
 pub mod store;
-pub mod table;

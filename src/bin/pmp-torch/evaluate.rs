@@ -12,7 +12,7 @@ use pmp_common::env::EnvConfig;
 use pmp_common::evaluate::evaluate_policy_with_progress;
 use pmp_common::grid::GridMode;
 use pmp_common::metrics::{MetricsAccumulator, Stat, Subset, bootstrap_ci};
-use pmp_learner::data::{DataSource, DatasetName};
+use pmp_model::data::{DataSource, DatasetName};
 
 use crate::policies::{Boxed, Named};
 use crate::train::DataArgs;

@@ -95,7 +95,7 @@ fn main() -> ExitCode {
 }
 
 fn doctor() -> anyhow::Result<()> {
-    let rt = pmp_learner::torch::runtime();
+    let rt = pmp_model::torch::runtime();
     println!(
         "libtorch: ok (check value {}, {} threads, cuda: {})",
         rt.check_value, rt.threads, rt.cuda

@@ -11,8 +11,8 @@ use pmp_common::evaluate::evaluate_policy_on;
 use pmp_common::grid::ContextGrid;
 use pmp_common::metrics::{Metrics, table};
 use pmp_common::policy::{Reactive, RuleBased};
-use pmp_learner::ddqn::Ddqn;
-use pmp_learner::imitation::ImitationModel;
+use pmp_model::ddqn::Ddqn;
+use pmp_model::imitation::ImitationModel;
 
 use crate::policies::{DdqnPolicy, SharedImitation};
 use crate::train::{self, DataArgs};

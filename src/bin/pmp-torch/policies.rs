@@ -10,8 +10,8 @@ use pmp_common::action::Action;
 use pmp_common::env::Env;
 use pmp_common::grid::{ContextGrid, GridMode};
 use pmp_common::policy::{Policy, Reactive, RuleBased};
-use pmp_learner::ddqn::Ddqn;
-use pmp_learner::imitation::ImitationModel;
+use pmp_model::ddqn::Ddqn;
+use pmp_model::imitation::ImitationModel;
 
 /// Plays the logged driver's human decision at each step.
 #[derive(Debug, Default, Clone)]

@@ -475,7 +475,7 @@ pub fn write(report: &Value, out: &Path) -> anyhow::Result<Vec<PathBuf>> {
 
     // 4. Predictor.
     doc.h(2, "4. Trajectory prediction RMSE by horizon (MNN against constant velocity)");
-    doc.p("Displacement RMSE in metres of the Memory Neuron Network trained on the curriculum's windows, on every vehicle of the test windows, next to constant velocity on the same rows. The paper prints no RMSE; the reference rows are the NGSIM numbers DESIGN.md cites.");
+    doc.p("Displacement RMSE in metres of the Memory Neuron Network trained on the curriculum's windows, on every vehicle of the test windows, next to constant velocity on the same rows. The paper prints no RMSE; the reference rows are the NGSIM numbers docs/design.md cites.");
     let mut rmse_series = Vec::new();
     {
         let head = ["Data", "MNN 1 s", "MNN 2 s", "MNN 3 s", "CV 1 s", "CV 2 s", "CV 3 s"]

@@ -30,9 +30,9 @@ use pmp_common::ngsim::{self, Dataset, Location, ParseOptions, WindowSpec, stats
 use pmp_common::reward::RewardConfig;
 use pmp_common::synth::{Congestion, SynthConfig, SynthFormat};
 use pmp_learner::coordinator::{CurriculumConfig, PhaseConfig};
-use pmp_learner::data::{DataSource, DatasetName};
-use pmp_learner::imitation::{self, ImitationConfig, ImitationModel};
-use pmp_learner::mnn::{self, MnnConfig, MnnModel};
+use pmp_model::data::{DataSource, DatasetName};
+use pmp_model::imitation::{self, ImitationConfig, ImitationModel};
+use pmp_model::mnn::{self, MnnConfig, MnnModel};
 use serde::{Deserialize, Serialize};
 use serde_json::{Value, json};
 

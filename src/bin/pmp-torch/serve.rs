@@ -7,9 +7,9 @@ use anyhow::Context;
 use clap::Args;
 use pmp_actor::ActorConfig;
 use pmp_learner::coordinator::CurriculumConfig;
-use pmp_learner::data::DataSource;
 use pmp_learner::local::EncoderSource;
 use pmp_learner::service::{self, LearnerConfig};
+use pmp_model::data::DataSource;
 
 use crate::train::DataArgs;
 
@@ -53,7 +53,7 @@ pub struct LearnerArgs {
     #[arg(long, env = "PMP_IMITATION")]
     pub imitation: Option<PathBuf>,
     /// Curriculum: `default` (train split of the data's window, test split held out),
-    /// `paper` (the four NGSIM windows of DESIGN.md), or a JSON file of CurriculumConfig.
+    /// `paper` (the four NGSIM windows of docs/design.md), or a JSON file of CurriculumConfig.
     #[arg(long, env = "PMP_CURRICULUM", default_value = "default")]
     pub curriculum: String,
     /// Update budget of each phase (overrides the curriculum's).

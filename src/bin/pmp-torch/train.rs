@@ -12,9 +12,9 @@ use pmp_common::grid::GridMode;
 use pmp_common::labels::LabelConfig;
 use pmp_common::ngsim::{self, Dataset, ParseOptions, WindowSpec};
 use pmp_common::predict::{ConstantVelocity, PredictionCache, Predictor};
-use pmp_learner::imitation::{self, ImitationConfig, ImitationModel, LabelSource};
 use pmp_learner::local::{self, EncoderSource, LocalConfig};
-use pmp_learner::mnn::{self, MnnConfig, MnnModel};
+use pmp_model::imitation::{self, ImitationConfig, ImitationModel, LabelSource};
+use pmp_model::mnn::{self, MnnConfig, MnnModel};
 
 /// Which data to read.
 #[derive(Debug, Args, Clone)]
@@ -288,7 +288,7 @@ pub fn run_local(args: &LocalArgs) -> anyhow::Result<PathBuf> {
         pb.set_message(format!("{} updates", p.updates));
     })?;
     pb.finish_and_clear();
-    let data = vec![pmp_learner::checkpoint::DataFingerprint::of(&sc_data)];
+    let data = vec![pmp_model::checkpoint::DataFingerprint::of(&sc_data)];
     let path = report.ddqn.save(&args.out, data, serde_json::to_value(&report.stats)?)?;
     print_local_stats(&report.stats);
     println!("ddqn checkpoint: {}", path.display());

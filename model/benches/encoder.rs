@@ -11,7 +11,7 @@ use std::hint::black_box;
 
 use criterion::{BenchmarkId, Criterion, Throughput, criterion_group, criterion_main};
 use pmp_common::grid::{CHANNELS, COLS, ROWS};
-use pmp_learner::encoder::{Encoder, EncoderConfig};
+use pmp_model::encoder::{Encoder, EncoderConfig};
 use tch::nn::{self, Module};
 use tch::{Device, Kind, Tensor};
 

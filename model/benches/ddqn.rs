@@ -12,8 +12,8 @@ use criterion::{BenchmarkId, Criterion, Throughput, criterion_group, criterion_m
 use rand::{Rng, SeedableRng};
 
 use pmp_common::grid::{ContextGrid, LEN};
-use pmp_learner::ddqn::{Batch, Ddqn, DdqnConfig};
-use pmp_learner::encoder::EncoderConfig;
+use pmp_model::ddqn::{Batch, Ddqn, DdqnConfig};
+use pmp_model::encoder::EncoderConfig;
 
 fn threads() -> i32 {
     std::env::var("PMP_BENCH_THREADS").ok().and_then(|v| v.parse().ok()).unwrap_or(2)

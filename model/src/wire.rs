@@ -4,9 +4,9 @@
 
 use std::collections::HashMap;
 
+use crate::core::Item;
 use pmp_common::grid::{COMPACT_LEN, CompactGrid, ContextGrid, LEN};
 use pmp_proto::v1::Transition;
-use pmp_replay::table::Item;
 
 use crate::ddqn::{Batch, NamedTensor, Weights};
 use crate::{Error, Result};

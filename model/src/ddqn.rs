@@ -3,7 +3,7 @@
 //! The Q network is the imitation network's encoder, frozen, followed by a head of three fully
 //! connected layers giving the 20 joint actions' Q values (the paper, "Part 2: RL training").
 //! Because the encoder is frozen and actors run it anyway to act, transitions carry the state
-//! *embedding* (DESIGN.md, "Networks and learning"): the learner trains only the head, on
+//! *embedding* (docs/design.md, "Networks and learning"): the learner trains only the head, on
 //! batches of embeddings, and never touches a grid.
 //!
 //! The target is the standard double-Q target of van Hasselt et al. (2016): the online
@@ -31,9 +31,9 @@ use serde::{Deserialize, Serialize};
 use tch::nn::{self, Module, OptimizerConfig, VarStore};
 use tch::{Device, Kind, Reduction, Tensor};
 
+use crate::core::Item;
 use pmp_common::action::Action;
 use pmp_common::grid::{CHANNELS, COLS, ContextGrid, EGO_FEATURES, LEN, ROWS};
-use pmp_replay::table::Item;
 
 use crate::checkpoint::{self, DataFingerprint, Manifest, ModelKind};
 use crate::encoder::{Encoder, EncoderConfig};

@@ -1,4 +1,5 @@
-//! An in-memory replay table: bounded capacity, FIFO eviction, uniform sampling.
+//! The in-process trainer's replay buffer: bounded capacity, FIFO eviction, uniform sampling
+//! (the distributed service uses the replay server instead).
 //!
 //! Items get increasing keys (`0, 1, 2, …` in insertion order) and live in a ring; when the
 //! table is full, an insert evicts the oldest item. Sampling draws a batch uniformly *with
@@ -7,7 +8,7 @@
 //! between threads behind a `Mutex` (every mutating call takes `&mut self`).
 //!
 //! The table is generic over what it stores; [`Item`] is the DDQN's transition with the state
-//! carried as the frozen encoder's embedding (`pmp_replay::Transition` is its wire form).
+//! carried as the frozen encoder's embedding (`pmp_proto::v1::Transition` is its wire form, [`crate::wire`] converts).
 //! Prioritized sampling and the samples-per-insert rate limiter are not here yet.
 
 use std::collections::VecDeque;

@@ -1,0 +1,420 @@
+//! The actor step: environments driven by the Q network, ε-greedy on the one shared schedule,
+//! with cruise sub-sampling and n-step windows, ending episodes by truncation or terminal.
+//!
+//! The actor service (episodes leased from the learner, transitions to the replay over gRPC)
+//! and the in-process trainer (episodes from a shuffled cycle, transitions over a channel)
+//! both run this one [`Rollout`]; only where episodes come from and where transitions go
+//! differ.
+
+use std::sync::Arc;
+
+use rand::{Rng, SeedableRng};
+
+use pmp_common::action::Action;
+use pmp_common::env::{Env, EnvConfig, Scenario};
+use pmp_common::grid::ContextGrid;
+
+use super::buffer::Item;
+use super::nstep::NStepWindow;
+use crate::ddqn::{EpsilonConfig, QNetwork};
+use crate::{Error, Result};
+
+/// How one actor explores and what it keeps.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RolloutConfig {
+    /// n of the n-step return.
+    pub n_step: usize,
+    /// Discount γ.
+    pub gamma: f64,
+    /// Keep 1 in this many transitions whose rule-based decision is same lane & cruise (1
+    /// keeps all; the paper keeps 1 in 2).
+    pub cruise_keep_every: u32,
+    /// The exploration schedule, over the environment steps of all actors together.
+    pub epsilon: EpsilonConfig,
+    /// This actor's index (for the Ape-X spread of the final ε).
+    pub actor: usize,
+    /// Actors in the run.
+    pub actors: usize,
+    /// Seed of the exploration draws.
+    pub seed: u64,
+}
+
+/// One environment slot.
+struct Slot {
+    env: Option<Env>,
+    obs: ContextGrid,
+    window: NStepWindow,
+    episode: u32,
+    ret: f64,
+    steps: u32,
+    active: bool,
+}
+
+/// An episode that ended in the last [`Rollout::step`].
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct EpisodeEnd {
+    /// Its slot.
+    pub slot: usize,
+    /// The episode (track index) it drove.
+    pub episode: u32,
+    /// Undiscounted return (sum of Algorithm 2's rewards, exploration included).
+    pub ret: f64,
+    /// Steps driven.
+    pub steps: u32,
+    /// Whether it ended by truncation (the recording ended) rather than a terminal state.
+    pub truncated: bool,
+}
+
+/// What one [`Rollout::step`] produced.
+#[derive(Debug, Default)]
+pub struct StepOutput {
+    /// Completed transitions, each with the slot that made it.
+    pub items: Vec<(usize, Item)>,
+    /// One entry per environment step taken: its slot and whether cruise sub-sampling kept
+    /// the transition that starts there.
+    pub stepped: Vec<(usize, bool)>,
+    /// Episodes that ended.
+    pub ended: Vec<EpisodeEnd>,
+    /// The ε the actions were drawn with.
+    pub epsilon: f64,
+    /// Transitions of truncated episodes too short for their n steps (see [`NStepWindow`]).
+    pub truncation_dropped: u64,
+}
+
+impl StepOutput {
+    fn clear(&mut self) {
+        self.items.clear();
+        self.stepped.clear();
+        self.ended.clear();
+        self.truncation_dropped = 0;
+    }
+
+    /// Environment steps whose transition cruise sub-sampling dropped.
+    pub fn cruise_dropped(&self) -> u64 {
+        self.stepped.iter().filter(|(_, kept)| !kept).count() as u64
+    }
+}
+
+/// A set of environment slots stepped together: one batched forward pass per step.
+pub struct Rollout {
+    cfg: RolloutConfig,
+    env_cfg: EnvConfig,
+    slots: Vec<Slot>,
+    rng: rand::rngs::StdRng,
+    cruise_seen: u64,
+    emb: Vec<f32>,
+    greedy: Vec<i64>,
+    active: Vec<usize>,
+    finals: Vec<usize>,
+    out: StepOutput,
+}
+
+impl std::fmt::Debug for Rollout {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Rollout")
+            .field("cfg", &self.cfg)
+            .field("slots", &self.slots.len())
+            .field("active", &self.active())
+            .finish()
+    }
+}
+
+impl Rollout {
+    /// `envs` idle slots (at least one).
+    pub fn new(cfg: RolloutConfig, env_cfg: EnvConfig, envs: usize) -> Rollout {
+        let slots = (0..envs.max(1))
+            .map(|_| Slot {
+                env: None,
+                obs: ContextGrid::new(),
+                window: NStepWindow::new(cfg.n_step, cfg.gamma),
+                episode: 0,
+                ret: 0.0,
+                steps: 0,
+                active: false,
+            })
+            .collect();
+        let rng = rand::rngs::StdRng::seed_from_u64(cfg.seed);
+        Rollout {
+            cfg,
+            env_cfg,
+            slots,
+            rng,
+            cruise_seen: 0,
+            emb: Vec::new(),
+            greedy: Vec::new(),
+            active: Vec::new(),
+            finals: Vec::new(),
+            out: StepOutput::default(),
+        }
+    }
+
+    /// Slots.
+    pub fn len(&self) -> usize {
+        self.slots.len()
+    }
+
+    /// Whether there are no slots (never: at least one is made).
+    pub fn is_empty(&self) -> bool {
+        self.slots.is_empty()
+    }
+
+    /// Slots driving an episode.
+    pub fn active(&self) -> usize {
+        self.slots.iter().filter(|s| s.active).count()
+    }
+
+    /// The first idle slot, if any.
+    pub fn idle_slot(&self) -> Option<usize> {
+        self.slots.iter().position(|s| !s.active)
+    }
+
+    /// Starts `episode` of `scenario` on the idle `slot` (its environment is kept when it
+    /// already runs on the same scenario).
+    pub fn start(&mut self, slot: usize, scenario: &Arc<Scenario>, episode: u32) -> Result<()> {
+        let s = self
+            .slots
+            .get_mut(slot)
+            .ok_or_else(|| Error::invalid("rollout", format!("no slot {slot}")))?;
+        if s.active {
+            return Err(Error::invalid("rollout", format!("slot {slot} is driving an episode")));
+        }
+        let same = s.env.as_ref().is_some_and(|e| Arc::ptr_eq(e.scenario(), scenario));
+        if !same {
+            s.env = Some(Env::new(Arc::clone(scenario), self.env_cfg.clone()));
+        }
+        if let Some(env) = s.env.as_mut() {
+            env.reset(episode, &mut s.obs)?;
+        }
+        s.window = NStepWindow::new(self.cfg.n_step, self.cfg.gamma);
+        s.episode = episode;
+        s.ret = 0.0;
+        s.steps = 0;
+        s.active = true;
+        Ok(())
+    }
+
+    /// ε after `env_clock` environment steps of all actors together: the one schedule
+    /// ([`EpsilonConfig::epsilon`]) every actor of a run follows, whatever their number.
+    pub fn epsilon(&self, env_clock: u64) -> f64 {
+        self.cfg.epsilon.epsilon(self.cfg.actor, self.cfg.actors, env_clock)
+    }
+
+    /// The observation of `slot` (its current state, or its final one after a truncation).
+    pub fn observation(&self, slot: usize) -> Option<&ContextGrid> {
+        self.slots.get(slot).map(|s| &s.obs)
+    }
+
+    /// The output of the last step (its items may be drained).
+    pub fn output_mut(&mut self) -> &mut StepOutput {
+        &mut self.out
+    }
+
+    /// Steps every active slot once with ε-greedy actions of `net` at the schedule's
+    /// `env_clock` (all actors' environment steps so far, as this actor knows them), and
+    /// returns what it produced. A truncated episode's final state is embedded in one more
+    /// batched pass so its transitions bootstrap from it.
+    pub fn step(&mut self, net: &mut QNetwork, env_clock: u64) -> Result<&mut StepOutput> {
+        self.out.clear();
+        self.active.clear();
+        self.active.extend((0..self.slots.len()).filter(|&i| self.slots[i].active));
+        let eps = self.epsilon(env_clock);
+        self.out.epsilon = eps;
+        if self.active.is_empty() {
+            return Ok(&mut self.out);
+        }
+        let slots = &self.slots;
+        net.embed_and_act(
+            self.active.iter().map(|&i| &slots[i].obs),
+            &mut self.emb,
+            &mut self.greedy,
+        );
+        let (n, dim) = (self.active.len(), net.embedding_dim());
+        if self.emb.len() != n * dim || self.greedy.len() != n {
+            return Err(Error::invalid(
+                "rollout",
+                format!("network gave {} values for {n} states of {dim}", self.emb.len()),
+            ));
+        }
+        self.finals.clear();
+        let keep_every = u64::from(self.cfg.cruise_keep_every.max(1));
+        for (k, &i) in self.active.iter().enumerate() {
+            let e = &self.emb[k * dim..(k + 1) * dim];
+            let slot = &mut self.slots[i];
+            // This step's s is s_{t+n} of the oldest step of a full window.
+            if let Some(item) = slot.window.observe(e) {
+                self.out.items.push((i, item));
+            }
+            let idx = if self.rng.random::<f64>() < eps {
+                self.rng.random_range(0..Action::COUNT)
+            } else {
+                self.greedy[k] as usize
+            };
+            let a = Action::from_index(idx).unwrap_or(Action::CRUISE);
+            let Some(env) = slot.env.as_mut() else { continue };
+            let st = env.step(a, &mut slot.obs)?;
+            let keep = if st.rule == Action::CRUISE {
+                self.cruise_seen += 1;
+                self.cruise_seen.is_multiple_of(keep_every)
+            } else {
+                true
+            };
+            self.out.stepped.push((i, keep));
+            slot.window.push(e, a.index() as u8, st.reward.total as f32, keep);
+            slot.ret += st.reward.total;
+            slot.steps += 1;
+            if st.done {
+                slot.active = false;
+                self.out.ended.push(EpisodeEnd {
+                    slot: i,
+                    episode: slot.episode,
+                    ret: slot.ret,
+                    steps: slot.steps,
+                    truncated: st.truncated,
+                });
+                if st.truncated {
+                    self.finals.push(i);
+                } else {
+                    let mut fin = Vec::new();
+                    slot.window.finish_terminal(&mut fin);
+                    self.out.items.extend(fin.into_iter().map(|it| (i, it)));
+                }
+            }
+        }
+        if !self.finals.is_empty() {
+            let slots = &self.slots;
+            net.embed_and_act(
+                self.finals.iter().map(|&i| &slots[i].obs),
+                &mut self.emb,
+                &mut self.greedy,
+            );
+            let mut fin = Vec::new();
+            for (k, &i) in self.finals.iter().enumerate() {
+                let e = &self.emb[k * dim..(k + 1) * dim];
+                let dropped = self.slots[i].window.finish_truncated(e, &mut fin);
+                self.out.truncation_dropped += dropped as u64;
+                self.out.items.extend(fin.drain(..).map(|it| (i, it)));
+            }
+        }
+        Ok(&mut self.out)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::ddqn::{Ddqn, DdqnConfig};
+    use crate::encoder::EncoderConfig;
+    use pmp_common::action::ActionConfig;
+    use pmp_common::labels::LabelConfig;
+    use pmp_common::ngsim::{Dataset, Location, ParseReport, RawRow};
+    use pmp_common::predict::{ConstantVelocity, PredictionCache};
+
+    /// Three straight vehicles at 10 m/s, `frames` long.
+    fn scenario(frames: u32) -> Arc<Scenario> {
+        let mut rows = Vec::new();
+        for (vehicle, x, y0) in [(1u32, 5.49f32, 0.0f32), (2, 9.15, 20.0), (3, 1.83, -15.0)] {
+            let lane = (x / 3.6576).ceil() as u8;
+            rows.extend(
+                RawRow::track(vehicle, 1, frames, 10.0, |i| (x, y0 + i as f32))
+                    .into_iter()
+                    .map(|r| RawRow { lane, ..r }),
+            );
+        }
+        let ds = Dataset::from_rows(Location::Us101, 0, rows, &mut ParseReport::default(), false)
+            .unwrap();
+        let preds = PredictionCache::build(&ds, &ConstantVelocity::default()).unwrap();
+        Arc::new(
+            Scenario::new(ds, preds, &LabelConfig::default(), &ActionConfig::default()).unwrap(),
+        )
+    }
+
+    fn network() -> QNetwork {
+        let enc = EncoderConfig { embedding: 8, ..EncoderConfig::default() };
+        let cfg = DdqnConfig { hidden: [16, 16], ..DdqnConfig::default() };
+        let d = Ddqn::new(&cfg, &enc, 3).unwrap();
+        QNetwork::from_weights(d.encoder_config(), cfg.hidden, cfg.ego_state, &d.weights()).unwrap()
+    }
+
+    fn config(n_step: usize, seed: u64) -> RolloutConfig {
+        RolloutConfig {
+            n_step,
+            gamma: 0.9,
+            cruise_keep_every: 1,
+            epsilon: EpsilonConfig { decay_steps: 1_000, ..EpsilonConfig::default() },
+            actor: 0,
+            actors: 1,
+            seed,
+        }
+    }
+
+    /// Drives episode `ep` of `sc` to its end on one slot; returns every item and the end.
+    fn drive(
+        net: &mut QNetwork,
+        sc: &Arc<Scenario>,
+        cfg: RolloutConfig,
+        ep: u32,
+    ) -> (Vec<Item>, EpisodeEnd, Vec<f32>) {
+        let mut r = Rollout::new(cfg, EnvConfig::default(), 1);
+        r.start(0, sc, ep).unwrap();
+        let mut items = Vec::new();
+        let mut clock = 0;
+        loop {
+            let out = r.step(net, clock).unwrap();
+            clock += out.stepped.len() as u64;
+            items.extend(out.items.drain(..).map(|(_, it)| it));
+            if let Some(end) = out.ended.first().copied() {
+                let (mut emb, mut greedy) = (Vec::new(), Vec::new());
+                let obs = r.observation(0).unwrap();
+                net.embed_and_act(std::iter::once(obs), &mut emb, &mut greedy);
+                return (items, end, emb);
+            }
+        }
+    }
+
+    #[test]
+    fn an_episode_cut_by_the_data_end_bootstraps_from_its_final_state() {
+        let sc = scenario(80);
+        let mut net = network();
+        let n = 4;
+        let (items, end, final_emb) = drive(&mut net, &sc, config(n, 1), 0);
+        assert!(end.truncated, "the recording's end is a truncation");
+        assert_eq!(end.steps, 80 - 30, "an episode runs from 3 s in to the track's end");
+        // Every step but the last n − 1 makes a transition, none of them `done`.
+        assert_eq!(items.len(), end.steps as usize - (n - 1));
+        assert!(items.iter().all(|i| !i.done), "a truncated episode marked a transition done");
+        // The last one bootstraps from the final state's embedding.
+        let last = items.last().unwrap();
+        assert_eq!(&*last.next_embedding, &final_emb[..]);
+        // With n = 1 nothing is dropped.
+        let (items, end, _) = drive(&mut net, &sc, config(1, 1), 0);
+        assert_eq!(items.len(), end.steps as usize);
+        assert!(items.iter().all(|i| !i.done));
+    }
+
+    #[test]
+    fn the_same_seed_and_episode_give_the_same_transitions() {
+        let sc = scenario(70);
+        let mut net = network();
+        let (a, ea, _) = drive(&mut net, &sc, config(3, 7), 1);
+        let (b, eb, _) = drive(&mut net, &sc, config(3, 7), 1);
+        assert_eq!(a, b);
+        assert_eq!(ea, eb);
+        let (c, _, _) = drive(&mut net, &sc, config(3, 8), 1);
+        assert_ne!(a, c, "another exploration seed should act differently while ε is high");
+    }
+
+    #[test]
+    fn epsilon_follows_all_actors_steps_on_one_schedule() {
+        // Four actors: each one's ε reaches its final value when the actors *together* have
+        // taken `decay_steps` steps, not four times later.
+        let eps = EpsilonConfig { decay_steps: 1_000, apex_spread: false, ..Default::default() };
+        let r = Rollout::new(
+            RolloutConfig { epsilon: eps.clone(), actor: 2, actors: 4, ..config(1, 0) },
+            EnvConfig::default(),
+            1,
+        );
+        assert_eq!(r.epsilon(0), eps.start);
+        assert!((r.epsilon(500) - (eps.start + eps.end) / 2.0).abs() < 1e-12);
+        assert_eq!(r.epsilon(1_000), eps.end);
+    }
+}
