@@ -95,7 +95,7 @@ test-compose: $(VENV_STAMP)
 
 bench: $(VENV_STAMP)
 	$(CARGO) bench -p pmp-common
-	$(CARGO) bench -p pmp-learner
+	$(CARGO) bench -p pmp-model
 
 # Parse + index of a full-density 15-minute window against pandas.read_csv, whole process.
 bench-parse: release

@@ -1000,10 +1000,11 @@ mod tests {
     }
 
     /// The learning test's configuration: 2 actors × 16 environments, a head of 64 × 64,
-    /// 10-step returns, the paper's state (the grid alone), `updates` updates of batch 256
-    /// at 0.1 updates per step.
+    /// 10-step returns, γ = 0.95, the paper's state (the grid alone), `updates` updates of
+    /// batch 256 at 0.1 updates per step.
     fn learning_config(env: EnvConfig, lr: f64, updates: u64) -> LocalConfig {
         let ddqn = DdqnConfig {
+            gamma: 0.95,
             lr,
             hidden: [64, 64],
             n_step: 10,
@@ -1133,6 +1134,121 @@ mod tests {
         cfg.ddqn.ego_state = true;
         let (md, sed, first, last) = train_and_compare("ego state", &sc, &cfg);
         assert!(md > 2.0 * sed && last < first, "{md} ± {sed}, loss {first} → {last}");
+    }
+
+    /// Mean per-step reward terms (r_dis, r_imit, r_off_road) and off-road, near-collision and
+    /// jerk shares of a policy on `episodes`.
+    fn terms(
+        sc: &Arc<Scenario>,
+        env_cfg: &EnvConfig,
+        episodes: &[u32],
+        mut act: impl FnMut(&ContextGrid) -> Action,
+    ) -> [f64; 6] {
+        let mut sum = [0f64; 6];
+        let mut n = 0f64;
+        for &ep in episodes {
+            let mut env = Env::new(Arc::clone(sc), env_cfg.clone());
+            let mut obs = ContextGrid::new();
+            env.reset(ep, &mut obs).unwrap();
+            loop {
+                let a = act(&obs);
+                let st = env.step(a, &mut obs).unwrap();
+                let r = &st.reward;
+                for (k, v) in [
+                    r.r_dis,
+                    r.r_imit,
+                    r.r_off_road,
+                    f64::from(u8::from(st.outcome.off_road)),
+                    f64::from(u8::from(st.outcome.near_collision)),
+                    f64::from(u8::from(st.outcome.jerk)),
+                ]
+                .into_iter()
+                .enumerate()
+                {
+                    sum[k] += v;
+                }
+                n += 1.0;
+                if st.done {
+                    break;
+                }
+            }
+        }
+        sum.map(|v| v / n)
+    }
+
+    /// Learning on the default set-up (lateral-speed steering, the ego state, 10-step returns,
+    /// γ = 0.99, the default head and learning rate, a random frozen encoder), judged on
+    /// vehicles it never drove: the real excerpt cut into 15 s pieces, every piece of one
+    /// vehicle in four held out (311 pieces; 807 for training). After 30,000 updates the
+    /// greedy policy must beat the uniformly random policy on the held-out pieces by 4
+    /// standard errors of the paired difference of returns and stay on the road on 99 % of
+    /// their steps. It does not yet beat always-cruise reliably (README, "Learning"): the
+    /// comparison is printed, not asserted.
+    #[test]
+    fn the_default_ddqn_drives_held_out_vehicles_better_than_random() {
+        let sc = chunked_excerpt(150);
+        let (test, train): (Vec<u32>, Vec<u32>) = sc
+            .episodes()
+            .into_iter()
+            .partition(|&t| (sc.ds.tracks[t as usize].vehicle / 1000).is_multiple_of(4));
+        let ddqn = DdqnConfig {
+            min_replay: 2_000,
+            epsilon: pmp_model::ddqn::EpsilonConfig { decay_steps: 15_000, ..Default::default() },
+            seed: 3,
+            ..DdqnConfig::default()
+        };
+        let cfg = LocalConfig {
+            ddqn,
+            episodes: Some(train.clone()),
+            max_updates: Some(30_000),
+            max_seconds: Some(600.0),
+            ..LocalConfig::default()
+        };
+        let t0 = Instant::now();
+        let report =
+            run(&cfg, Arc::clone(&sc), EncoderSource::Random { seed: 11 }, &mut |_| {}).unwrap();
+        assert_eq!(report.stats.stopped_by, "updates", "{:?}", report.stats);
+        let mut net = report.ddqn.inference_network().unwrap();
+        let (mut e, mut g) = (Vec::new(), Vec::new());
+        let trained_terms = terms(&sc, &cfg.env, &test, |o| {
+            net.embed_and_act(std::iter::once(o), &mut e, &mut g);
+            Action::from_index(g[0] as usize).unwrap_or(Action::CRUISE)
+        });
+        let cruise_terms = terms(&sc, &cfg.env, &test, |_| Action::CRUISE);
+        let trained =
+            episode_returns(&sc, &cfg.env, &test, None, EvalPolicy::Greedy(&mut net)).unwrap();
+        let cruise =
+            episode_returns(&sc, &cfg.env, &test, None, EvalPolicy::Fixed(Action::CRUISE)).unwrap();
+        let random =
+            episode_returns(&sc, &cfg.env, &test, None, EvalPolicy::Uniform { seed: 5 }).unwrap();
+        let paired = |other: &[f64]| {
+            let d: Vec<f64> = trained.iter().zip(other).map(|(a, b)| a - b).collect();
+            mean_se(&d)
+        };
+        let ((mc, sec), (mr, ser)) = (paired(&cruise), paired(&random));
+        eprintln!(
+            "default set-up, {} train / {} held-out pieces, {} updates, {} env steps in {:.1} s: \
+             held-out return trained {:.1}, cruise {:.1}, random {:.1}; trained − cruise {mc:.1} ± {sec:.1} \
+             ({:.1} s.e.), trained − random {mr:.1} ± {ser:.1} ({:.1} s.e.); per step \
+             (r_dis, r_imit, r_off_road, off road, near collision, jerk): trained {trained_terms:.3?}, \
+             cruise {cruise_terms:.3?}",
+            train.len(),
+            test.len(),
+            report.stats.updates,
+            report.stats.env_steps,
+            t0.elapsed().as_secs_f64(),
+            mean_se(&trained).0,
+            mean_se(&cruise).0,
+            mean_se(&random).0,
+            mc / sec,
+            mr / ser,
+        );
+        assert!(mr > 4.0 * ser, "trained − random {mr:.1} ± {ser:.1}");
+        assert!(
+            trained_terms[3] <= 0.01,
+            "off road on {:.1} % of held-out steps",
+            100.0 * trained_terms[3]
+        );
     }
 
     /// Throughput of the default trainer on the whole excerpt (2 actors × 16 environments,

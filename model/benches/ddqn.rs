@@ -3,7 +3,7 @@
 //! libtorch on 2 threads, for the default head and a few other widths; and the actor's
 //! batched forward pass (frozen encoder + head over 16 grids), which bounds env steps/s.
 //!
-//! `cargo bench -p pmp-learner --bench ddqn` (target: ≥ 1,000 updates/s at batch 256).
+//! `cargo bench -p pmp-model --bench ddqn` (target: ≥ 1,000 updates/s at batch 256).
 //! `PMP_BENCH_THREADS` overrides the libtorch thread count (default 2).
 
 use std::hint::black_box;
@@ -38,14 +38,14 @@ fn random_batch(dim: usize, n: usize, seed: u64) -> Batch {
 fn updates(c: &mut Criterion) {
     tch::set_num_threads(threads());
     let enc = EncoderConfig::default();
-    let dim = enc.embedding as usize;
     let default_hidden = DdqnConfig::default().hidden;
     let mut group = c.benchmark_group(format!("ddqn_update_b256_t{}", tch::get_num_threads()));
     group.throughput(Throughput::Elements(1));
     for hidden in [default_hidden, [64, 64], [128, 128], [256, 256]] {
         let cfg = DdqnConfig { hidden, batch_size: 256, ..DdqnConfig::default() };
         let mut d = Ddqn::new(&cfg, &enc, 0).expect("ddqn");
-        let batch = random_batch(dim, 256, 1);
+        // The head's input: the embedding and, with the ego state, its features.
+        let batch = random_batch(d.embedding_dim(), 256, 1);
         let id = BenchmarkId::from_parameter(format!("{}x{}", hidden[0], hidden[1]));
         group.bench_function(id, |b| b.iter(|| black_box(d.update(&batch).expect("update"))));
     }

@@ -3,8 +3,8 @@
 //! `EncoderConfig`. The actors run the encoder on every step; the target is at least 5,000
 //! states/s per core at batch 64 and above.
 //!
-//! `cargo bench -p pmp-learner --bench encoder` (registered with `harness = false`). The same
-//! figures, without criterion: `cargo test -p pmp-learner --release --lib
+//! `cargo bench -p pmp-model --bench encoder` (registered with `harness = false`). The same
+//! figures, without criterion: `cargo test -p pmp-model --release --lib
 //! imitation::tests::encoder_throughput_on_one_core -- --ignored --nocapture`.
 
 use std::hint::black_box;

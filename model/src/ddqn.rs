@@ -130,7 +130,9 @@ impl EpsilonConfig {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct DdqnConfig {
-    /// Discount γ. Default 0.95 (a horizon of about 20 steps, 2 s; the paper gives none).
+    /// Discount γ. Default 0.99 (a horizon of about 100 steps, 10 s; the paper gives none).
+    /// Algorithm 2's imitation term grows with a distance that a speed change keeps growing
+    /// for the rest of the episode; a 2 s horizon (0.95) undervalues it (README, "Learning").
     pub gamma: f64,
     /// Adam learning rate. Default 1e-4.
     pub lr: f64,
@@ -178,7 +180,7 @@ pub struct DdqnConfig {
 impl Default for DdqnConfig {
     fn default() -> Self {
         DdqnConfig {
-            gamma: 0.95,
+            gamma: 0.99,
             lr: 1e-4,
             batch_size: 256,
             target_update_period: 500,
