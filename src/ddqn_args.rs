@@ -17,8 +17,8 @@ pub struct DdqnArgs {
     #[arg(long, env = "PMP_N_STEP", default_value_t = 10)]
     pub n_step: usize,
     /// Whether the Q head also takes the ego state (offset in its lane, position on the road,
-    /// heading, speed, differences from the recorded vehicle) beside the grid's embedding
-    /// (`true` or `false`; the paper: false).
+    /// heading, speed, route command, lead-vehicle gap and closing speed: what a vehicle
+    /// observes) beside the grid's embedding (`true` or `false`; the paper: false).
     #[arg(long, env = "PMP_EGO_STATE", default_value_t = true, action = clap::ArgAction::Set)]
     pub ego_state: bool,
 }

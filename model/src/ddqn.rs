@@ -168,12 +168,11 @@ pub struct DdqnConfig {
     /// (and of a random encoder's weights). Default 0.
     pub seed: u64,
     /// Whether the Q head also takes the ego's own state ([`ContextGrid::ego`]: offset in its
-    /// lane, position on the road, heading, speed) beside the grid's embedding. The paper's
-    /// state is the grid alone, whose columns are whole lanes: it shows neither how far the
-    /// ego sits from its lane's centre or the road's edge nor where it heads, and Algorithm 2's
-    /// imitation term grows with a distance to the recorded vehicle that no grid holds: with
-    /// the grid alone (and n = 1) the DDQN scores far below a fixed "cruise" policy. Default
-    /// true; false is the paper's state.
+    /// lane, position on the road, heading, speed, route command, lead-vehicle gap and closing
+    /// speed; only what a vehicle observes, docs/design.md "What the policy sees") beside the
+    /// grid's embedding. The paper's state is the grid alone, whose columns are whole lanes:
+    /// it shows neither how far the ego sits from its lane's centre or the road's edge nor
+    /// where it heads. Default true; false is the paper's state.
     pub ego_state: bool,
 }
 
