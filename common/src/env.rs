@@ -21,8 +21,8 @@ use crate::action::{Action, ActionConfig};
 use crate::grid::{self, ContextGrid, FUTURE, FutureInput, GridGeometry, GridMode, PAST};
 use crate::labels::{LabelConfig, Labels};
 use crate::metrics::StepOutcome;
-use crate::ngsim::{Dataset, Track};
-use crate::predict::PredictionCache;
+use crate::ngsim::{Dataset, Location, ParseReport, RawRow, Track};
+use crate::predict::{ConstantVelocity, PredictionCache};
 use crate::reward::{self, RewardConfig, RewardTerms};
 use crate::units::{DT, LANE_WIDTH_M};
 use crate::{Error, Result};
@@ -89,6 +89,25 @@ impl Scenario {
         }
         let labels = Labels::compute(&ds, labels_cfg, actions);
         Ok(Scenario { ds, preds, labels })
+    }
+
+    /// A synthetic scene for tests and examples: vehicles that keep their lateral position,
+    /// each `(vehicle, x, y)` at `x` metres from the left edge with `y(k)` its longitudinal
+    /// position (m) at its k-th frame, all `frames` long from frame 1 (a nominal 10 m/s in the
+    /// speed field), on US-101, predicted at constant velocity, default labels.
+    pub fn straight(vehicles: &[(u32, f32, &dyn Fn(u32) -> f32)], frames: u32) -> Result<Scenario> {
+        let mut rows = Vec::new();
+        for &(vehicle, x, y) in vehicles {
+            let lane = (f64::from(x) / LANE_WIDTH_M).ceil() as u8;
+            rows.extend(
+                RawRow::track(vehicle, 1, frames, 10.0, |k| (x, y(k)))
+                    .into_iter()
+                    .map(|r| RawRow { lane, ..r }),
+            );
+        }
+        let ds = Dataset::from_rows(Location::Us101, 0, rows, &mut ParseReport::default(), false)?;
+        let preds = PredictionCache::build(&ds, &ConstantVelocity::default())?;
+        Scenario::new(ds, preds, &LabelConfig::default(), &ActionConfig::default())
     }
 
     /// Episodes: indices of tracks long enough for at least one step (history + 2 frames).
@@ -581,8 +600,6 @@ impl VecEnv {
 mod tests {
     use super::*;
     use crate::action::{Lateral, Longitudinal};
-    use crate::ngsim::{Location, ParseReport, RawRow};
-    use crate::predict::ConstantVelocity;
 
     /// Two vehicles on a straight road at 10 m/s: vehicle 1 in lane 2, vehicle 2 ahead of it
     /// by 20 m in lane 3, both 200 frames long.
@@ -592,33 +609,11 @@ mod tests {
 
     /// Straight vehicles at 10 m/s, 200 frames long, each `(id, x, y at the first frame)`.
     fn scenario_of(vehicles: &[(u32, f32, f32)]) -> Arc<Scenario> {
-        let tracks: Vec<(u32, f32, Box<dyn Fn(u32) -> f32>)> = vehicles
-            .iter()
-            .map(|&(v, x, y0)| {
-                (v, x, Box::new(move |i: u32| y0 + i as f32) as Box<dyn Fn(u32) -> f32>)
-            })
-            .collect();
-        scenario_with(&tracks)
-    }
-
-    /// Straight vehicles 200 frames long, each `(id, x, y of frame i)`.
-    fn scenario_with(vehicles: &[(u32, f32, Box<dyn Fn(u32) -> f32>)]) -> Arc<Scenario> {
-        let mut rows = Vec::new();
-        for (vehicle, x, y) in vehicles {
-            let (vehicle, x) = (*vehicle, *x);
-            let lane = (x / 3.6576).ceil() as u8;
-            rows.extend(
-                RawRow::track(vehicle, 1, 200, 10.0, |i| (x, y(i)))
-                    .into_iter()
-                    .map(|r| RawRow { lane, ..r }),
-            );
-        }
-        let ds = Dataset::from_rows(Location::Us101, 0, rows, &mut ParseReport::default(), false)
-            .unwrap();
-        let preds = PredictionCache::build(&ds, &ConstantVelocity::default()).unwrap();
-        Arc::new(
-            Scenario::new(ds, preds, &LabelConfig::default(), &ActionConfig::default()).unwrap(),
-        )
+        let ys: Vec<Box<dyn Fn(u32) -> f32>> =
+            vehicles.iter().map(|&(_, _, y0)| Box::new(move |k: u32| y0 + k as f32) as _).collect();
+        let tracks: Vec<(u32, f32, &dyn Fn(u32) -> f32)> =
+            vehicles.iter().zip(&ys).map(|(&(v, x, _), y)| (v, x, &**y)).collect();
+        Arc::new(Scenario::straight(&tracks, 200).unwrap())
     }
 
     #[test]
@@ -719,12 +714,13 @@ mod tests {
         // Two scenes that differ only in the ego's own recorded track after frame 40: in one
         // the recorded driver keeps 10 m/s, in the other it speeds up to 15 m/s (same lane).
         // Driven by the same actions, the ego sees the same state in both.
-        let lead = || Box::new(|i: u32| 40.0 + i as f32) as Box<dyn Fn(u32) -> f32>;
-        let steady = scenario_with(&[(1, 5.49, Box::new(|i| i as f32)), (2, 5.49, lead())]);
-        let faster = scenario_with(&[
-            (1, 5.49, Box::new(|i| if i < 40 { i as f32 } else { 40.0 + 1.5 * (i - 40) as f32 })),
-            (2, 5.49, lead()),
-        ]);
+        let lead = |k: u32| 40.0 + k as f32;
+        let steady = Arc::new(
+            Scenario::straight(&[(1, 5.49, &|k| k as f32), (2, 5.49, &lead)], 200).unwrap(),
+        );
+        let speeds_up = |k: u32| if k < 40 { k as f32 } else { 40.0 + 1.5 * (k - 40) as f32 };
+        let faster =
+            Arc::new(Scenario::straight(&[(1, 5.49, &speeds_up), (2, 5.49, &lead)], 200).unwrap());
         let (mut a, mut b) =
             (Env::new(steady, EnvConfig::default()), Env::new(faster, EnvConfig::default()));
         let (mut oa, mut ob) = (ContextGrid::new(), ContextGrid::new());

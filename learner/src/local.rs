@@ -855,7 +855,7 @@ mod tests {
     use super::*;
     use pmp_common::action::ActionConfig;
     use pmp_common::labels::LabelConfig;
-    use pmp_common::ngsim::{self, Location, ParseOptions, ParseReport, RawRow};
+    use pmp_common::ngsim::{self, ParseOptions};
     use pmp_common::predict::{ConstantVelocity, PredictionCache};
 
     /// The real excerpt with every track cut into pieces of `len` frames, each its own
@@ -885,22 +885,12 @@ mod tests {
 
     /// Straight constant-speed vehicles, `frames` long each, one per lane.
     fn straight_scenario(frames: u32) -> Arc<Scenario> {
-        let mut rows = Vec::new();
-        for (vehicle, x, y0) in [(1u32, 5.49f32, 0.0f32), (2, 9.15, 20.0), (3, 1.83, -15.0)] {
-            let lane = (x / 3.6576).ceil() as u8;
-            rows.extend(
-                RawRow::track(vehicle, 1, frames, 10.0, |i| (x, y0 + i as f32))
-                    .into_iter()
-                    .map(|r| RawRow { lane, ..r }),
-            );
-        }
-        let ds =
-            ngsim::Dataset::from_rows(Location::Us101, 0, rows, &mut ParseReport::default(), false)
-                .unwrap();
-        let preds = PredictionCache::build(&ds, &ConstantVelocity::default()).unwrap();
-        Arc::new(
-            Scenario::new(ds, preds, &LabelConfig::default(), &ActionConfig::default()).unwrap(),
-        )
+        let tracks: [(u32, f32, &dyn Fn(u32) -> f32); 3] = [
+            (1, 5.49, &|k| k as f32),
+            (2, 9.15, &|k| 20.0 + k as f32),
+            (3, 1.83, &|k| k as f32 - 15.0),
+        ];
+        Arc::new(Scenario::straight(&tracks, frames).unwrap())
     }
 
     fn mean_se(x: &[f64]) -> (f64, f64) {
