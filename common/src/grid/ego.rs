@@ -1,0 +1,63 @@
+//! The ego state an observation carries beside its grid: [`EgoPose`] and [`ego_state`].
+
+/// Ego-state features an observation carries beside its grid (see [`ContextGrid::ego`]).
+///
+/// [`ContextGrid::ego`]: super::ContextGrid::ego
+pub const EGO_FEATURES: usize = 7;
+
+/// Heading of one unit in the ego state's heading feature, radians (20°).
+pub const EGO_HEADING_UNIT: f64 = 0.35;
+
+/// Seconds ahead of the route command ([`EgoPose::route_lanes`]): the lane a navigation
+/// system would ask for, read from where the recorded vehicle is this long after the present.
+pub const ROUTE_HORIZON_S: f64 = 3.0;
+
+/// Range of the lead-vehicle sensor ([`EgoPose::lead`]), m (the grid's reach ahead, 97.5 ft).
+pub const LEAD_RANGE_M: f64 = 29.72;
+
+/// What a vehicle observes of itself and its lane, for [`ego_state`]: nothing here comes from
+/// the recorded driver's position or speed, which an AV at test time does not have.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct EgoPose {
+    /// Lateral position, m from the left road edge (what lane-marking and road-edge detection
+    /// gives).
+    pub x: f64,
+    /// Heading, rad (0 along the road, positive to the right).
+    pub yaw: f64,
+    /// Speed, m/s.
+    pub speed: f64,
+    /// The route command: lanes to the right (negative: left) that the route asks for in
+    /// [`ROUTE_HORIZON_S`], as a navigation system gives (coarse, whole lanes, never a
+    /// position; documented in docs/design.md, "What the policy sees").
+    pub route_lanes: i32,
+    /// The nearest vehicle ahead in the ego's lane within [`LEAD_RANGE_M`], as a forward
+    /// radar sees it: gap (m, centre to centre) and closing speed (m/s, positive when
+    /// approaching). `None` when the lane ahead is free.
+    pub lead: Option<(f64, f64)>,
+}
+
+/// The ego state ([`ContextGrid::ego`]) of `pose` on a road `road_width_m` wide with lanes
+/// `lane_width_m` wide.
+///
+/// [`ContextGrid::ego`]: super::ContextGrid::ego
+pub fn ego_state(pose: &EgoPose, lane_width_m: f64, road_width_m: f64) -> [f32; EGO_FEATURES] {
+    let lanes = pose.x / lane_width_m;
+    let in_lane = lanes - lanes.floor() - 0.5;
+    let on_road = (pose.x / road_width_m - 0.5).clamp(-1.0, 1.0);
+    let heading = (pose.yaw / EGO_HEADING_UNIT).clamp(-2.0, 2.0);
+    let speed = (pose.speed / 20.0 - 1.0).clamp(-1.0, 1.0);
+    let route = f64::from(pose.route_lanes.clamp(-2, 2)) / 2.0;
+    let (gap, closing) = match pose.lead {
+        Some((gap, closing)) => ((gap / LEAD_RANGE_M).clamp(0.0, 1.0), (closing / 5.0).tanh()),
+        None => (1.0, 0.0),
+    };
+    [
+        in_lane as f32,
+        on_road as f32,
+        heading as f32,
+        speed as f32,
+        route as f32,
+        gap as f32,
+        closing as f32,
+    ]
+}

@@ -1,0 +1,368 @@
+//! What to simulate: the traffic level ([`Congestion`]), the model parameters
+//! ([`TrafficParams`]) and the window ([`SynthConfig`]), with their checks.
+
+use serde::{Deserialize, Serialize};
+
+use super::MAX_MINUTES;
+use crate::ngsim::Location;
+use crate::units::FPS;
+use crate::{Error, Result};
+
+/// Traffic level of a synthetic window, after the paper's velocity table.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Congestion {
+    /// Light traffic: free flow at moderate speed, mean ≈ 10–14 m/s.
+    Low,
+    /// Dense, slow traffic through a bottleneck that is not quite saturated, mean ≈ 7–10 m/s.
+    #[default]
+    Medium,
+    /// A queue behind a saturated bottleneck reaching back to the entry, mean ≈ 3–7 m/s.
+    High,
+}
+
+impl Congestion {
+    /// Every level, from light to heavy.
+    pub const ALL: [Congestion; 3] = [Congestion::Low, Congestion::Medium, Congestion::High];
+
+    /// Parses `low`, `medium` or `high` (case-insensitive).
+    pub fn parse(s: &str) -> Option<Self> {
+        match s.trim().to_ascii_lowercase().as_str() {
+            "low" => Some(Congestion::Low),
+            "medium" => Some(Congestion::Medium),
+            "high" => Some(Congestion::High),
+            _ => None,
+        }
+    }
+
+    /// The lowercase name, as accepted by [`Congestion::parse`] and serde.
+    pub fn name(self) -> &'static str {
+        match self {
+            Congestion::Low => "low",
+            Congestion::Medium => "medium",
+            Congestion::High => "high",
+        }
+    }
+}
+
+impl std::fmt::Display for Congestion {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+/// IDM, MOBIL, demand and vehicle-mix parameters of the simulation. Defaults depend on the
+/// congestion level ([`TrafficParams::for_congestion`]); the values below are "low / medium /
+/// high". `Default` is the medium set, so a partial `params` table in a config file fills
+/// its missing fields from the medium level, whatever `congestion` says.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct TrafficParams {
+    /// Mean desired speed `v0` on the open road, m/s (default 14.0 / 15.0 / 13.0).
+    pub desired_speed_mps: f64,
+    /// Relative spread (standard deviation / mean) of the drivers' desired speeds; the same
+    /// factor scales a driver's bottleneck speed (default 0.12 for every level).
+    pub desired_speed_spread: f64,
+    /// Mean IDM time gap `T`, seconds (default 1.5 / 1.5 / 2.2). High congestion uses long
+    /// gaps so that the queue's density matches NGSIM's (≈ 160 vehicles on US-101 at once)
+    /// rather than the tighter packing a short `T` would give at 5 m/s.
+    pub time_headway_s: f64,
+    /// Mean IDM minimum gap `s0` at standstill, metres (default 2.0 / 2.5 / 4.0).
+    pub min_gap_m: f64,
+    /// Mean IDM maximum acceleration `a`, m/s² (default 1.2 / 1.0 / 1.0).
+    pub max_accel_mps2: f64,
+    /// IDM comfortable deceleration `b`, m/s² (default 2.0 for every level).
+    pub comfort_decel_mps2: f64,
+    /// Coolness `c` of the ACC model, the weight of the constant-acceleration heuristic
+    /// against plain IDM after cut-ins; 0 gives plain IDM (default 0.99 for every level).
+    pub coolness: f64,
+    /// MOBIL politeness factor `p` (default 0.3 for every level).
+    pub politeness: f64,
+    /// MOBIL switching threshold `Δa_th`, m/s² (default 0.2 / 0.1 / 0.1).
+    pub lane_change_threshold_mps2: f64,
+    /// MOBIL safe deceleration `b_safe`: no lane change may force the new follower (or the
+    /// changer) to brake harder, m/s² (default 3.0 for every level).
+    pub safe_decel_mps2: f64,
+    /// Share of drivers with a route: they must reach a given lane (drawn uniformly) by the
+    /// end of the section, for an exit or a connecting road. They are what keeps lane
+    /// changes going inside queues, where discretionary changes rarely pay (default 0.15).
+    pub route_share: f64,
+    /// MOBIL bias towards a driver's route lane at the end of the section, m/s²; it grows
+    /// linearly from a fifth of that at the entry. It must outweigh the cost of squeezing into
+    /// a queue (default 3.0).
+    pub route_bias_mps2: f64,
+    /// Shortest duration of a lane change's lateral motion, seconds (default 3.0).
+    pub lane_change_min_s: f64,
+    /// Longest duration of a lane change's lateral motion, seconds (default 5.0).
+    pub lane_change_max_s: f64,
+    /// Time after a lane change before the same driver considers another, seconds (default
+    /// 8.0).
+    pub lane_change_cooldown_s: f64,
+    /// Demand: Poisson arrival rate at the entry, vehicles per hour and lane (default 700 /
+    /// 900 / 1800). Above the bottleneck's capacity the entry is limited by the safe gap.
+    pub inflow_veh_per_h_per_lane: f64,
+    /// Where the bottleneck starts, as a fraction of the section length (default 0.4 / 0.4 /
+    /// 0.5, unused without a bottleneck); it lasts to the end of the simulated road.
+    pub bottleneck_start: f64,
+    /// Mean desired speed inside the bottleneck, m/s; `None`: no bottleneck (default none /
+    /// 9.0 / 10.0). In high congestion the queue upstream, not this speed, sets the pace.
+    pub bottleneck_speed_mps: Option<f64>,
+    /// Relative difference of the bottleneck speed between the leftmost lane (`1 + spread`)
+    /// and the rightmost (`1 − spread`), linear in between: the merge that causes the
+    /// bottleneck slows the right lanes most, and the resulting speed differences add
+    /// discretionary lane changes (default 0.15 for every level).
+    pub bottleneck_lane_spread: f64,
+    /// Standard deviation of the Ornstein–Uhlenbeck acceleration noise, m/s² (default 0.15 /
+    /// 0.12 / 0.12).
+    pub accel_noise_mps2: f64,
+    /// Amplitude of the slow lateral wander within the lane, feet (default 0.8 for every
+    /// level).
+    pub lateral_wander_ft: f64,
+    /// Share of trucks (class 3) (default 0.03).
+    pub truck_share: f64,
+    /// Share of motorcycles (class 1) (default 0.01).
+    pub motorcycle_share: f64,
+    /// Simulated time before frame 1 is recorded, seconds (default 90 / 120 / 120).
+    pub warmup_s: f64,
+}
+
+impl Default for TrafficParams {
+    fn default() -> Self {
+        TrafficParams::for_congestion(Congestion::Medium)
+    }
+}
+
+impl TrafficParams {
+    /// The calibrated defaults of a congestion level.
+    pub fn for_congestion(c: Congestion) -> Self {
+        let common = TrafficParams {
+            desired_speed_mps: 15.0,
+            desired_speed_spread: 0.12,
+            time_headway_s: 1.5,
+            min_gap_m: 2.5,
+            max_accel_mps2: 1.0,
+            comfort_decel_mps2: 2.0,
+            coolness: 0.99,
+            politeness: 0.3,
+            lane_change_threshold_mps2: 0.1,
+            safe_decel_mps2: 3.0,
+            route_share: 0.15,
+            route_bias_mps2: 3.0,
+            lane_change_min_s: 3.0,
+            lane_change_max_s: 5.0,
+            lane_change_cooldown_s: 8.0,
+            inflow_veh_per_h_per_lane: 900.0,
+            bottleneck_start: 0.4,
+            bottleneck_speed_mps: Some(9.0),
+            bottleneck_lane_spread: 0.15,
+            accel_noise_mps2: 0.12,
+            lateral_wander_ft: 0.8,
+            truck_share: 0.03,
+            motorcycle_share: 0.01,
+            warmup_s: 120.0,
+        };
+        match c {
+            Congestion::Low => TrafficParams {
+                desired_speed_mps: 14.0,
+                min_gap_m: 2.0,
+                max_accel_mps2: 1.2,
+                lane_change_threshold_mps2: 0.2,
+                inflow_veh_per_h_per_lane: 700.0,
+                bottleneck_speed_mps: None,
+                accel_noise_mps2: 0.15,
+                warmup_s: 90.0,
+                ..common
+            },
+            Congestion::Medium => common,
+            Congestion::High => TrafficParams {
+                desired_speed_mps: 13.0,
+                time_headway_s: 2.2,
+                min_gap_m: 4.0,
+                inflow_veh_per_h_per_lane: 1800.0,
+                bottleneck_start: 0.5,
+                bottleneck_speed_mps: Some(10.0),
+                ..common
+            },
+        }
+    }
+
+    /// Checks every field; the error names the first invalid one.
+    pub fn validate(&self) -> Result<()> {
+        let positive = [
+            ("desired_speed_mps", self.desired_speed_mps),
+            ("time_headway_s", self.time_headway_s),
+            ("min_gap_m", self.min_gap_m),
+            ("max_accel_mps2", self.max_accel_mps2),
+            ("comfort_decel_mps2", self.comfort_decel_mps2),
+            ("safe_decel_mps2", self.safe_decel_mps2),
+            ("lane_change_min_s", self.lane_change_min_s),
+            ("lane_change_max_s", self.lane_change_max_s),
+        ];
+        for (name, v) in positive {
+            if !(v.is_finite() && v > 0.0) {
+                return Err(invalid(name, format!("must be a positive number, got {v}")));
+            }
+        }
+        let non_negative = [
+            ("desired_speed_spread", self.desired_speed_spread),
+            ("coolness", self.coolness),
+            ("politeness", self.politeness),
+            ("route_bias_mps2", self.route_bias_mps2),
+            ("lane_change_threshold_mps2", self.lane_change_threshold_mps2),
+            ("lane_change_cooldown_s", self.lane_change_cooldown_s),
+            ("inflow_veh_per_h_per_lane", self.inflow_veh_per_h_per_lane),
+            ("accel_noise_mps2", self.accel_noise_mps2),
+            ("lateral_wander_ft", self.lateral_wander_ft),
+            ("warmup_s", self.warmup_s),
+        ];
+        for (name, v) in non_negative {
+            if !(v.is_finite() && v >= 0.0) {
+                return Err(invalid(name, format!("must be a number ≥ 0, got {v}")));
+            }
+        }
+        if self.desired_speed_spread > 0.3 {
+            return Err(invalid(
+                "desired_speed_spread",
+                format!("must be at most 0.3, got {}", self.desired_speed_spread),
+            ));
+        }
+        if self.coolness > 1.0 {
+            return Err(invalid("coolness", format!("must be in 0..=1, got {}", self.coolness)));
+        }
+        if self.lane_change_max_s < self.lane_change_min_s {
+            return Err(invalid(
+                "lane_change_max_s",
+                format!(
+                    "must be ≥ lane_change_min_s ({}), got {}",
+                    self.lane_change_min_s, self.lane_change_max_s
+                ),
+            ));
+        }
+        if !(0.0..0.9).contains(&self.bottleneck_lane_spread) {
+            return Err(invalid(
+                "bottleneck_lane_spread",
+                format!("must be in 0..0.9, got {}", self.bottleneck_lane_spread),
+            ));
+        }
+        if !(0.0..=1.0).contains(&self.bottleneck_start) {
+            return Err(invalid(
+                "bottleneck_start",
+                format!("must be a fraction in 0..=1, got {}", self.bottleneck_start),
+            ));
+        }
+        if let Some(v) = self.bottleneck_speed_mps
+            && !(v.is_finite() && v > 0.0)
+        {
+            return Err(invalid(
+                "bottleneck_speed_mps",
+                format!("must be a positive number, got {v}"),
+            ));
+        }
+        for (name, v) in [
+            ("truck_share", self.truck_share),
+            ("motorcycle_share", self.motorcycle_share),
+            ("route_share", self.route_share),
+        ] {
+            if !(0.0..=1.0).contains(&v) {
+                return Err(invalid(name, format!("must be a fraction in 0..=1, got {v}")));
+            }
+        }
+        if self.truck_share + self.motorcycle_share > 1.0 {
+            return Err(invalid(
+                "truck_share",
+                "truck_share + motorcycle_share must be at most 1".to_string(),
+            ));
+        }
+        if self.warmup_s > 3600.0 {
+            return Err(invalid(
+                "warmup_s",
+                format!("must be at most 3600, got {}", self.warmup_s),
+            ));
+        }
+        Ok(())
+    }
+}
+
+fn invalid(field: &str, message: String) -> Error {
+    Error::invalid(format!("synth.{field}"), message)
+}
+
+/// What to simulate.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct SynthConfig {
+    /// Site whose geometry (lanes, section length) and recording day are used (default
+    /// `us-101`).
+    pub location: Location,
+    /// Traffic level (default `medium`).
+    pub congestion: Congestion,
+    /// Recorded duration, minutes; 15 is one NGSIM window (default 15.0, at most
+    /// [`MAX_MINUTES`]).
+    pub minutes: f64,
+    /// Seed of the random generator; the same configuration and seed give identical rows
+    /// (default 1).
+    pub seed: u64,
+    /// Start of the recorded window in minutes after local midnight, which sets
+    /// `Global_Time` so that the rows parse into that window (default: the site's first
+    /// standard window, e.g. 470 = 07:50 for US-101).
+    pub window_start_minutes: Option<u32>,
+    /// Model parameters (default: [`TrafficParams::for_congestion`] of `congestion`).
+    pub params: Option<TrafficParams>,
+}
+
+impl Default for SynthConfig {
+    fn default() -> Self {
+        SynthConfig {
+            location: Location::Us101,
+            congestion: Congestion::Medium,
+            minutes: 15.0,
+            seed: 1,
+            window_start_minutes: None,
+            params: None,
+        }
+    }
+}
+
+impl SynthConfig {
+    /// The parameters in effect: `params`, or the congestion level's defaults.
+    pub fn resolved_params(&self) -> TrafficParams {
+        self.params.clone().unwrap_or_else(|| TrafficParams::for_congestion(self.congestion))
+    }
+
+    /// The window start in effect, minutes after local midnight.
+    pub fn window_start(&self) -> u32 {
+        self.window_start_minutes
+            .or_else(|| self.location.windows().first().map(|w| w.0))
+            .unwrap_or(0)
+    }
+
+    /// Checks the configuration; the error names the first invalid field.
+    pub fn validate(&self) -> Result<()> {
+        if !(self.minutes.is_finite() && self.minutes > 0.0) {
+            return Err(invalid("minutes", format!("must be > 0, got {}", self.minutes)));
+        }
+        if self.minutes > MAX_MINUTES {
+            return Err(invalid(
+                "minutes",
+                format!(
+                    "must be at most {MAX_MINUTES} (rows are held in memory), got {}",
+                    self.minutes
+                ),
+            ));
+        }
+        if let Some(m) = self.window_start_minutes
+            && m >= 24 * 60
+        {
+            return Err(invalid(
+                "window_start_minutes",
+                format!("must be below 1440 (minutes after midnight), got {m}"),
+            ));
+        }
+        self.resolved_params().validate()
+    }
+
+    /// Number of frames recorded (10 per second).
+    pub fn frames(&self) -> u32 {
+        (self.minutes * 60.0 * f64::from(FPS)).round().max(1.0) as u32
+    }
+}
