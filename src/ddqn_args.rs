@@ -1,10 +1,10 @@
-//! The DDQN options that `pmp local` takes and hands on to `pmp learner`, defined once for
-//! both binaries (`pmp` forwards them to the learner process it starts; `pmp-torch` applies
+//! The DDQN options that `pmp reproduce` and `pmp local` take and hand on to `pmp learner`,
+//! defined once for both binaries (`pmp` forwards them to the learner process it starts; `pmp-torch` applies
 //! them to the learner's configuration).
 
 use clap::Args;
 
-/// DDQN options of `pmp local` and `pmp learner`.
+/// DDQN options of `pmp reproduce`, `pmp local` and `pmp learner`.
 #[derive(Debug, Clone, Args)]
 pub struct DdqnArgs {
     /// Adam learning rate of the Q head.
@@ -13,9 +13,17 @@ pub struct DdqnArgs {
     /// Updates between hard copies of the online head into the target head.
     #[arg(long, env = "PMP_TARGET_UPDATE_PERIOD", default_value_t = 500)]
     pub target_update_period: u64,
-    /// n of the n-step return (the paper: 1).
+    /// Discount γ (the paper gives none).
+    #[arg(long, env = "PMP_GAMMA", default_value_t = 0.99)]
+    pub gamma: f64,
+    /// n of the n-step return, in decisions (the paper: 1).
     #[arg(long, env = "PMP_N_STEP", default_value_t = 10)]
     pub n_step: usize,
+    /// Environment steps (0.1 s) each decision holds for (the paper: 1; 5 with `--n-step 3`
+    /// drives far more smoothly, README "Learning"; scale the replay's
+    /// `--samples-per-insert` and the curriculum's episode budgets by the same factor).
+    #[arg(long, env = "PMP_DECISION_PERIOD", default_value_t = 1)]
+    pub decision_period: u32,
     /// Whether the Q head also takes the ego state (offset in its lane, position on the road,
     /// heading, speed, route command, lead-vehicle gap and closing speed: what a vehicle
     /// observes) beside the grid's embedding (`true` or `false`; the paper: false).
@@ -25,15 +33,18 @@ pub struct DdqnArgs {
 
 impl DdqnArgs {
     /// The same options as command-line arguments of a child `pmp learner`.
-    #[allow(dead_code)] // `pmp-torch` parses these options and never forwards them
     pub fn to_args(&self) -> Vec<String> {
         vec![
             "--lr".into(),
             self.lr.to_string(),
             "--target-update-period".into(),
             self.target_update_period.to_string(),
+            "--gamma".into(),
+            self.gamma.to_string(),
             "--n-step".into(),
             self.n_step.to_string(),
+            "--decision-period".into(),
+            self.decision_period.to_string(),
             "--ego-state".into(),
             self.ego_state.to_string(),
         ]

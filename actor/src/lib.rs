@@ -687,19 +687,20 @@ impl EnvLoop {
             lag_sum += lag as f64 * step.stepped.len() as f64;
             lag_n += step.stepped.len() as u64;
             self.sh.metrics.policy_lag.set(lag as f64);
-            for &(slot, keep) in &step.stepped {
+            for &slot in &step.stepped {
                 env_steps += 1;
                 let sl = slot_lease[slot];
                 if let Some(l) = leases.iter_mut().find(|l| l.id == sl.lease) {
                     l.env_steps += 1;
-                    if !keep {
-                        l.cruise_dropped += 1;
-                    }
                 }
-                if !keep {
-                    cruise_dropped += 1;
-                    self.sh.metrics.cruise_dropped.inc();
+            }
+            for &slot in &step.dropped {
+                let sl = slot_lease[slot];
+                if let Some(l) = leases.iter_mut().find(|l| l.id == sl.lease) {
+                    l.cruise_dropped += 1;
                 }
+                cruise_dropped += 1;
+                self.sh.metrics.cruise_dropped.inc();
             }
             self.sh.metrics.env_steps.add(step.stepped.len() as u64);
             for end in &step.ended {

@@ -239,6 +239,11 @@ impl Env {
         self.state.is_some()
     }
 
+    /// Steps taken in the running episode.
+    pub fn steps(&self) -> Option<u32> {
+        self.state.as_ref().map(|s| s.steps)
+    }
+
     /// Track index of the running episode.
     pub fn episode(&self) -> Option<u32> {
         self.state.as_ref().map(|s| s.track)

@@ -15,6 +15,30 @@ pub trait Policy {
     fn act(&mut self, env: &Env) -> Action;
 }
 
+/// Holds a decision for `period` steps: a learned policy decides at steps 0, P, 2P, … of an
+/// episode and repeats its decision in between, as it was trained
+/// (`DdqnConfig::decision_period`). With period 1 it decides at every step.
+#[derive(Debug, Clone)]
+pub struct Hold {
+    period: u32,
+    action: Action,
+}
+
+impl Hold {
+    /// Decisions held for `period` steps (at least 1).
+    pub fn new(period: u32) -> Hold {
+        Hold { period: period.max(1), action: Action::CRUISE }
+    }
+
+    /// The action for `env`'s current step: `decide()` at a decision point, else the held one.
+    pub fn act(&mut self, env: &Env, decide: impl FnOnce() -> Action) -> Action {
+        if env.steps().unwrap_or(0).is_multiple_of(self.period) {
+            self.action = decide();
+        }
+        self.action
+    }
+}
+
 /// The paper's "Rule based" row: plays the rule-based decision of the recorded vehicle at each
 /// step. It reads the recorded future (the rules look 4–5 s ahead), so it is an oracle of the
 /// labels, not a fair planner.

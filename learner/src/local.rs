@@ -477,6 +477,7 @@ fn actor_loop(actor: usize, sh: &ActorShared, tx: Sender<ActorBatch>) -> Result<
         actor,
         actors: cfg.actors,
         seed: seed ^ 0xAC70,
+        decision_period: cfg.ddqn.decision_period,
     };
     let mut rollout = Rollout::new(rollout_cfg, cfg.env.clone(), cfg.envs_per_actor);
     let mut episodes = match &cfg.episodes {
@@ -782,8 +783,9 @@ impl Learner {
 
 /// A policy for [`episode_returns`].
 pub enum EvalPolicy<'a> {
-    /// Greedy with respect to a Q network.
-    Greedy(&'a mut QNetwork),
+    /// Greedy with respect to a Q network, each decision held for the given number of steps
+    /// (the network's `decision_period`).
+    Greedy(&'a mut QNetwork, u32),
     /// Uniformly random joint actions from a seeded generator.
     Uniform {
         /// Seed of the generator.
@@ -819,14 +821,18 @@ pub fn episode_returns(
         _ => rand::rngs::StdRng::seed_from_u64(0),
     };
     let (mut emb, mut greedy) = (Vec::new(), Vec::new());
+    let mut held = vec![Action::CRUISE; n];
     while !active.is_empty() {
         let actions: Vec<Action> = match &mut policy {
-            EvalPolicy::Greedy(net) => {
+            EvalPolicy::Greedy(net, period) => {
+                let period = (*period).max(1);
                 net.embed_and_act(active.iter().map(|&i| &obs[i]), &mut emb, &mut greedy);
-                greedy
-                    .iter()
-                    .map(|&a| Action::from_index(a as usize).unwrap_or(Action::CRUISE))
-                    .collect()
+                for (&i, &a) in active.iter().zip(&greedy) {
+                    if steps[i].is_multiple_of(period) {
+                        held[i] = Action::from_index(a as usize).unwrap_or(Action::CRUISE);
+                    }
+                }
+                active.iter().map(|&i| held[i]).collect()
             }
             EvalPolicy::Uniform { .. } => active
                 .iter()
@@ -856,6 +862,7 @@ mod tests {
     use pmp_common::action::ActionConfig;
     use pmp_common::labels::LabelConfig;
     use pmp_common::ngsim::{self, ParseOptions};
+    use pmp_common::policy::Hold;
     use pmp_common::predict::{ConstantVelocity, PredictionCache};
 
     /// The real excerpt with every track cut into pieces of `len` frames, each its own
@@ -1037,7 +1044,8 @@ mod tests {
         let episodes = sc.episodes();
         let mut net = report.ddqn.inference_network().unwrap();
         let trained =
-            episode_returns(sc, &cfg.env, &episodes, None, EvalPolicy::Greedy(&mut net)).unwrap();
+            episode_returns(sc, &cfg.env, &episodes, None, EvalPolicy::Greedy(&mut net, 1))
+                .unwrap();
         let random =
             episode_returns(sc, &cfg.env, &episodes, None, EvalPolicy::Uniform { seed: 5 })
                 .unwrap();
@@ -1132,7 +1140,7 @@ mod tests {
         sc: &Arc<Scenario>,
         env_cfg: &EnvConfig,
         episodes: &[u32],
-        mut act: impl FnMut(&ContextGrid) -> Action,
+        mut act: impl FnMut(&Env, &ContextGrid) -> Action,
     ) -> [f64; 6] {
         let mut sum = [0f64; 6];
         let mut n = 0f64;
@@ -1141,7 +1149,7 @@ mod tests {
             let mut obs = ContextGrid::new();
             env.reset(ep, &mut obs).unwrap();
             loop {
-                let a = act(&obs);
+                let a = act(&env, &obs);
                 let st = env.step(a, &mut obs).unwrap();
                 let r = &st.reward;
                 for (k, v) in [
@@ -1166,79 +1174,198 @@ mod tests {
         sum.map(|v| v / n)
     }
 
-    /// Learning on the default set-up (lateral-speed steering, the ego state, 10-step returns,
-    /// γ = 0.99, the default head and learning rate, a random frozen encoder), judged on
-    /// vehicles it never drove: the real excerpt cut into 15 s pieces, every piece of one
-    /// vehicle in four held out (311 pieces; 807 for training). After 30,000 updates the
-    /// greedy policy must beat the uniformly random policy on the held-out pieces by 4
-    /// standard errors of the paired difference of returns and stay on the road on 99 % of
-    /// their steps. It does not yet beat always-cruise reliably (README, "Learning"): the
-    /// comparison is printed, not asserted.
-    #[test]
-    fn the_default_ddqn_drives_held_out_vehicles_better_than_random() {
+    /// What a training run scored on held-out pieces of the real excerpt.
+    struct HeldOut {
+        /// Held-out returns of the greedy, always-cruise and uniformly random policies.
+        trained: Vec<f64>,
+        cruise: Vec<f64>,
+        random: Vec<f64>,
+        /// [`terms`] of the greedy policy and of always-cruise.
+        trained_terms: [f64; 6],
+        cruise_terms: [f64; 6],
+        /// Returns of the three policies on the held-out vehicles' whole tracks.
+        whole: [Vec<f64>; 3],
+    }
+
+    impl HeldOut {
+        /// Mean and s.e. of the paired difference trained − `other`.
+        fn paired(&self, other: &[f64]) -> (f64, f64) {
+            let d: Vec<f64> = self.trained.iter().zip(other).map(|(a, b)| a - b).collect();
+            mean_se(&d)
+        }
+
+        fn line(&self, name: &str) -> String {
+            let ((mc, sec), (mr, ser)) = (self.paired(&self.cruise), self.paired(&self.random));
+            format!(
+                "{name}: held-out return trained {:.1}, cruise {:.1}, random {:.1}; \
+                 trained − cruise {mc:.1} ± {sec:.1} ({:.1} s.e.), trained − random {mr:.1} ± {ser:.1} \
+                 ({:.1} s.e.); per step (r_dis, r_imit, r_off_road, off road, near collision, jerk): \
+                 trained {:.3?}, cruise {:.3?}; whole held-out tracks ({}): trained {:.1}, cruise {:.1}, \
+                 random {:.1}, trained − cruise {:.1} ± {:.1}",
+                mean_se(&self.trained).0,
+                mean_se(&self.cruise).0,
+                mean_se(&self.random).0,
+                mc / sec,
+                mr / ser,
+                self.trained_terms,
+                self.cruise_terms,
+                self.whole[0].len(),
+                mean_se(&self.whole[0]).0,
+                mean_se(&self.whole[1]).0,
+                mean_se(&self.whole[2]).0,
+                self.whole_vs_cruise().0,
+                self.whole_vs_cruise().1,
+            )
+        }
+
+        /// Mean and s.e. of trained − cruise on the whole held-out tracks.
+        fn whole_vs_cruise(&self) -> (f64, f64) {
+            let d: Vec<f64> =
+                self.whole[0].iter().zip(&self.whole[1]).map(|(a, b)| a - b).collect();
+            mean_se(&d)
+        }
+    }
+
+    /// The held-out set-up: the real excerpt cut into 15 s pieces, every piece of one vehicle
+    /// in four held out (311 pieces; 807 for training), a random frozen encoder; `ddqn` as
+    /// given (its replay and exploration shortened for the budget), `updates` updates.
+    fn held_out_run(ddqn: DdqnConfig, updates: u64, piece: u32) -> HeldOut {
+        let held_out =
+            |sc: &Scenario, t: u32| (sc.ds.tracks[t as usize].vehicle / 1000).is_multiple_of(4);
         let sc = chunked_excerpt(150);
-        let (test, train): (Vec<u32>, Vec<u32>) = sc
-            .episodes()
-            .into_iter()
-            .partition(|&t| (sc.ds.tracks[t as usize].vehicle / 1000).is_multiple_of(4));
-        let ddqn = DdqnConfig {
-            min_replay: 2_000,
-            epsilon: pmp_model::ddqn::EpsilonConfig { decay_steps: 15_000, ..Default::default() },
-            seed: 3,
-            ..DdqnConfig::default()
-        };
+        let test: Vec<u32> = sc.episodes().into_iter().filter(|&t| held_out(&sc, t)).collect();
+        assert_eq!(test.len(), 311);
+        // Training pieces of `piece` frames of the other vehicles.
+        let train_sc = if piece == 150 { Arc::clone(&sc) } else { chunked_excerpt(piece) };
+        let train: Vec<u32> =
+            train_sc.episodes().into_iter().filter(|&t| !held_out(&train_sc, t)).collect();
         let cfg = LocalConfig {
             ddqn,
-            episodes: Some(train.clone()),
-            max_updates: Some(30_000),
-            max_seconds: Some(600.0),
+            episodes: Some(train),
+            max_updates: Some(updates),
+            max_seconds: Some(1200.0),
             ..LocalConfig::default()
         };
-        let t0 = Instant::now();
-        let report =
-            run(&cfg, Arc::clone(&sc), EncoderSource::Random { seed: 11 }, &mut |_| {}).unwrap();
+        let report = run(&cfg, train_sc, EncoderSource::Random { seed: 11 }, &mut |_| {}).unwrap();
         assert_eq!(report.stats.stopped_by, "updates", "{:?}", report.stats);
         let mut net = report.ddqn.inference_network().unwrap();
         let (mut e, mut g) = (Vec::new(), Vec::new());
-        let trained_terms = terms(&sc, &cfg.env, &test, |o| {
-            net.embed_and_act(std::iter::once(o), &mut e, &mut g);
-            Action::from_index(g[0] as usize).unwrap_or(Action::CRUISE)
+        let period = cfg.ddqn.decision_period;
+        let mut hold = Hold::new(period);
+        let trained_terms = terms(&sc, &cfg.env, &test, |env, o| {
+            hold.act(env, || {
+                net.embed_and_act(std::iter::once(o), &mut e, &mut g);
+                Action::from_index(g[0] as usize).unwrap_or(Action::CRUISE)
+            })
         });
-        let cruise_terms = terms(&sc, &cfg.env, &test, |_| Action::CRUISE);
-        let trained =
-            episode_returns(&sc, &cfg.env, &test, None, EvalPolicy::Greedy(&mut net)).unwrap();
-        let cruise =
-            episode_returns(&sc, &cfg.env, &test, None, EvalPolicy::Fixed(Action::CRUISE)).unwrap();
-        let random =
-            episode_returns(&sc, &cfg.env, &test, None, EvalPolicy::Uniform { seed: 5 }).unwrap();
-        let paired = |other: &[f64]| {
-            let d: Vec<f64> = trained.iter().zip(other).map(|(a, b)| a - b).collect();
-            mean_se(&d)
-        };
-        let ((mc, sec), (mr, ser)) = (paired(&cruise), paired(&random));
+        // The same held-out vehicles, each one whole track.
+        let whole_sc = chunked_excerpt(u32::MAX / 2);
+        let whole_test: Vec<u32> = whole_sc
+            .episodes()
+            .into_iter()
+            .filter(|&t| (whole_sc.ds.tracks[t as usize].vehicle / 1000).is_multiple_of(4))
+            .collect();
+        let play_whole = |p| episode_returns(&whole_sc, &cfg.env, &whole_test, None, p).unwrap();
+        let whole = [
+            play_whole(EvalPolicy::Greedy(&mut net, period)),
+            play_whole(EvalPolicy::Fixed(Action::CRUISE)),
+            play_whole(EvalPolicy::Uniform { seed: 5 }),
+        ];
+        let play = |p| episode_returns(&sc, &cfg.env, &test, None, p).unwrap();
+        HeldOut {
+            whole,
+            trained: play(EvalPolicy::Greedy(&mut net, period)),
+            cruise: play(EvalPolicy::Fixed(Action::CRUISE)),
+            random: play(EvalPolicy::Uniform { seed: 5 }),
+            trained_terms,
+            cruise_terms: terms(&sc, &cfg.env, &test, |_, _| Action::CRUISE),
+        }
+    }
+
+    /// The held-out set-up's DDQN: the defaults, with the replay's warm-up and the
+    /// exploration schedule shortened to a test's budget.
+    fn held_out_ddqn(seed: u64) -> DdqnConfig {
+        DdqnConfig {
+            min_replay: 2_000,
+            epsilon: pmp_model::ddqn::EpsilonConfig { decay_steps: 15_000, ..Default::default() },
+            seed,
+            ..DdqnConfig::default()
+        }
+    }
+
+    /// Learning on the default set-up (lateral-speed steering, the ego state, 10-step returns,
+    /// γ = 0.99, the default head and learning rate, a random frozen encoder), judged on
+    /// vehicles it never drove ([`held_out_run`]). After 30,000 updates the greedy policy must
+    /// beat the uniformly random policy on the held-out pieces by 4 standard errors of the
+    /// paired difference of returns and stay on the road on 99 % of their steps. It does not
+    /// yet beat always-cruise reliably (README, "Learning"): that comparison is printed, not
+    /// asserted.
+    #[test]
+    fn the_default_ddqn_drives_held_out_vehicles_better_than_random() {
+        let t0 = Instant::now();
+        let h = held_out_run(held_out_ddqn(3), 30_000, 150);
         eprintln!(
-            "default set-up, {} train / {} held-out pieces, {} updates, {} env steps in {:.1} s: \
-             held-out return trained {:.1}, cruise {:.1}, random {:.1}; trained − cruise {mc:.1} ± {sec:.1} \
-             ({:.1} s.e.), trained − random {mr:.1} ± {ser:.1} ({:.1} s.e.); per step \
-             (r_dis, r_imit, r_off_road, off road, near collision, jerk): trained {trained_terms:.3?}, \
-             cruise {cruise_terms:.3?}",
-            train.len(),
-            test.len(),
-            report.stats.updates,
-            report.stats.env_steps,
-            t0.elapsed().as_secs_f64(),
-            mean_se(&trained).0,
-            mean_se(&cruise).0,
-            mean_se(&random).0,
-            mc / sec,
-            mr / ser,
+            "{} ({:.1} s)",
+            h.line("default set-up, 30,000 updates"),
+            t0.elapsed().as_secs_f64()
         );
+        let (mr, ser) = h.paired(&h.random);
         assert!(mr > 4.0 * ser, "trained − random {mr:.1} ± {ser:.1}");
-        assert!(
-            trained_terms[3] <= 0.01,
-            "off road on {:.1} % of held-out steps",
-            100.0 * trained_terms[3]
-        );
+        let off = h.trained_terms[3];
+        assert!(off <= 0.01, "off road on {:.1} % of held-out steps", 100.0 * off);
+    }
+
+    /// The held-out set-up over seeds and settings, for choosing them: each setting of
+    /// `PMP_SWEEP_*` (comma-separated lists; defaults in brackets) is trained once per seed
+    /// and one line per run is printed. `PMP_SWEEP_SEEDS` [1,2,3], `PMP_SWEEP_UPDATES`
+    /// [30000], `PMP_SWEEP_GAMMA` [0.99], `PMP_SWEEP_LR` [1e-4], `PMP_SWEEP_TARGET`
+    /// (target update period) [500], `PMP_SWEEP_NSTEP` [10], `PMP_SWEEP_PERIOD` (decision
+    /// period, steps) [1], `PMP_SWEEP_PIECE` (frames per training piece; 100000 trains on
+    /// whole tracks) [150]. E.g.
+    /// `PMP_SWEEP_GAMMA=0.95,0.99 cargo test -p pmp-learner --lib local::tests::learning_sweep
+    /// -- --ignored --nocapture`.
+    #[test]
+    #[ignore = "a sweep of many training runs; run by hand"]
+    fn learning_sweep() {
+        fn list(name: &str, default: &str) -> Vec<f64> {
+            std::env::var(name)
+                .unwrap_or_else(|_| default.into())
+                .split(',')
+                .map(|v| v.trim().parse().unwrap_or_else(|_| panic!("{name}: not a number: {v}")))
+                .collect()
+        }
+        let updates = list("PMP_SWEEP_UPDATES", "30000")[0] as u64;
+        let piece = list("PMP_SWEEP_PIECE", "150")[0] as u32;
+        for gamma in list("PMP_SWEEP_GAMMA", "0.99") {
+            for lr in list("PMP_SWEEP_LR", "1e-4") {
+                for target in list("PMP_SWEEP_TARGET", "500") {
+                    for n in list("PMP_SWEEP_NSTEP", "10") {
+                        for period in list("PMP_SWEEP_PERIOD", "1") {
+                            for seed in list("PMP_SWEEP_SEEDS", "1,2,3") {
+                                let ddqn = DdqnConfig {
+                                    gamma,
+                                    lr,
+                                    target_update_period: target as u64,
+                                    n_step: n as usize,
+                                    decision_period: period as u32,
+                                    ..held_out_ddqn(seed as u64)
+                                };
+                                let t0 = Instant::now();
+                                let h = held_out_run(ddqn, updates, piece);
+                                let name = format!(
+                                    "gamma {gamma} lr {lr} target {target} n {n} period {period} seed {seed}, {updates} updates, pieces of {piece} frames"
+                                );
+                                eprintln!(
+                                    "{} ({:.0} s)",
+                                    h.line(&name),
+                                    t0.elapsed().as_secs_f64()
+                                );
+                            }
+                        }
+                    }
+                }
+            }
+        }
     }
 
     /// Throughput of the default trainer on the whole excerpt (2 actors × 16 environments,

@@ -32,7 +32,7 @@ use pmp_common::action::{Action, Lateral, Longitudinal};
 use pmp_common::env::{Env, EnvConfig};
 use pmp_common::evaluate::evaluate_policy_on;
 use pmp_common::grid::{ContextGrid, EGO_FEATURES};
-use pmp_common::policy::Policy;
+use pmp_common::policy::{Hold, Policy};
 use pmp_proto::metrics::{Counter, Gauge, Registry};
 use pmp_proto::v1::learner_server::{Learner, LearnerServer};
 use pmp_proto::v1::replay_client::ReplayClient;
@@ -287,6 +287,7 @@ fn prefetch_loop(
 struct NetPolicy {
     net: Arc<Mutex<QNetwork>>,
     grid: ContextGrid,
+    hold: Hold,
 }
 
 impl Policy for NetPolicy {
@@ -295,11 +296,14 @@ impl Policy for NetPolicy {
     }
 
     fn act(&mut self, env: &Env) -> Action {
-        env.observe(&mut self.grid);
-        let mut net = lock(&self.net);
-        let (_, q) = net.forward(std::iter::once(&self.grid));
-        let a = q.argmax(1, false).int64_value(&[0]);
-        Action::from_index(a as usize).unwrap_or(Action::CRUISE)
+        let (net, grid) = (&self.net, &mut self.grid);
+        self.hold.act(env, || {
+            env.observe(grid);
+            let mut net = lock(net);
+            let (_, q) = net.forward(std::iter::once(&*grid));
+            let a = q.argmax(1, false).int64_value(&[0]);
+            Action::from_index(a as usize).unwrap_or(Action::CRUISE)
+        })
     }
 }
 
@@ -323,6 +327,7 @@ fn evaluate(sh: &Shared, weights: &Weights) -> Result<serde_json::Value> {
         let acc = evaluate_policy_on(&sc, &sh.cfg.env, &eps, || NetPolicy {
             net: Arc::clone(&net),
             grid: ContextGrid::new(),
+            hold: Hold::new(sh.settings.decision_period),
         })?;
         let m = acc.finish();
         tracing::info!(dataset = %name, episodes = eps.len(), seconds = t0.elapsed().as_secs_f64(), "evaluation done");
@@ -1168,6 +1173,7 @@ pub async fn spawn(
         ego_state: cfg.ddqn.ego_state,
         env: cfg.env.clone(),
         n_step: cfg.ddqn.n_step,
+        decision_period: cfg.ddqn.decision_period,
         gamma: cfg.ddqn.gamma,
         epsilon: cfg.ddqn.epsilon.clone(),
         expected_actors: cfg.expected_actors,

@@ -126,6 +126,10 @@ impl EpsilonConfig {
     }
 }
 
+fn one_step() -> u32 {
+    1
+}
+
 /// Hyper-parameters of the Double DQN, its exploration and its replay.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -146,11 +150,22 @@ pub struct DdqnConfig {
     pub hidden: [i64; 2],
     /// Clip of the global L2 norm of the head's gradient; `None` disables. Default 10.
     pub grad_clip: Option<f64>,
-    /// Steps n of the n-step return an actor accumulates into each transition (Ape-X uses
-    /// 3): `reward` is then `Σ_{k<n} γ^k r_{t+k}`, `s′` is `s_{t+n}`, and the target bootstraps
-    /// with `γ^n`. Default 10, which carries an action's cost (a lane drift, a growing gap
-    /// to the recorded vehicle) back to it within the horizon; the paper's target is n = 1.
+    /// Decisions n of the n-step return an actor accumulates into each transition (Ape-X
+    /// uses 3): `reward` is then the discounted sum over the n decisions' steps, `s′` is the
+    /// state n decisions later, and the target bootstraps with `γ^(n · decision_period)`.
+    /// Default 10, which carries an action's cost (a lane drift, a growing gap to the recorded
+    /// vehicle) back to it within the horizon; the paper's target is n = 1.
     pub n_step: usize,
+    /// Environment steps (0.1 s each) a decision holds for: the meta-action is chosen every
+    /// `decision_period` steps and one transition spans one decision, so `n_step` counts
+    /// decisions and the target bootstraps with `γ^(n · P)`. Default 1 (a decision every step,
+    /// the paper; checkpoints without the field were trained so). 5 (with `n_step` 3) cut the
+    /// greedy policy's jerk from 40–63 % to 6–11 % of steps at the same returns (README,
+    /// "Learning"); it is not the default yet because a decision period of P sends P times
+    /// fewer transitions per step, and the replay's samples-per-insert limit and the
+    /// curriculum's episode budgets are set in transitions.
+    #[serde(default = "one_step")]
+    pub decision_period: u32,
     /// Factor on the environment's reward inside the target (Algorithm 2's rewards reach tens
     /// per step off the road; Q values of hundreds would take the linear part of the Huber loss
     /// a long time to reach). It scales Q values, not the optimal policy. Default 0.1.
@@ -187,6 +202,7 @@ impl Default for DdqnConfig {
             hidden: [128, 64],
             grad_clip: Some(10.0),
             n_step: 10,
+            decision_period: 1,
             reward_scale: 0.1,
             epsilon: EpsilonConfig::default(),
             replay_capacity: 200_000,
@@ -237,6 +253,12 @@ impl DdqnConfig {
             return Err(Error::invalid(
                 "ddqn.n_step",
                 format!("must lie in 1..=1000, got {}", self.n_step),
+            ));
+        }
+        if !(1..=100).contains(&self.decision_period) {
+            return Err(Error::invalid(
+                "ddqn.decision_period",
+                format!("must lie in 1..=100 steps, got {}", self.decision_period),
             ));
         }
         if !(self.reward_scale.is_finite() && self.reward_scale > 0.0) {
@@ -851,9 +873,10 @@ impl Ddqn {
         })
     }
 
-    /// The discount of the bootstrap term, `γ^n_step`.
+    /// The discount of the bootstrap term, `γ^(n_step · decision_period)`.
     pub fn bootstrap_discount(&self) -> f64 {
-        self.cfg.gamma.powi(self.cfg.n_step.min(i32::MAX as usize) as i32)
+        let steps = self.cfg.n_step.saturating_mul(self.cfg.decision_period as usize);
+        self.cfg.gamma.powi(steps.min(i32::MAX as usize) as i32)
     }
 
     fn check_batch(&self, batch: &Batch) -> Result<()> {
@@ -1093,6 +1116,7 @@ mod tests {
             reward_scale: 1.0,
             target_update_period: 3,
             n_step: 1,
+            decision_period: 1,
             ego_state: false,
             ..DdqnConfig::default()
         }
@@ -1331,6 +1355,20 @@ mod tests {
     /// −0.05. From uniformly random transitions the greedy policy must learn to go right, with
     /// Q values near the exact ones.
     #[test]
+    fn the_bootstrap_discounts_n_decisions_of_their_period() {
+        let cfg = DdqnConfig { gamma: 0.9, n_step: 3, decision_period: 5, ..tiny_cfg() };
+        let d = Ddqn::new(&cfg, &tiny_encoder(), 0).unwrap();
+        assert!((d.bootstrap_discount() - 0.9f64.powi(15)).abs() < 1e-12);
+        let bad = DdqnConfig { decision_period: 0, ..tiny_cfg() };
+        assert!(bad.validate().unwrap_err().to_string().contains("decision_period"));
+        // A checkpoint's configuration without the field was trained deciding every step.
+        let mut json = serde_json::to_value(DdqnConfig::default()).unwrap();
+        json.as_object_mut().unwrap().remove("decision_period");
+        let back: DdqnConfig = serde_json::from_value(json).unwrap();
+        assert_eq!(back.decision_period, 1);
+    }
+
+    #[test]
     fn learns_a_corridor_from_random_transitions() {
         const N: usize = 8;
         let enc = EncoderConfig { embedding: N as i64, ..tiny_encoder() };
@@ -1342,6 +1380,7 @@ mod tests {
             batch_size: 128,
             target_update_period: 100,
             n_step: 1,
+            decision_period: 1,
             ego_state: false,
             ..DdqnConfig::default()
         };

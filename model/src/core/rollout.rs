@@ -1,6 +1,11 @@
 //! The actor step: environments driven by the Q network, ε-greedy on the one shared schedule,
 //! with cruise sub-sampling and n-step windows, ending episodes by truncation or terminal.
 //!
+//! A decision (a meta-action) holds for `decision_period` environment steps: the network runs
+//! at decision points only, and one transition spans one decision, its reward the discounted
+//! sum `Σ_{j<P} γ^j r_j` over the decision's steps and its discount `γ^P` (the n-step window
+//! discounts by `γ^P` per decision). With P = 1 every step is a decision (the paper).
+//!
 //! The actor service (episodes leased from the learner, transitions to the replay over gRPC)
 //! and the in-process trainer (episodes from a shuffled cycle, transitions over a channel)
 //! both run this one [`Rollout`]; only where episodes come from and where transitions go
@@ -37,6 +42,8 @@ pub struct RolloutConfig {
     pub actors: usize,
     /// Seed of the exploration draws.
     pub seed: u64,
+    /// Environment steps each decision holds for ([`crate::ddqn::DdqnConfig::decision_period`]).
+    pub decision_period: u32,
 }
 
 /// One environment slot.
@@ -48,6 +55,15 @@ struct Slot {
     ret: f64,
     steps: u32,
     active: bool,
+    /// The decision being held, the embedding of the state it was taken in, the steps left
+    /// of it, its discounted reward so far, its steps so far, and whether cruise
+    /// sub-sampling keeps its transition.
+    held: Action,
+    decision_emb: Vec<f32>,
+    left: u32,
+    acc: f64,
+    acc_steps: u32,
+    keep: bool,
 }
 
 /// An episode that ended in the last [`Rollout::step`].
@@ -70,9 +86,10 @@ pub struct EpisodeEnd {
 pub struct StepOutput {
     /// Completed transitions, each with the slot that made it.
     pub items: Vec<(usize, Item)>,
-    /// One entry per environment step taken: its slot and whether cruise sub-sampling kept
-    /// the transition that starts there.
-    pub stepped: Vec<(usize, bool)>,
+    /// One entry per environment step taken: its slot.
+    pub stepped: Vec<usize>,
+    /// One entry per decision whose transition cruise sub-sampling dropped: its slot.
+    pub dropped: Vec<usize>,
     /// Episodes that ended.
     pub ended: Vec<EpisodeEnd>,
     /// The ε the actions were drawn with.
@@ -85,17 +102,19 @@ impl StepOutput {
     fn clear(&mut self) {
         self.items.clear();
         self.stepped.clear();
+        self.dropped.clear();
         self.ended.clear();
         self.truncation_dropped = 0;
     }
 
-    /// Environment steps whose transition cruise sub-sampling dropped.
+    /// Transitions cruise sub-sampling dropped.
     pub fn cruise_dropped(&self) -> u64 {
-        self.stepped.iter().filter(|(_, kept)| !kept).count() as u64
+        self.dropped.len() as u64
     }
 }
 
-/// A set of environment slots stepped together: one batched forward pass per step.
+/// A set of environment slots stepped together: one batched forward pass per step, over the
+/// slots at a decision point.
 pub struct Rollout {
     cfg: RolloutConfig,
     env_cfg: EnvConfig,
@@ -105,7 +124,10 @@ pub struct Rollout {
     emb: Vec<f32>,
     greedy: Vec<i64>,
     active: Vec<usize>,
+    deciding: Vec<usize>,
     finals: Vec<usize>,
+    /// γ^j for j in 0..decision_period.
+    discounts: Vec<f64>,
     out: StepOutput,
 }
 
@@ -126,14 +148,21 @@ impl Rollout {
             .map(|_| Slot {
                 env: None,
                 obs: ContextGrid::new(),
-                window: NStepWindow::new(cfg.n_step, cfg.gamma),
+                window: Self::window(&cfg),
                 episode: 0,
                 ret: 0.0,
                 steps: 0,
                 active: false,
+                held: Action::CRUISE,
+                decision_emb: Vec::new(),
+                left: 0,
+                acc: 0.0,
+                acc_steps: 0,
+                keep: true,
             })
             .collect();
         let rng = rand::rngs::StdRng::seed_from_u64(cfg.seed);
+        let discounts = (0..cfg.decision_period.max(1)).map(|j| cfg.gamma.powi(j as i32)).collect();
         Rollout {
             cfg,
             env_cfg,
@@ -143,9 +172,16 @@ impl Rollout {
             emb: Vec::new(),
             greedy: Vec::new(),
             active: Vec::new(),
+            deciding: Vec::new(),
             finals: Vec::new(),
+            discounts,
             out: StepOutput::default(),
         }
+    }
+
+    /// An empty n-step window over decisions: `γ^P` per decision.
+    fn window(cfg: &RolloutConfig) -> NStepWindow {
+        NStepWindow::new(cfg.n_step, cfg.gamma.powi(cfg.decision_period.max(1) as i32))
     }
 
     /// Slots.
@@ -185,11 +221,14 @@ impl Rollout {
         if let Some(env) = s.env.as_mut() {
             env.reset(episode, &mut s.obs)?;
         }
-        s.window = NStepWindow::new(self.cfg.n_step, self.cfg.gamma);
+        s.window = Self::window(&self.cfg);
         s.episode = episode;
         s.ret = 0.0;
         s.steps = 0;
         s.active = true;
+        s.left = 0;
+        s.acc = 0.0;
+        s.acc_steps = 0;
         Ok(())
     }
 
@@ -209,10 +248,11 @@ impl Rollout {
         &mut self.out
     }
 
-    /// Steps every active slot once with ε-greedy actions of `net` at the schedule's
-    /// `env_clock` (all actors' environment steps so far, as this actor knows them), and
-    /// returns what it produced. A truncated episode's final state is embedded in one more
-    /// batched pass so its transitions bootstrap from it.
+    /// Steps every active slot once, at the schedule's `env_clock` (all actors' environment
+    /// steps so far, as this actor knows them): slots at a decision point first take an
+    /// ε-greedy decision of `net` (one batched forward pass), then every slot steps with its
+    /// decision. A truncated episode's final state is embedded in one more batched pass so its
+    /// transitions bootstrap from it.
     pub fn step(&mut self, net: &mut QNetwork, env_clock: u64) -> Result<&mut StepOutput> {
         self.out.clear();
         self.active.clear();
@@ -222,25 +262,29 @@ impl Rollout {
         if self.active.is_empty() {
             return Ok(&mut self.out);
         }
-        let slots = &self.slots;
-        net.embed_and_act(
-            self.active.iter().map(|&i| &slots[i].obs),
-            &mut self.emb,
-            &mut self.greedy,
-        );
-        let (n, dim) = (self.active.len(), net.embedding_dim());
-        if self.emb.len() != n * dim || self.greedy.len() != n {
-            return Err(Error::invalid(
-                "rollout",
-                format!("network gave {} values for {n} states of {dim}", self.emb.len()),
-            ));
+        let dim = net.embedding_dim();
+        self.deciding.clear();
+        self.deciding.extend(self.active.iter().copied().filter(|&i| self.slots[i].left == 0));
+        if !self.deciding.is_empty() {
+            let slots = &self.slots;
+            net.embed_and_act(
+                self.deciding.iter().map(|&i| &slots[i].obs),
+                &mut self.emb,
+                &mut self.greedy,
+            );
+            let n = self.deciding.len();
+            if self.emb.len() != n * dim || self.greedy.len() != n {
+                return Err(Error::invalid(
+                    "rollout",
+                    format!("network gave {} values for {n} states of {dim}", self.emb.len()),
+                ));
+            }
         }
-        self.finals.clear();
-        let keep_every = u64::from(self.cfg.cruise_keep_every.max(1));
-        for (k, &i) in self.active.iter().enumerate() {
+        let period = self.cfg.decision_period.max(1);
+        for (k, &i) in self.deciding.iter().enumerate() {
             let e = &self.emb[k * dim..(k + 1) * dim];
             let slot = &mut self.slots[i];
-            // This step's s is s_{t+n} of the oldest step of a full window.
+            // This decision's s is s_{t+n} of the oldest decision of a full window.
             if let Some(item) = slot.window.observe(e) {
                 self.out.items.push((i, item));
             }
@@ -249,19 +293,41 @@ impl Rollout {
             } else {
                 self.greedy[k] as usize
             };
-            let a = Action::from_index(idx).unwrap_or(Action::CRUISE);
+            slot.held = Action::from_index(idx).unwrap_or(Action::CRUISE);
+            slot.decision_emb.clear();
+            slot.decision_emb.extend_from_slice(e);
+            slot.left = period;
+            slot.acc = 0.0;
+            slot.acc_steps = 0;
+        }
+        self.finals.clear();
+        let keep_every = u64::from(self.cfg.cruise_keep_every.max(1));
+        for &i in &self.active {
+            let slot = &mut self.slots[i];
             let Some(env) = slot.env.as_mut() else { continue };
-            let st = env.step(a, &mut slot.obs)?;
-            let keep = if st.rule == Action::CRUISE {
-                self.cruise_seen += 1;
-                self.cruise_seen.is_multiple_of(keep_every)
-            } else {
-                true
-            };
-            self.out.stepped.push((i, keep));
-            slot.window.push(e, a.index() as u8, st.reward.total as f32, keep);
+            let st = env.step(slot.held, &mut slot.obs)?;
+            if slot.acc_steps == 0 {
+                // Cruise sub-sampling by the rule-based decision where the decision starts.
+                slot.keep = if st.rule == Action::CRUISE {
+                    self.cruise_seen += 1;
+                    self.cruise_seen.is_multiple_of(keep_every)
+                } else {
+                    true
+                };
+                if !slot.keep {
+                    self.out.dropped.push(i);
+                }
+            }
+            slot.acc += self.discounts[slot.acc_steps as usize] * st.reward.total;
+            slot.acc_steps += 1;
+            slot.left -= 1;
+            self.out.stepped.push(i);
             slot.ret += st.reward.total;
             slot.steps += 1;
+            let a = slot.held.index() as u8;
+            if slot.left == 0 {
+                slot.window.push(&slot.decision_emb, a, slot.acc as f32, slot.keep);
+            }
             if st.done {
                 slot.active = false;
                 self.out.ended.push(EpisodeEnd {
@@ -271,13 +337,27 @@ impl Rollout {
                     steps: slot.steps,
                     truncated: st.truncated,
                 });
-                if st.truncated {
-                    self.finals.push(i);
-                } else {
+                if !st.truncated {
+                    // A terminal: the unfinished decision ends with the rewards it has.
+                    if slot.left > 0 {
+                        slot.window.push(&slot.decision_emb, a, slot.acc as f32, slot.keep);
+                    }
                     let mut fin = Vec::new();
                     slot.window.finish_terminal(&mut fin);
                     self.out.items.extend(fin.into_iter().map(|it| (i, it)));
+                } else if slot.left == 0 {
+                    // Truncated at a decision point: bootstrap from the final state.
+                    self.finals.push(i);
+                } else {
+                    // Truncated inside a decision: complete windows bootstrap from the state
+                    // that decision started in; the unfinished decision is dropped (its
+                    // discount would be γ^k with k < P).
+                    let mut fin = Vec::new();
+                    let dropped = slot.window.finish_truncated(&slot.decision_emb, &mut fin);
+                    self.out.truncation_dropped += dropped as u64 + u64::from(slot.keep);
+                    self.out.items.extend(fin.into_iter().map(|it| (i, it)));
                 }
+                slot.left = 0;
             }
         }
         if !self.finals.is_empty() {
@@ -331,6 +411,7 @@ mod tests {
             actor: 0,
             actors: 1,
             seed,
+            decision_period: 1,
         }
     }
 
@@ -376,6 +457,46 @@ mod tests {
         let (items, end, _) = drive(&mut net, &sc, config(1, 1), 0);
         assert_eq!(items.len(), end.steps as usize);
         assert!(items.iter().all(|i| !i.done));
+    }
+
+    #[test]
+    fn a_decision_spans_its_period_and_one_transition() {
+        let mut net = network();
+        let cfg = |n_step| RolloutConfig { decision_period: 5, ..config(n_step, 2) };
+        // 50 steps: ten whole decisions; the truncation falls on a decision point.
+        let sc = scenario(80);
+        let (items, end, final_emb) = drive(&mut net, &sc, cfg(2), 0);
+        assert_eq!((end.steps, end.truncated), (50, true));
+        assert_eq!(items.len(), 10 - 1, "one transition per decision, the last n − 1 dropped");
+        assert!(items.iter().all(|i| !i.done));
+        assert_eq!(&*items.last().unwrap().next_embedding, &final_emb[..]);
+        // 52 steps: ten whole decisions and two steps of an eleventh, which is dropped; the
+        // last complete window bootstraps from the state the eleventh started in.
+        let sc = scenario(82);
+        let (items, end, _) = drive(&mut net, &sc, cfg(2), 0);
+        assert_eq!(end.steps, 52);
+        assert_eq!(items.len(), 10 - 1);
+        // With n = 1, each transition's s′ is the next decision's s.
+        let (items, _, _) = drive(&mut net, &sc, cfg(1), 0);
+        assert_eq!(items.len(), 10);
+        for w in items.windows(2) {
+            assert_eq!(w[0].next_embedding, w[1].embedding);
+        }
+        // Greedy decisions (ε = 0): the network runs only at decision points, and the first
+        // transition completes when the second decision starts, in the sixth call.
+        let greedy = EpsilonConfig { start: 0.0, end: 0.0, ..EpsilonConfig::default() };
+        let mut r =
+            Rollout::new(RolloutConfig { epsilon: greedy, ..cfg(1) }, EnvConfig::default(), 1);
+        r.start(0, &sc, 0).unwrap();
+        let mut stepped = 0;
+        loop {
+            let out = r.step(&mut net, 0).unwrap();
+            stepped += out.stepped.len();
+            if !out.items.is_empty() {
+                break;
+            }
+        }
+        assert_eq!(stepped, 6, "the first transition completes when the second decision starts");
     }
 
     #[test]

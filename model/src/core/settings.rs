@@ -7,6 +7,10 @@ use pmp_common::env::EnvConfig;
 use crate::ddqn::EpsilonConfig;
 use crate::encoder::EncoderConfig;
 
+fn one_step() -> u32 {
+    1
+}
+
 /// What an actor must share with the learner, sent as JSON at registration
 /// (`RegisterResponse.settings_json`).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -20,8 +24,11 @@ pub struct ActorSettings {
     pub ego_state: bool,
     /// Environment settings.
     pub env: EnvConfig,
-    /// n of the n-step return.
+    /// n of the n-step return (in decisions).
     pub n_step: usize,
+    /// Environment steps a decision holds for.
+    #[serde(default = "one_step")]
+    pub decision_period: u32,
     /// Discount.
     pub gamma: f64,
     /// Exploration schedule.
@@ -47,6 +54,7 @@ impl ActorSettings {
             actor,
             actors: self.expected_actors,
             seed,
+            decision_period: self.decision_period,
         }
     }
 }

@@ -103,11 +103,7 @@ pub fn run(args: &PipelineArgs) -> anyhow::Result<()> {
     ));
     rows.push((
         "PMP-DRL (DDQN)".into(),
-        evaluate_policy_on(&sc, &cfg, &episodes, || DdqnPolicy {
-            net: Arc::clone(&ddqn),
-            grid: ContextGrid::new(),
-        })?
-        .finish(),
+        evaluate_policy_on(&sc, &cfg, &episodes, || DdqnPolicy::new(&ddqn))?.finish(),
     ));
     println!(
         "{} of {} episodes of {} (the window the models were trained on: the embedded default has one)",

@@ -9,7 +9,7 @@ use anyhow::{Context, bail};
 use pmp_common::action::Action;
 use pmp_common::env::Env;
 use pmp_common::grid::{ContextGrid, GridMode};
-use pmp_common::policy::{Policy, Reactive, RuleBased};
+use pmp_common::policy::{Hold, Policy, Reactive, RuleBased};
 use pmp_model::ddqn::Ddqn;
 use pmp_model::imitation::ImitationModel;
 
@@ -33,6 +33,16 @@ pub struct DdqnPolicy {
     pub net: Arc<Mutex<Ddqn>>,
     /// Observation buffer.
     pub grid: ContextGrid,
+    /// Decisions held for the network's decision period.
+    pub hold: Hold,
+}
+
+impl DdqnPolicy {
+    /// Greedy actions of `net`, held for its decision period.
+    pub fn new(net: &Arc<Mutex<Ddqn>>) -> DdqnPolicy {
+        let period = net.lock().map(|n| n.config().decision_period).unwrap_or(1);
+        DdqnPolicy { net: Arc::clone(net), grid: ContextGrid::new(), hold: Hold::new(period) }
+    }
 }
 
 impl Policy for DdqnPolicy {
@@ -41,15 +51,18 @@ impl Policy for DdqnPolicy {
     }
 
     fn act(&mut self, env: &Env) -> Action {
-        env.observe(&mut self.grid);
-        match self.net.lock() {
-            Ok(mut net) => net
-                .act_greedy_grids(std::iter::once(&self.grid))
-                .first()
-                .copied()
-                .unwrap_or(Action::CRUISE),
-            Err(_) => Action::CRUISE,
-        }
+        let (net, grid) = (&self.net, &mut self.grid);
+        self.hold.act(env, || {
+            env.observe(grid);
+            match net.lock() {
+                Ok(mut net) => net
+                    .act_greedy_grids(std::iter::once(&*grid))
+                    .first()
+                    .copied()
+                    .unwrap_or(Action::CRUISE),
+                Err(_) => Action::CRUISE,
+            }
+        })
     }
 }
 
@@ -142,7 +155,7 @@ impl Named {
             Named::Imitation(m, _) => {
                 Box::new(SharedImitation { net: Arc::clone(m), grid: ContextGrid::new() })
             }
-            Named::Ddqn(m) => Box::new(DdqnPolicy { net: Arc::clone(m), grid: ContextGrid::new() }),
+            Named::Ddqn(m) => Box::new(DdqnPolicy::new(m)),
         }
     }
 }

@@ -79,13 +79,9 @@ pub struct ReproduceArgs {
     /// Episodes evaluated per test window and policy (evenly spread).
     #[arg(long, env = "PMP_EVAL_EPISODES", default_value_t = 60)]
     pub eval_episodes: usize,
-    /// n of the DDQN's n-step return (the paper: 1).
-    #[arg(long, env = "PMP_N_STEP", default_value_t = 10)]
-    pub n_step: usize,
-    /// Whether the DDQN's Q head also takes the ego state beside the grid's embedding
-    /// (`true` or `false`; the paper: false).
-    #[arg(long, env = "PMP_EGO_STATE", default_value_t = true, action = clap::ArgAction::Set)]
-    pub ego_state: bool,
+    /// The DDQN's options, handed on to `pmp local`.
+    #[command(flatten)]
+    pub ddqn: crate::ddqn_args::DdqnArgs,
     /// Bootstrap resamples of the confidence intervals.
     #[arg(long, default_value_t = 1000)]
     pub resamples: usize,
@@ -462,7 +458,9 @@ fn make_plan(args: &ReproduceArgs) -> anyhow::Result<Plan> {
         "imitation_samples": args.imitation_samples, "updates_per_phase": args.updates_per_phase,
         "max_episodes": args.max_episodes, "actors": args.actors,
         "eval_episodes": args.eval_episodes, "resamples": args.resamples,
-        "n_step": args.n_step, "ego_state": args.ego_state,
+        "n_step": args.ddqn.n_step, "ego_state": args.ddqn.ego_state,
+        "gamma": args.ddqn.gamma, "decision_period": args.ddqn.decision_period,
+        "lr": args.ddqn.lr, "target_update_period": args.ddqn.target_update_period,
     });
     let Some(dir) = &args.data else {
         let data = args.out.join("data");
@@ -625,10 +623,7 @@ fn run_local(
         .arg(args.eval_episodes.to_string())
         .arg("--actors")
         .arg(args.actors.to_string())
-        .arg("--n-step")
-        .arg(args.n_step.to_string())
-        .arg("--ego-state")
-        .arg(args.ego_state.to_string())
+        .args(args.ddqn.to_args())
         .arg("--seed")
         .arg(seed.to_string())
         .arg("--progress-every")

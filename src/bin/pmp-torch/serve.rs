@@ -144,6 +144,8 @@ pub fn learner(args: LearnerArgs) -> anyhow::Result<()> {
     cfg.ddqn.target_update_period = args.ddqn.target_update_period;
     cfg.ddqn.min_replay = args.min_replay;
     cfg.ddqn.n_step = args.ddqn.n_step;
+    cfg.ddqn.gamma = args.ddqn.gamma;
+    cfg.ddqn.decision_period = args.ddqn.decision_period;
     cfg.ddqn.ego_state = args.ddqn.ego_state;
     cfg.ddqn.seed = args.seed;
     cfg.ddqn.epsilon.decay_steps = args.epsilon_decay_steps;
