@@ -1,0 +1,238 @@
+//! The Double DQN's hyper-parameters and its exploration schedule.
+
+use serde::{Deserialize, Serialize};
+
+use crate::{Error, Result};
+
+/// The ε-greedy exploration of the actors.
+///
+/// Actor `i` of `N` explores with `ε_i(t) = ε_i + (start − ε_i) · max(0, 1 − t / decay_steps)`
+/// at `t` environment steps (all actors together): a linear warm-up from `start` to its final
+/// value `ε_i`. With the Ape-X spread (Horgan et al. 2018) and `N > 1`, the final values are
+/// `ε_i = base^(1 + α i / (N − 1))` (ε = 0.4, α = 7: from 0.4 down to 0.4⁸ ≈ 0.0007);
+/// otherwise every actor ends at `end`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct EpsilonConfig {
+    /// ε at step 0. Default 1.0 (uniformly random actions while the replay fills).
+    pub start: f64,
+    /// Final ε without the Ape-X spread (or with a single actor). Default 0.05.
+    pub end: f64,
+    /// Environment steps (all actors together) of the linear decay. Default 50 000.
+    pub decay_steps: u64,
+    /// Whether the final ε is spread over the actors Ape-X style. Default true.
+    pub apex_spread: bool,
+    /// Ape-X base ε. Default 0.4.
+    pub apex_base: f64,
+    /// Ape-X exponent α. Default 7.
+    pub apex_alpha: f64,
+}
+
+impl Default for EpsilonConfig {
+    fn default() -> Self {
+        EpsilonConfig {
+            start: 1.0,
+            end: 0.05,
+            decay_steps: 50_000,
+            apex_spread: true,
+            apex_base: 0.4,
+            apex_alpha: 7.0,
+        }
+    }
+}
+
+impl EpsilonConfig {
+    /// Final ε of actor `actor` out of `actors`.
+    pub fn final_epsilon(&self, actor: usize, actors: usize) -> f64 {
+        if self.apex_spread && actors > 1 {
+            let i = actor.min(actors - 1) as f64;
+            self.apex_base.powf(1.0 + self.apex_alpha * i / (actors - 1) as f64)
+        } else {
+            self.end
+        }
+    }
+
+    /// ε of actor `actor` out of `actors` after `env_steps` environment steps.
+    pub fn epsilon(&self, actor: usize, actors: usize, env_steps: u64) -> f64 {
+        let fin = self.final_epsilon(actor, actors);
+        let left = if self.decay_steps == 0 {
+            0.0
+        } else {
+            (1.0 - env_steps as f64 / self.decay_steps as f64).max(0.0)
+        };
+        (fin + (self.start - fin) * left).clamp(0.0, 1.0)
+    }
+
+    fn validate(&self) -> Result<()> {
+        for (what, v) in [
+            ("epsilon.start", self.start),
+            ("epsilon.end", self.end),
+            ("epsilon.apex_base", self.apex_base),
+        ] {
+            if !(0.0..=1.0).contains(&v) {
+                return Err(Error::invalid(what, format!("must lie in [0, 1], got {v}")));
+            }
+        }
+        if !(self.apex_alpha.is_finite() && self.apex_alpha >= 0.0) {
+            return Err(Error::invalid(
+                "epsilon.apex_alpha",
+                format!("must be finite and ≥ 0, got {}", self.apex_alpha),
+            ));
+        }
+        Ok(())
+    }
+}
+
+fn one_step() -> u32 {
+    1
+}
+
+/// Hyper-parameters of the Double DQN, its exploration and its replay.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct DdqnConfig {
+    /// Discount γ. Default 0.99 (a horizon of about 100 steps, 10 s; the paper gives none).
+    /// Algorithm 2's imitation term grows with a distance that a speed change keeps growing
+    /// for the rest of the episode; a 2 s horizon (0.95) undervalues it (README, "Learning").
+    pub gamma: f64,
+    /// Adam learning rate. Default 1e-4.
+    pub lr: f64,
+    /// Transitions per update. Default 256.
+    pub batch_size: usize,
+    /// Updates between hard copies of the online head into the target head. Default 500.
+    pub target_update_period: u64,
+    /// δ of the Huber loss (quadratic below, linear above). Default 1.
+    pub huber_delta: f64,
+    /// Widths of the head's two hidden layers (embedding → h1 → h2 → 20). Default [128, 64].
+    pub hidden: [i64; 2],
+    /// Clip of the global L2 norm of the head's gradient; `None` disables. Default 10.
+    pub grad_clip: Option<f64>,
+    /// Decisions n of the n-step return an actor accumulates into each transition (Ape-X
+    /// uses 3): `reward` is then the discounted sum over the n decisions' steps, `s′` is the
+    /// state n decisions later, and the target bootstraps with `γ^(n · decision_period)`.
+    /// Default 10, which carries an action's cost (a lane drift, a growing gap to the recorded
+    /// vehicle) back to it within the horizon; the paper's target is n = 1.
+    pub n_step: usize,
+    /// Environment steps (0.1 s each) a decision holds for: the meta-action is chosen every
+    /// `decision_period` steps and one transition spans one decision, so `n_step` counts
+    /// decisions and the target bootstraps with `γ^(n · P)`. Default 1 (a decision every step,
+    /// the paper; checkpoints without the field were trained so). 5 (with `n_step` 3) cut the
+    /// greedy policy's jerk from 40–63 % to 6–11 % of steps at the same returns (README,
+    /// "Learning"); it is not the default yet because a decision period of P sends P times
+    /// fewer transitions per step, and the replay's samples-per-insert limit and the
+    /// curriculum's episode budgets are set in transitions.
+    #[serde(default = "one_step")]
+    pub decision_period: u32,
+    /// Factor on the environment's reward inside the target (Algorithm 2's rewards reach tens
+    /// per step off the road; Q values of hundreds would take the linear part of the Huber loss
+    /// a long time to reach). It scales Q values, not the optimal policy. Default 0.1.
+    pub reward_scale: f64,
+    /// ε-greedy exploration of the actors.
+    pub epsilon: EpsilonConfig,
+    /// Capacity of the replay table, transitions (FIFO eviction). Default 200 000.
+    pub replay_capacity: usize,
+    /// Transitions the replay must hold before the first update. Default 5 000.
+    pub min_replay: usize,
+    /// Updates per environment step once learning has started (all actors together). Default
+    /// 0.25 (one batch of 256 per 4 steps: each transition is replayed about 64 times).
+    pub updates_per_step: f64,
+    /// Seed of the head's initial weights, the replay's sampling and the actors' exploration
+    /// (and of a random encoder's weights). Default 0.
+    pub seed: u64,
+    /// Whether the Q head also takes the ego's own state ([`ContextGrid::ego`](pmp_common::grid::ContextGrid::ego): offset in its
+    /// lane, position on the road, heading, speed, route command, lead-vehicle gap and closing
+    /// speed; only what a vehicle observes, docs/design.md "What the policy sees") beside the
+    /// grid's embedding. The paper's state is the grid alone, whose columns are whole lanes:
+    /// it shows neither how far the ego sits from its lane's centre or the road's edge nor
+    /// where it heads. Default true; false is the paper's state.
+    pub ego_state: bool,
+}
+
+impl Default for DdqnConfig {
+    fn default() -> Self {
+        DdqnConfig {
+            gamma: 0.99,
+            lr: 1e-4,
+            batch_size: 256,
+            target_update_period: 500,
+            huber_delta: 1.0,
+            hidden: [128, 64],
+            grad_clip: Some(10.0),
+            n_step: 10,
+            decision_period: 1,
+            reward_scale: 0.1,
+            epsilon: EpsilonConfig::default(),
+            replay_capacity: 200_000,
+            min_replay: 5_000,
+            updates_per_step: 0.25,
+            seed: 0,
+            ego_state: true,
+        }
+    }
+}
+
+impl DdqnConfig {
+    /// Checks ranges.
+    pub fn validate(&self) -> Result<()> {
+        if !(0.0..=1.0).contains(&self.gamma) {
+            return Err(Error::invalid(
+                "ddqn.gamma",
+                format!("must lie in [0, 1], got {}", self.gamma),
+            ));
+        }
+        if !(self.lr.is_finite() && self.lr > 0.0) {
+            return Err(Error::invalid("ddqn.lr", format!("must be positive, got {}", self.lr)));
+        }
+        if self.batch_size == 0 {
+            return Err(Error::invalid("ddqn.batch_size", "must be at least 1"));
+        }
+        if self.target_update_period == 0 {
+            return Err(Error::invalid("ddqn.target_update_period", "must be at least 1 update"));
+        }
+        if !(self.huber_delta.is_finite() && self.huber_delta > 0.0) {
+            return Err(Error::invalid(
+                "ddqn.huber_delta",
+                format!("must be positive, got {}", self.huber_delta),
+            ));
+        }
+        if self.hidden.iter().any(|&h| h < 1) {
+            return Err(Error::invalid(
+                "ddqn.hidden",
+                format!("widths must be at least 1, got {:?}", self.hidden),
+            ));
+        }
+        if let Some(c) = self.grad_clip
+            && !(c.is_finite() && c > 0.0)
+        {
+            return Err(Error::invalid("ddqn.grad_clip", format!("must be positive, got {c}")));
+        }
+        if !(1..=1000).contains(&self.n_step) {
+            return Err(Error::invalid(
+                "ddqn.n_step",
+                format!("must lie in 1..=1000, got {}", self.n_step),
+            ));
+        }
+        if !(1..=100).contains(&self.decision_period) {
+            return Err(Error::invalid(
+                "ddqn.decision_period",
+                format!("must lie in 1..=100 steps, got {}", self.decision_period),
+            ));
+        }
+        if !(self.reward_scale.is_finite() && self.reward_scale > 0.0) {
+            return Err(Error::invalid(
+                "ddqn.reward_scale",
+                format!("must be positive, got {}", self.reward_scale),
+            ));
+        }
+        if self.replay_capacity == 0 {
+            return Err(Error::invalid("ddqn.replay_capacity", "must be at least 1"));
+        }
+        if !(self.updates_per_step.is_finite() && self.updates_per_step > 0.0) {
+            return Err(Error::invalid(
+                "ddqn.updates_per_step",
+                format!("must be positive, got {}", self.updates_per_step),
+            ));
+        }
+        self.epsilon.validate()
+    }
+}

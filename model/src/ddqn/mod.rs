@@ -1,0 +1,790 @@
+//! Double DQN over the frozen state encoder.
+//!
+//! The Q network is the imitation network's encoder, frozen, followed by a head of three fully
+//! connected layers giving the 20 joint actions' Q values (the paper, "Part 2: RL training").
+//! Because the encoder is frozen and actors run it anyway to act, transitions carry the state
+//! *embedding* (docs/design.md, "Networks and learning"): the learner trains only the head, on
+//! batches of embeddings, and never touches a grid.
+//!
+//! The target is the standard double-Q target of van Hasselt et al. (2016): the online
+//! network picks `a′ = argmax_a Q_online(s′, a)` and the target network values it,
+//! `y = r + γ (1 − done) Q_target(s′, a′)`. Algorithm 3 of the paper prints the roles the other
+//! way round (`Q_θ(s′, argmax Q_θ′(s′, ·))`); that is not Double DQN, and is not what this does.
+//! With [`DdqnConfig::n_step`] = n > 1 (Ape-X style; the paper uses 1), `r` is the actor's
+//! n-step return `Σ_{k<n} γ^k r_{t+k}`, `s′` is `s_{t+n}` and the bootstrap discount is `γⁿ`.
+//! Rewards enter the target multiplied by [`DdqnConfig::reward_scale`].
+//!
+//! Rooms: `config.rs` ([`DdqnConfig`], [`EpsilonConfig`]), `weights.rs` ([`Weights`]), the rest
+//! here; unit tests in `tests.rs`.
+//!
+//! Parts:
+//! - [`DdqnConfig`]: hyper-parameters, exploration (ε schedule and Ape-X spread), replay sizes.
+//! - [`QHead`]: the three fully connected layers.
+//! - [`QNetwork`]: encoder + head for inference, as an actor holds it; takes [`Weights`].
+//! - [`Ddqn`]: the learner's online and target heads, the optimizer, [`Ddqn::update`],
+//!   versioned [`Weights`] export and checkpoints ([`ModelKind::Ddqn`]).
+//!
+//! Variable names: the encoder lives under `encoder.*` (so an imitation checkpoint's encoder
+//! loads as is), the head under `q.*` (`q.fc1`, `q.fc2`, `q.fc3`).
+
+use std::path::{Path, PathBuf};
+
+use rand::{Rng, SeedableRng};
+use serde::{Deserialize, Serialize};
+use tch::nn::{self, Module, OptimizerConfig, VarStore};
+use tch::{Device, Kind, Reduction, Tensor};
+
+use crate::core::Item;
+use pmp_common::action::Action;
+use pmp_common::grid::{CHANNELS, COLS, ContextGrid, EGO_FEATURES, LEN, ROWS};
+
+use crate::checkpoint::{self, DataFingerprint, Manifest, ModelKind};
+use crate::encoder::{Encoder, EncoderConfig};
+use crate::{Error, Result};
+
+mod config;
+mod weights;
+
+pub use config::{DdqnConfig, EpsilonConfig};
+use weights::has_prefix;
+pub use weights::{NamedTensor, Weights};
+
+/// Number of joint actions (Q values per state).
+pub const ACTIONS: i64 = Action::COUNT as i64;
+
+/// Prefix of the encoder's variables.
+pub const ENCODER_PREFIX: &str = "encoder";
+/// Prefix of the Q head's variables.
+pub const HEAD_PREFIX: &str = "q";
+
+/// The Q head: three fully connected layers, ReLU between them, 20 linear outputs.
+#[derive(Debug)]
+pub struct QHead {
+    fc1: nn::Linear,
+    fc2: nn::Linear,
+    fc3: nn::Linear,
+}
+
+impl QHead {
+    /// Creates the head's variables under `p` (`fc1`, `fc2`, `fc3`) for embeddings of size
+    /// `input`.
+    pub fn new(p: &nn::Path, input: i64, hidden: [i64; 2]) -> QHead {
+        QHead {
+            fc1: nn::linear(p / "fc1", input, hidden[0], Default::default()),
+            fc2: nn::linear(p / "fc2", hidden[0], hidden[1], Default::default()),
+            fc3: nn::linear(p / "fc3", hidden[1], ACTIONS, Default::default()),
+        }
+    }
+}
+
+impl Module for QHead {
+    /// `[N, embedding]` → `[N, 20]` Q values.
+    fn forward(&self, xs: &Tensor) -> Tensor {
+        xs.apply(&self.fc1).relu().apply(&self.fc2).relu().apply(&self.fc3)
+    }
+}
+
+/// Where a DDQN's frozen encoder came from (recorded in its checkpoint's manifest).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case", tag = "type")]
+pub enum EncoderOrigin {
+    /// Random weights from a seed (tests, ablations, no imitation checkpoint yet).
+    Random {
+        /// Seed of the weights.
+        seed: u64,
+    },
+    /// The `encoder.*` tensors of an imitation checkpoint.
+    Imitation {
+        /// The checkpoint directory.
+        path: PathBuf,
+        /// Its training step.
+        step: u64,
+        /// The data it was trained on.
+        data: Vec<DataFingerprint>,
+    },
+    /// Inherited from an earlier DDQN checkpoint (the origin of that one's encoder).
+    Ddqn {
+        /// The DDQN checkpoint directory.
+        path: PathBuf,
+        /// Where its encoder came from.
+        from: Box<EncoderOrigin>,
+    },
+}
+
+/// Fills the variables of `vs` under `prefix` reproducibly from `seed`: weights Kaiming
+/// uniform for ReLU (bound √(6 / fan_in)), biases zero. Independent of libtorch's global
+/// generator, so concurrent threads cannot perturb it.
+fn seeded_init(vs: &VarStore, prefix: &str, seed: u64, last_layer_gain: Option<(&str, f64)>) {
+    let mut vars: Vec<(String, Tensor)> =
+        vs.variables().into_iter().filter(|(n, _)| has_prefix(n, prefix)).collect();
+    vars.sort_by(|a, b| a.0.cmp(&b.0));
+    let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
+    tch::no_grad(|| {
+        for (name, mut var) in vars {
+            let shape = var.size();
+            let numel: i64 = shape.iter().product();
+            let values: Vec<f32> = if name.ends_with(".bias") || shape.len() < 2 {
+                vec![0.0; numel as usize]
+            } else {
+                let fan_in = (numel / shape[0]).max(1) as f64;
+                let mut bound = (6.0 / fan_in).sqrt();
+                if let Some((layer, gain)) = last_layer_gain
+                    && name.contains(layer)
+                {
+                    bound *= gain;
+                }
+                (0..numel).map(|_| rng.random_range(-bound..bound) as f32).collect()
+            };
+            var.copy_(&Tensor::from_slice(&values).view(shape.as_slice()));
+        }
+    });
+}
+
+fn freeze_prefix(vs: &VarStore, prefix: &str) {
+    for (name, var) in vs.variables() {
+        if has_prefix(&name, prefix) {
+            let _ = var.set_requires_grad(false);
+        }
+    }
+}
+
+/// Copies grids into `buf` and views them as a `[N, 60, 13, 3]` tensor.
+fn grids_tensor<'a>(
+    grids: impl ExactSizeIterator<Item = &'a ContextGrid>,
+    buf: &mut Vec<f32>,
+) -> Tensor {
+    let n = grids.len();
+    buf.clear();
+    buf.reserve(n * LEN);
+    for g in grids {
+        buf.extend_from_slice(g.values());
+    }
+    Tensor::from_slice(buf).view([n as i64, CHANNELS as i64, ROWS as i64, COLS as i64])
+}
+
+/// `[N, EGO_FEATURES]`: the ego states of `grids`.
+fn ego_tensor(grids: &[&ContextGrid]) -> Tensor {
+    let flat: Vec<f32> = grids.iter().flat_map(|g| g.ego()).collect();
+    Tensor::from_slice(&flat).view([grids.len() as i64, EGO_FEATURES as i64])
+}
+
+/// Width of the Q head's input: the encoder's embedding, and the ego state with `ego_state`.
+pub fn state_dim(encoder: &EncoderConfig, ego_state: bool) -> i64 {
+    encoder.embedding + if ego_state { EGO_FEATURES as i64 } else { 0 }
+}
+
+/// The Q head's input `[N, state_dim]` for `grids` (no gradient): their embeddings, and with
+/// `ego_state` their ego states beside them.
+fn state_of<'a>(
+    encoder: &Encoder,
+    grids: impl ExactSizeIterator<Item = &'a ContextGrid>,
+    buf: &mut Vec<f32>,
+    ego_state: bool,
+) -> Tensor {
+    let grids: Vec<&ContextGrid> = grids.collect();
+    let x = grids_tensor(grids.iter().copied(), buf);
+    tch::no_grad(|| {
+        let e = encoder.forward(&x);
+        if ego_state { Tensor::cat(&[e, ego_tensor(&grids)], 1) } else { e }
+    })
+}
+
+/// Encoder + Q head for inference (an actor's copy of the network). Its variables are named
+/// as the learner's, so [`Weights`] from [`Ddqn::weights`] apply directly.
+#[derive(Debug)]
+pub struct QNetwork {
+    vs: VarStore,
+    encoder: Encoder,
+    head: QHead,
+    ego_state: bool,
+    version: u64,
+    input: Vec<f32>,
+}
+
+impl QNetwork {
+    /// A network of the given architecture with libtorch's default initial weights (apply
+    /// [`Weights`] before use); `ego_state` as [`DdqnConfig::ego_state`].
+    pub fn new(encoder: &EncoderConfig, hidden: [i64; 2], ego_state: bool) -> QNetwork {
+        let vs = VarStore::new(Device::Cpu);
+        let enc = Encoder::new(&(vs.root() / ENCODER_PREFIX), encoder);
+        let head = QHead::new(&(vs.root() / HEAD_PREFIX), state_dim(encoder, ego_state), hidden);
+        for (_, v) in vs.variables() {
+            let _ = v.set_requires_grad(false);
+        }
+        QNetwork { vs, encoder: enc, head, ego_state, version: 0, input: Vec::new() }
+    }
+
+    /// A network loaded with `weights` (which must cover every variable: encoder and head).
+    pub fn from_weights(
+        encoder: &EncoderConfig,
+        hidden: [i64; 2],
+        ego_state: bool,
+        weights: &Weights,
+    ) -> Result<QNetwork> {
+        let mut net = QNetwork::new(encoder, hidden, ego_state);
+        let vars = net.vs.variables();
+        if let Some(missing) = vars.keys().find(|k| !weights.tensors.iter().any(|t| &t.name == *k))
+        {
+            return Err(Error::invalid("weights", format!("tensor `{missing}` is missing")));
+        }
+        net.apply(weights)?;
+        Ok(net)
+    }
+
+    /// Loads `weights` (all tensors or only the head's) and takes their version.
+    pub fn apply(&mut self, weights: &Weights) -> Result<()> {
+        weights.apply_to(&self.vs)?;
+        self.version = weights.version;
+        Ok(())
+    }
+
+    /// Version of the weights last applied.
+    pub fn version(&self) -> u64 {
+        self.version
+    }
+
+    /// Whether the head takes the ego state beside the embedding.
+    pub fn ego_state(&self) -> bool {
+        self.ego_state
+    }
+
+    /// Width of the head's input (the state a transition carries): the embedding, and the
+    /// ego state with [`QNetwork::ego_state`].
+    pub fn embedding_dim(&self) -> usize {
+        state_dim(&self.encoder.cfg, self.ego_state) as usize
+    }
+
+    /// Head inputs `[N, E]` and Q values `[N, 20]` of `grids` (no gradient).
+    pub fn forward<'a>(
+        &mut self,
+        grids: impl ExactSizeIterator<Item = &'a ContextGrid>,
+    ) -> (Tensor, Tensor) {
+        let e = state_of(&self.encoder, grids, &mut self.input, self.ego_state);
+        let q = tch::no_grad(|| self.head.forward(&e));
+        (e, q)
+    }
+
+    /// Encodes `grids` and picks the greedy action of each: `embeddings` receives `N × E`
+    /// head inputs (row-major), `greedy` the `N` joint action indices.
+    pub fn embed_and_act<'a>(
+        &mut self,
+        grids: impl ExactSizeIterator<Item = &'a ContextGrid>,
+        embeddings: &mut Vec<f32>,
+        greedy: &mut Vec<i64>,
+    ) {
+        let (e, q) = self.forward(grids);
+        let a = q.argmax(1, false);
+        embeddings.resize(e.numel(), 0.0);
+        e.copy_data(embeddings, e.numel());
+        greedy.resize(a.numel(), 0);
+        a.copy_data(greedy, a.numel());
+    }
+}
+
+/// A batch of transitions as flat buffers, ready for [`Ddqn::update`].
+#[derive(Debug, Clone, Default)]
+pub struct Batch {
+    dim: usize,
+    /// `len × dim` embeddings of `s`.
+    pub embeddings: Vec<f32>,
+    /// Joint action indices.
+    pub actions: Vec<i64>,
+    /// Rewards (as the environment gave them; [`DdqnConfig::reward_scale`] applies in the
+    /// target).
+    pub rewards: Vec<f32>,
+    /// `len × dim` embeddings of `s′`.
+    pub next_embeddings: Vec<f32>,
+    /// 1.0 where the episode ended, else 0.0.
+    pub dones: Vec<f32>,
+}
+
+impl Batch {
+    /// An empty batch of `dim`-sized embeddings.
+    pub fn new(dim: usize) -> Batch {
+        Batch { dim, ..Default::default() }
+    }
+
+    /// Size of the embeddings.
+    pub fn dim(&self) -> usize {
+        self.dim
+    }
+
+    /// Transitions held.
+    pub fn len(&self) -> usize {
+        self.actions.len()
+    }
+
+    /// Whether the batch is empty.
+    pub fn is_empty(&self) -> bool {
+        self.actions.is_empty()
+    }
+
+    /// Empties the batch, keeping its buffers.
+    pub fn clear(&mut self) {
+        self.embeddings.clear();
+        self.actions.clear();
+        self.rewards.clear();
+        self.next_embeddings.clear();
+        self.dones.clear();
+    }
+
+    /// Appends one transition given by parts; checks sizes, the action and finiteness.
+    pub fn push_parts(
+        &mut self,
+        s: &[f32],
+        action: u8,
+        reward: f32,
+        s_next: &[f32],
+        done: bool,
+    ) -> Result<()> {
+        if s.len() != self.dim || s_next.len() != self.dim {
+            return Err(Error::invalid(
+                "transition",
+                format!(
+                    "embeddings of {} and {} values, the model takes {}",
+                    s.len(),
+                    s_next.len(),
+                    self.dim
+                ),
+            ));
+        }
+        if i64::from(action) >= ACTIONS {
+            return Err(Error::invalid(
+                "transition",
+                format!("action {action} is not in 0..{ACTIONS}"),
+            ));
+        }
+        if !reward.is_finite() {
+            return Err(Error::invalid("transition", format!("reward {reward} is not finite")));
+        }
+        self.embeddings.extend_from_slice(s);
+        self.actions.push(i64::from(action));
+        self.rewards.push(reward);
+        self.next_embeddings.extend_from_slice(s_next);
+        self.dones.push(if done { 1.0 } else { 0.0 });
+        Ok(())
+    }
+
+    /// Appends a replay item.
+    pub fn push(&mut self, item: &Item) -> Result<()> {
+        self.push_parts(&item.embedding, item.action, item.reward, &item.next_embedding, item.done)
+    }
+
+    fn tensors(&self) -> (Tensor, Tensor, Tensor, Tensor, Tensor) {
+        let n = self.len() as i64;
+        let d = self.dim as i64;
+        (
+            Tensor::from_slice(&self.embeddings).view([n, d]),
+            Tensor::from_slice(&self.actions),
+            Tensor::from_slice(&self.rewards),
+            Tensor::from_slice(&self.next_embeddings).view([n, d]),
+            Tensor::from_slice(&self.dones),
+        )
+    }
+}
+
+/// What one update measured.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct UpdateStats {
+    /// Huber loss of the batch.
+    pub loss: f64,
+    /// Mean `Q_online(s, a)` over the batch (before the step).
+    pub mean_q: f64,
+    /// Whether the target head was synchronised after this update.
+    pub target_synced: bool,
+}
+
+/// The learner's Double DQN: frozen encoder, online and target heads, Adam.
+pub struct Ddqn {
+    cfg: DdqnConfig,
+    encoder_cfg: EncoderConfig,
+    origin: EncoderOrigin,
+    /// `encoder.*` (frozen) and the online head `q.*`.
+    vs: VarStore,
+    encoder: Encoder,
+    online: QHead,
+    target_vs: VarStore,
+    target: QHead,
+    /// (target, online) tensors of the same name, for the hard sync.
+    sync_pairs: Vec<(Tensor, Tensor)>,
+    opt: nn::Optimizer,
+    updates: u64,
+    input: Vec<f32>,
+}
+
+impl std::fmt::Debug for Ddqn {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Ddqn")
+            .field("cfg", &self.cfg)
+            .field("encoder_cfg", &self.encoder_cfg)
+            .field("origin", &self.origin)
+            .field("updates", &self.updates)
+            .finish_non_exhaustive()
+    }
+}
+
+impl Ddqn {
+    /// A DDQN with a random encoder (weights from `encoder_seed`) and a fresh head.
+    pub fn new(cfg: &DdqnConfig, encoder: &EncoderConfig, encoder_seed: u64) -> Result<Ddqn> {
+        let d = Ddqn::build(cfg, encoder, EncoderOrigin::Random { seed: encoder_seed })?;
+        seeded_init(&d.vs, ENCODER_PREFIX, encoder_seed, None);
+        Ok(d)
+    }
+
+    /// A DDQN whose frozen encoder is the `encoder.*` tensors of imitation checkpoint `dir`.
+    /// The encoder's architecture comes from the manifest's `config.encoder` when present,
+    /// else `fallback`.
+    pub fn with_imitation_encoder(
+        cfg: &DdqnConfig,
+        dir: &Path,
+        fallback: &EncoderConfig,
+    ) -> Result<Ddqn> {
+        let manifest = checkpoint::load_manifest(dir)?;
+        let enc_cfg = encoder_config_of(&manifest, dir)?.unwrap_or_else(|| fallback.clone());
+        // Load into a store holding only the encoder (what `load_partial` checks), then copy.
+        let mut enc_vs = VarStore::new(Device::Cpu);
+        let _enc = Encoder::new(&(enc_vs.root() / ENCODER_PREFIX), &enc_cfg);
+        let manifest = checkpoint::load_partial(dir, ModelKind::Imitation, &mut enc_vs)?;
+        let origin = EncoderOrigin::Imitation {
+            path: dir.to_path_buf(),
+            step: manifest.step,
+            data: manifest.data,
+        };
+        let d = Ddqn::build(cfg, &enc_cfg, origin)?;
+        Weights::of(&enc_vs, &[ENCODER_PREFIX], 0).apply_to(&d.vs)?;
+        tracing::info!(checkpoint = %dir.display(), step = manifest.step, "DDQN encoder loaded from imitation checkpoint");
+        Ok(d)
+    }
+
+    fn build(cfg: &DdqnConfig, encoder_cfg: &EncoderConfig, origin: EncoderOrigin) -> Result<Ddqn> {
+        cfg.validate()?;
+        if encoder_cfg.embedding < 1 || encoder_cfg.time_out() < 1 {
+            return Err(Error::invalid(
+                "encoder",
+                format!("configuration gives no output: {encoder_cfg:?}"),
+            ));
+        }
+        let vs = VarStore::new(Device::Cpu);
+        let encoder = Encoder::new(&(vs.root() / ENCODER_PREFIX), encoder_cfg);
+        freeze_prefix(&vs, ENCODER_PREFIX);
+        let input = state_dim(encoder_cfg, cfg.ego_state);
+        let online = QHead::new(&(vs.root() / HEAD_PREFIX), input, cfg.hidden);
+        // Small last layer: initial Q values near 0 rather than dominated by random features.
+        seeded_init(&vs, HEAD_PREFIX, cfg.seed ^ 0x5EED_0F_4EAD, Some(("fc3", 0.1)));
+        let target_vs = VarStore::new(Device::Cpu);
+        let target = QHead::new(&(target_vs.root() / HEAD_PREFIX), input, cfg.hidden);
+        for (_, v) in target_vs.variables() {
+            let _ = v.set_requires_grad(false);
+        }
+        let online_vars = vs.variables();
+        let mut sync_pairs = Vec::new();
+        let mut tv: Vec<(String, Tensor)> = target_vs.variables().into_iter().collect();
+        tv.sort_by(|a, b| a.0.cmp(&b.0));
+        for (name, t) in tv {
+            let o = online_vars.get(&name).ok_or_else(|| {
+                Error::invalid("ddqn", format!("target tensor `{name}` has no online twin"))
+            })?;
+            sync_pairs.push((t, o.shallow_clone()));
+        }
+        // The encoder's tensors do not require gradients: they never get one, and Adam skips
+        // parameters without a gradient, so only the head is trained.
+        let opt = nn::Adam::default().build(&vs, cfg.lr)?;
+        let mut d = Ddqn {
+            cfg: cfg.clone(),
+            encoder_cfg: encoder_cfg.clone(),
+            origin,
+            vs,
+            encoder,
+            online,
+            target_vs,
+            target,
+            sync_pairs,
+            opt,
+            updates: 0,
+            input: Vec::new(),
+        };
+        d.sync_target();
+        Ok(d)
+    }
+
+    /// The configuration.
+    pub fn config(&self) -> &DdqnConfig {
+        &self.cfg
+    }
+
+    /// The encoder's configuration.
+    pub fn encoder_config(&self) -> &EncoderConfig {
+        &self.encoder_cfg
+    }
+
+    /// Where the encoder came from.
+    pub fn encoder_origin(&self) -> &EncoderOrigin {
+        &self.origin
+    }
+
+    /// Width of the head's input (the state a transition carries): the embedding, and the
+    /// ego state with [`DdqnConfig::ego_state`].
+    pub fn embedding_dim(&self) -> usize {
+        state_dim(&self.encoder_cfg, self.cfg.ego_state) as usize
+    }
+
+    /// Updates done so far: the weights version.
+    pub fn version(&self) -> u64 {
+        self.updates
+    }
+
+    /// The variables: `encoder.*` (frozen) and the online head `q.*`.
+    pub fn var_store(&self) -> &VarStore {
+        &self.vs
+    }
+
+    /// Copies the online head into the target head.
+    pub fn sync_target(&mut self) {
+        tch::no_grad(|| {
+            for (t, o) in &mut self.sync_pairs {
+                t.copy_(o);
+            }
+        });
+    }
+
+    /// The double-Q targets `y = reward_scale · r + γⁿ (1 − done) Q_target(s′, argmax_a
+    /// Q_online(s′, a))` of `batch` (n = [`DdqnConfig::n_step`]), `[N]`, without gradient.
+    pub fn targets(&self, batch: &Batch) -> Result<Tensor> {
+        self.check_batch(batch)?;
+        let (_, _, r, s2, done) = batch.tensors();
+        Ok(self.targets_of(&r, &s2, &done))
+    }
+
+    fn targets_of(&self, r: &Tensor, s2: &Tensor, done: &Tensor) -> Tensor {
+        tch::no_grad(|| {
+            let a_star = self.online.forward(s2).argmax(1, true);
+            let q_next = self.target.forward(s2).gather(1, &a_star, false).squeeze_dim(1);
+            r * self.cfg.reward_scale + q_next * (1.0 - done) * self.bootstrap_discount()
+        })
+    }
+
+    /// The discount of the bootstrap term, `γ^(n_step · decision_period)`.
+    pub fn bootstrap_discount(&self) -> f64 {
+        let steps = self.cfg.n_step.saturating_mul(self.cfg.decision_period as usize);
+        self.cfg.gamma.powi(steps.min(i32::MAX as usize) as i32)
+    }
+
+    fn check_batch(&self, batch: &Batch) -> Result<()> {
+        if batch.is_empty() {
+            return Err(Error::invalid("batch", "is empty"));
+        }
+        if batch.dim() != self.embedding_dim() {
+            return Err(Error::invalid(
+                "batch",
+                format!(
+                    "embeddings of {} values, the model takes {}",
+                    batch.dim(),
+                    self.embedding_dim()
+                ),
+            ));
+        }
+        Ok(())
+    }
+
+    /// One gradient step of the online head on `batch`: Huber loss between `Q_online(s, a)`
+    /// and the double-Q target, gradient norm clip, Adam; the target head is synchronised every
+    /// [`DdqnConfig::target_update_period`] updates.
+    pub fn update(&mut self, batch: &Batch) -> Result<UpdateStats> {
+        self.update_weighted(batch, None).map(|(stats, _)| stats)
+    }
+
+    /// [`update`](Self::update) with importance-sampling weights (prioritized replay): the
+    /// loss is the weighted mean of the per-item Huber losses (`weights` of `None` weighs
+    /// all equally, which is the plain update). Returns the stats and each item's absolute TD
+    /// error `|y − Q(s, a)|`, the new priorities.
+    pub fn update_weighted(
+        &mut self,
+        batch: &Batch,
+        weights: Option<&[f32]>,
+    ) -> Result<(UpdateStats, Vec<f32>)> {
+        self.check_batch(batch)?;
+        if let Some(w) = weights
+            && w.len() != batch.len()
+        {
+            return Err(Error::invalid(
+                "importance weights",
+                format!("{} weights for {} transitions", w.len(), batch.len()),
+            ));
+        }
+        let (s, a, r, s2, done) = batch.tensors();
+        let y = self.targets_of(&r, &s2, &done);
+        let q = self.online.forward(&s).gather(1, &a.unsqueeze(1), false).squeeze_dim(1);
+        let per_item = q.f_huber_loss(&y, Reduction::None, self.cfg.huber_delta)?;
+        let loss = match weights {
+            Some(w) => (per_item * Tensor::from_slice(w)).mean(Kind::Float),
+            None => per_item.mean(Kind::Float),
+        };
+        self.opt.zero_grad();
+        loss.backward();
+        if let Some(c) = self.cfg.grad_clip {
+            self.opt.clip_grad_norm(c);
+        }
+        self.opt.step();
+        self.updates += 1;
+        let target_synced = self.updates.is_multiple_of(self.cfg.target_update_period);
+        if target_synced {
+            self.sync_target();
+        }
+        let loss_v = loss.double_value(&[]);
+        if !loss_v.is_finite() {
+            return Err(Error::invalid(
+                "ddqn update",
+                format!("loss became {loss_v} at update {}", self.updates),
+            ));
+        }
+        let td = (q.detach() - y).abs();
+        let n = td.numel();
+        let mut td_abs = vec![0f32; n];
+        td.to_kind(Kind::Float).copy_data(&mut td_abs, n);
+        let stats = UpdateStats {
+            loss: loss_v,
+            mean_q: q.detach().mean(Kind::Float).double_value(&[]),
+            target_synced,
+        };
+        Ok((stats, td_abs))
+    }
+
+    /// Online Q values `[N, 20]` of embeddings `[N, E]` (no gradient).
+    pub fn q_values(&self, embeddings: &Tensor) -> Tensor {
+        tch::no_grad(|| self.online.forward(embeddings))
+    }
+
+    /// Target Q values `[N, 20]` of embeddings `[N, E]`.
+    pub fn target_q_values(&self, embeddings: &Tensor) -> Tensor {
+        tch::no_grad(|| self.target.forward(embeddings))
+    }
+
+    /// Head inputs `[N, E]` of grids: the frozen encoder's embeddings (and the ego states
+    /// with [`DdqnConfig::ego_state`]), no gradient.
+    pub fn embed<'a>(&mut self, grids: impl ExactSizeIterator<Item = &'a ContextGrid>) -> Tensor {
+        state_of(&self.encoder, grids, &mut self.input, self.cfg.ego_state)
+    }
+
+    /// Greedy actions of embeddings `[N, E]`.
+    pub fn act_greedy(&self, embeddings: &Tensor) -> Vec<Action> {
+        let a = self.q_values(embeddings).argmax(1, false);
+        let n = a.numel();
+        let mut idx = vec![0i64; n];
+        a.copy_data(&mut idx, n);
+        idx.into_iter().map(|i| Action::from_index(i as usize).unwrap_or(Action::CRUISE)).collect()
+    }
+
+    /// Greedy actions of grids (encoder, then the online head).
+    pub fn act_greedy_grids<'a>(
+        &mut self,
+        grids: impl ExactSizeIterator<Item = &'a ContextGrid>,
+    ) -> Vec<Action> {
+        let e = self.embed(grids);
+        self.act_greedy(&e)
+    }
+
+    /// The online head's weights (`q.*`) at the current version: what actors need after
+    /// their first, full copy.
+    pub fn head_weights(&self) -> Weights {
+        Weights::of(&self.vs, &[HEAD_PREFIX], self.updates)
+    }
+
+    /// The target head's weights (`q.*`).
+    pub fn target_weights(&self) -> Weights {
+        Weights::of(&self.target_vs, &[], self.updates)
+    }
+
+    /// Every weight of the Q network (`encoder.*` and `q.*`) at the current version.
+    pub fn weights(&self) -> Weights {
+        Weights::of(&self.vs, &[], self.updates)
+    }
+
+    /// Replaces the online weights (all or only the head's) and synchronises the target;
+    /// the version becomes the blob's.
+    pub fn import_weights(&mut self, w: &Weights) -> Result<()> {
+        w.apply_to(&self.vs)?;
+        self.updates = w.version;
+        self.sync_target();
+        Ok(())
+    }
+
+    /// An inference copy of the current Q network (as an actor would hold it).
+    pub fn inference_network(&self) -> Result<QNetwork> {
+        QNetwork::from_weights(
+            &self.encoder_cfg,
+            self.cfg.hidden,
+            self.cfg.ego_state,
+            &self.weights(),
+        )
+    }
+
+    /// The manifest's `config`: DDQN and encoder configurations, the encoder's origin.
+    pub fn manifest_config(&self) -> serde_json::Value {
+        serde_json::json!({
+            "ddqn": self.cfg,
+            "encoder": self.encoder_cfg,
+            "encoder_origin": self.origin,
+            "embedding": self.encoder_cfg.embedding,
+            "actions": ACTIONS,
+            "target": "double_q_online_argmax_target_value",
+        })
+    }
+
+    /// Writes checkpoint `dir` ([`ModelKind::Ddqn`], step = version) with the encoder and the
+    /// online head (the target head equals the online head after a load; the optimizer state
+    /// is not kept).
+    pub fn save(
+        &self,
+        dir: &Path,
+        data: Vec<DataFingerprint>,
+        metrics: serde_json::Value,
+    ) -> Result<PathBuf> {
+        let mut manifest = Manifest::new(ModelKind::Ddqn, self.updates, self.manifest_config());
+        manifest.data = data;
+        manifest.metrics = metrics;
+        let path = checkpoint::save(dir, manifest, &self.vs)?;
+        tracing::info!(checkpoint = %path.display(), version = self.updates, "DDQN checkpoint written");
+        Ok(path)
+    }
+
+    /// Reads DDQN checkpoint `dir`: configuration from its manifest, weights, version = step.
+    pub fn load(dir: &Path) -> Result<Ddqn> {
+        let manifest = checkpoint::load_manifest(dir)?;
+        let mut ddqn = manifest.config.get("ddqn").cloned().unwrap_or_default();
+        // Checkpoints written before the ego state existed hold grid-only heads.
+        if let Some(o) = ddqn.as_object_mut() {
+            o.entry("ego_state").or_insert(serde_json::Value::Bool(false));
+        }
+        let cfg: DdqnConfig = serde_json::from_value(ddqn)
+            .map_err(|e| Error::checkpoint(dir, format!("config.ddqn: {e}")))?;
+        let enc_cfg = encoder_config_of(&manifest, dir)?
+            .ok_or_else(|| Error::checkpoint(dir, "manifest has no config.encoder"))?;
+        let inner: EncoderOrigin = manifest
+            .config
+            .get("encoder_origin")
+            .cloned()
+            .map(serde_json::from_value)
+            .transpose()
+            .map_err(|e| Error::checkpoint(dir, format!("config.encoder_origin: {e}")))?
+            .unwrap_or(EncoderOrigin::Random { seed: 0 });
+        let origin = EncoderOrigin::Ddqn { path: dir.to_path_buf(), from: Box::new(inner) };
+        let mut d = Ddqn::build(&cfg, &enc_cfg, origin)?;
+        let m = checkpoint::load(dir, ModelKind::Ddqn, &mut d.vs)?;
+        d.updates = m.step;
+        d.sync_target();
+        Ok(d)
+    }
+}
+
+fn encoder_config_of(manifest: &Manifest, dir: &Path) -> Result<Option<EncoderConfig>> {
+    manifest
+        .config
+        .get("encoder")
+        .cloned()
+        .map(serde_json::from_value::<EncoderConfig>)
+        .transpose()
+        .map_err(|e| Error::checkpoint(dir, format!("config.encoder: {e}")))
+}
+
+#[cfg(test)]
+mod tests;

@@ -1,0 +1,351 @@
+//! Unit tests of the module.
+
+use super::*;
+
+fn tiny_encoder() -> EncoderConfig {
+    EncoderConfig { conv1_channels: 2, conv2_channels: 2, embedding: 2, ..EncoderConfig::default() }
+}
+
+fn tiny_cfg() -> DdqnConfig {
+    DdqnConfig {
+        hidden: [2, 2],
+        gamma: 0.9,
+        reward_scale: 1.0,
+        target_update_period: 3,
+        n_step: 1,
+        decision_period: 1,
+        ego_state: false,
+        ..DdqnConfig::default()
+    }
+}
+
+/// Sets a head (under `q.`) to `Q(s) = W s + b` for non-negative `s`: identity hidden
+/// layers (ReLU passes non-negative values) and a last layer `W` (20×2), `b`.
+fn set_linear_head(vs: &VarStore, w: &[f32; 40], b: &[f32; 20]) {
+    let eye = vec![1.0, 0.0, 0.0, 1.0];
+    let weights = Weights {
+        version: 0,
+        tensors: vec![
+            NamedTensor { name: "q.fc1.weight".into(), shape: vec![2, 2], data: eye.clone() },
+            NamedTensor { name: "q.fc1.bias".into(), shape: vec![2], data: vec![0.0; 2] },
+            NamedTensor { name: "q.fc2.weight".into(), shape: vec![2, 2], data: eye },
+            NamedTensor { name: "q.fc2.bias".into(), shape: vec![2], data: vec![0.0; 2] },
+            NamedTensor { name: "q.fc3.weight".into(), shape: vec![20, 2], data: w.to_vec() },
+            NamedTensor { name: "q.fc3.bias".into(), shape: vec![20], data: b.to_vec() },
+        ],
+    };
+    weights.apply_to(vs).unwrap();
+}
+
+fn values(t: &Tensor) -> Vec<f32> {
+    let t = t.contiguous();
+    let n = t.numel();
+    let mut v = vec![0f32; n];
+    t.copy_data(&mut v, n);
+    v
+}
+
+#[test]
+fn double_q_target_matches_a_hand_computation() {
+    let mut d = Ddqn::new(&tiny_cfg(), &tiny_encoder(), 1).unwrap();
+    // Online: Q(s, a) = w_a · s with w_3 = (1, 0), w_7 = (0, 1), others 0: for s′ = (2, 1)
+    // the online argmax is action 3 (Q = 2 > 1).
+    let mut w_on = [0f32; 40];
+    w_on[3 * 2] = 1.0;
+    w_on[7 * 2 + 1] = 1.0;
+    set_linear_head(&d.vs, &w_on, &[0.0; 20]);
+    // Target: Q_t(s′, a) = bias_a with bias_3 = 5, bias_7 = 11, bias_12 = 20: the target's
+    // own argmax (12) and its max (20) must not be used.
+    let mut b_t = [0f32; 20];
+    b_t[3] = 5.0;
+    b_t[7] = 11.0;
+    b_t[12] = 20.0;
+    set_linear_head(&d.target_vs, &[0.0; 40], &b_t);
+
+    let mut batch = Batch::new(2);
+    batch.push_parts(&[0.5, 0.5], 0, 1.0, &[2.0, 1.0], false).unwrap();
+    batch.push_parts(&[0.5, 0.5], 1, -2.0, &[2.0, 1.0], true).unwrap();
+    // For s′ = (1, 3) the online argmax is 7 (Q = 3 > 1): target value 11.
+    batch.push_parts(&[0.5, 0.5], 2, 0.5, &[1.0, 3.0], false).unwrap();
+    let y = values(&d.targets(&batch).unwrap());
+    let expect = [1.0 + 0.9 * 5.0, -2.0, 0.5 + 0.9 * 11.0];
+    for (a, b) in y.iter().zip(expect) {
+        assert!((a - b).abs() < 1e-5, "targets {y:?}, expected {expect:?}");
+    }
+
+    // The reward scale applies to r only.
+    d.cfg.reward_scale = 0.5;
+    let y = values(&d.targets(&batch).unwrap());
+    assert!((y[0] - (0.5 + 0.9 * 5.0)).abs() < 1e-5 && (y[1] + 1.0).abs() < 1e-5, "{y:?}");
+
+    // Q(s, a) of the batch with the online head: w_0 = w_1 = w_2 = 0 → 0; the Huber loss
+    // of errors (5.0, 1.0, 10.4) with δ = 1: mean of |e| − 0.5.
+    d.cfg.reward_scale = 1.0;
+    let stats = d.update(&batch).unwrap();
+    let expect_loss = ((5.5 - 0.5) + (2.0 - 0.5) + (10.4 - 0.5)) / 3.0;
+    assert!((stats.loss - expect_loss).abs() < 1e-4, "loss {} vs {expect_loss}", stats.loss);
+    assert!(stats.mean_q.abs() < 1e-6);
+}
+
+#[test]
+fn target_head_syncs_every_period_and_the_encoder_stays_frozen() {
+    let cfg = DdqnConfig { target_update_period: 3, lr: 1e-2, ..tiny_cfg() };
+    let mut d = Ddqn::new(&cfg, &tiny_encoder(), 2).unwrap();
+    let enc_before = Weights::of(&d.vs, &[ENCODER_PREFIX], 0);
+    let head_before = d.head_weights();
+    let mut batch = Batch::new(2);
+    for i in 0..16 {
+        let x = i as f32 / 16.0;
+        batch.push_parts(&[x, 1.0 - x], (i % 20) as u8, x, &[1.0 - x, x], i % 5 == 0).unwrap();
+    }
+    let probe = Tensor::from_slice(&[0.3f32, 0.7, 1.0, 0.2]).view([2, 2]);
+    let same = |d: &Ddqn| d.q_values(&probe).allclose(&d.target_q_values(&probe), 0.0, 0.0, false);
+    assert!(same(&d), "target starts equal to online");
+    for u in 1..=7u64 {
+        let s = d.update(&batch).unwrap();
+        assert_eq!(s.target_synced, u % 3 == 0, "update {u}");
+        assert_eq!(
+            same(&d),
+            u % 3 == 0,
+            "after update {u} online and target should differ unless synced"
+        );
+    }
+    assert_eq!(d.version(), 7);
+    d.sync_target();
+    assert_eq!(d.target_weights().tensors, d.head_weights().tensors);
+    assert_eq!(Weights::of(&d.vs, &[ENCODER_PREFIX], 0), enc_before, "the encoder must not train");
+    assert_ne!(d.head_weights().tensors, head_before.tensors, "the head must train");
+}
+
+#[test]
+fn the_ego_state_widens_the_head_input_and_reaches_the_q_values() {
+    let cfg = DdqnConfig { hidden: [16, 8], ego_state: true, ..DdqnConfig::default() };
+    let enc = EncoderConfig { embedding: 8, ..EncoderConfig::default() };
+    let mut d = Ddqn::new(&cfg, &enc, 3).unwrap();
+    assert_eq!(d.embedding_dim(), 8 + EGO_FEATURES);
+    // Two observations with the same grid and different ego states.
+    let (mut a, mut b) = (ContextGrid::new(), ContextGrid::new());
+    a.values_mut()[100] = 1.0;
+    b.values_mut()[100] = 1.0;
+    a.set_ego([0.1, -0.2, 0.0, 0.3, 0.0, 0.0, 0.0]);
+    b.set_ego([-0.4, 0.4, 1.0, -0.5, 0.9, -0.9, 0.5]);
+    let e = d.embed([&a, &b].into_iter());
+    assert_eq!(e.size(), vec![2, (8 + EGO_FEATURES) as i64]);
+    let mut tail = vec![0f32; 2 * EGO_FEATURES];
+    e.narrow(1, 8, EGO_FEATURES as i64).contiguous().copy_data(&mut tail, 2 * EGO_FEATURES);
+    assert_eq!(&tail[..EGO_FEATURES], &a.ego());
+    assert_eq!(&tail[EGO_FEATURES..], &b.ego());
+    let e8 = e.narrow(1, 0, 8);
+    assert!(e8.get(0).allclose(&e8.get(1), 0.0, 0.0, false), "same grid, same embedding");
+    let q = d.q_values(&e);
+    assert!(!q.get(0).allclose(&q.get(1), 1e-6, 1e-6, false), "the ego state moves Q");
+    // An actor's copy gives the same Q values; one built without the ego state refuses
+    // the weights (the head's first layer is wider).
+    let mut net = d.inference_network().unwrap();
+    assert!(net.ego_state());
+    let (_, q2) = net.forward([&a, &b].into_iter());
+    assert!(q.allclose(&q2, 1e-6, 1e-6, false));
+    let err = QNetwork::from_weights(&enc, cfg.hidden, false, &d.weights()).unwrap_err();
+    assert!(err.to_string().contains("shape"), "{err}");
+}
+
+#[test]
+fn weights_move_to_an_actor_network_and_checkpoints_round_trip() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = DdqnConfig { hidden: [16, 8], ego_state: false, ..DdqnConfig::default() };
+    let enc = EncoderConfig { embedding: 8, ..EncoderConfig::default() };
+    let mut d = Ddqn::new(&cfg, &enc, 3).unwrap();
+    let mut batch = Batch::new(8);
+    for i in 0..32 {
+        let e: Vec<f32> = (0..8).map(|j| ((i * 8 + j) % 7) as f32 / 7.0).collect();
+        batch.push_parts(&e, (i % 20) as u8, 1.0, &e, false).unwrap();
+    }
+    for _ in 0..5 {
+        d.update(&batch).unwrap();
+    }
+    let mut grids = [ContextGrid::new(), ContextGrid::new()];
+    grids[1].values_mut()[29 * 39 + 7] = 1.0;
+    let e = d.embed(grids.iter());
+    let q = d.q_values(&e);
+
+    let mut actor = d.inference_network().unwrap();
+    assert_eq!(actor.version(), 5);
+    let (e2, q2) = actor.forward(grids.iter());
+    assert!(e.allclose(&e2, 1e-6, 1e-6, false) && q.allclose(&q2, 1e-6, 1e-6, false));
+    // Head-only updates keep the actor's encoder and bump its version.
+    d.update(&batch).unwrap();
+    actor.apply(&d.head_weights()).unwrap();
+    assert_eq!(actor.version(), 6);
+    let (_, q3) = actor.forward(grids.iter());
+    assert!(d.q_values(&e).allclose(&q3, 1e-6, 1e-6, false));
+    let mut emb = Vec::new();
+    let mut greedy = Vec::new();
+    actor.embed_and_act(grids.iter(), &mut emb, &mut greedy);
+    assert_eq!(emb.len(), 16);
+    let expect: Vec<i64> = d.act_greedy(&e).iter().map(|a| a.index() as i64).collect();
+    assert_eq!(greedy, expect);
+
+    // Wrong shapes or names are errors, not panics.
+    let mut bad = d.head_weights();
+    bad.tensors[0].shape = vec![3, 3];
+    assert!(actor.apply(&bad).unwrap_err().to_string().contains("shape"));
+    let mut bad = d.head_weights();
+    bad.tensors[0].name = "q.nope.weight".into();
+    assert!(actor.apply(&bad).is_err());
+    assert!(
+        QNetwork::from_weights(&enc, cfg.hidden, false, &d.head_weights()).is_err(),
+        "encoder missing"
+    );
+
+    let path = d.save(&dir.path().join("ddqn-6"), vec![], serde_json::json!({"x": 1})).unwrap();
+    let back = Ddqn::load(&path).unwrap();
+    assert_eq!(back.version(), 6);
+    assert_eq!(back.config(), d.config());
+    assert!(back.q_values(&e).allclose(&q3, 1e-6, 1e-6, false));
+    assert!(back.target_q_values(&e).allclose(&q3, 1e-6, 1e-6, false));
+    let m = checkpoint::load_manifest(&path).unwrap();
+    assert_eq!(m.config["encoder"]["embedding"], 8);
+    assert_eq!(m.config["encoder_origin"]["type"], "random");
+    assert!(
+        matches!(back.encoder_origin(), EncoderOrigin::Ddqn { from, .. } if **from == EncoderOrigin::Random { seed: 3 })
+    );
+}
+
+#[test]
+fn the_encoder_loads_from_an_imitation_checkpoint() {
+    let dir = tempfile::tempdir().unwrap();
+    let enc = EncoderConfig { embedding: 16, ..EncoderConfig::default() };
+    // A stand-in imitation network: the encoder plus a decision head.
+    let vs = VarStore::new(Device::Cpu);
+    let _e = Encoder::new(&(vs.root() / "encoder"), &enc);
+    let _h = nn::linear(vs.root() / "lateral", 16, 5, Default::default());
+    let path = checkpoint::save(
+        &dir.path().join("imitation-9"),
+        Manifest::new(ModelKind::Imitation, 9, serde_json::json!({ "encoder": enc })),
+        &vs,
+    )
+    .unwrap();
+    let d = Ddqn::with_imitation_encoder(&DdqnConfig::default(), &path, &EncoderConfig::default())
+        .unwrap();
+    assert_eq!(d.embedding_dim(), 16 + EGO_FEATURES);
+    assert_eq!(Weights::of(&d.vs, &[ENCODER_PREFIX], 0), Weights::of(&vs, &[ENCODER_PREFIX], 0));
+    assert!(matches!(d.encoder_origin(), EncoderOrigin::Imitation { step: 9, .. }));
+    // A DDQN checkpoint is not an imitation checkpoint.
+    let ddqn = d.save(&dir.path().join("ddqn"), vec![], serde_json::Value::Null).unwrap();
+    let e =
+        Ddqn::with_imitation_encoder(&DdqnConfig::default(), &ddqn, &enc).unwrap_err().to_string();
+    assert!(e.contains("expected a imitation model") || e.contains("imitation"), "{e}");
+}
+
+/// A corridor of 8 cells, one-hot embeddings: action 0 steps right, action 1 left, the
+/// other 18 stay. Reaching cell 7 pays 1 and ends the episode; every other step pays
+/// −0.05. From uniformly random transitions the greedy policy must learn to go right, with
+/// Q values near the exact ones.
+#[test]
+fn the_bootstrap_discounts_n_decisions_of_their_period() {
+    let cfg = DdqnConfig { gamma: 0.9, n_step: 3, decision_period: 5, ..tiny_cfg() };
+    let d = Ddqn::new(&cfg, &tiny_encoder(), 0).unwrap();
+    assert!((d.bootstrap_discount() - 0.9f64.powi(15)).abs() < 1e-12);
+    let bad = DdqnConfig { decision_period: 0, ..tiny_cfg() };
+    assert!(bad.validate().unwrap_err().to_string().contains("decision_period"));
+    // A checkpoint's configuration without the field was trained deciding every step.
+    let mut json = serde_json::to_value(DdqnConfig::default()).unwrap();
+    json.as_object_mut().unwrap().remove("decision_period");
+    let back: DdqnConfig = serde_json::from_value(json).unwrap();
+    assert_eq!(back.decision_period, 1);
+}
+
+#[test]
+fn learns_a_corridor_from_random_transitions() {
+    const N: usize = 8;
+    let enc = EncoderConfig { embedding: N as i64, ..tiny_encoder() };
+    let cfg = DdqnConfig {
+        hidden: [32, 32],
+        gamma: 0.9,
+        reward_scale: 1.0,
+        lr: 3e-3,
+        batch_size: 128,
+        target_update_period: 100,
+        n_step: 1,
+        decision_period: 1,
+        ego_state: false,
+        ..DdqnConfig::default()
+    };
+    let mut d = Ddqn::new(&cfg, &enc, 0).unwrap();
+    let one_hot = |i: usize| {
+        let mut v = vec![0f32; N];
+        v[i] = 1.0;
+        v
+    };
+    let mut rng = rand::rngs::StdRng::seed_from_u64(9);
+    let mut data = Vec::new();
+    for _ in 0..4000 {
+        let s = rng.random_range(0..N - 1);
+        let a = rng.random_range(0..20u8);
+        let s2 = match a {
+            0 => s + 1,
+            1 => s.saturating_sub(1),
+            _ => s,
+        };
+        let done = s2 == N - 1;
+        data.push((s, a, if done { 1.0 } else { -0.05 }, s2, done));
+    }
+    let mut batch = Batch::new(N);
+    let mut first = 0.0;
+    let mut last = 0.0;
+    for u in 0..3000 {
+        batch.clear();
+        for _ in 0..cfg.batch_size {
+            let (s, a, r, s2, done) = data[rng.random_range(0..data.len())];
+            batch.push_parts(&one_hot(s), a, r, &one_hot(s2), done).unwrap();
+        }
+        let st = d.update(&batch).unwrap();
+        if u < 100 {
+            first += st.loss / 100.0;
+        }
+        if u >= 2900 {
+            last += st.loss / 100.0;
+        }
+    }
+    assert!(last < first, "loss {first} → {last}");
+    let states: Vec<f32> = (0..N - 1).flat_map(one_hot).collect();
+    let e = Tensor::from_slice(&states).view([(N - 1) as i64, N as i64]);
+    let greedy = d.act_greedy(&e);
+    assert!(greedy.iter().all(|a| a.index() == 0), "greedy {greedy:?}");
+    // Exact: Q*(s, right) = Σ_{k < m} −0.05 γ^k + γ^m with m = 6 − s steps before the last.
+    let q = values(&d.q_values(&e));
+    for s in 0..N - 1 {
+        let m = (N - 2 - s) as i32;
+        let exact = (0..m).map(|k| -0.05 * 0.9f64.powi(k)).sum::<f64>() + 0.9f64.powi(m);
+        let got = f64::from(q[s * 20]);
+        assert!((got - exact).abs() < 0.1, "Q({s}, right) = {got}, exact {exact}");
+    }
+}
+
+#[test]
+fn epsilon_schedule_and_apex_spread() {
+    let e = EpsilonConfig::default();
+    assert!((e.epsilon(0, 1, 0) - 1.0).abs() < 1e-12);
+    assert!((e.epsilon(0, 1, 25_000) - 0.525).abs() < 1e-12);
+    assert!((e.epsilon(0, 1, 1_000_000) - 0.05).abs() < 1e-12);
+    // Ape-X: ε_i = 0.4^(1 + 7 i / (N − 1)).
+    assert!((e.final_epsilon(0, 8) - 0.4).abs() < 1e-12);
+    assert!((e.final_epsilon(7, 8) - 0.4f64.powi(8)).abs() < 1e-12);
+    assert!((e.final_epsilon(1, 3) - 0.4f64.powf(4.5)).abs() < 1e-12);
+    let flat = EpsilonConfig { apex_spread: false, ..e };
+    assert_eq!(flat.final_epsilon(2, 3), 0.05);
+}
+
+#[test]
+fn bad_batches_and_configs_are_errors() {
+    let d = Ddqn::new(&tiny_cfg(), &tiny_encoder(), 1).unwrap();
+    let mut b = Batch::new(3);
+    assert!(b.push_parts(&[0.0; 2], 0, 0.0, &[0.0; 2], false).is_err());
+    assert!(b.push_parts(&[0.0; 3], 20, 0.0, &[0.0; 3], false).is_err());
+    assert!(b.push_parts(&[0.0; 3], 1, f32::NAN, &[0.0; 3], false).is_err());
+    b.push_parts(&[0.0; 3], 1, 0.0, &[0.0; 3], false).unwrap();
+    assert!(d.targets(&b).is_err(), "dimension mismatch");
+    assert!(d.targets(&Batch::new(2)).is_err(), "empty");
+    let bad = DdqnConfig { gamma: 1.5, ..DdqnConfig::default() };
+    assert!(Ddqn::new(&bad, &tiny_encoder(), 0).is_err());
+}
