@@ -1,0 +1,459 @@
+//! The gRPC side: `pmp.v1.Learner`'s handlers (registration, leases, the weights stream, the
+//! checkpoint API, status).
+
+use super::*;
+
+/// The gRPC service.
+#[derive(Debug, Clone)]
+pub struct LearnerService {
+    pub(super) sh: Arc<Shared>,
+}
+
+type ChunkStream<T> = Pin<Box<dyn Stream<Item = std::result::Result<T, Status>> + Send>>;
+
+fn checkpoint_name_ok(name: &str) -> std::result::Result<(), Status> {
+    if name.is_empty() || name.len() > 200 || name.contains(['/', '\\']) || name.starts_with('.') {
+        return Err(Status::invalid_argument(format!(
+            "checkpoint name `{name}` must be a plain directory name as ListCheckpoints gives it"
+        )));
+    }
+    Ok(())
+}
+
+fn dir_files(dir: &Path) -> Vec<CheckpointFile> {
+    let mut files: Vec<CheckpointFile> = std::fs::read_dir(dir)
+        .into_iter()
+        .flatten()
+        .flatten()
+        .filter(|e| e.path().is_file())
+        .map(|e| CheckpointFile {
+            path: e.file_name().to_string_lossy().into_owned(),
+            size: e.metadata().map(|m| m.len()).unwrap_or(0),
+        })
+        .collect();
+    files.sort_by(|a, b| a.path.cmp(&b.path));
+    files
+}
+
+fn info_of(dir: &Path, m: &checkpoint::Manifest) -> CheckpointInfo {
+    let mut metrics = m.metrics.clone();
+    if let Ok(b) = std::fs::read(dir.join("evaluation.json"))
+        && let Ok(ev) = serde_json::from_slice::<serde_json::Value>(&b)
+    {
+        if !metrics.is_object() {
+            metrics = serde_json::json!({});
+        }
+        metrics["evaluation"] = ev;
+    }
+    let phase = m.metrics.get("phase").and_then(|p| p.as_u64()).unwrap_or(0) as u32;
+    CheckpointInfo {
+        name: dir.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default(),
+        kind: m.kind.to_string(),
+        step: m.step,
+        phase,
+        created_unix_ms: m.created_unix_ms,
+        metrics_json: serde_json::to_string(&metrics).unwrap_or_else(|_| "{}".into()),
+        bytes: dir_files(dir).iter().map(|f| f.size).sum(),
+    }
+}
+
+impl LearnerService {
+    fn checkpoint_dir(&self, name: &str) -> std::result::Result<PathBuf, Status> {
+        checkpoint_name_ok(name)?;
+        let dir = self.sh.checkpoints.join(name);
+        if !dir.join(checkpoint::MANIFEST_FILE).exists() {
+            return Err(Status::not_found(format!("no checkpoint named `{name}`")));
+        }
+        Ok(dir)
+    }
+
+    fn network(&self, name: &str) -> std::result::Result<(u64, Arc<Mutex<QNetwork>>), Status> {
+        let sh = &self.sh;
+        if name.is_empty() {
+            let cur = Arc::clone(&*sh.weights.borrow());
+            if let Some((v, n)) = lock(&sh.nets).get("")
+                && *v == cur.version
+            {
+                return Ok((*v, Arc::clone(n)));
+            }
+            let w = wire::weights_from_safetensors(&cur.full)
+                .map_err(|e| Status::internal(e.to_string()))?;
+            let net = QNetwork::from_weights(
+                &sh.settings.encoder,
+                sh.settings.hidden,
+                sh.settings.ego_state,
+                &w,
+            )
+            .map_err(|e| Status::internal(e.to_string()))?;
+            let net = Arc::new(Mutex::new(net));
+            lock(&sh.nets).insert(String::new(), (cur.version, Arc::clone(&net)));
+            return Ok((cur.version, net));
+        }
+        let dir = self.checkpoint_dir(name)?;
+        if let Some((v, n)) = lock(&sh.nets).get(name) {
+            return Ok((*v, Arc::clone(n)));
+        }
+        let m = checkpoint::load_manifest(&dir).map_err(|e| Status::internal(e.to_string()))?;
+        if m.kind != ModelKind::Ddqn {
+            return Err(Status::failed_precondition(format!(
+                "Act: checkpoint `{name}` is a {} model; act needs a ddqn checkpoint",
+                m.kind
+            )));
+        }
+        let d = Ddqn::load(&dir).map_err(|e| Status::internal(e.to_string()))?;
+        let net = Arc::new(Mutex::new(
+            d.inference_network().map_err(|e| Status::internal(e.to_string()))?,
+        ));
+        let mut nets = lock(&sh.nets);
+        if nets.len() > 8 {
+            nets.retain(|k, _| k.is_empty());
+        }
+        nets.insert(name.to_string(), (m.step, Arc::clone(&net)));
+        Ok((m.step, net))
+    }
+
+    fn status(&self) -> LearnerStatus {
+        let sh = &self.sh;
+        let updates = sh.updates.load(Ordering::Relaxed);
+        let c = lock(&sh.coord);
+        let p = lock(&sh.progress);
+        let phases = c
+            .progress(updates)
+            .into_iter()
+            .map(|ph| PhaseStatus {
+                phase: ph.phase,
+                dataset: ph.dataset,
+                episodes: ph.required,
+                episodes_done: ph.completed,
+                updates: ph.updates,
+                update_budget: ph.update_budget,
+                evaluation_json: p
+                    .evaluations
+                    .get(&ph.phase)
+                    .map(|v| v.to_string())
+                    .unwrap_or_default(),
+            })
+            .collect();
+        LearnerStatus {
+            phase: c.phase(),
+            finished: c.finished(),
+            updates,
+            weights_version: sh.weights.borrow().version,
+            env_steps: sh.metrics.env_steps.get(),
+            transitions: sh.metrics.transitions.get(),
+            episodes: sh.metrics.episodes.get(),
+            actors: c.actors() as u32,
+            leases_outstanding: c.outstanding() as u32,
+            leases_expired: c.expired(),
+            updates_per_s: p.rate,
+            mean_loss: p.loss_ema,
+            mean_return: p.return_ema,
+            policy_lag_mean: if p.lag_n > 0 { p.lag_sum / p.lag_n as f64 } else { 0.0 },
+            phases,
+        }
+    }
+}
+
+#[tonic::async_trait]
+impl Learner for LearnerService {
+    async fn register(
+        &self,
+        request: Request<RegisterRequest>,
+    ) -> std::result::Result<Response<RegisterResponse>, Status> {
+        let req = request.into_inner();
+        if req.actor_id.is_empty() || req.actor_id.len() > 128 {
+            return Err(Status::invalid_argument(format!(
+                "Register: RegisterRequest.actor_id must have 1..=128 bytes, got {}",
+                req.actor_id.len()
+            )));
+        }
+        let (index, phase) = {
+            let mut c = lock(&self.sh.coord);
+            (c.register(&req.actor_id), c.phase())
+        };
+        let s = &self.sh.settings;
+        let epsilon = s.epsilon.final_epsilon(index as usize, s.expected_actors);
+        tracing::info!(actor = %req.actor_id, index, envs = req.envs, epsilon, "actor registered");
+        Ok(Response::new(RegisterResponse {
+            actor_index: index,
+            epsilon,
+            settings_json: serde_json::to_string(s).map_err(|e| Status::internal(e.to_string()))?,
+            phase,
+        }))
+    }
+
+    async fn lease_episodes(
+        &self,
+        request: Request<LeaseRequest>,
+    ) -> std::result::Result<Response<Lease>, Status> {
+        let req = request.into_inner();
+        if req.max_episodes == 0 && req.renew.is_empty() {
+            return Err(Status::invalid_argument(
+                "LeaseEpisodes: LeaseRequest.max_episodes must be ≥ 1 unless it renews leases",
+            ));
+        }
+        let now = Instant::now();
+        let mut c = lock(&self.sh.coord);
+        let renewed = c.renew(&req.actor_id, &req.renew, now);
+        let timeout = c.config().lease_timeout_s;
+        if req.max_episodes == 0 {
+            return Ok(Response::new(Lease {
+                renewed,
+                lease_timeout_s: timeout,
+                env_steps: self.sh.metrics.env_steps.get(),
+                finished: c.finished(),
+                ..Lease::default()
+            }));
+        }
+        let answer = c.lease(&req.actor_id, req.request_id, req.max_episodes, now);
+        drop(c);
+        let mut lease = match answer {
+            LeaseAnswer::Granted(g) => Lease {
+                lease_id: g.id,
+                phase: g.phase,
+                dataset: g.dataset,
+                episodes: g.episodes,
+                deadline_ms: g.timeout.as_millis() as u64,
+                finished: false,
+                retry_after_ms: 0,
+                ..Lease::default()
+            },
+            LeaseAnswer::Wait => Lease { retry_after_ms: 500, ..Lease::default() },
+            LeaseAnswer::Finished => Lease { finished: true, ..Lease::default() },
+        };
+        lease.renewed = renewed;
+        lease.lease_timeout_s = timeout;
+        lease.env_steps = self.sh.metrics.env_steps.get();
+        Ok(Response::new(lease))
+    }
+
+    async fn complete_lease(
+        &self,
+        request: Request<CompleteLeaseRequest>,
+    ) -> std::result::Result<Response<CompleteLeaseResponse>, Status> {
+        let req = request.into_inner();
+        let returns: Vec<f64> = req.results.iter().map(|r| r.episode_return).collect();
+        let (outcome, phase) = {
+            let mut c = lock(&self.sh.coord);
+            (c.complete(req.lease_id, &returns, Instant::now()), c.phase())
+        };
+        if outcome == Completion::Unknown {
+            return Err(Status::not_found(format!(
+                "CompleteLease: lease {} was never granted",
+                req.lease_id
+            )));
+        }
+        if outcome == Completion::Counted {
+            let m = &self.sh.metrics;
+            m.env_steps.add(req.env_steps);
+            m.transitions.add(req.transitions);
+            m.episodes.add(req.results.len() as u64);
+            let updates = self.sh.updates.load(Ordering::Relaxed);
+            let mut p = lock(&self.sh.progress);
+            let lag = updates.saturating_sub(req.weights_version) as f64;
+            p.lag_sum += lag;
+            p.lag_n += 1;
+            m.policy_lag.set(lag);
+            for r in &returns {
+                p.return_ema += 0.05 * (r - p.return_ema);
+            }
+        }
+        Ok(Response::new(CompleteLeaseResponse {
+            duplicate: outcome == Completion::Duplicate,
+            expired: outcome == Completion::Expired,
+            phase,
+        }))
+    }
+
+    type SubscribeWeightsStream = ChunkStream<WeightsChunk>;
+
+    async fn subscribe_weights(
+        &self,
+        request: Request<WeightsRequest>,
+    ) -> std::result::Result<Response<Self::SubscribeWeightsStream>, Status> {
+        let req = request.into_inner();
+        let mut rx = self.sh.weights.subscribe();
+        let (tx, out) = tokio::sync::mpsc::channel(4);
+        tokio::spawn(async move {
+            let mut after = req.after_version;
+            let mut need_encoder = req.include_encoder;
+            loop {
+                let cur = Arc::clone(&*rx.borrow_and_update());
+                if cur.version > after || need_encoder {
+                    let file = if need_encoder { &cur.full } else { &cur.head };
+                    let total = file.len() as u64;
+                    let chunks: Vec<&[u8]> = file.chunks(CHUNK_BYTES).collect();
+                    let last = chunks.len().saturating_sub(1);
+                    for (i, c) in chunks.iter().enumerate() {
+                        let msg = WeightsChunk {
+                            version: cur.version,
+                            offset: (i * CHUNK_BYTES) as u64,
+                            data: c.to_vec(),
+                            total_size: total,
+                            last: i == last,
+                            includes_encoder: need_encoder,
+                        };
+                        if tx.send(Ok(msg)).await.is_err() {
+                            return;
+                        }
+                    }
+                    after = cur.version;
+                    need_encoder = false;
+                }
+                if rx.changed().await.is_err() {
+                    return;
+                }
+            }
+        });
+        Ok(Response::new(Box::pin(tokio_stream::wrappers::ReceiverStream::new(out))))
+    }
+
+    async fn list_checkpoints(
+        &self,
+        _: Request<ListCheckpointsRequest>,
+    ) -> std::result::Result<Response<CheckpointList>, Status> {
+        let list =
+            checkpoint::list(&self.sh.checkpoints).map_err(|e| Status::internal(e.to_string()))?;
+        let mut checkpoints: Vec<CheckpointInfo> =
+            list.iter().map(|(d, m)| info_of(d, m)).collect();
+        checkpoints.sort_by_key(|c| (c.created_unix_ms, c.step));
+        Ok(Response::new(CheckpointList { checkpoints }))
+    }
+
+    async fn get_checkpoint(
+        &self,
+        request: Request<GetCheckpointRequest>,
+    ) -> std::result::Result<Response<CheckpointMeta>, Status> {
+        let name = request.into_inner().name;
+        let dir = self.checkpoint_dir(&name)?;
+        let m = checkpoint::load_manifest(&dir).map_err(|e| Status::internal(e.to_string()))?;
+        let manifest_json = std::fs::read_to_string(dir.join(checkpoint::MANIFEST_FILE))
+            .map_err(|e| Status::internal(format!("reading the manifest: {e}")))?;
+        Ok(Response::new(CheckpointMeta {
+            info: Some(info_of(&dir, &m)),
+            manifest_json,
+            files: dir_files(&dir),
+        }))
+    }
+
+    type DownloadCheckpointStream = ChunkStream<FileChunk>;
+
+    async fn download_checkpoint(
+        &self,
+        request: Request<DownloadRequest>,
+    ) -> std::result::Result<Response<Self::DownloadCheckpointStream>, Status> {
+        let name = request.into_inner().name;
+        let dir = self.checkpoint_dir(&name)?;
+        let files = dir_files(&dir);
+        let (tx, out) = tokio::sync::mpsc::channel(4);
+        tokio::spawn(async move {
+            for f in files {
+                let bytes = match tokio::fs::read(dir.join(&f.path)).await {
+                    Ok(b) => b,
+                    Err(e) => {
+                        let _ = tx
+                            .send(Err(Status::internal(format!("reading {}: {e}", f.path))))
+                            .await;
+                        return;
+                    }
+                };
+                let n = bytes.len().div_ceil(CHUNK_BYTES).max(1);
+                for i in 0..n {
+                    let data =
+                        bytes[i * CHUNK_BYTES..((i + 1) * CHUNK_BYTES).min(bytes.len())].to_vec();
+                    let msg = FileChunk {
+                        path: f.path.clone(),
+                        offset: (i * CHUNK_BYTES) as u64,
+                        data,
+                        last: i + 1 == n,
+                    };
+                    if tx.send(Ok(msg)).await.is_err() {
+                        return;
+                    }
+                }
+            }
+        });
+        Ok(Response::new(Box::pin(tokio_stream::wrappers::ReceiverStream::new(out))))
+    }
+
+    async fn act(
+        &self,
+        request: Request<ActRequest>,
+    ) -> std::result::Result<Response<ActResponse>, Status> {
+        let req = request.into_inner();
+        if req.grids.is_empty() || req.grids.len() > MAX_ACT_GRIDS {
+            return Err(Status::invalid_argument(format!(
+                "Act: ActRequest.grids must hold 1..={MAX_ACT_GRIDS} grids, got {}",
+                req.grids.len()
+            )));
+        }
+        let mut grids: Vec<ContextGrid> = req
+            .grids
+            .iter()
+            .enumerate()
+            .map(|(i, b)| wire::grid_from_bytes(b, i))
+            .collect::<Result<_>>()
+            .map_err(|e| Status::invalid_argument(format!("Act: {e}")))?;
+        let want = grids.len() * EGO_FEATURES;
+        if !req.ego.is_empty() && req.ego.len() != want {
+            return Err(Status::invalid_argument(format!(
+                "Act: ActRequest.ego must hold {EGO_FEATURES} values per grid ({want}), got {}",
+                req.ego.len()
+            )));
+        }
+        if let Some(i) = req.ego.iter().position(|v| !v.is_finite()) {
+            return Err(Status::invalid_argument(format!(
+                "Act: ActRequest.ego[{i}] is {}, not a finite number",
+                req.ego[i]
+            )));
+        }
+        for (g, e) in grids.iter_mut().zip(req.ego.chunks_exact(EGO_FEATURES)) {
+            let mut ego = [0.0; EGO_FEATURES];
+            ego.copy_from_slice(e);
+            g.set_ego(ego);
+        }
+        let has_ego = !req.ego.is_empty();
+        let svc = self.clone();
+        let name = req.checkpoint;
+        tokio::task::spawn_blocking(move || {
+            let (version, net) = svc.network(&name)?;
+            let mut net = lock(&net);
+            if net.ego_state() && !has_ego {
+                return Err(Status::invalid_argument(format!(
+                    "Act: ActRequest.ego is empty, but this network takes the ego state beside \
+                     each grid ({EGO_FEATURES} values per grid)"
+                )));
+            }
+            let (_, q) = net.forward(grids.iter());
+            let n = grids.len();
+            let mut vals = vec![0f32; n * 20];
+            q.to_kind(tch::Kind::Float).copy_data(&mut vals, n * 20);
+            let results = vals
+                .chunks_exact(20)
+                .map(|qv| {
+                    let (best, _) =
+                        qv.iter().enumerate().fold((0, f32::NEG_INFINITY), |acc, (i, &v)| {
+                            if v > acc.1 { (i, v) } else { acc }
+                        });
+                    let a = Action::from_index(best).unwrap_or(Action::CRUISE);
+                    ActResult {
+                        q_values: qv.to_vec(),
+                        action: best as u32,
+                        lateral: Lateral::label(a.lateral).into(),
+                        longitudinal: Longitudinal::label(a.longitudinal).into(),
+                    }
+                })
+                .collect();
+            Ok(Response::new(ActResponse { results, version }))
+        })
+        .await
+        .map_err(|e| Status::internal(format!("Act: {e}")))?
+    }
+
+    async fn status(
+        &self,
+        _: Request<StatusRequest>,
+    ) -> std::result::Result<Response<LearnerStatus>, Status> {
+        Ok(Response::new(LearnerService::status(self)))
+    }
+}

@@ -1,0 +1,369 @@
+//! The update side: prefetching batches from the replay, the update loop (updates, weights
+//! publication, checkpoints, curriculum phases and their evaluation), the training log.
+
+use super::*;
+
+fn publish(sh: &Shared, ddqn: &Ddqn) -> Result<()> {
+    let head = wire::weights_to_safetensors(&ddqn.head_weights())?;
+    let full = wire::weights_to_safetensors(&ddqn.weights())?;
+    let version = ddqn.version();
+    sh.weights.send_replace(Arc::new(Published { version, head, full }));
+    sh.metrics.weights_version.set(version as f64);
+    Ok(())
+}
+
+/// A batch ready for an update.
+pub(super) struct Prefetched {
+    batch: Batch,
+    keys: Vec<u64>,
+    weights: Option<Vec<f32>>,
+}
+
+pub(super) fn prefetch_loop(
+    sh: Arc<Shared>,
+    rt: tokio::runtime::Handle,
+    mut replay: ReplayClient<Channel>,
+    tx: crossbeam_channel::Sender<Prefetched>,
+    dim: usize,
+    prioritized: bool,
+) {
+    let n = sh.cfg.ddqn.batch_size as u32;
+    let min = sh.cfg.ddqn.min_replay as u64;
+    let beta = sh.cfg.importance_exponent;
+    let mut failures = 0u32;
+    while !sh.stop.load(Ordering::Acquire) && !sh.done.load(Ordering::Acquire) {
+        let req = SampleRequest { batch_size: n, timeout_ms: sh.cfg.sample_timeout_ms };
+        let r = rt.block_on(async {
+            tokio::time::timeout(
+                Duration::from_millis(u64::from(sh.cfg.sample_timeout_ms) + 5000),
+                replay.sample(req),
+            )
+            .await
+        });
+        let sampled = match r {
+            Ok(Ok(resp)) => {
+                failures = 0;
+                resp.into_inner()
+            }
+            Ok(Err(status)) => {
+                sh.metrics.sample_waits.inc();
+                if status.code() == tonic::Code::DeadlineExceeded {
+                    tracing::debug!(status = %status.message(), "replay not ready to sample");
+                } else {
+                    failures += 1;
+                    let wait = pmp_proto::client::Backoff::default().delay(failures.min(8));
+                    tracing::warn!(code = ?status.code(), status = %status.message(), retry_in_ms = wait.as_millis() as u64, "sampling failed");
+                    std::thread::sleep(wait);
+                }
+                continue;
+            }
+            Err(_) => {
+                tracing::warn!("replay Sample call hung; retrying");
+                continue;
+            }
+        };
+        sh.metrics.replay_size.set(sampled.table_size as f64);
+        if sampled.table_size < min {
+            std::thread::sleep(Duration::from_millis(100));
+            continue;
+        }
+        let mut batch = Batch::new(dim);
+        if let Err(e) = wire::push_transitions(&mut batch, &sampled.transitions) {
+            tracing::error!(error = %e, "replay returned a batch the model cannot take");
+            std::thread::sleep(Duration::from_millis(500));
+            continue;
+        }
+        let weights = prioritized.then(|| {
+            let size = sampled.table_size.max(1) as f64;
+            let w: Vec<f64> =
+                sampled.probabilities.iter().map(|&p| (size * p.max(1e-12)).powf(-beta)).collect();
+            let max = w.iter().copied().fold(f64::MIN_POSITIVE, f64::max);
+            w.iter().map(|x| (x / max) as f32).collect()
+        });
+        if tx.send(Prefetched { batch, keys: sampled.keys, weights }).is_err() {
+            return;
+        }
+        sh.metrics.prefetch_depth.set(tx.len() as f64);
+    }
+}
+
+/// Greedy actions of a shared network on rebuilt observations.
+struct NetPolicy {
+    net: Arc<Mutex<QNetwork>>,
+    grid: ContextGrid,
+    hold: Hold,
+}
+
+impl Policy for NetPolicy {
+    fn name(&self) -> &str {
+        "ddqn"
+    }
+
+    fn act(&mut self, env: &Env) -> Action {
+        let (net, grid) = (&self.net, &mut self.grid);
+        self.hold.act(env, || {
+            env.observe(grid);
+            let mut net = lock(net);
+            let (_, q) = net.forward(std::iter::once(&*grid));
+            let a = q.argmax(1, false).int64_value(&[0]);
+            Action::from_index(a as usize).unwrap_or(Action::CRUISE)
+        })
+    }
+}
+
+/// Evaluates `weights` greedily on the test datasets; returns JSON by dataset.
+fn evaluate(sh: &Shared, weights: &Weights) -> Result<serde_json::Value> {
+    let net = Arc::new(Mutex::new(QNetwork::from_weights(
+        &sh.settings.encoder,
+        sh.settings.hidden,
+        sh.settings.ego_state,
+        weights,
+    )?));
+    let mut out = serde_json::Map::new();
+    for name in &sh.cfg.curriculum.test {
+        let dn = DatasetName::parse(name)?;
+        let sc = sh.data.scenario(&dn)?;
+        let all = dn.episodes(&sc);
+        let k = sh.cfg.curriculum.eval_episodes.max(1);
+        let step = all.len().div_ceil(k).max(1);
+        let eps: Vec<u32> = all.iter().copied().step_by(step).collect();
+        let t0 = Instant::now();
+        let acc = evaluate_policy_on(&sc, &sh.cfg.env, &eps, || NetPolicy {
+            net: Arc::clone(&net),
+            grid: ContextGrid::new(),
+            hold: Hold::new(sh.settings.decision_period),
+        })?;
+        let m = acc.finish();
+        tracing::info!(dataset = %name, episodes = eps.len(), seconds = t0.elapsed().as_secs_f64(), "evaluation done");
+        out.insert(
+            name.clone(),
+            serde_json::json!({ "window": sc.ds.name, "episodes": eps.len(), "metrics": m }),
+        );
+    }
+    Ok(serde_json::Value::Object(out))
+}
+
+fn fingerprints(sh: &Shared, dataset: &str) -> Vec<DataFingerprint> {
+    DatasetName::parse(dataset)
+        .and_then(|n| sh.data.scenario(&n))
+        .map(|sc| vec![DataFingerprint::of(&sc.ds)])
+        .unwrap_or_default()
+}
+
+fn training_metrics(sh: &Shared, phase: u32) -> serde_json::Value {
+    let p = lock(&sh.progress);
+    serde_json::json!({
+        "phase": phase,
+        "updates": sh.updates.load(Ordering::Relaxed),
+        "env_steps": sh.metrics.env_steps.get(),
+        "transitions": sh.metrics.transitions.get(),
+        "episodes": sh.metrics.episodes.get(),
+        "loss": p.loss_ema,
+        "mean_q": p.q_ema,
+        "mean_return": p.return_ema,
+        "policy_lag": if p.lag_n > 0 { p.lag_sum / p.lag_n as f64 } else { 0.0 },
+    })
+}
+
+/// Deletes periodic checkpoints beyond the newest `keep`.
+fn prune_periodic(dir: &Path, keep: usize) {
+    let Ok(list) = checkpoint::list(dir) else { return };
+    let periodic: Vec<&PathBuf> = list
+        .iter()
+        .map(|(p, _)| p)
+        .filter(|p| p.file_name().is_some_and(|n| n.to_string_lossy().starts_with("ddqn-u")))
+        .collect();
+    if periodic.len() > keep {
+        for p in &periodic[..periodic.len() - keep] {
+            if let Err(e) = std::fs::remove_dir_all(p) {
+                tracing::warn!(path = %p.display(), error = %e, "cannot delete an old checkpoint");
+            }
+        }
+    }
+}
+
+pub(super) fn update_loop(
+    sh: Arc<Shared>,
+    mut ddqn: Ddqn,
+    rt: tokio::runtime::Handle,
+    mut replay: ReplayClient<Channel>,
+    rx: crossbeam_channel::Receiver<Prefetched>,
+    prio_tx: tokio::sync::mpsc::UnboundedSender<(Vec<u64>, Vec<f32>)>,
+) -> Result<()> {
+    tch::set_num_threads(sh.cfg.threads.max(1));
+    let mut evals: Vec<std::thread::JoinHandle<()>> = Vec::new();
+    let mut log = TrainingLog::open(&sh.cfg.out.join(TRAINING_LOG));
+    let result = (|| -> Result<()> {
+        loop {
+            if sh.stop.load(Ordering::Acquire) {
+                return Ok(());
+            }
+            log.maybe_write(&sh);
+            let updates = ddqn.version();
+            let phase_end = {
+                let mut c = lock(&sh.coord);
+                c.phase_done(updates).then(|| (c.phase(), c.dataset().to_string()))
+            };
+            if let Some((phase, dataset)) = phase_end {
+                let name = format!("ddqn-p{phase}-{updates:09}");
+                let dir = sh.checkpoints.join(&name);
+                ddqn.save(&dir, fingerprints(&sh, &dataset), training_metrics(&sh, phase))?;
+                let finished = {
+                    let mut c = lock(&sh.coord);
+                    c.advance(updates);
+                    c.finished()
+                };
+                tracing::info!(phase, updates, checkpoint = %name, finished, "curriculum phase done");
+                if !finished {
+                    sh.metrics.phase.set(f64::from(phase + 1));
+                    if sh.cfg.curriculum.reset_replay {
+                        let r = rt.block_on(replay.reset(ResetRequest { phase: phase + 1 }));
+                        if let Err(e) = r {
+                            tracing::error!(status = %e.message(), "replay reset failed");
+                        }
+                    }
+                }
+                let weights = ddqn.weights();
+                let sh2 = Arc::clone(&sh);
+                evals.push(std::thread::spawn(move || match evaluate(&sh2, &weights) {
+                    Ok(v) => {
+                        let path = dir.join("evaluation.json");
+                        if let Err(e) = std::fs::write(&path, serde_json::to_vec_pretty(&v).unwrap_or_default()) {
+                            tracing::error!(path = %path.display(), error = %e, "cannot write the evaluation");
+                        }
+                        lock(&sh2.progress).evaluations.insert(phase, v);
+                    }
+                    Err(e) => tracing::error!(phase, error = %e, "evaluation failed"),
+                }));
+                if finished {
+                    publish(&sh, &ddqn)?;
+                    return Ok(());
+                }
+                continue;
+            }
+            let b = match rx.recv_timeout(Duration::from_millis(200)) {
+                Ok(b) => b,
+                Err(crossbeam_channel::RecvTimeoutError::Timeout) => continue,
+                Err(crossbeam_channel::RecvTimeoutError::Disconnected) => return Ok(()),
+            };
+            let (stats, td) = ddqn.update_weighted(&b.batch, b.weights.as_deref())?;
+            if b.weights.is_some() {
+                let prios: Vec<f32> = td.iter().map(|t| t + 1e-3).collect();
+                let _ = prio_tx.send((b.keys, prios));
+            }
+            let v = ddqn.version();
+            sh.updates.store(v, Ordering::Release);
+            sh.metrics.updates.inc();
+            {
+                let mut p = lock(&sh.progress);
+                let a = if v < 20 { 1.0 / v as f64 } else { 0.05 };
+                p.loss_ema += a * (stats.loss - p.loss_ema);
+                p.q_ema += a * (stats.mean_q - p.q_ema);
+                sh.metrics.loss.set(p.loss_ema);
+                sh.metrics.mean_q.set(p.q_ema);
+                let now = Instant::now();
+                match p.rate_mark {
+                    Some((t, u)) if now.duration_since(t) >= Duration::from_secs(2) => {
+                        p.rate = (v - u) as f64 / now.duration_since(t).as_secs_f64();
+                        p.rate_mark = Some((now, v));
+                        sh.metrics.updates_per_s.set(p.rate);
+                    }
+                    None => p.rate_mark = Some((now, v)),
+                    _ => {}
+                }
+            }
+            if v.is_multiple_of(sh.cfg.publish_every) {
+                publish(&sh, &ddqn)?;
+            }
+            if v.is_multiple_of(sh.cfg.checkpoint_every) {
+                let phase = lock(&sh.coord).phase();
+                let dataset = lock(&sh.coord).dataset().to_string();
+                let dir = sh.checkpoints.join(format!("ddqn-u{v:09}"));
+                ddqn.save(&dir, fingerprints(&sh, &dataset), training_metrics(&sh, phase))?;
+                prune_periodic(&sh.checkpoints, sh.cfg.keep_checkpoints);
+            }
+        }
+    })();
+    log.write(&sh);
+    for e in evals {
+        let _ = e.join();
+    }
+    sh.done.store(true, Ordering::Release);
+    result
+}
+
+/// File name of the training log under the learner's output directory.
+pub const TRAINING_LOG: &str = "training.jsonl";
+
+/// Seconds between two lines of the training log.
+const TRAINING_LOG_EVERY: Duration = Duration::from_secs(1);
+
+/// The training curves: one JSON object per line, every [`TRAINING_LOG_EVERY`], with the
+/// seconds since the learner started (`t_s`), `phase`, `updates`, `env_steps`,
+/// `transitions`, `episodes`, the moving averages `loss`, `mean_q` and `mean_return`,
+/// `updates_per_s`, the mean `policy_lag` (updates) since the previous line, and `epsilon`:
+/// the actors' mean ε from the schedule at their mean step count. Appended across restarts.
+struct TrainingLog {
+    file: Option<std::io::BufWriter<std::fs::File>>,
+    t0: Instant,
+    last: Option<Instant>,
+    lag: (f64, u64),
+}
+
+impl TrainingLog {
+    fn open(path: &Path) -> TrainingLog {
+        let file = std::fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(path)
+            .map_err(|e| {
+                tracing::warn!(path = %path.display(), error = %e, "no training log: cannot open it");
+            })
+            .ok()
+            .map(std::io::BufWriter::new);
+        TrainingLog { file, t0: Instant::now(), last: None, lag: (0.0, 0) }
+    }
+
+    fn maybe_write(&mut self, sh: &Shared) {
+        if self.last.is_none_or(|t| t.elapsed() >= TRAINING_LOG_EVERY) {
+            self.write(sh);
+        }
+    }
+
+    fn write(&mut self, sh: &Shared) {
+        use std::io::Write;
+        self.last = Some(Instant::now());
+        let Some(f) = self.file.as_mut() else { return };
+        let env_steps = sh.metrics.env_steps.get();
+        let actors = sh.settings.expected_actors.max(1);
+        // Every actor follows the one schedule over all actors' environment steps.
+        let epsilon =
+            (0..actors).map(|i| sh.settings.epsilon.epsilon(i, actors, env_steps)).sum::<f64>()
+                / actors as f64;
+        let phase = lock(&sh.coord).phase();
+        let line = {
+            let p = lock(&sh.progress);
+            let (sum, n) = (p.lag_sum - self.lag.0, p.lag_n - self.lag.1);
+            self.lag = (p.lag_sum, p.lag_n);
+            serde_json::json!({
+                "t_s": self.t0.elapsed().as_secs_f64(),
+                "phase": phase,
+                "updates": sh.updates.load(Ordering::Relaxed),
+                "env_steps": env_steps,
+                "transitions": sh.metrics.transitions.get(),
+                "episodes": sh.metrics.episodes.get(),
+                "loss": p.loss_ema,
+                "mean_q": p.q_ema,
+                "mean_return": p.return_ema,
+                "updates_per_s": p.rate,
+                "policy_lag": if n > 0 { sum / n as f64 } else { f64::NAN },
+                "epsilon": epsilon,
+            })
+        };
+        let ok = writeln!(f, "{line}").and_then(|()| f.flush());
+        if let Err(e) = ok {
+            tracing::warn!(error = %e, "training log write failed; no further lines");
+            self.file = None;
+        }
+    }
+}
