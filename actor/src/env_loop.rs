@@ -1,0 +1,305 @@
+//! The environment thread: leases, the core's rollout, lease completion, batches handed to
+//! the sender.
+
+use super::*;
+
+/// The lease and phase each rollout slot drives.
+#[derive(Debug, Clone, Copy, Default)]
+struct SlotLease {
+    lease: u64,
+    phase: u32,
+}
+
+/// A lease's progress.
+struct OpenLease {
+    id: u64,
+    phase: u32,
+    dataset: String,
+    pending: VecDeque<u32>,
+    running: usize,
+    results: Vec<EpisodeResult>,
+    env_steps: u64,
+    transitions: u64,
+    cruise_dropped: u64,
+}
+
+pub(super) struct EnvLoop {
+    pub(super) sh: Arc<Shared>,
+    pub(super) settings: ActorSettings,
+    pub(super) index: u32,
+    pub(super) data: Arc<DataSource>,
+    pub(super) rt: tokio::runtime::Handle,
+    pub(super) learner: LearnerClient<Channel>,
+    pub(super) out: tokio::sync::mpsc::Sender<(u32, Vec<Transition>)>,
+}
+
+impl EnvLoop {
+    fn scenario(&self, dataset: &str) -> Result<Arc<Scenario>> {
+        Ok(self.data.scenario(&DatasetName::parse(dataset)?)?)
+    }
+
+    /// Hands a batch to the sender, waiting while its queue is full (the replay's rate
+    /// limiter holds the actor back); `false` when the actor is stopping.
+    fn hand_over(&self, phase: u32, batch: Vec<Transition>) -> Result<bool> {
+        let mut item = (phase, batch);
+        loop {
+            match self.out.try_send(item) {
+                Ok(()) => return Ok(true),
+                Err(tokio::sync::mpsc::error::TrySendError::Full(back)) => {
+                    if self.sh.stop.load(Ordering::Acquire) {
+                        return Ok(false);
+                    }
+                    item = back;
+                    std::thread::sleep(Duration::from_millis(2));
+                }
+                Err(tokio::sync::mpsc::error::TrySendError::Closed(_)) => {
+                    return Err(ActorError::Config("the insert sender stopped".into()));
+                }
+            }
+        }
+    }
+
+    fn complete(&mut self, l: OpenLease, version: u64) {
+        let req = CompleteLeaseRequest {
+            actor_id: self.sh.cfg.id.clone(),
+            lease_id: l.id,
+            results: l.results,
+            env_steps: l.env_steps,
+            transitions: l.transitions,
+            cruise_dropped: l.cruise_dropped,
+            weights_version: version,
+        };
+        let c = self.learner.clone();
+        let r = self.rt.block_on(retry("CompleteLease", 20, &self.sh.stop, || {
+            let mut c = c.clone();
+            let req = req.clone();
+            async move { c.complete_lease(req).await }
+        }));
+        if let Err(e) = r {
+            tracing::warn!(lease = l.id, error = %e, "lease completion failed (it will expire)");
+        }
+    }
+
+    pub(super) fn run(mut self) -> Result<ActorReport> {
+        let t0 = Instant::now();
+        let cfg = self.sh.cfg.clone();
+        tch::set_num_threads(cfg.threads.max(1));
+        let s = self.settings.clone();
+        // Wait for the first, full weights.
+        let mut net: QNetwork = loop {
+            if self.sh.stop.load(Ordering::Acquire) {
+                return Ok(ActorReport {
+                    index: self.index,
+                    stopped_by: "shutdown".into(),
+                    ..Default::default()
+                });
+            }
+            if let Some(w) = lock(&self.sh.inbox).full.take() {
+                break QNetwork::from_weights(&s.encoder, s.hidden, s.ego_state, &w)?;
+            }
+            std::thread::sleep(Duration::from_millis(20));
+        };
+        let mut applied = 1u64;
+        let n = cfg.envs.max(1);
+        let seed = cfg.seed ^ (0x9E37_79B9 * (u64::from(self.index) + 1));
+        let mut rollout = Rollout::new(s.rollout(self.index as usize, seed), s.env.clone(), n);
+        let mut slot_lease = vec![SlotLease::default(); n];
+        let mut leases: Vec<OpenLease> = Vec::new();
+        let mut out: Vec<Transition> = Vec::with_capacity(s.send_batch * 2);
+        let mut out_phase = 0u32;
+        let mut request_id = 0u64;
+        let renew_every = Duration::from_secs_f64((s.lease_timeout_s / 3.0).max(0.2));
+        let mut last_renewal = Instant::now();
+        let mut next_lease_at = Instant::now();
+        let mut env_steps = 0u64;
+        // The exploration clock: all actors' environment steps as the learner last counted
+        // them, plus this actor's own since that answer.
+        let (mut clock_base, mut clock_own_at) = (0u64, 0u64);
+        let (mut episodes, mut cruise_dropped) = (0u64, 0u64);
+        let (mut lag_sum, mut lag_n) = (0f64, 0u64);
+        let stopped_by = 'run: loop {
+            if self.sh.stop.load(Ordering::Acquire) {
+                break "shutdown";
+            }
+            if cfg.max_env_steps.is_some_and(|m| env_steps >= m) {
+                break "max_env_steps";
+            }
+            // Newer weights.
+            {
+                let mut inbox = lock(&self.sh.inbox);
+                if let Some(w) = inbox.full.take() {
+                    net.apply(&w)?;
+                    applied += 1;
+                }
+                if let Some(w) = inbox.head.take()
+                    && w.version > net.version()
+                {
+                    net.apply(&w)?;
+                    applied += 1;
+                }
+            }
+            self.sh.metrics.weights_version.set(net.version() as f64);
+            // Lease ahead (keep at least one episode waiting per environment), and renew the
+            // open leases every third of their timeout.
+            let waiting: usize = leases.iter().map(|l| l.pending.len()).sum();
+            let renew_due = !leases.is_empty() && last_renewal.elapsed() >= renew_every;
+            if renew_due || (waiting < n && Instant::now() >= next_lease_at) {
+                request_id += 1;
+                let want =
+                    if waiting < n && Instant::now() >= next_lease_at { n as u32 } else { 0 };
+                let req = LeaseRequest {
+                    actor_id: cfg.id.clone(),
+                    request_id,
+                    max_episodes: want,
+                    renew: if renew_due {
+                        leases.iter().map(|l| l.id).collect()
+                    } else {
+                        Vec::new()
+                    },
+                };
+                if renew_due {
+                    last_renewal = Instant::now();
+                }
+                let lc = self.learner.clone();
+                let lease = self
+                    .rt
+                    .block_on(retry("LeaseEpisodes", 60, &self.sh.stop, || {
+                        let mut c = lc.clone();
+                        let req = req.clone();
+                        async move { c.lease_episodes(req).await }
+                    }))?
+                    .into_inner();
+                if lease.env_steps > clock_base {
+                    clock_base = lease.env_steps;
+                    clock_own_at = env_steps;
+                }
+                if lease.finished {
+                    // The curriculum is over: running episodes are of no use any more.
+                    break "finished";
+                } else if want == 0 {
+                    // A renewal only.
+                } else if lease.lease_id == 0 {
+                    next_lease_at =
+                        Instant::now() + Duration::from_millis(lease.retry_after_ms.max(50));
+                } else {
+                    self.sh.metrics.leases.inc();
+                    leases.push(OpenLease {
+                        id: lease.lease_id,
+                        phase: lease.phase,
+                        dataset: lease.dataset,
+                        pending: lease.episodes.into(),
+                        running: 0,
+                        results: Vec::new(),
+                        env_steps: 0,
+                        transitions: 0,
+                        cruise_dropped: 0,
+                    });
+                }
+            }
+            // Start episodes on idle slots.
+            while let Some(slot) = rollout.idle_slot() {
+                let Some(l) = leases.iter_mut().find(|l| !l.pending.is_empty()) else { break };
+                let Some(ep) = l.pending.pop_front() else { break };
+                let sc = self.scenario(&l.dataset)?;
+                rollout.start(slot, &sc, ep)?;
+                slot_lease[slot] = SlotLease { lease: l.id, phase: l.phase };
+                l.running += 1;
+            }
+            if rollout.active() == 0 {
+                std::thread::sleep(Duration::from_millis(20));
+                continue;
+            }
+            let clock = clock_base + (env_steps - clock_own_at);
+            let version = net.version();
+            let step = rollout.step(&mut net, clock)?;
+            self.sh.metrics.epsilon.set(step.epsilon);
+            let announced = self.sh.announced.load(Ordering::Acquire);
+            let lag = announced.saturating_sub(version);
+            lag_sum += lag as f64 * step.stepped.len() as f64;
+            lag_n += step.stepped.len() as u64;
+            self.sh.metrics.policy_lag.set(lag as f64);
+            for &slot in &step.stepped {
+                env_steps += 1;
+                let sl = slot_lease[slot];
+                if let Some(l) = leases.iter_mut().find(|l| l.id == sl.lease) {
+                    l.env_steps += 1;
+                }
+            }
+            for &slot in &step.dropped {
+                let sl = slot_lease[slot];
+                if let Some(l) = leases.iter_mut().find(|l| l.id == sl.lease) {
+                    l.cruise_dropped += 1;
+                }
+                cruise_dropped += 1;
+                self.sh.metrics.cruise_dropped.inc();
+            }
+            self.sh.metrics.env_steps.add(step.stepped.len() as u64);
+            for end in &step.ended {
+                episodes += 1;
+                self.sh.metrics.episodes.inc();
+                let sl = slot_lease[end.slot];
+                if let Some(l) = leases.iter_mut().find(|l| l.id == sl.lease) {
+                    l.running -= 1;
+                    l.results.push(EpisodeResult {
+                        episode: end.episode,
+                        episode_return: end.ret,
+                        steps: end.steps,
+                    });
+                }
+            }
+            // Transitions into the outgoing batch (one phase per batch).
+            for (slot, it) in step.items.drain(..) {
+                let sl = slot_lease[slot];
+                if sl.phase != out_phase && !out.is_empty() {
+                    let full = std::mem::take(&mut out);
+                    self.sh.metrics.sent.add(full.len() as u64);
+                    if !self.hand_over(out_phase, full)? {
+                        break 'run "shutdown";
+                    }
+                }
+                out_phase = sl.phase;
+                if let Some(l) = leases.iter_mut().find(|l| l.id == sl.lease) {
+                    l.transitions += 1;
+                }
+                out.push(wire::item_to_transition(&it));
+            }
+            if out.len() >= s.send_batch {
+                let full = std::mem::replace(&mut out, Vec::with_capacity(s.send_batch * 2));
+                self.sh.metrics.sent.add(full.len() as u64);
+                if !self.hand_over(out_phase, full)? {
+                    break "shutdown";
+                }
+            }
+            // Completed leases.
+            let mut k = 0;
+            while k < leases.len() {
+                if leases[k].pending.is_empty() && leases[k].running == 0 {
+                    let l = leases.remove(k);
+                    self.complete(l, net.version());
+                } else {
+                    k += 1;
+                }
+            }
+        };
+        // What is left goes to the replay unless the curriculum is over (it would be of no
+        // use, and a replay whose learner stopped sampling may hold it back forever).
+        if !out.is_empty() && stopped_by != "finished" {
+            self.sh.metrics.sent.add(out.len() as u64);
+            let _ = self.hand_over(out_phase, std::mem::take(&mut out));
+        }
+        Ok(ActorReport {
+            index: self.index,
+            env_steps,
+            episodes,
+            transitions_acked: 0,
+            cruise_dropped,
+            weights_applied: applied,
+            final_version: net.version(),
+            insert_reconnects: 0,
+            weights_reconnects: 0,
+            mean_policy_lag: if lag_n > 0 { lag_sum / lag_n as f64 } else { 0.0 },
+            elapsed_s: t0.elapsed().as_secs_f64(),
+            stopped_by: stopped_by.into(),
+        })
+    }
+}

@@ -1,0 +1,198 @@
+//! The two network tasks: the weights subscription and the insert stream with exactly-once
+//! retries.
+
+use super::*;
+
+/// Follows the weights stream into the inbox until stopped.
+pub(super) async fn weights_task(
+    sh: Arc<Shared>,
+    mut client: LearnerClient<Channel>,
+    actor_id: String,
+) {
+    let b = Backoff::default();
+    let mut failures = 0u32;
+    let mut have_encoder = false;
+    while !sh.stop.load(Ordering::Acquire) {
+        let req = WeightsRequest {
+            after_version: sh.announced.load(Ordering::Acquire),
+            include_encoder: !have_encoder,
+            actor_id: actor_id.clone(),
+        };
+        let mut stream = match client.subscribe_weights(req).await {
+            Ok(s) => s.into_inner(),
+            Err(e) => {
+                failures += 1;
+                tracing::debug!(status = %e.message(), "weights subscription failed; retrying");
+                tokio::time::sleep(b.delay(failures.min(8))).await;
+                continue;
+            }
+        };
+        let mut buf: Vec<u8> = Vec::new();
+        loop {
+            // Checked on every message too: while the learner publishes faster than the
+            // tick below, the tick never fires.
+            if sh.stop.load(Ordering::Acquire) {
+                return;
+            }
+            let msg = tokio::select! {
+                m = stream.message() => m,
+                _ = tokio::time::sleep(Duration::from_millis(500)) => continue,
+            };
+            match msg {
+                Ok(Some(c)) => {
+                    failures = 0;
+                    if c.offset == 0 {
+                        buf.clear();
+                    }
+                    if c.offset as usize != buf.len() {
+                        tracing::warn!(
+                            offset = c.offset,
+                            have = buf.len(),
+                            "weights chunk out of order; resubscribing"
+                        );
+                        break;
+                    }
+                    buf.extend_from_slice(&c.data);
+                    if c.last {
+                        match wire::weights_from_safetensors(&buf) {
+                            Ok(mut w) => {
+                                w.version = c.version;
+                                sh.announced.fetch_max(c.version, Ordering::AcqRel);
+                                sh.metrics.announced_version.set(c.version as f64);
+                                let mut inbox = lock(&sh.inbox);
+                                if c.includes_encoder {
+                                    have_encoder = true;
+                                    inbox.full = Some(w);
+                                    inbox.head = None;
+                                } else {
+                                    inbox.head = Some(w);
+                                }
+                            }
+                            Err(e) => tracing::error!(error = %e, "undecodable weights"),
+                        }
+                        buf.clear();
+                    }
+                }
+                Ok(None) | Err(_) => break,
+            }
+        }
+        if sh.stop.load(Ordering::Acquire) {
+            return;
+        }
+        sh.metrics.weights_reconnects.inc();
+        failures += 1;
+        tokio::time::sleep(b.delay(failures.min(8))).await;
+    }
+}
+
+/// Streams batches to the replay with exactly-once retries; returns transitions acknowledged
+/// and reconnections.
+pub(super) async fn sender_task(
+    sh: Arc<Shared>,
+    mut client: ReplayClient<Channel>,
+    stream_id: String,
+    mut rx: tokio::sync::mpsc::Receiver<(u32, Vec<Transition>)>,
+) -> (u64, u64) {
+    let b = Backoff::default();
+    let mut unacked: VecDeque<InsertBatch> = VecDeque::new();
+    let mut next_seq = 1u64;
+    let (mut acked, mut reconnects, mut failures) = (0u64, 0u64, 0u32);
+    let mut input_open = true;
+    let max_in_flight = sh.cfg.max_in_flight.max(1);
+    let mut drain_deadline: Option<Instant> = None;
+    loop {
+        if !input_open && unacked.is_empty() {
+            return (acked, reconnects);
+        }
+        if !input_open || sh.stop.load(Ordering::Acquire) {
+            // Shutting down: a few seconds to deliver what is in flight, then give up.
+            let d = *drain_deadline.get_or_insert_with(|| Instant::now() + Duration::from_secs(5));
+            if Instant::now() >= d {
+                tracing::warn!(
+                    unacked = unacked.len(),
+                    "insert batches not acknowledged at shutdown"
+                );
+                return (acked, reconnects);
+            }
+        }
+        let (req_tx, req_rx) = tokio::sync::mpsc::channel::<InsertBatch>(max_in_flight + 1);
+        let mut acks = match client
+            .insert(tokio_stream::wrappers::ReceiverStream::new(req_rx))
+            .await
+        {
+            Ok(r) => r.into_inner(),
+            Err(e) => {
+                failures += 1;
+                tracing::debug!(status = %e.message(), "insert stream failed to open; retrying");
+                tokio::time::sleep(b.delay(failures.min(8))).await;
+                continue;
+            }
+        };
+        for batch in &unacked {
+            if req_tx.send(batch.clone()).await.is_err() {
+                break;
+            }
+        }
+        let broken = loop {
+            sh.metrics.in_flight.set(unacked.len() as f64);
+            if !input_open && unacked.is_empty() {
+                return (acked, reconnects);
+            }
+            tokio::select! {
+                next = rx.recv(), if input_open && unacked.len() < max_in_flight => match next {
+                    Some((phase, transitions)) => {
+                        let batch = InsertBatch {
+                            actor_id: stream_id.clone(),
+                            sequence: next_seq,
+                            phase,
+                            transitions,
+                            timeout_ms: sh.cfg.insert_timeout_ms,
+                        };
+                        next_seq += 1;
+                        unacked.push_back(batch.clone());
+                        if req_tx.send(batch).await.is_err() {
+                            break true;
+                        }
+                    }
+                    None => input_open = false,
+                },
+                _ = tokio::time::sleep(Duration::from_millis(200)), if !input_open || sh.stop.load(Ordering::Acquire) => {
+                    let d = *drain_deadline.get_or_insert_with(|| Instant::now() + Duration::from_secs(5));
+                    if Instant::now() >= d {
+                        tracing::warn!(unacked = unacked.len(), "insert batches not acknowledged at shutdown");
+                        return (acked, reconnects);
+                    }
+                },
+                ack = acks.message() => match ack {
+                    Ok(Some(a)) => {
+                        failures = 0;
+                        while unacked.front().is_some_and(|b| b.sequence <= a.sequence) {
+                            if let Some(b) = unacked.pop_front() {
+                                let n = b.transitions.len() as u64;
+                                acked += n;
+                                sh.metrics.acked.add(n);
+                            }
+                        }
+                    }
+                    Ok(None) => break true,
+                    Err(e) => {
+                        if e.code() == tonic::Code::InvalidArgument {
+                            // A batch the replay refuses would be refused forever.
+                            tracing::error!(status = %e.message(), "replay refused a batch; dropping it");
+                            unacked.pop_front();
+                        } else {
+                            tracing::warn!(code = ?e.code(), status = %e.message(), "insert stream broke; reconnecting");
+                        }
+                        break true;
+                    }
+                },
+            }
+        };
+        if broken {
+            reconnects += 1;
+            sh.metrics.insert_reconnects.inc();
+            failures += 1;
+            tokio::time::sleep(b.delay(failures.min(8))).await;
+        }
+    }
+}
