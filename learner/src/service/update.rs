@@ -2,6 +2,7 @@
 //! publication, checkpoints, curriculum phases and their evaluation), the training log.
 
 use super::*;
+use pmp_model::ddqn::GreedyPolicy;
 
 fn publish(sh: &Shared, ddqn: &Ddqn) -> Result<()> {
     let head = wire::weights_to_safetensors(&ddqn.head_weights())?;
@@ -87,30 +88,6 @@ pub(super) fn prefetch_loop(
     }
 }
 
-/// Greedy actions of a shared network on rebuilt observations.
-struct NetPolicy {
-    net: Arc<Mutex<QNetwork>>,
-    grid: ContextGrid,
-    hold: Hold,
-}
-
-impl Policy for NetPolicy {
-    fn name(&self) -> &str {
-        "ddqn"
-    }
-
-    fn act(&mut self, env: &Env) -> Action {
-        let (net, grid) = (&self.net, &mut self.grid);
-        self.hold.act(env, || {
-            env.observe(grid);
-            let mut net = lock(net);
-            let (_, q) = net.forward(std::iter::once(&*grid));
-            let a = q.argmax(1, false).int64_value(&[0]);
-            Action::from_index(a as usize).unwrap_or(Action::CRUISE)
-        })
-    }
-}
-
 /// Evaluates `weights` greedily on the test datasets; returns JSON by dataset.
 fn evaluate(sh: &Shared, weights: &Weights) -> Result<serde_json::Value> {
     let net = Arc::new(Mutex::new(QNetwork::from_weights(
@@ -128,10 +105,8 @@ fn evaluate(sh: &Shared, weights: &Weights) -> Result<serde_json::Value> {
         let step = all.len().div_ceil(k).max(1);
         let eps: Vec<u32> = all.iter().copied().step_by(step).collect();
         let t0 = Instant::now();
-        let acc = evaluate_policy_on(&sc, &sh.cfg.env, &eps, || NetPolicy {
-            net: Arc::clone(&net),
-            grid: ContextGrid::new(),
-            hold: Hold::new(sh.settings.decision_period),
+        let acc = evaluate_policy_on(&sc, &sh.cfg.env, &eps, || {
+            GreedyPolicy::new(&net, sh.settings.decision_period)
         })?;
         let m = acc.finish();
         tracing::info!(dataset = %name, episodes = eps.len(), seconds = t0.elapsed().as_secs_f64(), "evaluation done");

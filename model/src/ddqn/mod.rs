@@ -14,8 +14,8 @@
 //! n-step return `Σ_{k<n} γ^k r_{t+k}`, `s′` is `s_{t+n}` and the bootstrap discount is `γⁿ`.
 //! Rewards enter the target multiplied by [`DdqnConfig::reward_scale`].
 //!
-//! Rooms: `config.rs` ([`DdqnConfig`], [`EpsilonConfig`]), `weights.rs` ([`Weights`]), the rest
-//! here; unit tests in `tests.rs`.
+//! Rooms: `config.rs` ([`DdqnConfig`], [`EpsilonConfig`]), `weights.rs` ([`Weights`]),
+//! `policy.rs` ([`GreedyPolicy`]), the rest here; unit tests in `tests.rs`.
 //!
 //! Parts:
 //! - [`DdqnConfig`]: hyper-parameters, exploration (ε schedule and Ape-X spread), replay sizes.
@@ -43,9 +43,11 @@ use crate::encoder::{Encoder, EncoderConfig};
 use crate::{Error, Result};
 
 mod config;
+mod policy;
 mod weights;
 
 pub use config::{DdqnConfig, EpsilonConfig};
+pub use policy::GreedyPolicy;
 use weights::has_prefix;
 pub use weights::{NamedTensor, Weights};
 

@@ -11,10 +11,10 @@ use pmp_common::evaluate::evaluate_policy_on;
 use pmp_common::grid::ContextGrid;
 use pmp_common::metrics::{Metrics, table};
 use pmp_common::policy::{Reactive, RuleBased};
-use pmp_model::ddqn::Ddqn;
+use pmp_model::ddqn::{Ddqn, GreedyPolicy};
 use pmp_model::imitation::ImitationModel;
 
-use crate::policies::{DdqnPolicy, SharedImitation};
+use crate::policies::SharedImitation;
 use crate::train::{self, DataArgs};
 
 /// Arguments of `pmp pipeline`.
@@ -83,7 +83,9 @@ pub fn run(args: &PipelineArgs) -> anyhow::Result<()> {
     let step = (all.len() / args.eval_episodes.max(1)).max(1);
     let episodes: Vec<u32> = all.iter().copied().step_by(step).collect();
     let imitation_model = Arc::new(Mutex::new(ImitationModel::load(&imitation)?));
-    let ddqn = Arc::new(Mutex::new(Ddqn::load(&ddqn_dir)?));
+    let ddqn = Ddqn::load(&ddqn_dir)?;
+    let period = ddqn.config().decision_period;
+    let ddqn = Arc::new(Mutex::new(ddqn.inference_network()?));
     let mut rows: Vec<(String, Metrics)> = Vec::new();
     rows.push((
         "Rule based".into(),
@@ -103,7 +105,7 @@ pub fn run(args: &PipelineArgs) -> anyhow::Result<()> {
     ));
     rows.push((
         "PMP-DRL (DDQN)".into(),
-        evaluate_policy_on(&sc, &cfg, &episodes, || DdqnPolicy::new(&ddqn))?.finish(),
+        evaluate_policy_on(&sc, &cfg, &episodes, || GreedyPolicy::new(&ddqn, period))?.finish(),
     ));
     println!(
         "{} of {} episodes of {} (the window the models were trained on: the embedded default has one)",

@@ -9,8 +9,8 @@ use anyhow::{Context, bail};
 use pmp_common::action::Action;
 use pmp_common::env::Env;
 use pmp_common::grid::{ContextGrid, GridMode};
-use pmp_common::policy::{Hold, Policy, Reactive, RuleBased};
-use pmp_model::ddqn::Ddqn;
+use pmp_common::policy::{Policy, Reactive, RuleBased};
+use pmp_model::ddqn::{Ddqn, GreedyPolicy, QNetwork};
 use pmp_model::imitation::ImitationModel;
 
 /// Plays the logged driver's human decision at each step.
@@ -24,45 +24,6 @@ impl Policy for HumanDecisions {
 
     fn act(&mut self, env: &Env) -> Action {
         env.row().map(|r| env.scenario().labels.human[r]).unwrap_or(Action::CRUISE)
-    }
-}
-
-/// Greedy DDQN actions on rebuilt observations.
-pub struct DdqnPolicy {
-    /// The shared network.
-    pub net: Arc<Mutex<Ddqn>>,
-    /// Observation buffer.
-    pub grid: ContextGrid,
-    /// Decisions held for the network's decision period.
-    pub hold: Hold,
-}
-
-impl DdqnPolicy {
-    /// Greedy actions of `net`, held for its decision period.
-    pub fn new(net: &Arc<Mutex<Ddqn>>) -> DdqnPolicy {
-        let period = net.lock().map(|n| n.config().decision_period).unwrap_or(1);
-        DdqnPolicy { net: Arc::clone(net), grid: ContextGrid::new(), hold: Hold::new(period) }
-    }
-}
-
-impl Policy for DdqnPolicy {
-    fn name(&self) -> &str {
-        "ddqn"
-    }
-
-    fn act(&mut self, env: &Env) -> Action {
-        let (net, grid) = (&self.net, &mut self.grid);
-        self.hold.act(env, || {
-            env.observe(grid);
-            match net.lock() {
-                Ok(mut net) => net
-                    .act_greedy_grids(std::iter::once(&*grid))
-                    .first()
-                    .copied()
-                    .unwrap_or(Action::CRUISE),
-                Err(_) => Action::CRUISE,
-            }
-        })
     }
 }
 
@@ -98,8 +59,8 @@ pub enum Named {
     Human,
     /// `imitation` with its checkpoint's grid mode.
     Imitation(Arc<Mutex<ImitationModel>>, GridMode),
-    /// `ddqn`.
-    Ddqn(Arc<Mutex<Ddqn>>),
+    /// `ddqn`: its network and decision period.
+    Ddqn(Arc<Mutex<QNetwork>>, u32),
 }
 
 impl Named {
@@ -119,10 +80,10 @@ impl Named {
             }
             "ddqn" => {
                 let dir = need()?;
-                Named::Ddqn(Arc::new(Mutex::new(
-                    Ddqn::load(dir)
-                        .with_context(|| format!("loading DDQN checkpoint {}", dir.display()))?,
-                )))
+                let d = Ddqn::load(dir)
+                    .with_context(|| format!("loading DDQN checkpoint {}", dir.display()))?;
+                let net = d.inference_network()?;
+                Named::Ddqn(Arc::new(Mutex::new(net)), d.config().decision_period)
             }
             other => bail!(
                 "unknown policy `{other}` (expected rule, reactive, human, imitation or ddqn)"
@@ -155,7 +116,7 @@ impl Named {
             Named::Imitation(m, _) => {
                 Box::new(SharedImitation { net: Arc::clone(m), grid: ContextGrid::new() })
             }
-            Named::Ddqn(m) => Box::new(DdqnPolicy::new(m)),
+            Named::Ddqn(m, period) => Box::new(GreedyPolicy::new(m, *period)),
         }
     }
 }
