@@ -88,7 +88,7 @@ test: $(VENV_STAMP) $(GRPC_STAMP) deploy-tools
 	$(CARGO) build --workspace --bins
 	$(CARGO) test --workspace --no-fail-fast
 
-# deploy/docker-compose.yml run for real under podman: image, replay, learner, two actors
+# compose.yaml run for real under podman: image, replay, learner, two actors
 # (installs podman, runc, debootstrap and podman-compose on first use; needs root for apt).
 test-compose: $(VENV_STAMP)
 	scripts/compose-test.sh

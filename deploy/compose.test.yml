@@ -1,6 +1,6 @@
-# Override of docker-compose.yml for scripts/compose-test.sh (`make test-compose`):
+# Override of the root compose.yaml for scripts/compose-test.sh (`make test-compose`):
 #
-#   podman-compose -p pmp-test -f deploy/docker-compose.yml -f deploy/compose.test.yml up -d --no-build
+#   podman-compose -p pmp-test -f compose.yaml -f deploy/compose.test.yml up -d --no-build
 #
 # - host networking, every server on 127.0.0.1 with ports of its own (55051/55052 gRPC,
 #   59101-59104 metrics) that stay clear of the defaults a developer may be running;
@@ -12,7 +12,7 @@
 #
 # Lists are not overridden here on purpose: podman-compose appends lists of an override
 # (`command`, `ports`, `healthcheck.test`) where docker compose replaces them. The healthchecks
-# of docker-compose.yml follow PMP_LISTEN, and published ports are ignored under host networking.
+# of compose.yaml follow PMP_LISTEN, and published ports are ignored under host networking.
 
 x-test-actor-env: &test-actor-env
   PMP_REPLAY_ADDR: http://127.0.0.1:55051

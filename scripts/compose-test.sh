@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The real compose run (`make test-compose`): deploy/docker-compose.yml with the override
+# The real compose run (`make test-compose`): compose.yaml (the repository root's) with the override
 # deploy/compose.test.yml under podman, with two actors, on this machine's loopback.
 #
 #  1. installs what is missing: podman, runc, debootstrap, curl (apt; needs root) and
@@ -45,7 +45,7 @@ work=$root/target/compose-test
 mkdir -p "$work"
 PMP=$root/target/release/pmp
 PODMAN_COMPOSE=$root/.venv/bin/podman-compose
-COMPOSE_FILES=(-f deploy/docker-compose.yml -f deploy/compose.test.yml)
+COMPOSE_FILES=(-f compose.yaml -f deploy/compose.test.yml)
 
 t0=$SECONDS
 step_name=
@@ -276,7 +276,7 @@ done
 # The compose healthchecks themselves (podman runs them on demand here: no systemd timers).
 for svc in replay learner; do
     podman healthcheck run "${PROJECT}_${svc}_1" >/dev/null ||
-        fail "the healthcheck of $svc in docker-compose.yml does not pass"
+        fail "the healthcheck of $svc in compose.yaml does not pass"
 done
 echo "replay and learner SERVING; compose healthchecks pass"
 

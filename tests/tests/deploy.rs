@@ -1,4 +1,4 @@
-//! `deploy/`: the compose files and the Kubernetes manifests pass their validators, and each
+//! `compose.yaml` and `deploy/`: the compose files and the Kubernetes manifests pass their validators, and each
 //! validator catches a broken copy (so these tests can fail).
 //!
 //! The validators are at fixed places and are installed by `make deploy-tools`, a prerequisite
@@ -63,7 +63,7 @@ fn set(names: &[&str]) -> BTreeSet<String> {
 
 #[test]
 fn compose_file_is_valid() {
-    let base = deploy().join("docker-compose.yml");
+    let base = root().join("compose.yaml");
     let out = docker_compose(std::slice::from_ref(&base), &["config", "--quiet"]);
     assert!(
         out.status.success(),
@@ -76,7 +76,7 @@ fn compose_file_is_valid() {
 
 #[test]
 fn compose_test_override_is_valid() {
-    let files = [deploy().join("docker-compose.yml"), deploy().join("compose.test.yml")];
+    let files = [root().join("compose.yaml"), deploy().join("compose.test.yml")];
     let out = docker_compose(&files, &["config"]);
     assert!(
         out.status.success(),
@@ -104,7 +104,7 @@ fn compose_test_override_is_valid() {
 
 #[test]
 fn compose_validator_catches_a_broken_file() {
-    let original = read(&deploy().join("docker-compose.yml"));
+    let original = read(&root().join("compose.yaml"));
     let dir = tempfile::tempdir().unwrap();
     for (from, to, expect) in [
         ("condition: service_healthy", "condition: service_happy", "service_happy"),
@@ -112,7 +112,7 @@ fn compose_validator_catches_a_broken_file() {
     ] {
         let broken = original.replace(from, to);
         assert_ne!(broken, original, "the broken copy must differ: {from:?} not found");
-        let file = dir.path().join("docker-compose.yml");
+        let file = dir.path().join("compose.yaml");
         std::fs::write(&file, broken).unwrap();
         let out = docker_compose(&[file], &["config", "--quiet"]);
         assert!(!out.status.success(), "docker-compose config accepted {to:?}:\n{}", text(&out));

@@ -7,7 +7,7 @@ use std::sync::Arc;
 
 use anyhow::bail;
 use clap::Args;
-use indicatif::{ProgressBar, ProgressStyle};
+use crate::progress::Progress;
 use pmp_common::env::EnvConfig;
 use pmp_common::evaluate::evaluate_policy_with_progress;
 use pmp_common::grid::GridMode;
@@ -128,14 +128,11 @@ pub fn run(args: &EvaluateArgs) -> anyhow::Result<()> {
     if episodes.is_empty() {
         bail!("no episodes to evaluate in {} ({})", sc.ds.name, args.split);
     }
-    let pb =
-        if args.json { ProgressBar::hidden() } else { ProgressBar::new(episodes.len() as u64) };
-    pb.set_style(
-        ProgressStyle::with_template(
-            "evaluate [{bar:30}] {pos}/{len} episodes ({per_sec}, ETA {eta})",
-        )
-        .unwrap_or_else(|_| ProgressStyle::default_bar()),
-    );
+    let pb = if args.json {
+        Progress::hidden()
+    } else {
+        Progress::new(episodes.len() as u64, "evaluate")
+    };
     let t0 = std::time::Instant::now();
     let acc = evaluate_policy_with_progress(
         &Arc::clone(&sc),
@@ -144,7 +141,7 @@ pub fn run(args: &EvaluateArgs) -> anyhow::Result<()> {
         || Boxed(policy.make()),
         &|| pb.inc(1),
     )?;
-    pb.finish_and_clear();
+    pb.finish();
     let subsets = metrics_json(&acc, args.resamples, args.seed);
     let report = serde_json::json!({
         "policy": args.policy,

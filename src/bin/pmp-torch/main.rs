@@ -9,6 +9,7 @@ mod ddqn_args;
 mod evaluate;
 mod pipeline;
 mod policies;
+mod progress;
 mod render;
 mod report;
 mod reproduce;

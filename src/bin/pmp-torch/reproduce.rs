@@ -38,7 +38,8 @@ use serde_json::{Value, json};
 
 use crate::evaluate::{metrics_json, spread};
 use crate::policies::{Boxed, Named};
-use crate::train::{bar, embedded_data, fit_imitation};
+use crate::progress::Progress;
+use crate::train::{embedded_data, fit_imitation};
 
 /// Arguments of `pmp reproduce`.
 #[derive(Debug, Args)]
@@ -241,12 +242,12 @@ pub fn run(args: &ReproduceArgs) -> anyhow::Result<()> {
         let cfg = MnnConfig { seed: 1, epochs: args.predictor_epochs, ..MnnConfig::default() };
         let train_sets: Vec<Dataset> =
             plan.train.iter().map(|n| dataset(n).cloned()).collect::<anyhow::Result<_>>()?;
-        let pb = bar(cfg.epochs as u64, "predictor epochs");
+        let pb = Progress::new(cfg.epochs as u64, "predictor epochs");
         let (model, report) = mnn::train(&cfg, &train_sets, &mut |p| {
             pb.set_position(p.epoch as u64);
             pb.set_message(format!("loss {:.4}", p.loss));
         })?;
-        pb.finish_and_clear();
+        pb.finish();
         model.save(&predictor_dir, &report)?;
         model
     };
@@ -740,10 +741,10 @@ fn evaluate_one(
 ) -> anyhow::Result<Value> {
     let env = EnvConfig { mode: p.grid, ..EnvConfig::default() };
     let policy = Named::load(p.kind, p.checkpoint.as_deref())?;
-    let pb = bar(eps.len() as u64, &format!("{} on {dataset}", p.key));
+    let pb = Progress::new(eps.len() as u64, &format!("{} on {dataset}", p.key));
     let t = Instant::now();
     let acc = evaluate_policy_with_progress(sc, &env, eps, || Boxed(policy.make()), &|| pb.inc(1))?;
-    pb.finish_and_clear();
+    pb.finish();
     let m = acc.finish();
     let subsets = metrics_json(&acc, args.resamples, 1);
     println!(

@@ -5,7 +5,7 @@ use std::sync::Arc;
 
 use anyhow::Context;
 use clap::{Args, Subcommand};
-use indicatif::{ProgressBar, ProgressStyle};
+use crate::progress::Progress;
 use pmp_common::action::ActionConfig;
 use pmp_common::env::Scenario;
 use pmp_common::grid::GridMode;
@@ -144,18 +144,6 @@ pub struct LocalArgs {
     pub seed: u64,
 }
 
-/// A progress bar labelled `what`.
-pub fn bar(len: u64, what: &str) -> ProgressBar {
-    let pb = ProgressBar::new(len);
-    pb.set_style(
-        ProgressStyle::with_template(&format!(
-            "{what:>10} [{{bar:30}}] {{pos}}/{{len}} {{msg}} (ETA {{eta}})"
-        ))
-        .unwrap_or_else(|_| ProgressStyle::default_bar()),
-    );
-    pb
-}
-
 /// Trains the MNN predictor and writes its checkpoint and report.
 pub fn train_predictor(args: &PredictorArgs) -> anyhow::Result<PathBuf> {
     let ds = args.data.load()?;
@@ -163,12 +151,12 @@ pub fn train_predictor(args: &PredictorArgs) -> anyhow::Result<PathBuf> {
     if let Some(e) = args.epochs {
         cfg.epochs = e;
     }
-    let pb = bar(cfg.epochs as u64, "predictor");
+    let pb = Progress::new(cfg.epochs as u64, "predictor");
     let (model, report) = mnn::train(&cfg, std::slice::from_ref(&ds), &mut |p| {
         pb.set_position(p.epoch as u64);
         pb.set_message(format!("batch {}/{} loss {:.4}", p.batch, p.batches, p.loss));
     })?;
-    pb.finish_and_clear();
+    pb.finish();
     let path = model.save(&args.out, &report)?;
     match &report.validation {
         Some(v) => println!("{v}"),
@@ -257,14 +245,14 @@ pub fn fit_imitation(
     val: &imitation::SampleSet,
     what: &str,
 ) -> anyhow::Result<(ImitationModel, imitation::ImitationReport)> {
-    let pb = bar(cfg.epochs as u64, what);
+    let pb = Progress::new(cfg.epochs as u64, what);
     let out = imitation::train(cfg, train, val, &mut |p| {
         if let imitation::TrainProgress::Batch { epoch, batch, batches, loss, .. } = p {
             pb.set_position(*epoch as u64);
             pb.set_message(format!("batch {batch}/{batches} loss {loss:.4}"));
         }
     })?;
-    pb.finish_and_clear();
+    pb.finish();
     Ok(out)
 }
 
@@ -282,12 +270,12 @@ pub fn run_local(args: &LocalArgs) -> anyhow::Result<PathBuf> {
         Some(p) => EncoderSource::Checkpoint(p.clone()),
         None => EncoderSource::Random { seed: args.seed },
     };
-    let pb = bar(args.env_steps, "ddqn");
+    let pb = Progress::new(args.env_steps, "ddqn");
     let report = local::run(&cfg, sc, encoder, &mut |p| {
         pb.set_position(p.env_steps);
         pb.set_message(format!("{} updates", p.updates));
     })?;
-    pb.finish_and_clear();
+    pb.finish();
     let data = vec![pmp_model::checkpoint::DataFingerprint::of(&sc_data)];
     let path = report.ddqn.save(&args.out, data, serde_json::to_value(&report.stats)?)?;
     print_local_stats(&report.stats);

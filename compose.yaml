@@ -1,19 +1,21 @@
 # PMP-DRL on one machine: the replay service, the learner and any number of actors.
 #
-#   docker compose -f deploy/docker-compose.yml up -d --build          # replay, learner, 1 actor
-#   docker compose -f deploy/docker-compose.yml up -d --scale actor=3  # 3 actors
-#   docker compose -f deploy/docker-compose.yml down                   # keeps the volumes
+#   docker compose up -d --build          # replay, learner, 1 actor (image built from deploy/)
+#   docker compose logs -f learner        # progress: updates/s, replay fill, evaluations
+#   docker compose up -d --scale actor=3  # 3 actors
+#   docker compose down                   # keeps the volumes (`down -v` drops them)
 #
 # The CPU limits add up to the two cores of the reference machine with one actor; more actors
 # share what the machine has. Settings are the services' environment variables (`pmp replay
-# --help`, `pmp learner --help`, `pmp actor --help` list them all). See deploy/README.md.
+# --help`, `pmp learner --help`, `pmp actor --help` list them all). See deploy/README.md for the rest
+# (other machines, Kubernetes, the compose test).
 
 # Healthchecks run `pmp health` against the port of the service's own PMP_LISTEN (`$$` is a
 # literal `$` for the container's shell), so an override that moves a port needs no new check.
 x-pmp: &pmp
   image: ${PMP_IMAGE:-pmp-drl:latest}
   build:
-    context: ..
+    context: .
     dockerfile: deploy/Dockerfile
     args:
       # explicit for podman-compose: buildah 1.28 does not see a stage named by an ARG default
