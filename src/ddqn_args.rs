@@ -17,16 +17,16 @@ pub struct DdqnArgs {
     #[arg(long, env = "PMP_GAMMA", default_value_t = 0.99)]
     pub gamma: f64,
     /// n of the n-step return, in decisions (the paper: 1).
-    #[arg(long, env = "PMP_N_STEP", default_value_t = 10)]
+    #[arg(long, env = "PMP_N_STEP", default_value_t = 3)]
     pub n_step: usize,
-    /// Environment steps (0.1 s) each decision holds for (the paper: 1; 5 with `--n-step 3`
-    /// drives far more smoothly, README "Learning"; scale the replay's
-    /// `--samples-per-insert` and the curriculum's episode budgets by the same factor).
-    #[arg(long, env = "PMP_DECISION_PERIOD", default_value_t = 1)]
+    /// Environment steps (0.1 s) each decision holds for (the paper: 1, which makes the
+    /// greedy policy flip between actions, README "Learning"; a shorter period sends more
+    /// transitions per step, so scale `pmp local`'s `--samples-per-insert` with it).
+    #[arg(long, env = "PMP_DECISION_PERIOD", default_value_t = 5)]
     pub decision_period: u32,
     /// Whether the Q head also takes the ego state (offset in its lane, position on the road,
-    /// heading, speed, route command, lead-vehicle gap and closing speed: what a vehicle
-    /// observes) beside the grid's embedding (`true` or `false`; the paper: false).
+    /// heading, speed, route command, lead-vehicle gap and closing speed, the traffic's speed:
+    /// what a vehicle observes) beside the grid's embedding (`true` or `false`; the paper: false).
     #[arg(long, env = "PMP_EGO_STATE", default_value_t = true, action = clap::ArgAction::Set)]
     pub ego_state: bool,
 }

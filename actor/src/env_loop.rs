@@ -244,6 +244,7 @@ impl EnvLoop {
                         episode: end.episode,
                         episode_return: end.ret,
                         steps: end.steps,
+                        demonstration: end.demonstration,
                     });
                 }
             }

@@ -317,6 +317,7 @@ impl Env {
             speed: v,
             route_lanes: route_lanes(ds, t, s.k, s.pos.0, lw),
             lead: lead_vehicle(ds, frame, s.pos, vy, s.track, lw),
+            traffic_speed: traffic_speed(ds, frame, s.pos, s.track, lw),
         };
         obs.set_ego(grid::ego_state(&pose, self.cfg.grid.lane_width_m, self.road_width));
     }
@@ -450,6 +451,7 @@ pub fn logged_observations(
             speed,
             route_lanes: route_lanes(ds, &t, k, p.0, geo.lane_width_m),
             lead: lead_vehicle(ds, t.first_frame + k, p, vel.1, track, geo.lane_width_m),
+            traffic_speed: traffic_speed(ds, t.first_frame + k, p, track, geo.lane_width_m),
         };
         grid.set_ego(grid::ego_state(&pose, geo.lane_width_m, road_width));
         visit(k, (t.offset + k) as usize, &grid);
@@ -493,6 +495,28 @@ fn lead_vehicle(
         }
     }
     best
+}
+
+/// Mean speed (m/s) of the vehicles at `frame` within [`grid::LEAD_RANGE_M`] ahead or behind
+/// `pos` and 1.5 lanes to either side (the ego's lane and the two beside it), other than
+/// `exclude`; `None` when there are none.
+fn traffic_speed(
+    ds: &Dataset,
+    frame: u32,
+    pos: (f64, f64),
+    exclude: u32,
+    lane_width: f64,
+) -> Option<f64> {
+    let (mut sum, mut n) = (0.0, 0u32);
+    for o in ds.near(frame, pos.1 as f32, grid::LEAD_RANGE_M as f32) {
+        let (dx, dy) = (f64::from(o.x) - pos.0, f64::from(o.y) - pos.1);
+        if o.track == exclude || dy.abs() > grid::LEAD_RANGE_M || dx.abs() > 1.5 * lane_width {
+            continue;
+        }
+        sum += f64::from(ds.speed[o.row as usize]);
+        n += 1;
+    }
+    (n > 0).then(|| sum / f64::from(n))
 }
 
 /// A scenario's episodes in a seeded shuffle, cycled: where [`VecEnv`] and the in-process

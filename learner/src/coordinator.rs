@@ -154,6 +154,8 @@ struct Phase {
     pool: VecDeque<u32>,
     completed: u64,
     return_sum: f64,
+    /// Returns summed in `return_sum` (demonstrations are completed but not summed).
+    returns: u64,
     updates_at_start: u64,
     updates_at_end: Option<u64>,
 }
@@ -248,6 +250,7 @@ impl Coordinator {
                 pool: VecDeque::new(),
                 completed: 0,
                 return_sum: 0.0,
+                returns: 0,
                 updates_at_start: 0,
                 updates_at_end: None,
             });
@@ -401,7 +404,8 @@ impl Coordinator {
         })
     }
 
-    /// Records a completed lease with the returns of its episodes.
+    /// Records a completed lease with the returns of its policy-driven episodes (not its
+    /// demonstrations).
     pub fn complete(&mut self, lease: u64, returns: &[f64], now: Instant) -> Completion {
         self.expire(now);
         if let Some(&counted) = self.closed.get(&lease) {
@@ -413,6 +417,7 @@ impl Coordinator {
         if let Some(p) = self.phases.get_mut(l.phase as usize) {
             p.completed += l.episodes.len() as u64;
             p.return_sum += returns.iter().sum::<f64>();
+            p.returns += returns.len() as u64;
         }
         Completion::Counted
     }
@@ -468,11 +473,7 @@ impl Coordinator {
                     completed: p.completed,
                     updates: upd,
                     update_budget: p.cfg.updates,
-                    mean_return: if p.completed > 0 {
-                        p.return_sum / p.completed as f64
-                    } else {
-                        0.0
-                    },
+                    mean_return: if p.returns > 0 { p.return_sum / p.returns as f64 } else { 0.0 },
                 }
             })
             .collect()

@@ -56,7 +56,8 @@ pub struct LocalArgs {
     #[arg(long, env = "PMP_REPLAY_CAPACITY", default_value_t = 200_000)]
     pub replay_capacity: usize,
     /// Samples per inserted transition the replay holds the two sides to (0: free running).
-    #[arg(long, env = "PMP_REPLAY_SAMPLES_PER_INSERT", default_value_t = 16.0)]
+    /// 80 at the default decision period of 5 steps (16 per step's worth of data).
+    #[arg(long, env = "PMP_REPLAY_SAMPLES_PER_INSERT", default_value_t = 80.0)]
     pub samples_per_insert: f64,
     /// Transitions before the first update.
     #[arg(long, env = "PMP_MIN_REPLAY", default_value_t = 2000)]

@@ -304,7 +304,18 @@ fn replay_learner_and_two_actors_train_and_serve_checkpoints() {
         r0["transitions_acked"].as_u64().unwrap() + r1["transitions_acked"].as_u64().unwrap();
     assert_eq!(stats.inserts + stats.stale_dropped, acked, "{stats:?}");
     assert_eq!(stats.duplicate_batches, 0);
-    assert!(stats.bytes_per_item < 1536.0, "{} bytes per item", stats.bytes_per_item);
+    // Memory: each item is its two embeddings (f32) plus action, reward and done; the
+    // store's arrays grow by at least 4,096 items and by half of what they hold beyond that,
+    // so they never hold room for more than max(4,096, 1.5 × size) items.
+    let item_bytes = 8.0 * f64::from(stats.embedding_dim) + 6.0;
+    let room = stats.bytes as f64 / item_bytes;
+    assert!(
+        room <= (1.5 * stats.size as f64).max(4096.0) * 1.01,
+        "{} bytes for {} items of {item_bytes} bytes ({} bytes per item)",
+        stats.bytes,
+        stats.size,
+        stats.bytes_per_item
+    );
 
     // The checkpoint API: list, then act on the phase checkpoint.
     let out = pmp()

@@ -3,7 +3,7 @@
 /// Ego-state features an observation carries beside its grid (see [`ContextGrid::ego`]).
 ///
 /// [`ContextGrid::ego`]: super::ContextGrid::ego
-pub const EGO_FEATURES: usize = 7;
+pub const EGO_FEATURES: usize = 8;
 
 /// Heading of one unit in the ego state's heading feature, radians (20°).
 pub const EGO_HEADING_UNIT: f64 = 0.35;
@@ -34,6 +34,11 @@ pub struct EgoPose {
     /// radar sees it: gap (m, centre to centre) and closing speed (m/s, positive when
     /// approaching). `None` when the lane ahead is free.
     pub lead: Option<(f64, f64)>,
+    /// Mean speed (m/s) of the other vehicles in the sensor box (within [`LEAD_RANGE_M`]
+    /// ahead or behind, in the ego's lane or the two beside it): the traffic's speed, which a
+    /// perception stack tracks and which tells a driver whose lane ahead is free how fast to
+    /// go. `None` when the box is empty.
+    pub traffic_speed: Option<f64>,
 }
 
 /// The ego state ([`ContextGrid::ego`]) of `pose` on a road `road_width_m` wide with lanes
@@ -51,6 +56,7 @@ pub fn ego_state(pose: &EgoPose, lane_width_m: f64, road_width_m: f64) -> [f32; 
         Some((gap, closing)) => ((gap / LEAD_RANGE_M).clamp(0.0, 1.0), (closing / 5.0).tanh()),
         None => (1.0, 0.0),
     };
+    let traffic = pose.traffic_speed.map_or(0.0, |u| ((u - pose.speed) / 5.0).tanh());
     [
         in_lane as f32,
         on_road as f32,
@@ -59,5 +65,6 @@ pub fn ego_state(pose: &EgoPose, lane_width_m: f64, road_width_m: f64) -> [f32; 
         route as f32,
         gap as f32,
         closing as f32,
+        traffic as f32,
     ]
 }

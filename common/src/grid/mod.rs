@@ -230,7 +230,8 @@ impl ContextGrid {
     /// the road, clamped to ±2), its speed (v / 20 m/s − 1, clamped to ±1), the route command
     /// (lanes to change in [`ROUTE_HORIZON_S`], ±2 lanes as ±1), and the lead vehicle in its
     /// lane (gap over [`LEAD_RANGE_M`], 1 when free; closing speed as tanh of 5 m/s units, 0
-    /// when free); as [`ego_state`] computes them ([`EgoPose`]). Zero where unset. A Q
+    /// when free), and the traffic's speed against the ego's (mean speed of the vehicles in
+    /// the sensor box minus the ego's, as tanh of 5 m/s units, 0 when none); as [`ego_state`] computes them ([`EgoPose`]). Zero where unset. A Q
     /// network with `ego_state` takes them beside the grid's embedding; the imitation network
     /// and the compact encoding ignore them.
     #[inline]

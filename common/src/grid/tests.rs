@@ -412,31 +412,46 @@ fn ego_state_features_by_hand() {
     let road = 5.0 * lane;
     // Centre of lane 2 (of 5), on the road's centre line, straight, at 20 m/s, no lane
     // change asked for, a free lane ahead.
-    let free = EgoPose { x: 2.5 * lane, yaw: 0.0, speed: 20.0, route_lanes: 0, lead: None };
+    let free = EgoPose {
+        x: 2.5 * lane,
+        yaw: 0.0,
+        speed: 20.0,
+        route_lanes: 0,
+        lead: None,
+        traffic_speed: None,
+    };
     let e = ego_state(&free, lane, road);
-    for (got, want) in e.iter().zip([0.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0]) {
+    for (got, want) in e.iter().zip([0.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0]) {
         assert!((got - want).abs() < 1e-6, "{e:?}");
     }
     // A quarter lane right of lane 0's centre, heading 0.35 rad right, 30 m/s, asked for
-    // one lane to the right, a leader 14.86 m ahead approached at 5 m/s.
+    // one lane to the right, a leader 14.86 m ahead approached at 5 m/s, traffic around at
+    // 25 m/s.
     let pose = EgoPose {
         x: 0.75 * lane,
         yaw: 0.35,
         speed: 30.0,
         route_lanes: 1,
         lead: Some((LEAD_RANGE_M / 2.0, 5.0)),
+        traffic_speed: Some(25.0),
     };
     let e = ego_state(&pose, lane, road);
-    let want = [0.25, 0.75 / 5.0 - 0.5, 1.0, 0.5, 0.5, 0.5, 1f64.tanh()];
+    let want = [0.25, 0.75 / 5.0 - 0.5, 1.0, 0.5, 0.5, 0.5, 1f64.tanh(), (-1f64).tanh()];
     for (got, want) in e.iter().zip(want) {
         assert!((f64::from(*got) - want).abs() < 1e-6, "{e:?} vs {want:?}");
     }
     // Off the road to the left, clamped; the route asks for five lanes left.
-    let off =
-        EgoPose { x: -30.0, yaw: -2.0, speed: 80.0, route_lanes: -5, lead: Some((-3.0, -40.0)) };
+    let off = EgoPose {
+        x: -30.0,
+        yaw: -2.0,
+        speed: 80.0,
+        route_lanes: -5,
+        lead: Some((-3.0, -40.0)),
+        traffic_speed: Some(0.0),
+    };
     let e = ego_state(&off, lane, road);
     assert_eq!((e[1], e[2], e[3], e[4], e[5]), (-1.0, -2.0, 1.0, -1.0, 0.0));
-    assert!(e[6] < -0.99, "{e:?}");
+    assert!(e[6] < -0.99 && e[7] < -0.99, "{e:?}");
     // Clearing a grid clears its ego state.
     let mut g = ContextGrid::new();
     g.set_ego(e);

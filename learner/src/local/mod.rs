@@ -91,6 +91,9 @@ pub struct LocalConfig {
     pub actor_threads: i32,
     /// libtorch threads of the learner. Default 1.
     pub learner_threads: i32,
+    /// Keep a copy of the online head's weights every this many updates, for learning
+    /// curves ([`LocalReport::snapshots`]). Default `None` (none kept).
+    pub snapshot_every: Option<u64>,
 }
 
 impl Default for LocalConfig {
@@ -113,6 +116,7 @@ impl Default for LocalConfig {
             return_window: 20,
             actor_threads: 1,
             learner_threads: 1,
+            snapshot_every: None,
         }
     }
 }
@@ -130,6 +134,7 @@ impl LocalConfig {
             ("local.publish_every", self.publish_every),
             ("local.loss_window", self.loss_window),
             ("local.return_window", self.return_window as u64),
+            ("local.snapshot_every", self.snapshot_every.unwrap_or(1)),
         ];
         for (what, v) in positive {
             if v == 0 {
@@ -274,6 +279,9 @@ pub struct LocalReport {
     pub stats: LocalStats,
     /// The trained network (version = updates).
     pub ddqn: Ddqn,
+    /// The online head every [`LocalConfig::snapshot_every`] updates (version = updates), in
+    /// order; evaluate one with [`QNetwork::from_weights`] and the run's encoder.
+    pub snapshots: Vec<Weights>,
 }
 
 /// Weights the learner publishes and actors read between steps.
@@ -426,7 +434,7 @@ pub fn run(
         stopped_by = %stats.stopped_by,
         "local training finished"
     );
-    Ok(LocalReport { stats, ddqn: learner.ddqn })
+    Ok(LocalReport { stats, ddqn: learner.ddqn, snapshots: learner.snapshots })
 }
 
 /// Raises the stop flag when dropped.
@@ -510,7 +518,7 @@ fn actor_loop(actor: usize, sh: &ActorShared, tx: Sender<ActorBatch>) -> Result<
         sh.global_steps.fetch_add(stepped, Ordering::Relaxed);
         out.items.extend(step.items.drain(..).map(|(_, item)| item));
         out.cruise_dropped += step.cruise_dropped();
-        out.returns.extend(step.ended.iter().map(|e| e.ret));
+        out.returns.extend(step.ended.iter().filter(|e| !e.demonstration).map(|e| e.ret));
         out.env_steps += stepped;
         out.epsilon = step.epsilon;
         out.version = version;
@@ -547,6 +555,7 @@ struct Learner {
     loss_windows: Vec<LossWindow>,
     open_returns: Vec<f64>,
     return_windows: Vec<ReturnWindow>,
+    snapshots: Vec<Weights>,
 }
 
 impl Learner {
@@ -575,6 +584,7 @@ impl Learner {
             loss_windows: Vec::new(),
             open_returns: Vec::new(),
             return_windows: Vec::new(),
+            snapshots: Vec::new(),
         })
     }
 
@@ -698,6 +708,9 @@ impl Learner {
         let v = self.ddqn.version();
         if v.is_multiple_of(self.cfg.publish_every) {
             published.publish(self.ddqn.head_weights())?;
+        }
+        if self.cfg.snapshot_every.is_some_and(|k| v.is_multiple_of(k)) {
+            self.snapshots.push(self.ddqn.head_weights());
         }
         if self.win_n >= self.cfg.loss_window {
             let n = self.win_n as f64;

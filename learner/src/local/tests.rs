@@ -315,6 +315,11 @@ struct HeldOut {
     cruise_terms: [f64; 6],
     /// Returns of the three policies on the held-out vehicles' whole tracks.
     whole: [Vec<f64>; 3],
+    /// Learning curve: (updates, mean held-out piece return, mean whole-track return) of the
+    /// greedy policy at each snapshot.
+    curve: Vec<(u64, f64, f64)>,
+    /// Returns of the logged human decisions on the whole tracks.
+    human_whole: Vec<f64>,
 }
 
 impl HeldOut {
@@ -331,7 +336,8 @@ impl HeldOut {
              trained − cruise {mc:.1} ± {sec:.1} ({:.1} s.e.), trained − random {mr:.1} ± {ser:.1} \
              ({:.1} s.e.); per step (r_dis, r_imit, r_off_road, off road, near collision, jerk): \
              trained {:.3?}, cruise {:.3?}; whole held-out tracks ({}): trained {:.1}, cruise {:.1}, \
-             random {:.1}, trained − cruise {:.1} ± {:.1}",
+             random {:.1}, human decisions {:.1}, trained − cruise {:.1} ± {:.1}, trained − human \
+             {:.1} ± {:.1}",
             mean_se(&self.trained).0,
             mean_se(&self.cruise).0,
             mean_se(&self.random).0,
@@ -343,9 +349,18 @@ impl HeldOut {
             mean_se(&self.whole[0]).0,
             mean_se(&self.whole[1]).0,
             mean_se(&self.whole[2]).0,
+            mean_se(&self.human_whole).0,
             self.whole_vs_cruise().0,
             self.whole_vs_cruise().1,
+            self.whole_vs_human().0,
+            self.whole_vs_human().1,
         )
+    }
+
+    /// Mean and s.e. of trained − human decisions on the whole held-out tracks.
+    fn whole_vs_human(&self) -> (f64, f64) {
+        let d: Vec<f64> = self.whole[0].iter().zip(&self.human_whole).map(|(a, b)| a - b).collect();
+        mean_se(&d)
     }
 
     /// Mean and s.e. of trained − cruise on the whole held-out tracks.
@@ -358,7 +373,7 @@ impl HeldOut {
 /// The held-out set-up: the real excerpt cut into 15 s pieces, every piece of one vehicle
 /// in four held out (311 pieces; 807 for training), a random frozen encoder; `ddqn` as
 /// given (its replay and exploration shortened for the budget), `updates` updates.
-fn held_out_run(ddqn: DdqnConfig, updates: u64, piece: u32) -> HeldOut {
+fn held_out_run(ddqn: DdqnConfig, updates: u64, piece: u32, curve_every: Option<u64>) -> HeldOut {
     let held_out =
         |sc: &Scenario, t: u32| (sc.ds.tracks[t as usize].vehicle / 1000).is_multiple_of(4);
     let sc = chunked_excerpt(150);
@@ -373,6 +388,7 @@ fn held_out_run(ddqn: DdqnConfig, updates: u64, piece: u32) -> HeldOut {
         episodes: Some(train),
         max_updates: Some(updates),
         max_seconds: Some(1200.0),
+        snapshot_every: curve_every,
         ..LocalConfig::default()
     };
     let report = run(&cfg, train_sc, EncoderSource::Random { seed: 11 }, &mut |_| {}).unwrap();
@@ -394,14 +410,26 @@ fn held_out_run(ddqn: DdqnConfig, updates: u64, piece: u32) -> HeldOut {
         .into_iter()
         .filter(|&t| (whole_sc.ds.tracks[t as usize].vehicle / 1000).is_multiple_of(4))
         .collect();
-    let play_whole = |p| episode_returns(&whole_sc, &cfg.env, &whole_test, None, p).unwrap();
+    let play_whole =
+        |p: EvalPolicy<'_>| episode_returns(&whole_sc, &cfg.env, &whole_test, None, p).unwrap();
     let whole = [
         play_whole(EvalPolicy::Greedy(&mut net, period)),
         play_whole(EvalPolicy::Fixed(Action::CRUISE)),
         play_whole(EvalPolicy::Uniform { seed: 5 }),
     ];
-    let play = |p| episode_returns(&sc, &cfg.env, &test, None, p).unwrap();
+    let play = |p: EvalPolicy<'_>| episode_returns(&sc, &cfg.env, &test, None, p).unwrap();
+    let mut curve = Vec::new();
+    let mut snap = report.ddqn.inference_network().unwrap();
+    for w in &report.snapshots {
+        snap.apply(w).unwrap();
+        let pieces = mean_se(&play(EvalPolicy::Greedy(&mut snap, period))).0;
+        let tracks = mean_se(&play_whole(EvalPolicy::Greedy(&mut snap, period))).0;
+        curve.push((w.version, pieces, tracks));
+    }
+    let human_whole = policy_run(&whole_sc, &cfg.env, &whole_test, &mut Human).0;
     HeldOut {
+        curve,
+        human_whole,
         whole,
         trained: play(EvalPolicy::Greedy(&mut net, period)),
         cruise: play(EvalPolicy::Fixed(Action::CRUISE)),
@@ -422,20 +450,23 @@ fn held_out_ddqn(seed: u64) -> DdqnConfig {
     }
 }
 
-/// Learning on the default set-up (lateral-speed steering, the ego state, 10-step returns,
-/// γ = 0.99, the default head and learning rate, a random frozen encoder), judged on
-/// vehicles it never drove ([`held_out_run`]). After 30,000 updates the greedy policy must
-/// beat the uniformly random policy on the held-out pieces by 4 standard errors of the
-/// paired difference of returns and stay on the road on 99 % of their steps. It does not
-/// yet beat always-cruise reliably (README, "Learning"): that comparison is printed, not
-/// asserted.
+/// Learning on the default set-up (lateral-speed steering, the ego state, decisions held
+/// for 0.5 s, 3-decision returns, γ = 0.99, a quarter of the episodes demonstrations, a
+/// random frozen encoder), judged on vehicles it never drove ([`held_out_run`]). After 30,000
+/// updates the greedy policy must beat always-cruise on the held-out vehicles' whole tracks
+/// by 3 standard errors of the paired difference of returns, beat the uniformly random
+/// policy on their 15 s pieces by 4, and stay on the road on 99 % of the pieces' steps.
+/// (Every seed measured beat the logged human decisions on the whole tracks too; README,
+/// "Learning". That is printed, not asserted: it is a margin of a few per cent.)
 #[test]
-fn the_default_ddqn_drives_held_out_vehicles_better_than_random() {
+fn the_default_ddqn_beats_cruise_on_held_out_vehicles() {
     let t0 = Instant::now();
-    let h = held_out_run(held_out_ddqn(3), 30_000, 150);
+    let h = held_out_run(held_out_ddqn(3), 30_000, 150, None);
     eprintln!("{} ({:.1} s)", h.line("default set-up, 30,000 updates"), t0.elapsed().as_secs_f64());
+    let (mc, sec) = h.whole_vs_cruise();
+    assert!(mc > 3.0 * sec, "whole tracks: trained − cruise {mc:.1} ± {sec:.1}");
     let (mr, ser) = h.paired(&h.random);
-    assert!(mr > 4.0 * ser, "trained − random {mr:.1} ± {ser:.1}");
+    assert!(mr > 4.0 * ser, "pieces: trained − random {mr:.1} ± {ser:.1}");
     let off = h.trained_terms[3];
     assert!(off <= 0.01, "off road on {:.1} % of held-out steps", 100.0 * off);
 }
@@ -444,9 +475,12 @@ fn the_default_ddqn_drives_held_out_vehicles_better_than_random() {
 /// `PMP_SWEEP_*` (comma-separated lists; defaults in brackets) is trained once per seed
 /// and one line per run is printed. `PMP_SWEEP_SEEDS` [1,2,3], `PMP_SWEEP_UPDATES`
 /// [30000], `PMP_SWEEP_GAMMA` [0.99], `PMP_SWEEP_LR` [1e-4], `PMP_SWEEP_TARGET`
-/// (target update period) [500], `PMP_SWEEP_NSTEP` [10], `PMP_SWEEP_PERIOD` (decision
-/// period, steps) [1], `PMP_SWEEP_PIECE` (frames per training piece; 100000 trains on
-/// whole tracks) [150]. E.g.
+/// (target update period) [500], `PMP_SWEEP_NSTEP` [3], `PMP_SWEEP_PERIOD` (decision
+/// period, steps) [5], `PMP_SWEEP_EGO` (1: the ego state beside the grid, 0: the grid alone)
+/// [1], `PMP_SWEEP_PIECE` (frames per training piece; 100000 trains on
+/// whole tracks) [150], `PMP_SWEEP_DEMO` (share of demonstration episodes,
+/// [`pmp_model::ddqn::EpsilonConfig::demonstrations`]) [0.25], `PMP_SWEEP_CURVE` (evaluate the greedy policy every this many
+/// updates, for a learning curve; 0 = only at the end) [0]. E.g.
 /// `PMP_SWEEP_GAMMA=0.95,0.99 cargo test -p pmp-learner --lib local::tests::learning_sweep
 /// -- --ignored --nocapture`.
 #[test]
@@ -461,26 +495,43 @@ fn learning_sweep() {
     }
     let updates = list("PMP_SWEEP_UPDATES", "30000")[0] as u64;
     let piece = list("PMP_SWEEP_PIECE", "150")[0] as u32;
+    let curve = Some(list("PMP_SWEEP_CURVE", "0")[0] as u64).filter(|&k| k > 0);
+    let ego_state = list("PMP_SWEEP_EGO", "1")[0] != 0.0;
     for gamma in list("PMP_SWEEP_GAMMA", "0.99") {
         for lr in list("PMP_SWEEP_LR", "1e-4") {
             for target in list("PMP_SWEEP_TARGET", "500") {
-                for n in list("PMP_SWEEP_NSTEP", "10") {
-                    for period in list("PMP_SWEEP_PERIOD", "1") {
-                        for seed in list("PMP_SWEEP_SEEDS", "1,2,3") {
+                for n in list("PMP_SWEEP_NSTEP", "3") {
+                    for period in list("PMP_SWEEP_PERIOD", "5") {
+                        for (demo, seed) in
+                            list("PMP_SWEEP_DEMO", "0.25").into_iter().flat_map(|d| {
+                                list("PMP_SWEEP_SEEDS", "1,2,3").into_iter().map(move |s| (d, s))
+                            })
+                        {
+                            let base = held_out_ddqn(seed as u64);
                             let ddqn = DdqnConfig {
+                                epsilon: pmp_model::ddqn::EpsilonConfig {
+                                    demonstrations: demo,
+                                    ..base.epsilon.clone()
+                                },
                                 gamma,
                                 lr,
                                 target_update_period: target as u64,
                                 n_step: n as usize,
                                 decision_period: period as u32,
-                                ..held_out_ddqn(seed as u64)
+                                ego_state,
+                                ..base
                             };
                             let t0 = Instant::now();
-                            let h = held_out_run(ddqn, updates, piece);
+                            let h = held_out_run(ddqn, updates, piece, curve);
                             let name = format!(
-                                "gamma {gamma} lr {lr} target {target} n {n} period {period} seed {seed}, {updates} updates, pieces of {piece} frames"
+                                "ego state {ego_state} gamma {gamma} lr {lr} target {target} n {n} period {period} demo {demo} seed {seed}, {updates} updates, pieces of {piece} frames"
                             );
                             eprintln!("{} ({:.0} s)", h.line(&name), t0.elapsed().as_secs_f64());
+                            for (u, pieces, tracks) in &h.curve {
+                                eprintln!(
+                                    "  curve {name}: {u} updates: pieces {pieces:.1}, whole tracks {tracks:.1}"
+                                );
+                            }
                         }
                     }
                 }
@@ -517,5 +568,194 @@ fn throughput_of_the_default_trainer() {
             st.policy_lag.mean,
             st.policy_lag.max
         );
+    }
+}
+
+/// The logged human decisions, played through the ego's unicycle (as `pmp evaluate --policy
+/// human` does).
+struct Human;
+
+impl pmp_common::policy::Policy for Human {
+    fn name(&self) -> &str {
+        "human"
+    }
+    fn act(&mut self, env: &Env) -> Action {
+        env.row().map(|r| env.scenario().labels.human[r]).unwrap_or(Action::CRUISE)
+    }
+}
+
+/// Returns and per-step [`terms`] of a rule-driven policy on `episodes`.
+fn policy_run(
+    sc: &Arc<Scenario>,
+    env_cfg: &EnvConfig,
+    episodes: &[u32],
+    policy: &mut dyn pmp_common::policy::Policy,
+) -> (Vec<f64>, [f64; 6]) {
+    let mut returns = Vec::with_capacity(episodes.len());
+    for &ep in episodes {
+        let mut env = Env::new(Arc::clone(sc), env_cfg.clone());
+        let mut obs = ContextGrid::new();
+        env.reset(ep, &mut obs).unwrap();
+        let mut ret = 0.0;
+        loop {
+            let st = env.step(policy.act(&env), &mut obs).unwrap();
+            ret += st.reward.total;
+            if st.done {
+                break;
+            }
+        }
+        returns.push(ret);
+    }
+    let t = terms(sc, env_cfg, episodes, |env, _| policy.act(env));
+    (returns, t)
+}
+
+/// The baselines on the held-out set-up of [`held_out_run`], no training: mean return on the
+/// held-out 15 s pieces and whole tracks, and the per-step [`terms`] on whole tracks, of
+/// always-cruise, the reactive planner, the rule-based decisions and the logged human decisions
+/// (played through the ego's unicycle, as `pmp evaluate --policy human` does).
+/// `cargo test -p pmp-learner --lib local::tests::held_out_baselines -- --ignored --nocapture`
+#[test]
+#[ignore = "prints the baselines' scores; run by hand"]
+fn held_out_baselines() {
+    struct Fixed;
+    impl pmp_common::policy::Policy for Fixed {
+        fn name(&self) -> &str {
+            "cruise"
+        }
+        fn act(&mut self, _: &Env) -> Action {
+            Action::CRUISE
+        }
+    }
+    let cfg = EnvConfig::default();
+    for piece in [150, u32::MAX / 2] {
+        let sc = chunked_excerpt(piece);
+        let test: Vec<u32> = sc
+            .episodes()
+            .into_iter()
+            .filter(|&t| (sc.ds.tracks[t as usize].vehicle / 1000).is_multiple_of(4))
+            .collect();
+        let mut policies: Vec<Box<dyn pmp_common::policy::Policy>> = vec![
+            Box::new(Fixed),
+            Box::new(pmp_common::policy::Reactive::default()),
+            Box::new(pmp_common::policy::RuleBased),
+            Box::new(Human),
+        ];
+        for p in &mut policies {
+            let name = p.name().to_string();
+            let (r, t) = policy_run(&sc, &cfg, &test, p.as_mut());
+            let (m, se) = mean_se(&r);
+            eprintln!(
+                "{} episodes of {piece} frames, {name}: return {m:.1} ± {se:.1}; per step \
+                 (r_dis, r_imit, r_off_road, off road, near collision, jerk) {t:.3?}",
+                test.len()
+            );
+        }
+    }
+}
+
+/// A car-follower that reads only the observation's ego state (what the Q head sees beside
+/// the embedding): keep a gap of `g0 + v·t_gap` to the lead vehicle; with `flow`, match the
+/// traffic's speed when the lane ahead is free (else accelerate); follow the route command's
+/// lane, steer to the lane centre. A reference for what the ego state alone permits.
+fn follower(obs: &ContextGrid, g0: f64, t_gap: f64, flow: bool) -> Action {
+    use pmp_common::action::{Lateral, Longitudinal};
+    let f = obs.ego();
+    let v = (f64::from(f[3]) + 1.0) * 20.0;
+    let gap = f64::from(f[5]) * pmp_common::grid::LEAD_RANGE_M;
+    let closing = 5.0 * f64::from(f[6]).clamp(-0.999, 0.999).atanh();
+    let free = f[5] >= 1.0;
+    let want = g0 + v * t_gap;
+    let long = if !free && (gap < 0.6 * want || (closing > 0.0 && gap / closing < 2.0)) {
+        Longitudinal::Brake
+    } else {
+        // A linear car-following law in m/s² (gap error and closing speed), then the
+        // nearest meta-action.
+        // The traffic's speed against the ego's, m/s (0 also when no vehicle is around).
+        let traffic = 5.0 * f64::from(f[7]).clamp(-0.999, 0.999).atanh();
+        let acc = match (free, flow) {
+            (true, true) => 0.5 * traffic,
+            (true, false) => 0.5,
+            _ => 0.3 * (gap - want) - 0.8 * closing,
+        };
+        if acc > 0.5 {
+            Longitudinal::Accelerate
+        } else if acc < -0.5 {
+            Longitudinal::Decelerate
+        } else {
+            Longitudinal::Cruise
+        }
+    };
+    // Lateral: towards the centre of the route's lane (in lanes: route − in-lane offset).
+    let err_m = (f64::from(f[4]) * 2.0 - f64::from(f[0])) * 3.66;
+    let lat = if err_m > 1.5 {
+        Lateral::SoftRight
+    } else if err_m < -1.5 {
+        Lateral::SoftLeft
+    } else {
+        Lateral::SameLane
+    };
+    Action::new(lat, long)
+}
+
+/// [`follower`] on the held-out set-up, for a few gaps.
+/// `cargo test -p pmp-learner --lib local::tests::held_out_follower -- --ignored --nocapture`
+#[test]
+#[ignore = "prints the follower's scores; run by hand"]
+fn held_out_follower() {
+    let cfg = EnvConfig::default();
+    for piece in [150, u32::MAX / 2] {
+        let sc = chunked_excerpt(piece);
+        let test: Vec<u32> = sc
+            .episodes()
+            .into_iter()
+            .filter(|&t| (sc.ds.tracks[t as usize].vehicle / 1000).is_multiple_of(4))
+            .collect();
+        for (g0, t_gap, use_flow) in [(5.0, 1.0, false), (5.0, 1.0, true), (8.0, 1.0, true)] {
+            let mut hold = Hold::new(5);
+            let mut rets = Vec::new();
+            let (mut ex, mut ey, mut n, mut ends) = (0.0, 0.0, 0.0, Vec::new());
+            for &ep in &test {
+                let mut env = Env::new(Arc::clone(&sc), cfg.clone());
+                let mut obs = ContextGrid::new();
+                env.reset(ep, &mut obs).unwrap();
+                let mut ret = 0.0;
+                loop {
+                    if let (Some(p), Some(r)) = (env.ego_position(), env.row()) {
+                        ex += (p.0 - f64::from(sc.ds.x[r])).abs();
+                        ey += (p.1 - f64::from(sc.ds.y[r])).abs();
+                        n += 1.0;
+                        ends.push(p.1 - f64::from(sc.ds.y[r]));
+                    }
+                    let a = hold.act(&env, || follower(&obs, g0, t_gap, use_flow));
+                    let st = env.step(a, &mut obs).unwrap();
+                    ret += st.reward.total;
+                    if st.done {
+                        break;
+                    }
+                }
+                rets.push(ret);
+            }
+            ends.sort_by(f64::total_cmp);
+            let q = |f: f64| ends[((ends.len() - 1) as f64 * f) as usize];
+            eprintln!(
+                "  mean |x err| {:.2} m, |y err| {:.2} m; y err (ego − recorded) quantiles 10/50/90 %: {:.1} {:.1} {:.1} m",
+                ex / n,
+                ey / n,
+                q(0.1),
+                q(0.5),
+                q(0.9)
+            );
+            let mut hold = Hold::new(5);
+            let t = terms(&sc, &cfg, &test, |env, o| {
+                hold.act(env, || follower(o, g0, t_gap, use_flow))
+            });
+            let (m, se) = mean_se(&rets);
+            eprintln!(
+                "{} episodes of {piece} frames, follower g0 {g0} t {t_gap} flow {use_flow}: return {m:.1} ± {se:.1}; \
+                 per step (r_dis, r_imit, r_off_road, off road, near collision, jerk) {t:.3?}",
+                test.len()
+            );
+        }
     }
 }

@@ -232,7 +232,8 @@ impl Learner for LearnerService {
         request: Request<CompleteLeaseRequest>,
     ) -> std::result::Result<Response<CompleteLeaseResponse>, Status> {
         let req = request.into_inner();
-        let returns: Vec<f64> = req.results.iter().map(|r| r.episode_return).collect();
+        let returns: Vec<f64> =
+            req.results.iter().filter(|r| !r.demonstration).map(|r| r.episode_return).collect();
         let (outcome, phase) = {
             let mut c = lock(&self.sh.coord);
             (c.complete(req.lease_id, &returns, Instant::now()), c.phase())

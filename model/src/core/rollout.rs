@@ -55,6 +55,8 @@ struct Slot {
     ret: f64,
     steps: u32,
     active: bool,
+    /// Whether the episode replays the logged human decisions (a demonstration).
+    demo: bool,
     /// The decision being held, the embedding of the state it was taken in, the steps left
     /// of it, its discounted reward so far, its steps so far, and whether cruise
     /// sub-sampling keeps its transition.
@@ -79,6 +81,8 @@ pub struct EpisodeEnd {
     pub steps: u32,
     /// Whether it ended by truncation (the recording ended) rather than a terminal state.
     pub truncated: bool,
+    /// Whether it was a demonstration (the logged human decisions, not the policy).
+    pub demonstration: bool,
 }
 
 /// What one [`Rollout::step`] produced.
@@ -153,6 +157,7 @@ impl Rollout {
                 ret: 0.0,
                 steps: 0,
                 active: false,
+                demo: false,
                 held: Action::CRUISE,
                 decision_emb: Vec::new(),
                 left: 0,
@@ -226,6 +231,8 @@ impl Rollout {
         s.ret = 0.0;
         s.steps = 0;
         s.active = true;
+        s.demo = self.cfg.epsilon.demonstrations > 0.0
+            && self.rng.random::<f64>() < self.cfg.epsilon.demonstrations;
         s.left = 0;
         s.acc = 0.0;
         s.acc_steps = 0;
@@ -288,7 +295,14 @@ impl Rollout {
             if let Some(item) = slot.window.observe(e) {
                 self.out.items.push((i, item));
             }
-            let idx = if self.rng.random::<f64>() < eps {
+            let demo = slot
+                .env
+                .as_ref()
+                .filter(|_| slot.demo)
+                .and_then(|env| env.row().map(|r| env.scenario().labels.human[r]));
+            let idx = if let Some(a) = demo {
+                a.index()
+            } else if self.rng.random::<f64>() < eps {
                 self.rng.random_range(0..Action::COUNT)
             } else {
                 self.greedy[k] as usize
@@ -336,6 +350,7 @@ impl Rollout {
                     ret: slot.ret,
                     steps: slot.steps,
                     truncated: st.truncated,
+                    demonstration: slot.demo,
                 });
                 if !st.truncated {
                     // A terminal: the unfinished decision ends with the rewards it has.
@@ -407,7 +422,11 @@ mod tests {
             n_step,
             gamma: 0.9,
             cruise_keep_every: 1,
-            epsilon: EpsilonConfig { decay_steps: 1_000, ..EpsilonConfig::default() },
+            epsilon: EpsilonConfig {
+                decay_steps: 1_000,
+                demonstrations: 0.0,
+                ..EpsilonConfig::default()
+            },
             actor: 0,
             actors: 1,
             seed,
@@ -509,6 +528,35 @@ mod tests {
         assert_eq!(ea, eb);
         let (c, _, _) = drive(&mut net, &sc, config(3, 8), 1);
         assert_ne!(a, c, "another exploration seed should act differently while ε is high");
+    }
+
+    #[test]
+    fn a_demonstration_plays_the_logged_human_decisions() {
+        // One vehicle speeding up at 2 m/s², one ahead in the next lane: the human labels
+        // are not all cruise.
+        let tracks: [(u32, f32, &dyn Fn(u32) -> f32); 2] = [
+            (1, 5.49, &|k| 0.5 * k as f32 + 0.01 * (k * k) as f32),
+            (2, 9.15, &|k| 30.0 + k as f32),
+        ];
+        let sc = Arc::new(Scenario::straight(&tracks, 90).unwrap());
+        let t = sc.ds.tracks[0];
+        let mut net = network();
+        let demo = |share| RolloutConfig {
+            epsilon: EpsilonConfig { demonstrations: share, ..config(1, 4).epsilon },
+            ..config(1, 4)
+        };
+        let (items, end, _) = drive(&mut net, &sc, demo(1.0), 0);
+        assert!(end.demonstration);
+        let first = t.offset as usize + (t.len - end.steps) as usize;
+        let human: Vec<u8> =
+            sc.labels.human[first..first + items.len()].iter().map(|a| a.index() as u8).collect();
+        assert!(human.iter().any(|&a| a != Action::CRUISE.index() as u8), "{human:?}");
+        let acted: Vec<u8> = items.iter().map(|i| i.action).collect();
+        assert_eq!(acted, human, "a demonstration's transitions carry the human decisions");
+        // Without demonstrations the same seed explores (ε = 1 at the start).
+        let (items, end, _) = drive(&mut net, &sc, demo(0.0), 0);
+        assert!(!end.demonstration);
+        assert_ne!(items.iter().map(|i| i.action).collect::<Vec<_>>(), human);
     }
 
     #[test]

@@ -26,6 +26,12 @@ pub struct EpsilonConfig {
     pub apex_base: f64,
     /// Ape-X exponent α. Default 7.
     pub apex_alpha: f64,
+    /// Share of episodes an actor drives with the logged human decisions instead of ε-greedy:
+    /// demonstrations in the replay (as in DQfD, Hester et al. 2018, without its margin loss),
+    /// training data like the imitation network's labels; the policy's inputs are unchanged.
+    /// Default 0.25, which raised held-out returns and lowered jerk on every seed (README,
+    /// "Learning"); 0 drives every episode ε-greedy.
+    pub demonstrations: f64,
 }
 
 impl Default for EpsilonConfig {
@@ -37,6 +43,7 @@ impl Default for EpsilonConfig {
             apex_spread: true,
             apex_base: 0.4,
             apex_alpha: 7.0,
+            demonstrations: 0.25,
         }
     }
 }
@@ -68,6 +75,7 @@ impl EpsilonConfig {
             ("epsilon.start", self.start),
             ("epsilon.end", self.end),
             ("epsilon.apex_base", self.apex_base),
+            ("epsilon.demonstrations", self.demonstrations),
         ] {
             if !(0.0..=1.0).contains(&v) {
                 return Err(Error::invalid(what, format!("must lie in [0, 1], got {v}")));
@@ -110,17 +118,17 @@ pub struct DdqnConfig {
     /// Decisions n of the n-step return an actor accumulates into each transition (Ape-X
     /// uses 3): `reward` is then the discounted sum over the n decisions' steps, `s′` is the
     /// state n decisions later, and the target bootstraps with `γ^(n · decision_period)`.
-    /// Default 10, which carries an action's cost (a lane drift, a growing gap to the recorded
-    /// vehicle) back to it within the horizon; the paper's target is n = 1.
+    /// Default 3 decisions (1.5 s at the default decision period), which carries an action's
+    /// cost (a lane drift, a growing gap to the recorded vehicle) back to it; the paper's
+    /// target is n = 1.
     pub n_step: usize,
     /// Environment steps (0.1 s each) a decision holds for: the meta-action is chosen every
     /// `decision_period` steps and one transition spans one decision, so `n_step` counts
-    /// decisions and the target bootstraps with `γ^(n · P)`. Default 1 (a decision every step,
-    /// the paper; checkpoints without the field were trained so). 5 (with `n_step` 3) cut the
-    /// greedy policy's jerk from 40–63 % to 6–11 % of steps at the same returns (README,
-    /// "Learning"); it is not the default yet because a decision period of P sends P times
-    /// fewer transitions per step, and the replay's samples-per-insert limit and the
-    /// curriculum's episode budgets are set in transitions.
+    /// decisions and the target bootstraps with `γ^(n · P)`. Default 5 (0.5 s): deciding every
+    /// step (1, the paper; checkpoints without the field were trained so) made the greedy
+    /// policy change its action on 40–63 % of its steps (README, "Learning"). A period of P
+    /// sends P times fewer transitions per step; the distributed trainer's samples-per-insert
+    /// default (`pmp local`) is scaled for 5.
     #[serde(default = "one_step")]
     pub decision_period: u32,
     /// Factor on the environment's reward inside the target (Algorithm 2's rewards reach tens
@@ -140,7 +148,7 @@ pub struct DdqnConfig {
     /// (and of a random encoder's weights). Default 0.
     pub seed: u64,
     /// Whether the Q head also takes the ego's own state ([`ContextGrid::ego`](pmp_common::grid::ContextGrid::ego): offset in its
-    /// lane, position on the road, heading, speed, route command, lead-vehicle gap and closing
+    /// lane, position on the road, heading, speed, route command, lead-vehicle gap and closing speed, the traffic's
     /// speed; only what a vehicle observes, docs/design.md "What the policy sees") beside the
     /// grid's embedding. The paper's state is the grid alone, whose columns are whole lanes:
     /// it shows neither how far the ego sits from its lane's centre or the road's edge nor
@@ -158,8 +166,8 @@ impl Default for DdqnConfig {
             huber_delta: 1.0,
             hidden: [128, 64],
             grad_clip: Some(10.0),
-            n_step: 10,
-            decision_period: 1,
+            n_step: 3,
+            decision_period: 5,
             reward_scale: 0.1,
             epsilon: EpsilonConfig::default(),
             replay_capacity: 200_000,
