@@ -29,6 +29,10 @@ pub struct DdqnArgs {
     /// what a vehicle observes) beside the grid's embedding (`true` or `false`; the paper: false).
     #[arg(long, env = "PMP_EGO_STATE", default_value_t = true, action = clap::ArgAction::Set)]
     pub ego_state: bool,
+    /// Share of the training episodes driven by the logged human decisions (demonstrations in
+    /// the replay; 0: every episode ε-greedy, as the paper).
+    #[arg(long, env = "PMP_DEMONSTRATIONS", default_value_t = 0.25)]
+    pub demonstrations: f64,
 }
 
 impl DdqnArgs {
@@ -47,6 +51,8 @@ impl DdqnArgs {
             self.decision_period.to_string(),
             "--ego-state".into(),
             self.ego_state.to_string(),
+            "--demonstrations".into(),
+            self.demonstrations.to_string(),
         ]
     }
 }

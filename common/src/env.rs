@@ -189,6 +189,13 @@ impl Env {
     /// Starts the episode of track `episode` (an index into `Dataset::tracks`) and writes the
     /// first observation into `obs`.
     pub fn reset(&mut self, episode: u32, obs: &mut ContextGrid) -> Result<()> {
+        self.reset_at(episode, 0, obs)
+    }
+
+    /// Like [`Env::reset`], but the episode starts `start` frames into the track: the ego on
+    /// the logged state of frame `start + 29` of it, with the 3 s before as its history. An
+    /// error when fewer than two frames would be left to drive.
+    pub fn reset_at(&mut self, episode: u32, start: u32, obs: &mut ContextGrid) -> Result<()> {
         let ds = &self.scenario.ds;
         let t = *ds.tracks.get(episode as usize).ok_or_else(|| {
             Error::invalid(
@@ -196,20 +203,21 @@ impl Env {
                 format!("{episode} is not a track of {} ({} tracks)", ds.name, ds.tracks.len()),
             )
         })?;
-        if (t.len as usize) <= PAST + 1 {
+        if (t.len as usize) <= start as usize + PAST + 1 {
             return Err(Error::invalid(
                 "episode",
                 format!(
-                    "vehicle {} has {} frames; an episode needs more than {}",
+                    "vehicle {} has {} frames; an episode starting {start} frames in needs \
+                     more than {}",
                     t.vehicle,
                     t.len,
-                    PAST + 1
+                    start as usize + PAST + 1
                 ),
             ));
         }
-        let k = (PAST - 1) as u32;
+        let k = start + (PAST - 1) as u32;
         let mut masks = [0u64; PAST];
-        for j in 0..PAST as u32 {
+        for j in start..start + PAST as u32 {
             let row = (t.offset + j) as usize;
             let ego = (f64::from(ds.x[row]), f64::from(ds.y[row]));
             masks[(j as usize) % PAST] =

@@ -40,8 +40,9 @@ pub struct LocalArgs {
     /// Curriculum of the learner (`default`, `paper` or a JSON file).
     #[arg(long, env = "PMP_CURRICULUM", default_value = "default")]
     pub curriculum: String,
-    /// Update budget of each phase.
-    #[arg(long, env = "PMP_UPDATES_PER_PHASE", default_value_t = 3000)]
+    /// Update budget of each phase (the held-out returns flatten after 30,000–40,000
+    /// updates in all, README "Learning").
+    #[arg(long, env = "PMP_UPDATES_PER_PHASE", default_value_t = 20_000)]
     pub updates_per_phase: u64,
     /// Passes over each phase's episodes.
     #[arg(long, env = "PMP_PASSES", default_value_t = 1)]

@@ -486,6 +486,7 @@ fn actor_loop(actor: usize, sh: &ActorShared, tx: Sender<ActorBatch>) -> Result<
         actors: cfg.actors,
         seed: seed ^ 0xAC70,
         decision_period: cfg.ddqn.decision_period,
+        episode_steps: cfg.ddqn.episode_steps,
     };
     let mut rollout = Rollout::new(rollout_cfg, cfg.env.clone(), cfg.envs_per_actor);
     let mut episodes = match &cfg.episodes {

@@ -477,7 +477,8 @@ fn the_default_ddqn_beats_cruise_on_held_out_vehicles() {
 /// [30000], `PMP_SWEEP_GAMMA` [0.99], `PMP_SWEEP_LR` [1e-4], `PMP_SWEEP_TARGET`
 /// (target update period) [500], `PMP_SWEEP_NSTEP` [3], `PMP_SWEEP_PERIOD` (decision
 /// period, steps) [5], `PMP_SWEEP_EGO` (1: the ego state beside the grid, 0: the grid alone)
-/// [1], `PMP_SWEEP_PIECE` (frames per training piece; 100000 trains on
+/// [1], `PMP_SWEEP_EPISODE` (steps of a training episode from a random start,
+/// [`DdqnConfig::episode_steps`]; 0 drives whole pieces) [120], `PMP_SWEEP_PIECE` (frames per training piece; 100000 trains on
 /// whole tracks) [150], `PMP_SWEEP_DEMO` (share of demonstration episodes,
 /// [`pmp_model::ddqn::EpsilonConfig::demonstrations`]) [0.25], `PMP_SWEEP_CURVE` (evaluate the greedy policy every this many
 /// updates, for a learning curve; 0 = only at the end) [0]. E.g.
@@ -497,6 +498,7 @@ fn learning_sweep() {
     let piece = list("PMP_SWEEP_PIECE", "150")[0] as u32;
     let curve = Some(list("PMP_SWEEP_CURVE", "0")[0] as u64).filter(|&k| k > 0);
     let ego_state = list("PMP_SWEEP_EGO", "1")[0] != 0.0;
+    let episode_steps = Some(list("PMP_SWEEP_EPISODE", "120")[0] as u32).filter(|&k| k > 0);
     for gamma in list("PMP_SWEEP_GAMMA", "0.99") {
         for lr in list("PMP_SWEEP_LR", "1e-4") {
             for target in list("PMP_SWEEP_TARGET", "500") {
@@ -519,12 +521,13 @@ fn learning_sweep() {
                                 n_step: n as usize,
                                 decision_period: period as u32,
                                 ego_state,
+                                episode_steps,
                                 ..base
                             };
                             let t0 = Instant::now();
                             let h = held_out_run(ddqn, updates, piece, curve);
                             let name = format!(
-                                "ego state {ego_state} gamma {gamma} lr {lr} target {target} n {n} period {period} demo {demo} seed {seed}, {updates} updates, pieces of {piece} frames"
+                                "episode steps {episode_steps:?} ego state {ego_state} gamma {gamma} lr {lr} target {target} n {n} period {period} demo {demo} seed {seed}, {updates} updates, pieces of {piece} frames"
                             );
                             eprintln!("{} ({:.0} s)", h.line(&name), t0.elapsed().as_secs_f64());
                             for (u, pieces, tracks) in &h.curve {

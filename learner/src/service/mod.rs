@@ -363,6 +363,7 @@ pub async fn spawn(
         env: cfg.env.clone(),
         n_step: cfg.ddqn.n_step,
         decision_period: cfg.ddqn.decision_period,
+        episode_steps: cfg.ddqn.episode_steps,
         gamma: cfg.ddqn.gamma,
         epsilon: cfg.ddqn.epsilon.clone(),
         expected_actors: cfg.expected_actors,

@@ -17,7 +17,7 @@ use rand::{Rng, SeedableRng};
 
 use pmp_common::action::Action;
 use pmp_common::env::{Env, EnvConfig, Scenario};
-use pmp_common::grid::ContextGrid;
+use pmp_common::grid::{ContextGrid, PAST};
 
 use super::buffer::Item;
 use super::nstep::NStepWindow;
@@ -44,6 +44,9 @@ pub struct RolloutConfig {
     pub seed: u64,
     /// Environment steps each decision holds for ([`crate::ddqn::DdqnConfig::decision_period`]).
     pub decision_period: u32,
+    /// Steps of an episode at most: a piece of the track cut at a random phase
+    /// ([`crate::ddqn::DdqnConfig::episode_steps`]); `None` drives whole tracks.
+    pub episode_steps: Option<u32>,
 }
 
 /// One environment slot.
@@ -57,6 +60,8 @@ struct Slot {
     active: bool,
     /// Whether the episode replays the logged human decisions (a demonstration).
     demo: bool,
+    /// Steps after which the episode ends by truncation (its piece's length).
+    limit: Option<u32>,
     /// The decision being held, the embedding of the state it was taken in, the steps left
     /// of it, its discounted reward so far, its steps so far, and whether cruise
     /// sub-sampling keeps its transition.
@@ -158,6 +163,7 @@ impl Rollout {
                 steps: 0,
                 active: false,
                 demo: false,
+                limit: None,
                 held: Action::CRUISE,
                 decision_emb: Vec::new(),
                 left: 0,
@@ -223,8 +229,31 @@ impl Rollout {
         if !same {
             s.env = Some(Env::new(Arc::clone(scenario), self.env_cfg.clone()));
         }
+        s.limit = None;
         if let Some(env) = s.env.as_mut() {
-            env.reset(episode, &mut s.obs)?;
+            // The track's steps cut into pieces of `episode_steps` at a random phase (the
+            // first and last pieces shorter), one piece drawn uniformly: every step of the
+            // track is equally likely to be driven, its ends included.
+            let len = scenario.ds.tracks.get(episode as usize).map_or(0, |t| t.len);
+            let whole = len.saturating_sub(PAST as u32);
+            let start = match self.cfg.episode_steps {
+                Some(p) if whole > p => {
+                    let phase = self.rng.random_range(0..p);
+                    let pieces = (whole + p - 1 - phase) / p + 1;
+                    let j = self.rng.random_range(0..pieces);
+                    let (from, to) =
+                        ((phase + j * p).saturating_sub(p), (phase + j * p).min(whole));
+                    if to <= from + 1 {
+                        s.limit = Some(p);
+                        0
+                    } else {
+                        s.limit = Some(to - from);
+                        from
+                    }
+                }
+                _ => 0,
+            };
+            env.reset_at(episode, start, &mut s.obs)?;
         }
         s.window = Self::window(&self.cfg);
         s.episode = episode;
@@ -342,17 +371,20 @@ impl Rollout {
             if slot.left == 0 {
                 slot.window.push(&slot.decision_emb, a, slot.acc as f32, slot.keep);
             }
-            if st.done {
+            // The piece's step limit ends an episode by truncation, like the recording's end.
+            let limit = slot.limit.is_some_and(|p| slot.steps >= p);
+            let (done, truncated) = (st.done || limit, st.truncated || (limit && !st.done));
+            if done {
                 slot.active = false;
                 self.out.ended.push(EpisodeEnd {
                     slot: i,
                     episode: slot.episode,
                     ret: slot.ret,
                     steps: slot.steps,
-                    truncated: st.truncated,
+                    truncated,
                     demonstration: slot.demo,
                 });
-                if !st.truncated {
+                if !truncated {
                     // A terminal: the unfinished decision ends with the rewards it has.
                     if slot.left > 0 {
                         slot.window.push(&slot.decision_emb, a, slot.acc as f32, slot.keep);
@@ -431,6 +463,7 @@ mod tests {
             actors: 1,
             seed,
             decision_period: 1,
+            episode_steps: None,
         }
     }
 
@@ -528,6 +561,40 @@ mod tests {
         assert_eq!(ea, eb);
         let (c, _, _) = drive(&mut net, &sc, config(3, 8), 1);
         assert_ne!(a, c, "another exploration seed should act differently while ε is high");
+    }
+
+    #[test]
+    fn episodes_are_pieces_from_random_starts_ended_by_truncation() {
+        let sc = scenario(200);
+        let mut net = network();
+        let piece = RolloutConfig { episode_steps: Some(40), ..config(2, 5) };
+        let (mut starts, mut lengths) = (std::collections::BTreeSet::new(), Vec::new());
+        for seed in 0..16 {
+            let mut r =
+                Rollout::new(RolloutConfig { seed, ..piece.clone() }, EnvConfig::default(), 1);
+            r.start(0, &sc, 0).unwrap();
+            // Where the piece starts: the ego sits on the recorded vehicle's logged position.
+            let env = r.slots[0].env.as_ref().unwrap();
+            let row = env.row().unwrap();
+            starts.insert(row);
+            assert_eq!(env.ego_position().unwrap().1, f64::from(sc.ds.y[row]));
+            let (mut items, mut steps) = (0, 0);
+            loop {
+                let out = r.step(&mut net, 0).unwrap();
+                steps += out.stepped.len();
+                items += out.items.len();
+                assert!(out.items.iter().all(|(_, it)| !it.done), "a piece's end is no terminal");
+                if let Some(end) = out.ended.first() {
+                    assert!(end.truncated);
+                    assert!(end.steps <= 40, "{}", end.steps);
+                    break;
+                }
+            }
+            assert!(items + 1 == steps, "n − 1 = 1 transition dropped at the cut");
+            lengths.push(steps);
+        }
+        assert!(starts.len() > 8, "starts spread along the 170-step track: {starts:?}");
+        assert!(lengths.iter().filter(|&&l| l == 40).count() > 4, "{lengths:?}");
     }
 
     #[test]

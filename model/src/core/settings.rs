@@ -29,6 +29,9 @@ pub struct ActorSettings {
     /// Environment steps a decision holds for.
     #[serde(default = "one_step")]
     pub decision_period: u32,
+    /// Steps of a training episode at most, a piece of its track (`None`: whole tracks).
+    #[serde(default)]
+    pub episode_steps: Option<u32>,
     /// Discount.
     pub gamma: f64,
     /// Exploration schedule.
@@ -55,6 +58,7 @@ impl ActorSettings {
             actors: self.expected_actors,
             seed,
             decision_period: self.decision_period,
+            episode_steps: self.episode_steps,
         }
     }
 }

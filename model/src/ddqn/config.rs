@@ -131,6 +131,12 @@ pub struct DdqnConfig {
     /// default (`pmp local`) is scaled for 5.
     #[serde(default = "one_step")]
     pub decision_period: u32,
+    /// Training episodes are pieces of at most this many steps: the track cut at a random
+    /// phase, one piece drawn uniformly (so every step of a track is as likely to be driven),
+    /// ended by truncation (bootstrapped); `None` drives whole tracks. Evaluations always drive whole tracks. Default 120 (12 s): on whole tracks an
+    /// exploring ego drifts hundreds of metres from its recorded vehicle, and the replay fills
+    /// with states whose imitation cost no action can recover (README, "Learning").
+    pub episode_steps: Option<u32>,
     /// Factor on the environment's reward inside the target (Algorithm 2's rewards reach tens
     /// per step off the road; Q values of hundreds would take the linear part of the Huber loss
     /// a long time to reach). It scales Q values, not the optimal policy. Default 0.1.
@@ -168,6 +174,7 @@ impl Default for DdqnConfig {
             grad_clip: Some(10.0),
             n_step: 3,
             decision_period: 5,
+            episode_steps: Some(120),
             reward_scale: 0.1,
             epsilon: EpsilonConfig::default(),
             replay_capacity: 200_000,
@@ -182,6 +189,9 @@ impl Default for DdqnConfig {
 impl DdqnConfig {
     /// Checks ranges.
     pub fn validate(&self) -> Result<()> {
+        if self.episode_steps == Some(0) {
+            return Err(Error::invalid("ddqn.episode_steps", "must be at least 1 (or unset)"));
+        }
         if !(0.0..=1.0).contains(&self.gamma) {
             return Err(Error::invalid(
                 "ddqn.gamma",

@@ -32,7 +32,7 @@ pub struct PipelineArgs {
     #[arg(long, env = "PMP_IMITATION_EPOCHS", default_value_t = 3)]
     pub imitation_epochs: usize,
     /// DDQN environment steps.
-    #[arg(long, env = "PMP_ENV_STEPS", default_value_t = 60_000)]
+    #[arg(long, env = "PMP_ENV_STEPS", default_value_t = 120_000)]
     pub env_steps: u64,
     /// Episodes the learned policies are evaluated on (every k-th episode of the window).
     #[arg(long, env = "PMP_EVAL_EPISODES", default_value_t = 40)]

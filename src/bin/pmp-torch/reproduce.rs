@@ -68,8 +68,9 @@ pub struct ReproduceArgs {
     /// Imitation training samples at most (a seeded subset of all windows' samples).
     #[arg(long, env = "PMP_IMITATION_SAMPLES", default_value_t = 40_000)]
     pub imitation_samples: usize,
-    /// DDQN updates per curriculum phase.
-    #[arg(long, env = "PMP_UPDATES_PER_PHASE", default_value_t = 2_000)]
+    /// DDQN updates per curriculum phase (40,000 over the four phases: where the held-out
+    /// returns flatten, README "Learning").
+    #[arg(long, env = "PMP_UPDATES_PER_PHASE", default_value_t = 10_000)]
     pub updates_per_phase: u64,
     /// Episodes driven per curriculum phase at most.
     #[arg(long, env = "PMP_MAX_EPISODES", default_value_t = 160)]
@@ -461,6 +462,7 @@ fn make_plan(args: &ReproduceArgs) -> anyhow::Result<Plan> {
         "eval_episodes": args.eval_episodes, "resamples": args.resamples,
         "n_step": args.ddqn.n_step, "ego_state": args.ddqn.ego_state,
         "gamma": args.ddqn.gamma, "decision_period": args.ddqn.decision_period,
+        "demonstrations": args.ddqn.demonstrations,
         "lr": args.ddqn.lr, "target_update_period": args.ddqn.target_update_period,
     });
     let Some(dir) = &args.data else {

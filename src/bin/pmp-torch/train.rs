@@ -131,7 +131,7 @@ pub struct LocalArgs {
     #[arg(long, env = "PMP_ACTORS", default_value_t = 2)]
     pub actors: usize,
     /// Environment steps to collect (all actors).
-    #[arg(long, env = "PMP_ENV_STEPS", default_value_t = 60_000)]
+    #[arg(long, env = "PMP_ENV_STEPS", default_value_t = 120_000)]
     pub env_steps: u64,
     /// Checkpoint directory to write.
     #[arg(long, env = "PMP_DDQN_OUT", default_value = "runs/default/ddqn")]
