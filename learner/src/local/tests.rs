@@ -405,11 +405,7 @@ fn held_out_run(ddqn: DdqnConfig, updates: u64, piece: u32, curve_every: Option<
     });
     // The same held-out vehicles, each one whole track.
     let whole_sc = chunked_excerpt(u32::MAX / 2);
-    let whole_test: Vec<u32> = whole_sc
-        .episodes()
-        .into_iter()
-        .filter(|&t| (whole_sc.ds.tracks[t as usize].vehicle / 1000).is_multiple_of(4))
-        .collect();
+    let whole_test = held_out_episodes(&whole_sc);
     let play_whole =
         |p: EvalPolicy<'_>| episode_returns(&whole_sc, &cfg.env, &whole_test, None, p).unwrap();
     let whole = [
@@ -574,6 +570,14 @@ fn throughput_of_the_default_trainer() {
     }
 }
 
+/// The held-out episodes of a [`chunked_excerpt`]: every piece of one vehicle in four.
+fn held_out_episodes(sc: &Scenario) -> Vec<u32> {
+    sc.episodes()
+        .into_iter()
+        .filter(|&t| (sc.ds.tracks[t as usize].vehicle / 1000).is_multiple_of(4))
+        .collect()
+}
+
 /// The logged human decisions, played through the ego's unicycle (as `pmp evaluate --policy
 /// human` does).
 struct Human;
@@ -633,11 +637,7 @@ fn held_out_baselines() {
     let cfg = EnvConfig::default();
     for piece in [150, u32::MAX / 2] {
         let sc = chunked_excerpt(piece);
-        let test: Vec<u32> = sc
-            .episodes()
-            .into_iter()
-            .filter(|&t| (sc.ds.tracks[t as usize].vehicle / 1000).is_multiple_of(4))
-            .collect();
+        let test = held_out_episodes(&sc);
         let mut policies: Vec<Box<dyn pmp_common::policy::Policy>> = vec![
             Box::new(Fixed),
             Box::new(pmp_common::policy::Reactive::default()),
@@ -709,11 +709,7 @@ fn held_out_follower() {
     let cfg = EnvConfig::default();
     for piece in [150, u32::MAX / 2] {
         let sc = chunked_excerpt(piece);
-        let test: Vec<u32> = sc
-            .episodes()
-            .into_iter()
-            .filter(|&t| (sc.ds.tracks[t as usize].vehicle / 1000).is_multiple_of(4))
-            .collect();
+        let test = held_out_episodes(&sc);
         for (g0, t_gap, use_flow) in [(5.0, 1.0, false), (5.0, 1.0, true), (8.0, 1.0, true)] {
             let mut hold = Hold::new(5);
             let mut rets = Vec::new();
