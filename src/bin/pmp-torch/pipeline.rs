@@ -71,6 +71,8 @@ pub fn run(args: &PipelineArgs) -> anyhow::Result<()> {
         predictor: Some(predictor.clone()),
         actors: 2,
         env_steps: args.env_steps,
+        epsilon_decay_steps: train::EPSILON_DECAY_STEPS,
+        min_replay: train::MIN_REPLAY,
         out: args.out.join("ddqn"),
         cache: cache.clone(),
         seed: args.seed,

@@ -3,9 +3,9 @@
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
+use crate::progress::Progress;
 use anyhow::Context;
 use clap::{Args, Subcommand};
-use crate::progress::Progress;
 use pmp_common::action::ActionConfig;
 use pmp_common::env::Scenario;
 use pmp_common::grid::GridMode;
@@ -116,6 +116,11 @@ pub struct EvalPredictorArgs {
     pub json: bool,
 }
 
+/// Default ε decay of `pmp train ddqn` (and the pipeline), environment steps.
+pub const EPSILON_DECAY_STEPS: u64 = 15_000;
+/// Default replay warm-up of `pmp train ddqn` (and the pipeline), transitions.
+pub const MIN_REPLAY: usize = 2_000;
+
 /// Arguments of `pmp train ddqn`.
 #[derive(Debug, Args)]
 pub struct LocalArgs {
@@ -133,6 +138,13 @@ pub struct LocalArgs {
     /// Environment steps to collect (all actors).
     #[arg(long, env = "PMP_ENV_STEPS", default_value_t = 120_000)]
     pub env_steps: u64,
+    /// Environment steps of the ε decay (an eighth of the default budget: the rest learns
+    /// from mostly greedy data, as the learning measurements did, README "Learning").
+    #[arg(long, env = "PMP_EPSILON_DECAY_STEPS", default_value_t = EPSILON_DECAY_STEPS)]
+    pub epsilon_decay_steps: u64,
+    /// Transitions before the first update.
+    #[arg(long, env = "PMP_MIN_REPLAY", default_value_t = MIN_REPLAY)]
+    pub min_replay: usize,
     /// Checkpoint directory to write.
     #[arg(long, env = "PMP_DDQN_OUT", default_value = "runs/default/ddqn")]
     pub out: PathBuf,
@@ -266,6 +278,8 @@ pub fn run_local(args: &LocalArgs) -> anyhow::Result<PathBuf> {
         ..LocalConfig::default()
     };
     cfg.ddqn.seed = args.seed;
+    cfg.ddqn.epsilon.decay_steps = args.epsilon_decay_steps;
+    cfg.ddqn.min_replay = args.min_replay;
     let encoder = match &args.imitation {
         Some(p) => EncoderSource::Checkpoint(p.clone()),
         None => EncoderSource::Random { seed: args.seed },
