@@ -5,9 +5,9 @@
 use std::path::PathBuf;
 use std::sync::Arc;
 
+use crate::progress::Progress;
 use anyhow::bail;
 use clap::Args;
-use crate::progress::Progress;
 use pmp_common::env::EnvConfig;
 use pmp_common::evaluate::evaluate_policy_with_progress;
 use pmp_common::grid::GridMode;
