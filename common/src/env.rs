@@ -319,13 +319,14 @@ impl Env {
         let fut = if self.cfg.mode == GridMode::PMP { Some(&future) } else { None };
         grid::build(&masks, fut, self.cfg.mode, &self.cfg.grid, obs);
         let lw = self.cfg.grid.lane_width_m;
+        let (lead, traffic_speed) = surroundings(ds, frame, s.pos, vy, s.track, lw);
         let pose = grid::EgoPose {
             x: s.pos.0,
             yaw,
             speed: v,
             route_lanes: route_lanes(ds, t, s.k, s.pos.0, lw),
-            lead: lead_vehicle(ds, frame, s.pos, vy, s.track, lw),
-            traffic_speed: traffic_speed(ds, frame, s.pos, s.track, lw),
+            lead,
+            traffic_speed,
         };
         obs.set_ego(grid::ego_state(&pose, self.cfg.grid.lane_width_m, self.road_width));
     }
@@ -453,13 +454,15 @@ pub fn logged_observations(
         // As `Env` does by default: below 0.01 m per step a standing vehicle has no heading.
         let speed = vel.0.hypot(vel.1);
         let yaw = if speed * DT < 0.01 { 0.0 } else { vel.0.atan2(vel.1) };
+        let (lead, traffic_speed) =
+            surroundings(ds, t.first_frame + k, p, vel.1, track, geo.lane_width_m);
         let pose = grid::EgoPose {
             x: p.0,
             yaw,
             speed,
             route_lanes: route_lanes(ds, &t, k, p.0, geo.lane_width_m),
-            lead: lead_vehicle(ds, t.first_frame + k, p, vel.1, track, geo.lane_width_m),
-            traffic_speed: traffic_speed(ds, t.first_frame + k, p, track, geo.lane_width_m),
+            lead,
+            traffic_speed,
         };
         grid.set_ego(grid::ego_state(&pose, geo.lane_width_m, road_width));
         visit(k, (t.offset + k) as usize, &grid);
@@ -477,54 +480,44 @@ fn route_lanes(ds: &Dataset, t: &Track, k: u32, x: f64, lane_width: f64) -> i32 
     ((target / lane_width).floor() - (x / lane_width).floor()) as i32
 }
 
-/// The nearest vehicle ahead of `pos` at `frame` in the same lane (lateral distance below half
-/// a lane) within [`grid::LEAD_RANGE_M`], other than `exclude`: its gap (m) and closing speed
-/// against the ego's longitudinal speed `ego_vy` (m/s), as a forward radar measures them.
-fn lead_vehicle(
+/// What the ego's sensors see at `frame` around `pos`, other than `exclude`, in one pass over
+/// the vehicles within [`grid::LEAD_RANGE_M`]:
+/// - the lead vehicle, the nearest one ahead in the same lane (lateral distance below half a
+///   lane): its gap (m) and closing speed against the ego's longitudinal speed `ego_vy` (m/s),
+///   as a forward radar measures them;
+/// - the traffic's speed, the mean speed (m/s) of the vehicles ahead or behind and within 1.5
+///   lanes to either side (the ego's lane and the two beside it).
+///
+/// Each is `None` when there is no such vehicle.
+fn surroundings(
     ds: &Dataset,
     frame: u32,
     pos: (f64, f64),
     ego_vy: f64,
     exclude: u32,
     lane_width: f64,
-) -> Option<(f64, f64)> {
-    let mut best: Option<(f64, f64)> = None;
-    for o in ds.near(frame, pos.1 as f32, grid::LEAD_RANGE_M as f32) {
-        let gap = f64::from(o.y) - pos.1;
-        if o.track == exclude
-            || gap <= 0.0
-            || gap > grid::LEAD_RANGE_M
-            || (f64::from(o.x) - pos.0).abs() >= lane_width / 2.0
-        {
-            continue;
-        }
-        if best.is_none_or(|(g, _)| gap < g) {
-            best = Some((gap, ego_vy - f64::from(ds.speed[o.row as usize])));
-        }
-    }
-    best
-}
-
-/// Mean speed (m/s) of the vehicles at `frame` within [`grid::LEAD_RANGE_M`] ahead or behind
-/// `pos` and 1.5 lanes to either side (the ego's lane and the two beside it), other than
-/// `exclude`; `None` when there are none.
-fn traffic_speed(
-    ds: &Dataset,
-    frame: u32,
-    pos: (f64, f64),
-    exclude: u32,
-    lane_width: f64,
-) -> Option<f64> {
+) -> (Option<(f64, f64)>, Option<f64>) {
+    let mut lead: Option<(f64, f64)> = None;
     let (mut sum, mut n) = (0.0, 0u32);
     for o in ds.near(frame, pos.1 as f32, grid::LEAD_RANGE_M as f32) {
-        let (dx, dy) = (f64::from(o.x) - pos.0, f64::from(o.y) - pos.1);
-        if o.track == exclude || dy.abs() > grid::LEAD_RANGE_M || dx.abs() > 1.5 * lane_width {
+        if o.track == exclude {
             continue;
         }
-        sum += f64::from(ds.speed[o.row as usize]);
-        n += 1;
+        let (dx, dy) = (f64::from(o.x) - pos.0, f64::from(o.y) - pos.1);
+        let speed = f64::from(ds.speed[o.row as usize]);
+        if dy.abs() <= grid::LEAD_RANGE_M && dx.abs() <= 1.5 * lane_width {
+            sum += speed;
+            n += 1;
+        }
+        if dy > 0.0
+            && dy <= grid::LEAD_RANGE_M
+            && dx.abs() < lane_width / 2.0
+            && lead.is_none_or(|(g, _)| dy < g)
+        {
+            lead = Some((dy, ego_vy - speed));
+        }
     }
-    (n > 0).then(|| sum / f64::from(n))
+    (lead, (n > 0).then(|| sum / f64::from(n)))
 }
 
 /// A scenario's episodes in a seeded shuffle, cycled: where [`VecEnv`] and the in-process
