@@ -77,6 +77,9 @@ services:
   actor:
     <<: *pmp
     command: ["actor"]
+    # an actor exits 0 once the learner's curriculum is done; restarting it would only hear
+    # "finished" again
+    restart: on-failure
     environment:
       PMP_REPLAY_ADDR: http://replay:50051
       PMP_LEARNER_ADDR: http://learner:50052

@@ -45,6 +45,9 @@ services:
       # the first update early; the test queries a checkpoint within seconds
       PMP_MIN_REPLAY: "500"
       PMP_CHECKPOINT_EVERY: "500"
+      # a phase that outlasts the test: the actors exit once the curriculum is done, and the
+      # test checks services that run
+      PMP_UPDATES_PER_PHASE: "10000000"
 
   actor:
     image: localhost/pmp-drl:test

@@ -46,7 +46,8 @@ fn one() -> u32 {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct CurriculumConfig {
-    /// Phases in order. Default: one phase over the train split of the embedded window.
+    /// Phases in order. Default: one phase over the train split of the embedded window, 20,000
+    /// updates (where the held-out returns of `pmp local` flatten, README "Learning").
     pub phases: Vec<PhaseConfig>,
     /// Datasets evaluated after each phase. Default: the embedded window's test split.
     pub test: Vec<String>,
@@ -66,7 +67,7 @@ impl Default for CurriculumConfig {
             phases: vec![PhaseConfig {
                 dataset: "default@train".into(),
                 passes: 1,
-                updates: 2_000,
+                updates: 20_000,
                 max_episodes: None,
             }],
             test: vec!["default@test".into()],
