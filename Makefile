@@ -28,7 +28,7 @@ RUN_DIR ?= runs/default
 
 REPRODUCE_DIR ?= runs/reproduce
 
-.PHONY: all build release run reproduce test test-fast bench bench-parse fmt clippy clean venv deploy-tools test-compose bench-replay bench-loop
+.PHONY: all build release run reproduce test test-fast bench bench-parse fmt clippy clean venv deploy-tools test-compose bench-replay bench-loop bench-wal
 
 all: build
 
@@ -114,6 +114,10 @@ clean:
 # same item size and client count, loopback, inserts/s and samples/s side by side with ratios.
 bench-replay: release
 	scripts/bench-replay.sh
+
+# Insert throughput of the replay under each durability setting of its log (off, write, fsync).
+bench-wal: release
+	scripts/bench-wal.sh
 
 # The whole distributed loop (pmp local: replay, learner, two actors) on 2 cores: env steps/s
 # collected and updates/s learned together, medians of 3 runs, limiter on and off.

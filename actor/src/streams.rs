@@ -177,9 +177,25 @@ pub(super) async fn sender_task(
                     Ok(None) => break true,
                     Err(e) => {
                         if e.code() == tonic::Code::InvalidArgument {
-                            // A batch the replay refuses would be refused forever.
+                            // A batch the replay refuses would be refused forever. The ones
+                            // behind it were not looked at: they move up one number.
                             tracing::error!(status = %e.message(), "replay refused a batch; dropping it");
-                            unacked.pop_front();
+                            if unacked.pop_front().is_some() {
+                                renumber(&mut unacked, &mut next_seq, 1);
+                            }
+                        } else if let Some(expected) = expected_sequence(&e)
+                            && let Some(front) = unacked.front().map(|b| b.sequence)
+                            && expected < front
+                        {
+                            // The replay lost batches it had acknowledged (restarted from an
+                            // old state without its log): they cannot be sent again, so the
+                            // stream goes on from the number it expects.
+                            tracing::error!(
+                                lost_batches = front - expected,
+                                expected,
+                                "the replay lost acknowledged batches; renumbering the stream"
+                            );
+                            renumber(&mut unacked, &mut next_seq, front - expected);
                         } else {
                             tracing::warn!(code = ?e.code(), status = %e.message(), "insert stream broke; reconnecting");
                         }
@@ -195,4 +211,20 @@ pub(super) async fn sender_task(
             tokio::time::sleep(b.delay(failures.min(8))).await;
         }
     }
+}
+
+/// The sequence number a `FAILED_PRECONDITION` answer says the replay expects next.
+fn expected_sequence(status: &tonic::Status) -> Option<u64> {
+    if status.code() != tonic::Code::FailedPrecondition {
+        return None;
+    }
+    status.metadata().get(pmp_proto::EXPECTED_SEQUENCE)?.to_str().ok()?.parse().ok()
+}
+
+/// Moves the unacknowledged batches (and the next number) `by` sequence numbers down.
+fn renumber(unacked: &mut VecDeque<InsertBatch>, next_seq: &mut u64, by: u64) {
+    for b in unacked.iter_mut() {
+        b.sequence -= by;
+    }
+    *next_seq -= by;
 }

@@ -22,3 +22,7 @@ pub const FILE_DESCRIPTOR_SET: &[u8] = tonic::include_file_descriptor_set!("pmp_
 /// Largest gRPC message the servers and clients accept (weights and sample batches fit well
 /// below it).
 pub const MAX_MESSAGE_BYTES: usize = 64 << 20;
+
+/// Metadata key of the replay's `FAILED_PRECONDITION` answer to an insert batch that skips
+/// ahead: the sequence number it expects next on that stream.
+pub const EXPECTED_SEQUENCE: &str = "pmp-expected-sequence";

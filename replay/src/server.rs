@@ -6,7 +6,6 @@
 //! batch by batch in order: a batch is validated whole before any of it is stored, and its
 //! acknowledgement follows its storage.
 
-use std::collections::HashMap;
 use std::net::SocketAddr;
 use std::path::PathBuf;
 use std::pin::Pin;
@@ -28,10 +27,15 @@ use pmp_proto::v1::{
 
 use crate::limiter::{RateLimiter, RateLimiterConfig};
 use crate::snapshot;
+pub use crate::state::ActorRecord;
+use crate::state::{Admission, Applied, Refused, State};
 use crate::store::{SamplerKind, StoreError, TransitionStore};
+use crate::wal::{self, Record, Wal, WalError, WalSync};
 
 /// Longest accepted actor id, bytes.
 pub const MAX_ACTOR_ID: usize = 128;
+
+pub use pmp_proto::EXPECTED_SEQUENCE;
 
 /// Settings of a replay server.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -62,6 +66,10 @@ pub struct ReplayConfig {
     pub snapshot: Option<PathBuf>,
     /// Seconds between periodic snapshots (0: only at shutdown). Default 60.
     pub snapshot_every_s: u64,
+    /// When an acknowledged change is durable, with `snapshot` set (the log lives beside the
+    /// snapshot; [`crate::wal`] documents each policy): `write` (default) survives the process
+    /// being killed, `fsync` also a power loss, `off` keeps only what the last snapshot holds.
+    pub wal_sync: WalSync,
     /// Seed of the sampler. Default 0.
     pub seed: u64,
 }
@@ -81,6 +89,7 @@ impl Default for ReplayConfig {
             default_timeout_ms: 30_000,
             snapshot: None,
             snapshot_every_s: 60,
+            wal_sync: WalSync::Write,
             seed: 0,
         }
     }
@@ -101,33 +110,12 @@ pub enum ReplayError {
     /// Reading or writing the snapshot failed.
     #[error(transparent)]
     Snapshot(#[from] snapshot::SnapshotError),
+    /// Reading or writing the log failed.
+    #[error(transparent)]
+    Wal(#[from] WalError),
     /// The table rejected a setting.
     #[error(transparent)]
     Store(#[from] StoreError),
-}
-
-/// What the table remembers of one insert stream.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
-pub struct ActorRecord {
-    /// Last acknowledged sequence number.
-    pub last_sequence: u64,
-    /// Transitions acknowledged (stored, or dropped as stale).
-    pub transitions: u64,
-}
-
-/// Everything behind the mutex.
-#[derive(Debug)]
-pub(crate) struct State {
-    pub(crate) store: TransitionStore,
-    pub(crate) limiter: RateLimiter,
-    pub(crate) actors: HashMap<String, ActorRecord>,
-    pub(crate) phase: u32,
-    pub(crate) duplicate_batches: u64,
-    pub(crate) stale_dropped: u64,
-    pub(crate) insert_timeouts: u64,
-    pub(crate) sample_timeouts: u64,
-    pub(crate) blocked_inserts: u64,
-    pub(crate) blocked_samples: u64,
 }
 
 struct Metrics {
@@ -165,15 +153,43 @@ impl Shared {
         Ok(stats_of(&st))
     }
 
-    /// Writes the snapshot now (when configured).
+    /// Writes the snapshot now (when configured) and deletes the log segments it holds.
     pub fn save_snapshot(&self) -> Result<(), ReplayError> {
         let Some(path) = &self.cfg.snapshot else { return Ok(()) };
-        let bytes = {
-            let st = self.state.lock().map_err(|_| ReplayError::Config("lock poisoned".into()))?;
-            snapshot::encode(&st)
+        let (bytes, first) = {
+            let mut st =
+                self.state.lock().map_err(|_| ReplayError::Config("lock poisoned".into()))?;
+            // Under the lock: the snapshot holds every record of the segments before `first`
+            // and none after.
+            let first = match &mut st.wal {
+                Some(w) => w.rotate()?,
+                None => st.wal_floor,
+            };
+            (snapshot::encode(&st, first), first)
         };
         snapshot::write_atomic(path, &bytes)?;
+        if first > 0 {
+            wal::remove_before(path, first)?;
+        }
         Ok(())
+    }
+
+    /// Appends a record, refusing the change (`UNAVAILABLE`) when the log cannot be written;
+    /// returns where to wait for durability (`fsync` only).
+    fn log(
+        &self,
+        st: &mut State,
+        rpc: &str,
+        rec: &Record,
+    ) -> Result<Option<(Arc<wal::Syncer>, u64)>, Status> {
+        let Some(w) = &mut st.wal else { return Ok(None) };
+        let pos = w.append(rec).map_err(|e| {
+            tracing::error!(error = %e, "replay log write failed");
+            Status::unavailable(format!(
+                "{rpc}: the change was not made, the replay log cannot be written: {e}"
+            ))
+        })?;
+        Ok((w.sync_policy() == WalSync::Fsync).then(|| (w.syncer(), pos)))
     }
 }
 
@@ -232,37 +248,48 @@ impl ReplayService {
                 "max_sample_batch and max_insert_batch must be ≥ 1".into(),
             ));
         }
-        let mut state = State {
-            store: TransitionStore::new(
+        let mut state = State::new(
+            TransitionStore::new(
                 cfg.capacity,
                 cfg.embedding_dim,
                 cfg.sampler,
                 cfg.priority_exponent,
                 cfg.seed,
             )?,
-            limiter: RateLimiter::new(cfg.rate_limiter),
-            actors: HashMap::new(),
-            phase: 0,
-            duplicate_batches: 0,
-            stale_dropped: 0,
-            insert_timeouts: 0,
-            sample_timeouts: 0,
-            blocked_inserts: 0,
-            blocked_samples: 0,
-        };
-        if let Some(path) = &cfg.snapshot
-            && path.exists()
-        {
+            RateLimiter::new(cfg.rate_limiter),
+        );
+        if let Some(path) = &cfg.snapshot {
             let t0 = Instant::now();
-            snapshot::load(path, &mut state)?;
-            tracing::info!(
-                path = %path.display(),
-                items = state.store.len(),
-                actors = state.actors.len(),
-                phase = state.phase,
-                ms = t0.elapsed().as_millis() as u64,
-                "replay snapshot loaded"
-            );
+            let first = if path.exists() {
+                let first = snapshot::load(path, &mut state)?;
+                tracing::info!(
+                    path = %path.display(),
+                    items = state.store.len(),
+                    actors = state.actors.len(),
+                    phase = state.phase,
+                    ms = t0.elapsed().as_millis() as u64,
+                    "replay snapshot loaded"
+                );
+                first
+            } else {
+                0
+            };
+            let rec = wal::recover(path, first, &mut state)?;
+            if rec.segments > 0 {
+                tracing::info!(
+                    segments = rec.segments,
+                    records = rec.records,
+                    batches = rec.batches,
+                    torn_bytes = rec.torn_bytes,
+                    items = state.store.len(),
+                    ms = t0.elapsed().as_millis() as u64,
+                    "replay log replayed"
+                );
+            }
+            state.wal_floor = rec.next_segment;
+            if cfg.wal_sync != WalSync::Off {
+                state.wal = Some(Wal::create(path, rec.next_segment, cfg.wal_sync)?);
+            }
         }
         let metrics = Metrics {
             inserted: registry.counter("pmp_replay_inserted_total", "Transitions stored."),
@@ -354,9 +381,8 @@ impl ReplayService {
             notified.as_mut().enable();
             {
                 let mut st = self.shared.lock()?;
-                let last = st.actors.get(&batch.actor_id).map(|r| r.last_sequence);
-                if let Some(last) = last {
-                    if batch.sequence <= last {
+                match st.admission(&batch) {
+                    Admission::Duplicate => {
                         st.duplicate_batches += 1;
                         self.shared.metrics.duplicates.inc();
                         break Ok(InsertAck {
@@ -367,68 +393,66 @@ impl ReplayService {
                             phase: st.phase,
                         });
                     }
-                    if batch.sequence != last + 1 {
-                        break Err(Status::failed_precondition(format!(
-                            "Insert: InsertBatch.sequence {} of actor `{}` skips ahead; expected {}",
-                            batch.sequence,
-                            batch.actor_id,
-                            last + 1
-                        )));
+                    Admission::SkipsAhead { expected } => {
+                        let mut status = Status::failed_precondition(format!(
+                            "Insert: InsertBatch.sequence {} of actor `{}` skips ahead; expected {expected}",
+                            batch.sequence, batch.actor_id,
+                        ));
+                        if let Ok(v) = expected.to_string().parse() {
+                            status.metadata_mut().insert(EXPECTED_SEQUENCE, v);
+                        }
+                        break Err(Pending::Refused(status));
                     }
+                    Admission::Next => {}
                 }
-                if batch.phase < st.phase {
-                    let rec = st.actors.entry(batch.actor_id.clone()).or_default();
-                    rec.last_sequence = batch.sequence;
-                    rec.transitions += batch.transitions.len() as u64;
-                    st.stale_dropped += batch.transitions.len() as u64;
-                    break Ok(InsertAck {
-                        actor_id: batch.actor_id.clone(),
-                        sequence: batch.sequence,
-                        stored: 0,
-                        duplicate: false,
-                        phase: st.phase,
-                    });
-                }
-                if st.limiter.insert_blocked().is_none() || batch.transitions.is_empty() {
-                    if let Err(e) = st.store.validate(&batch.transitions) {
-                        break Err(Status::invalid_argument(format!(
+                // A stale batch is dropped without waiting on the limiter; an empty one only
+                // moves the sequence on.
+                let passes = batch.phase < st.phase
+                    || batch.transitions.is_empty()
+                    || st.limiter.insert_blocked().is_none();
+                if passes {
+                    if let Err(e) = st.check_insert(&batch) {
+                        let msg = format!(
                             "Insert: actor `{}` batch {}: {e}",
                             batch.actor_id, batch.sequence
-                        )));
-                    }
-                    if batch.phase > st.phase {
-                        // The actor is in a newer phase than the table (this server restarted
-                        // without a snapshot): follow it.
-                        tracing::info!(
-                            from = st.phase,
-                            to = batch.phase,
-                            "phase advanced by an insert"
                         );
-                        st.store.clear();
-                        st.limiter.reset();
-                        st.phase = batch.phase;
+                        break Err(Pending::Refused(match e {
+                            Refused::Store(_) => Status::invalid_argument(msg),
+                            _ => Status::failed_precondition(msg),
+                        }));
                     }
-                    st.store.insert_validated(&batch.transitions);
-                    let n = batch.transitions.len() as u64;
-                    st.limiter.inserts += n;
-                    let rec = st.actors.entry(batch.actor_id.clone()).or_default();
-                    rec.last_sequence = batch.sequence;
-                    rec.transitions += n;
+                    let durable =
+                        match self.shared.log(&mut st, "Insert", &Record::Insert(batch.clone())) {
+                            Ok(d) => d,
+                            Err(e) => break Err(Pending::Refused(e)),
+                        };
+                    let applied = st.apply_insert(&batch);
                     if counted_blocked {
                         st.blocked_inserts -= 1;
+                        counted_blocked = false;
                     }
-                    self.shared.metrics.inserted.add(n);
-                    self.shared.metrics.insert_batches.inc();
                     let phase = st.phase;
                     drop(st);
-                    self.shared.changed.notify_waiters();
-                    return Ok(InsertAck {
-                        actor_id: batch.actor_id,
+                    let stored = match applied {
+                        Applied::Stored(n) => {
+                            self.shared.metrics.inserted.add(n);
+                            self.shared.metrics.insert_batches.inc();
+                            self.shared.changed.notify_waiters();
+                            n
+                        }
+                        Applied::Stale(_) => 0,
+                    };
+                    let ack = InsertAck {
+                        actor_id: batch.actor_id.clone(),
                         sequence: batch.sequence,
-                        stored: n as u32,
+                        stored: stored as u32,
                         duplicate: false,
                         phase,
-                    });
+                    };
+                    break match durable {
+                        Some(d) => Err(Pending::Sync(d, ack)),
+                        None => Ok(ack),
+                    };
                 }
                 let why = st.limiter.insert_blocked();
                 if Instant::now() >= deadline {
@@ -450,15 +474,41 @@ impl ReplayService {
                 }
             }
             if *self.shared.closing.borrow() {
-                break Err(Status::unavailable("Insert: the replay server is shutting down"));
+                break Err(Pending::Refused(Status::unavailable(
+                    "Insert: the replay server is shutting down",
+                )));
             }
             let _ = tokio::time::timeout_at(deadline.into(), notified).await;
         };
         if counted_blocked && let Ok(mut st) = self.shared.lock() {
             st.blocked_inserts -= 1;
         }
-        result
+        match result {
+            Ok(ack) => Ok(ack),
+            Err(Pending::Refused(status)) => Err(status),
+            Err(Pending::Sync((syncer, pos), ack)) => {
+                match tokio::task::spawn_blocking(move || syncer.sync_to(pos)).await {
+                    Ok(Ok(())) => Ok(ack),
+                    Ok(Err(e)) => {
+                        tracing::error!(error = %e, "replay log sync failed");
+                        Err(Status::unavailable(format!(
+                            "Insert: batch {} of actor `{}` may not be durable, the replay log sync failed: {e}",
+                            ack.sequence, ack.actor_id
+                        )))
+                    }
+                    Err(e) => Err(Status::internal(format!("Insert: log sync task: {e}"))),
+                }
+            }
+        }
     }
+}
+
+/// How an insert ends once the table's lock is released.
+enum Pending {
+    /// Refused (or failed) with this status.
+    Refused(Status),
+    /// Stored; the acknowledgement waits for the log to be synced up to the position.
+    Sync((Arc<wal::Syncer>, u64), InsertAck),
 }
 
 type AckStream = Pin<Box<dyn Stream<Item = Result<InsertAck, Status>> + Send>>;
@@ -533,7 +583,13 @@ impl Replay for ReplayService {
                             .store
                             .sample(n)
                             .map_err(|e| Status::internal(format!("Sample: {e}")))?;
-                        st.limiter.samples += n as u64;
+                        st.note_samples(n as u64);
+                        if let Err(e) =
+                            self.shared.log(&mut st, "Sample", &Record::Samples(n as u64))
+                        {
+                            // The draw happened; only the counters would be off after a crash.
+                            tracing::warn!(status = %e.message(), "sample not logged");
+                        }
                         if counted_blocked {
                             st.blocked_samples -= 1;
                         }
@@ -590,6 +646,12 @@ impl Replay for ReplayService {
             .store
             .update_priorities(&req.keys, &req.priorities)
             .map_err(|e| Status::invalid_argument(format!("UpdatePriorities: {e}")))?;
+        if updated > 0
+            && st.store.sampler() == SamplerKind::Prioritized
+            && let Err(e) = self.shared.log(&mut st, "UpdatePriorities", &Record::Priorities(req))
+        {
+            tracing::warn!(status = %e.message(), "priorities not logged");
+        }
         Ok(Response::new(UpdatePrioritiesResponse { updated, missing }))
     }
 
@@ -598,24 +660,30 @@ impl Replay for ReplayService {
         request: Request<ResetRequest>,
     ) -> Result<Response<ResetResponse>, Status> {
         let req = request.into_inner();
-        let mut st = self.shared.lock()?;
-        if req.phase < st.phase {
-            return Err(Status::failed_precondition(format!(
-                "Reset: ResetRequest.phase {} is older than the table's phase {}",
-                req.phase, st.phase
-            )));
-        }
-        let cleared = if req.phase > st.phase {
-            let n = st.store.clear();
-            st.limiter.reset();
-            st.phase = req.phase;
-            tracing::info!(phase = req.phase, cleared = n, "replay reset for a new phase");
-            n
-        } else {
-            0
+        let (cleared, durable) = {
+            let mut st = self.shared.lock()?;
+            let moves = st
+                .check_reset(req.phase)
+                .map_err(|e| Status::failed_precondition(format!("Reset: {e}")))?;
+            if moves {
+                let durable =
+                    self.shared.log(&mut st, "Reset", &Record::Reset(req.phase, req.keep_items))?;
+                let n = st.apply_reset(req.phase, req.keep_items);
+                tracing::info!(phase = req.phase, cleared = n, "replay reset for a new phase");
+                (n, durable)
+            } else {
+                (0, None)
+            }
         };
-        let phase = st.phase;
-        drop(st);
+        if let Some((syncer, pos)) = durable {
+            tokio::task::spawn_blocking(move || syncer.sync_to(pos))
+                .await
+                .map_err(|e| Status::internal(format!("Reset: log sync task: {e}")))?
+                .map_err(|e| {
+                    Status::unavailable(format!("Reset: the replay log sync failed: {e}"))
+                })?;
+        }
+        let phase = self.shared.lock()?.phase;
         self.shared.changed.notify_waiters();
         Ok(Response::new(ResetResponse { phase, cleared }))
     }
@@ -859,7 +927,7 @@ mod tests {
             ReplayConfig { snapshot: Some(snap.clone()), capacity: 4, ..ReplayConfig::default() };
         let (h, mut c) = server(cfg.clone()).await;
         send(&mut c, vec![batch("a", 1, 3), batch("a", 2, 3)]).await;
-        c.reset(ResetRequest { phase: 0 }).await.unwrap();
+        c.reset(ResetRequest { phase: 0, keep_items: false }).await.unwrap();
         h.shutdown().await.unwrap();
         let (h, mut c) = server(cfg).await;
         let s = c.stats(StatsRequest {}).await.unwrap().into_inner();
@@ -889,5 +957,157 @@ mod tests {
         .await
         .unwrap_err();
         assert!(e.to_string().contains("checksum mismatch"), "{e}");
+    }
+
+    fn logged(dir: &std::path::Path, sync: WalSync) -> ReplayConfig {
+        ReplayConfig {
+            listen: "127.0.0.1:0".into(),
+            metrics_listen: None,
+            snapshot: Some(dir.join("replay.snap")),
+            wal_sync: sync,
+            ..ReplayConfig::default()
+        }
+    }
+
+    /// A service that is dropped without its shutdown path is a killed process: no final
+    /// snapshot, nothing flushed but what the log wrote before each acknowledgement.
+    async fn insert_all(svc: &ReplayService, actor: &str, seqs: std::ops::RangeInclusive<u64>) {
+        for s in seqs {
+            let a = svc.insert_one(batch(actor, s, 3)).await.unwrap();
+            assert_eq!(a.stored, 3);
+        }
+    }
+
+    #[tokio::test]
+    async fn what_was_acknowledged_survives_a_kill_before_any_snapshot() {
+        for sync in [WalSync::Write, WalSync::Fsync] {
+            let dir = tempfile::tempdir().unwrap();
+            let cfg = logged(dir.path(), sync);
+            let svc = ReplayService::new(cfg.clone(), &Registry::new()).unwrap();
+            insert_all(&svc, "a", 1..=20).await;
+            insert_all(&svc, "b", 1..=5).await;
+            svc.sample(Request::new(SampleRequest { batch_size: 7, timeout_ms: 100 }))
+                .await
+                .unwrap();
+            drop(svc);
+            let svc = ReplayService::new(cfg.clone(), &Registry::new()).unwrap();
+            let s = svc.shared.stats().unwrap();
+            assert_eq!((s.size, s.inserts, s.samples), (75, 75, 7), "{sync:?}");
+            let seq: Vec<(String, u64)> =
+                s.actors.iter().map(|a| (a.actor_id.clone(), a.last_sequence)).collect();
+            assert_eq!(seq, vec![("a".into(), 20), ("b".into(), 5)]);
+            // The streams carry on where they were acknowledged: a retry is a duplicate, the
+            // next batch is stored.
+            assert!(svc.insert_one(batch("a", 20, 3)).await.unwrap().duplicate);
+            assert_eq!(svc.insert_one(batch("a", 21, 3)).await.unwrap().stored, 3);
+        }
+    }
+
+    #[tokio::test]
+    async fn a_snapshot_compacts_the_log_and_the_log_continues_it() {
+        let dir = tempfile::tempdir().unwrap();
+        let cfg = logged(dir.path(), WalSync::Write);
+        let base = cfg.snapshot.clone().unwrap();
+        let svc = ReplayService::new(cfg.clone(), &Registry::new()).unwrap();
+        insert_all(&svc, "a", 1..=4).await;
+        svc.shared.save_snapshot().unwrap();
+        let segs: Vec<u64> = wal::segments(&base).unwrap().into_iter().map(|(k, _)| k).collect();
+        assert_eq!(segs, vec![2], "the snapshot holds segment 1");
+        insert_all(&svc, "a", 5..=6).await;
+        svc.reset(Request::new(ResetRequest { phase: 1, keep_items: false })).await.unwrap();
+        let mut b = batch("a", 7, 2);
+        b.phase = 1;
+        svc.insert_one(b).await.unwrap();
+        drop(svc);
+        let svc = ReplayService::new(cfg.clone(), &Registry::new()).unwrap();
+        let s = svc.shared.stats().unwrap();
+        assert_eq!((s.size, s.inserts, s.evictions, s.phase), (2, 20, 18, 1));
+        assert_eq!(s.actors[0].last_sequence, 7);
+        // Restarted twice without a clean stop: still the same table, the log is not applied
+        // twice.
+        drop(svc);
+        let svc = ReplayService::new(cfg, &Registry::new()).unwrap();
+        let s2 = svc.shared.stats().unwrap();
+        assert_eq!((s2.size, s2.inserts, s2.phase), (2, 20, 1));
+    }
+
+    #[tokio::test]
+    async fn a_torn_tail_is_dropped_and_damage_elsewhere_refuses_to_start() {
+        let dir = tempfile::tempdir().unwrap();
+        let cfg = logged(dir.path(), WalSync::Write);
+        let base = cfg.snapshot.clone().unwrap();
+        let svc = ReplayService::new(cfg.clone(), &Registry::new()).unwrap();
+        insert_all(&svc, "a", 1..=3).await;
+        drop(svc);
+        // A crash in the middle of a write: the last record cut short.
+        let (_, seg) = wal::segments(&base).unwrap().pop().unwrap();
+        let len = std::fs::metadata(&seg).unwrap().len();
+        let f = std::fs::OpenOptions::new().write(true).open(&seg).unwrap();
+        f.set_len(len - 5).unwrap();
+        let svc = ReplayService::new(cfg.clone(), &Registry::new()).unwrap();
+        let s = svc.shared.stats().unwrap();
+        assert_eq!((s.size, s.actors[0].last_sequence), (6, 2));
+        // The stream resends its unacknowledged batch 3.
+        assert_eq!(svc.insert_one(batch("a", 3, 3)).await.unwrap().stored, 3);
+        drop(svc);
+        // A flipped byte inside a closed segment is not a torn write.
+        let segs = wal::segments(&base).unwrap();
+        assert!(segs.len() >= 2, "{segs:?}");
+        let mut bytes = std::fs::read(&segs[0].1).unwrap();
+        bytes[20] ^= 0x40;
+        std::fs::write(&segs[0].1, bytes).unwrap();
+        let e = ReplayService::new(cfg, &Registry::new()).unwrap_err();
+        assert!(e.to_string().contains("damaged record in a closed segment"), "{e}");
+        assert!(e.to_string().contains(&segs[0].1.display().to_string()), "{e}");
+    }
+
+    #[tokio::test]
+    async fn phases_move_only_by_reset_and_only_within_bounds() {
+        let svc = ReplayService::new(
+            ReplayConfig { metrics_listen: None, ..ReplayConfig::default() },
+            &Registry::new(),
+        )
+        .unwrap();
+        insert_all(&svc, "a", 1..=2).await;
+        // An insert from a phase the learner has not started clears nothing.
+        let mut ahead = batch("x", 1, 1);
+        ahead.phase = 1000;
+        let e = svc.insert_one(ahead).await.unwrap_err();
+        assert_eq!(e.code(), tonic::Code::FailedPrecondition);
+        assert!(
+            e.message().contains("phase 1000 is ahead of the table's phase 0"),
+            "{}",
+            e.message()
+        );
+        assert_eq!(svc.shared.stats().unwrap().size, 6);
+        let reset = |phase, keep_items| Request::new(ResetRequest { phase, keep_items });
+        let e = svc.reset(reset(u32::MAX, false)).await.unwrap_err();
+        assert_eq!(e.code(), tonic::Code::FailedPrecondition);
+        assert!(e.message().contains("exceeds the limit 65535"), "{}", e.message());
+        // keep_items moves the phase and keeps the table.
+        let r = svc.reset(reset(1, true)).await.unwrap().into_inner();
+        assert_eq!((r.phase, r.cleared), (1, 0));
+        assert_eq!(svc.shared.stats().unwrap().size, 6);
+        // A batch of the old phase is acknowledged and dropped as stale.
+        let a = svc.insert_one(batch("a", 3, 2)).await.unwrap();
+        assert_eq!((a.stored, a.duplicate, a.phase), (0, false, 1));
+        let r = svc.reset(reset(2, false)).await.unwrap().into_inner();
+        assert_eq!((r.phase, r.cleared), (2, 6));
+        let e = svc.reset(reset(1, false)).await.unwrap_err();
+        assert!(e.message().contains("older than the table's phase 2"), "{}", e.message());
+    }
+
+    #[tokio::test]
+    async fn a_gap_answer_carries_the_expected_sequence() {
+        let svc = ReplayService::new(
+            ReplayConfig { metrics_listen: None, ..ReplayConfig::default() },
+            &Registry::new(),
+        )
+        .unwrap();
+        insert_all(&svc, "a", 1..=3).await;
+        let e = svc.insert_one(batch("a", 9, 1)).await.unwrap_err();
+        assert_eq!(e.code(), tonic::Code::FailedPrecondition);
+        let v = e.metadata().get(EXPECTED_SEQUENCE).unwrap().to_str().unwrap();
+        assert_eq!(v, "4");
     }
 }

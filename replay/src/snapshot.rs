@@ -1,6 +1,6 @@
 //! Replay snapshots: the table's items, counters, phase and per-actor sequence numbers in one
 //! file, so a restarted server continues where it stopped (and retried batches stay
-//! exactly-once across the restart).
+//! exactly-once across the restart). The log ([`crate::wal`]) holds what happened after it.
 //!
 //! Layout: the magic `PMPRPL01`, a little-endian `u32` header length, a JSON header
 //! ([`Header`]), then the live items oldest first — `s` and `s′` (`dim` f32 each), action
@@ -14,7 +14,7 @@ use std::path::{Path, PathBuf};
 use serde::{Deserialize, Serialize};
 
 use crate::limiter::RateLimiter;
-use crate::server::{ActorRecord, State};
+use crate::state::{ActorRecord, State};
 use crate::store::StoreCounters;
 
 const MAGIC: &[u8; 8] = b"PMPRPL01";
@@ -52,9 +52,13 @@ struct Header {
     actors: HashMap<String, ActorRecord>,
     duplicate_batches: u64,
     stale_dropped: u64,
+    /// First log segment whose records are not in this snapshot (0: snapshots written before
+    /// the log existed; every segment applies).
+    #[serde(default)]
+    wal_segment: u64,
 }
 
-pub(crate) fn encode(st: &State) -> Vec<u8> {
+pub(crate) fn encode(st: &State, wal_segment: u64) -> Vec<u8> {
     let header = Header {
         dim: st.store.dim(),
         items: st.store.len(),
@@ -65,6 +69,7 @@ pub(crate) fn encode(st: &State) -> Vec<u8> {
         actors: st.actors.clone(),
         duplicate_batches: st.duplicate_batches,
         stale_dropped: st.stale_dropped,
+        wal_segment,
     };
     let json = serde_json::to_vec(&header).unwrap_or_default();
     let d = st.store.dim();
@@ -106,7 +111,8 @@ pub(crate) fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), SnapshotErro
     Ok(())
 }
 
-pub(crate) fn load(path: &Path, st: &mut State) -> Result<(), SnapshotError> {
+/// Loads the snapshot into an empty table; returns the first log segment that follows it.
+pub(crate) fn load(path: &Path, st: &mut State) -> Result<u64, SnapshotError> {
     let bytes =
         std::fs::read(path).map_err(|source| SnapshotError::Io { path: path.into(), source })?;
     let corrupt = |what: String| SnapshotError::Corrupt { path: path.into(), what };
@@ -161,5 +167,5 @@ pub(crate) fn load(path: &Path, st: &mut State) -> Result<(), SnapshotError> {
     st.actors = h.actors;
     st.duplicate_batches = h.duplicate_batches;
     st.stale_dropped = h.stale_dropped;
-    Ok(())
+    Ok(h.wal_segment)
 }

@@ -487,6 +487,12 @@ impl TransitionStore {
         Ok(out)
     }
 
+    /// Counts `n` items as sampled without drawing them (recovery from the log replays the
+    /// counters of Sample calls, not their draws).
+    pub fn count_samples(&mut self, n: u64) {
+        self.counters.samples += n;
+    }
+
     /// Sets the priorities of `keys`; returns (updated, missing). Uniform stores count every
     /// live key as updated and ignore the value.
     pub fn update_priorities(

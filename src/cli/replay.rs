@@ -6,6 +6,7 @@ use clap::Args;
 use pmp_replay::limiter::RateLimiterConfig;
 use pmp_replay::server::{self, ReplayConfig};
 use pmp_replay::store::SamplerKind;
+use pmp_replay::wal::WalSync;
 
 /// Arguments of `pmp replay` (defaults: [`ReplayConfig`]'s).
 #[derive(Debug, Args)]
@@ -43,6 +44,11 @@ pub struct ReplayArgs {
     /// Seconds between periodic snapshots (0: only at shutdown).
     #[arg(long, env = "PMP_REPLAY_SNAPSHOT_EVERY_S", default_value_t = 60)]
     pub snapshot_every_s: u64,
+    /// When an acknowledged insert is durable (with --snapshot; the log lives beside it):
+    /// `write` survives the process being killed, `fsync` also a power loss, `off` keeps only
+    /// the last snapshot.
+    #[arg(long, env = "PMP_REPLAY_WAL_SYNC", default_value = "write")]
+    pub wal_sync: WalSync,
     /// Seed of the sampler.
     #[arg(long, env = "PMP_SEED", default_value_t = 0)]
     pub seed: u64,
@@ -65,6 +71,7 @@ impl ReplayArgs {
             default_timeout_ms: self.timeout_ms,
             snapshot: self.snapshot.clone(),
             snapshot_every_s: self.snapshot_every_s,
+            wal_sync: self.wal_sync,
             seed: self.seed,
             ..ReplayConfig::default()
         }

@@ -479,6 +479,129 @@ fn a_replay_restart_and_a_killed_actor_lose_nothing_and_count_nothing_twice() {
     assert!(replay2.wait_exit(Duration::from_secs(30)).success());
 }
 
+/// Streams numbered batches of `n` transitions on stream `id` until the server goes away;
+/// `acked` follows the last acknowledged sequence number, `sent` the last one sent.
+async fn insert_until_gone(
+    addr: String,
+    id: String,
+    n: usize,
+    acked: std::sync::Arc<std::sync::atomic::AtomicU64>,
+    sent: std::sync::Arc<std::sync::atomic::AtomicU64>,
+) {
+    use pmp_proto::v1::{InsertBatch, Transition};
+    let mut c = ReplayClient::connect(format!("http://{addr}")).await.unwrap();
+    let (tx, rx) = tokio::sync::mpsc::channel(8);
+    let Ok(acks) = c.insert(tokio_stream::wrappers::ReceiverStream::new(rx)).await else {
+        return;
+    };
+    let mut acks = acks.into_inner();
+    let sender = tokio::spawn(async move {
+        for sequence in 1u64.. {
+            let transitions = (0..n)
+                .map(|i| {
+                    let v = (sequence * 1000 + i as u64) as f32;
+                    let b: Vec<u8> = (0..8).flat_map(|_| v.to_le_bytes()).collect();
+                    Transition {
+                        embedding: b.clone(),
+                        action: (i % 20) as u32,
+                        reward: -1.0,
+                        next_embedding: b,
+                        done: false,
+                        priority: 0.0,
+                    }
+                })
+                .collect();
+            let b = InsertBatch {
+                actor_id: id.clone(),
+                sequence,
+                phase: 0,
+                transitions,
+                timeout_ms: 0,
+            };
+            if tx.send(b).await.is_err() {
+                return;
+            }
+            sent.store(sequence, std::sync::atomic::Ordering::Release);
+        }
+    });
+    while let Ok(Some(a)) = acks.message().await {
+        assert!(!a.duplicate && a.stored as usize == n, "{a:?}");
+        acked.store(a.sequence, std::sync::atomic::Ordering::Release);
+    }
+    sender.abort();
+}
+
+/// SIGKILL, not SIGTERM: no final snapshot, nothing flushed at exit. Everything the replay
+/// acknowledged to four concurrent streams must come back from its log after a restart, once.
+#[test]
+fn a_replay_killed_with_sigkill_keeps_every_transition_it_acknowledged() {
+    use std::sync::Arc;
+    use std::sync::atomic::{AtomicU64, Ordering};
+    let dir = tempfile::tempdir().unwrap();
+    let snap = dir.path().join("replay.snap");
+    let cmd = |listen: &str| {
+        let mut c = pmp();
+        c.args(["replay", "--listen", listen, "--metrics-listen", "off"])
+            .args(["--capacity", "1000000", "--snapshot-every-s", "3600"])
+            .arg("--snapshot")
+            .arg(&snap)
+            .env("PMP_LOG", "info");
+        c
+    };
+    let mut replay = Proc::start("replay", cmd("127.0.0.1:0"));
+    let addr = replay.wait_addr(Duration::from_secs(30));
+    let rt =
+        tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().unwrap();
+    let n = 64;
+    let acked: Vec<Arc<AtomicU64>> = (0..4).map(|_| Arc::new(AtomicU64::new(0))).collect();
+    let sent: Vec<Arc<AtomicU64>> = (0..4).map(|_| Arc::new(AtomicU64::new(0))).collect();
+    let tasks: Vec<_> = (0..4)
+        .map(|i| {
+            let (a, s) = (Arc::clone(&acked[i]), Arc::clone(&sent[i]));
+            rt.spawn(insert_until_gone(addr.clone(), format!("s{i}"), n, a, s))
+        })
+        .collect();
+    let t0 = Instant::now();
+    while acked.iter().map(|a| a.load(Ordering::Acquire)).sum::<u64>() < 400 {
+        assert!(t0.elapsed() < Duration::from_secs(60), "inserts too slow:\n{}", replay.text());
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    // Killed while all four streams are inserting.
+    replay.child.kill().unwrap();
+    let _ = replay.child.wait();
+    for t in tasks {
+        let _ = rt.block_on(t);
+    }
+    let acked: Vec<u64> = acked.iter().map(|a| a.load(Ordering::Acquire)).collect();
+    let sent: Vec<u64> = sent.iter().map(|a| a.load(Ordering::Acquire)).collect();
+    let mut replay2 = Proc::start("replay-2", cmd(&addr));
+    assert_eq!(replay2.wait_addr(Duration::from_secs(60)), addr);
+    let stats = replay_stats(&rt, &addr);
+    let mut stored = 0;
+    for (i, &a) in acked.iter().enumerate() {
+        let rec = stats
+            .actors
+            .iter()
+            .find(|r| r.actor_id == format!("s{i}"))
+            .unwrap_or_else(|| panic!("stream s{i} lost: {stats:?}\n{}", replay2.text()));
+        // Acknowledged means stored; batches logged whose acknowledgements were still on
+        // their way may be there too (a client resends them and hears "duplicate").
+        assert!(rec.last_sequence >= a, "s{i}: acknowledged {a}, recovered {}", rec.last_sequence);
+        assert!(
+            rec.last_sequence <= sent[i],
+            "s{i}: recovered {} of {} sent",
+            rec.last_sequence,
+            sent[i]
+        );
+        assert_eq!(rec.transitions, rec.last_sequence * n as u64, "s{i}");
+        stored += rec.transitions;
+    }
+    assert_eq!((stats.size, stats.inserts), (stored, stored), "{stats:?}");
+    assert!(replay2.text().contains("replay log replayed"), "{}", replay2.text());
+    replay2.term();
+    assert!(replay2.wait_exit(Duration::from_secs(30)).success(), "{}", replay2.text());
+}
+
 #[test]
 fn pmp_local_runs_every_role_as_a_process_and_stops_them_all_on_ctrl_c() {
     let dir = tempfile::tempdir().unwrap();

@@ -42,7 +42,7 @@ use pmp_proto::v1::{
     ActRequest, ActResponse, ActResult, CheckpointFile, CheckpointInfo, CheckpointList,
     CheckpointMeta, CompleteLeaseRequest, CompleteLeaseResponse, DownloadRequest, FileChunk,
     GetCheckpointRequest, LearnerStatus, Lease, LeaseRequest, ListCheckpointsRequest, PhaseStatus,
-    RegisterRequest, RegisterResponse, ResetRequest, SampleRequest, StatusRequest,
+    RegisterRequest, RegisterResponse, ResetRequest, SampleRequest, StatsRequest, StatusRequest,
     UpdatePrioritiesRequest, WeightsChunk, WeightsRequest,
 };
 

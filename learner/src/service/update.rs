@@ -50,6 +50,9 @@ pub(super) fn prefetch_loop(
                 sh.metrics.sample_waits.inc();
                 if status.code() == tonic::Code::DeadlineExceeded {
                     tracing::debug!(status = %status.message(), "replay not ready to sample");
+                    // An empty table may be one that restarted without its state, behind
+                    // the curriculum: the actors' batches are refused until it is moved on.
+                    align_replay_phase(&sh, &rt, &mut replay, None);
                 } else {
                     failures += 1;
                     let wait = pmp_proto::client::Backoff::default().delay(failures.min(8));
@@ -64,6 +67,10 @@ pub(super) fn prefetch_loop(
             }
         };
         sh.metrics.replay_size.set(sampled.table_size as f64);
+        if align_replay_phase(&sh, &rt, &mut replay, Some(sampled.phase)) {
+            // Items of an older phase.
+            continue;
+        }
         if sampled.table_size < min {
             std::thread::sleep(Duration::from_millis(100));
             continue;
@@ -86,6 +93,38 @@ pub(super) fn prefetch_loop(
         }
         sh.metrics.prefetch_depth.set(tx.len() as f64);
     }
+}
+
+/// Moves the replay to the learner's phase when it is behind (it restarted without its
+/// snapshot and log); `table` is its phase when known, else it is asked. True when it was
+/// behind.
+fn align_replay_phase(
+    sh: &Shared,
+    rt: &tokio::runtime::Handle,
+    replay: &mut ReplayClient<Channel>,
+    table: Option<u32>,
+) -> bool {
+    let phase = lock(&sh.coord).phase();
+    let table = match table {
+        Some(t) => t,
+        None => match rt.block_on(replay.stats(StatsRequest {})) {
+            Ok(s) => s.into_inner().phase,
+            Err(_) => return false,
+        },
+    };
+    if table >= phase {
+        return false;
+    }
+    tracing::warn!(
+        table,
+        phase,
+        "the replay is behind the curriculum (restarted without its state); moving it on"
+    );
+    let req = ResetRequest { phase, keep_items: !sh.cfg.curriculum.reset_replay };
+    if let Err(e) = rt.block_on(replay.reset(req)) {
+        tracing::error!(status = %e.message(), "replay reset failed");
+    }
+    true
 }
 
 /// Evaluates `weights` greedily on the test datasets; returns JSON by dataset.
@@ -191,11 +230,15 @@ pub(super) fn update_loop(
                 tracing::info!(phase, updates, checkpoint = %name, finished, "curriculum phase done");
                 if !finished {
                     sh.metrics.phase.set(f64::from(phase + 1));
-                    if sh.cfg.curriculum.reset_replay {
-                        let r = rt.block_on(replay.reset(ResetRequest { phase: phase + 1 }));
-                        if let Err(e) = r {
-                            tracing::error!(status = %e.message(), "replay reset failed");
-                        }
+                    // Phases move only by the learner: the replay drops batches of older
+                    // phases and refuses newer ones.
+                    let req = ResetRequest {
+                        phase: phase + 1,
+                        keep_items: !sh.cfg.curriculum.reset_replay,
+                    };
+                    if let Err(e) = rt.block_on(replay.reset(req)) {
+                        // The prefetcher moves the replay on when it sees it behind.
+                        tracing::error!(status = %e.message(), "replay reset failed");
                     }
                 }
                 let weights = ddqn.weights();
