@@ -206,6 +206,8 @@ pub enum Completion {
     Expired,
     /// No such lease was granted.
     Unknown,
+    /// The lease was granted to another actor: not counted, still open.
+    NotYours,
 }
 
 /// The coordinator's state.
@@ -407,10 +409,21 @@ impl Coordinator {
 
     /// Records a completed lease with the returns of its policy-driven episodes (not its
     /// demonstrations).
-    pub fn complete(&mut self, lease: u64, returns: &[f64], now: Instant) -> Completion {
+    pub fn complete(
+        &mut self,
+        actor: &str,
+        lease: u64,
+        returns: &[f64],
+        now: Instant,
+    ) -> Completion {
         self.expire(now);
         if let Some(&counted) = self.closed.get(&lease) {
             return if counted { Completion::Duplicate } else { Completion::Expired };
+        }
+        match self.leases.get(&lease) {
+            None => return Completion::Unknown,
+            Some(l) if l.actor != actor => return Completion::NotYours,
+            Some(_) => {}
         }
         let Some(l) = self.leases.remove(&lease) else { return Completion::Unknown };
         self.closed.insert(lease, true);
@@ -528,10 +541,11 @@ mod tests {
         let l2 = granted(c.lease("b", 1, 8, t0));
         assert_eq!(l2.episodes, vec![3]);
         assert_eq!(c.lease("b", 2, 8, t0), LeaseAnswer::Wait);
-        assert_eq!(c.complete(l1.id, &[1.0, 3.0], t0), Completion::Counted);
-        assert_eq!(c.complete(l1.id, &[1.0, 3.0], t0), Completion::Duplicate);
-        assert_eq!(c.complete(l2.id, &[2.0], t0), Completion::Counted);
-        assert_eq!(c.complete(999, &[], t0), Completion::Unknown);
+        assert_eq!(c.complete("b", l1.id, &[1.0, 3.0], t0), Completion::NotYours);
+        assert_eq!(c.complete("a", l1.id, &[1.0, 3.0], t0), Completion::Counted);
+        assert_eq!(c.complete("a", l1.id, &[1.0, 3.0], t0), Completion::Duplicate);
+        assert_eq!(c.complete("b", l2.id, &[2.0], t0), Completion::Counted);
+        assert_eq!(c.complete("a", 999, &[], t0), Completion::Unknown);
         // Episodes done, updates owed: not done, and another pass is offered.
         assert!(!c.phase_done(3));
         assert_eq!(granted(c.lease("a", 2, 8, t0)).episodes, vec![1, 2]);
@@ -546,8 +560,8 @@ mod tests {
         assert_eq!((l.phase, l.episodes.clone()), (1, vec![7, 8]));
         let l2 = granted(c.lease("b", 3, 8, t0));
         assert_eq!(l2.episodes, vec![7, 8]);
-        c.complete(l.id, &[0.0, 0.0], t0);
-        c.complete(l2.id, &[0.0, 0.0], t0);
+        c.complete("a", l.id, &[0.0, 0.0], t0);
+        c.complete("b", l2.id, &[0.0, 0.0], t0);
         assert!(c.phase_done(5));
         c.advance(5);
         assert!(c.finished());
@@ -564,9 +578,9 @@ mod tests {
         let again = granted(c.lease("b", 2, 2, later));
         assert_eq!(again.episodes, vec![1, 2], "the expired lease's episodes are handed out again");
         assert_eq!(c.expired(), 1);
-        assert_eq!(c.complete(l.id, &[5.0, 5.0], later), Completion::Expired);
+        assert_eq!(c.complete("a", l.id, &[5.0, 5.0], later), Completion::Expired);
         assert_eq!(c.progress(0)[0].completed, 0);
-        assert_eq!(c.complete(again.id, &[1.0, 1.0], later), Completion::Counted);
+        assert_eq!(c.complete("b", again.id, &[1.0, 1.0], later), Completion::Counted);
         assert!(c.phase_done(0));
     }
 
@@ -581,7 +595,7 @@ mod tests {
         let t2 = t0 + Duration::from_secs(15);
         assert_eq!(c.renew("a", &[l.id], t2), vec![l.id]);
         assert_eq!(c.expired(), 1, "b's lease expired, a's did not");
-        assert_eq!(c.complete(l.id, &[0.0, 0.0], t2), Completion::Counted);
+        assert_eq!(c.complete("a", l.id, &[0.0, 0.0], t2), Completion::Counted);
     }
 
     #[test]

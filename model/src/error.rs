@@ -30,6 +30,20 @@ pub enum Error {
         /// What did not match.
         message: String,
     },
+    /// A training batch gave a loss that is not finite; the update was not applied.
+    #[error(
+        "ddqn update {update}: the loss is {loss} (batch rewards {reward_min}..{reward_max}); update skipped"
+    )]
+    NonFiniteLoss {
+        /// Updates made before this batch.
+        update: u64,
+        /// The loss.
+        loss: f64,
+        /// Smallest reward of the batch.
+        reward_min: f64,
+        /// Largest reward of the batch.
+        reward_max: f64,
+    },
     /// A value is out of its valid range.
     #[error("{what}: {message}")]
     Invalid {

@@ -70,6 +70,15 @@ pub async fn health(
     (reporter, service)
 }
 
+/// Marks `services` and the server as a whole NOT_SERVING (a server whose work stopped
+/// but whose port is still open).
+pub async fn set_not_serving(reporter: &tonic_health::server::HealthReporter, services: &[&str]) {
+    for s in services {
+        reporter.set_service_status(*s, tonic_health::ServingStatus::NotServing).await;
+    }
+    reporter.set_service_status("", tonic_health::ServingStatus::NotServing).await;
+}
+
 /// gRPC server reflection (v1) over the `pmp.v1` descriptors and the health service, so that
 /// stock clients (`grpcurl`, Python `grpcio`) can list and call the services.
 pub fn reflection() -> Result<

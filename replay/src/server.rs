@@ -70,6 +70,9 @@ pub struct ReplayConfig {
     /// snapshot; [`crate::wal`] documents each policy): `write` (default) survives the process
     /// being killed, `fsync` also a power loss, `off` keeps only what the last snapshot holds.
     pub wal_sync: WalSync,
+    /// Largest magnitude accepted for an embedding value, a reward or a priority: finite
+    /// but huge values (3e38) would make every loss that samples them infinite. Default 1e6.
+    pub max_abs_value: f32,
     /// Seed of the sampler. Default 0.
     pub seed: u64,
 }
@@ -90,6 +93,7 @@ impl Default for ReplayConfig {
             snapshot: None,
             snapshot_every_s: 60,
             wal_sync: WalSync::Write,
+            max_abs_value: crate::store::DEFAULT_MAX_ABS,
             seed: 0,
         }
     }
@@ -255,7 +259,8 @@ impl ReplayService {
                 cfg.sampler,
                 cfg.priority_exponent,
                 cfg.seed,
-            )?,
+            )?
+            .with_value_bound(cfg.max_abs_value)?,
             RateLimiter::new(cfg.rate_limiter),
         );
         if let Some(path) = &cfg.snapshot {

@@ -17,6 +17,9 @@ use serde::{Deserialize, Serialize};
 
 use pmp_proto::v1::Transition;
 
+/// Default bound on the magnitude of embedding values and rewards.
+pub const DEFAULT_MAX_ABS: f32 = 1e6;
+
 /// Slots added at a time when the arrays grow.
 pub const GROW_STEP: usize = 1 << 16;
 
@@ -68,13 +71,19 @@ pub enum StoreError {
         /// Values per embedding of the table.
         dim: usize,
     },
-    /// An embedding holds a non-finite value.
-    #[error("{field}: value {index} is not finite")]
+    /// An embedding holds a non-finite value, or one beyond the table's bound.
+    #[error(
+        "{field}: value {index} is {value:e}, outside the bound ±{bound:e} (ReplayConfig::max_abs_value)"
+    )]
     NonFinite {
         /// Which field.
         field: String,
         /// Index of the bad value.
         index: usize,
+        /// The value.
+        value: f32,
+        /// The bound.
+        bound: f32,
     },
     /// An action index outside `0..20`.
     #[error("{field}: action {got} is outside 0..20")]
@@ -186,6 +195,8 @@ pub struct TransitionStore {
     origin: u64,
     counters: StoreCounters,
     rng: SmallRng,
+    /// Largest magnitude accepted for an embedding value or a reward.
+    max_abs: f32,
 }
 
 /// One drawn batch, in the wire form.
@@ -233,7 +244,22 @@ impl TransitionStore {
             origin: 0,
             counters: StoreCounters::default(),
             rng: SmallRng::seed_from_u64(seed),
+            max_abs: DEFAULT_MAX_ABS,
         })
+    }
+
+    /// Sets the largest magnitude accepted for embedding values and rewards (default
+    /// [`DEFAULT_MAX_ABS`]): a finite but huge value (3e38) makes every loss that samples it
+    /// infinite, so it is refused at the door.
+    pub fn with_value_bound(mut self, max_abs: f32) -> Result<TransitionStore, StoreError> {
+        if !(max_abs.is_finite() && max_abs > 0.0) {
+            return Err(StoreError::Value {
+                field: "max_abs_value".into(),
+                what: format!("must be finite and > 0, got {max_abs}"),
+            });
+        }
+        self.max_abs = max_abs;
+        Ok(self)
     }
 
     /// Live items.
@@ -305,13 +331,18 @@ impl TransitionStore {
                         dim,
                     });
                 }
-                if let Some(index) = bytes
+                let bound = self.max_abs;
+                if let Some((index, value)) = bytes
                     .chunks_exact(4)
-                    .position(|c| !f32::from_le_bytes([c[0], c[1], c[2], c[3]]).is_finite())
+                    .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+                    .enumerate()
+                    .find(|(_, v)| !v.is_finite() || v.abs() > bound)
                 {
                     return Err(StoreError::NonFinite {
                         field: format!("transitions[{i}].{name}"),
                         index,
+                        value,
+                        bound,
                     });
                 }
             }
@@ -321,13 +352,16 @@ impl TransitionStore {
                     got: t.action,
                 });
             }
-            if !t.reward.is_finite() {
+            if !t.reward.is_finite() || t.reward.abs() > self.max_abs {
                 return Err(StoreError::Value {
                     field: format!("transitions[{i}].reward"),
-                    what: format!("{} is not finite", t.reward),
+                    what: format!(
+                        "{:e} is outside the bound ±{:e} (ReplayConfig::max_abs_value)",
+                        t.reward, self.max_abs
+                    ),
                 });
             }
-            if !(t.priority.is_finite() && t.priority >= 0.0) {
+            if !(t.priority.is_finite() && t.priority >= 0.0 && t.priority <= self.max_abs) {
                 return Err(StoreError::Value {
                     field: format!("transitions[{i}].priority"),
                     what: format!("{} is not a finite value ≥ 0", t.priority),
@@ -600,7 +634,25 @@ mod tests {
         let e = s.insert(&[t(4, 0.0, 25)]).unwrap_err();
         assert!(e.to_string().contains("transitions[0].action: action 25"), "{e}");
         let e = s.insert(&[t(4, f32::NAN, 2)]).unwrap_err();
-        assert!(e.to_string().contains("transitions[0].embedding: value 0 is not finite"), "{e}");
+        assert!(e.to_string().contains("transitions[0].embedding: value 0 is NaN"), "{e}");
+        // Finite but poisonous: 3e38 squared is infinite in any loss.
+        let mut huge = t(4, 0.0, 1);
+        huge.reward = 3e38;
+        let e = s.insert(&[huge]).unwrap_err();
+        assert!(
+            e.to_string().contains("transitions[0].reward: 3e38 is outside the bound ±1e6"),
+            "{e}"
+        );
+        let e = s.insert(&[t(4, 2e6, 1)]).unwrap_err();
+        assert!(e.to_string().contains("value 0 is 2e6, outside the bound ±1e6"), "{e}");
+        let mut s = s.with_value_bound(1e7).unwrap();
+        s.insert(&[t(4, 2e6, 1)]).unwrap();
+        assert!(
+            TransitionStore::new(1, 4, SamplerKind::Uniform, 0.6, 1)
+                .unwrap()
+                .with_value_bound(f32::NAN)
+                .is_err()
+        );
     }
 
     #[test]

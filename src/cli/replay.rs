@@ -49,6 +49,9 @@ pub struct ReplayArgs {
     /// the last snapshot.
     #[arg(long, env = "PMP_REPLAY_WAL_SYNC", default_value = "write")]
     pub wal_sync: WalSync,
+    /// Largest magnitude accepted for an embedding value, a reward or a priority.
+    #[arg(long, env = "PMP_REPLAY_MAX_ABS_VALUE", default_value_t = 1e6)]
+    pub max_abs_value: f32,
     /// Seed of the sampler.
     #[arg(long, env = "PMP_SEED", default_value_t = 0)]
     pub seed: u64,
@@ -72,6 +75,7 @@ impl ReplayArgs {
             snapshot: self.snapshot.clone(),
             snapshot_every_s: self.snapshot_every_s,
             wal_sync: self.wal_sync,
+            max_abs_value: self.max_abs_value,
             seed: self.seed,
             ..ReplayConfig::default()
         }

@@ -602,6 +602,69 @@ fn a_replay_killed_with_sigkill_keeps_every_transition_it_acknowledged() {
     assert!(replay2.wait_exit(Duration::from_secs(30)).success(), "{}", replay2.text());
 }
 
+/// A learner whose updates cannot go on must say so and stop (a supervisor restarts it), not
+/// keep answering SERVING with a dead update thread. Rewards of 3e38 are finite, so a replay
+/// told to accept them (`--max-abs-value 3e38`; the default bound 1e6 refuses them) hands the
+/// learner batches whose loss is infinite: each is skipped without touching the weights, and
+/// a hundred in a row end the learner with an error.
+#[test]
+fn a_learner_fed_only_poisoned_batches_skips_them_then_exits_with_an_error() {
+    use pmp_proto::v1::{InsertBatch, RegisterRequest, Transition};
+    let dir = tempfile::tempdir().unwrap();
+    let cache = dir.path().join("cache");
+    let rt = rt();
+    let mut rc = pmp();
+    rc.args(["replay", "--listen", "127.0.0.1:0", "--metrics-listen", "off"])
+        .args(["--max-abs-value", "3e38"]);
+    let mut replay = Proc::start("replay", rc);
+    let raddr = replay.wait_addr(Duration::from_secs(30));
+    let mut learner = Proc::start(
+        "learner",
+        learner_cmd(&raddr, &dir.path().join("learner"), &cache, 1000, 60.0),
+    );
+    let laddr = learner.wait_addr(Duration::from_secs(120));
+    let dim = rt.block_on(async {
+        let mut c = LearnerClient::connect(format!("http://{laddr}")).await.unwrap();
+        let r = c
+            .register(RegisterRequest { actor_id: "probe".into(), ..Default::default() })
+            .await
+            .unwrap()
+            .into_inner();
+        let s: serde_json::Value = serde_json::from_str(&r.settings_json).unwrap();
+        let ego =
+            if s["ego_state"].as_bool().unwrap() { pmp_common::grid::EGO_FEATURES } else { 0 };
+        s["encoder"]["embedding"].as_u64().unwrap() as usize + ego
+    });
+    rt.block_on(async {
+        let mut c = ReplayClient::connect(format!("http://{raddr}")).await.unwrap();
+        let b: Vec<u8> = (0..dim).flat_map(|_| 0.5f32.to_le_bytes()).collect();
+        let t = Transition {
+            embedding: b.clone(),
+            action: 1,
+            reward: 3e38,
+            next_embedding: b,
+            done: false,
+            priority: 0.0,
+        };
+        let batch = InsertBatch {
+            actor_id: "poison".into(),
+            sequence: 1,
+            phase: 0,
+            transitions: vec![t; 400],
+            timeout_ms: 0,
+        };
+        let mut acks = c.insert(tokio_stream::iter(vec![batch])).await.unwrap().into_inner();
+        assert_eq!(acks.message().await.unwrap().unwrap().stored, 400);
+    });
+    let st = learner.wait_exit(Duration::from_secs(120));
+    let log = learner.text();
+    assert!(!st.success(), "the learner must fail:\n{log}");
+    assert!(log.contains("update skipped"), "{log}");
+    assert!(log.contains("100 batches in a row gave a non-finite loss"), "{log}");
+    replay.term();
+    let _ = replay.wait_exit(Duration::from_secs(30));
+}
+
 #[test]
 fn pmp_local_runs_every_role_as_a_process_and_stops_them_all_on_ctrl_c() {
     let dir = tempfile::tempdir().unwrap();

@@ -178,6 +178,7 @@ struct Metrics {
     replay_size: Gauge,
     phase: Gauge,
     sample_waits: Counter,
+    skipped_batches: Counter,
 }
 
 /// State shared by the gRPC handlers and the threads.
@@ -190,6 +191,9 @@ struct Shared {
     updates: AtomicU64,
     stop: AtomicBool,
     done: AtomicBool,
+    /// Why the update thread stopped on an error: the learner turns NOT_SERVING and exits
+    /// with it (a supervisor restarts it).
+    failed: Mutex<Option<String>>,
     metrics: Metrics,
     data: Arc<DataSource>,
     checkpoints: PathBuf,
@@ -354,6 +358,10 @@ pub async fn spawn(
             "pmp_learner_sample_waits_total",
             "Sample calls that returned no batch (rate limited, replay down).",
         ),
+        skipped_batches: registry.counter(
+            "pmp_learner_skipped_batches_total",
+            "Sampled batches whose loss was not finite (not applied).",
+        ),
     };
     metrics.weights_version.set(first.version as f64);
     let settings = ActorSettings {
@@ -383,6 +391,7 @@ pub async fn spawn(
         updates: AtomicU64::new(0),
         stop: AtomicBool::new(false),
         done: AtomicBool::new(false),
+        failed: Mutex::new(None),
         metrics,
         data,
         checkpoints,
@@ -456,9 +465,11 @@ pub async fn spawn(
         std::thread::Builder::new()
             .name("pmp-updates".into())
             .spawn(move || {
+                let sh_f = Arc::clone(&sh_u);
                 let r = update_loop(sh_u, d, rt, r, brx, prio_tx);
                 if let Err(e) = &r {
-                    tracing::error!(error = %e, "update thread failed");
+                    tracing::error!(error = %e, "update thread failed; the learner stops");
+                    *lock(&sh_f.failed) = Some(e.to_string());
                 }
                 r
             })
@@ -481,7 +492,7 @@ pub async fn spawn(
         }
         None => None,
     };
-    let (_reporter, health) = pmp_proto::serve::health(&["pmp.v1.Learner"]).await;
+    let (reporter, health) = pmp_proto::serve::health(&["pmp.v1.Learner"]).await;
     let reflection =
         pmp_proto::serve::reflection().map_err(|e| Error::invalid("learner", e.to_string()))?;
     let svc = LearnerService { sh: Arc::clone(&sh) };
@@ -501,9 +512,21 @@ pub async fn spawn(
                     tokio::time::sleep(Duration::from_millis(200)).await;
                 }
             };
+            let failed = async {
+                loop {
+                    if lock(&sh_wait.failed).is_some() {
+                        return;
+                    }
+                    tokio::time::sleep(Duration::from_millis(200)).await;
+                }
+            };
             tokio::select! {
                 _ = stop_rx => {}
                 _ = done => tracing::info!("curriculum done; learner exits"),
+                _ = failed => {
+                    // Health checks see it before the port closes.
+                    pmp_proto::serve::set_not_serving(&reporter, &["pmp.v1.Learner"]).await;
+                }
                 _ = async { if on_signal { pmp_proto::serve::shutdown_signal().await } else { std::future::pending().await } } => {}
             }
             let _ = fired_tx.send(());

@@ -232,16 +232,23 @@ impl Learner for LearnerService {
         request: Request<CompleteLeaseRequest>,
     ) -> std::result::Result<Response<CompleteLeaseResponse>, Status> {
         let req = request.into_inner();
+        check_completion(&req)?;
         let returns: Vec<f64> =
             req.results.iter().filter(|r| !r.demonstration).map(|r| r.episode_return).collect();
         let (outcome, phase) = {
             let mut c = lock(&self.sh.coord);
-            (c.complete(req.lease_id, &returns, Instant::now()), c.phase())
+            (c.complete(&req.actor_id, req.lease_id, &returns, Instant::now()), c.phase())
         };
         if outcome == Completion::Unknown {
             return Err(Status::not_found(format!(
                 "CompleteLease: lease {} was never granted",
                 req.lease_id
+            )));
+        }
+        if outcome == Completion::NotYours {
+            return Err(Status::permission_denied(format!(
+                "CompleteLease: lease {} was granted to another actor than `{}`",
+                req.lease_id, req.actor_id
             )));
         }
         if outcome == Completion::Counted {
@@ -457,4 +464,44 @@ impl Learner for LearnerService {
     ) -> std::result::Result<Response<LearnerStatus>, Status> {
         Ok(Response::new(LearnerService::status(self)))
     }
+}
+
+/// Longest actor id accepted, bytes (the replay's limit too).
+pub const MAX_ACTOR_ID: usize = 128;
+/// Largest |return| of one episode the learner accepts.
+pub const MAX_ABS_RETURN: f64 = 1e9;
+/// Largest environment step count one lease may report.
+pub const MAX_LEASE_ENV_STEPS: u64 = 100_000_000;
+
+/// Checks the numbers of a completion before any of them is counted: a NaN or huge return
+/// would poison the phase's mean for good, a huge step count the counters.
+fn check_completion(req: &CompleteLeaseRequest) -> std::result::Result<(), Status> {
+    let bad = |what: String| Err(Status::invalid_argument(format!("CompleteLease: {what}")));
+    if req.actor_id.is_empty() || req.actor_id.len() > MAX_ACTOR_ID {
+        return bad(format!(
+            "CompleteLeaseRequest.actor_id must have 1..={MAX_ACTOR_ID} bytes, got {}",
+            req.actor_id.len()
+        ));
+    }
+    for (i, r) in req.results.iter().enumerate() {
+        if !r.episode_return.is_finite() || r.episode_return.abs() > MAX_ABS_RETURN {
+            return bad(format!(
+                "results[{i}].episode_return is {}, outside ±{MAX_ABS_RETURN:e}",
+                r.episode_return
+            ));
+        }
+    }
+    if req.env_steps > MAX_LEASE_ENV_STEPS {
+        return bad(format!(
+            "CompleteLeaseRequest.env_steps is {}, more than {MAX_LEASE_ENV_STEPS} for one lease",
+            req.env_steps
+        ));
+    }
+    if req.transitions > req.env_steps || req.cruise_dropped > req.env_steps {
+        return bad(format!(
+            "CompleteLeaseRequest.transitions {} and cruise_dropped {} must not exceed env_steps {}",
+            req.transitions, req.cruise_dropped, req.env_steps
+        ));
+    }
+    Ok(())
 }

@@ -207,6 +207,7 @@ pub(super) fn update_loop(
     tch::set_num_threads(sh.cfg.threads.max(1));
     let mut evals: Vec<std::thread::JoinHandle<()>> = Vec::new();
     let mut log = TrainingLog::open(&sh.cfg.out.join(TRAINING_LOG));
+    let mut skipped_in_a_row = 0u32;
     let result = (|| -> Result<()> {
         loop {
             if sh.stop.load(Ordering::Acquire) {
@@ -264,7 +265,26 @@ pub(super) fn update_loop(
                 Err(crossbeam_channel::RecvTimeoutError::Timeout) => continue,
                 Err(crossbeam_channel::RecvTimeoutError::Disconnected) => return Ok(()),
             };
-            let (stats, td) = ddqn.update_weighted(&b.batch, b.weights.as_deref())?;
+            let (stats, td) = match ddqn.update_weighted(&b.batch, b.weights.as_deref()) {
+                Ok(r) => r,
+                Err(e @ pmp_model::Error::NonFiniteLoss { .. }) => {
+                    // The weights are untouched; a run of them means the data is poisoned.
+                    sh.metrics.skipped_batches.inc();
+                    skipped_in_a_row += 1;
+                    tracing::warn!(error = %e, in_a_row = skipped_in_a_row, "batch skipped");
+                    if skipped_in_a_row >= MAX_SKIPPED_IN_A_ROW {
+                        return Err(Error::invalid(
+                            "learner",
+                            format!(
+                                "{skipped_in_a_row} batches in a row gave a non-finite loss: {e}"
+                            ),
+                        ));
+                    }
+                    continue;
+                }
+                Err(e) => return Err(e),
+            };
+            skipped_in_a_row = 0;
             if b.weights.is_some() {
                 let prios: Vec<f32> = td.iter().map(|t| t + 1e-3).collect();
                 let _ = prio_tx.send((b.keys, prios));
@@ -309,6 +329,10 @@ pub(super) fn update_loop(
     sh.done.store(true, Ordering::Release);
     result
 }
+
+/// Batches in a row with a non-finite loss after which the learner gives up (the replay holds
+/// poisoned data, or the weights diverged).
+const MAX_SKIPPED_IN_A_ROW: u32 = 100;
 
 /// File name of the training log under the learner's output directory.
 pub const TRAINING_LOG: &str = "training.jsonl";

@@ -621,6 +621,16 @@ impl Ddqn {
             Some(w) => (per_item * Tensor::from_slice(w)).mean(Kind::Float),
             None => per_item.mean(Kind::Float),
         };
+        // Checked before the step: one poisoned batch must not reach the weights.
+        let loss_v = loss.double_value(&[]);
+        if !loss_v.is_finite() {
+            return Err(Error::NonFiniteLoss {
+                update: self.updates,
+                loss: loss_v,
+                reward_min: r.min().double_value(&[]),
+                reward_max: r.max().double_value(&[]),
+            });
+        }
         self.opt.zero_grad();
         loss.backward();
         if let Some(c) = self.cfg.grad_clip {
@@ -631,13 +641,6 @@ impl Ddqn {
         let target_synced = self.updates.is_multiple_of(self.cfg.target_update_period);
         if target_synced {
             self.sync_target();
-        }
-        let loss_v = loss.double_value(&[]);
-        if !loss_v.is_finite() {
-            return Err(Error::invalid(
-                "ddqn update",
-                format!("loss became {loss_v} at update {}", self.updates),
-            ));
         }
         let td = (q.detach() - y).abs();
         let n = td.numel();

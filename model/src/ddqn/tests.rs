@@ -337,6 +337,22 @@ fn epsilon_schedule_and_apex_spread() {
 }
 
 #[test]
+fn a_batch_with_a_non_finite_loss_is_refused_before_it_reaches_the_weights() {
+    let mut d = Ddqn::new(&tiny_cfg(), &tiny_encoder(), 2).unwrap();
+    let mut poisoned = Batch::new(2);
+    for i in 0..16 {
+        // Finite rewards whose Huber losses sum past f32's range.
+        poisoned.push_parts(&[0.1, 0.2], (i % 20) as u8, 3e38, &[0.2, 0.1], false).unwrap();
+    }
+    let before = d.head_weights();
+    let e = d.update(&poisoned).unwrap_err();
+    assert!(matches!(e, crate::Error::NonFiniteLoss { update: 0, .. }), "{e}");
+    assert!(e.to_string().contains("update skipped"), "{e}");
+    assert_eq!(d.version(), 0, "not counted");
+    assert_eq!(d.head_weights().tensors, before.tensors, "the weights did not move");
+}
+
+#[test]
 fn bad_batches_and_configs_are_errors() {
     let d = Ddqn::new(&tiny_cfg(), &tiny_encoder(), 1).unwrap();
     let mut b = Batch::new(3);
