@@ -131,8 +131,10 @@ impl EnvLoop {
                     net.apply(&w)?;
                     applied += 1;
                 }
+                // The stream delivers versions in order; a lower one comes from a learner that
+                // restarted from an older checkpoint, and is the one to follow.
                 if let Some(w) = inbox.head.take()
-                    && w.version > net.version()
+                    && w.version != net.version()
                 {
                     net.apply(&w)?;
                     applied += 1;

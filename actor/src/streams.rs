@@ -57,7 +57,8 @@ pub(super) async fn weights_task(
                         match wire::weights_from_safetensors(&buf) {
                             Ok(mut w) => {
                                 w.version = c.version;
-                                sh.announced.fetch_max(c.version, Ordering::AcqRel);
+                                // Versions only fall when the learner restarted from an older checkpoint.
+                                sh.announced.store(c.version, Ordering::Release);
                                 sh.metrics.announced_version.set(c.version as f64);
                                 let mut inbox = lock(&sh.inbox);
                                 if c.includes_encoder {

@@ -494,6 +494,141 @@ impl Coordinator {
     }
 }
 
+/// What a coordinator must remember across a learner restart (saved in training
+/// checkpoints): phase progress and pools, open leases, the answers to retried requests.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct CoordinatorState {
+    /// The datasets of the phases (a resumed run must have the same curriculum).
+    pub datasets: Vec<String>,
+    current: usize,
+    finished: bool,
+    next_lease: u64,
+    phases: Vec<PhaseState>,
+    leases: Vec<SavedLease>,
+    closed: Vec<(u64, bool)>,
+    requests: Vec<(String, u64, u64)>,
+    actors: Vec<(String, u32)>,
+    expired: u64,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+struct PhaseState {
+    pool: Vec<u32>,
+    completed: u64,
+    return_sum: f64,
+    returns: u64,
+    updates_at_start: u64,
+    updates_at_end: Option<u64>,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+struct SavedLease {
+    id: u64,
+    actor: String,
+    phase: u32,
+    episodes: Vec<u32>,
+}
+
+impl Coordinator {
+    /// The state to save.
+    pub fn state(&self) -> CoordinatorState {
+        let mut leases: Vec<SavedLease> = self
+            .leases
+            .iter()
+            .map(|(&id, l)| SavedLease {
+                id,
+                actor: l.actor.clone(),
+                phase: l.phase,
+                episodes: l.episodes.clone(),
+            })
+            .collect();
+        leases.sort_by_key(|l| l.id);
+        let mut closed: Vec<(u64, bool)> = self.closed.iter().map(|(&k, &v)| (k, v)).collect();
+        closed.sort_unstable();
+        let mut requests: Vec<(String, u64, u64)> =
+            self.requests.iter().map(|((a, r), &id)| (a.clone(), *r, id)).collect();
+        requests.sort();
+        let mut actors: Vec<(String, u32)> =
+            self.actors.iter().map(|(a, &i)| (a.clone(), i)).collect();
+        actors.sort_by_key(|a| a.1);
+        CoordinatorState {
+            datasets: self.phases.iter().map(|p| p.cfg.dataset.clone()).collect(),
+            current: self.current,
+            finished: self.finished,
+            next_lease: self.next_lease,
+            phases: self
+                .phases
+                .iter()
+                .map(|p| PhaseState {
+                    pool: p.pool.iter().copied().collect(),
+                    completed: p.completed,
+                    return_sum: p.return_sum,
+                    returns: p.returns,
+                    updates_at_start: p.updates_at_start,
+                    updates_at_end: p.updates_at_end,
+                })
+                .collect(),
+            leases,
+            closed,
+            requests,
+            actors,
+            expired: self.expired,
+        }
+    }
+
+    /// Continues from a saved state. Its leases stay open with a fresh timeout from `now`
+    /// (their actors may still be driving them). The curriculum must have the same datasets
+    /// in the same order.
+    pub fn restore(&mut self, s: CoordinatorState, now: Instant) -> Result<()> {
+        let mine: Vec<String> = self.phases.iter().map(|p| p.cfg.dataset.clone()).collect();
+        if s.datasets != mine || s.phases.len() != self.phases.len() {
+            return Err(Error::invalid(
+                "curriculum",
+                format!(
+                    "the checkpoint's curriculum has phases {:?}, this learner's {mine:?}",
+                    s.datasets
+                ),
+            ));
+        }
+        if s.current >= self.phases.len() {
+            return Err(Error::invalid(
+                "curriculum",
+                format!("saved phase {} out of range", s.current),
+            ));
+        }
+        for (p, saved) in self.phases.iter_mut().zip(s.phases) {
+            p.pool = saved.pool.into();
+            p.completed = saved.completed;
+            p.return_sum = saved.return_sum;
+            p.returns = saved.returns;
+            p.updates_at_start = saved.updates_at_start;
+            p.updates_at_end = saved.updates_at_end;
+        }
+        let timeout = Duration::from_secs_f64(self.cfg.lease_timeout_s);
+        self.leases = s
+            .leases
+            .into_iter()
+            .map(|l| {
+                let state = LeaseState {
+                    actor: l.actor,
+                    phase: l.phase,
+                    episodes: l.episodes,
+                    deadline: now + timeout,
+                };
+                (l.id, state)
+            })
+            .collect();
+        self.current = s.current;
+        self.finished = s.finished;
+        self.next_lease = s.next_lease;
+        self.closed = s.closed.into_iter().collect();
+        self.requests = s.requests.into_iter().map(|(a, r, id)| ((a, r), id)).collect();
+        self.actors = s.actors.into_iter().collect();
+        self.expired = s.expired;
+        Ok(())
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -596,6 +731,42 @@ mod tests {
         assert_eq!(c.renew("a", &[l.id], t2), vec![l.id]);
         assert_eq!(c.expired(), 1, "b's lease expired, a's did not");
         assert_eq!(c.complete("a", l.id, &[0.0, 0.0], t2), Completion::Counted);
+    }
+
+    #[test]
+    fn a_restored_coordinator_continues_the_saved_one() {
+        let t0 = Instant::now();
+        let mut c = Coordinator::new(cfg(5), vec![vec![1, 2, 3], vec![7, 8, 9]]).unwrap();
+        c.register("a");
+        c.register("b");
+        let l1 = granted(c.lease("a", 1, 2, t0));
+        let l2 = granted(c.lease("b", 1, 8, t0));
+        c.complete("a", l1.id, &[4.0], t0);
+        let saved = c.state();
+        let json = serde_json::to_string(&saved).unwrap();
+        let mut r = Coordinator::new(cfg(5), vec![vec![1, 2, 3], vec![7, 8, 9]]).unwrap();
+        r.restore(serde_json::from_str(&json).unwrap(), t0).unwrap();
+        assert_eq!(r.state(), saved);
+        // The open lease is still b's, a retried request gets it again, the next id follows.
+        assert_eq!(
+            granted(r.lease("b", 1, 8, t0)),
+            Granted { timeout: r_timeout(&r), ..l2.clone() }
+        );
+        assert_eq!(r.complete("a", l2.id, &[1.0], t0), Completion::NotYours);
+        assert_eq!(r.complete("b", l2.id, &[2.0], t0), Completion::Counted);
+        assert_eq!(r.complete("a", l1.id, &[4.0], t0), Completion::Duplicate);
+        assert!(r.phase_done(5));
+        assert!((r.progress(5)[0].mean_return - 3.0).abs() < 1e-12);
+        // Another curriculum is refused.
+        let mut other = Coordinator::new(cfg(5), vec![vec![1], vec![2]]).unwrap();
+        let mut wrong = saved.clone();
+        wrong.datasets[1] = "us-101:0805-0820".into();
+        let e = other.restore(wrong, t0).unwrap_err();
+        assert!(e.to_string().contains("the checkpoint's curriculum has phases"), "{e}");
+    }
+
+    fn r_timeout(c: &Coordinator) -> Duration {
+        Duration::from_secs_f64(c.config().lease_timeout_s)
     }
 
     #[test]

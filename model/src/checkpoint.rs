@@ -123,13 +123,25 @@ fn sorted_variables(vs: &VarStore) -> Vec<(String, Tensor)> {
     vars
 }
 
-fn fsync_file(path: &Path) -> Result<()> {
+/// Syncs a file (or directory) to the disk.
+pub fn fsync_file(path: &Path) -> Result<()> {
     std::fs::File::open(path).and_then(|f| f.sync_all()).map_err(|e| Error::io(path, e))
 }
 
 /// Writes the variables of `vs` and `manifest` as checkpoint `dir` (atomically: a temporary
 /// sibling directory, fsync, rename). An existing checkpoint of the same name is replaced.
-pub fn save(dir: &Path, mut manifest: Manifest, vs: &VarStore) -> Result<PathBuf> {
+pub fn save(dir: &Path, manifest: Manifest, vs: &VarStore) -> Result<PathBuf> {
+    save_with(dir, manifest, vs, |_| Ok(()))
+}
+
+/// Like [`save`], with more files: `extra` writes them (and syncs each) into the temporary
+/// directory before it is renamed into place, so they appear with the checkpoint or not at all.
+pub fn save_with(
+    dir: &Path,
+    mut manifest: Manifest,
+    vs: &VarStore,
+    extra: impl FnOnce(&Path) -> Result<()>,
+) -> Result<PathBuf> {
     let parent = dir.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
     std::fs::create_dir_all(parent).map_err(|e| Error::io(parent, e))?;
     let name = dir
@@ -159,6 +171,7 @@ pub fn save(dir: &Path, mut manifest: Manifest, vs: &VarStore) -> Result<PathBuf
         .map_err(|e| Error::checkpoint(dir, format!("manifest: {e}")))?;
     std::fs::write(&manifest_path, json).map_err(|e| Error::io(&manifest_path, e))?;
     fsync_file(&manifest_path)?;
+    extra(&tmp)?;
     fsync_file(&tmp)?;
     if dir.exists() {
         std::fs::remove_dir_all(dir).map_err(|e| Error::io(dir, e))?;

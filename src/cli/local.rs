@@ -28,6 +28,10 @@ pub struct LocalArgs {
     /// Output directory (learner checkpoints, caches, summary).
     #[arg(long, env = "PMP_OUT", default_value = "runs/local")]
     pub out: PathBuf,
+    /// Continue the learner from its newest training checkpoint in --out (a run that was
+    /// killed); by default every run trains afresh.
+    #[arg(long, env = "PMP_RESUME")]
+    pub resume: bool,
     /// NGSIM data; defaults to the embedded excerpt.
     #[arg(long, env = "PMP_DATA", value_delimiter = ',')]
     pub data: Vec<PathBuf>,
@@ -252,6 +256,9 @@ pub fn run(args: LocalArgs) -> anyhow::Result<()> {
             .arg(args.seed.to_string());
         if let Some(m) = args.max_episodes {
             learner.arg("--max-episodes").arg(m.to_string());
+        }
+        if !args.resume {
+            learner.arg("--fresh");
         }
         if let Some(i) = &args.imitation {
             learner.arg("--imitation").arg(i);

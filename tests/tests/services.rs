@@ -135,8 +135,19 @@ fn learner_cmd(
     updates: u64,
     lease_timeout_s: f64,
 ) -> Command {
+    learner_cmd_on("127.0.0.1:0", replay, out, cache, updates, lease_timeout_s)
+}
+
+fn learner_cmd_on(
+    listen: &str,
+    replay: &str,
+    out: &Path,
+    cache: &Path,
+    updates: u64,
+    lease_timeout_s: f64,
+) -> Command {
     let mut c = pmp();
-    c.args(["learner", "--listen", "127.0.0.1:0", "--metrics-listen", "127.0.0.1:0"])
+    c.args(["learner", "--listen", listen, "--metrics-listen", "127.0.0.1:0"])
         .arg("--replay")
         .arg(format!("http://{replay}"))
         .arg("--out")
@@ -661,6 +672,82 @@ fn a_learner_fed_only_poisoned_batches_skips_them_then_exits_with_an_error() {
     assert!(!st.success(), "the learner must fail:\n{log}");
     assert!(log.contains("update skipped"), "{log}");
     assert!(log.contains("100 batches in a row gave a non-finite loss"), "{log}");
+    replay.term();
+    let _ = replay.wait_exit(Duration::from_secs(30));
+}
+
+/// A learner killed with SIGKILL mid-phase and restarted with the same --out continues from
+/// its newest checkpoint: the update count (so weights versions never roll back), the
+/// curriculum's progress, and its checkpoints are kept rather than pruned as old; the actor
+/// and the replay carry on without a restart and the curriculum finishes.
+#[test]
+fn a_learner_killed_with_sigkill_resumes_from_its_checkpoint() {
+    let dir = tempfile::tempdir().unwrap();
+    let cache = dir.path().join("cache");
+    let out = dir.path().join("learner");
+    let rt = rt();
+    let mut replay =
+        Proc::start("replay", replay_cmd("127.0.0.1:0", &dir.path().join("replay.snap")));
+    let raddr = replay.wait_addr(Duration::from_secs(30));
+    let mut learner = Proc::start("learner", learner_cmd(&raddr, &out, &cache, 1000, 60.0));
+    let laddr = learner.wait_addr(Duration::from_secs(120));
+    let mut actor = Proc::start("actor", actor_cmd("a0", &raddr, &laddr, &cache));
+    let t0 = Instant::now();
+    let killed_at = loop {
+        let u = learner_status(&rt, &laddr).map_or(0, |s| s.updates);
+        if u >= 450 {
+            break u;
+        }
+        assert!(
+            t0.elapsed() < Duration::from_secs(240),
+            "no updates:\n{}\n{}",
+            learner.text(),
+            actor.text()
+        );
+        std::thread::sleep(Duration::from_millis(100));
+    };
+    learner.child.kill().unwrap();
+    let _ = learner.child.wait();
+    let mut learner2 =
+        Proc::start("learner-2", learner_cmd_on(&laddr, &raddr, &out, &cache, 1000, 60.0));
+    assert_eq!(learner2.wait_addr(Duration::from_secs(120)), laddr);
+    let resumed = learner_status(&rt, &laddr).expect("status after the restart");
+    // Checkpoints every 100 updates: at most 100 updates (plus those in flight) are redone.
+    assert!(
+        resumed.updates >= killed_at.saturating_sub(150) / 100 * 100 && resumed.updates > 0,
+        "resumed at {} after a kill at {killed_at}:\n{}",
+        resumed.updates,
+        learner2.text()
+    );
+    assert!(learner2.text().contains("learner resumed from its checkpoint"), "{}", learner2.text());
+    let st = wait_done(
+        &rt,
+        &laddr,
+        &mut [&mut replay, &mut learner2, &mut actor],
+        Duration::from_secs(400),
+    );
+    assert!(st.updates >= 1000, "{st:?}");
+    // The checkpoints written after the restart were kept (the old ones do not outrank them).
+    let names: Vec<String> = std::fs::read_dir(out.join("checkpoints"))
+        .unwrap()
+        .filter_map(|e| e.ok().map(|e| e.file_name().to_string_lossy().to_string()))
+        .collect();
+    assert!(names.iter().any(|n| n.starts_with("ddqn-p0-")), "{names:?}");
+    let newest = names
+        .iter()
+        .filter_map(|n| n.strip_prefix("ddqn-u").and_then(|v| v.parse::<u64>().ok()))
+        .max()
+        .unwrap_or(0);
+    assert!(
+        newest > killed_at,
+        "newest periodic checkpoint {newest}, killed at {killed_at}: {names:?}"
+    );
+    // The actor rode through the restart.
+    assert!(actor.child.try_wait().unwrap().is_none_or(|s| s.success()), "{}", actor.text());
+    actor.term();
+    let _ = actor.wait_exit(Duration::from_secs(30));
+    learner2.term();
+    assert!(learner2.wait_exit(Duration::from_secs(30)).success(), "{}", learner2.text());
     replay.term();
     let _ = replay.wait_exit(Duration::from_secs(30));
 }

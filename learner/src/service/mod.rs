@@ -114,6 +114,10 @@ pub struct LearnerConfig {
     pub send_batch: usize,
     /// libtorch threads of the update thread. Default 1.
     pub threads: i32,
+    /// Continue from the newest training checkpoint under `out` when there is one (weights,
+    /// target head, optimizer, update count, curriculum progress and open leases). Default
+    /// true; false starts afresh (old checkpoints stay until pruned).
+    pub resume: bool,
 }
 
 impl Default for LearnerConfig {
@@ -138,6 +142,7 @@ impl Default for LearnerConfig {
             cruise_keep_every: 2,
             send_batch: 64,
             threads: 1,
+            resume: true,
         }
     }
 }
@@ -271,12 +276,15 @@ pub async fn spawn(
             .map_err(|e| Error::invalid("learner", e.to_string()))??;
         episodes.push(sc.0.episodes(&sc.1));
     }
-    let coord = Coordinator::new(cfg.curriculum.clone(), episodes)?;
+    let mut coord = Coordinator::new(cfg.curriculum.clone(), episodes)?;
+    let checkpoints = cfg.out.join(CHECKPOINTS_DIR);
+    let resume_from = if cfg.resume { update::latest_resumable(&checkpoints) } else { None };
 
     // The DDQN is made on its own thread (libtorch state stays there); it reports its
     // encoder and first weights back.
-    let (init_tx, init_rx) =
-        std::sync::mpsc::channel::<Result<(EncoderConfig, Published, usize)>>();
+    type Init = (EncoderConfig, Published, usize, Option<serde_json::Value>);
+    let (init_tx, init_rx) = std::sync::mpsc::channel::<Result<Init>>();
+    let resume_dir = resume_from.as_ref().map(|(p, _)| p.clone());
     let (ddqn_tx, ddqn_rx) = std::sync::mpsc::channel::<Arc<Shared>>();
     let ddqn_cfg = cfg.ddqn.clone();
     let enc_cfg = cfg.encoder.clone();
@@ -293,12 +301,22 @@ pub async fn spawn(
                     Ddqn::with_imitation_encoder(&ddqn_cfg, dir, &enc_cfg)
                 }
             };
-            let d = match made {
+            let mut d = match made {
                 Ok(d) => d,
                 Err(e) => {
                     let _ = init_tx.send(Err(e));
                     return None;
                 }
+            };
+            let resumed = match &resume_dir {
+                Some(dir) => match d.restore_training(dir) {
+                    Ok(extra) => Some(extra),
+                    Err(e) => {
+                        let _ = init_tx.send(Err(e));
+                        return None;
+                    }
+                },
+                None => None,
             };
             let first = (|| -> Result<Published> {
                 Ok(Published {
@@ -309,7 +327,12 @@ pub async fn spawn(
             })();
             match first {
                 Ok(p) => {
-                    let _ = init_tx.send(Ok((d.encoder_config().clone(), p, d.embedding_dim())));
+                    let _ = init_tx.send(Ok((
+                        d.encoder_config().clone(),
+                        p,
+                        d.embedding_dim(),
+                        resumed,
+                    )));
                 }
                 Err(e) => {
                     let _ = init_tx.send(Err(e));
@@ -321,10 +344,24 @@ pub async fn spawn(
             Some(())
         })
         .map_err(|e| Error::io("thread", e))?;
-    let (encoder_cfg, first, dim) = tokio::task::spawn_blocking(move || init_rx.recv())
+    let (encoder_cfg, first, dim, resumed) = tokio::task::spawn_blocking(move || init_rx.recv())
         .await
         .map_err(|e| Error::invalid("learner", e.to_string()))?
         .map_err(|_| Error::invalid("learner", "the DDQN thread ended early"))??;
+    if let (Some((dir, step)), Some(extra)) = (&resume_from, resumed) {
+        let state: crate::coordinator::CoordinatorState =
+            serde_json::from_value(extra["coordinator"].clone()).map_err(|e| {
+                Error::invalid("learner", format!("{}: coordinator state: {e}", dir.display()))
+            })?;
+        coord.restore(state, Instant::now())?;
+        tracing::info!(
+            checkpoint = %dir.display(),
+            updates = step,
+            phase = coord.phase(),
+            leases = coord.outstanding(),
+            "learner resumed from its checkpoint"
+        );
+    }
 
     let registry = Registry::new();
     let metrics = Metrics {
@@ -364,6 +401,8 @@ pub async fn spawn(
         ),
     };
     metrics.weights_version.set(first.version as f64);
+    metrics.phase.set(f64::from(coord.phase()));
+    let first_version = first.version;
     let settings = ActorSettings {
         encoder: encoder_cfg,
         hidden: cfg.ddqn.hidden,
@@ -379,7 +418,6 @@ pub async fn spawn(
         send_batch: cfg.send_batch,
         lease_timeout_s: cfg.curriculum.lease_timeout_s,
     };
-    let checkpoints = cfg.out.join(CHECKPOINTS_DIR);
     std::fs::create_dir_all(&checkpoints).map_err(|e| Error::io(&checkpoints, e))?;
     let (wtx, _) = watch::channel(Arc::new(first));
     let sh = Arc::new(Shared {
@@ -388,7 +426,7 @@ pub async fn spawn(
         coord: Mutex::new(coord),
         weights: wtx,
         progress: Mutex::new(Progress::default()),
-        updates: AtomicU64::new(0),
+        updates: AtomicU64::new(first_version),
         stop: AtomicBool::new(false),
         done: AtomicBool::new(false),
         failed: Mutex::new(None),

@@ -282,12 +282,24 @@ impl Learner for LearnerService {
         let req = request.into_inner();
         let mut rx = self.sh.weights.subscribe();
         let (tx, out) = tokio::sync::mpsc::channel(4);
+        // A subscriber ahead of us saw a learner that restarted from an older checkpoint:
+        // it gets the current weights at once instead of waiting for its version to come by.
+        let mut behind = req.after_version > rx.borrow().version;
+        if behind {
+            tracing::warn!(
+                actor = %req.actor_id,
+                theirs = req.after_version,
+                ours = rx.borrow().version,
+                "a subscriber has newer weights than this learner (restarted from a checkpoint); sending ours"
+            );
+        }
         tokio::spawn(async move {
             let mut after = req.after_version;
             let mut need_encoder = req.include_encoder;
             loop {
                 let cur = Arc::clone(&*rx.borrow_and_update());
-                if cur.version > after || need_encoder {
+                if cur.version > after || need_encoder || behind {
+                    behind = false;
                     let file = if need_encoder { &cur.full } else { &cur.head };
                     let total = file.len() as u64;
                     let chunks: Vec<&[u8]> = file.chunks(CHUNK_BYTES).collect();

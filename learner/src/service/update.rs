@@ -164,6 +164,15 @@ fn fingerprints(sh: &Shared, dataset: &str) -> Vec<DataFingerprint> {
         .unwrap_or_default()
 }
 
+/// Writes a training checkpoint: the model, and the coordinator's state for a restart.
+fn save(sh: &Shared, ddqn: &Ddqn, dir: &Path, dataset: &str, phase: u32) -> Result<()> {
+    let state = serde_json::to_value(lock(&sh.coord).state())
+        .map_err(|e| Error::invalid("coordinator state", e.to_string()))?;
+    let extra = serde_json::json!({ "coordinator": state });
+    ddqn.save_training(dir, fingerprints(sh, dataset), training_metrics(sh, phase), extra)?;
+    Ok(())
+}
+
 fn training_metrics(sh: &Shared, phase: u32) -> serde_json::Value {
     let p = lock(&sh.progress);
     serde_json::json!({
@@ -179,21 +188,44 @@ fn training_metrics(sh: &Shared, phase: u32) -> serde_json::Value {
     })
 }
 
-/// Deletes periodic checkpoints beyond the newest `keep`.
+/// Deletes periodic checkpoints beyond the newest `keep` (by update count, then by age: a run
+/// started afresh in an old directory keeps its own).
 fn prune_periodic(dir: &Path, keep: usize) {
     let Ok(list) = checkpoint::list(dir) else { return };
-    let periodic: Vec<&PathBuf> = list
+    let mut periodic: Vec<(std::time::SystemTime, u64, &PathBuf)> = list
         .iter()
-        .map(|(p, _)| p)
-        .filter(|p| p.file_name().is_some_and(|n| n.to_string_lossy().starts_with("ddqn-u")))
+        .filter(|(p, _)| p.file_name().is_some_and(|n| n.to_string_lossy().starts_with("ddqn-u")))
+        .map(|(p, m)| {
+            let t = std::fs::metadata(p.join(checkpoint::MANIFEST_FILE))
+                .and_then(|md| md.modified())
+                .unwrap_or(std::time::UNIX_EPOCH);
+            (t, m.step, p)
+        })
         .collect();
+    periodic.sort();
     if periodic.len() > keep {
-        for p in &periodic[..periodic.len() - keep] {
+        for (_, _, p) in &periodic[..periodic.len() - keep] {
             if let Err(e) = std::fs::remove_dir_all(p) {
                 tracing::warn!(path = %p.display(), error = %e, "cannot delete an old checkpoint");
             }
         }
     }
+}
+
+/// The checkpoint to resume from under `dir`: the training checkpoint with the most updates
+/// (the newest among equals).
+pub(super) fn latest_resumable(dir: &Path) -> Option<(PathBuf, u64)> {
+    let list = checkpoint::list(dir).ok()?;
+    list.into_iter()
+        .filter(|(p, _)| Ddqn::has_training_state(p))
+        .map(|(p, m)| {
+            let t = std::fs::metadata(p.join(checkpoint::MANIFEST_FILE))
+                .and_then(|md| md.modified())
+                .unwrap_or(std::time::UNIX_EPOCH);
+            (m.step, t, p)
+        })
+        .max()
+        .map(|(step, _, p)| (p, step))
 }
 
 pub(super) fn update_loop(
@@ -222,7 +254,7 @@ pub(super) fn update_loop(
             if let Some((phase, dataset)) = phase_end {
                 let name = format!("ddqn-p{phase}-{updates:09}");
                 let dir = sh.checkpoints.join(&name);
-                ddqn.save(&dir, fingerprints(&sh, &dataset), training_metrics(&sh, phase))?;
+                save(&sh, &ddqn, &dir, &dataset, phase)?;
                 let finished = {
                     let mut c = lock(&sh.coord);
                     c.advance(updates);
@@ -317,7 +349,7 @@ pub(super) fn update_loop(
                 let phase = lock(&sh.coord).phase();
                 let dataset = lock(&sh.coord).dataset().to_string();
                 let dir = sh.checkpoints.join(format!("ddqn-u{v:09}"));
-                ddqn.save(&dir, fingerprints(&sh, &dataset), training_metrics(&sh, phase))?;
+                save(&sh, &ddqn, &dir, &dataset, phase)?;
                 prune_periodic(&sh.checkpoints, sh.cfg.keep_checkpoints);
             }
         }

@@ -31,7 +31,7 @@ use std::path::{Path, PathBuf};
 
 use rand::{Rng, SeedableRng};
 use serde::{Deserialize, Serialize};
-use tch::nn::{self, Module, OptimizerConfig, VarStore};
+use tch::nn::{self, Module, VarStore};
 use tch::{Device, Kind, Reduction, Tensor};
 
 use crate::core::Item;
@@ -42,6 +42,7 @@ use crate::checkpoint::{self, DataFingerprint, Manifest, ModelKind};
 use crate::encoder::{Encoder, EncoderConfig};
 use crate::{Error, Result};
 
+mod adam;
 mod config;
 mod policy;
 mod weights;
@@ -58,6 +59,10 @@ pub const ACTIONS: i64 = Action::COUNT as i64;
 pub const ENCODER_PREFIX: &str = "encoder";
 /// Prefix of the Q head's variables.
 pub const HEAD_PREFIX: &str = "q";
+/// File of a training checkpoint with the target head and Adam's moments.
+pub const TRAINING_TENSORS: &str = "training.safetensors";
+/// File of a training checkpoint with the update and Adam step counts and the caller's state.
+pub const TRAINING_STATE: &str = "training.json";
 
 /// The Q head: three fully connected layers, ReLU between them, 20 linear outputs.
 #[derive(Debug)]
@@ -409,7 +414,7 @@ pub struct Ddqn {
     target: QHead,
     /// (target, online) tensors of the same name, for the hard sync.
     sync_pairs: Vec<(Tensor, Tensor)>,
-    opt: nn::Optimizer,
+    opt: adam::Adam,
     updates: u64,
     input: Vec<f32>,
 }
@@ -488,9 +493,10 @@ impl Ddqn {
             })?;
             sync_pairs.push((t, o.shallow_clone()));
         }
-        // The encoder's tensors do not require gradients: they never get one, and Adam skips
-        // parameters without a gradient, so only the head is trained.
-        let opt = nn::Adam::default().build(&vs, cfg.lr)?;
+        // Only the head is trained: the encoder is frozen.
+        let head_params: Vec<(String, Tensor)> =
+            vs.variables().into_iter().filter(|(n, _)| has_prefix(n, HEAD_PREFIX)).collect();
+        let opt = adam::Adam::new(head_params, cfg.lr);
         let mut d = Ddqn {
             cfg: cfg.clone(),
             encoder_cfg: encoder_cfg.clone(),
@@ -750,6 +756,87 @@ impl Ddqn {
         let path = checkpoint::save(dir, manifest, &self.vs)?;
         tracing::info!(checkpoint = %path.display(), version = self.updates, "DDQN checkpoint written");
         Ok(path)
+    }
+
+    /// Like [`save`](Self::save), plus what continuing the training needs: the target head,
+    /// Adam's moments and step count (`training.safetensors`), and `extra` (the caller's own
+    /// state, e.g. the learner's curriculum) in `training.json`. [`restore_training`]
+    /// (Self::restore_training) continues from it exactly.
+    pub fn save_training(
+        &self,
+        dir: &Path,
+        data: Vec<DataFingerprint>,
+        metrics: serde_json::Value,
+        extra: serde_json::Value,
+    ) -> Result<PathBuf> {
+        let mut manifest = Manifest::new(ModelKind::Ddqn, self.updates, self.manifest_config());
+        manifest.data = data;
+        manifest.metrics = metrics;
+        let (mut tensors, adam_step) = self.opt.state();
+        for (n, t) in self.target_vs.variables() {
+            tensors.push((format!("target.{n}"), t.detach().to_kind(Kind::Float).contiguous()));
+        }
+        tensors.sort_by(|a, b| a.0.cmp(&b.0));
+        let state = serde_json::json!({
+            "updates": self.updates,
+            "adam_step": adam_step,
+            "extra": extra,
+        });
+        let path = checkpoint::save_with(dir, manifest, &self.vs, |tmp| {
+            let t = tmp.join(TRAINING_TENSORS);
+            Tensor::write_safetensors(&tensors, &t)?;
+            checkpoint::fsync_file(&t)?;
+            let j = tmp.join(TRAINING_STATE);
+            let bytes = serde_json::to_vec_pretty(&state)
+                .map_err(|e| Error::checkpoint(dir, format!("{TRAINING_STATE}: {e}")))?;
+            std::fs::write(&j, bytes).map_err(|e| Error::io(&j, e))?;
+            checkpoint::fsync_file(&j)
+        })?;
+        tracing::info!(checkpoint = %path.display(), version = self.updates, "DDQN training checkpoint written");
+        Ok(path)
+    }
+
+    /// Whether checkpoint `dir` holds a training state ([`save_training`](Self::save_training)).
+    pub fn has_training_state(dir: &Path) -> bool {
+        dir.join(TRAINING_STATE).is_file() && dir.join(TRAINING_TENSORS).is_file()
+    }
+
+    /// Continues from a [`save_training`](Self::save_training) checkpoint: online weights
+    /// (encoder and head; shapes must match this model's), target head, Adam state and the
+    /// update count; returns the caller's `extra`.
+    pub fn restore_training(&mut self, dir: &Path) -> Result<serde_json::Value> {
+        checkpoint::load(dir, ModelKind::Ddqn, &mut self.vs)?;
+        let j = dir.join(TRAINING_STATE);
+        let bytes = std::fs::read(&j).map_err(|e| Error::io(&j, e))?;
+        let state: serde_json::Value = serde_json::from_slice(&bytes)
+            .map_err(|e| Error::checkpoint(dir, format!("{TRAINING_STATE}: {e}")))?;
+        let field = |k: &str| {
+            state[k].as_u64().ok_or_else(|| {
+                Error::checkpoint(dir, format!("{TRAINING_STATE}: `{k}` is missing or not a count"))
+            })
+        };
+        let (updates, adam_step) = (field("updates")?, field("adam_step")?);
+        let stored: std::collections::HashMap<String, Tensor> =
+            Tensor::read_safetensors(dir.join(TRAINING_TENSORS))?.into_iter().collect();
+        self.opt.restore(&stored, adam_step).map_err(|e| Error::checkpoint(dir, e.to_string()))?;
+        tch::no_grad(|| -> Result<()> {
+            for (n, mut t) in self.target_vs.variables() {
+                let key = format!("target.{n}");
+                let src = stored.get(&key).ok_or_else(|| {
+                    Error::checkpoint(dir, format!("{TRAINING_TENSORS}: `{key}` is missing"))
+                })?;
+                if src.size() != t.size() {
+                    return Err(Error::checkpoint(
+                        dir,
+                        format!("`{key}` has shape {:?}, the model {:?}", src.size(), t.size()),
+                    ));
+                }
+                t.copy_(src);
+            }
+            Ok(())
+        })?;
+        self.updates = updates;
+        Ok(state["extra"].clone())
     }
 
     /// Reads DDQN checkpoint `dir`: configuration from its manifest, weights, version = step.

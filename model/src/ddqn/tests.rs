@@ -352,6 +352,57 @@ fn a_batch_with_a_non_finite_loss_is_refused_before_it_reaches_the_weights() {
     assert_eq!(d.head_weights().tensors, before.tensors, "the weights did not move");
 }
 
+/// A learner restarted from a training checkpoint makes the very updates the uninterrupted one
+/// makes: online and target heads, Adam's moments and step, the update count.
+#[test]
+fn a_training_checkpoint_resumes_the_exact_same_updates() {
+    let cfg = DdqnConfig { target_update_period: 4, lr: 1e-2, ..tiny_cfg() };
+    let batches: Vec<Batch> = (0..12)
+        .map(|k| {
+            let mut b = Batch::new(2);
+            for i in 0..16 {
+                let x = ((i * 7 + k * 3) % 16) as f32 / 16.0;
+                b.push_parts(
+                    &[x, 1.0 - x],
+                    ((i + k) % 20) as u8,
+                    x - 0.5,
+                    &[1.0 - x, x],
+                    i % 5 == 0,
+                )
+                .unwrap();
+            }
+            b
+        })
+        .collect();
+    let mut a = Ddqn::new(&cfg, &tiny_encoder(), 2).unwrap();
+    for b in &batches[..6] {
+        a.update(b).unwrap();
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let ck = dir.path().join("ddqn-u000000006");
+    a.save_training(&ck, vec![], serde_json::json!({}), serde_json::json!({"phase": 1})).unwrap();
+    assert!(Ddqn::has_training_state(&ck));
+    // A fresh model (another head seed: nothing but the checkpoint can make them agree).
+    let mut b = Ddqn::new(&DdqnConfig { seed: 99, ..cfg.clone() }, &tiny_encoder(), 2).unwrap();
+    let extra = b.restore_training(&ck).unwrap();
+    assert_eq!(extra, serde_json::json!({"phase": 1}));
+    assert_eq!(b.version(), 6);
+    for batch in &batches[6..] {
+        let (sa, sb) = (a.update(batch).unwrap(), b.update(batch).unwrap());
+        assert_eq!(sa.loss.to_bits(), sb.loss.to_bits(), "update {}", a.version());
+        assert_eq!(sa.target_synced, sb.target_synced);
+    }
+    assert_eq!(a.head_weights().tensors, b.head_weights().tensors);
+    assert_eq!(a.target_weights().tensors, b.target_weights().tensors);
+    // A plain checkpoint has no training state; a damaged one is an error naming the file.
+    let plain = dir.path().join("plain");
+    a.save(&plain, vec![], serde_json::json!({})).unwrap();
+    assert!(!Ddqn::has_training_state(&plain));
+    std::fs::write(ck.join(TRAINING_STATE), b"{\"updates\": 6}").unwrap();
+    let e = b.restore_training(&ck).unwrap_err();
+    assert!(e.to_string().contains("`adam_step` is missing"), "{e}");
+}
+
 #[test]
 fn bad_batches_and_configs_are_errors() {
     let d = Ddqn::new(&tiny_cfg(), &tiny_encoder(), 1).unwrap();

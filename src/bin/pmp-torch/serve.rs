@@ -94,6 +94,10 @@ pub struct LearnerArgs {
     /// Exit once the curriculum is done and evaluated (default: keep serving checkpoints).
     #[arg(long, env = "PMP_EXIT_WHEN_DONE")]
     pub exit_when_done: bool,
+    /// Start afresh even when --out holds a training checkpoint (by default the learner
+    /// resumes from the newest one: weights, optimizer, update count, curriculum, leases).
+    #[arg(long, env = "PMP_FRESH")]
+    pub fresh: bool,
     /// Seed of the head, the encoder (when random) and exploration.
     #[arg(long, env = "PMP_SEED", default_value_t = 1)]
     pub seed: u64,
@@ -137,6 +141,7 @@ pub fn learner(args: LearnerArgs) -> anyhow::Result<()> {
         publish_every: args.publish_every,
         checkpoint_every: args.checkpoint_every,
         exit_when_done: args.exit_when_done,
+        resume: !args.fresh,
         ..LearnerConfig::default()
     };
     cfg.ddqn.batch_size = args.batch_size;
