@@ -397,11 +397,7 @@ pub async fn spawn(
             ActorError::Config(format!("learner sent settings that do not parse: {e}"))
         })?;
         tracing::info!(id = %cfg.id, index = reg.actor_index, epsilon = reg.epsilon, "registered with the learner");
-        let start_ms = std::time::SystemTime::now()
-            .duration_since(std::time::UNIX_EPOCH)
-            .map(|d| d.as_millis())
-            .unwrap_or(0);
-        let stream_id = format!("{}#{start_ms}", cfg.id);
+        let stream_id = format!("{}#{}", cfg.id, stream_nonce());
         let weights = tokio::spawn(weights_task(Arc::clone(&sh), learner.clone(), cfg.id.clone()));
         let (tx, rx) = tokio::sync::mpsc::channel(4);
         let sender = tokio::spawn(sender_task(Arc::clone(&sh), replay, stream_id, rx));
@@ -441,4 +437,24 @@ pub async fn spawn(
         Ok(report)
     });
     Ok(ActorHandle { metrics_addr, stop, task })
+}
+
+/// 128 unpredictable bits in hex: the secret part of the insert stream's id. The replay keeps
+/// a stream's sequence by id and shows only the id's first characters, so another client
+/// cannot send batches on this actor's stream and make its real ones look like duplicates.
+fn stream_nonce() -> String {
+    use std::hash::{BuildHasher, Hasher};
+    let t = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.as_nanos())
+        .unwrap_or(0);
+    // RandomState is keyed from the operating system's random source.
+    let word = |salt: u64| {
+        let mut h = std::collections::hash_map::RandomState::new().build_hasher();
+        h.write_u128(t);
+        h.write_u64(salt);
+        h.write_u32(std::process::id());
+        h.finish()
+    };
+    format!("{:016x}{:016x}", word(1), word(2))
 }

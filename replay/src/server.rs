@@ -41,9 +41,10 @@ pub use pmp_proto::EXPECTED_SEQUENCE;
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct ReplayConfig {
-    /// gRPC listen address. Default `0.0.0.0:50051`.
+    /// gRPC listen address. Default `127.0.0.1:50051` (loopback: serving other machines is a
+    /// choice, `0.0.0.0:50051`).
     pub listen: String,
-    /// Prometheus listen address (`None`: no endpoint). Default `0.0.0.0:9101`.
+    /// Prometheus listen address (`None`: no endpoint). Default `127.0.0.1:9101`.
     pub metrics_listen: Option<String>,
     /// Maximum live transitions (FIFO eviction beyond). Default 1 000 000.
     pub capacity: usize,
@@ -80,8 +81,8 @@ pub struct ReplayConfig {
 impl Default for ReplayConfig {
     fn default() -> Self {
         ReplayConfig {
-            listen: "0.0.0.0:50051".into(),
-            metrics_listen: Some("0.0.0.0:9101".into()),
+            listen: "127.0.0.1:50051".into(),
+            metrics_listen: Some("127.0.0.1:9101".into()),
             capacity: 1_000_000,
             embedding_dim: 0,
             sampler: SamplerKind::Uniform,
@@ -205,7 +206,7 @@ fn stats_of(st: &State) -> ReplayStats {
         .actors
         .iter()
         .map(|(a, r)| ActorSequence {
-            actor_id: a.clone(),
+            actor_id: redact_stream_id(a),
             last_sequence: r.last_sequence,
             transitions: r.transitions,
         })
@@ -234,6 +235,16 @@ fn stats_of(st: &State) -> ReplayStats {
             sample_timeouts: st.sample_timeouts,
         }),
         actors,
+    }
+}
+
+/// How Stats shows a stream id: the part before `#` (the actor's id) and the first four
+/// characters after it. The rest is the stream's secret: whoever knows a stream's id can send
+/// batches on it.
+pub fn redact_stream_id(id: &str) -> String {
+    match id.split_once('#') {
+        Some((actor, secret)) => format!("{actor}#{}…", secret.chars().take(4).collect::<String>()),
+        None => format!("{}…", id.chars().take(4).collect::<String>()),
     }
 }
 
@@ -543,7 +554,20 @@ impl Replay for ReplayService {
                     Ok(Some(b)) => b,
                     Ok(None) => break,
                     Err(e) => {
-                        tracing::debug!(error = %e, "insert stream ended with an error");
+                        // Most often a message over the size limit: the client must hear why
+                        // its stream ended, not a clean close.
+                        tracing::warn!(code = ?e.code(), error = %e.message(), "insert stream ended with an error");
+                        let status = match e.code() {
+                            tonic::Code::OutOfRange | tonic::Code::ResourceExhausted => {
+                                Status::resource_exhausted(format!(
+                                    "Insert: an InsertBatch exceeds the message limit of {} bytes: {}",
+                                    pmp_proto::MAX_MESSAGE_BYTES,
+                                    e.message()
+                                ))
+                            }
+                            _ => e,
+                        };
+                        let _ = tx.send(Err(status)).await;
                         break;
                     }
                 };
@@ -1000,7 +1024,7 @@ mod tests {
             assert_eq!((s.size, s.inserts, s.samples), (75, 75, 7), "{sync:?}");
             let seq: Vec<(String, u64)> =
                 s.actors.iter().map(|a| (a.actor_id.clone(), a.last_sequence)).collect();
-            assert_eq!(seq, vec![("a".into(), 20), ("b".into(), 5)]);
+            assert_eq!(seq, vec![("a…".into(), 20), ("b…".into(), 5)]);
             // The streams carry on where they were acknowledged: a retry is a duplicate, the
             // next batch is stored.
             assert!(svc.insert_one(batch("a", 20, 3)).await.unwrap().duplicate);
@@ -1114,5 +1138,21 @@ mod tests {
         assert_eq!(e.code(), tonic::Code::FailedPrecondition);
         let v = e.metadata().get(EXPECTED_SEQUENCE).unwrap().to_str().unwrap();
         assert_eq!(v, "4");
+        assert_eq!(redact_stream_id("host-1#0123456789abcdef"), "host-1#0123…");
+        // A stream this table never saw starts at 1.
+        let e = svc.insert_one(batch("new", 5, 1)).await.unwrap_err();
+        assert_eq!(e.metadata().get(EXPECTED_SEQUENCE).unwrap().to_str().unwrap(), "1");
+    }
+
+    #[tokio::test]
+    async fn an_insert_over_the_message_limit_is_an_error_the_client_hears() {
+        let (h, mut c) = server(ReplayConfig::default()).await;
+        let mut big = batch("a", 1, 1);
+        big.transitions[0].embedding = vec![0; pmp_proto::MAX_MESSAGE_BYTES + 1024];
+        let r = send(&mut c, vec![big]).await;
+        let e = r.into_iter().next().expect("an answer").unwrap_err();
+        assert_eq!(e.code(), tonic::Code::ResourceExhausted, "{e:?}");
+        assert!(e.message().contains("exceeds the message limit"), "{}", e.message());
+        h.shutdown().await.unwrap();
     }
 }

@@ -46,7 +46,7 @@ pub(crate) struct State {
 /// How a batch's sequence number relates to what its stream has had acknowledged.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub(crate) enum Admission {
-    /// The next batch of the stream (or the first of a new stream).
+    /// The next batch of the stream (or batch 1 of a new stream).
     Next,
     /// Already acknowledged: acknowledge again, store nothing.
     Duplicate,
@@ -107,7 +107,9 @@ impl State {
     /// Where `batch` stands in its stream.
     pub(crate) fn admission(&self, batch: &InsertBatch) -> Admission {
         match self.actors.get(&batch.actor_id).map(|r| r.last_sequence) {
-            None => Admission::Next,
+            // A stream starts at 1: a later first number means batches this table never saw.
+            None if batch.sequence == 1 => Admission::Next,
+            None => Admission::SkipsAhead { expected: 1 },
             Some(last) if batch.sequence <= last => Admission::Duplicate,
             Some(last) if batch.sequence == last + 1 => Admission::Next,
             Some(last) => Admission::SkipsAhead { expected: last + 1 },

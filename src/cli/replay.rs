@@ -11,11 +11,12 @@ use pmp_replay::wal::WalSync;
 /// Arguments of `pmp replay` (defaults: [`ReplayConfig`]'s).
 #[derive(Debug, Args)]
 pub struct ReplayArgs {
-    /// gRPC listen address (port 0 picks a free port, printed at start).
-    #[arg(long, env = "PMP_LISTEN", default_value = "0.0.0.0:50051")]
+    /// gRPC listen address (port 0 picks a free port, printed at start). Loopback by
+    /// default: `0.0.0.0:50051` serves other machines.
+    #[arg(long, env = "PMP_LISTEN", default_value = "127.0.0.1:50051")]
     pub listen: String,
     /// Prometheus endpoint address (`/metrics`); `off` disables it.
-    #[arg(long, env = "PMP_METRICS_LISTEN", default_value = "0.0.0.0:9101")]
+    #[arg(long, env = "PMP_METRICS_LISTEN", default_value = "127.0.0.1:9101")]
     pub metrics_listen: String,
     /// Maximum live transitions (FIFO eviction beyond).
     #[arg(long, env = "PMP_REPLAY_CAPACITY", default_value_t = 1_000_000)]

@@ -569,7 +569,7 @@ fn a_replay_killed_with_sigkill_keeps_every_transition_it_acknowledged() {
     let tasks: Vec<_> = (0..4)
         .map(|i| {
             let (a, s) = (Arc::clone(&acked[i]), Arc::clone(&sent[i]));
-            rt.spawn(insert_until_gone(addr.clone(), format!("s{i}"), n, a, s))
+            rt.spawn(insert_until_gone(addr.clone(), format!("s{i}#secret"), n, a, s))
         })
         .collect();
     let t0 = Instant::now();
@@ -593,7 +593,7 @@ fn a_replay_killed_with_sigkill_keeps_every_transition_it_acknowledged() {
         let rec = stats
             .actors
             .iter()
-            .find(|r| r.actor_id == format!("s{i}"))
+            .find(|r| r.actor_id == format!("s{i}#secr…"))
             .unwrap_or_else(|| panic!("stream s{i} lost: {stats:?}\n{}", replay2.text()));
         // Acknowledged means stored; batches logged whose acknowledgements were still on
         // their way may be there too (a client resends them and hears "duplicate").

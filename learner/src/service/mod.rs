@@ -74,9 +74,10 @@ pub const CHECKPOINTS_DIR: &str = "checkpoints";
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct LearnerConfig {
-    /// gRPC listen address. Default `0.0.0.0:50052`.
+    /// gRPC listen address. Default `127.0.0.1:50052` (loopback: serving other machines is a
+    /// choice, `0.0.0.0:50052`).
     pub listen: String,
-    /// Prometheus listen address (`None`: none). Default `0.0.0.0:9102`.
+    /// Prometheus listen address (`None`: none). Default `127.0.0.1:9102`.
     pub metrics_listen: Option<String>,
     /// Replay server address. Default `http://127.0.0.1:50051`.
     pub replay: String,
@@ -123,8 +124,8 @@ pub struct LearnerConfig {
 impl Default for LearnerConfig {
     fn default() -> Self {
         LearnerConfig {
-            listen: "0.0.0.0:50052".into(),
-            metrics_listen: Some("0.0.0.0:9102".into()),
+            listen: "127.0.0.1:50052".into(),
+            metrics_listen: Some("127.0.0.1:9102".into()),
             replay: "http://127.0.0.1:50051".into(),
             out: PathBuf::from("runs/learner"),
             ddqn: DdqnConfig::default(),

@@ -167,6 +167,12 @@ impl Learner for LearnerService {
                 req.actor_id.len()
             )));
         }
+        if req.envs > MAX_ENVS {
+            return Err(Status::invalid_argument(format!(
+                "Register: RegisterRequest.envs is {}, the limit is {MAX_ENVS}",
+                req.envs
+            )));
+        }
         let (index, phase) = {
             let mut c = lock(&self.sh.coord);
             (c.register(&req.actor_id), c.phase())
@@ -421,9 +427,9 @@ impl Learner for LearnerService {
                 req.ego.len()
             )));
         }
-        if let Some(i) = req.ego.iter().position(|v| !v.is_finite()) {
+        if let Some(i) = req.ego.iter().position(|v| !v.is_finite() || v.abs() > MAX_ABS_EGO) {
             return Err(Status::invalid_argument(format!(
-                "Act: ActRequest.ego[{i}] is {}, not a finite number",
+                "Act: ActRequest.ego[{i}] is {}, not a finite number within ±{MAX_ABS_EGO}",
                 req.ego[i]
             )));
         }
@@ -478,6 +484,11 @@ impl Learner for LearnerService {
     }
 }
 
+/// Most environments an actor may announce.
+pub const MAX_ENVS: u32 = 65_536;
+/// Largest |value| of the ego state `Act` accepts (the ego state's values are O(1): offsets
+/// in lane widths, tanh-squashed speeds, heading in units of 0.1 rad).
+pub const MAX_ABS_EGO: f32 = 1e3;
 /// Longest actor id accepted, bytes (the replay's limit too).
 pub const MAX_ACTOR_ID: usize = 128;
 /// Largest |return| of one episode the learner accepts.

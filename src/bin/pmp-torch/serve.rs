@@ -35,11 +35,12 @@ impl SourceArgs {
 /// Arguments of `pmp learner` (defaults: [`LearnerConfig`]'s).
 #[derive(Debug, Args)]
 pub struct LearnerArgs {
-    /// gRPC listen address (port 0 picks one; the bound address is printed).
-    #[arg(long, env = "PMP_LISTEN", default_value = "0.0.0.0:50052")]
+    /// gRPC listen address (port 0 picks one; the bound address is printed). Loopback by
+    /// default: `0.0.0.0:50052` serves other machines.
+    #[arg(long, env = "PMP_LISTEN", default_value = "127.0.0.1:50052")]
     pub listen: String,
     /// Prometheus endpoint address; `off` disables it.
-    #[arg(long, env = "PMP_METRICS_LISTEN", default_value = "0.0.0.0:9102")]
+    #[arg(long, env = "PMP_METRICS_LISTEN", default_value = "127.0.0.1:9102")]
     pub metrics_listen: String,
     /// Replay server.
     #[arg(long, env = "PMP_REPLAY_ADDR", default_value = "http://127.0.0.1:50051")]
