@@ -80,9 +80,8 @@ for round in $(seq "$RUNS"); do
     out=$("$LOAD" --addr "http://$addr" --clients "$CLIENTS" --dim "$DIM" --batch "$BATCH" \
       --seconds "$SECONDS_PER_RUN" --sample-batch 256 --json | grep '^{.*"system"' | tail -1)
     stop_server
-    log_bytes=$(cat "$dir"/snapshot.wal.* 2>/dev/null | wc -c)
-    echo "$s $out $log_bytes" >>"$RESULTS"
-    echo "  round $round, $s: $(echo "$out" | "$PYTHON" -c 'import json,sys; print(f"{json.load(sys.stdin)[\"inserts_per_s\"]:,.0f} inserts/s")')"
+    echo "$s $out" >>"$RESULTS"
+    echo "  round $round, $s: $(echo "$out" | "$PYTHON" -c 'import json, sys; print("{:,.0f} inserts/s".format(json.load(sys.stdin)["inserts_per_s"]))')"
     rm -rf "$dir"
   done
 done
@@ -92,8 +91,7 @@ import json, statistics, sys
 path, clients, dim, batch, secs, runs = sys.argv[1:]
 by = {}
 for line in open(path):
-    name, rest = line.split(" ", 1)
-    js, _, _ = rest.rpartition(" ")
+    name, js = line.split(" ", 1)
     by.setdefault(name, []).append(json.loads(js)["inserts_per_s"])
 base = statistics.median(by["no-snapshot"])
 print()
