@@ -83,10 +83,12 @@ reproduce: release
 	cp $(REPRODUCE_DIR)/report.md $(REPRODUCE_DIR)/report.html $(REPRODUCE_DIR)/report.json docs/reproduce/
 	cp $(REPRODUCE_DIR)/figures/*.png $(REPRODUCE_DIR)/figures/*.svg docs/reproduce/figures/
 
-# The whole test suite.
+# The whole test suite, then every criterion benchmark once in its test mode (a bench that no
+# longer runs fails here, not when someone measures).
 test: $(VENV_STAMP) $(GRPC_STAMP) deploy-tools
 	$(CARGO) build --workspace --bins
 	$(CARGO) test --workspace --no-fail-fast
+	$(CARGO) test --workspace --bench '*'
 
 # compose.yaml run for real under podman: image, replay, learner, two actors
 # (installs podman, runc, debootstrap and podman-compose on first use; needs root for apt).
