@@ -29,7 +29,7 @@ pub(super) struct EnvLoop {
     pub(super) index: u32,
     pub(super) data: Arc<DataSource>,
     pub(super) rt: tokio::runtime::Handle,
-    pub(super) learner: LearnerClient<Channel>,
+    pub(super) learner: LearnerClient<Transport>,
     pub(super) out: tokio::sync::mpsc::Sender<(u32, Vec<Transition>)>,
 }
 

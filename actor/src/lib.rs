@@ -31,8 +31,8 @@ use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
+use pmp_proto::auth::Transport;
 use serde::{Deserialize, Serialize};
-use tonic::transport::Channel;
 
 use pmp_common::env::Scenario;
 use pmp_model::core::{ActorSettings, Rollout};
@@ -273,20 +273,20 @@ where
     }
 }
 
-fn learner_client(addr: &str) -> Result<LearnerClient<Channel>> {
+fn learner_client(addr: &str) -> Result<LearnerClient<Transport>> {
     let ch = pmp_proto::client::endpoint(addr)
         .map_err(|e| ActorError::Config(e.to_string()))?
         .connect_lazy();
-    Ok(LearnerClient::new(ch)
+    Ok(LearnerClient::new(pmp_proto::auth::transport(ch))
         .max_decoding_message_size(pmp_proto::MAX_MESSAGE_BYTES)
         .max_encoding_message_size(pmp_proto::MAX_MESSAGE_BYTES))
 }
 
-fn replay_client(addr: &str) -> Result<ReplayClient<Channel>> {
+fn replay_client(addr: &str) -> Result<ReplayClient<Transport>> {
     let ch = pmp_proto::client::endpoint(addr)
         .map_err(|e| ActorError::Config(e.to_string()))?
         .connect_lazy();
-    Ok(ReplayClient::new(ch)
+    Ok(ReplayClient::new(pmp_proto::auth::transport(ch))
         .max_decoding_message_size(pmp_proto::MAX_MESSAGE_BYTES)
         .max_encoding_message_size(pmp_proto::MAX_MESSAGE_BYTES))
 }

@@ -6,7 +6,7 @@ use super::*;
 /// Follows the weights stream into the inbox until stopped.
 pub(super) async fn weights_task(
     sh: Arc<Shared>,
-    mut client: LearnerClient<Channel>,
+    mut client: LearnerClient<Transport>,
     actor_id: String,
 ) {
     let b = Backoff::default();
@@ -90,7 +90,7 @@ pub(super) async fn weights_task(
 /// and reconnections.
 pub(super) async fn sender_task(
     sh: Arc<Shared>,
-    mut client: ReplayClient<Channel>,
+    mut client: ReplayClient<Transport>,
     stream_id: String,
     mut rx: tokio::sync::mpsc::Receiver<(u32, Vec<Transition>)>,
 ) -> (u64, u64) {

@@ -5,7 +5,9 @@
 //! - [`serve`]: binding, health checking, reflection, the Prometheus endpoint, shutdown
 //!   signals.
 //! - [`client`]: connecting with retries and backoff.
+//! - [`auth`]: bearer tokens and roles (server layer, client credential).
 
+pub mod auth;
 pub mod client;
 pub mod metrics;
 pub mod serve;

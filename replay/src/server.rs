@@ -74,6 +74,10 @@ pub struct ReplayConfig {
     /// Largest magnitude accepted for an embedding value, a reward or a priority: finite
     /// but huge values (3e38) would make every loss that samples them infinite. Default 1e6.
     pub max_abs_value: f32,
+    /// Token table (`ROLE TOKEN` lines, [`pmp_proto::auth`]): when set, every call but health
+    /// and reflection needs a bearer token of a role that may make it. Default none (all
+    /// calls let through: keep the port on loopback or a trusted network).
+    pub auth_tokens: Option<PathBuf>,
     /// Seed of the sampler. Default 0.
     pub seed: u64,
 }
@@ -95,6 +99,7 @@ impl Default for ReplayConfig {
             snapshot_every_s: 60,
             wal_sync: WalSync::Write,
             max_abs_value: crate::store::DEFAULT_MAX_ABS,
+            auth_tokens: None,
             seed: 0,
         }
     }
@@ -757,6 +762,8 @@ impl ReplayHandle {
 /// or, with `on_signal`, on SIGTERM / Ctrl-C.
 pub async fn spawn(cfg: ReplayConfig, on_signal: bool) -> Result<ReplayHandle, ReplayError> {
     let registry = Registry::new();
+    let auth = pmp_proto::auth::AuthLayer::from_file(cfg.auth_tokens.as_deref())
+        .map_err(|e| ReplayError::Config(e.to_string()))?;
     let svc = ReplayService::new(cfg.clone(), &registry)?;
     let shared = svc.shared();
     let (listener, addr) = pmp_proto::serve::bind(&cfg.listen).await?;
@@ -812,6 +819,7 @@ pub async fn spawn(cfg: ReplayConfig, on_signal: bool) -> Result<ReplayHandle, R
         };
         let serve = tonic::transport::Server::builder()
             .trace_fn(pmp_proto::serve::request_span)
+            .layer(auth)
             .add_service(health)
             .add_service(reflection)
             .add_service(svc.into_server())

@@ -14,18 +14,18 @@ use pmp_proto::v1::learner_client::LearnerClient;
 use pmp_proto::v1::{
     ActRequest, DownloadRequest, GetCheckpointRequest, ListCheckpointsRequest, StatusRequest,
 };
-use tonic::transport::Channel;
 
 fn runtime() -> anyhow::Result<tokio::runtime::Runtime> {
     Ok(tokio::runtime::Builder::new_current_thread().enable_all().build()?)
 }
 
-async fn learner(addr: &str) -> anyhow::Result<LearnerClient<Channel>> {
+async fn learner(addr: &str) -> anyhow::Result<LearnerClient<pmp_proto::auth::Transport>> {
     let ch = pmp_proto::client::endpoint(addr)?
         .connect()
         .await
         .with_context(|| format!("connecting to the learner at {addr}"))?;
-    Ok(LearnerClient::new(ch).max_decoding_message_size(pmp_proto::MAX_MESSAGE_BYTES))
+    Ok(LearnerClient::new(pmp_proto::auth::transport(ch))
+        .max_decoding_message_size(pmp_proto::MAX_MESSAGE_BYTES))
 }
 
 fn status_err(rpc: &str, s: tonic::Status) -> anyhow::Error {

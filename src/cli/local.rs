@@ -320,8 +320,8 @@ fn monitor(
     let _entered = rt.enter();
     let ch_l = pmp_proto::client::endpoint(learner_addr)?.connect_lazy();
     let ch_r = pmp_proto::client::endpoint(replay_addr)?.connect_lazy();
-    let mut learner = LearnerClient::new(ch_l);
-    let mut replay = ReplayClient::new(ch_r);
+    let mut learner = LearnerClient::new(pmp_proto::auth::transport(ch_l));
+    let mut replay = ReplayClient::new(pmp_proto::auth::transport(ch_r));
     let mut last_print = Instant::now() - Duration::from_secs(3600);
     // The training interval: from the first environment step to the end of the curriculum.
     let mut first_step: Option<(Instant, u64)> = None;

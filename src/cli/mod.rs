@@ -17,6 +17,11 @@ struct Cli {
     /// Log filter (tracing's EnvFilter syntax), e.g. `info` or `pmp_common=debug`.
     #[arg(long, global = true, env = "PMP_LOG", default_value = "warn")]
     log: String,
+    /// This client's bearer token: a file whose first line is the token (or `ROLE TOKEN`),
+    /// sent on every call to servers started with --auth-tokens. A file, never the token
+    /// itself, so that `ps` does not show it.
+    #[arg(long, global = true, env = "PMP_TOKEN_FILE")]
+    token_file: Option<std::path::PathBuf>,
     #[command(subcommand)]
     command: Command,
 }
@@ -108,6 +113,12 @@ pub fn main() -> ExitCode {
     let filter = tracing_subscriber::EnvFilter::try_new(&cli.log)
         .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn"));
     tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).init();
+    if let Some(p) = &cli.token_file
+        && let Err(e) = pmp_proto::auth::set_client_token_file(p)
+    {
+        eprintln!("error: {e}");
+        return ExitCode::FAILURE;
+    }
     let result = match cli.command {
         Command::Data(cmd) => data::run(cmd),
         Command::Doctor

@@ -53,6 +53,10 @@ pub struct ReplayArgs {
     /// Largest magnitude accepted for an embedding value, a reward or a priority.
     #[arg(long, env = "PMP_REPLAY_MAX_ABS_VALUE", default_value_t = 1e6)]
     pub max_abs_value: f32,
+    /// Token table: `ROLE TOKEN` lines (roles reader, actor, admin; SECURITY.md). When set,
+    /// every call but health and reflection needs a token of a role that may make it.
+    #[arg(long, env = "PMP_AUTH_TOKENS")]
+    pub auth_tokens: Option<PathBuf>,
     /// Seed of the sampler.
     #[arg(long, env = "PMP_SEED", default_value_t = 0)]
     pub seed: u64,
@@ -77,6 +81,7 @@ impl ReplayArgs {
             snapshot_every_s: self.snapshot_every_s,
             wal_sync: self.wal_sync,
             max_abs_value: self.max_abs_value,
+            auth_tokens: self.auth_tokens.clone(),
             seed: self.seed,
             ..ReplayConfig::default()
         }

@@ -919,6 +919,118 @@ fn thirty_two_streams_against_one_replay_store_exactly_what_was_acknowledged() {
     assert!(replay.wait_exit(Duration::from_secs(30)).success(), "{}", replay.text());
 }
 
+/// With --auth-tokens every call but health needs a bearer token of a role that may make it:
+/// no token or an unknown one is UNAUTHENTICATED, a reader may not insert and an actor may
+/// not reset (PERMISSION_DENIED). A learner holding the admin token and an actor holding an
+/// actor token train through both servers, and a reader token queries the checkpoints.
+#[test]
+fn tokens_let_in_only_the_roles_that_may_make_each_call() {
+    use pmp_proto::v1::{InsertBatch, ResetRequest};
+    let dir = tempfile::tempdir().unwrap();
+    let cache = dir.path().join("cache");
+    let tokens = dir.path().join("tokens");
+    std::fs::write(
+        &tokens,
+        "admin admin-0123456789abcdef\nactor actor-0123456789abcdef\nreader reader-0123456789abcdef\n",
+    )
+    .unwrap();
+    let tok = |name: &str| {
+        let p = dir.path().join(format!("{name}.token"));
+        std::fs::write(&p, format!("{name}-0123456789abcdef\n")).unwrap();
+        p
+    };
+    let (admin, actor, reader) = (tok("admin"), tok("actor"), tok("reader"));
+    let mut rc = replay_cmd("127.0.0.1:0", &dir.path().join("replay.snap"));
+    rc.arg("--auth-tokens").arg(&tokens);
+    let mut replay = Proc::start("replay", rc);
+    let raddr = replay.wait_addr(Duration::from_secs(30));
+    let rt = rt();
+    let call = |token: Option<&str>, what: &str| -> tonic::Code {
+        rt.block_on(async {
+            let ch = pmp_proto::client::endpoint(&raddr).unwrap().connect().await.unwrap();
+            let mut c = ReplayClient::with_interceptor(ch, move |mut r: tonic::Request<()>| {
+                if let Some(t) = token {
+                    r.metadata_mut()
+                        .insert("authorization", format!("Bearer {t}").parse().unwrap());
+                }
+                Ok(r)
+            });
+            let r = match what {
+                "stats" => c.stats(StatsRequest {}).await.map(drop),
+                "reset" => c.reset(ResetRequest { phase: 0, keep_items: false }).await.map(drop),
+                _ => {
+                    let b = InsertBatch {
+                        actor_id: "x#0123456789".into(),
+                        sequence: 1,
+                        ..Default::default()
+                    };
+                    match c.insert(tokio_stream::iter(vec![b])).await {
+                        Ok(s) => s.into_inner().message().await.map(drop),
+                        Err(e) => Err(e),
+                    }
+                }
+            };
+            r.err().map_or(tonic::Code::Ok, |e| e.code())
+        })
+    };
+    use tonic::Code::{Ok as Fine, PermissionDenied, Unauthenticated};
+    assert_eq!(call(None, "stats"), Unauthenticated);
+    assert_eq!(call(Some("not-a-token-at-all-000"), "stats"), Unauthenticated);
+    assert_eq!(call(Some("reader-0123456789abcdef"), "stats"), Fine);
+    assert_eq!(call(Some("reader-0123456789abcdef"), "insert"), PermissionDenied);
+    assert_eq!(call(Some("actor-0123456789abcdef"), "insert"), Fine);
+    assert_eq!(call(Some("actor-0123456789abcdef"), "reset"), PermissionDenied);
+    assert_eq!(call(Some("admin-0123456789abcdef"), "reset"), Fine);
+    // Health needs no token.
+    let h = pmp().args(["health", &format!("http://{raddr}")]).output().unwrap();
+    assert!(h.status.success(), "{}", String::from_utf8_lossy(&h.stderr));
+    // The whole service with tokens.
+    let mut lc = learner_cmd(&raddr, &dir.path().join("learner"), &cache, 200, 60.0);
+    lc.arg("--auth-tokens").arg(&tokens).arg("--token-file").arg(&admin);
+    let mut learner = Proc::start("learner", lc);
+    let laddr = learner.wait_addr(Duration::from_secs(120));
+    let mut ac = actor_cmd("a0", &raddr, &laddr, &cache);
+    ac.env("PMP_TOKEN_FILE", &actor);
+    let mut a0 = Proc::start("actor-0", ac);
+    let without = pmp()
+        .args(["checkpoints", "list", "--learner", &format!("http://{laddr}")])
+        .output()
+        .unwrap();
+    assert!(!without.status.success());
+    assert!(
+        String::from_utf8_lossy(&without.stderr).contains("Bearer"),
+        "{}",
+        String::from_utf8_lossy(&without.stderr)
+    );
+    let t0 = Instant::now();
+    loop {
+        let out = pmp()
+            .args(["status", "--learner", &format!("http://{laddr}"), "--json"])
+            .arg("--token-file")
+            .arg(&reader)
+            .output()
+            .unwrap();
+        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+        let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+        if v["updates"].as_u64().unwrap_or(0) >= 100 {
+            break;
+        }
+        assert!(
+            t0.elapsed() < Duration::from_secs(180),
+            "no training with tokens: {v}\n{}\n{}",
+            learner.text(),
+            a0.text()
+        );
+        std::thread::sleep(Duration::from_millis(500));
+    }
+    a0.term();
+    let _ = a0.wait_exit(Duration::from_secs(30));
+    learner.term();
+    assert!(learner.wait_exit(Duration::from_secs(30)).success(), "{}", learner.text());
+    replay.term();
+    let _ = replay.wait_exit(Duration::from_secs(30));
+}
+
 #[test]
 fn pmp_local_runs_every_role_as_a_process_and_stops_them_all_on_ctrl_c() {
     let dir = tempfile::tempdir().unwrap();

@@ -25,10 +25,10 @@ use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
+use pmp_proto::auth::Transport;
 use serde::{Deserialize, Serialize};
 use tokio::sync::watch;
 use tokio_stream::Stream;
-use tonic::transport::Channel;
 use tonic::{Request, Response, Status};
 
 use pmp_common::action::{Action, Lateral, Longitudinal};
@@ -115,6 +115,9 @@ pub struct LearnerConfig {
     pub send_batch: usize,
     /// libtorch threads of the update thread. Default 1.
     pub threads: i32,
+    /// Token table (`ROLE TOKEN` lines, [`pmp_proto::auth`]): when set, every call but health
+    /// and reflection needs a bearer token of a role that may make it. Default none.
+    pub auth_tokens: Option<PathBuf>,
     /// Continue from the newest training checkpoint under `out` when there is one (weights,
     /// target head, optimizer, update count, curriculum progress and open leases). Default
     /// true; false starts afresh (old checkpoints stay until pruned).
@@ -143,6 +146,7 @@ impl Default for LearnerConfig {
             cruise_keep_every: 2,
             send_batch: 64,
             threads: 1,
+            auth_tokens: None,
             resume: true,
         }
     }
@@ -255,6 +259,8 @@ pub async fn spawn(
 ) -> Result<LearnerHandle> {
     cfg.ddqn.validate()?;
     cfg.curriculum.validate()?;
+    let auth = pmp_proto::auth::AuthLayer::from_file(cfg.auth_tokens.as_deref())
+        .map_err(|e| Error::invalid("learner.auth_tokens", e.to_string()))?;
     for (what, v) in [
         ("learner.publish_every", cfg.publish_every),
         ("learner.checkpoint_every", cfg.checkpoint_every),
@@ -450,11 +456,11 @@ pub async fn spawn(
     }
 
     // The replay: connected lazily (it may start after us); calls retry.
-    let replay = ReplayClient::new(
+    let replay = ReplayClient::new(pmp_proto::auth::transport(
         pmp_proto::client::endpoint(&cfg.replay)
             .map_err(|e| Error::invalid("learner.replay", e.to_string()))?
             .connect_lazy(),
-    )
+    ))
     .max_decoding_message_size(pmp_proto::MAX_MESSAGE_BYTES)
     .max_encoding_message_size(pmp_proto::MAX_MESSAGE_BYTES);
     let prioritized = match tokio::time::timeout(
@@ -572,6 +578,7 @@ pub async fn spawn(
         };
         let serve = tonic::transport::Server::builder()
             .trace_fn(pmp_proto::serve::request_span)
+            .layer(auth)
             .add_service(health)
             .add_service(reflection)
             .add_service(

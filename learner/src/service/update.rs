@@ -23,7 +23,7 @@ pub(super) struct Prefetched {
 pub(super) fn prefetch_loop(
     sh: Arc<Shared>,
     rt: tokio::runtime::Handle,
-    mut replay: ReplayClient<Channel>,
+    mut replay: ReplayClient<Transport>,
     tx: crossbeam_channel::Sender<Prefetched>,
     dim: usize,
     prioritized: bool,
@@ -101,7 +101,7 @@ pub(super) fn prefetch_loop(
 fn align_replay_phase(
     sh: &Shared,
     rt: &tokio::runtime::Handle,
-    replay: &mut ReplayClient<Channel>,
+    replay: &mut ReplayClient<Transport>,
     table: Option<u32>,
 ) -> bool {
     let phase = lock(&sh.coord).phase();
@@ -232,7 +232,7 @@ pub(super) fn update_loop(
     sh: Arc<Shared>,
     mut ddqn: Ddqn,
     rt: tokio::runtime::Handle,
-    mut replay: ReplayClient<Channel>,
+    mut replay: ReplayClient<Transport>,
     rx: crossbeam_channel::Receiver<Prefetched>,
     prio_tx: tokio::sync::mpsc::UnboundedSender<(Vec<u64>, Vec<f32>)>,
 ) -> Result<()> {

@@ -31,6 +31,11 @@ struct Cli {
     /// One is fastest on small networks and on a busy machine.
     #[arg(long, global = true, env = "PMP_TORCH_THREADS", default_value_t = 1)]
     torch_threads: i32,
+    /// This client's bearer token: a file whose first line is the token (or `ROLE TOKEN`),
+    /// sent on every call to servers started with --auth-tokens. A file, never the token
+    /// itself, so that `ps` does not show it.
+    #[arg(long, global = true, env = "PMP_TOKEN_FILE")]
+    token_file: Option<std::path::PathBuf>,
     #[command(subcommand)]
     command: Command,
 }
@@ -73,6 +78,12 @@ fn main() -> ExitCode {
         .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn"));
     tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).init();
     tch::set_num_threads(cli.torch_threads.max(1));
+    if let Some(p) = &cli.token_file
+        && let Err(e) = pmp_proto::auth::set_client_token_file(p)
+    {
+        eprintln!("error: {e}");
+        return ExitCode::FAILURE;
+    }
     let result = match cli.command {
         Command::Doctor => doctor(),
         Command::Train(train::TrainCommand::Predictor(a)) => train::train_predictor(&a).map(drop),

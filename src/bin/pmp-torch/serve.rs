@@ -95,6 +95,10 @@ pub struct LearnerArgs {
     /// Exit once the curriculum is done and evaluated (default: keep serving checkpoints).
     #[arg(long, env = "PMP_EXIT_WHEN_DONE")]
     pub exit_when_done: bool,
+    /// Token table: `ROLE TOKEN` lines (roles reader, actor, admin; SECURITY.md). When set,
+    /// every call but health and reflection needs a token of a role that may make it.
+    #[arg(long, env = "PMP_AUTH_TOKENS")]
+    pub auth_tokens: Option<PathBuf>,
     /// Start afresh even when --out holds a training checkpoint (by default the learner
     /// resumes from the newest one: weights, optimizer, update count, curriculum, leases).
     #[arg(long, env = "PMP_FRESH")]
@@ -143,6 +147,7 @@ pub fn learner(args: LearnerArgs) -> anyhow::Result<()> {
         checkpoint_every: args.checkpoint_every,
         exit_when_done: args.exit_when_done,
         resume: !args.fresh,
+        auth_tokens: args.auth_tokens.clone(),
         ..LearnerConfig::default()
     };
     cfg.ddqn.batch_size = args.batch_size;
