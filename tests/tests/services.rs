@@ -1031,6 +1031,56 @@ fn tokens_let_in_only_the_roles_that_may_make_each_call() {
     let _ = replay.wait_exit(Duration::from_secs(30));
 }
 
+/// A replay that stops answering for 30 s (SIGSTOP: its port stays open, nothing replies,
+/// as behind a dead link) and then comes back costs no acknowledged transition and no actor
+/// process: the actor waits, keeps its lease, and goes on; the curriculum finishes and what
+/// the actor was told is stored is stored, once.
+#[test]
+fn a_replay_unreachable_for_thirty_seconds_costs_nothing_acknowledged() {
+    let dir = tempfile::tempdir().unwrap();
+    let cache = dir.path().join("cache");
+    let rt = rt();
+    let mut replay =
+        Proc::start("replay", replay_cmd("127.0.0.1:0", &dir.path().join("replay.snap")));
+    let raddr = replay.wait_addr(Duration::from_secs(30));
+    let mut learner = Proc::start(
+        "learner",
+        learner_cmd(&raddr, &dir.path().join("learner"), &cache, 600, 120.0),
+    );
+    let laddr = learner.wait_addr(Duration::from_secs(120));
+    let mut a0 = Proc::start("actor-0", actor_cmd("a0", &raddr, &laddr, &cache));
+    let t0 = Instant::now();
+    while replay_stats(&rt, &raddr).inserts < 300 {
+        assert!(t0.elapsed() < Duration::from_secs(120), "no inserts:\n{}", a0.text());
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    let pid = replay.child.id().to_string();
+    assert!(Command::new("kill").args(["-STOP", &pid]).status().unwrap().success());
+    std::thread::sleep(Duration::from_secs(30));
+    assert!(
+        a0.child.try_wait().unwrap().is_none(),
+        "the actor died while the replay was away:\n{}",
+        a0.text()
+    );
+    assert!(Command::new("kill").args(["-CONT", &pid]).status().unwrap().success());
+    let before = replay_stats(&rt, &raddr).inserts;
+    let st =
+        wait_done(&rt, &laddr, &mut [&mut replay, &mut learner, &mut a0], Duration::from_secs(400));
+    assert!(st.finished);
+    let after = replay_stats(&rt, &raddr);
+    assert!(after.inserts > before, "inserts resumed: {before} -> {}", after.inserts);
+    a0.term();
+    assert!(a0.wait_exit(Duration::from_secs(30)).success(), "{}", a0.text());
+    let r0 = actor_report(&mut a0);
+    let stats = replay_stats(&rt, &raddr);
+    let rec = stats.actors.iter().find(|a| a.actor_id.starts_with("a0#")).expect("a0 in the table");
+    assert_eq!(rec.transitions, r0["transitions_acked"].as_u64().unwrap(), "{stats:?} {r0}");
+    learner.term();
+    assert!(learner.wait_exit(Duration::from_secs(30)).success());
+    replay.term();
+    assert!(replay.wait_exit(Duration::from_secs(30)).success());
+}
+
 #[test]
 fn pmp_local_runs_every_role_as_a_process_and_stops_them_all_on_ctrl_c() {
     let dir = tempfile::tempdir().unwrap();
