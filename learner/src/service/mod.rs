@@ -67,6 +67,8 @@ use update::{Prefetched, prefetch_loop, update_loop};
 pub const CHUNK_BYTES: usize = 1 << 20;
 /// Most grids one `Act` call may send.
 pub const MAX_ACT_GRIDS: usize = 4096;
+/// Priority updates queued for the replay at most (each one batch's keys and TD errors).
+pub const PRIORITY_QUEUE: usize = 64;
 /// Directory of the checkpoints under the learner's output directory.
 pub const CHECKPOINTS_DIR: &str = "checkpoints";
 
@@ -188,6 +190,7 @@ struct Metrics {
     replay_size: Gauge,
     phase: Gauge,
     sample_waits: Counter,
+    dropped_priorities: Counter,
     skipped_batches: Counter,
 }
 
@@ -402,6 +405,10 @@ pub async fn spawn(
             "pmp_learner_sample_waits_total",
             "Sample calls that returned no batch (rate limited, replay down).",
         ),
+        dropped_priorities: registry.counter(
+            "pmp_learner_dropped_priority_updates_total",
+            "Priority updates dropped because the queue to the replay was full.",
+        ),
         skipped_batches: registry.counter(
             "pmp_learner_skipped_batches_total",
             "Sampled batches whose loss was not finite (not applied).",
@@ -474,7 +481,9 @@ pub async fn spawn(
     };
     tracing::info!(prioritized, "replay sampler");
 
-    let (prio_tx, mut prio_rx) = tokio::sync::mpsc::unbounded_channel::<(Vec<u64>, Vec<f32>)>();
+    // Bounded: while the replay is slow or away the update thread drops priority updates (the
+    // items keep their old priorities) instead of queueing them without limit.
+    let (prio_tx, mut prio_rx) = tokio::sync::mpsc::channel::<(Vec<u64>, Vec<f32>)>(PRIORITY_QUEUE);
     {
         let mut r = replay.clone();
         tokio::spawn(async move {

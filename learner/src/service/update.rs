@@ -234,7 +234,7 @@ pub(super) fn update_loop(
     rt: tokio::runtime::Handle,
     mut replay: ReplayClient<Transport>,
     rx: crossbeam_channel::Receiver<Prefetched>,
-    prio_tx: tokio::sync::mpsc::UnboundedSender<(Vec<u64>, Vec<f32>)>,
+    prio_tx: tokio::sync::mpsc::Sender<(Vec<u64>, Vec<f32>)>,
 ) -> Result<()> {
     tch::set_num_threads(sh.cfg.threads.max(1));
     let mut evals: Vec<std::thread::JoinHandle<()>> = Vec::new();
@@ -319,7 +319,9 @@ pub(super) fn update_loop(
             skipped_in_a_row = 0;
             if b.weights.is_some() {
                 let prios: Vec<f32> = td.iter().map(|t| t + 1e-3).collect();
-                let _ = prio_tx.send((b.keys, prios));
+                if prio_tx.try_send((b.keys, prios)).is_err() {
+                    sh.metrics.dropped_priorities.inc();
+                }
             }
             let v = ddqn.version();
             sh.updates.store(v, Ordering::Release);
