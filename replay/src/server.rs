@@ -74,6 +74,9 @@ pub struct ReplayConfig {
     /// Largest magnitude accepted for an embedding value, a reward or a priority: finite
     /// but huge values (3e38) would make every loss that samples them infinite. Default 1e6.
     pub max_abs_value: f32,
+    /// Insert streams whose sequence numbers the table keeps; beyond, the least recently
+    /// active is forgotten. Default 10,000.
+    pub max_streams: usize,
     /// Token table (`ROLE TOKEN` lines, [`pmp_proto::auth`]): when set, every call but health
     /// and reflection needs a bearer token of a role that may make it. Default none (all
     /// calls let through: keep the port on loopback or a trusted network).
@@ -100,6 +103,7 @@ impl Default for ReplayConfig {
             wal_sync: WalSync::Write,
             max_abs_value: crate::store::DEFAULT_MAX_ABS,
             auth_tokens: None,
+            max_streams: crate::state::DEFAULT_MAX_STREAMS,
             seed: 0,
         }
     }
@@ -216,6 +220,17 @@ fn stats_of(st: &State) -> ReplayStats {
             transitions: r.transitions,
         })
         .collect();
+    // The most recently active streams only: a message that lists 50,000 would outgrow what
+    // a client accepts.
+    let streams = actors.len() as u64;
+    if actors.len() > STATS_STREAMS {
+        let mut by_age: Vec<(&String, &ActorRecord)> = st.actors.iter().collect();
+        by_age.sort_by_key(|(_, r)| std::cmp::Reverse(r.last_active_ms));
+        let keep: std::collections::HashSet<String> =
+            by_age.iter().take(STATS_STREAMS).map(|(id, _)| redact_stream_id(id)).collect();
+        actors.retain(|a| keep.contains(&a.actor_id));
+        actors.truncate(STATS_STREAMS);
+    }
     actors.sort_by(|a, b| a.actor_id.cmp(&b.actor_id));
     ReplayStats {
         size,
@@ -240,8 +255,13 @@ fn stats_of(st: &State) -> ReplayStats {
             sample_timeouts: st.sample_timeouts,
         }),
         actors,
+        streams,
+        streams_forgotten: st.streams_forgotten,
     }
 }
+
+/// Streams listed by Stats at most (the most recently active).
+pub const STATS_STREAMS: usize = 1000;
 
 /// How Stats shows a stream id: the part before `#` (the actor's id) and the first four
 /// characters after it. The rest is the stream's secret: whoever knows a stream's id can send
@@ -279,6 +299,7 @@ impl ReplayService {
             .with_value_bound(cfg.max_abs_value)?,
             RateLimiter::new(cfg.rate_limiter),
         );
+        state.max_streams = cfg.max_streams.max(1);
         if let Some(path) = &cfg.snapshot {
             let t0 = Instant::now();
             let first = if path.exists() {
@@ -1162,5 +1183,27 @@ mod tests {
         assert_eq!(e.code(), tonic::Code::ResourceExhausted, "{e:?}");
         assert!(e.message().contains("exceeds the message limit"), "{}", e.message());
         h.shutdown().await.unwrap();
+    }
+
+    #[tokio::test]
+    async fn stream_records_are_bounded_and_stats_lists_the_recent_ones() {
+        let svc = ReplayService::new(
+            ReplayConfig { metrics_listen: None, max_streams: 3, ..ReplayConfig::default() },
+            &Registry::new(),
+        )
+        .unwrap();
+        for k in 0..5 {
+            insert_all(&svc, &format!("s{k}"), 1..=2).await;
+            tokio::time::sleep(Duration::from_millis(3)).await;
+        }
+        let s = svc.shared.stats().unwrap();
+        assert_eq!((s.streams, s.streams_forgotten), (3, 2));
+        let ids: Vec<&str> = s.actors.iter().map(|a| a.actor_id.as_str()).collect();
+        assert_eq!(ids, vec!["s2…", "s3…", "s4…"], "the two idle the longest went");
+        // A forgotten stream is told to start again.
+        let e = svc.insert_one(batch("s0", 3, 1)).await.unwrap_err();
+        assert_eq!(e.metadata().get(EXPECTED_SEQUENCE).unwrap().to_str().unwrap(), "1");
+        assert_eq!(svc.insert_one(batch("s1", 1, 1)).await.unwrap().stored, 1);
+        assert_eq!(svc.shared.stats().unwrap().streams, 3);
     }
 }

@@ -56,6 +56,9 @@ struct Header {
     /// the log existed; every segment applies).
     #[serde(default)]
     wal_segment: u64,
+    /// Streams forgotten beyond max_streams.
+    #[serde(default)]
+    streams_forgotten: u64,
 }
 
 pub(crate) fn encode(st: &State, wal_segment: u64) -> Vec<u8> {
@@ -70,6 +73,7 @@ pub(crate) fn encode(st: &State, wal_segment: u64) -> Vec<u8> {
         duplicate_batches: st.duplicate_batches,
         stale_dropped: st.stale_dropped,
         wal_segment,
+        streams_forgotten: st.streams_forgotten,
     };
     let json = serde_json::to_vec(&header).unwrap_or_default();
     let d = st.store.dim();
@@ -167,5 +171,6 @@ pub(crate) fn load(path: &Path, st: &mut State) -> Result<u64, SnapshotError> {
     st.actors = h.actors;
     st.duplicate_batches = h.duplicate_batches;
     st.stale_dropped = h.stale_dropped;
+    st.streams_forgotten = h.streams_forgotten;
     Ok(h.wal_segment)
 }

@@ -22,7 +22,20 @@ pub struct ActorRecord {
     pub last_sequence: u64,
     /// Transitions acknowledged (stored, or dropped as stale).
     pub transitions: u64,
+    /// When the stream last had a batch accepted, milliseconds since the Unix epoch (0:
+    /// written before this was kept).
+    #[serde(default)]
+    pub last_active_ms: u64,
 }
+
+fn now_ms() -> u64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_millis() as u64)
+}
+
+/// Default number of insert streams a table remembers (their last sequence numbers).
+pub const DEFAULT_MAX_STREAMS: usize = 10_000;
 
 /// Everything behind the mutex.
 #[derive(Debug)]
@@ -41,6 +54,11 @@ pub(crate) struct State {
     pub(crate) wal: Option<crate::wal::Wal>,
     /// First log segment not yet in a snapshot (what a snapshot records without an open log).
     pub(crate) wal_floor: u64,
+    /// Streams remembered at most; beyond, the least recently active one is forgotten (if it
+    /// comes back it is told to start again at 1).
+    pub(crate) max_streams: usize,
+    /// Streams forgotten so.
+    pub(crate) streams_forgotten: u64,
 }
 
 /// How a batch's sequence number relates to what its stream has had acknowledged.
@@ -101,6 +119,8 @@ impl State {
             blocked_samples: 0,
             wal: None,
             wal_floor: 0,
+            max_streams: DEFAULT_MAX_STREAMS,
+            streams_forgotten: 0,
         }
     }
 
@@ -140,9 +160,24 @@ impl State {
             self.limiter.inserts += n;
             Applied::Stored(n)
         };
+        let fresh = !self.actors.contains_key(&batch.actor_id);
         let rec = self.actors.entry(batch.actor_id.clone()).or_default();
         rec.last_sequence = batch.sequence;
         rec.transitions += n;
+        rec.last_active_ms = now_ms();
+        if fresh && self.actors.len() > self.max_streams.max(1) {
+            // The record map is bounded: the stream idle the longest goes.
+            let oldest = self
+                .actors
+                .iter()
+                .filter(|(id, _)| **id != batch.actor_id)
+                .min_by_key(|(_, r)| r.last_active_ms)
+                .map(|(id, _)| id.clone());
+            if let Some(id) = oldest {
+                self.actors.remove(&id);
+                self.streams_forgotten += 1;
+            }
+        }
         applied
     }
 

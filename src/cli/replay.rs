@@ -57,6 +57,10 @@ pub struct ReplayArgs {
     /// every call but health and reflection needs a token of a role that may make it.
     #[arg(long, env = "PMP_AUTH_TOKENS")]
     pub auth_tokens: Option<PathBuf>,
+    /// Insert streams whose sequence numbers are kept; beyond, the least recently active is
+    /// forgotten.
+    #[arg(long, env = "PMP_REPLAY_MAX_STREAMS", default_value_t = 10_000)]
+    pub max_streams: usize,
     /// Seed of the sampler.
     #[arg(long, env = "PMP_SEED", default_value_t = 0)]
     pub seed: u64,
@@ -82,6 +86,7 @@ impl ReplayArgs {
             wal_sync: self.wal_sync,
             max_abs_value: self.max_abs_value,
             auth_tokens: self.auth_tokens.clone(),
+            max_streams: self.max_streams,
             seed: self.seed,
             ..ReplayConfig::default()
         }
