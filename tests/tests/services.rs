@@ -1081,6 +1081,311 @@ fn a_replay_unreachable_for_thirty_seconds_costs_nothing_acknowledged() {
     assert!(replay.wait_exit(Duration::from_secs(30)).success());
 }
 
+/// A catalogue of bad messages, one or more per RPC of both servers, from a real client:
+/// each gets the status code that says what kind of mistake it is, with a message naming the
+/// field, and neither server panics or stops serving.
+#[test]
+fn bad_messages_to_every_rpc_get_the_code_that_names_the_mistake() {
+    use pmp_proto::v1::{
+        ActRequest, CompleteLeaseRequest, DownloadRequest, EpisodeResult, GetCheckpointRequest,
+        InsertBatch, LeaseRequest, RegisterRequest, ResetRequest, SampleRequest, Transition,
+        UpdatePrioritiesRequest,
+    };
+    use tonic::Code::{self, FailedPrecondition, InvalidArgument, NotFound, PermissionDenied};
+    let dir = tempfile::tempdir().unwrap();
+    let cache = dir.path().join("cache");
+    let rt = rt();
+    let mut replay =
+        Proc::start("replay", replay_cmd("127.0.0.1:0", &dir.path().join("replay.snap")));
+    let raddr = replay.wait_addr(Duration::from_secs(30));
+    let mut learner = Proc::start(
+        "learner",
+        learner_cmd(&raddr, &dir.path().join("learner"), &cache, 100_000, 60.0),
+    );
+    let laddr = learner.wait_addr(Duration::from_secs(120));
+    let t = |emb: usize, action: u32, reward: f32, v: f32| Transition {
+        embedding: (0..emb).flat_map(|_| v.to_le_bytes()).collect(),
+        action,
+        reward,
+        next_embedding: (0..emb).flat_map(|_| v.to_le_bytes()).collect(),
+        done: false,
+        priority: 0.0,
+    };
+    let batch = |id: &str, seq: u64, phase: u32, ts: Vec<Transition>| InsertBatch {
+        actor_id: id.into(),
+        sequence: seq,
+        phase,
+        transitions: ts,
+        timeout_ms: 500,
+    };
+    let mut failures = Vec::new();
+    let mut check = |what: &str, got: Result<(), tonic::Status>, want: Code, needle: &str| match got
+    {
+        Err(e) if e.code() == want && e.message().contains(needle) => {}
+        other => failures.push(format!("{what}: wanted {want:?} with `{needle}`, got {other:?}")),
+    };
+    rt.block_on(async {
+        let mut r = ReplayClient::connect(format!("http://{raddr}")).await.unwrap();
+        let mut l = LearnerClient::connect(format!("http://{laddr}")).await.unwrap();
+        // A good stream first, so that the table has a size and a stream to break.
+        let mut insert = |b: InsertBatch| {
+            let mut r = r.clone();
+            async move {
+                let mut acks = r.insert(tokio_stream::iter(vec![b])).await?.into_inner();
+                acks.message().await.map(drop)
+            }
+        };
+        insert(batch("good#0000000000", 1, 0, vec![t(4, 1, -1.0, 0.5)])).await.unwrap();
+        check(
+            "Insert empty id",
+            insert(batch("", 1, 0, vec![])).await,
+            InvalidArgument,
+            "actor_id",
+        );
+        check(
+            "Insert long id",
+            insert(batch(&"x".repeat(200), 1, 0, vec![])).await,
+            InvalidArgument,
+            "actor_id",
+        );
+        check(
+            "Insert short embedding",
+            insert(batch("b1", 1, 0, vec![t(3, 1, 0.0, 0.5)])).await,
+            InvalidArgument,
+            "transitions[0].embedding",
+        );
+        check(
+            "Insert NaN",
+            insert(batch("b2", 1, 0, vec![t(4, 1, 0.0, f32::NAN)])).await,
+            InvalidArgument,
+            "NaN",
+        );
+        check(
+            "Insert action 25",
+            insert(batch("b3", 1, 0, vec![t(4, 25, 0.0, 0.5)])).await,
+            InvalidArgument,
+            "action 25",
+        );
+        check(
+            "Insert reward 3e38",
+            insert(batch("b4", 1, 0, vec![t(4, 1, 3e38, 0.5)])).await,
+            InvalidArgument,
+            "reward",
+        );
+        check(
+            "Insert too many",
+            insert(batch("b5", 1, 0, vec![t(4, 1, 0.0, 0.5); 9000])).await,
+            InvalidArgument,
+            "limit is 8192",
+        );
+        check(
+            "Insert phase ahead",
+            insert(batch("b6", 1, 1000, vec![t(4, 1, 0.0, 0.5)])).await,
+            FailedPrecondition,
+            "ahead",
+        );
+        check(
+            "Insert gap",
+            insert(batch("good#0000000000", 5, 0, vec![])).await,
+            FailedPrecondition,
+            "expected 2",
+        );
+        check(
+            "Insert new stream at 7",
+            insert(batch("b7", 7, 0, vec![])).await,
+            FailedPrecondition,
+            "expected 1",
+        );
+        check(
+            "Sample 0",
+            r.sample(SampleRequest { batch_size: 0, timeout_ms: 100 }).await.map(drop),
+            InvalidArgument,
+            "batch_size",
+        );
+        check(
+            "Sample 10^6",
+            r.sample(SampleRequest { batch_size: 1_000_000, timeout_ms: 100 }).await.map(drop),
+            InvalidArgument,
+            "batch_size",
+        );
+        let up =
+            |keys: Vec<u64>, priorities: Vec<f32>| UpdatePrioritiesRequest { keys, priorities };
+        check(
+            "UpdatePriorities lengths",
+            r.update_priorities(up(vec![0, 1], vec![1.0])).await.map(drop),
+            InvalidArgument,
+            "priorities",
+        );
+        check(
+            "UpdatePriorities negative",
+            r.update_priorities(up(vec![0], vec![-1.0])).await.map(drop),
+            InvalidArgument,
+            "priorities[0]",
+        );
+        check(
+            "Reset 2^32-1",
+            r.reset(ResetRequest { phase: u32::MAX, keep_items: false }).await.map(drop),
+            FailedPrecondition,
+            "limit",
+        );
+        check(
+            "Register empty id",
+            l.register(RegisterRequest { actor_id: String::new(), envs: 1 }).await.map(drop),
+            InvalidArgument,
+            "actor_id",
+        );
+        check(
+            "Register 10^9 envs",
+            l.register(RegisterRequest { actor_id: "a".into(), envs: 1_000_000_000 })
+                .await
+                .map(drop),
+            InvalidArgument,
+            "envs",
+        );
+        let lease = |max: u32| LeaseRequest {
+            actor_id: "a".into(),
+            request_id: 1,
+            max_episodes: max,
+            renew: vec![],
+        };
+        check(
+            "LeaseEpisodes 0",
+            l.lease_episodes(lease(0)).await.map(drop),
+            InvalidArgument,
+            "max_episodes",
+        );
+        let done = |lease_id: u64, ret: f64, env_steps: u64| CompleteLeaseRequest {
+            actor_id: "a".into(),
+            lease_id,
+            results: vec![EpisodeResult {
+                episode: 0,
+                episode_return: ret,
+                steps: 1,
+                demonstration: false,
+            }],
+            env_steps,
+            ..Default::default()
+        };
+        check(
+            "CompleteLease unknown",
+            l.complete_lease(done(987_654, 0.0, 1)).await.map(drop),
+            NotFound,
+            "never granted",
+        );
+        check(
+            "CompleteLease NaN",
+            l.complete_lease(done(1, f64::NAN, 1)).await.map(drop),
+            InvalidArgument,
+            "episode_return",
+        );
+        check(
+            "CompleteLease 10^18 steps",
+            l.complete_lease(done(1, 0.0, 1_000_000_000_000_000_000)).await.map(drop),
+            InvalidArgument,
+            "env_steps",
+        );
+        l.register(RegisterRequest { actor_id: "owner".into(), envs: 1 }).await.unwrap();
+        let granted = l
+            .lease_episodes(LeaseRequest {
+                actor_id: "owner".into(),
+                request_id: 1,
+                max_episodes: 1,
+                renew: vec![],
+            })
+            .await
+            .unwrap()
+            .into_inner();
+        assert!(granted.lease_id > 0, "{granted:?}");
+        check(
+            "CompleteLease not yours",
+            l.complete_lease(done(granted.lease_id, 0.0, 1)).await.map(drop),
+            PermissionDenied,
+            "another actor",
+        );
+        for name in ["../../etc/passwd", "/etc", ".hidden", ""] {
+            check(
+                &format!("GetCheckpoint {name:?}"),
+                l.get_checkpoint(GetCheckpointRequest { name: name.into() }).await.map(drop),
+                InvalidArgument,
+                "plain directory name",
+            );
+            let dl = match l.download_checkpoint(DownloadRequest { name: name.into() }).await {
+                Ok(s) => s.into_inner().message().await.map(drop),
+                Err(e) => Err(e),
+            };
+            check(
+                &format!("DownloadCheckpoint {name:?}"),
+                dl,
+                InvalidArgument,
+                "plain directory name",
+            );
+        }
+        check(
+            "GetCheckpoint missing",
+            l.get_checkpoint(GetCheckpointRequest { name: "nope".into() }).await.map(drop),
+            NotFound,
+            "no checkpoint named",
+        );
+        let grid = vec![0u8; 60 * 13 * 3 * 4];
+        let act = |grids: Vec<Vec<u8>>, ego: Vec<f32>| ActRequest {
+            checkpoint: String::new(),
+            grids,
+            ego,
+        };
+        check(
+            "Act bad grid",
+            l.act(act(vec![vec![1, 2, 3]], vec![])).await.map(drop),
+            InvalidArgument,
+            "Act",
+        );
+        check(
+            "Act ego 1e38",
+            l.act(act(vec![grid.clone()], vec![1e38; 8])).await.map(drop),
+            InvalidArgument,
+            "ego[0]",
+        );
+        check(
+            "Act ego count",
+            l.act(act(vec![grid.clone()], vec![0.0; 3])).await.map(drop),
+            InvalidArgument,
+            "ego",
+        );
+        check(
+            "Act 5000 grids",
+            l.act(act(vec![grid.clone(); 5000], vec![])).await.map(drop),
+            InvalidArgument,
+            "grids",
+        );
+        check(
+            "Act unknown checkpoint",
+            l.act(ActRequest { checkpoint: "nope".into(), grids: vec![grid], ego: vec![0.0; 8] })
+                .await
+                .map(drop),
+            NotFound,
+            "nope",
+        );
+        // Both still serve.
+        r.stats(StatsRequest {}).await.unwrap();
+        l.status(StatusRequest {}).await.unwrap();
+    });
+    assert!(
+        failures.is_empty(),
+        "{}\n--- replay\n{}\n--- learner\n{}",
+        failures.join("\n"),
+        replay.text(),
+        learner.text()
+    );
+    assert!(
+        replay.child.try_wait().unwrap().is_none() && learner.child.try_wait().unwrap().is_none()
+    );
+    let logs = format!("{}\n{}", replay.text(), learner.text());
+    assert!(!logs.contains("panicked"), "{logs}");
+    learner.term();
+    assert!(learner.wait_exit(Duration::from_secs(30)).success());
+    replay.term();
+    assert!(replay.wait_exit(Duration::from_secs(30)).success());
+}
+
 #[test]
 fn pmp_local_runs_every_role_as_a_process_and_stops_them_all_on_ctrl_c() {
     let dir = tempfile::tempdir().unwrap();
