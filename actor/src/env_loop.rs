@@ -163,12 +163,31 @@ impl EnvLoop {
                     last_renewal = Instant::now();
                 }
                 let lc = self.learner.clone();
+                let envs = n as u32;
                 let lease = self
                     .rt
                     .block_on(retry("LeaseEpisodes", 60, &self.sh.stop, || {
                         let mut c = lc.clone();
                         let req = req.clone();
-                        async move { c.lease_episodes(req).await }
+                        async move {
+                            match c.lease_episodes(req.clone()).await {
+                                // A learner restarted from a checkpoint older than this actor's
+                                // registration: register again, then ask again.
+                                Err(s)
+                                    if s.code() == tonic::Code::FailedPrecondition
+                                        && s.message().contains("not registered") =>
+                                {
+                                    tracing::warn!(
+                                        "the learner does not know this actor; registering again"
+                                    );
+                                    let r =
+                                        RegisterRequest { actor_id: req.actor_id.clone(), envs };
+                                    c.register(r).await?;
+                                    c.lease_episodes(req).await
+                                }
+                                other => other,
+                            }
+                        }
                     }))?
                     .into_inner();
                 if lease.env_steps > clock_base {

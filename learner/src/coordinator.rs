@@ -307,6 +307,11 @@ impl Coordinator {
         *self.actors.entry(actor.to_string()).or_insert(n)
     }
 
+    /// Whether `actor` registered.
+    pub fn is_registered(&self, actor: &str) -> bool {
+        self.actors.contains_key(actor)
+    }
+
     /// Registered actors.
     pub fn actors(&self) -> usize {
         self.actors.len()

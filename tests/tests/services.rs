@@ -1254,6 +1254,12 @@ fn bad_messages_to_every_rpc_get_the_code_that_names_the_mistake() {
             InvalidArgument,
             "max_episodes",
         );
+        check(
+            "LeaseEpisodes unregistered",
+            l.lease_episodes(lease(1)).await.map(drop),
+            FailedPrecondition,
+            "not registered",
+        );
         let done = |lease_id: u64, ret: f64, env_steps: u64| CompleteLeaseRequest {
             actor_id: "a".into(),
             lease_id,
@@ -1384,6 +1390,60 @@ fn bad_messages_to_every_rpc_get_the_code_that_names_the_mistake() {
     assert!(learner.wait_exit(Duration::from_secs(30)).success());
     replay.term();
     assert!(replay.wait_exit(Duration::from_secs(30)).success());
+}
+
+/// An actor whose learner comes back without it (a learner started afresh, or from a
+/// checkpoint older than the actor's registration) is told it is not registered when it asks
+/// for episodes; it registers again and goes on, without a restart of its own.
+#[test]
+fn an_actor_registers_again_with_a_learner_that_forgot_it() {
+    let dir = tempfile::tempdir().unwrap();
+    let cache = dir.path().join("cache");
+    let rt = rt();
+    let mut replay =
+        Proc::start("replay", replay_cmd("127.0.0.1:0", &dir.path().join("replay.snap")));
+    let raddr = replay.wait_addr(Duration::from_secs(30));
+    let mut learner =
+        Proc::start("learner", learner_cmd(&raddr, &dir.path().join("l1"), &cache, 100_000, 60.0));
+    let laddr = learner.wait_addr(Duration::from_secs(120));
+    let mut a0 = Proc::start("actor-0", actor_cmd("a0", &raddr, &laddr, &cache));
+    let t0 = Instant::now();
+    while learner_status(&rt, &laddr).map_or(0, |s| s.updates) < 50 {
+        assert!(t0.elapsed() < Duration::from_secs(180), "no updates:\n{}", a0.text());
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    learner.child.kill().unwrap();
+    let _ = learner.child.wait();
+    // Another output directory: a learner that knows nothing of the actor.
+    let mut learner2 = Proc::start(
+        "learner-2",
+        learner_cmd_on(&laddr, &raddr, &dir.path().join("l2"), &cache, 100_000, 60.0),
+    );
+    assert_eq!(learner2.wait_addr(Duration::from_secs(120)), laddr);
+    let t1 = Instant::now();
+    loop {
+        if let Some(s) = learner_status(&rt, &laddr)
+            && s.actors >= 1
+            && s.env_steps > 0
+        {
+            break;
+        }
+        assert!(a0.child.try_wait().unwrap().is_none(), "the actor exited:\n{}", a0.text());
+        assert!(
+            t1.elapsed() < Duration::from_secs(120),
+            "the actor did not come back:\n{}\n{}",
+            a0.text(),
+            learner2.text()
+        );
+        std::thread::sleep(Duration::from_millis(200));
+    }
+    assert!(a0.text().contains("registering again"), "{}", a0.text());
+    a0.term();
+    assert!(a0.wait_exit(Duration::from_secs(30)).success(), "{}", a0.text());
+    learner2.term();
+    let _ = learner2.wait_exit(Duration::from_secs(30));
+    replay.term();
+    let _ = replay.wait_exit(Duration::from_secs(30));
 }
 
 #[test]

@@ -200,6 +200,12 @@ impl Learner for LearnerService {
         }
         let now = Instant::now();
         let mut c = lock(&self.sh.coord);
+        if !c.is_registered(&req.actor_id) {
+            return Err(Status::failed_precondition(format!(
+                "LeaseEpisodes: actor `{}` is not registered with this learner; Register first",
+                req.actor_id
+            )));
+        }
         let renewed = c.renew(&req.actor_id, &req.renew, now);
         let timeout = c.config().lease_timeout_s;
         if req.max_episodes == 0 {
