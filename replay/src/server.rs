@@ -37,6 +37,9 @@ pub const MAX_ACTOR_ID: usize = 128;
 
 pub use pmp_proto::EXPECTED_SEQUENCE;
 
+/// Largest embedding size a Reset may set.
+pub const MAX_EMBEDDING_DIM: usize = 1 << 16;
+
 /// Settings of a replay server.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -48,7 +51,8 @@ pub struct ReplayConfig {
     pub metrics_listen: Option<String>,
     /// Maximum live transitions (FIFO eviction beyond). Default 1 000 000.
     pub capacity: usize,
-    /// Embedding size; 0 takes it from the first insert. Default 0.
+    /// Embedding size; 0: set by the learner's first Reset (the size of its model), or by
+    /// the first insert before that. Default 0.
     pub embedding_dim: usize,
     /// Uniform or prioritized sampling. Default uniform.
     pub sampler: SamplerKind,
@@ -715,16 +719,47 @@ impl Replay for ReplayService {
         request: Request<ResetRequest>,
     ) -> Result<Response<ResetResponse>, Status> {
         let req = request.into_inner();
+        let configured = self.shared.cfg.embedding_dim;
+        let dim = req.embedding_dim as usize;
+        if dim > MAX_EMBEDDING_DIM {
+            return Err(Status::invalid_argument(format!(
+                "Reset: ResetRequest.embedding_dim {dim} exceeds {MAX_EMBEDDING_DIM}"
+            )));
+        }
+        if dim != 0 && configured != 0 && dim != configured {
+            return Err(Status::failed_precondition(format!(
+                "Reset: this replay is configured for {configured}-value embeddings, the learner's model has {dim}"
+            )));
+        }
         let (cleared, durable) = {
             let mut st = self.shared.lock()?;
             let moves = st
                 .check_reset(req.phase)
                 .map_err(|e| Status::failed_precondition(format!("Reset: {e}")))?;
-            if moves {
-                let durable =
-                    self.shared.log(&mut st, "Reset", &Record::Reset(req.phase, req.keep_items))?;
-                let n = st.apply_reset(req.phase, req.keep_items);
-                tracing::info!(phase = req.phase, cleared = n, "replay reset for a new phase");
+            let resizes = dim != 0 && dim != st.store.dim();
+            if moves || resizes {
+                let rec = Record::Reset(req.phase, req.keep_items, req.embedding_dim);
+                let durable = self.shared.log(&mut st, "Reset", &rec)?;
+                let mut n = 0;
+                if moves {
+                    n += st.apply_reset(req.phase, req.keep_items);
+                    tracing::info!(phase = req.phase, cleared = n, "replay reset for a new phase");
+                }
+                if resizes {
+                    let from = st.store.dim();
+                    let gone = st.apply_dim(dim);
+                    if gone > 0 {
+                        tracing::warn!(
+                            from,
+                            to = dim,
+                            cleared = gone,
+                            "the table held embeddings of another size than the learner's; cleared"
+                        );
+                    } else {
+                        tracing::info!(dim, "embedding size set by the learner");
+                    }
+                    n += gone;
+                }
                 (n, durable)
             } else {
                 (0, None)
@@ -985,7 +1020,7 @@ mod tests {
             ReplayConfig { snapshot: Some(snap.clone()), capacity: 4, ..ReplayConfig::default() };
         let (h, mut c) = server(cfg.clone()).await;
         send(&mut c, vec![batch("a", 1, 3), batch("a", 2, 3)]).await;
-        c.reset(ResetRequest { phase: 0, keep_items: false }).await.unwrap();
+        c.reset(ResetRequest { phase: 0, keep_items: false, embedding_dim: 0 }).await.unwrap();
         h.shutdown().await.unwrap();
         let (h, mut c) = server(cfg).await;
         let s = c.stats(StatsRequest {}).await.unwrap().into_inner();
@@ -1072,7 +1107,9 @@ mod tests {
         let segs: Vec<u64> = wal::segments(&base).unwrap().into_iter().map(|(k, _)| k).collect();
         assert_eq!(segs, vec![2], "the snapshot holds segment 1");
         insert_all(&svc, "a", 5..=6).await;
-        svc.reset(Request::new(ResetRequest { phase: 1, keep_items: false })).await.unwrap();
+        svc.reset(Request::new(ResetRequest { phase: 1, keep_items: false, embedding_dim: 0 }))
+            .await
+            .unwrap();
         let mut b = batch("a", 7, 2);
         b.phase = 1;
         svc.insert_one(b).await.unwrap();
@@ -1138,7 +1175,8 @@ mod tests {
             e.message()
         );
         assert_eq!(svc.shared.stats().unwrap().size, 6);
-        let reset = |phase, keep_items| Request::new(ResetRequest { phase, keep_items });
+        let reset =
+            |phase, keep_items| Request::new(ResetRequest { phase, keep_items, embedding_dim: 0 });
         let e = svc.reset(reset(u32::MAX, false)).await.unwrap_err();
         assert_eq!(e.code(), tonic::Code::FailedPrecondition);
         assert!(e.message().contains("exceeds the limit 65535"), "{}", e.message());
@@ -1205,5 +1243,44 @@ mod tests {
         assert_eq!(e.metadata().get(EXPECTED_SEQUENCE).unwrap().to_str().unwrap(), "1");
         assert_eq!(svc.insert_one(batch("s1", 1, 1)).await.unwrap().stored, 1);
         assert_eq!(svc.shared.stats().unwrap().streams, 3);
+    }
+
+    #[tokio::test]
+    async fn the_learner_sets_the_embedding_size_and_a_stray_first_insert_cannot() {
+        let dir = tempfile::tempdir().unwrap();
+        let cfg = logged(dir.path(), WalSync::Write);
+        let svc = ReplayService::new(cfg.clone(), &Registry::new()).unwrap();
+        // A stray client gets there first with 1-value embeddings.
+        let mut stray = batch("stray", 1, 1);
+        stray.transitions[0].embedding.truncate(4);
+        stray.transitions[0].next_embedding.truncate(4);
+        svc.insert_one(stray).await.unwrap();
+        assert_eq!(svc.shared.stats().unwrap().embedding_dim, 1);
+        let reset =
+            |dim| Request::new(ResetRequest { phase: 0, keep_items: true, embedding_dim: dim });
+        let r = svc.reset(reset(4)).await.unwrap().into_inner();
+        assert_eq!(r.cleared, 1, "the stray item goes");
+        let s = svc.shared.stats().unwrap();
+        assert_eq!((s.embedding_dim, s.size), (4, 0));
+        let mut stray2 = batch("stray", 2, 1);
+        stray2.transitions[0].embedding.truncate(4);
+        stray2.transitions[0].next_embedding.truncate(4);
+        let e = svc.insert_one(stray2).await.unwrap_err();
+        assert_eq!(e.code(), tonic::Code::InvalidArgument);
+        insert_all(&svc, "actor", 1..=2).await;
+        drop(svc);
+        // The size survives a kill (it is in the log).
+        let svc = ReplayService::new(cfg, &Registry::new()).unwrap();
+        let s = svc.shared.stats().unwrap();
+        assert_eq!((s.embedding_dim, s.size), (4, 6));
+        // A replay configured for a size refuses a learner with another.
+        let fixed = ReplayService::new(
+            ReplayConfig { metrics_listen: None, embedding_dim: 8, ..ReplayConfig::default() },
+            &Registry::new(),
+        )
+        .unwrap();
+        let e = fixed.reset(reset(4)).await.unwrap_err();
+        assert_eq!(e.code(), tonic::Code::FailedPrecondition);
+        assert!(e.message().contains("configured for 8-value embeddings"), "{}", e.message());
     }
 }

@@ -205,6 +205,21 @@ impl State {
         n
     }
 
+    /// Takes the learner's embedding size: a table of another size is cleared first. Returns
+    /// the items removed.
+    pub(crate) fn apply_dim(&mut self, dim: usize) -> u64 {
+        if dim == 0 || dim == self.store.dim() {
+            return 0;
+        }
+        let n = if self.store.is_empty() { 0 } else { self.store.clear() };
+        if n > 0 {
+            self.limiter.reset();
+        }
+        // Cannot fail: the store is empty now.
+        let _ = self.store.set_dim(dim);
+        n
+    }
+
     /// Counts `n` sampled items in the limiter (the store counts its own draws).
     pub(crate) fn note_samples(&mut self, n: u64) {
         self.limiter.samples += n;

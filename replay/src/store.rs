@@ -565,6 +565,28 @@ impl TransitionStore {
         Ok((updated, missing))
     }
 
+    /// Sets the embedding size of an empty store (a no-op when it has that size already).
+    pub fn set_dim(&mut self, dim: usize) -> Result<(), StoreError> {
+        if dim == self.dim {
+            return Ok(());
+        }
+        if !self.is_empty() {
+            return Err(StoreError::Value {
+                field: "embedding_dim".into(),
+                what: format!("the table holds {} items of {} values", self.len(), self.dim),
+            });
+        }
+        // Items of the old size are gone; the arrays restart for the new one.
+        self.states.clear();
+        self.action.clear();
+        self.reward.clear();
+        self.done.clear();
+        self.origin = self.counters.inserts;
+        self.front = self.counters.inserts;
+        self.dim = dim;
+        Ok(())
+    }
+
     /// Removes every item (keys keep increasing); returns how many were removed.
     pub fn clear(&mut self) -> u64 {
         let n = self.len() as u64;

@@ -19,7 +19,7 @@
 //! # Records
 //! `[u32 length][u64 XXH3-64 of the payload][payload]`, little-endian; the payload is a kind
 //! byte and its body: 1 an accepted `InsertBatch` (protobuf; stored or dropped as stale),
-//! 2 a Reset to a phase (`u32`, then 1 when it kept the items), 3 items sampled (`u64`, the rate limiter's counter),
+//! 2 a Reset to a phase (`u32`, then 1 when it kept the items, then the embedding size `u32`), 3 items sampled (`u64`, the rate limiter's counter),
 //! 4 an `UpdatePrioritiesRequest` (protobuf). A record cut short or failing its checksum at the
 //! end of the last segment is a write torn by a crash (never acknowledged): it is dropped, the
 //! file truncated before it, and the drop logged. Anywhere else it is corruption and the
@@ -102,8 +102,9 @@ pub enum WalError {
 pub(crate) enum Record {
     /// An accepted batch.
     Insert(InsertBatch),
-    /// The table moved to this phase (keeping its items or not).
-    Reset(u32, bool),
+    /// The table moved to this phase (keeping its items or not) and took an embedding size
+    /// (0: none given).
+    Reset(u32, bool, u32),
     /// Items sampled.
     Samples(u64),
     /// New priorities.
@@ -124,10 +125,11 @@ impl Record {
                 payload.push(1);
                 b.encode(&mut payload).unwrap_or_default();
             }
-            Record::Reset(p, keep) => {
+            Record::Reset(p, keep, dim) => {
                 payload.push(2);
                 payload.extend_from_slice(&p.to_le_bytes());
                 payload.push(u8::from(*keep));
+                payload.extend_from_slice(&dim.to_le_bytes());
             }
             Record::Samples(n) => {
                 payload.push(3);
@@ -156,8 +158,12 @@ impl Record {
         match kind {
             1 => InsertBatch::decode(body).map(Record::Insert).map_err(|e| format!("insert: {e}")),
             2 => {
-                let b = fixed(5)?;
-                Ok(Record::Reset(u32::from_le_bytes([b[0], b[1], b[2], b[3]]), b[4] != 0))
+                let b = fixed(9)?;
+                Ok(Record::Reset(
+                    u32::from_le_bytes([b[0], b[1], b[2], b[3]]),
+                    b[4] != 0,
+                    u32::from_le_bytes([b[5], b[6], b[7], b[8]]),
+                ))
             }
             3 => {
                 let mut a = [0u8; 8];
@@ -437,10 +443,11 @@ fn apply(st: &mut State, rec: Record) -> Result<(), String> {
                 Ok(())
             }
         },
-        Record::Reset(p, keep) => {
+        Record::Reset(p, keep, dim) => {
             if st.check_reset(p).map_err(|e| e.to_string())? {
                 st.apply_reset(p, keep);
             }
+            st.apply_dim(dim as usize);
             Ok(())
         }
         Record::Samples(n) => {
@@ -476,7 +483,7 @@ mod tests {
                 }],
                 timeout_ms: 0,
             }),
-            Record::Reset(3, true),
+            Record::Reset(3, true, 72),
             Record::Samples(1 << 40),
             Record::Priorities(UpdatePrioritiesRequest {
                 keys: vec![1, 2],
@@ -490,7 +497,7 @@ mod tests {
             assert_eq!(Record::decode(&f[HEADER..]).unwrap(), r);
         }
         assert!(Record::decode(&[9, 1]).unwrap_err().contains("unknown record kind 9"));
-        assert!(Record::decode(&[2, 1]).unwrap_err().contains("expected 5"));
+        assert!(Record::decode(&[2, 1]).unwrap_err().contains("expected 9"));
     }
 
     #[test]

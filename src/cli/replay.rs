@@ -57,6 +57,10 @@ pub struct ReplayArgs {
     /// every call but health and reflection needs a token of a role that may make it.
     #[arg(long, env = "PMP_AUTH_TOKENS")]
     pub auth_tokens: Option<PathBuf>,
+    /// Embedding size of the table (0: the learner sets it when it starts, the size of its
+    /// model; a table configured here refuses a learner with another).
+    #[arg(long, env = "PMP_REPLAY_EMBEDDING_DIM", default_value_t = 0)]
+    pub embedding_dim: usize,
     /// Insert streams whose sequence numbers are kept; beyond, the least recently active is
     /// forgotten.
     #[arg(long, env = "PMP_REPLAY_MAX_STREAMS", default_value_t = 10_000)]
@@ -87,6 +91,7 @@ impl ReplayArgs {
             max_abs_value: self.max_abs_value,
             auth_tokens: self.auth_tokens.clone(),
             max_streams: self.max_streams,
+            embedding_dim: self.embedding_dim,
             seed: self.seed,
             ..ReplayConfig::default()
         }

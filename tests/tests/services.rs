@@ -206,6 +206,10 @@ fn replay_stats(rt: &tokio::runtime::Runtime, addr: &str) -> ReplayStats {
     })
 }
 
+async fn replay_stats_async(c: &mut ReplayClient<tonic::transport::Channel>) -> ReplayStats {
+    c.stats(StatsRequest {}).await.unwrap().into_inner()
+}
+
 fn learner_status(
     rt: &tokio::runtime::Runtime,
     addr: &str,
@@ -957,7 +961,10 @@ fn tokens_let_in_only_the_roles_that_may_make_each_call() {
             });
             let r = match what {
                 "stats" => c.stats(StatsRequest {}).await.map(drop),
-                "reset" => c.reset(ResetRequest { phase: 0, keep_items: false }).await.map(drop),
+                "reset" => c
+                    .reset(ResetRequest { phase: 0, keep_items: false, embedding_dim: 0 })
+                    .await
+                    .map(drop),
                 _ => {
                     let b = InsertBatch {
                         actor_id: "x#0123456789".into(),
@@ -1127,6 +1134,24 @@ fn bad_messages_to_every_rpc_get_the_code_that_names_the_mistake() {
     rt.block_on(async {
         let mut r = ReplayClient::connect(format!("http://{raddr}")).await.unwrap();
         let mut l = LearnerClient::connect(format!("http://{laddr}")).await.unwrap();
+        // The model's embedding size (the learner sets the replay's at start).
+        let reg = l
+            .register(RegisterRequest { actor_id: "probe".into(), envs: 1 })
+            .await
+            .unwrap()
+            .into_inner();
+        let settings: serde_json::Value = serde_json::from_str(&reg.settings_json).unwrap();
+        let ego = if settings["ego_state"].as_bool().unwrap() {
+            pmp_common::grid::EGO_FEATURES
+        } else {
+            0
+        };
+        let dim = settings["encoder"]["embedding"].as_u64().unwrap() as usize + ego;
+        let t0 = Instant::now();
+        while replay_stats_async(&mut r).await.embedding_dim as usize != dim {
+            assert!(t0.elapsed() < Duration::from_secs(30), "the learner did not set the size");
+            tokio::time::sleep(Duration::from_millis(50)).await;
+        }
         // A good stream first, so that the table has a size and a stream to break.
         let mut insert = |b: InsertBatch| {
             let mut r = r.clone();
@@ -1135,7 +1160,7 @@ fn bad_messages_to_every_rpc_get_the_code_that_names_the_mistake() {
                 acks.message().await.map(drop)
             }
         };
-        insert(batch("good#0000000000", 1, 0, vec![t(4, 1, -1.0, 0.5)])).await.unwrap();
+        insert(batch("good#0000000000", 1, 0, vec![t(dim, 1, -1.0, 0.5)])).await.unwrap();
         check(
             "Insert empty id",
             insert(batch("", 1, 0, vec![])).await,
@@ -1150,37 +1175,37 @@ fn bad_messages_to_every_rpc_get_the_code_that_names_the_mistake() {
         );
         check(
             "Insert short embedding",
-            insert(batch("b1", 1, 0, vec![t(3, 1, 0.0, 0.5)])).await,
+            insert(batch("b1", 1, 0, vec![t(dim - 1, 1, 0.0, 0.5)])).await,
             InvalidArgument,
             "transitions[0].embedding",
         );
         check(
             "Insert NaN",
-            insert(batch("b2", 1, 0, vec![t(4, 1, 0.0, f32::NAN)])).await,
+            insert(batch("b2", 1, 0, vec![t(dim, 1, 0.0, f32::NAN)])).await,
             InvalidArgument,
             "NaN",
         );
         check(
             "Insert action 25",
-            insert(batch("b3", 1, 0, vec![t(4, 25, 0.0, 0.5)])).await,
+            insert(batch("b3", 1, 0, vec![t(dim, 25, 0.0, 0.5)])).await,
             InvalidArgument,
             "action 25",
         );
         check(
             "Insert reward 3e38",
-            insert(batch("b4", 1, 0, vec![t(4, 1, 3e38, 0.5)])).await,
+            insert(batch("b4", 1, 0, vec![t(dim, 1, 3e38, 0.5)])).await,
             InvalidArgument,
             "reward",
         );
         check(
             "Insert too many",
-            insert(batch("b5", 1, 0, vec![t(4, 1, 0.0, 0.5); 9000])).await,
+            insert(batch("b5", 1, 0, vec![t(dim, 1, 0.0, 0.5); 9000])).await,
             InvalidArgument,
             "limit is 8192",
         );
         check(
             "Insert phase ahead",
-            insert(batch("b6", 1, 1000, vec![t(4, 1, 0.0, 0.5)])).await,
+            insert(batch("b6", 1, 1000, vec![t(dim, 1, 0.0, 0.5)])).await,
             FailedPrecondition,
             "ahead",
         );
@@ -1224,7 +1249,9 @@ fn bad_messages_to_every_rpc_get_the_code_that_names_the_mistake() {
         );
         check(
             "Reset 2^32-1",
-            r.reset(ResetRequest { phase: u32::MAX, keep_items: false }).await.map(drop),
+            r.reset(ResetRequest { phase: u32::MAX, keep_items: false, embedding_dim: 0 })
+                .await
+                .map(drop),
             FailedPrecondition,
             "limit",
         );

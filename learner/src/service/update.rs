@@ -32,6 +32,7 @@ pub(super) fn prefetch_loop(
     let min = sh.cfg.ddqn.min_replay as u64;
     let beta = sh.cfg.importance_exponent;
     let mut failures = 0u32;
+    announce_dim(&sh, &rt, &mut replay, dim);
     while !sh.stop.load(Ordering::Acquire) && !sh.done.load(Ordering::Acquire) {
         let req = SampleRequest { batch_size: n, timeout_ms: sh.cfg.sample_timeout_ms };
         let r = rt.block_on(async {
@@ -95,6 +96,45 @@ pub(super) fn prefetch_loop(
     }
 }
 
+/// Tells the replay the model's embedding size (retrying while it is unreachable): the size
+/// comes from the learner, not from whichever insert arrives first.
+fn announce_dim(
+    sh: &Shared,
+    rt: &tokio::runtime::Handle,
+    replay: &mut ReplayClient<Transport>,
+    dim: usize,
+) {
+    let mut n = 0u32;
+    while !sh.stop.load(Ordering::Acquire) {
+        let req = ResetRequest {
+            phase: lock(&sh.coord).phase(),
+            keep_items: true,
+            embedding_dim: dim as u32,
+        };
+        match rt.block_on(replay.reset(req)) {
+            Ok(r) => {
+                let r = r.into_inner();
+                if r.cleared > 0 {
+                    tracing::warn!(
+                        dim,
+                        cleared = r.cleared,
+                        "the replay held embeddings of another size; it cleared them"
+                    );
+                }
+                return;
+            }
+            Err(s) if s.code() == tonic::Code::Unavailable || s.code() == tonic::Code::Unknown => {
+                n += 1;
+                std::thread::sleep(pmp_proto::client::Backoff::default().delay(n.min(8)));
+            }
+            Err(s) => {
+                tracing::error!(code = ?s.code(), status = %s.message(), "the replay did not take the model's embedding size");
+                return;
+            }
+        }
+    }
+}
+
 /// Moves the replay to the learner's phase when it is behind (it restarted without its
 /// snapshot and log); `table` is its phase when known, else it is asked. True when it was
 /// behind.
@@ -120,7 +160,7 @@ fn align_replay_phase(
         phase,
         "the replay is behind the curriculum (restarted without its state); moving it on"
     );
-    let req = ResetRequest { phase, keep_items: !sh.cfg.curriculum.reset_replay };
+    let req = ResetRequest { phase, keep_items: !sh.cfg.curriculum.reset_replay, embedding_dim: 0 };
     if let Err(e) = rt.block_on(replay.reset(req)) {
         tracing::error!(status = %e.message(), "replay reset failed");
     }
@@ -268,6 +308,7 @@ pub(super) fn update_loop(
                     let req = ResetRequest {
                         phase: phase + 1,
                         keep_items: !sh.cfg.curriculum.reset_replay,
+                        embedding_dim: 0,
                     };
                     if let Err(e) = rt.block_on(replay.reset(req)) {
                         // The prefetcher moves the replay on when it sees it behind.
