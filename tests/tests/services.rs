@@ -206,6 +206,18 @@ fn replay_stats(rt: &tokio::runtime::Runtime, addr: &str) -> ReplayStats {
     })
 }
 
+/// The embedding size of the learner's model, from the settings Register answers with.
+async fn model_dim(l: &mut LearnerClient<tonic::transport::Channel>) -> usize {
+    let r = l
+        .register(pmp_proto::v1::RegisterRequest { actor_id: "probe".into(), envs: 1 })
+        .await
+        .unwrap()
+        .into_inner();
+    let s: serde_json::Value = serde_json::from_str(&r.settings_json).unwrap();
+    let ego = if s["ego_state"].as_bool().unwrap() { pmp_common::grid::EGO_FEATURES } else { 0 };
+    s["encoder"]["embedding"].as_u64().unwrap() as usize + ego
+}
+
 async fn replay_stats_async(c: &mut ReplayClient<tonic::transport::Channel>) -> ReplayStats {
     c.stats(StatsRequest {}).await.unwrap().into_inner()
 }
@@ -640,15 +652,7 @@ fn a_learner_fed_only_poisoned_batches_skips_them_then_exits_with_an_error() {
     let laddr = learner.wait_addr(Duration::from_secs(120));
     let dim = rt.block_on(async {
         let mut c = LearnerClient::connect(format!("http://{laddr}")).await.unwrap();
-        let r = c
-            .register(RegisterRequest { actor_id: "probe".into(), ..Default::default() })
-            .await
-            .unwrap()
-            .into_inner();
-        let s: serde_json::Value = serde_json::from_str(&r.settings_json).unwrap();
-        let ego =
-            if s["ego_state"].as_bool().unwrap() { pmp_common::grid::EGO_FEATURES } else { 0 };
-        s["encoder"]["embedding"].as_u64().unwrap() as usize + ego
+        model_dim(&mut c).await
     });
     rt.block_on(async {
         let mut c = ReplayClient::connect(format!("http://{raddr}")).await.unwrap();
@@ -1135,18 +1139,7 @@ fn bad_messages_to_every_rpc_get_the_code_that_names_the_mistake() {
         let mut r = ReplayClient::connect(format!("http://{raddr}")).await.unwrap();
         let mut l = LearnerClient::connect(format!("http://{laddr}")).await.unwrap();
         // The model's embedding size (the learner sets the replay's at start).
-        let reg = l
-            .register(RegisterRequest { actor_id: "probe".into(), envs: 1 })
-            .await
-            .unwrap()
-            .into_inner();
-        let settings: serde_json::Value = serde_json::from_str(&reg.settings_json).unwrap();
-        let ego = if settings["ego_state"].as_bool().unwrap() {
-            pmp_common::grid::EGO_FEATURES
-        } else {
-            0
-        };
-        let dim = settings["encoder"]["embedding"].as_u64().unwrap() as usize + ego;
+        let dim = model_dim(&mut l).await;
         let t0 = Instant::now();
         while replay_stats_async(&mut r).await.embedding_dim as usize != dim {
             assert!(t0.elapsed() < Duration::from_secs(30), "the learner did not set the size");
