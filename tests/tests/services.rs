@@ -636,7 +636,7 @@ fn a_replay_killed_with_sigkill_keeps_every_transition_it_acknowledged() {
 /// a hundred in a row end the learner with an error.
 #[test]
 fn a_learner_fed_only_poisoned_batches_skips_them_then_exits_with_an_error() {
-    use pmp_proto::v1::{InsertBatch, RegisterRequest, Transition};
+    use pmp_proto::v1::{InsertBatch, Transition};
     let dir = tempfile::tempdir().unwrap();
     let cache = dir.path().join("cache");
     let rt = rt();
@@ -1146,7 +1146,7 @@ fn bad_messages_to_every_rpc_get_the_code_that_names_the_mistake() {
             tokio::time::sleep(Duration::from_millis(50)).await;
         }
         // A good stream first, so that the table has a size and a stream to break.
-        let mut insert = |b: InsertBatch| {
+        let insert = |b: InsertBatch| {
             let mut r = r.clone();
             async move {
                 let mut acks = r.insert(tokio_stream::iter(vec![b])).await?.into_inner();
