@@ -1283,4 +1283,28 @@ mod tests {
         assert_eq!(e.code(), tonic::Code::FailedPrecondition);
         assert!(e.message().contains("configured for 8-value embeddings"), "{}", e.message());
     }
+
+    #[tokio::test]
+    async fn a_snapshot_that_cannot_be_written_keeps_the_old_one_and_loses_nothing() {
+        let dir = tempfile::tempdir().unwrap();
+        let cfg = logged(dir.path(), WalSync::Write);
+        let snap = cfg.snapshot.clone().unwrap();
+        let svc = ReplayService::new(cfg.clone(), &Registry::new()).unwrap();
+        insert_all(&svc, "a", 1..=2).await;
+        svc.shared.save_snapshot().unwrap();
+        let good = std::fs::read(&snap).unwrap();
+        // The snapshot's temporary name is taken by a directory: the write fails.
+        std::fs::create_dir(snap.with_extension("tmp")).unwrap();
+        insert_all(&svc, "a", 3..=4).await;
+        let e = svc.shared.save_snapshot().unwrap_err();
+        assert!(e.to_string().contains("replay snapshot"), "{e}");
+        assert_eq!(std::fs::read(&snap).unwrap(), good, "the previous snapshot is kept");
+        // Still serving, and the log still holds what the failed snapshot did not.
+        insert_all(&svc, "a", 5..=5).await;
+        assert_eq!(svc.shared.stats().unwrap().size, 15);
+        drop(svc);
+        let svc = ReplayService::new(cfg, &Registry::new()).unwrap();
+        let s = svc.shared.stats().unwrap();
+        assert_eq!((s.size, s.actors[0].last_sequence), (15, 5));
+    }
 }

@@ -1466,6 +1466,75 @@ fn an_actor_registers_again_with_a_learner_that_forgot_it() {
     let _ = replay.wait_exit(Duration::from_secs(30));
 }
 
+/// A learner whose checkpoint directory cannot be written (a full disk, a lost mount) says
+/// so and keeps training and serving; the checkpoints written before stay, and once the
+/// directory is back the next checkpoint is written.
+#[test]
+fn a_learner_that_cannot_write_checkpoints_keeps_training_and_serving() {
+    let dir = tempfile::tempdir().unwrap();
+    let cache = dir.path().join("cache");
+    let out = dir.path().join("learner");
+    let rt = rt();
+    let mut replay =
+        Proc::start("replay", replay_cmd("127.0.0.1:0", &dir.path().join("replay.snap")));
+    let raddr = replay.wait_addr(Duration::from_secs(30));
+    let mut learner = Proc::start("learner", learner_cmd(&raddr, &out, &cache, 100_000, 60.0));
+    let laddr = learner.wait_addr(Duration::from_secs(120));
+    let mut a0 = Proc::start("actor-0", actor_cmd("a0", &raddr, &laddr, &cache));
+    let updates =
+        |rt: &tokio::runtime::Runtime| learner_status(rt, &laddr).map_or(0, |s| s.updates);
+    let t0 = Instant::now();
+    while updates(&rt) < 150 {
+        assert!(t0.elapsed() < Duration::from_secs(180), "no updates:\n{}", a0.text());
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    // The checkpoint directory turns into a file: every write there fails.
+    let ck = out.join("checkpoints");
+    let aside = out.join("checkpoints.aside");
+    std::fs::rename(&ck, &aside).unwrap();
+    std::fs::write(&ck, b"not a directory").unwrap();
+    let broken_at = updates(&rt);
+    let t1 = Instant::now();
+    while updates(&rt) < broken_at + 250 {
+        assert!(
+            learner.child.try_wait().unwrap().is_none(),
+            "the learner died:\n{}",
+            learner.text()
+        );
+        assert!(t1.elapsed() < Duration::from_secs(180), "training stopped:\n{}", learner.text());
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    assert!(learner.text().contains("checkpoint failed; training goes on"), "{}", learner.text());
+    // Back: the old checkpoints are there and a new one is written.
+    std::fs::remove_file(&ck).unwrap();
+    std::fs::rename(&aside, &ck).unwrap();
+    let back_at = updates(&rt);
+    let t2 = Instant::now();
+    loop {
+        let newest = std::fs::read_dir(&ck)
+            .unwrap()
+            .filter_map(|e| {
+                e.ok()?.file_name().to_string_lossy().strip_prefix("ddqn-u")?.parse::<u64>().ok()
+            })
+            .max()
+            .unwrap_or(0);
+        if newest > back_at {
+            break;
+        }
+        assert!(
+            t2.elapsed() < Duration::from_secs(180),
+            "no checkpoint after the directory came back"
+        );
+        std::thread::sleep(Duration::from_millis(200));
+    }
+    a0.term();
+    let _ = a0.wait_exit(Duration::from_secs(30));
+    learner.term();
+    assert!(learner.wait_exit(Duration::from_secs(30)).success(), "{}", learner.text());
+    replay.term();
+    let _ = replay.wait_exit(Duration::from_secs(30));
+}
+
 #[test]
 fn pmp_local_runs_every_role_as_a_process_and_stops_them_all_on_ctrl_c() {
     let dir = tempfile::tempdir().unwrap();

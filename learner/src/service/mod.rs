@@ -192,6 +192,7 @@ struct Metrics {
     sample_waits: Counter,
     dropped_priorities: Counter,
     skipped_batches: Counter,
+    checkpoint_failures: Counter,
 }
 
 /// State shared by the gRPC handlers and the threads.
@@ -408,6 +409,10 @@ pub async fn spawn(
         dropped_priorities: registry.counter(
             "pmp_learner_dropped_priority_updates_total",
             "Priority updates dropped because the queue to the replay was full.",
+        ),
+        checkpoint_failures: registry.counter(
+            "pmp_learner_checkpoint_failures_total",
+            "Checkpoints that could not be written (the previous ones are kept).",
         ),
         skipped_batches: registry.counter(
             "pmp_learner_skipped_batches_total",

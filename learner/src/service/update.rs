@@ -213,6 +213,15 @@ fn save(sh: &Shared, ddqn: &Ddqn, dir: &Path, dataset: &str, phase: u32) -> Resu
     Ok(())
 }
 
+/// [`save`], and a failure (a full disk, an unwritable directory) is logged and counted
+/// instead of ending the training: the previous checkpoints stay, the next one tries again.
+fn save_or_log(sh: &Shared, ddqn: &Ddqn, dir: &Path, dataset: &str, phase: u32) {
+    if let Err(e) = save(sh, ddqn, dir, dataset, phase) {
+        sh.metrics.checkpoint_failures.inc();
+        tracing::error!(checkpoint = %dir.display(), error = %e, "checkpoint failed; training goes on");
+    }
+}
+
 fn training_metrics(sh: &Shared, phase: u32) -> serde_json::Value {
     let p = lock(&sh.progress);
     serde_json::json!({
@@ -294,7 +303,7 @@ pub(super) fn update_loop(
             if let Some((phase, dataset)) = phase_end {
                 let name = format!("ddqn-p{phase}-{updates:09}");
                 let dir = sh.checkpoints.join(&name);
-                save(&sh, &ddqn, &dir, &dataset, phase)?;
+                save_or_log(&sh, &ddqn, &dir, &dataset, phase);
                 let finished = {
                     let mut c = lock(&sh.coord);
                     c.advance(updates);
@@ -392,7 +401,7 @@ pub(super) fn update_loop(
                 let phase = lock(&sh.coord).phase();
                 let dataset = lock(&sh.coord).dataset().to_string();
                 let dir = sh.checkpoints.join(format!("ddqn-u{v:09}"));
-                save(&sh, &ddqn, &dir, &dataset, phase)?;
+                save_or_log(&sh, &ddqn, &dir, &dataset, phase);
                 prune_periodic(&sh.checkpoints, sh.cfg.keep_checkpoints);
             }
         }
