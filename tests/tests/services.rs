@@ -195,6 +195,29 @@ fn actor_cmd(id: &str, replay: &str, learner: &str, cache: &Path) -> Command {
     c
 }
 
+/// A replay (snapshot in `dir`), a learner (output `dir/out`, `updates` per phase) and actor
+/// `a0`, as processes on loopback, sharing the prediction cache `dir/cache`.
+struct Service {
+    replay: Proc,
+    raddr: String,
+    learner: Proc,
+    laddr: String,
+    actor: Proc,
+}
+
+fn start_service(dir: &Path, out: &str, updates: u64, lease_timeout_s: f64) -> Service {
+    let cache = dir.join("cache");
+    let mut replay = Proc::start("replay", replay_cmd("127.0.0.1:0", &dir.join("replay.snap")));
+    let raddr = replay.wait_addr(Duration::from_secs(30));
+    let mut learner = Proc::start(
+        "learner",
+        learner_cmd(&raddr, &dir.join(out), &cache, updates, lease_timeout_s),
+    );
+    let laddr = learner.wait_addr(Duration::from_secs(120));
+    let actor = Proc::start("actor-0", actor_cmd("a0", &raddr, &laddr, &cache));
+    Service { replay, raddr, learner, laddr, actor }
+}
+
 fn rt() -> tokio::runtime::Runtime {
     tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap()
 }
@@ -694,12 +717,8 @@ fn a_learner_killed_with_sigkill_resumes_from_its_checkpoint() {
     let cache = dir.path().join("cache");
     let out = dir.path().join("learner");
     let rt = rt();
-    let mut replay =
-        Proc::start("replay", replay_cmd("127.0.0.1:0", &dir.path().join("replay.snap")));
-    let raddr = replay.wait_addr(Duration::from_secs(30));
-    let mut learner = Proc::start("learner", learner_cmd(&raddr, &out, &cache, 1000, 60.0));
-    let laddr = learner.wait_addr(Duration::from_secs(120));
-    let mut actor = Proc::start("actor", actor_cmd("a0", &raddr, &laddr, &cache));
+    let Service { mut replay, raddr, mut learner, laddr, mut actor } =
+        start_service(dir.path(), "learner", 1000, 60.0);
     let t0 = Instant::now();
     let killed_at = loop {
         let u = learner_status(&rt, &laddr).map_or(0, |s| s.updates);
@@ -1049,17 +1068,9 @@ fn tokens_let_in_only_the_roles_that_may_make_each_call() {
 #[test]
 fn a_replay_unreachable_for_thirty_seconds_costs_nothing_acknowledged() {
     let dir = tempfile::tempdir().unwrap();
-    let cache = dir.path().join("cache");
     let rt = rt();
-    let mut replay =
-        Proc::start("replay", replay_cmd("127.0.0.1:0", &dir.path().join("replay.snap")));
-    let raddr = replay.wait_addr(Duration::from_secs(30));
-    let mut learner = Proc::start(
-        "learner",
-        learner_cmd(&raddr, &dir.path().join("learner"), &cache, 600, 120.0),
-    );
-    let laddr = learner.wait_addr(Duration::from_secs(120));
-    let mut a0 = Proc::start("actor-0", actor_cmd("a0", &raddr, &laddr, &cache));
+    let Service { mut replay, raddr, mut learner, laddr, actor: mut a0 } =
+        start_service(dir.path(), "learner", 600, 120.0);
     let t0 = Instant::now();
     while replay_stats(&rt, &raddr).inserts < 300 {
         assert!(t0.elapsed() < Duration::from_secs(120), "no inserts:\n{}", a0.text());
@@ -1420,13 +1431,8 @@ fn an_actor_registers_again_with_a_learner_that_forgot_it() {
     let dir = tempfile::tempdir().unwrap();
     let cache = dir.path().join("cache");
     let rt = rt();
-    let mut replay =
-        Proc::start("replay", replay_cmd("127.0.0.1:0", &dir.path().join("replay.snap")));
-    let raddr = replay.wait_addr(Duration::from_secs(30));
-    let mut learner =
-        Proc::start("learner", learner_cmd(&raddr, &dir.path().join("l1"), &cache, 100_000, 60.0));
-    let laddr = learner.wait_addr(Duration::from_secs(120));
-    let mut a0 = Proc::start("actor-0", actor_cmd("a0", &raddr, &laddr, &cache));
+    let Service { mut replay, raddr, mut learner, laddr, actor: mut a0 } =
+        start_service(dir.path(), "l1", 100_000, 60.0);
     let t0 = Instant::now();
     while learner_status(&rt, &laddr).map_or(0, |s| s.updates) < 50 {
         assert!(t0.elapsed() < Duration::from_secs(180), "no updates:\n{}", a0.text());
@@ -1472,15 +1478,10 @@ fn an_actor_registers_again_with_a_learner_that_forgot_it() {
 #[test]
 fn a_learner_that_cannot_write_checkpoints_keeps_training_and_serving() {
     let dir = tempfile::tempdir().unwrap();
-    let cache = dir.path().join("cache");
     let out = dir.path().join("learner");
     let rt = rt();
-    let mut replay =
-        Proc::start("replay", replay_cmd("127.0.0.1:0", &dir.path().join("replay.snap")));
-    let raddr = replay.wait_addr(Duration::from_secs(30));
-    let mut learner = Proc::start("learner", learner_cmd(&raddr, &out, &cache, 100_000, 60.0));
-    let laddr = learner.wait_addr(Duration::from_secs(120));
-    let mut a0 = Proc::start("actor-0", actor_cmd("a0", &raddr, &laddr, &cache));
+    let Service { mut replay, raddr: _, mut learner, laddr, actor: mut a0 } =
+        start_service(dir.path(), "learner", 100_000, 60.0);
     let updates =
         |rt: &tokio::runtime::Runtime| learner_status(rt, &laddr).map_or(0, |s| s.updates);
     let t0 = Instant::now();
