@@ -86,15 +86,25 @@ pub(crate) enum Applied {
 
 /// A state change refused.
 #[derive(Debug, thiserror::Error)]
-pub(crate) enum Refused {
+pub enum Refused {
     /// The batch's phase is ahead of the table's.
     #[error(
         "batch phase {batch} is ahead of the table's phase {table}; phases advance only by the learner's Reset"
     )]
-    PhaseAhead { batch: u32, table: u32 },
+    PhaseAhead {
+        /// The batch's phase.
+        batch: u32,
+        /// The table's phase.
+        table: u32,
+    },
     /// A Reset to an older phase.
     #[error("ResetRequest.phase {asked} is older than the table's phase {table}")]
-    PhaseBehind { asked: u32, table: u32 },
+    PhaseBehind {
+        /// The phase asked for.
+        asked: u32,
+        /// The table's phase.
+        table: u32,
+    },
     /// A Reset beyond [`MAX_PHASE`].
     #[error("ResetRequest.phase {0} exceeds the limit {MAX_PHASE}")]
     PhaseTooLarge(u32),

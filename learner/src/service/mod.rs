@@ -57,9 +57,11 @@ use pmp_model::encoder::EncoderConfig;
 use pmp_model::wire;
 
 mod rpc;
+mod rpc_error;
 mod update;
 
 pub use rpc::LearnerService;
+pub use rpc_error::RpcError;
 pub use update::TRAINING_LOG;
 use update::{Prefetched, prefetch_loop, update_loop};
 

@@ -1,6 +1,7 @@
 //! The gRPC side: `pmp.v1.Learner`'s handlers (registration, leases, the weights stream, the
 //! checkpoint API, status).
 
+use super::rpc_error::RpcError;
 use super::*;
 
 /// The gRPC service.
@@ -11,11 +12,14 @@ pub struct LearnerService {
 
 type ChunkStream<T> = Pin<Box<dyn Stream<Item = std::result::Result<T, Status>> + Send>>;
 
-fn checkpoint_name_ok(name: &str) -> std::result::Result<(), Status> {
+fn checkpoint_name_ok(rpc: &'static str, name: &str) -> std::result::Result<(), RpcError> {
     if name.is_empty() || name.len() > 200 || name.contains(['/', '\\']) || name.starts_with('.') {
-        return Err(Status::invalid_argument(format!(
-            "checkpoint name `{name}` must be a plain directory name as ListCheckpoints gives it"
-        )));
+        return Err(RpcError::invalid(
+            rpc,
+            format!(
+                "checkpoint name `{name}` must be a plain directory name as ListCheckpoints gives it"
+            ),
+        ));
     }
     Ok(())
 }
@@ -58,16 +62,21 @@ fn info_of(dir: &Path, m: &checkpoint::Manifest) -> CheckpointInfo {
 }
 
 impl LearnerService {
-    fn checkpoint_dir(&self, name: &str) -> std::result::Result<PathBuf, Status> {
-        checkpoint_name_ok(name)?;
+    fn checkpoint_dir(
+        &self,
+        rpc: &'static str,
+        name: &str,
+    ) -> std::result::Result<PathBuf, RpcError> {
+        checkpoint_name_ok(rpc, name)?;
         let dir = self.sh.checkpoints.join(name);
         if !dir.join(checkpoint::MANIFEST_FILE).exists() {
-            return Err(Status::not_found(format!("no checkpoint named `{name}`")));
+            return Err(RpcError::NoCheckpoint { rpc, name: name.to_string() });
         }
         Ok(dir)
     }
 
-    fn network(&self, name: &str) -> std::result::Result<(u64, Arc<Mutex<QNetwork>>), Status> {
+    fn network(&self, name: &str) -> std::result::Result<(u64, Arc<Mutex<QNetwork>>), RpcError> {
+        const ACT: &str = "Act";
         let sh = &self.sh;
         if name.is_empty() {
             let cur = Arc::clone(&*sh.weights.borrow());
@@ -76,34 +85,39 @@ impl LearnerService {
             {
                 return Ok((*v, Arc::clone(n)));
             }
-            let w = wire::weights_from_safetensors(&cur.full)
-                .map_err(|e| Status::internal(e.to_string()))?;
+            let w = wire::weights_from_safetensors(&cur.full).map_err(|e| RpcError::Internal {
+                rpc: ACT,
+                message: format!("the learner's own weights: {e}"),
+            })?;
             let net = QNetwork::from_weights(
                 &sh.settings.encoder,
                 sh.settings.hidden,
                 sh.settings.ego_state,
                 &w,
             )
-            .map_err(|e| Status::internal(e.to_string()))?;
+            .map_err(|e| RpcError::Internal {
+                rpc: ACT,
+                message: format!("the learner's own weights: {e}"),
+            })?;
             let net = Arc::new(Mutex::new(net));
             lock(&sh.nets).insert(String::new(), (cur.version, Arc::clone(&net)));
             return Ok((cur.version, net));
         }
-        let dir = self.checkpoint_dir(name)?;
+        let dir = self.checkpoint_dir(ACT, name)?;
         if let Some((v, n)) = lock(&sh.nets).get(name) {
             return Ok((*v, Arc::clone(n)));
         }
-        let m = checkpoint::load_manifest(&dir).map_err(|e| Status::internal(e.to_string()))?;
+        let m = checkpoint::load_manifest(&dir).map_err(RpcError::model(ACT))?;
         if m.kind != ModelKind::Ddqn {
-            return Err(Status::failed_precondition(format!(
-                "Act: checkpoint `{name}` is a {} model; act needs a ddqn checkpoint",
-                m.kind
-            )));
+            return Err(RpcError::WrongKind {
+                rpc: ACT,
+                name: name.to_string(),
+                kind: m.kind.to_string(),
+                needs: "ddqn",
+            });
         }
-        let d = Ddqn::load(&dir).map_err(|e| Status::internal(e.to_string()))?;
-        let net = Arc::new(Mutex::new(
-            d.inference_network().map_err(|e| Status::internal(e.to_string()))?,
-        ));
+        let d = Ddqn::load(&dir).map_err(RpcError::model(ACT))?;
+        let net = Arc::new(Mutex::new(d.inference_network().map_err(RpcError::model(ACT))?));
         let mut nets = lock(&sh.nets);
         if nets.len() > 8 {
             nets.retain(|k, _| k.is_empty());
@@ -161,17 +175,22 @@ impl Learner for LearnerService {
         request: Request<RegisterRequest>,
     ) -> std::result::Result<Response<RegisterResponse>, Status> {
         let req = request.into_inner();
-        if req.actor_id.is_empty() || req.actor_id.len() > 128 {
-            return Err(Status::invalid_argument(format!(
-                "Register: RegisterRequest.actor_id must have 1..=128 bytes, got {}",
-                req.actor_id.len()
-            )));
+        if req.actor_id.is_empty() || req.actor_id.len() > MAX_ACTOR_ID {
+            return Err(RpcError::invalid(
+                "Register",
+                format!(
+                    "RegisterRequest.actor_id must have 1..={MAX_ACTOR_ID} bytes, got {}",
+                    req.actor_id.len()
+                ),
+            )
+            .into());
         }
         if req.envs > MAX_ENVS {
-            return Err(Status::invalid_argument(format!(
-                "Register: RegisterRequest.envs is {}, the limit is {MAX_ENVS}",
-                req.envs
-            )));
+            return Err(RpcError::invalid(
+                "Register",
+                format!("RegisterRequest.envs is {}, the limit is {MAX_ENVS}", req.envs),
+            )
+            .into());
         }
         let (index, phase) = {
             let mut c = lock(&self.sh.coord);
@@ -183,7 +202,10 @@ impl Learner for LearnerService {
         Ok(Response::new(RegisterResponse {
             actor_index: index,
             epsilon,
-            settings_json: serde_json::to_string(s).map_err(|e| Status::internal(e.to_string()))?,
+            settings_json: serde_json::to_string(s).map_err(|e| RpcError::Internal {
+                rpc: "Register",
+                message: format!("the actor settings: {e}"),
+            })?,
             phase,
         }))
     }
@@ -194,17 +216,18 @@ impl Learner for LearnerService {
     ) -> std::result::Result<Response<Lease>, Status> {
         let req = request.into_inner();
         if req.max_episodes == 0 && req.renew.is_empty() {
-            return Err(Status::invalid_argument(
-                "LeaseEpisodes: LeaseRequest.max_episodes must be ≥ 1 unless it renews leases",
-            ));
+            return Err(RpcError::invalid(
+                "LeaseEpisodes",
+                "LeaseRequest.max_episodes must be ≥ 1 unless it renews leases",
+            )
+            .into());
         }
         let now = Instant::now();
         let mut c = lock(&self.sh.coord);
         if !c.is_registered(&req.actor_id) {
-            return Err(Status::failed_precondition(format!(
-                "LeaseEpisodes: actor `{}` is not registered with this learner; Register first",
-                req.actor_id
-            )));
+            return Err(
+                RpcError::NotRegistered { rpc: "LeaseEpisodes", actor: req.actor_id }.into()
+            );
         }
         let renewed = c.renew(&req.actor_id, &req.renew, now);
         let timeout = c.config().lease_timeout_s;
@@ -252,16 +275,10 @@ impl Learner for LearnerService {
             (c.complete(&req.actor_id, req.lease_id, &returns, Instant::now()), c.phase())
         };
         if outcome == Completion::Unknown {
-            return Err(Status::not_found(format!(
-                "CompleteLease: lease {} was never granted",
-                req.lease_id
-            )));
+            return Err(RpcError::UnknownLease { lease: req.lease_id }.into());
         }
         if outcome == Completion::NotYours {
-            return Err(Status::permission_denied(format!(
-                "CompleteLease: lease {} was granted to another actor than `{}`",
-                req.lease_id, req.actor_id
-            )));
+            return Err(RpcError::NotYourLease { lease: req.lease_id, actor: req.actor_id }.into());
         }
         if outcome == Completion::Counted {
             let m = &self.sh.metrics;
@@ -345,7 +362,7 @@ impl Learner for LearnerService {
         _: Request<ListCheckpointsRequest>,
     ) -> std::result::Result<Response<CheckpointList>, Status> {
         let list =
-            checkpoint::list(&self.sh.checkpoints).map_err(|e| Status::internal(e.to_string()))?;
+            checkpoint::list(&self.sh.checkpoints).map_err(RpcError::model("ListCheckpoints"))?;
         let mut checkpoints: Vec<CheckpointInfo> =
             list.iter().map(|(d, m)| info_of(d, m)).collect();
         checkpoints.sort_by_key(|c| (c.created_unix_ms, c.step));
@@ -357,10 +374,15 @@ impl Learner for LearnerService {
         request: Request<GetCheckpointRequest>,
     ) -> std::result::Result<Response<CheckpointMeta>, Status> {
         let name = request.into_inner().name;
-        let dir = self.checkpoint_dir(&name)?;
-        let m = checkpoint::load_manifest(&dir).map_err(|e| Status::internal(e.to_string()))?;
-        let manifest_json = std::fs::read_to_string(dir.join(checkpoint::MANIFEST_FILE))
-            .map_err(|e| Status::internal(format!("reading the manifest: {e}")))?;
+        const RPC: &str = "GetCheckpoint";
+        let dir = self.checkpoint_dir(RPC, &name)?;
+        let m = checkpoint::load_manifest(&dir).map_err(RpcError::model(RPC))?;
+        let path = dir.join(checkpoint::MANIFEST_FILE);
+        let manifest_json = std::fs::read_to_string(&path).map_err(|source| RpcError::Io {
+            rpc: RPC,
+            path,
+            source,
+        })?;
         Ok(Response::new(CheckpointMeta {
             info: Some(info_of(&dir, &m)),
             manifest_json,
@@ -375,17 +397,17 @@ impl Learner for LearnerService {
         request: Request<DownloadRequest>,
     ) -> std::result::Result<Response<Self::DownloadCheckpointStream>, Status> {
         let name = request.into_inner().name;
-        let dir = self.checkpoint_dir(&name)?;
+        const RPC: &str = "DownloadCheckpoint";
+        let dir = self.checkpoint_dir(RPC, &name)?;
         let files = dir_files(&dir);
         let (tx, out) = tokio::sync::mpsc::channel(4);
         tokio::spawn(async move {
             for f in files {
-                let bytes = match tokio::fs::read(dir.join(&f.path)).await {
+                let path = dir.join(&f.path);
+                let bytes = match tokio::fs::read(&path).await {
                     Ok(b) => b,
-                    Err(e) => {
-                        let _ = tx
-                            .send(Err(Status::internal(format!("reading {}: {e}", f.path))))
-                            .await;
+                    Err(source) => {
+                        let _ = tx.send(Err(RpcError::Io { rpc: RPC, path, source }.into())).await;
                         return;
                     }
                 };
@@ -413,11 +435,16 @@ impl Learner for LearnerService {
         request: Request<ActRequest>,
     ) -> std::result::Result<Response<ActResponse>, Status> {
         let req = request.into_inner();
+        const ACT: &str = "Act";
         if req.grids.is_empty() || req.grids.len() > MAX_ACT_GRIDS {
-            return Err(Status::invalid_argument(format!(
-                "Act: ActRequest.grids must hold 1..={MAX_ACT_GRIDS} grids, got {}",
-                req.grids.len()
-            )));
+            return Err(RpcError::invalid(
+                ACT,
+                format!(
+                    "ActRequest.grids must hold 1..={MAX_ACT_GRIDS} grids, got {}",
+                    req.grids.len()
+                ),
+            )
+            .into());
         }
         let mut grids: Vec<ContextGrid> = req
             .grids
@@ -425,19 +452,27 @@ impl Learner for LearnerService {
             .enumerate()
             .map(|(i, b)| wire::grid_from_bytes(b, i))
             .collect::<Result<_>>()
-            .map_err(|e| Status::invalid_argument(format!("Act: {e}")))?;
+            .map_err(|e| RpcError::invalid(ACT, e.to_string()))?;
         let want = grids.len() * EGO_FEATURES;
         if !req.ego.is_empty() && req.ego.len() != want {
-            return Err(Status::invalid_argument(format!(
-                "Act: ActRequest.ego must hold {EGO_FEATURES} values per grid ({want}), got {}",
-                req.ego.len()
-            )));
+            return Err(RpcError::invalid(
+                ACT,
+                format!(
+                    "ActRequest.ego must hold {EGO_FEATURES} values per grid ({want}), got {}",
+                    req.ego.len()
+                ),
+            )
+            .into());
         }
         if let Some(i) = req.ego.iter().position(|v| !v.is_finite() || v.abs() > MAX_ABS_EGO) {
-            return Err(Status::invalid_argument(format!(
-                "Act: ActRequest.ego[{i}] is {}, not a finite number within ±{MAX_ABS_EGO}",
-                req.ego[i]
-            )));
+            return Err(RpcError::invalid(
+                ACT,
+                format!(
+                    "ActRequest.ego[{i}] is {}, not a finite number within ±{MAX_ABS_EGO}",
+                    req.ego[i]
+                ),
+            )
+            .into());
         }
         for (g, e) in grids.iter_mut().zip(req.ego.chunks_exact(EGO_FEATURES)) {
             let mut ego = [0.0; EGO_FEATURES];
@@ -451,10 +486,13 @@ impl Learner for LearnerService {
             let (version, net) = svc.network(&name)?;
             let mut net = lock(&net);
             if net.ego_state() && !has_ego {
-                return Err(Status::invalid_argument(format!(
-                    "Act: ActRequest.ego is empty, but this network takes the ego state beside \
-                     each grid ({EGO_FEATURES} values per grid)"
-                )));
+                return Err(RpcError::invalid(
+                    ACT,
+                    format!(
+                        "ActRequest.ego is empty, but this network takes the ego state beside \
+                         each grid ({EGO_FEATURES} values per grid)"
+                    ),
+                ));
             }
             let (_, q) = net.forward(grids.iter());
             let n = grids.len();
@@ -479,7 +517,8 @@ impl Learner for LearnerService {
             Ok(Response::new(ActResponse { results, version }))
         })
         .await
-        .map_err(|e| Status::internal(format!("Act: {e}")))?
+        .map_err(|e| RpcError::Internal { rpc: ACT, message: format!("inference task: {e}") })?
+        .map_err(Status::from)
     }
 
     async fn status(
@@ -504,8 +543,8 @@ pub const MAX_LEASE_ENV_STEPS: u64 = 100_000_000;
 
 /// Checks the numbers of a completion before any of them is counted: a NaN or huge return
 /// would poison the phase's mean for good, a huge step count the counters.
-fn check_completion(req: &CompleteLeaseRequest) -> std::result::Result<(), Status> {
-    let bad = |what: String| Err(Status::invalid_argument(format!("CompleteLease: {what}")));
+fn check_completion(req: &CompleteLeaseRequest) -> std::result::Result<(), RpcError> {
+    let bad = |what: String| Err(RpcError::invalid("CompleteLease", what));
     if req.actor_id.is_empty() || req.actor_id.len() > MAX_ACTOR_ID {
         return bad(format!(
             "CompleteLeaseRequest.actor_id must have 1..={MAX_ACTOR_ID} bytes, got {}",

@@ -28,7 +28,7 @@ use pmp_proto::v1::{
 use crate::limiter::{RateLimiter, RateLimiterConfig};
 use crate::snapshot;
 pub use crate::state::ActorRecord;
-use crate::state::{Admission, Applied, Refused, State};
+use crate::state::{Admission, Applied, State};
 use crate::store::{SamplerKind, StoreError, TransitionStore};
 use crate::wal::{self, Record, Wal, WalError, WalSync};
 
@@ -36,6 +36,12 @@ use crate::wal::{self, Record, Wal, WalError, WalSync};
 pub const MAX_ACTOR_ID: usize = 128;
 
 pub use pmp_proto::EXPECTED_SEQUENCE;
+pub use rpc_error::RpcError;
+
+const INSERT: &str = "Insert";
+const SAMPLE: &str = "Sample";
+const PRIORITIES: &str = "UpdatePriorities";
+const RESET: &str = "Reset";
 
 /// Largest embedding size a Reset may set.
 pub const MAX_EMBEDDING_DIM: usize = 1 << 16;
@@ -161,13 +167,15 @@ impl std::fmt::Debug for Shared {
 }
 
 impl Shared {
-    fn lock(&self) -> Result<MutexGuard<'_, State>, Status> {
-        self.state.lock().map_err(|_| Status::internal("replay state lock poisoned"))
+    fn lock(&self, rpc: &'static str) -> Result<MutexGuard<'_, State>, RpcError> {
+        self.state
+            .lock()
+            .map_err(|_| RpcError::Internal { rpc, message: "replay state lock poisoned".into() })
     }
 
     /// The stats message.
-    pub fn stats(&self) -> Result<ReplayStats, Status> {
-        let st = self.lock()?;
+    pub fn stats(&self) -> Result<ReplayStats, RpcError> {
+        let st = self.lock("Stats")?;
         Ok(stats_of(&st))
     }
 
@@ -197,15 +205,13 @@ impl Shared {
     fn log(
         &self,
         st: &mut State,
-        rpc: &str,
+        rpc: &'static str,
         rec: &Record,
-    ) -> Result<Option<(Arc<wal::Syncer>, u64)>, Status> {
+    ) -> Result<Option<(Arc<wal::Syncer>, u64)>, RpcError> {
         let Some(w) = &mut st.wal else { return Ok(None) };
-        let pos = w.append(rec).map_err(|e| {
-            tracing::error!(error = %e, "replay log write failed");
-            Status::unavailable(format!(
-                "{rpc}: the change was not made, the replay log cannot be written: {e}"
-            ))
+        let pos = w.append(rec).map_err(|source| {
+            tracing::error!(error = %source, "replay log write failed");
+            RpcError::Log { rpc, what: "the change was not made".into(), source }
         })?;
         Ok((w.sync_policy() == WalSync::Fsync).then(|| (w.syncer(), pos)))
     }
@@ -405,19 +411,25 @@ impl ReplayService {
     }
 
     /// Stores one batch (or acknowledges a duplicate), waiting on the limiter.
-    async fn insert_one(&self, batch: InsertBatch) -> Result<InsertAck, Status> {
+    async fn insert_one(&self, batch: InsertBatch) -> Result<InsertAck, RpcError> {
         if batch.actor_id.is_empty() || batch.actor_id.len() > MAX_ACTOR_ID {
-            return Err(Status::invalid_argument(format!(
-                "Insert: InsertBatch.actor_id must have 1..={MAX_ACTOR_ID} bytes, got {}",
-                batch.actor_id.len()
-            )));
+            return Err(RpcError::invalid(
+                INSERT,
+                format!(
+                    "InsertBatch.actor_id must have 1..={MAX_ACTOR_ID} bytes, got {}",
+                    batch.actor_id.len()
+                ),
+            ));
         }
         if batch.transitions.len() > self.shared.cfg.max_insert_batch {
-            return Err(Status::invalid_argument(format!(
-                "Insert: InsertBatch.transitions has {} items, the limit is {}",
-                batch.transitions.len(),
-                self.shared.cfg.max_insert_batch
-            )));
+            return Err(RpcError::invalid(
+                INSERT,
+                format!(
+                    "InsertBatch.transitions has {} items, the limit is {}",
+                    batch.transitions.len(),
+                    self.shared.cfg.max_insert_batch
+                ),
+            ));
         }
         let deadline = Instant::now() + self.timeout(batch.timeout_ms);
         let mut counted_blocked = false;
@@ -426,7 +438,7 @@ impl ReplayService {
             tokio::pin!(notified);
             notified.as_mut().enable();
             {
-                let mut st = self.shared.lock()?;
+                let mut st = self.shared.lock(INSERT)?;
                 match st.admission(&batch) {
                     Admission::Duplicate => {
                         st.duplicate_batches += 1;
@@ -440,14 +452,12 @@ impl ReplayService {
                         });
                     }
                     Admission::SkipsAhead { expected } => {
-                        let mut status = Status::failed_precondition(format!(
-                            "Insert: InsertBatch.sequence {} of actor `{}` skips ahead; expected {expected}",
-                            batch.sequence, batch.actor_id,
-                        ));
-                        if let Ok(v) = expected.to_string().parse() {
-                            status.metadata_mut().insert(EXPECTED_SEQUENCE, v);
-                        }
-                        break Err(Pending::Refused(status));
+                        break Err(Pending::Refused(RpcError::SkipsAhead {
+                            rpc: INSERT,
+                            actor: batch.actor_id.clone(),
+                            sequence: batch.sequence,
+                            expected,
+                        }));
                     }
                     Admission::Next => {}
                 }
@@ -457,18 +467,18 @@ impl ReplayService {
                     || batch.transitions.is_empty()
                     || st.limiter.insert_blocked().is_none();
                 if passes {
-                    if let Err(e) = st.check_insert(&batch) {
-                        let msg = format!(
-                            "Insert: actor `{}` batch {}: {e}",
-                            batch.actor_id, batch.sequence
-                        );
-                        break Err(Pending::Refused(match e {
-                            Refused::Store(_) => Status::invalid_argument(msg),
-                            _ => Status::failed_precondition(msg),
+                    if let Err(source) = st.check_insert(&batch) {
+                        break Err(Pending::Refused(RpcError::Refused {
+                            rpc: INSERT,
+                            context: format!(
+                                "actor `{}` batch {}: ",
+                                batch.actor_id, batch.sequence
+                            ),
+                            source,
                         }));
                     }
                     let durable =
-                        match self.shared.log(&mut st, "Insert", &Record::Insert(batch.clone())) {
+                        match self.shared.log(&mut st, INSERT, &Record::Insert(batch.clone())) {
                             Ok(d) => d,
                             Err(e) => break Err(Pending::Refused(e)),
                         };
@@ -506,13 +516,16 @@ impl ReplayService {
                     if counted_blocked {
                         st.blocked_inserts -= 1;
                     }
-                    return Err(Status::deadline_exceeded(format!(
-                        "Insert: rate limiter held batch {} of actor `{}` for {} ms: {}",
-                        batch.sequence,
-                        batch.actor_id,
-                        self.timeout(batch.timeout_ms).as_millis(),
-                        why.map_or_else(String::new, |w| w.to_string())
-                    )));
+                    return Err(RpcError::Timeout {
+                        rpc: INSERT,
+                        message: format!(
+                            "rate limiter held batch {} of actor `{}` for {} ms: {}",
+                            batch.sequence,
+                            batch.actor_id,
+                            self.timeout(batch.timeout_ms).as_millis(),
+                            why.map_or_else(String::new, |w| w.to_string())
+                        ),
+                    });
                 }
                 if !counted_blocked {
                     st.blocked_inserts += 1;
@@ -520,13 +533,11 @@ impl ReplayService {
                 }
             }
             if *self.shared.closing.borrow() {
-                break Err(Pending::Refused(Status::unavailable(
-                    "Insert: the replay server is shutting down",
-                )));
+                break Err(Pending::Refused(RpcError::ShuttingDown { rpc: INSERT }));
             }
             let _ = tokio::time::timeout_at(deadline.into(), notified).await;
         };
-        if counted_blocked && let Ok(mut st) = self.shared.lock() {
+        if counted_blocked && let Ok(mut st) = self.shared.lock(INSERT) {
             st.blocked_inserts -= 1;
         }
         match result {
@@ -535,14 +546,21 @@ impl ReplayService {
             Err(Pending::Sync((syncer, pos), ack)) => {
                 match tokio::task::spawn_blocking(move || syncer.sync_to(pos)).await {
                     Ok(Ok(())) => Ok(ack),
-                    Ok(Err(e)) => {
-                        tracing::error!(error = %e, "replay log sync failed");
-                        Err(Status::unavailable(format!(
-                            "Insert: batch {} of actor `{}` may not be durable, the replay log sync failed: {e}",
-                            ack.sequence, ack.actor_id
-                        )))
+                    Ok(Err(source)) => {
+                        tracing::error!(error = %source, "replay log sync failed");
+                        Err(RpcError::Log {
+                            rpc: INSERT,
+                            what: format!(
+                                "batch {} of actor `{}` may not be durable",
+                                ack.sequence, ack.actor_id
+                            ),
+                            source,
+                        })
                     }
-                    Err(e) => Err(Status::internal(format!("Insert: log sync task: {e}"))),
+                    Err(e) => Err(RpcError::Internal {
+                        rpc: INSERT,
+                        message: format!("log sync task: {e}"),
+                    }),
                 }
             }
         }
@@ -551,8 +569,8 @@ impl ReplayService {
 
 /// How an insert ends once the table's lock is released.
 enum Pending {
-    /// Refused (or failed) with this status.
-    Refused(Status),
+    /// Refused (or failed) with this error.
+    Refused(RpcError),
     /// Stored; the acknowledgement waits for the log to be synced up to the position.
     Sync((Arc<wal::Syncer>, u64), InsertAck),
 }
@@ -576,7 +594,7 @@ impl Replay for ReplayService {
                 let next = tokio::select! {
                     m = inbound.message() => m,
                     _ = async { let _ = closing.wait_for(|c| *c).await; } => {
-                        let _ = tx.send(Err(Status::unavailable("Insert: the replay server is shutting down"))).await;
+                        let _ = tx.send(Err(RpcError::ShuttingDown { rpc: INSERT }.into())).await;
                         break;
                     }
                 };
@@ -589,11 +607,15 @@ impl Replay for ReplayService {
                         tracing::warn!(code = ?e.code(), error = %e.message(), "insert stream ended with an error");
                         let status = match e.code() {
                             tonic::Code::OutOfRange | tonic::Code::ResourceExhausted => {
-                                Status::resource_exhausted(format!(
-                                    "Insert: an InsertBatch exceeds the message limit of {} bytes: {}",
-                                    pmp_proto::MAX_MESSAGE_BYTES,
-                                    e.message()
-                                ))
+                                RpcError::TooLarge {
+                                    rpc: INSERT,
+                                    message: format!(
+                                        "an InsertBatch exceeds the message limit of {} bytes: {}",
+                                        pmp_proto::MAX_MESSAGE_BYTES,
+                                        e.message()
+                                    ),
+                                }
+                                .into()
                             }
                             _ => e,
                         };
@@ -601,11 +623,11 @@ impl Replay for ReplayService {
                         break;
                     }
                 };
-                let r = svc.insert_one(batch).await;
+                let r = svc.insert_one(batch).await.map_err(|e| {
+                    tracing::warn!(error = %e, "insert refused");
+                    Status::from(e)
+                });
                 let failed = r.is_err();
-                if let Err(e) = &r {
-                    tracing::warn!(error = %e.message(), "insert refused");
-                }
                 if tx.send(r).await.is_err() || failed {
                     break;
                 }
@@ -620,10 +642,14 @@ impl Replay for ReplayService {
     ) -> Result<Response<SampledBatch>, Status> {
         let req = request.into_inner();
         if req.batch_size == 0 || req.batch_size > self.shared.cfg.max_sample_batch {
-            return Err(Status::invalid_argument(format!(
-                "Sample: SampleRequest.batch_size must lie in 1..={}, got {}",
-                self.shared.cfg.max_sample_batch, req.batch_size
-            )));
+            return Err(RpcError::invalid(
+                SAMPLE,
+                format!(
+                    "SampleRequest.batch_size must lie in 1..={}, got {}",
+                    self.shared.cfg.max_sample_batch, req.batch_size
+                ),
+            )
+            .into());
         }
         let timeout = self.timeout(req.timeout_ms);
         let deadline = Instant::now() + timeout;
@@ -633,21 +659,20 @@ impl Replay for ReplayService {
             tokio::pin!(notified);
             notified.as_mut().enable();
             {
-                let mut st = self.shared.lock()?;
+                let mut st = self.shared.lock(SAMPLE)?;
                 let size = st.store.len() as u64;
                 match st.limiter.sample_blocked(size) {
                     None => {
                         let n = req.batch_size as usize;
-                        let drawn = st
-                            .store
-                            .sample(n)
-                            .map_err(|e| Status::internal(format!("Sample: {e}")))?;
+                        let drawn = st.store.sample(n).map_err(|e| RpcError::Internal {
+                            rpc: SAMPLE,
+                            message: e.to_string(),
+                        })?;
                         st.note_samples(n as u64);
-                        if let Err(e) =
-                            self.shared.log(&mut st, "Sample", &Record::Samples(n as u64))
+                        if let Err(e) = self.shared.log(&mut st, SAMPLE, &Record::Samples(n as u64))
                         {
                             // The draw happened; only the counters would be off after a crash.
-                            tracing::warn!(status = %e.message(), "sample not logged");
+                            tracing::warn!(error = %e, "sample not logged");
                         }
                         if counted_blocked {
                             st.blocked_samples -= 1;
@@ -671,10 +696,14 @@ impl Replay for ReplayService {
                             if counted_blocked {
                                 st.blocked_samples -= 1;
                             }
-                            return Err(Status::deadline_exceeded(format!(
-                                "Sample: rate limiter held the call for {} ms: {why}",
-                                timeout.as_millis()
-                            )));
+                            return Err(RpcError::Timeout {
+                                rpc: SAMPLE,
+                                message: format!(
+                                    "rate limiter held the call for {} ms: {why}",
+                                    timeout.as_millis()
+                                ),
+                            }
+                            .into());
                         }
                         if !counted_blocked {
                             st.blocked_samples += 1;
@@ -684,12 +713,12 @@ impl Replay for ReplayService {
                 }
             }
             if *self.shared.closing.borrow() {
-                if let Ok(mut st) = self.shared.lock()
+                if let Ok(mut st) = self.shared.lock(SAMPLE)
                     && counted_blocked
                 {
                     st.blocked_samples -= 1;
                 }
-                return Err(Status::unavailable("Sample: the replay server is shutting down"));
+                return Err(RpcError::ShuttingDown { rpc: SAMPLE }.into());
             }
             let _ = tokio::time::timeout_at(deadline.into(), notified).await;
         }
@@ -700,16 +729,16 @@ impl Replay for ReplayService {
         request: Request<UpdatePrioritiesRequest>,
     ) -> Result<Response<UpdatePrioritiesResponse>, Status> {
         let req = request.into_inner();
-        let mut st = self.shared.lock()?;
-        let (updated, missing) = st
-            .store
-            .update_priorities(&req.keys, &req.priorities)
-            .map_err(|e| Status::invalid_argument(format!("UpdatePriorities: {e}")))?;
+        let mut st = self.shared.lock(PRIORITIES)?;
+        let (updated, missing) =
+            st.store.update_priorities(&req.keys, &req.priorities).map_err(|source| {
+                RpcError::Store { rpc: PRIORITIES, context: String::new(), source }
+            })?;
         if updated > 0
             && st.store.sampler() == SamplerKind::Prioritized
-            && let Err(e) = self.shared.log(&mut st, "UpdatePriorities", &Record::Priorities(req))
+            && let Err(e) = self.shared.log(&mut st, PRIORITIES, &Record::Priorities(req))
         {
-            tracing::warn!(status = %e.message(), "priorities not logged");
+            tracing::warn!(error = %e, "priorities not logged");
         }
         Ok(Response::new(UpdatePrioritiesResponse { updated, missing }))
     }
@@ -722,24 +751,32 @@ impl Replay for ReplayService {
         let configured = self.shared.cfg.embedding_dim;
         let dim = req.embedding_dim as usize;
         if dim > MAX_EMBEDDING_DIM {
-            return Err(Status::invalid_argument(format!(
-                "Reset: ResetRequest.embedding_dim {dim} exceeds {MAX_EMBEDDING_DIM}"
-            )));
+            return Err(RpcError::invalid(
+                RESET,
+                format!("ResetRequest.embedding_dim {dim} exceeds {MAX_EMBEDDING_DIM}"),
+            )
+            .into());
         }
         if dim != 0 && configured != 0 && dim != configured {
-            return Err(Status::failed_precondition(format!(
-                "Reset: this replay is configured for {configured}-value embeddings, the learner's model has {dim}"
-            )));
+            return Err(RpcError::Precondition {
+                rpc: RESET,
+                message: format!(
+                    "this replay is configured for {configured}-value embeddings, the learner's model has {dim}"
+                ),
+            }
+            .into());
         }
         let (cleared, durable) = {
-            let mut st = self.shared.lock()?;
-            let moves = st
-                .check_reset(req.phase)
-                .map_err(|e| Status::failed_precondition(format!("Reset: {e}")))?;
+            let mut st = self.shared.lock(RESET)?;
+            let moves = st.check_reset(req.phase).map_err(|source| RpcError::Refused {
+                rpc: RESET,
+                context: String::new(),
+                source,
+            })?;
             let resizes = dim != 0 && dim != st.store.dim();
             if moves || resizes {
                 let rec = Record::Reset(req.phase, req.keep_items, req.embedding_dim);
-                let durable = self.shared.log(&mut st, "Reset", &rec)?;
+                let durable = self.shared.log(&mut st, RESET, &rec)?;
                 let mut n = 0;
                 if moves {
                     n += st.apply_reset(req.phase, req.keep_items);
@@ -768,12 +805,17 @@ impl Replay for ReplayService {
         if let Some((syncer, pos)) = durable {
             tokio::task::spawn_blocking(move || syncer.sync_to(pos))
                 .await
-                .map_err(|e| Status::internal(format!("Reset: log sync task: {e}")))?
-                .map_err(|e| {
-                    Status::unavailable(format!("Reset: the replay log sync failed: {e}"))
+                .map_err(|e| RpcError::Internal {
+                    rpc: RESET,
+                    message: format!("log sync task: {e}"),
+                })?
+                .map_err(|source| RpcError::Log {
+                    rpc: RESET,
+                    what: "the reset may not be durable".into(),
+                    source,
                 })?;
         }
-        let phase = self.shared.lock()?.phase;
+        let phase = self.shared.lock(RESET)?.phase;
         self.shared.changed.notify_waiters();
         Ok(Response::new(ResetResponse { phase, cleared }))
     }
@@ -783,6 +825,7 @@ impl Replay for ReplayService {
     }
 }
 
+mod rpc_error;
 mod run;
 pub use run::{ReplayHandle, spawn};
 

@@ -259,7 +259,7 @@ async fn phases_move_only_by_reset_and_only_within_bounds() {
     // An insert from a phase the learner has not started clears nothing.
     let mut ahead = batch("x", 1, 1);
     ahead.phase = 1000;
-    let e = svc.insert_one(ahead).await.unwrap_err();
+    let e = Status::from(svc.insert_one(ahead).await.unwrap_err());
     assert_eq!(e.code(), tonic::Code::FailedPrecondition);
     assert!(e.message().contains("phase 1000 is ahead of the table's phase 0"), "{}", e.message());
     assert_eq!(svc.shared.stats().unwrap().size, 6);
@@ -289,13 +289,13 @@ async fn a_gap_answer_carries_the_expected_sequence() {
     )
     .unwrap();
     insert_all(&svc, "a", 1..=3).await;
-    let e = svc.insert_one(batch("a", 9, 1)).await.unwrap_err();
+    let e = Status::from(svc.insert_one(batch("a", 9, 1)).await.unwrap_err());
     assert_eq!(e.code(), tonic::Code::FailedPrecondition);
     let v = e.metadata().get(EXPECTED_SEQUENCE).unwrap().to_str().unwrap();
     assert_eq!(v, "4");
     assert_eq!(redact_stream_id("host-1#0123456789abcdef"), "host-1#0123…");
     // A stream this table never saw starts at 1.
-    let e = svc.insert_one(batch("new", 5, 1)).await.unwrap_err();
+    let e = Status::from(svc.insert_one(batch("new", 5, 1)).await.unwrap_err());
     assert_eq!(e.metadata().get(EXPECTED_SEQUENCE).unwrap().to_str().unwrap(), "1");
 }
 
@@ -327,7 +327,7 @@ async fn stream_records_are_bounded_and_stats_lists_the_recent_ones() {
     let ids: Vec<&str> = s.actors.iter().map(|a| a.actor_id.as_str()).collect();
     assert_eq!(ids, vec!["s2…", "s3…", "s4…"], "the two idle the longest went");
     // A forgotten stream is told to start again.
-    let e = svc.insert_one(batch("s0", 3, 1)).await.unwrap_err();
+    let e = Status::from(svc.insert_one(batch("s0", 3, 1)).await.unwrap_err());
     assert_eq!(e.metadata().get(EXPECTED_SEQUENCE).unwrap().to_str().unwrap(), "1");
     assert_eq!(svc.insert_one(batch("s1", 1, 1)).await.unwrap().stored, 1);
     assert_eq!(svc.shared.stats().unwrap().streams, 3);
@@ -352,7 +352,7 @@ async fn the_learner_sets_the_embedding_size_and_a_stray_first_insert_cannot() {
     let mut stray2 = batch("stray", 2, 1);
     stray2.transitions[0].embedding.truncate(4);
     stray2.transitions[0].next_embedding.truncate(4);
-    let e = svc.insert_one(stray2).await.unwrap_err();
+    let e = Status::from(svc.insert_one(stray2).await.unwrap_err());
     assert_eq!(e.code(), tonic::Code::InvalidArgument);
     insert_all(&svc, "actor", 1..=2).await;
     drop(svc);
