@@ -393,9 +393,12 @@ pub async fn spawn(
         })
         .await?
         .into_inner();
-        let settings: ActorSettings = serde_json::from_str(&reg.settings_json).map_err(|e| {
-            ActorError::Config(format!("learner sent settings that do not parse: {e}"))
-        })?;
+        let settings = reg
+            .settings
+            .as_ref()
+            .ok_or_else(|| "RegisterResponse.settings is missing".to_string())
+            .and_then(|p| ActorSettings::from_proto(p).map_err(|e| e.to_string()))
+            .map_err(|e| ActorError::Config(format!("the learner's settings: {e}")))?;
         tracing::info!(id = %cfg.id, index = reg.actor_index, epsilon = reg.epsilon, "registered with the learner");
         let stream_id = format!("{}#{}", cfg.id, stream_nonce());
         let weights = tokio::spawn(weights_task(Arc::clone(&sh), learner.clone(), cfg.id.clone()));

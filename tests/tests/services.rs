@@ -236,9 +236,9 @@ async fn model_dim(l: &mut LearnerClient<tonic::transport::Channel>) -> usize {
         .await
         .unwrap()
         .into_inner();
-    let s: serde_json::Value = serde_json::from_str(&r.settings_json).unwrap();
-    let ego = if s["ego_state"].as_bool().unwrap() { pmp_common::grid::EGO_FEATURES } else { 0 };
-    s["encoder"]["embedding"].as_u64().unwrap() as usize + ego
+    let s = r.settings.expect("RegisterResponse.settings");
+    let ego = if s.ego_state { pmp_common::grid::EGO_FEATURES } else { 0 };
+    s.encoder.expect("settings.encoder").embedding as usize + ego
 }
 
 async fn replay_stats_async(c: &mut ReplayClient<tonic::transport::Channel>) -> ReplayStats {

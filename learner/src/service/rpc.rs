@@ -202,10 +202,7 @@ impl Learner for LearnerService {
         Ok(Response::new(RegisterResponse {
             actor_index: index,
             epsilon,
-            settings_json: serde_json::to_string(s).map_err(|e| RpcError::Internal {
-                rpc: "Register",
-                message: format!("the actor settings: {e}"),
-            })?,
+            settings: Some(s.to_proto()),
             phase,
         }))
     }
