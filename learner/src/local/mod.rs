@@ -42,7 +42,9 @@ use serde::{Deserialize, Serialize};
 use pmp_common::action::Action;
 use pmp_common::env::{Env, EnvConfig, EpisodeCycle, Scenario};
 use pmp_common::grid::ContextGrid;
-use pmp_model::core::{Item, ReplayTable, Rollout, RolloutConfig};
+use pmp_model::core::{
+    Cadence, Item, LearnerStep, ReplayTable, Rollout, RolloutConfig, StepOutcome,
+};
 
 use crate::{Error, Result};
 use pmp_model::ddqn::{Batch, Ddqn, DdqnConfig, QNetwork, Weights};
@@ -175,16 +177,7 @@ pub enum EncoderSource {
     Checkpoint(PathBuf),
 }
 
-/// Mean loss and Q over one window of updates.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
-pub struct LossWindow {
-    /// Updates done at the end of the window.
-    pub end_update: u64,
-    /// Mean Huber loss.
-    pub mean_loss: f64,
-    /// Mean `Q_online(s, a)` of the sampled transitions.
-    pub mean_q: f64,
-}
+pub use pmp_model::core::LossWindow;
 
 /// Mean return over one window of finished episodes (exploration included).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
@@ -434,7 +427,7 @@ pub fn run(
         stopped_by = %stats.stopped_by,
         "local training finished"
     );
-    Ok(LocalReport { stats, ddqn: learner.ddqn, snapshots: learner.snapshots })
+    Ok(LocalReport { stats, ddqn: learner.step.into_ddqn(), snapshots: learner.snapshots })
 }
 
 /// Raises the stop flag when dropped.
@@ -537,7 +530,7 @@ fn actor_loop(actor: usize, sh: &ActorShared, tx: Sender<ActorBatch>) -> Result<
 /// The learner's side of a run.
 struct Learner {
     cfg: LocalConfig,
-    ddqn: Ddqn,
+    step: LearnerStep,
     replay: ReplayTable,
     batch: Batch,
     start: Instant,
@@ -550,9 +543,6 @@ struct Learner {
     lag_sum: f64,
     lag_n: u64,
     lag_max: u64,
-    win_loss: f64,
-    win_q: f64,
-    win_n: u64,
     loss_windows: Vec<LossWindow>,
     open_returns: Vec<f64>,
     return_windows: Vec<ReturnWindow>,
@@ -564,9 +554,15 @@ impl Learner {
         let replay = ReplayTable::new(cfg.ddqn.replay_capacity, cfg.ddqn.seed)
             .map_err(|e| Error::invalid("ddqn.replay_capacity", e.to_string()))?;
         let batch = Batch::new(ddqn.embedding_dim());
+        let cadence = Cadence {
+            publish_every: cfg.publish_every,
+            checkpoint_every: cfg.snapshot_every,
+            loss_window: cfg.loss_window,
+            ..Cadence::default()
+        };
         Ok(Learner {
             cfg: cfg.clone(),
-            ddqn,
+            step: LearnerStep::new(ddqn, cadence)?,
             replay,
             batch,
             start: Instant::now(),
@@ -579,9 +575,6 @@ impl Learner {
             lag_sum: 0.0,
             lag_n: 0,
             lag_max: 0,
-            win_loss: 0.0,
-            win_q: 0.0,
-            win_n: 0,
             loss_windows: Vec::new(),
             open_returns: Vec::new(),
             return_windows: Vec::new(),
@@ -592,7 +585,7 @@ impl Learner {
     fn budget_reached(&self) -> Option<&'static str> {
         if self.cfg.max_env_steps.is_some_and(|m| self.env_steps >= m) {
             Some("env_steps")
-        } else if self.cfg.max_updates.is_some_and(|m| self.ddqn.version() >= m) {
+        } else if self.cfg.max_updates.is_some_and(|m| self.step.ddqn().version() >= m) {
             Some("updates")
         } else if self.cfg.max_seconds.is_some_and(|s| self.start.elapsed().as_secs_f64() >= s) {
             Some("seconds")
@@ -628,7 +621,7 @@ impl Learner {
                 );
             }
             let owed = self.learn_start.is_some_and(|(_, s0)| {
-                (self.ddqn.version() as f64)
+                (self.step.ddqn().version() as f64)
                     < self.cfg.ddqn.updates_per_step * (self.env_steps - s0) as f64
             });
             if owed {
@@ -644,7 +637,7 @@ impl Learner {
     }
 
     fn ingest(&mut self, msg: ActorBatch) -> Result<()> {
-        let dim = self.ddqn.embedding_dim();
+        let dim = self.step.ddqn().embedding_dim();
         for item in msg.items {
             if item.embedding.len() != dim || item.next_embedding.len() != dim {
                 return Err(Error::invalid(
@@ -663,7 +656,7 @@ impl Learner {
         if let Some(e) = self.epsilon.get_mut(msg.actor) {
             *e = msg.epsilon;
         }
-        let lag = self.ddqn.version().saturating_sub(msg.version);
+        let lag = self.step.ddqn().version().saturating_sub(msg.version);
         self.lag_sum += lag as f64;
         self.lag_n += 1;
         self.lag_max = self.lag_max.max(lag);
@@ -702,27 +695,21 @@ impl Learner {
         if let Some(e) = bad {
             return Err(e);
         }
-        let s = self.ddqn.update(&self.batch)?;
-        self.win_loss += s.loss;
-        self.win_q += s.mean_q;
-        self.win_n += 1;
-        let v = self.ddqn.version();
-        if v.is_multiple_of(self.cfg.publish_every) {
-            published.publish(self.ddqn.head_weights())?;
+        let st = match self.step.step(&self.batch, None)? {
+            StepOutcome::Updated(st) => st,
+            StepOutcome::Skipped { error, in_a_row } => {
+                tracing::warn!(error = %error, in_a_row, "batch skipped");
+                return Ok(());
+            }
+        };
+        if st.publish {
+            published.publish(self.step.ddqn().head_weights())?;
         }
-        if self.cfg.snapshot_every.is_some_and(|k| v.is_multiple_of(k)) {
-            self.snapshots.push(self.ddqn.head_weights());
+        if st.checkpoint {
+            self.snapshots.push(self.step.ddqn().head_weights());
         }
-        if self.win_n >= self.cfg.loss_window {
-            let n = self.win_n as f64;
-            self.loss_windows.push(LossWindow {
-                end_update: v,
-                mean_loss: self.win_loss / n,
-                mean_q: self.win_q / n,
-            });
-            self.win_loss = 0.0;
-            self.win_q = 0.0;
-            self.win_n = 0;
+        if let Some(w) = st.window {
+            self.loss_windows.push(w);
             let p = self.progress();
             tracing::debug!(
                 updates = p.updates,
@@ -740,7 +727,7 @@ impl Learner {
         match self.learn_start {
             Some((t0, _)) => {
                 let dt = t0.elapsed().as_secs_f64();
-                if dt > 0.0 { self.ddqn.version() as f64 / dt } else { 0.0 }
+                if dt > 0.0 { self.step.ddqn().version() as f64 / dt } else { 0.0 }
             }
             None => 0.0,
         }
@@ -759,7 +746,7 @@ impl Learner {
             elapsed_s,
             env_steps: self.env_steps,
             transitions: self.transitions,
-            updates: self.ddqn.version(),
+            updates: self.step.ddqn().version(),
             episodes: self.episodes,
             replay_size: self.replay.len(),
             updates_per_s: self.updates_per_s(),
@@ -778,7 +765,7 @@ impl Learner {
             env_steps: self.env_steps,
             transitions: self.transitions,
             cruise_dropped: self.cruise_dropped,
-            updates: self.ddqn.version(),
+            updates: self.step.ddqn().version(),
             episodes: self.episodes,
             elapsed_s,
             learning_started_at: self.learn_start.map(|(_, s)| s),

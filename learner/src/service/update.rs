@@ -2,6 +2,7 @@
 //! publication, checkpoints, curriculum phases and their evaluation), the training log.
 
 use super::*;
+use pmp_model::core::{Cadence, LearnerStep, StepOutcome};
 use pmp_model::ddqn::GreedyPolicy;
 
 fn publish(sh: &Shared, ddqn: &Ddqn) -> Result<()> {
@@ -279,7 +280,7 @@ pub(super) fn latest_resumable(dir: &Path) -> Option<(PathBuf, u64)> {
 
 pub(super) fn update_loop(
     sh: Arc<Shared>,
-    mut ddqn: Ddqn,
+    ddqn: Ddqn,
     rt: tokio::runtime::Handle,
     mut replay: ReplayClient<Transport>,
     rx: crossbeam_channel::Receiver<Prefetched>,
@@ -288,14 +289,19 @@ pub(super) fn update_loop(
     tch::set_num_threads(sh.cfg.threads.max(1));
     let mut evals: Vec<std::thread::JoinHandle<()>> = Vec::new();
     let mut log = TrainingLog::open(&sh.cfg.out.join(TRAINING_LOG));
-    let mut skipped_in_a_row = 0u32;
+    let cadence = Cadence {
+        publish_every: sh.cfg.publish_every,
+        checkpoint_every: Some(sh.cfg.checkpoint_every),
+        ..Cadence::default()
+    };
+    let mut step = LearnerStep::new(ddqn, cadence)?;
     let result = (|| -> Result<()> {
         loop {
             if sh.stop.load(Ordering::Acquire) {
                 return Ok(());
             }
             log.maybe_write(&sh);
-            let updates = ddqn.version();
+            let updates = step.version();
             let phase_end = {
                 let mut c = lock(&sh.coord);
                 c.phase_done(updates).then(|| (c.phase(), c.dataset().to_string()))
@@ -303,7 +309,7 @@ pub(super) fn update_loop(
             if let Some((phase, dataset)) = phase_end {
                 let name = format!("ddqn-p{phase}-{updates:09}");
                 let dir = sh.checkpoints.join(&name);
-                save_or_log(&sh, &ddqn, &dir, &dataset, phase);
+                save_or_log(&sh, step.ddqn(), &dir, &dataset, phase);
                 let finished = {
                     let mut c = lock(&sh.coord);
                     c.advance(updates);
@@ -324,7 +330,7 @@ pub(super) fn update_loop(
                         tracing::error!(status = %e.message(), "replay reset failed");
                     }
                 }
-                let weights = ddqn.weights();
+                let weights = step.ddqn().weights();
                 let sh2 = Arc::clone(&sh);
                 evals.push(std::thread::spawn(move || match evaluate(&sh2, &weights) {
                     Ok(v) => {
@@ -337,7 +343,7 @@ pub(super) fn update_loop(
                     Err(e) => tracing::error!(phase, error = %e, "evaluation failed"),
                 }));
                 if finished {
-                    publish(&sh, &ddqn)?;
+                    publish(&sh, step.ddqn())?;
                     return Ok(());
                 }
                 continue;
@@ -347,40 +353,29 @@ pub(super) fn update_loop(
                 Err(crossbeam_channel::RecvTimeoutError::Timeout) => continue,
                 Err(crossbeam_channel::RecvTimeoutError::Disconnected) => return Ok(()),
             };
-            let (stats, td) = match ddqn.update_weighted(&b.batch, b.weights.as_deref()) {
-                Ok(r) => r,
-                Err(e @ pmp_model::Error::NonFiniteLoss { .. }) => {
-                    // The weights are untouched; a run of them means the data is poisoned.
+            let st = match step.step(&b.batch, b.weights.as_deref())? {
+                StepOutcome::Updated(st) => st,
+                StepOutcome::Skipped { error, in_a_row } => {
+                    // The weights are untouched; a run of them means the data is poisoned
+                    // (the step fails after `max_skipped_in_a_row`).
                     sh.metrics.skipped_batches.inc();
-                    skipped_in_a_row += 1;
-                    tracing::warn!(error = %e, in_a_row = skipped_in_a_row, "batch skipped");
-                    if skipped_in_a_row >= MAX_SKIPPED_IN_A_ROW {
-                        return Err(Error::invalid(
-                            "learner",
-                            format!(
-                                "{skipped_in_a_row} batches in a row gave a non-finite loss: {e}"
-                            ),
-                        ));
-                    }
+                    tracing::warn!(error = %error, in_a_row, "batch skipped");
                     continue;
                 }
-                Err(e) => return Err(e),
             };
-            skipped_in_a_row = 0;
             if b.weights.is_some() {
-                let prios: Vec<f32> = td.iter().map(|t| t + 1e-3).collect();
+                let prios: Vec<f32> = st.td.iter().map(|t| t + 1e-3).collect();
                 if prio_tx.try_send((b.keys, prios)).is_err() {
                     sh.metrics.dropped_priorities.inc();
                 }
             }
-            let v = ddqn.version();
+            let v = st.version;
             sh.updates.store(v, Ordering::Release);
             sh.metrics.updates.inc();
             {
                 let mut p = lock(&sh.progress);
-                let a = if v < 20 { 1.0 / v as f64 } else { 0.05 };
-                p.loss_ema += a * (stats.loss - p.loss_ema);
-                p.q_ema += a * (stats.mean_q - p.q_ema);
+                p.loss_ema = step.loss_ema();
+                p.q_ema = step.q_ema();
                 sh.metrics.loss.set(p.loss_ema);
                 sh.metrics.mean_q.set(p.q_ema);
                 let now = Instant::now();
@@ -394,14 +389,14 @@ pub(super) fn update_loop(
                     _ => {}
                 }
             }
-            if v.is_multiple_of(sh.cfg.publish_every) {
-                publish(&sh, &ddqn)?;
+            if st.publish {
+                publish(&sh, step.ddqn())?;
             }
-            if v.is_multiple_of(sh.cfg.checkpoint_every) {
+            if st.checkpoint {
                 let phase = lock(&sh.coord).phase();
                 let dataset = lock(&sh.coord).dataset().to_string();
                 let dir = sh.checkpoints.join(format!("ddqn-u{v:09}"));
-                save_or_log(&sh, &ddqn, &dir, &dataset, phase);
+                save_or_log(&sh, step.ddqn(), &dir, &dataset, phase);
                 prune_periodic(&sh.checkpoints, sh.cfg.keep_checkpoints);
             }
         }
@@ -413,10 +408,6 @@ pub(super) fn update_loop(
     sh.done.store(true, Ordering::Release);
     result
 }
-
-/// Batches in a row with a non-finite loss after which the learner gives up (the replay holds
-/// poisoned data, or the weights diverged).
-const MAX_SKIPPED_IN_A_ROW: u32 = 100;
 
 /// File name of the training log under the learner's output directory.
 pub const TRAINING_LOG: &str = "training.jsonl";

@@ -8,14 +8,18 @@
 //!   recording ended) bootstraps from the final state, only a terminal is `done`.
 //! - [`buffer`]: the in-process trainer's replay buffer (FIFO, uniform sampling) and
 //!   [`Item`], the transition both paths carry (states as encoder embeddings).
+//! - [`learner`]: the learner step. One DDQN update and the cadence of what follows it
+//!   (publish, checkpoint, loss window), and skipping a batch whose loss is not finite.
 //! - [`settings`]: what an actor must share with its learner.
 
 pub mod buffer;
+pub mod learner;
 pub mod nstep;
 pub mod rollout;
 pub mod settings;
 
 pub use buffer::{Item, ReplayTable};
+pub use learner::{Cadence, LearnerStep, LossWindow, StepOutcome, Stepped};
 pub use nstep::NStepWindow;
 pub use rollout::{EpisodeEnd, Rollout, RolloutConfig, StepOutput};
 pub use settings::ActorSettings;
