@@ -56,8 +56,10 @@ pub struct ReproduceArgs {
     /// Minutes of traffic per synthetic window.
     #[arg(long, env = "PMP_SYNTH_MINUTES", default_value_t = 3.0)]
     pub synth_minutes: f64,
-    /// Training seeds (imitation and DDQN are trained once per seed).
-    #[arg(long, env = "PMP_SEEDS", default_value_t = 3)]
+    /// Training seeds (imitation and DDQN are trained once per seed). Default 5: one seed in
+    /// five left the road on 15–30 % of the test steps in the checked-in study, which three
+    /// seeds could miss.
+    #[arg(long, env = "PMP_SEEDS", default_value_t = 5)]
     pub seeds: u64,
     /// Predictor (MNN) training epochs.
     #[arg(long, env = "PMP_PREDICTOR_EPOCHS", default_value_t = 8)]
