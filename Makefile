@@ -28,7 +28,7 @@ RUN_DIR ?= runs/default
 
 REPRODUCE_DIR ?= runs/reproduce
 
-.PHONY: all build release run reproduce test test-fast bench bench-parse fmt clippy clean venv deploy-tools test-compose bench-replay bench-loop bench-wal
+.PHONY: all build release run reproduce test test-dev test-fast bench bench-parse fmt clippy clean venv deploy-tools test-compose bench-replay bench-loop bench-wal
 
 all: build
 
@@ -84,11 +84,19 @@ reproduce: release
 	cp $(REPRODUCE_DIR)/figures/*.png $(REPRODUCE_DIR)/figures/*.svg docs/reproduce/figures/
 
 # The whole test suite, then every criterion benchmark once in its test mode (a bench that no
-# longer runs fails here, not when someone measures).
+# longer runs fails here, not when someone measures). It runs in the release profile, the one
+# `make run` and `make test-compose` build: one build of the dependencies serves all three,
+# and the learning and service tests run at full speed. `make test-dev` runs the same suite
+# in the dev profile (debug assertions and overflow checks on, incremental rebuilds).
+TEST_PROFILE ?= --release
+
 test: $(VENV_STAMP) $(GRPC_STAMP) deploy-tools
-	$(CARGO) build --workspace --bins
-	$(CARGO) test --workspace --no-fail-fast
-	$(CARGO) test --workspace --bench '*'
+	$(CARGO) build $(TEST_PROFILE) --workspace --bins
+	$(CARGO) test $(TEST_PROFILE) --workspace --no-fail-fast
+	$(CARGO) test $(TEST_PROFILE) --workspace --bench '*'
+
+test-dev:
+	$(MAKE) test TEST_PROFILE=
 
 # compose.yaml run for real under podman: image, replay, learner, two actors
 # (installs podman, runc, debootstrap and podman-compose on first use; needs root for apt).
