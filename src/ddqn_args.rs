@@ -33,6 +33,10 @@ pub struct DdqnArgs {
     /// the replay; 0: every episode ε-greedy, as the paper).
     #[arg(long, env = "PMP_DEMONSTRATIONS", default_value_t = 0.25)]
     pub demonstrations: f64,
+    /// End a training episode at its first step off the road, its transition priced as
+    /// off-road steps forever (`true` or `false`; the paper: false). Evaluations drive on.
+    #[arg(long, env = "PMP_OFF_ROAD_TERMINAL", default_value_t = false, action = clap::ArgAction::Set)]
+    pub off_road_terminal: bool,
 }
 
 impl DdqnArgs {
@@ -53,6 +57,8 @@ impl DdqnArgs {
             self.ego_state.to_string(),
             "--demonstrations".into(),
             self.demonstrations.to_string(),
+            "--off-road-terminal".into(),
+            self.off_road_terminal.to_string(),
         ]
     }
 }

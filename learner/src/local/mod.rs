@@ -480,6 +480,7 @@ fn actor_loop(actor: usize, sh: &ActorShared, tx: Sender<ActorBatch>) -> Result<
         seed: seed ^ 0xAC70,
         decision_period: cfg.ddqn.decision_period,
         episode_steps: cfg.ddqn.episode_steps,
+        off_road_terminal: cfg.ddqn.off_road_terminal,
     };
     let mut rollout = Rollout::new(rollout_cfg, cfg.env.clone(), cfg.envs_per_actor);
     let mut episodes = match &cfg.episodes {

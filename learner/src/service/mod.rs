@@ -438,6 +438,7 @@ pub async fn spawn(
         cruise_keep_every: cfg.cruise_keep_every,
         send_batch: cfg.send_batch,
         lease_timeout_s: cfg.curriculum.lease_timeout_s,
+        off_road_terminal: cfg.ddqn.off_road_terminal,
     };
     std::fs::create_dir_all(&checkpoints).map_err(|e| Error::io(&checkpoints, e))?;
     let (wtx, _) = watch::channel(Arc::new(first));

@@ -47,6 +47,9 @@ pub struct RolloutConfig {
     /// Steps of an episode at most: a piece of the track cut at a random phase
     /// ([`crate::ddqn::DdqnConfig::episode_steps`]); `None` drives whole tracks.
     pub episode_steps: Option<u32>,
+    /// End an episode as a priced terminal at its first step off the road
+    /// ([`crate::ddqn::DdqnConfig::off_road_terminal`]).
+    pub off_road_terminal: bool,
 }
 
 /// One environment slot.
@@ -361,7 +364,16 @@ impl Rollout {
                     self.out.dropped.push(i);
                 }
             }
-            slot.acc += self.discounts[slot.acc_steps as usize] * st.reward.total;
+            let discount = self.discounts[slot.acc_steps as usize];
+            slot.acc += discount * st.reward.total;
+            // Off the road with the terminal rule: the rest of the episode is priced as
+            // off-road steps forever, and the episode ends here.
+            let off_road_end = self.cfg.off_road_terminal && st.outcome.off_road && !slot.demo;
+            if off_road_end {
+                let g = self.cfg.gamma;
+                let forever = if g < 1.0 { g / (1.0 - g) } else { f64::from(u16::MAX) };
+                slot.acc += discount * self.env_cfg.reward.k2 * forever;
+            }
             slot.acc_steps += 1;
             slot.left -= 1;
             self.out.stepped.push(i);
@@ -373,7 +385,11 @@ impl Rollout {
             }
             // The piece's step limit ends an episode by truncation, like the recording's end.
             let limit = slot.limit.is_some_and(|p| slot.steps >= p);
-            let (done, truncated) = (st.done || limit, st.truncated || (limit && !st.done));
+            let (done, truncated) = if off_road_end {
+                (true, false)
+            } else {
+                (st.done || limit, st.truncated || (limit && !st.done))
+            };
             if done {
                 slot.active = false;
                 self.out.ended.push(EpisodeEnd {
@@ -464,6 +480,7 @@ mod tests {
             seed,
             decision_period: 1,
             episode_steps: None,
+            off_road_terminal: false,
         }
     }
 
@@ -474,7 +491,17 @@ mod tests {
         cfg: RolloutConfig,
         ep: u32,
     ) -> (Vec<Item>, EpisodeEnd, Vec<f32>) {
-        let mut r = Rollout::new(cfg, EnvConfig::default(), 1);
+        drive_on(net, sc, cfg, EnvConfig::default(), ep)
+    }
+
+    fn drive_on(
+        net: &mut QNetwork,
+        sc: &Arc<Scenario>,
+        cfg: RolloutConfig,
+        env: EnvConfig,
+        ep: u32,
+    ) -> (Vec<Item>, EpisodeEnd, Vec<f32>) {
+        let mut r = Rollout::new(cfg, env, 1);
         r.start(0, sc, ep).unwrap();
         let mut items = Vec::new();
         let mut clock = 0;
@@ -509,6 +536,26 @@ mod tests {
         let (items, end, _) = drive(&mut net, &sc, config(1, 1), 0);
         assert_eq!(items.len(), end.steps as usize);
         assert!(items.iter().all(|i| !i.done));
+    }
+
+    #[test]
+    fn leaving_the_road_ends_a_training_episode_with_its_price() {
+        let sc = scenario(80);
+        let mut net = network();
+        // A one-lane road: the vehicle at x = 9.15 m drives off it from its first step.
+        let env = EnvConfig { road_lanes: Some(1), ..EnvConfig::default() };
+        let (items, end, _) = drive_on(&mut net, &sc, config(1, 1), env.clone(), 1);
+        assert!(end.truncated && end.steps == 50, "without the rule it drives on: {end:?}");
+        assert!(items.iter().all(|i| !i.done));
+        let cfg = RolloutConfig { off_road_terminal: true, ..config(3, 1) };
+        let (items, end, _) = drive_on(&mut net, &sc, cfg, env, 1);
+        assert_eq!((end.truncated, end.steps), (false, 1), "{end:?}");
+        assert_eq!(items.len(), 1);
+        let it = &items[0];
+        assert!(it.done, "the off-road step is a terminal");
+        // Its own reward (k2 = −6 and the rest of Algorithm 2) plus k2 · γ / (1 − γ) = −54.
+        let own = end.ret as f32;
+        assert!((it.reward - (own - 54.0)).abs() < 1e-3, "reward {} own {own}", it.reward);
     }
 
     #[test]

@@ -50,6 +50,10 @@ pub struct ActorSettings {
     pub send_batch: usize,
     /// Seconds a lease lasts without renewal (actors renew every third of it).
     pub lease_timeout_s: f64,
+    /// End training episodes as priced terminals off the road
+    /// ([`crate::ddqn::DdqnConfig::off_road_terminal`]).
+    #[serde(default)]
+    pub off_road_terminal: bool,
 }
 
 impl ActorSettings {
@@ -65,6 +69,7 @@ impl ActorSettings {
             seed,
             decision_period: self.decision_period,
             episode_steps: self.episode_steps,
+            off_road_terminal: self.off_road_terminal,
         }
     }
 }
@@ -167,6 +172,7 @@ impl ActorSettings {
             cruise_keep_every: self.cruise_keep_every,
             send_batch: u32::try_from(self.send_batch).unwrap_or(u32::MAX),
             lease_timeout_s: self.lease_timeout_s,
+            off_road_terminal: self.off_road_terminal,
         }
     }
 
@@ -303,6 +309,7 @@ impl ActorSettings {
             cruise_keep_every: at_least_one("cruise_keep_every", p.cruise_keep_every)?,
             send_batch: at_least_one("send_batch", p.send_batch)? as usize,
             lease_timeout_s: p.lease_timeout_s,
+            off_road_terminal: p.off_road_terminal,
         })
     }
 }
@@ -330,6 +337,7 @@ mod tests {
             cruise_keep_every: 2,
             send_batch: 256,
             lease_timeout_s: 30.0,
+            off_road_terminal: true,
         }
     }
 

@@ -160,6 +160,14 @@ pub struct DdqnConfig {
     /// it shows neither how far the ego sits from its lane's centre or the road's edge nor
     /// where it heads. Default true; false is the paper's state.
     pub ego_state: bool,
+    /// Whether a training episode ends, as a terminal, at the first step off the road, its
+    /// transition priced with what staying off the road forever would cost (Algorithm 2's
+    /// off-road reward `k2` at every later step: `γ^j · k2 · γ / (1 − γ)` beyond step j of
+    /// the decision). Without a price an early terminal would be a gift, since most rewards
+    /// are negative. Evaluations never end early: they count the steps off the road. Default
+    /// false (the paper drives on).
+    #[serde(default)]
+    pub off_road_terminal: bool,
 }
 
 impl Default for DdqnConfig {
@@ -182,6 +190,7 @@ impl Default for DdqnConfig {
             updates_per_step: 0.25,
             seed: 0,
             ego_state: true,
+            off_road_terminal: false,
         }
     }
 }

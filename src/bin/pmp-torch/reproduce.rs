@@ -465,6 +465,7 @@ fn make_plan(args: &ReproduceArgs) -> anyhow::Result<Plan> {
         "n_step": args.ddqn.n_step, "ego_state": args.ddqn.ego_state,
         "gamma": args.ddqn.gamma, "decision_period": args.ddqn.decision_period,
         "demonstrations": args.ddqn.demonstrations,
+        "off_road_terminal": args.ddqn.off_road_terminal,
         "lr": args.ddqn.lr, "target_update_period": args.ddqn.target_update_period,
     });
     let Some(dir) = &args.data else {

@@ -159,6 +159,7 @@ pub fn learner(args: LearnerArgs) -> anyhow::Result<()> {
     cfg.ddqn.decision_period = args.ddqn.decision_period;
     cfg.ddqn.ego_state = args.ddqn.ego_state;
     cfg.ddqn.epsilon.demonstrations = args.ddqn.demonstrations;
+    cfg.ddqn.off_road_terminal = args.ddqn.off_road_terminal;
     cfg.ddqn.seed = args.seed;
     cfg.ddqn.epsilon.decay_steps = args.epsilon_decay_steps;
     let encoder = match &args.imitation {
