@@ -35,7 +35,7 @@ pub struct DdqnArgs {
     pub demonstrations: f64,
     /// End a training episode at its first step off the road, its transition priced as
     /// off-road steps forever (`true` or `false`; the paper: false). Evaluations drive on.
-    #[arg(long, env = "PMP_OFF_ROAD_TERMINAL", default_value_t = false, action = clap::ArgAction::Set)]
+    #[arg(long, env = "PMP_OFF_ROAD_TERMINAL", default_value_t = true, action = clap::ArgAction::Set)]
     pub off_road_terminal: bool,
 }
 

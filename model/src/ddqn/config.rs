@@ -165,7 +165,9 @@ pub struct DdqnConfig {
     /// off-road reward `k2` at every later step: `γ^j · k2 · γ / (1 − γ)` beyond step j of
     /// the decision). Without a price an early terminal would be a gift, since most rewards
     /// are negative. Evaluations never end early: they count the steps off the road. Default
-    /// false (the paper drives on).
+    /// true: in the reproduce study (5 seeds) it took the worst seed's off-road share on the
+    /// synthetic test windows from 15–19 % to 0.7 % (README, "Reproducing the paper"); false
+    /// drives on, as the paper does (checkpoints without the field were trained so).
     #[serde(default)]
     pub off_road_terminal: bool,
 }
@@ -190,7 +192,7 @@ impl Default for DdqnConfig {
             updates_per_step: 0.25,
             seed: 0,
             ego_state: true,
-            off_road_terminal: false,
+            off_road_terminal: true,
         }
     }
 }
