@@ -43,7 +43,7 @@ use pmp_common::action::Action;
 use pmp_common::env::{Env, EnvConfig, EpisodeCycle, Scenario};
 use pmp_common::grid::ContextGrid;
 use pmp_model::core::{
-    Cadence, Item, LearnerStep, ReplayTable, Rollout, RolloutConfig, StepOutcome,
+    ActorSettings, Cadence, Item, LearnerStep, ReplayTable, Rollout, StepOutcome,
 };
 
 use crate::{Error, Result};
@@ -470,18 +470,17 @@ fn actor_loop(actor: usize, sh: &ActorShared, tx: Sender<ActorBatch>) -> Result<
     let seed = cfg.ddqn.seed.wrapping_add(0x9E37_79B9 * (actor as u64 + 1));
     let mut net =
         QNetwork::from_weights(&sh.encoder, sh.hidden, sh.ego_state, &*sh.published.latest()?)?;
-    let rollout_cfg = RolloutConfig {
-        n_step: cfg.ddqn.n_step,
-        gamma: cfg.ddqn.gamma,
-        cruise_keep_every: cfg.cruise_keep_every,
-        epsilon: cfg.ddqn.epsilon.clone(),
-        actor,
-        actors: cfg.actors,
-        seed: seed ^ 0xAC70,
-        decision_period: cfg.ddqn.decision_period,
-        episode_steps: cfg.ddqn.episode_steps,
-        off_road_terminal: cfg.ddqn.off_road_terminal,
-    };
+    // The same settings, and the same derivation of the actor step's, as the service's.
+    let rollout_cfg = ActorSettings::of_run(
+        &cfg.ddqn,
+        sh.encoder.clone(),
+        cfg.env.clone(),
+        cfg.actors,
+        cfg.cruise_keep_every,
+        cfg.send_batch,
+        0.0,
+    )
+    .rollout(actor, seed ^ 0xAC70);
     let mut rollout = Rollout::new(rollout_cfg, cfg.env.clone(), cfg.envs_per_actor);
     let mut episodes = match &cfg.episodes {
         Some(list) => EpisodeCycle::of(&sh.scenario, list.clone(), seed)?,

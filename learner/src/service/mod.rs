@@ -424,22 +424,15 @@ pub async fn spawn(
     metrics.weights_version.set(first.version as f64);
     metrics.phase.set(f64::from(coord.phase()));
     let first_version = first.version;
-    let settings = ActorSettings {
-        encoder: encoder_cfg,
-        hidden: cfg.ddqn.hidden,
-        ego_state: cfg.ddqn.ego_state,
-        env: cfg.env.clone(),
-        n_step: cfg.ddqn.n_step,
-        decision_period: cfg.ddqn.decision_period,
-        episode_steps: cfg.ddqn.episode_steps,
-        gamma: cfg.ddqn.gamma,
-        epsilon: cfg.ddqn.epsilon.clone(),
-        expected_actors: cfg.expected_actors,
-        cruise_keep_every: cfg.cruise_keep_every,
-        send_batch: cfg.send_batch,
-        lease_timeout_s: cfg.curriculum.lease_timeout_s,
-        off_road_terminal: cfg.ddqn.off_road_terminal,
-    };
+    let settings = ActorSettings::of_run(
+        &cfg.ddqn,
+        encoder_cfg,
+        cfg.env.clone(),
+        cfg.expected_actors,
+        cfg.cruise_keep_every,
+        cfg.send_batch,
+        cfg.curriculum.lease_timeout_s,
+    );
     std::fs::create_dir_all(&checkpoints).map_err(|e| Error::io(&checkpoints, e))?;
     let (wtx, _) = watch::channel(Arc::new(first));
     let sh = Arc::new(Shared {

@@ -9,7 +9,7 @@ use pmp_common::grid::{GridGeometry, GridMode};
 use pmp_common::reward::RewardConfig;
 use pmp_proto::v1 as pb;
 
-use crate::ddqn::EpsilonConfig;
+use crate::ddqn::{DdqnConfig, EpsilonConfig};
 use crate::encoder::EncoderConfig;
 use crate::{Error, Result};
 
@@ -57,6 +57,36 @@ pub struct ActorSettings {
 }
 
 impl ActorSettings {
+    /// The settings of a run of `ddqn` with `actors` actors: what the learner service sends
+    /// at registration, and what the in-process trainer gives its actor threads (with a
+    /// `lease_timeout_s` of 0: it leases nothing).
+    pub fn of_run(
+        ddqn: &DdqnConfig,
+        encoder: EncoderConfig,
+        env: EnvConfig,
+        actors: usize,
+        cruise_keep_every: u32,
+        send_batch: usize,
+        lease_timeout_s: f64,
+    ) -> ActorSettings {
+        ActorSettings {
+            encoder,
+            hidden: ddqn.hidden,
+            ego_state: ddqn.ego_state,
+            env,
+            n_step: ddqn.n_step,
+            decision_period: ddqn.decision_period,
+            episode_steps: ddqn.episode_steps,
+            gamma: ddqn.gamma,
+            epsilon: ddqn.epsilon.clone(),
+            expected_actors: actors,
+            cruise_keep_every,
+            send_batch,
+            lease_timeout_s,
+            off_road_terminal: ddqn.off_road_terminal,
+        }
+    }
+
     /// The rollout settings of actor `actor` under these settings.
     pub fn rollout(&self, actor: usize, seed: u64) -> super::RolloutConfig {
         super::RolloutConfig {
