@@ -81,6 +81,16 @@ impl Proc {
         let _ = Command::new("kill").arg("-TERM").arg(self.child.id().to_string()).status();
     }
 
+    /// SIGTERM, then the exit within 30 s, which must be a clean one (the log says why not).
+    fn stop(&mut self) {
+        self.term();
+        let st = self.wait_exit(Duration::from_secs(30));
+        if !st.success() {
+            let log = self.text();
+            panic!("{} exited with {st}:\n{log}", self.name);
+        }
+    }
+
     fn wait_exit(&mut self, within: Duration) -> std::process::ExitStatus {
         let t0 = Instant::now();
         loop {
@@ -335,8 +345,7 @@ fn replay_learner_and_two_actors_train_and_serve_checkpoints() {
     assert!(st.weights_version >= 300 - 20, "published weights follow the updates: {st:?}");
     // The actors end by themselves once the curriculum is over.
     for a in [&mut a0, &mut a1] {
-        a.term();
-        assert!(a.wait_exit(Duration::from_secs(30)).success(), "{}", a.text());
+        a.stop();
     }
     let r0 = actor_report(&mut a0);
     let r1 = actor_report(&mut a1);
@@ -459,10 +468,8 @@ fn replay_learner_and_two_actors_train_and_serve_checkpoints() {
     assert!(m.contains("pmp_replay_size "), "{m}");
 
     // Clean shutdown on SIGTERM; the replay leaves a snapshot.
-    learner.term();
-    assert!(learner.wait_exit(Duration::from_secs(30)).success(), "{}", learner.text());
-    replay.term();
-    assert!(replay.wait_exit(Duration::from_secs(30)).success(), "{}", replay.text());
+    learner.stop();
+    replay.stop();
     assert!(dir.path().join("replay.snap").exists());
 }
 
@@ -495,8 +502,7 @@ fn a_replay_restart_and_a_killed_actor_lose_nothing_and_count_nothing_twice() {
     let _ = victim.child.wait();
     // Restart the replay on the same port (graceful: its snapshot holds what it acknowledged).
     let before = replay_stats(&rt, &raddr);
-    replay.term();
-    assert!(replay.wait_exit(Duration::from_secs(30)).success(), "{}", replay.text());
+    replay.stop();
     let mut replay2 = Proc::start("replay-2", replay_cmd(&raddr, &snap));
     assert_eq!(replay2.wait_addr(Duration::from_secs(30)), raddr);
     let after = replay_stats(&rt, &raddr);
@@ -512,8 +518,7 @@ fn a_replay_restart_and_a_killed_actor_lose_nothing_and_count_nothing_twice() {
     );
     assert!(st.leases_expired >= 1, "the killed actor's lease expired: {st:?}");
     assert!(st.phases[0].episodes_done >= st.phases[0].episodes, "{st:?}");
-    a0.term();
-    assert!(a0.wait_exit(Duration::from_secs(30)).success(), "{}", a0.text());
+    a0.stop();
     let r0 = actor_report(&mut a0);
     assert!(r0["insert_reconnects"].as_u64().unwrap() >= 1, "the actor reconnected: {r0}");
     let stats = replay_stats(&rt, &raddr);
@@ -648,8 +653,7 @@ fn a_replay_killed_with_sigkill_keeps_every_transition_it_acknowledged() {
     }
     assert_eq!((stats.size, stats.inserts), (stored, stored), "{stats:?}");
     assert!(replay2.text().contains("replay log replayed"), "{}", replay2.text());
-    replay2.term();
-    assert!(replay2.wait_exit(Duration::from_secs(30)).success(), "{}", replay2.text());
+    replay2.stop();
 }
 
 /// A learner whose updates cannot go on must say so and stop (a supervisor restarts it), not
@@ -773,8 +777,7 @@ fn a_learner_killed_with_sigkill_resumes_from_its_checkpoint() {
     assert!(actor.child.try_wait().unwrap().is_none_or(|s| s.success()), "{}", actor.text());
     actor.term();
     let _ = actor.wait_exit(Duration::from_secs(30));
-    learner2.term();
-    assert!(learner2.wait_exit(Duration::from_secs(30)).success(), "{}", learner2.text());
+    learner2.stop();
     replay.term();
     let _ = replay.wait_exit(Duration::from_secs(30));
 }
@@ -942,8 +945,7 @@ fn thirty_two_streams_against_one_replay_store_exactly_what_was_acknowledged() {
         grown < item_bytes * 2.0 + STREAMS as f64 * 4e6,
         "RSS grew by {grown} bytes for {item_bytes} bytes of items"
     );
-    replay.term();
-    assert!(replay.wait_exit(Duration::from_secs(30)).success(), "{}", replay.text());
+    replay.stop();
 }
 
 /// With --auth-tokens every call but health needs a bearer token of a role that may make it:
@@ -1055,8 +1057,7 @@ fn tokens_let_in_only_the_roles_that_may_make_each_call() {
     }
     a0.term();
     let _ = a0.wait_exit(Duration::from_secs(30));
-    learner.term();
-    assert!(learner.wait_exit(Duration::from_secs(30)).success(), "{}", learner.text());
+    learner.stop();
     replay.term();
     let _ = replay.wait_exit(Duration::from_secs(30));
 }
@@ -1091,16 +1092,13 @@ fn a_replay_unreachable_for_thirty_seconds_costs_nothing_acknowledged() {
     assert!(st.finished);
     let after = replay_stats(&rt, &raddr);
     assert!(after.inserts > before, "inserts resumed: {before} -> {}", after.inserts);
-    a0.term();
-    assert!(a0.wait_exit(Duration::from_secs(30)).success(), "{}", a0.text());
+    a0.stop();
     let r0 = actor_report(&mut a0);
     let stats = replay_stats(&rt, &raddr);
     let rec = stats.actors.iter().find(|a| a.actor_id.starts_with("a0#")).expect("a0 in the table");
     assert_eq!(rec.transitions, r0["transitions_acked"].as_u64().unwrap(), "{stats:?} {r0}");
-    learner.term();
-    assert!(learner.wait_exit(Duration::from_secs(30)).success());
-    replay.term();
-    assert!(replay.wait_exit(Duration::from_secs(30)).success());
+    learner.stop();
+    replay.stop();
 }
 
 /// A catalogue of bad messages, one or more per RPC of both servers, from a real client:
@@ -1417,10 +1415,8 @@ fn bad_messages_to_every_rpc_get_the_code_that_names_the_mistake() {
     );
     let logs = format!("{}\n{}", replay.text(), learner.text());
     assert!(!logs.contains("panicked"), "{logs}");
-    learner.term();
-    assert!(learner.wait_exit(Duration::from_secs(30)).success());
-    replay.term();
-    assert!(replay.wait_exit(Duration::from_secs(30)).success());
+    learner.stop();
+    replay.stop();
 }
 
 /// An actor whose learner comes back without it (a learner started afresh, or from a
@@ -1464,8 +1460,7 @@ fn an_actor_registers_again_with_a_learner_that_forgot_it() {
         std::thread::sleep(Duration::from_millis(200));
     }
     assert!(a0.text().contains("registering again"), "{}", a0.text());
-    a0.term();
-    assert!(a0.wait_exit(Duration::from_secs(30)).success(), "{}", a0.text());
+    a0.stop();
     learner2.term();
     let _ = learner2.wait_exit(Duration::from_secs(30));
     replay.term();
@@ -1530,8 +1525,7 @@ fn a_learner_that_cannot_write_checkpoints_keeps_training_and_serving() {
     }
     a0.term();
     let _ = a0.wait_exit(Duration::from_secs(30));
-    learner.term();
-    assert!(learner.wait_exit(Duration::from_secs(30)).success(), "{}", learner.text());
+    learner.stop();
     replay.term();
     let _ = replay.wait_exit(Duration::from_secs(30));
 }
