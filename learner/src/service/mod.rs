@@ -170,6 +170,7 @@ struct Published {
 struct Progress {
     loss_ema: f64,
     q_ema: f64,
+    td_ema: f64,
     return_ema: f64,
     lag_sum: f64,
     lag_n: u64,

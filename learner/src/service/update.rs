@@ -376,6 +376,7 @@ pub(super) fn update_loop(
                 let mut p = lock(&sh.progress);
                 p.loss_ema = step.loss_ema();
                 p.q_ema = step.q_ema();
+                p.td_ema = step.td_ema();
                 sh.metrics.loss.set(p.loss_ema);
                 sh.metrics.mean_q.set(p.q_ema);
                 let now = Instant::now();
@@ -417,7 +418,8 @@ const TRAINING_LOG_EVERY: Duration = Duration::from_secs(1);
 
 /// The training curves: one JSON object per line, every [`TRAINING_LOG_EVERY`], with the
 /// seconds since the learner started (`t_s`), `phase`, `updates`, `env_steps`,
-/// `transitions`, `episodes`, the moving averages `loss`, `mean_q` and `mean_return`,
+/// `transitions`, `episodes`, the moving averages `loss`, `mean_q`, `td_error` (mean
+/// absolute TD error of the sampled batches) and `mean_return`,
 /// `updates_per_s`, the mean `policy_lag` (updates) since the previous line, and `epsilon`:
 /// the actors' mean ε from the schedule at their mean step count. Appended across restarts.
 struct TrainingLog {
@@ -471,6 +473,7 @@ impl TrainingLog {
                 "episodes": sh.metrics.episodes.get(),
                 "loss": p.loss_ema,
                 "mean_q": p.q_ema,
+                "td_error": p.td_ema,
                 "mean_return": p.return_ema,
                 "updates_per_s": p.rate,
                 "policy_lag": if n > 0 { sum / n as f64 } else { f64::NAN },

@@ -95,6 +95,7 @@ pub struct LearnerStep {
     window: (f64, f64, u64),
     loss_ema: f64,
     q_ema: f64,
+    td_ema: f64,
 }
 
 impl std::fmt::Debug for LearnerStep {
@@ -126,6 +127,7 @@ impl LearnerStep {
             window: (0.0, 0.0, 0),
             loss_ema: 0.0,
             q_ema: 0.0,
+            td_ema: 0.0,
         })
     }
 
@@ -159,6 +161,12 @@ impl LearnerStep {
         self.q_ema
     }
 
+    /// Moving average of the batches' mean absolute TD error `|y − Q(s, a)|`, as
+    /// [`loss_ema`](Self::loss_ema).
+    pub fn td_ema(&self) -> f64 {
+        self.td_ema
+    }
+
     /// One update on `batch` (importance `weights` of prioritized replay, or `None`).
     /// An error other than a skipped batch is the model's (a batch of the wrong size), or
     /// the `max_skipped_in_a_row`-th non-finite loss in a row.
@@ -185,6 +193,10 @@ impl LearnerStep {
         let a = if v < 20 { 1.0 / v.max(1) as f64 } else { 0.05 };
         self.loss_ema += a * (stats.loss - self.loss_ema);
         self.q_ema += a * (stats.mean_q - self.q_ema);
+        if !td.is_empty() {
+            let mean_td = td.iter().map(|&t| f64::from(t.abs())).sum::<f64>() / td.len() as f64;
+            self.td_ema += a * (mean_td - self.td_ema);
+        }
         self.window.0 += stats.loss;
         self.window.1 += stats.mean_q;
         self.window.2 += 1;
@@ -275,6 +287,7 @@ mod tests {
             ]
         );
         assert!(s.loss_ema().is_finite() && s.loss_ema() > 0.0);
+        assert!(s.td_ema().is_finite() && s.td_ema() > 0.0);
     }
 
     #[test]

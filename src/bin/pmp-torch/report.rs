@@ -698,9 +698,10 @@ pub fn write(report: &Value, out: &Path) -> anyhow::Result<Vec<PathBuf>> {
     doc.p("Whiskers: bootstrap 95 % interval over episodes for one run, the range over seeds for learned policies.");
 
     // Training curves.
-    let curves: [(&str, &str, &str, &str); 6] = [
+    let curves: [(&str, &str, &str, &str); 7] = [
         ("loss", "updates", "Huber loss (moving average)", "updates"),
         ("mean_q", "updates", "Mean Q of the sampled actions (moving average)", "updates"),
+        ("td_error", "updates", "Mean absolute TD error (moving average)", "updates"),
         ("mean_return", "env_steps", "Episode return (moving average)", "environment steps"),
         ("epsilon", "env_steps", "Exploration ε (actors' mean)", "environment steps"),
         ("updates_per_s", "t_s", "Learner updates per second", "seconds"),
