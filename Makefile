@@ -28,7 +28,7 @@ RUN_DIR ?= runs/default
 
 REPRODUCE_DIR ?= runs/reproduce
 
-.PHONY: all build release run reproduce test test-dev test-fast bench bench-parse fmt clippy clean venv deploy-tools test-compose bench-replay bench-loop bench-wal
+.PHONY: all build release run reproduce test test-dev test-faults test-fast bench bench-parse fmt clippy clean venv deploy-tools test-compose bench-replay bench-loop bench-wal
 
 all: build
 
@@ -97,6 +97,12 @@ test: $(VENV_STAMP) $(GRPC_STAMP) deploy-tools
 
 test-dev:
 	$(MAKE) test TEST_PROFILE=
+
+# The fault and load tests alone (real processes killed, stopped, fed bad input; part of
+# `make test` too): tests/tests/services.rs.
+test-faults: $(VENV_STAMP) $(GRPC_STAMP)
+	$(CARGO) build $(TEST_PROFILE) --workspace --bins
+	$(CARGO) test $(TEST_PROFILE) -p pmp-tests --test tests -- services::
 
 # compose.yaml run for real under podman: image, replay, learner, two actors
 # (installs podman, runc, debootstrap and podman-compose on first use; needs root for apt).
