@@ -585,7 +585,7 @@ impl Learner {
     fn budget_reached(&self) -> Option<&'static str> {
         if self.cfg.max_env_steps.is_some_and(|m| self.env_steps >= m) {
             Some("env_steps")
-        } else if self.cfg.max_updates.is_some_and(|m| self.step.ddqn().version() >= m) {
+        } else if self.cfg.max_updates.is_some_and(|m| self.step.version() >= m) {
             Some("updates")
         } else if self.cfg.max_seconds.is_some_and(|s| self.start.elapsed().as_secs_f64() >= s) {
             Some("seconds")
@@ -621,7 +621,7 @@ impl Learner {
                 );
             }
             let owed = self.learn_start.is_some_and(|(_, s0)| {
-                (self.step.ddqn().version() as f64)
+                (self.step.version() as f64)
                     < self.cfg.ddqn.updates_per_step * (self.env_steps - s0) as f64
             });
             if owed {
@@ -656,7 +656,7 @@ impl Learner {
         if let Some(e) = self.epsilon.get_mut(msg.actor) {
             *e = msg.epsilon;
         }
-        let lag = self.step.ddqn().version().saturating_sub(msg.version);
+        let lag = self.step.version().saturating_sub(msg.version);
         self.lag_sum += lag as f64;
         self.lag_n += 1;
         self.lag_max = self.lag_max.max(lag);
@@ -727,7 +727,7 @@ impl Learner {
         match self.learn_start {
             Some((t0, _)) => {
                 let dt = t0.elapsed().as_secs_f64();
-                if dt > 0.0 { self.step.ddqn().version() as f64 / dt } else { 0.0 }
+                if dt > 0.0 { self.step.version() as f64 / dt } else { 0.0 }
             }
             None => 0.0,
         }
@@ -746,7 +746,7 @@ impl Learner {
             elapsed_s,
             env_steps: self.env_steps,
             transitions: self.transitions,
-            updates: self.step.ddqn().version(),
+            updates: self.step.version(),
             episodes: self.episodes,
             replay_size: self.replay.len(),
             updates_per_s: self.updates_per_s(),
@@ -765,7 +765,7 @@ impl Learner {
             env_steps: self.env_steps,
             transitions: self.transitions,
             cruise_dropped: self.cruise_dropped,
-            updates: self.step.ddqn().version(),
+            updates: self.step.version(),
             episodes: self.episodes,
             elapsed_s,
             learning_started_at: self.learn_start.map(|(_, s)| s),
