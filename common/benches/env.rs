@@ -27,7 +27,7 @@ fn dense() -> Arc<Scenario> {
     let dir = tempfile::tempdir().expect("temp dir");
     let path = dir.path().join("dense.csv");
     let cfg = SynthConfig {
-        congestion: Congestion::High,
+        congestion: Some(Congestion::High),
         minutes: 3.0,
         seed: 3,
         ..SynthConfig::default()

@@ -37,6 +37,40 @@ pub enum DataCommand {
         #[arg(long)]
         json: bool,
     },
+    /// How close the synthetic windows are to NGSIM: simulates each of the paper's six
+    /// windows (or the given files' windows are measured instead) and checks speeds,
+    /// decision shares, the logged drivers' near collisions and sample counts against the
+    /// paper's tables, with the calibration's tolerances.
+    Calibrate(CalibrateArgs),
+}
+
+/// Arguments of `pmp data calibrate`.
+#[derive(Debug, Args)]
+pub struct CalibrateArgs {
+    /// Only this window (e.g. `us-101:0805-0820`); default: the paper's six.
+    #[arg(long, env = "PMP_CALIBRATE_WINDOW")]
+    pub window: Option<String>,
+    /// Minutes of traffic simulated per window.
+    #[arg(long, env = "PMP_CALIBRATE_MINUTES", default_value_t = 5.0)]
+    pub minutes: f64,
+    /// Random seed of the simulations.
+    #[arg(long, env = "PMP_CALIBRATE_SEED", default_value_t = 1)]
+    pub seed: u64,
+    /// Traffic parameters (a JSON file of `TrafficParams` fields; missing fields take the
+    /// medium level's values) used for every simulated window instead of the calibrated ones.
+    #[arg(long, env = "PMP_CALIBRATE_PARAMS")]
+    pub params: Option<PathBuf>,
+    /// Fit each simulated window's parameters to the paper's tables with this many
+    /// simulations (an evolution strategy; see `synth::calibrate::fit`), print the fitted
+    /// parameters as JSON and check them on a second seed.
+    #[arg(long, env = "PMP_CALIBRATE_FIT")]
+    pub fit: Option<usize>,
+    /// Measure these NGSIM files' windows instead of simulating.
+    #[arg(long, env = "PMP_CALIBRATE_FILES", value_delimiter = ',')]
+    pub files: Vec<PathBuf>,
+    /// Print JSON instead of tables.
+    #[arg(long)]
+    pub json: bool,
 }
 
 /// Arguments of `pmp data synth`.
@@ -45,9 +79,10 @@ pub struct SynthArgs {
     /// Site whose geometry is simulated: us-101 or i-80.
     #[arg(long, env = "PMP_SYNTH_LOCATION", default_value = "us-101")]
     pub location: String,
-    /// Congestion level: low, medium or high.
-    #[arg(long, env = "PMP_SYNTH_CONGESTION", default_value = "medium")]
-    pub congestion: String,
+    /// Congestion level: low, medium or high. Default: the window's calibrated traffic for
+    /// the paper's six windows (see `pmp data calibrate`), medium for any other.
+    #[arg(long, env = "PMP_SYNTH_CONGESTION")]
+    pub congestion: Option<String>,
     /// Minutes of traffic to record.
     #[arg(long, env = "PMP_SYNTH_MINUTES", default_value_t = 15.0)]
     pub minutes: f64,
@@ -130,6 +165,7 @@ pub fn run(cmd: DataCommand) -> anyhow::Result<()> {
         DataCommand::Labels { input, json } => labels(&input, json),
         DataCommand::Synth(args) => synth(&args),
         DataCommand::HumanNearCollision { input, json } => human_near_collision(&input, json),
+        DataCommand::Calibrate(args) => calibrate(&args),
     }
 }
 
@@ -262,9 +298,14 @@ fn synth(args: &SynthArgs) -> anyhow::Result<()> {
     use pmp_common::synth::{Congestion, SynthConfig, SynthFormat, write_file};
     let location = ngsim::Location::parse(&args.location)
         .with_context(|| format!("--location `{}`: expected us-101 or i-80", args.location))?;
-    let congestion = Congestion::parse(&args.congestion).with_context(|| {
-        format!("--congestion `{}`: expected low, medium or high", args.congestion)
-    })?;
+    let congestion = args
+        .congestion
+        .as_deref()
+        .map(|c| {
+            Congestion::parse(c)
+                .with_context(|| format!("--congestion `{c}`: expected low, medium or high"))
+        })
+        .transpose()?;
     let format = match args.format.to_ascii_lowercase().as_str() {
         "export" | "csv" => SynthFormat::Export,
         "txt" | "research" => SynthFormat::Research,
@@ -299,7 +340,7 @@ fn synth(args: &SynthArgs) -> anyhow::Result<()> {
     eprintln!(
         "simulating {} min of {} traffic at {} (seed {})…",
         args.minutes,
-        congestion.name(),
+        cfg.traffic(),
         location,
         args.seed
     );
@@ -314,5 +355,115 @@ fn synth(args: &SynthArgs) -> anyhow::Result<()> {
         summary.mean_speed_mps,
         started.elapsed().as_secs_f64()
     );
+    Ok(())
+}
+
+/// The paper's six windows: (site, start in minutes after local midnight).
+const PAPER_WINDOWS: [(ngsim::Location, u32); 6] = [
+    (ngsim::Location::Us101, 470),
+    (ngsim::Location::Us101, 485),
+    (ngsim::Location::Us101, 500),
+    (ngsim::Location::I80, 960),
+    (ngsim::Location::I80, 1020),
+    (ngsim::Location::I80, 1035),
+];
+
+fn calibrate(args: &CalibrateArgs) -> anyhow::Result<()> {
+    use pmp_common::synth::SynthConfig;
+    use pmp_common::synth::calibrate::{WindowStats, checks, dataset};
+    let params: Option<pmp_common::synth::TrafficParams> = match &args.params {
+        Some(p) => {
+            let text = std::fs::read_to_string(p)
+                .with_context(|| format!("reading --params {}", p.display()))?;
+            Some(
+                serde_json::from_str(&text)
+                    .with_context(|| format!("--params {}: not TrafficParams JSON", p.display()))?,
+            )
+        }
+        None => None,
+    };
+    let mut measured = Vec::new();
+    if args.files.is_empty() {
+        for (location, start) in PAPER_WINDOWS {
+            let cfg = SynthConfig {
+                location,
+                minutes: args.minutes,
+                seed: args.seed,
+                window_start_minutes: Some(start),
+                params: params.clone(),
+                ..SynthConfig::default()
+            };
+            let name = ngsim::window_name(location, ngsim::nominal_start_ms(location, start));
+            if args.window.as_deref().is_some_and(|w| w != name) {
+                continue;
+            }
+            let t = std::time::Instant::now();
+            let cfg = match args.fit {
+                Some(n) => {
+                    let (p, l) = pmp_common::synth::calibrate::fit(&cfg, n, args.seed, |it, l| {
+                        eprintln!("{name}: fit {it}/{n}: loss {l:.3}");
+                    })?;
+                    eprintln!("{name}: fitted in {:.0} s, loss {l:.3}", t.elapsed().as_secs_f64());
+                    println!("{name} {}", serde_json::to_string(&p)?);
+                    // Checked on another seed than the one it was fitted on.
+                    SynthConfig { params: Some(p), seed: cfg.seed + 1000, ..cfg }
+                }
+                None => cfg,
+            };
+            let ds = dataset(&cfg).with_context(|| format!("simulating {name}"))?;
+            let stats = WindowStats::measure(&ds);
+            eprintln!(
+                "{name}: {} rows simulated and measured in {:.1} s",
+                stats.rows,
+                t.elapsed().as_secs_f64()
+            );
+            measured.push(stats);
+        }
+        anyhow::ensure!(
+            !measured.is_empty(),
+            "--window {:?}: not one of the paper's six windows",
+            args.window
+        );
+    } else {
+        let opts = ParseOptions {
+            window: args.window.as_deref().map(WindowSpec::parse).transpose()?,
+            location: None,
+            lenient: false,
+        };
+        let (sets, report) = ngsim::load(&args.files, &opts)?;
+        print_skips(&report);
+        measured.extend(sets.iter().map(WindowStats::measure));
+    }
+    let results: Vec<_> = measured.iter().map(|s| (s, checks(s))).collect();
+    if args.json {
+        let v: Vec<_> =
+            results.iter().map(|(s, c)| serde_json::json!({ "stats": s, "checks": c })).collect();
+        println!("{}", serde_json::to_string_pretty(&v)?);
+        return Ok(());
+    }
+    let (mut passed, mut total) = (0, 0);
+    for (s, cs) in &results {
+        println!(
+            "window {}  ({:.1} min, {} rows, {} vehicles, {:.2} lane changes per vehicle-km)",
+            s.window, s.minutes, s.rows, s.vehicles, s.lane_changes_per_km
+        );
+        println!(
+            "  {:<32} {:>10} {:>10} {:>10}  {}",
+            "quantity", "measured", "paper", "tolerance", ""
+        );
+        for c in cs {
+            println!(
+                "  {:<32} {:>10.3} {:>10.3} {:>10}  {}",
+                c.quantity,
+                c.value,
+                c.target,
+                c.tolerance.describe(),
+                if c.pass { "ok" } else { "MISS" }
+            );
+            passed += usize::from(c.pass);
+            total += 1;
+        }
+    }
+    println!("{passed} of {total} checks within tolerance");
     Ok(())
 }

@@ -67,10 +67,22 @@ pub struct TrafficParams {
     /// gaps so that the queue's density matches NGSIM's (≈ 160 vehicles on US-101 at once)
     /// rather than the tighter packing a short `T` would give at 5 m/s.
     pub time_headway_s: f64,
+    /// Relative spread (standard deviation / mean) of the drivers' time gaps (default 0.12).
+    pub time_headway_spread: f64,
     /// Mean IDM minimum gap `s0` at standstill, metres (default 2.0 / 2.5 / 4.0).
     pub min_gap_m: f64,
+    /// Relative spread of the drivers' minimum gaps (default 0.15).
+    pub min_gap_spread: f64,
     /// Mean IDM maximum acceleration `a`, m/s² (default 1.2 / 1.0 / 1.0).
     pub max_accel_mps2: f64,
+    /// Relative spread of the drivers' maximum accelerations (default 0.1).
+    pub max_accel_spread: f64,
+    /// Mean reaction time, seconds: a driver applies the acceleration it chose this long
+    /// ago (drawn per driver uniformly in 0.5–1.5 × the mean), which, as in the Human Driver
+    /// Model (Treiber, Kesting & Helbing 2006), makes dense traffic string-unstable: small
+    /// disturbances grow into stop-and-go waves. A driver who would have to brake harder
+    /// than `safe_decel_mps2` reacts at once. 0 disables it (default 0).
+    pub reaction_time_s: f64,
     /// IDM comfortable deceleration `b`, m/s² (default 2.0 for every level).
     pub comfort_decel_mps2: f64,
     /// Coolness `c` of the ACC model, the weight of the constant-acceleration heuristic
@@ -101,9 +113,16 @@ pub struct TrafficParams {
     /// Demand: Poisson arrival rate at the entry, vehicles per hour and lane (default 700 /
     /// 900 / 1800). Above the bottleneck's capacity the entry is limited by the safe gap.
     pub inflow_veh_per_h_per_lane: f64,
-    /// Where the bottleneck starts, as a fraction of the section length (default 0.4 / 0.4 /
-    /// 0.5, unused without a bottleneck); it lasts to the end of the simulated road.
+    /// Where the bottleneck starts, as a fraction of the section length, negative for a
+    /// start upstream of the section (default 0.4 / 0.4 / 0.5, unused without a bottleneck).
     pub bottleneck_start: f64,
+    /// Where the bottleneck ends, as a fraction of the section length; beyond it drivers
+    /// return to their open-road speed, so the section shows traffic discharging from a
+    /// merge, as US-101 does downstream of its Ventura Boulevard on-ramp: speeds rise along
+    /// the real 07:50 excerpt from 9.3 m/s in its first 60 m to 15.5 m/s in its last. At or
+    /// beyond `1 + RUN_OUT_M / section`, the bottleneck lasts to the end of the simulated
+    /// road (default 2.0 for every level).
+    pub bottleneck_end: f64,
     /// Mean desired speed inside the bottleneck, m/s; `None`: no bottleneck (default none /
     /// 9.0 / 10.0). In high congestion the queue upstream, not this speed, sets the pace.
     pub bottleneck_speed_mps: Option<f64>,
@@ -115,9 +134,20 @@ pub struct TrafficParams {
     /// Standard deviation of the Ornstein–Uhlenbeck acceleration noise, m/s² (default 0.15 /
     /// 0.12 / 0.12).
     pub accel_noise_mps2: f64,
+    /// Correlation time of the acceleration noise, seconds (default 1.0).
+    pub accel_noise_tau_s: f64,
     /// Amplitude of the slow lateral wander within the lane, feet (default 0.8 for every
     /// level).
     pub lateral_wander_ft: f64,
+    /// Recording error of the longitudinal position, metres: each vehicle's recorded
+    /// `Local_Y` is off by two slow sinusoids (periods 10–40 s) of up to this amplitude each,
+    /// while the simulation itself stays exact. NGSIM's video-extracted positions carry such
+    /// errors, large enough that recorded neighbours overlap (Punzo, Borzacchiello & Ciuffo
+    /// 2011, "On the assessment of vehicle trajectory data accuracy and application to the
+    /// Next Generation SIMulation (NGSIM) program data"; Coifman & Li 2017, "A critical
+    /// evaluation of the Next Generation Simulation (NGSIM) vehicle trajectory dataset"),
+    /// which is where much of the logged drivers' near collisions come from (default 0).
+    pub position_error_m: f64,
     /// Share of trucks (class 3) (default 0.03).
     pub truck_share: f64,
     /// Share of motorcycles (class 1) (default 0.01).
@@ -139,8 +169,12 @@ impl TrafficParams {
             desired_speed_mps: 15.0,
             desired_speed_spread: 0.12,
             time_headway_s: 1.5,
+            time_headway_spread: 0.12,
             min_gap_m: 2.5,
+            min_gap_spread: 0.15,
             max_accel_mps2: 1.0,
+            max_accel_spread: 0.1,
+            reaction_time_s: 0.0,
             comfort_decel_mps2: 2.0,
             coolness: 0.99,
             politeness: 0.3,
@@ -153,10 +187,13 @@ impl TrafficParams {
             lane_change_cooldown_s: 8.0,
             inflow_veh_per_h_per_lane: 900.0,
             bottleneck_start: 0.4,
+            bottleneck_end: 2.0,
             bottleneck_speed_mps: Some(9.0),
             bottleneck_lane_spread: 0.15,
             accel_noise_mps2: 0.12,
+            accel_noise_tau_s: 1.0,
             lateral_wander_ft: 0.8,
+            position_error_m: 0.0,
             truck_share: 0.03,
             motorcycle_share: 0.01,
             warmup_s: 120.0,
@@ -186,6 +223,18 @@ impl TrafficParams {
         }
     }
 
+    /// The parameters calibrated for one of the paper's six windows (site and start, minutes
+    /// after local midnight) against the paper's speed, decision and near-collision tables:
+    /// `calibrated.json` beside this file, written by `pmp data calibrate --fit`
+    /// (docs/design.md, "Synthetic traffic"); `None` for any other window.
+    pub fn for_window(location: Location, start_minutes: u32) -> Option<TrafficParams> {
+        let name = crate::ngsim::window_name(
+            location,
+            crate::ngsim::nominal_start_ms(location, start_minutes),
+        );
+        calibrated().iter().find(|(w, _)| *w == name).map(|(_, p)| p.clone())
+    }
+
     /// Checks every field; the error names the first invalid one.
     pub fn validate(&self) -> Result<()> {
         let positive = [
@@ -197,6 +246,7 @@ impl TrafficParams {
             ("safe_decel_mps2", self.safe_decel_mps2),
             ("lane_change_min_s", self.lane_change_min_s),
             ("lane_change_max_s", self.lane_change_max_s),
+            ("accel_noise_tau_s", self.accel_noise_tau_s),
         ];
         for (name, v) in positive {
             if !(v.is_finite() && v > 0.0) {
@@ -205,6 +255,10 @@ impl TrafficParams {
         }
         let non_negative = [
             ("desired_speed_spread", self.desired_speed_spread),
+            ("time_headway_spread", self.time_headway_spread),
+            ("min_gap_spread", self.min_gap_spread),
+            ("max_accel_spread", self.max_accel_spread),
+            ("reaction_time_s", self.reaction_time_s),
             ("coolness", self.coolness),
             ("politeness", self.politeness),
             ("route_bias_mps2", self.route_bias_mps2),
@@ -213,6 +267,7 @@ impl TrafficParams {
             ("inflow_veh_per_h_per_lane", self.inflow_veh_per_h_per_lane),
             ("accel_noise_mps2", self.accel_noise_mps2),
             ("lateral_wander_ft", self.lateral_wander_ft),
+            ("position_error_m", self.position_error_m),
             ("warmup_s", self.warmup_s),
         ];
         for (name, v) in non_negative {
@@ -220,10 +275,22 @@ impl TrafficParams {
                 return Err(invalid(name, format!("must be a number ≥ 0, got {v}")));
             }
         }
-        if self.desired_speed_spread > 0.3 {
+        for (name, v) in [
+            ("desired_speed_spread", self.desired_speed_spread),
+            ("time_headway_spread", self.time_headway_spread),
+            ("min_gap_spread", self.min_gap_spread),
+            ("max_accel_spread", self.max_accel_spread),
+        ] {
+            // Draws are clipped at ±2.5 spreads; beyond 0.35 a driver could get a
+            // parameter near or below zero.
+            if v > 0.35 {
+                return Err(invalid(name, format!("must be at most 0.35, got {v}")));
+            }
+        }
+        if self.reaction_time_s > 2.0 {
             return Err(invalid(
-                "desired_speed_spread",
-                format!("must be at most 0.3, got {}", self.desired_speed_spread),
+                "reaction_time_s",
+                format!("must be at most 2 s, got {}", self.reaction_time_s),
             ));
         }
         if self.coolness > 1.0 {
@@ -244,10 +311,22 @@ impl TrafficParams {
                 format!("must be in 0..0.9, got {}", self.bottleneck_lane_spread),
             ));
         }
-        if !(0.0..=1.0).contains(&self.bottleneck_start) {
+        if !(-0.5..=1.0).contains(&self.bottleneck_start) {
             return Err(invalid(
                 "bottleneck_start",
-                format!("must be a fraction in 0..=1, got {}", self.bottleneck_start),
+                format!("must be a fraction in -0.5..=1, got {}", self.bottleneck_start),
+            ));
+        }
+        if !(self.bottleneck_end.is_finite()
+            && self.bottleneck_end > self.bottleneck_start
+            && self.bottleneck_end <= 10.0)
+        {
+            return Err(invalid(
+                "bottleneck_end",
+                format!(
+                    "must be above bottleneck_start ({}) and at most 10, got {}",
+                    self.bottleneck_start, self.bottleneck_end
+                ),
             ));
         }
         if let Some(v) = self.bottleneck_speed_mps
@@ -283,6 +362,18 @@ impl TrafficParams {
     }
 }
 
+/// The calibrated windows of `calibrated.json`, parsed once. The file is part of the source
+/// and its parse is pinned by a test, so a failure here is a build defect.
+fn calibrated() -> &'static [(String, TrafficParams)] {
+    static CALIBRATED: std::sync::OnceLock<Vec<(String, TrafficParams)>> =
+        std::sync::OnceLock::new();
+    CALIBRATED.get_or_init(|| {
+        let map: std::collections::BTreeMap<String, TrafficParams> =
+            serde_json::from_str(include_str!("calibrated.json")).unwrap_or_default();
+        map.into_iter().collect()
+    })
+}
+
 fn invalid(field: &str, message: String) -> Error {
     Error::invalid(format!("synth.{field}"), message)
 }
@@ -294,8 +385,9 @@ pub struct SynthConfig {
     /// Site whose geometry (lanes, section length) and recording day are used (default
     /// `us-101`).
     pub location: Location,
-    /// Traffic level (default `medium`).
-    pub congestion: Congestion,
+    /// Traffic level; none (the default): the window's calibrated traffic
+    /// ([`TrafficParams::for_window`]) for the paper's six windows, `medium` elsewhere.
+    pub congestion: Option<Congestion>,
     /// Recorded duration, minutes; 15 is one NGSIM window (default 15.0, at most
     /// [`MAX_MINUTES`]).
     pub minutes: f64,
@@ -314,7 +406,7 @@ impl Default for SynthConfig {
     fn default() -> Self {
         SynthConfig {
             location: Location::Us101,
-            congestion: Congestion::Medium,
+            congestion: None,
             minutes: 15.0,
             seed: 1,
             window_start_minutes: None,
@@ -324,9 +416,32 @@ impl Default for SynthConfig {
 }
 
 impl SynthConfig {
-    /// The parameters in effect: `params`, or the congestion level's defaults.
+    /// The parameters in effect: `params`, else the congestion level's defaults, else the
+    /// window's calibrated parameters, else the medium level's.
     pub fn resolved_params(&self) -> TrafficParams {
-        self.params.clone().unwrap_or_else(|| TrafficParams::for_congestion(self.congestion))
+        if let Some(p) = &self.params {
+            return p.clone();
+        }
+        match self.congestion {
+            Some(c) => TrafficParams::for_congestion(c),
+            None => TrafficParams::for_window(self.location, self.window_start())
+                .unwrap_or_else(|| TrafficParams::for_congestion(Congestion::Medium)),
+        }
+    }
+
+    /// What traffic the configuration simulates, for logs and reports: `params`,
+    /// `calibrated`, or the congestion level's name.
+    pub fn traffic(&self) -> &'static str {
+        match (&self.params, self.congestion) {
+            (Some(_), _) => "params",
+            (None, Some(c)) => c.name(),
+            (None, None)
+                if TrafficParams::for_window(self.location, self.window_start()).is_some() =>
+            {
+                "calibrated"
+            }
+            (None, None) => Congestion::Medium.name(),
+        }
     }
 
     /// The window start in effect, minutes after local midnight.

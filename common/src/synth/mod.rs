@@ -63,6 +63,8 @@
 //! - `config`: what to simulate: [`Congestion`], [`TrafficParams`] and [`SynthConfig`];
 //! - `sim`: the simulation itself (drivers, IDM, MOBIL, demand, recording) and [`simulate`];
 //! - `output`: the NGSIM number style, [`write()`] and [`write_file`];
+//! - [`calibrate`]: the paper's per-window statistics measured on a window and checked
+//!   against the paper's tables, and distances to a real window;
 //! - `tests`: the unit tests.
 //!
 //! The output rows ([`SynthRow`]), [`SynthFormat`], [`SynthSummary`] and [`summarize`] are
@@ -71,6 +73,7 @@
 //! [`Location::section_length_m`]: crate::ngsim::Location::section_length_m
 //! [`Location::road_lanes`]: crate::ngsim::Location::road_lanes
 
+pub mod calibrate;
 mod config;
 mod output;
 mod sim;

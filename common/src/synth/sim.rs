@@ -26,11 +26,9 @@ const MOBIL_PERIOD: u64 = 10;
 /// Smallest bumper-to-bumper distance the integrator lets happen, metres; a last-resort
 /// guard for the rare case where IDM cannot brake in time after a cut-in.
 const MIN_SPACE_M: f64 = 0.3;
-/// Correlation time of the acceleration noise, seconds.
-const NOISE_TAU_S: f64 = 1.0;
 /// Margin between the vehicle's side and the lane marking that the lateral wander keeps,
 /// metres.
-const WANDER_MARGIN_M: f64 = 0.15;
+const WANDER_MARGIN_M: f64 = 0.05;
 
 /// One driver's IDM/MOBIL parameters (SI).
 #[derive(Debug, Clone, Copy)]
@@ -45,6 +43,8 @@ struct Driver {
     b: f64,
     /// `2 √(a b)`, the denominator of IDM's dynamic term.
     two_sqrt_ab: f64,
+    /// Reaction delay, frames (0: none).
+    delay: usize,
 }
 
 /// A lane change in progress.
@@ -79,7 +79,12 @@ struct Vehicle {
     /// Lateral wander: (amplitude m, angular frequency rad/s, phase) of two sinusoids.
     wander: [(f64, f64, f64); 2],
     wander_max: f64,
+    /// Recording error of the longitudinal position: (amplitude m, angular frequency rad/s,
+    /// phase) of two sinusoids.
+    y_error: [(f64, f64, f64); 2],
     noise: f64,
+    /// Accelerations chosen and not yet applied (the reaction delay), oldest first.
+    chosen: VecDeque<f64>,
     rows: Vec<SynthRow>,
 }
 
@@ -108,7 +113,8 @@ struct Sim {
     section: f64,
     y_min: f64,
     y_max: f64,
-    bottleneck_y: Option<f64>,
+    /// Start and end of the bottleneck, metres from the section start.
+    bottleneck_y: Option<(f64, f64)>,
     /// Per lane, the factor on the bottleneck speed.
     lane_factor: Vec<f64>,
     vehs: Vec<Vehicle>,
@@ -136,7 +142,9 @@ impl Sim {
     fn new(cfg: &SynthConfig, p: TrafficParams) -> Sim {
         let section = cfg.location.section_length_m();
         let lanes = cfg.location.road_lanes().max(1) as usize;
-        let bottleneck_y = p.bottleneck_speed_mps.map(|_| p.bottleneck_start * section);
+        let bottleneck_y = p
+            .bottleneck_speed_mps
+            .map(|_| (p.bottleneck_start * section, p.bottleneck_end * section));
         // The merge that causes the bottleneck is on the right: right lanes discharge slower.
         let lane_factor = (0..lanes)
             .map(|l| {
@@ -194,6 +202,9 @@ impl Sim {
         let v0_b_mean = p.bottleneck_speed_mps.unwrap_or(f64::INFINITY);
         let wander_ft = p.lateral_wander_ft;
         let route_share = p.route_share;
+        let (t_spread, s0_spread, a_spread, reaction) =
+            (p.time_headway_spread, p.min_gap_spread, p.max_accel_spread, p.reaction_time_s);
+        let p_y_error = p.position_error_m;
         let u: f64 = self.rng.random();
         let class = if u < moto {
             1
@@ -221,10 +232,16 @@ impl Sim {
         let f = 1.0 + spread * self.normal().clamp(-2.5, 2.5);
         let v0 = v0_mean * f * v0_k;
         let v0_bottleneck = v0_b_mean * f;
-        let t = self.around(t_mean, 0.12) * t_k;
-        let s0 = self.around(s0_mean, 0.15) * s0_k;
-        let a = self.around(a_mean, 0.1) * a_k;
-        let drv = Driver { v0, v0_bottleneck, t, s0, a, b, two_sqrt_ab: 2.0 * (a * b).sqrt() };
+        let t = self.around(t_mean, t_spread) * t_k;
+        let s0 = self.around(s0_mean, s0_spread) * s0_k;
+        let a = self.around(a_mean, a_spread) * a_k;
+        let delay = if reaction > 0.0 {
+            (reaction * self.rng.random_range(0.5..1.5) / DT).round() as usize
+        } else {
+            0
+        };
+        let drv =
+            Driver { v0, v0_bottleneck, t, s0, a, b, two_sqrt_ab: 2.0 * (a * b).sqrt(), delay };
         let length = length_ft * M_PER_FT;
         let width = width_ft * M_PER_FT;
         let wander_max = ((LANE_WIDTH_M - width) / 2.0 - WANDER_MARGIN_M).max(0.0);
@@ -239,6 +256,15 @@ impl Sim {
             let period: f64 = self.rng.random_range(8.0..30.0);
             let phase = self.rng.random_range(0.0..std::f64::consts::TAU);
             *w = (amp, std::f64::consts::TAU / period, phase);
+        }
+        let mut y_error = [(0.0, 0.0, 0.0); 2];
+        if p_y_error > 0.0 {
+            for e in &mut y_error {
+                let amp = p_y_error * self.rng.random_range(0.3..1.0);
+                let period: f64 = self.rng.random_range(10.0..40.0);
+                let phase = self.rng.random_range(0.0..std::f64::consts::TAU);
+                *e = (amp, std::f64::consts::TAU / period, phase);
+            }
         }
         Vehicle {
             id: 0,
@@ -257,7 +283,9 @@ impl Sim {
             route,
             wander,
             wander_max,
+            y_error,
             noise: 0.0,
+            chosen: VecDeque::with_capacity(delay + 1),
             rows: Vec::new(),
         }
     }
@@ -267,9 +295,12 @@ impl Sim {
     fn desired(&self, d: &Driver, y: f64, lane: usize) -> f64 {
         match self.bottleneck_y {
             None => d.v0,
-            Some(start) => {
+            Some((start, end)) => {
                 let vb = (d.v0_bottleneck * self.lane_factor[lane]).min(d.v0);
-                if y >= start {
+                if y >= end {
+                    // Past the merge: the open road again (IDM accelerates towards it).
+                    d.v0
+                } else if y >= start {
                     vb
                 } else if y > start - BOTTLENECK_RAMP_M {
                     let w = (start - y) / BOTTLENECK_RAMP_M;
@@ -354,8 +385,9 @@ impl Sim {
     }
 
     fn accelerations(&mut self) {
-        let rho = (-DT / NOISE_TAU_S).exp();
+        let rho = (-DT / self.p.accel_noise_tau_s).exp();
         let kick = self.p.accel_noise_mps2 * (1.0 - rho * rho).sqrt();
+        let urgent = -self.p.safe_decel_mps2;
         self.acc.clear();
         for i in 0..self.vehs.len() {
             let [l0, l1] = self.leaders[i];
@@ -366,7 +398,22 @@ impl Sim {
             let z = self.normal();
             let v = &mut self.vehs[i];
             v.noise = v.noise * rho + kick * z;
-            self.acc.push((a + v.noise).clamp(-MAX_DECEL, v.drv.a * 1.2));
+            let chosen = a + v.noise;
+            // The reaction delay: what was chosen `delay` frames ago is applied now, unless
+            // the situation calls for hard braking, to which drivers react at once.
+            let applied = if v.drv.delay == 0 {
+                chosen
+            } else {
+                v.chosen.push_back(chosen);
+                let old = if v.chosen.len() > v.drv.delay {
+                    v.chosen.pop_front().unwrap_or(chosen)
+                } else {
+                    // Just entered: it has been driving as it would now.
+                    chosen
+                };
+                if chosen < urgent { chosen.min(old) } else { old }
+            };
+            self.acc.push(applied.clamp(-MAX_DECEL, v.drv.a * 1.2));
         }
     }
 
@@ -584,6 +631,7 @@ impl Sim {
             a: p.max_accel_mps2,
             b: p.comfort_decel_mps2,
             two_sqrt_ab: 1.0,
+            delay: 0,
         };
         let mut placed: Vec<Vehicle> = Vec::new();
         for lane in 0..self.lanes {
@@ -656,13 +704,15 @@ impl Sim {
             }
             None => (0, 0.0, 0.0),
         };
+        let t = self.time;
+        let y_error: f64 = v.y_error.iter().map(|&(amp, w, ph)| amp * (w * t + ph).sin()).sum();
         SynthRow {
             vehicle: v.id,
             frame,
             total_frames: 0,
             global_time,
             local_x: x_ft,
-            local_y: y / M_PER_FT,
+            local_y: (y + y_error) / M_PER_FT,
             v_length: v.length_ft,
             v_width: v.width_ft,
             v_class: v.class,

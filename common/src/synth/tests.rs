@@ -4,7 +4,7 @@ use crate::ngsim::{EXPORT_COLUMNS, Location, nominal_start_ms};
 use crate::ngsim::{ParseOptions, load, window_name};
 
 fn cfg(congestion: Congestion, minutes: f64, seed: u64) -> SynthConfig {
-    SynthConfig { congestion, minutes, seed, ..SynthConfig::default() }
+    SynthConfig { congestion: Some(congestion), minutes, seed, ..SynthConfig::default() }
 }
 
 fn parse_opts() -> ParseOptions {
@@ -203,14 +203,21 @@ fn config_names_and_defaults() {
     let c: SynthConfig = serde_json::from_str(r#"{"congestion": "low", "minutes": 2}"#).unwrap();
     assert_eq!(
         (c.location, c.congestion, c.minutes, c.seed),
-        (Location::Us101, Congestion::Low, 2.0, 1)
+        (Location::Us101, Some(Congestion::Low), 2.0, 1)
     );
+    assert_eq!(c.traffic(), "low");
     assert_eq!(c.window_start(), 470);
     assert_eq!(c.resolved_params(), TrafficParams::for_congestion(Congestion::Low));
     assert_eq!(c.frames(), 1200);
     assert!(serde_json::from_str::<SynthConfig>(r#"{"minute": 2}"#).is_err());
     let i80 = SynthConfig { location: Location::I80, ..SynthConfig::default() };
     assert_eq!(i80.window_start(), 960);
+    // Without a level, the paper's windows get their calibrated traffic, others medium.
+    assert_eq!(i80.traffic(), "calibrated");
+    assert_eq!(Some(i80.resolved_params()), TrafficParams::for_window(Location::I80, 960));
+    let other = SynthConfig { window_start_minutes: Some(600), ..SynthConfig::default() };
+    assert_eq!(other.traffic(), "medium");
+    assert_eq!(other.resolved_params(), TrafficParams::for_congestion(Congestion::Medium));
 }
 
 #[test]
@@ -281,4 +288,98 @@ fn print_levels() {
             println!("  wrote {name}: {:.0} MB in {:.2?}", size as f64 / 1e6, t.elapsed());
         }
     }
+}
+
+#[test]
+fn the_fit_moves_a_wrong_start_towards_the_papers_window() {
+    use super::calibrate::fit;
+    // Free flow at 25 m/s, against the paper's 8.9 m/s US-101 08:05 window.
+    let wrong = TrafficParams {
+        desired_speed_mps: 25.0,
+        bottleneck_speed_mps: None,
+        inflow_veh_per_h_per_lane: 500.0,
+        ..TrafficParams::for_congestion(Congestion::Low)
+    };
+    let cfg = SynthConfig {
+        window_start_minutes: Some(485),
+        minutes: 1.0,
+        seed: 3,
+        params: Some(wrong),
+        ..SynthConfig::default()
+    };
+    let mut first = None;
+    let (p, l) = fit(&cfg, 16, 1, |_, l| {
+        first.get_or_insert(l);
+    })
+    .unwrap();
+    let first = first.unwrap();
+    assert!(l < 0.5 * first, "loss {first:.1} → {l:.1}");
+    assert!(p.desired_speed_mps < 25.0 || p.bottleneck_speed_mps.is_some_and(|v| v < 20.0));
+    p.validate().unwrap();
+}
+
+/// The paper's six windows: (site, start in minutes after local midnight).
+const PAPER_WINDOWS: [(Location, u32); 6] = [
+    (Location::Us101, 470),
+    (Location::Us101, 485),
+    (Location::Us101, 500),
+    (Location::I80, 960),
+    (Location::I80, 1020),
+    (Location::I80, 1035),
+];
+
+#[test]
+fn every_paper_window_has_valid_calibrated_traffic() {
+    for (location, start) in PAPER_WINDOWS {
+        let p = TrafficParams::for_window(location, start)
+            .unwrap_or_else(|| panic!("{location} {start}: no calibrated traffic"));
+        p.validate().unwrap_or_else(|e| panic!("{location} {start}: {e}"));
+    }
+    assert!(TrafficParams::for_window(Location::Us101, 600).is_none());
+}
+
+#[test]
+fn calibrated_windows_are_closer_to_the_papers_tables_than_the_congestion_levels() {
+    use super::calibrate::{WindowStats, checks, dataset, loss};
+    // The levels the study used before the calibration, per window.
+    let levels = [
+        Congestion::Low,
+        Congestion::Medium,
+        Congestion::High,
+        Congestion::Low,
+        Congestion::Medium,
+        Congestion::High,
+    ];
+    // Seeds the fit never saw; three minutes per window.
+    let seeds = [31, 32];
+    let (mut within, mut within_levels, mut total) = (0, 0, 0);
+    for ((location, start), level) in PAPER_WINDOWS.into_iter().zip(levels) {
+        let (mut l_cal, mut l_level) = (0.0, 0.0);
+        for seed in seeds {
+            let cfg = SynthConfig {
+                location,
+                minutes: 3.0,
+                seed,
+                window_start_minutes: Some(start),
+                ..SynthConfig::default()
+            };
+            assert_eq!(cfg.traffic(), "calibrated");
+            let cal = checks(&WindowStats::measure(&dataset(&cfg).unwrap()));
+            let old = SynthConfig { congestion: Some(level), ..cfg };
+            let lev = checks(&WindowStats::measure(&dataset(&old).unwrap()));
+            l_cal += loss(&cal);
+            l_level += loss(&lev);
+            within += cal.iter().filter(|c| c.pass).count();
+            within_levels += lev.iter().filter(|c| c.pass).count();
+            total += cal.len();
+        }
+        assert!(
+            l_cal < 0.6 * l_level,
+            "{location} {start}: calibrated loss {l_cal:.1} against {l_level:.1} for {level}"
+        );
+    }
+    // 2 × 58 checks. Measured when the calibration was fitted: 66–70 of 116 within
+    // tolerance (the congestion levels: 28); a fit that regresses by a few checks fails.
+    assert!(within >= 60, "{within} of {total} checks within tolerance (levels: {within_levels})");
+    assert!(within_levels < within / 2, "levels {within_levels}, calibrated {within}");
 }

@@ -28,7 +28,7 @@ use pmp_common::grid::GridMode;
 use pmp_common::labels::{Distribution, LabelConfig, Labels};
 use pmp_common::ngsim::{self, Dataset, Location, ParseOptions, WindowSpec, stats};
 use pmp_common::reward::RewardConfig;
-use pmp_common::synth::{Congestion, SynthConfig, SynthFormat};
+use pmp_common::synth::{SynthConfig, SynthFormat, calibrate};
 use pmp_learner::coordinator::{CurriculumConfig, PhaseConfig};
 use pmp_model::data::{DataSource, DatasetName};
 use pmp_model::imitation::{self, ImitationConfig, ImitationModel};
@@ -115,16 +115,16 @@ pub struct Plan {
     pub settings: Value,
 }
 
-/// The paper's six windows as the synthetic default mirrors them: (site, start HHMM,
-/// congestion, role). Training alternates low- and high-density windows, as the paper's
-/// curriculum does; the tests are the paper's two "medium congestion" windows.
-const SYNTHETIC_WINDOWS: [(&str, u32, Congestion, bool); 6] = [
-    ("us-101", 750, Congestion::Low, true),
-    ("i-80", 1715, Congestion::High, true),
-    ("i-80", 1600, Congestion::Low, true),
-    ("us-101", 820, Congestion::High, true),
-    ("i-80", 1700, Congestion::Medium, false),
-    ("us-101", 805, Congestion::Medium, false),
+/// The paper's six windows as the synthetic default mirrors them: (site, start HHMM, role),
+/// each simulated with the traffic calibrated for it (`TrafficParams::for_window`). The
+/// order is the paper's curriculum; the tests are the paper's two test windows.
+const SYNTHETIC_WINDOWS: [(&str, u32, bool); 6] = [
+    ("us-101", 750, true),
+    ("i-80", 1715, true),
+    ("i-80", 1600, true),
+    ("us-101", 820, true),
+    ("i-80", 1700, false),
+    ("us-101", 805, false),
 ];
 
 /// Prints a stage's header, and adds the time since the previous header to the study's
@@ -235,6 +235,20 @@ pub fn run(args: &ReproduceArgs) -> anyhow::Result<()> {
         None => None,
     };
     let excerpt_tables = excerpt_ds.as_ref().map(|ds| window_tables(ds, &plan));
+    // The synthetic window named after the excerpt's, beside it.
+    let synthetic_vs_real = match &excerpt_ds {
+        Some(real) if plan.provenance == "synthetic" => {
+            datasets.iter().find(|d| d.1.name == real.name).map(|(_, synth)| {
+                let c = calibrate::compare(synth, real);
+                println!(
+                    "  {} synthetic against real: KS speed {:.3}, acceleration {:.3}, time headway {:.3}",
+                    real.name, c.ks.speed, c.ks.accel, c.ks.time_headway
+                );
+                c
+            })
+        }
+        _ => None,
+    };
 
     stages.step(3, STEPS, "trajectory predictor (Memory Neuron Network)")?;
     let predictor_dir = args.out.join("predictor");
@@ -422,6 +436,7 @@ pub fn run(args: &ReproduceArgs) -> anyhow::Result<()> {
         "plan": plan,
         "data_tables": data_tables,
         "excerpt_tables": excerpt_tables,
+        "synthetic_vs_real": synthetic_vs_real,
         "prediction_rmse": rmse,
         "imitation": imitation_reports,
         "ddqn_runs": runs,
@@ -473,23 +488,23 @@ fn make_plan(args: &ReproduceArgs) -> anyhow::Result<Plan> {
         std::fs::create_dir_all(&data).with_context(|| format!("creating {}", data.display()))?;
         let mut files = Vec::new();
         let (mut train, mut test, mut congestion) = (Vec::new(), Vec::new(), Vec::new());
-        for (i, (site, hhmm, level, is_train)) in SYNTHETIC_WINDOWS.iter().enumerate() {
+        for (i, (site, hhmm, is_train)) in SYNTHETIC_WINDOWS.iter().enumerate() {
             let location = Location::parse(site).context("site")?;
             let start = (hhmm / 100) * 60 + hhmm % 100;
             let window = format!("{site}:{hhmm:04}-{:04}", {
                 let end = start + 15;
                 (end / 60) * 100 + end % 60
             });
+            let cfg = SynthConfig {
+                location,
+                minutes: args.synth_minutes,
+                seed: 100 + i as u64,
+                window_start_minutes: Some(start),
+                ..SynthConfig::default()
+            };
+            let level = cfg.traffic();
             let path = data.join(format!("synthetic-{site}-{hhmm:04}-{level}.csv.gz"));
             if !path.exists() {
-                let cfg = SynthConfig {
-                    location,
-                    congestion: *level,
-                    minutes: args.synth_minutes,
-                    seed: 100 + i as u64,
-                    window_start_minutes: Some(start),
-                    ..SynthConfig::default()
-                };
                 let tmp = path.with_extension("tmp.gz");
                 let s = pmp_common::synth::write_file(&cfg, SynthFormat::Export, &tmp)?;
                 std::fs::rename(&tmp, &path)?;
@@ -584,7 +599,10 @@ fn window_tables(ds: &Dataset, plan: &Plan) -> Value {
         &RewardConfig::default(),
     );
     let congestion = plan.congestion.iter().find(|(w, _)| *w == ds.name).map(|(_, c)| c.clone());
+    let stats = calibrate::WindowStats::measure(ds);
     json!({
+        "calibration": calibrate::checks(&stats),
+        "lane_changes_per_km": stats.lane_changes_per_km,
         "window": ds.name,
         "congestion": congestion,
         "rows": ds.rows(),
