@@ -171,3 +171,37 @@ fn render_draws_an_episode_and_names_what_is_missing() {
     let out = pmp().args(["render", "--vehicle", "1597", "--out", "x.bmp"]).output().unwrap();
     assert!(String::from_utf8_lossy(&out.stderr).contains("expected a .gif or .png file"));
 }
+
+#[test]
+fn calibrate_checks_the_real_excerpt_and_a_synthetic_window_against_the_paper() {
+    // The real excerpt of US-101 07:50: its speeds and longitudinal shares are the paper's
+    // (the labels were calibrated on it); the sample count is not (a fifth of the vehicles).
+    let real = json(&run_ok(pmp().args(["data", "calibrate", "--json", "--files"]).arg(excerpt())));
+    let checks = real[0]["checks"].as_array().expect("checks");
+    assert_eq!(real[0]["stats"]["window"], "us-101:0750-0805");
+    let pass =
+        |q: &str| checks.iter().find(|c| c["quantity"] == q).and_then(|c| c["pass"].as_bool());
+    for q in
+        ["speed p25 (m/s)", "speed p50 (m/s)", "speed p75 (m/s)", "accelerate (%)", "brake (%)"]
+    {
+        assert_eq!(pass(q), Some(true), "{q}: {checks:?}");
+    }
+    assert_eq!(pass("samples per 15 min"), Some(false));
+    // One simulated window, measured the same way: a check per published statistic.
+    let synth = json(&run_ok(pmp().args([
+        "data",
+        "calibrate",
+        "--json",
+        "--minutes",
+        "1",
+        "--window",
+        "i-80:1700-1715",
+    ])));
+    assert_eq!(synth.as_array().map(Vec::len), Some(1));
+    assert_eq!(synth[0]["stats"]["window"], "i-80:1700-1715");
+    // Speeds (4), decisions (4), samples, near collisions (2): the test windows have all 11.
+    assert_eq!(synth[0]["checks"].as_array().map(Vec::len), Some(11));
+    let bad = pmp().args(["data", "calibrate", "--window", "us-101:0900-0915"]).output().unwrap();
+    assert!(!bad.status.success());
+    assert!(String::from_utf8_lossy(&bad.stderr).contains("not one of the paper's six windows"));
+}
