@@ -76,6 +76,7 @@ pub struct DataSource {
     files: Vec<PathBuf>,
     predictor: Option<PathBuf>,
     cache: PathBuf,
+    lenient: bool,
     loaded: Mutex<HashMap<Option<String>, Arc<Scenario>>>,
 }
 
@@ -83,7 +84,15 @@ impl DataSource {
     /// A source over `files` (NGSIM, any layout), with predictions from the MNN checkpoint
     /// `predictor` (constant velocity when `None`) cached under `cache`.
     pub fn new(files: Vec<PathBuf>, predictor: Option<PathBuf>, cache: PathBuf) -> DataSource {
-        DataSource { files, predictor, cache, loaded: Mutex::new(HashMap::new()) }
+        DataSource { files, predictor, cache, lenient: false, loaded: Mutex::new(HashMap::new()) }
+    }
+
+    /// The same source, parsing leniently when `on`: malformed rows are skipped and vehicles
+    /// with frame gaps dropped, each drop logged (a warning naming the first ones), instead
+    /// of failing on the first.
+    pub fn lenient(mut self, on: bool) -> DataSource {
+        self.lenient = on;
+        self
     }
 
     /// The files.
@@ -97,8 +106,11 @@ impl DataSource {
             return Ok(s);
         }
         let window = name.window.as_deref().map(WindowSpec::parse).transpose()?;
-        let opts = ParseOptions { window, ..ParseOptions::default() };
-        let (ds, _) = ngsim::load_one(&self.files, &opts)?;
+        let opts = ParseOptions { window, lenient: self.lenient, ..ParseOptions::default() };
+        let (ds, report) = ngsim::load_one(&self.files, &opts)?;
+        if let Some(d) = report.drops() {
+            tracing::warn!(window = %ds.name, "{d}");
+        }
         let p: Box<dyn Predictor> = match &self.predictor {
             Some(p) => Box::new(MnnModel::load(p)?.predictor()?),
             None => Box::new(ConstantVelocity::default()),

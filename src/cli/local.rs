@@ -35,6 +35,10 @@ pub struct LocalArgs {
     /// NGSIM data; defaults to the embedded excerpt.
     #[arg(long, env = "PMP_DATA", value_delimiter = ',')]
     pub data: Vec<PathBuf>,
+    /// Skip malformed rows and drop vehicles with frame gaps (each reported) instead of
+    /// failing on the first; passed to the learner and the actors.
+    #[arg(long, env = "PMP_LENIENT")]
+    pub lenient: bool,
     /// Predictor checkpoint for the future channels (constant velocity when absent).
     #[arg(long, env = "PMP_PREDICTOR")]
     pub predictor: Option<PathBuf>,
@@ -202,6 +206,9 @@ pub fn run(args: LocalArgs) -> anyhow::Result<()> {
         cmd.env("PMP_LOG", std::env::var("PMP_LOG").unwrap_or_else(|_| "info".into()));
         if !data.is_empty() {
             cmd.arg("--data").arg(data.join(","));
+        }
+        if args.lenient {
+            cmd.arg("--lenient");
         }
         if let Some(p) = &args.predictor {
             cmd.arg("--predictor").arg(p);

@@ -205,3 +205,45 @@ fn calibrate_checks_the_real_excerpt_and_a_synthetic_window_against_the_paper() 
     assert!(!bad.status.success());
     assert!(String::from_utf8_lossy(&bad.stderr).contains("not one of the paper's six windows"));
 }
+
+#[test]
+fn a_file_with_a_frame_gap_is_refused_unless_lenient_which_reports_the_drop() {
+    let dir = tempfile::tempdir().unwrap();
+    let full = dir.path().join("full.csv");
+    run_ok(
+        pmp()
+            .args(["data", "synth", "--location", "us-101", "--minutes", "1", "--seed", "3"])
+            .arg("--out")
+            .arg(&full),
+    );
+    // One row out of the middle of the first vehicle's track: a frame gap, as five of 222
+    // vehicles have in a public I-80 release.
+    let text = std::fs::read_to_string(&full).unwrap();
+    let mut lines: Vec<&str> = text.lines().collect();
+    lines.remove(20);
+    let gap = dir.path().join("gap.csv");
+    std::fs::write(&gap, lines.join("\n") + "\n").unwrap();
+    let cache = dir.path().join("cache");
+    let evaluate = |lenient: bool| {
+        let mut cmd = pmp();
+        cmd.args(["evaluate", "--policy", "rule", "--episodes", "4", "--json", "--data"])
+            .arg(&gap)
+            .arg("--cache")
+            .arg(&cache);
+        if lenient {
+            cmd.arg("--lenient");
+        }
+        cmd.output().expect("run pmp")
+    };
+    let strict = evaluate(false);
+    assert!(!strict.status.success(), "a frame gap must not pass silently");
+    let err = String::from_utf8_lossy(&strict.stderr);
+    assert!(err.contains("gap"), "{err}");
+    let lenient = evaluate(true);
+    assert!(lenient.status.success(), "{}", String::from_utf8_lossy(&lenient.stderr));
+    let err = String::from_utf8_lossy(&lenient.stderr);
+    assert!(err.contains("dropped 1 vehicle(s) with frame gaps"), "{err}");
+    let v: serde_json::Value = serde_json::from_slice(&lenient.stdout).expect("json");
+    assert!(v["metrics"]["all"]["steps"].as_u64().unwrap_or(0) > 0, "{v}");
+    assert_eq!(v["episodes"], 4);
+}

@@ -12,7 +12,7 @@ use pmp_common::env::EnvConfig;
 use pmp_common::evaluate::evaluate_policy_with_progress;
 use pmp_common::grid::GridMode;
 use pmp_common::metrics::{MetricsAccumulator, Stat, Subset, bootstrap_ci};
-use pmp_model::data::{DataSource, DatasetName};
+use pmp_model::data::DatasetName;
 
 use crate::policies::{Boxed, Named};
 use crate::train::DataArgs;
@@ -121,7 +121,7 @@ pub fn run(args: &EvaluateArgs) -> anyhow::Result<()> {
         "{}{split}",
         args.data.window.as_deref().unwrap_or("default")
     ))?;
-    let source = DataSource::new(args.data.files(), args.predictor.clone(), args.cache.clone());
+    let source = args.data.source(args.predictor.clone(), args.cache.clone());
     let sc = source.scenario(&name)?;
     let all = name.episodes(&sc);
     let episodes = spread(&all, args.episodes);

@@ -50,6 +50,10 @@ pub struct ReproduceArgs {
     /// synthetic windows mirroring the paper's (the report says so on every table).
     #[arg(long, env = "PMP_REPRODUCE_DATA")]
     pub data: Option<PathBuf>,
+    /// Skip malformed rows and drop vehicles with frame gaps in `--data` (each reported)
+    /// instead of failing on the first: public NGSIM releases have a few such vehicles.
+    #[arg(long, env = "PMP_LENIENT")]
+    pub lenient: bool,
     /// Output directory: data, checkpoints, caches, figures and the report.
     #[arg(long, env = "PMP_OUT", default_value = "runs/reproduce")]
     pub out: PathBuf,
@@ -221,7 +225,7 @@ pub fn run(args: &ReproduceArgs) -> anyhow::Result<()> {
     let mut data_tables = Vec::new();
     let mut datasets: Vec<(String, Dataset)> = Vec::new();
     for w in &windows {
-        let ds = load_window(&plan.files, w)?;
+        let ds = load_window(&plan.files, w, args.lenient)?;
         data_tables.push(window_tables(&ds, &plan));
         println!("  {w}: {} rows, {} vehicles", ds.rows(), ds.tracks.len());
         datasets.push((w.clone(), ds));
@@ -283,8 +287,10 @@ pub fn run(args: &ReproduceArgs) -> anyhow::Result<()> {
 
     stages.step(4, STEPS, "prediction caches")?;
     let cache = args.out.join("cache");
-    let source =
-        Arc::new(DataSource::new(plan.files.clone(), Some(predictor_dir.clone()), cache.clone()));
+    let source = Arc::new(
+        DataSource::new(plan.files.clone(), Some(predictor_dir.clone()), cache.clone())
+            .lenient(args.lenient),
+    );
     for n in plan.train.iter().chain(&plan.test) {
         let t = Instant::now();
         let sc = source.scenario(&DatasetName::parse(n)?)?;
@@ -457,13 +463,17 @@ pub fn run(args: &ReproduceArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
-fn load_window(files: &[PathBuf], window: &str) -> anyhow::Result<Dataset> {
+fn load_window(files: &[PathBuf], window: &str, lenient: bool) -> anyhow::Result<Dataset> {
     let window = match window {
         "default" => None,
         w => Some(WindowSpec::parse(w)?),
     };
-    let opts = ParseOptions { window, ..ParseOptions::default() };
-    Ok(ngsim::load_one(files, &opts)?.0)
+    let opts = ParseOptions { window, lenient, ..ParseOptions::default() };
+    let (ds, report) = ngsim::load_one(files, &opts)?;
+    if let Some(d) = report.drops() {
+        println!("  {}: {d}", ds.name);
+    }
+    Ok(ds)
 }
 
 fn imitation_dir(args: &ReproduceArgs, mode: GridMode, seed: u64) -> PathBuf {
@@ -471,7 +481,7 @@ fn imitation_dir(args: &ReproduceArgs, mode: GridMode, seed: u64) -> PathBuf {
 }
 
 fn make_plan(args: &ReproduceArgs) -> anyhow::Result<Plan> {
-    let settings = json!({
+    let mut settings = json!({
         "synth_minutes": args.synth_minutes, "seeds": args.seeds,
         "predictor_epochs": args.predictor_epochs, "imitation_epochs": args.imitation_epochs,
         "imitation_samples": args.imitation_samples, "updates_per_phase": args.updates_per_phase,
@@ -483,6 +493,10 @@ fn make_plan(args: &ReproduceArgs) -> anyhow::Result<Plan> {
         "off_road_terminal": args.ddqn.off_road_terminal,
         "lr": args.ddqn.lr, "target_update_period": args.ddqn.target_update_period,
     });
+    // Only when set, so that the plans of earlier studies still match theirs.
+    if args.lenient {
+        settings["lenient"] = json!(true);
+    }
     let Some(dir) = &args.data else {
         let data = args.out.join("data");
         std::fs::create_dir_all(&data).with_context(|| format!("creating {}", data.display()))?;
@@ -548,7 +562,11 @@ fn make_plan(args: &ReproduceArgs) -> anyhow::Result<Plan> {
         bail!("--data {}: no NGSIM files (*.csv, *.txt, optionally .gz) in it", dir.display());
     }
     println!("  scanning {} file(s) for windows…", files.len());
-    let (sets, _) = ngsim::load(&files, &ParseOptions::default())?;
+    let opts = ParseOptions { lenient: args.lenient, ..ParseOptions::default() };
+    let (sets, report) = ngsim::load(&files, &opts)?;
+    if let Some(d) = report.drops() {
+        println!("  {d}");
+    }
     let found: Vec<String> = sets.iter().map(|d| d.name.clone()).collect();
     drop(sets);
     let paper = CurriculumConfig::paper(args.updates_per_phase);
@@ -652,6 +670,9 @@ fn run_local(
         .arg(seed.to_string())
         .arg("--progress-every")
         .arg("10");
+    if args.lenient {
+        cmd.arg("--lenient");
+    }
     println!("  seed {seed}: {}", describe(&cmd));
     let status = cmd.status().with_context(|| format!("starting {}", pmp.display()))?;
     if !status.success() {

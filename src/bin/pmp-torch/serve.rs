@@ -28,7 +28,7 @@ pub struct SourceArgs {
 
 impl SourceArgs {
     fn source(&self) -> Arc<DataSource> {
-        Arc::new(DataSource::new(self.data.files(), self.predictor.clone(), self.cache.clone()))
+        Arc::new(self.data.source(self.predictor.clone(), self.cache.clone()))
     }
 }
 

@@ -26,6 +26,10 @@ pub struct DataArgs {
     /// Window to select, e.g. `us-101:0750-0805`.
     #[arg(long, env = "PMP_WINDOW")]
     pub window: Option<String>,
+    /// Skip malformed rows and drop vehicles with frame gaps (each reported) instead of
+    /// failing on the first: public NGSIM releases have a few such vehicles.
+    #[arg(long, env = "PMP_LENIENT")]
+    pub lenient: bool,
 }
 
 impl DataArgs {
@@ -37,8 +41,21 @@ impl DataArgs {
     /// Loads the one selected window.
     pub fn load(&self) -> anyhow::Result<Dataset> {
         let window = self.window.as_deref().map(WindowSpec::parse).transpose()?;
-        let opts = ParseOptions { window, ..ParseOptions::default() };
-        Ok(ngsim::load_one(&self.files(), &opts)?.0)
+        let opts = ParseOptions { window, lenient: self.lenient, ..ParseOptions::default() };
+        let (ds, report) = ngsim::load_one(&self.files(), &opts)?;
+        if let Some(d) = report.drops() {
+            eprintln!("{}: {d}", ds.name);
+        }
+        Ok(ds)
+    }
+
+    /// A scenario source over these files, parsing as `--lenient` says.
+    pub fn source(
+        &self,
+        predictor: Option<PathBuf>,
+        cache: PathBuf,
+    ) -> pmp_model::data::DataSource {
+        pmp_model::data::DataSource::new(self.files(), predictor, cache).lenient(self.lenient)
     }
 }
 

@@ -208,6 +208,40 @@ pub struct ParseReport {
 pub const MAX_SKIP_DETAILS: usize = 1000;
 
 impl ParseReport {
+    /// One line on what lenient mode dropped (the first skipped row and dropped vehicles
+    /// named), or `None` when nothing was.
+    pub fn drops(&self) -> Option<String> {
+        if self.rows_skipped == 0 && self.vehicles_dropped.is_empty() {
+            return None;
+        }
+        let mut parts = Vec::new();
+        if self.rows_skipped > 0 {
+            let first = self
+                .skipped
+                .first()
+                .map(|s| format!(" (first {}:{}: {})", s.file.display(), s.line, s.reason))
+                .unwrap_or_default();
+            parts.push(format!("skipped {} malformed row(s){first}", self.rows_skipped));
+        }
+        if !self.vehicles_dropped.is_empty() {
+            let rows: u64 = self.vehicles_dropped.iter().map(|v| v.2).sum();
+            let named: Vec<String> = self
+                .vehicles_dropped
+                .iter()
+                .take(5)
+                .map(|(w, v, n)| format!("{w} vehicle {v} ({n} rows)"))
+                .collect();
+            let more = self.vehicles_dropped.len().saturating_sub(named.len());
+            parts.push(format!(
+                "dropped {} vehicle(s) with frame gaps, {rows} rows: {}{}",
+                self.vehicles_dropped.len(),
+                named.join(", "),
+                if more > 0 { format!(" and {more} more") } else { String::new() }
+            ));
+        }
+        Some(format!("lenient parse: {}", parts.join("; ")))
+    }
+
     fn skip(&mut self, file: &Path, line: u64, reason: String) {
         self.rows_skipped += 1;
         if self.skipped.len() < MAX_SKIP_DETAILS {
