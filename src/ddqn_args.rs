@@ -40,6 +40,17 @@ pub struct DdqnArgs {
 }
 
 impl DdqnArgs {
+    /// These options with the paper's state and target: the grid's embedding alone
+    /// (`ego_state` false) and the one-step target (`n_step` 1). `pmp reproduce` trains this
+    /// set-up beside the default as an ablation.
+    #[allow(
+        dead_code,
+        reason = "this file is compiled into both binaries; only pmp-torch's reproduce calls it"
+    )]
+    pub fn paper_setup(&self) -> DdqnArgs {
+        DdqnArgs { ego_state: false, n_step: 1, ..self.clone() }
+    }
+
     /// The same options as command-line arguments of a child `pmp learner`.
     pub fn to_args(&self) -> Vec<String> {
         vec![

@@ -317,6 +317,7 @@ pub fn write(report: &Value, out: &Path) -> anyhow::Result<Vec<PathBuf>> {
             "Imitation (PP)",
             "Imitation (PMP)",
             "PMP-DRL",
+            crate::reproduce::PAPER_SETUP_ROW,
         ] {
             let mut r = vec![row.to_string()];
             let mut any = false;
@@ -614,12 +615,13 @@ pub fn write(report: &Value, out: &Path) -> anyhow::Result<Vec<PathBuf>> {
 
     // 7. Ablation.
     doc.h(2, "7. Ablation: what the predicted future adds (Table \"Comparisons of the effectiveness of prediction\")");
-    doc.p("Imitation networks trained on present-only (P), past + present (PP) and past + predicted future (PMP) grids, against PMP-DRL.");
-    let abl_rows: [(&str, Option<&str>); 4] = [
+    doc.p("Imitation networks trained on present-only (P), past + present (PP) and past + predicted future (PMP) grids, against PMP-DRL; and PMP-DRL with the paper's state and target (grid embedding only, one-step target: `--ego-state false --n-step 1`, everything else as the default), which shows what those two departures from the paper buy.");
+    let abl_rows: [(&str, Option<&str>); 5] = [
         ("Imitation (P)", Some("Imitation (P)")),
         ("Imitation (PP)", Some("Imitation (PP)")),
         ("Imitation (PMP)", None),
         ("PMP-DRL", Some("PMP-DRL")),
+        (crate::reproduce::PAPER_SETUP_ROW, None),
     ];
     for d in &tests {
         let w = d.split('@').next().unwrap_or(d);
@@ -637,6 +639,7 @@ pub fn write(report: &Value, out: &Path) -> anyhow::Result<Vec<PathBuf>> {
         let rows: Vec<(&str, Option<&str>)> = comp_rows
             .iter()
             .chain(abl_rows.iter().take(2))
+            .chain(abl_rows.iter().skip(4))
             .copied()
             .map(|(r, _)| (r, None))
             .collect();

@@ -50,6 +50,11 @@ pub struct ReproduceArgs {
     /// synthetic windows mirroring the paper's (the report says so on every table).
     #[arg(long, env = "PMP_REPRODUCE_DATA")]
     pub data: Option<PathBuf>,
+    /// Seeds of the ablation that trains the paper's set-up (grid-only state, one-step
+    /// target: `--ego-state false --n-step 1`, every other option as given) beside the
+    /// default; its row in the report is "PMP-DRL (paper set-up)". 0 leaves it out.
+    #[arg(long, env = "PMP_PAPER_SETUP_SEEDS", default_value_t = 2)]
+    pub paper_setup_seeds: u64,
     /// Skip malformed rows and drop vehicles with frame gaps in `--data` (each reported)
     /// instead of failing on the first: public NGSIM releases have a few such vehicles.
     #[arg(long, env = "PMP_LENIENT")]
@@ -379,7 +384,7 @@ pub fn run(args: &ReproduceArgs) -> anyhow::Result<()> {
             println!("  reusing {}", dir.display());
         } else {
             let _ = std::fs::remove_dir_all(&dir);
-            run_local(args, &plan, &predictor_dir, &curriculum_path, seed, &dir)?;
+            run_local(args, &args.ddqn, &plan, &predictor_dir, &curriculum_path, seed, &dir)?;
         }
         let summary: Value = read_json(&summary_path)?;
         let checkpoint = final_checkpoint(&dir.join("learner/checkpoints"))?;
@@ -392,13 +397,32 @@ pub fn run(args: &ReproduceArgs) -> anyhow::Result<()> {
             "curve": curve,
         }));
     }
+    // The ablation: the paper's state and target, the same curriculum and budget.
+    let paper_ddqn = args.ddqn.paper_setup();
+    let mut paper_runs = Vec::new();
+    for seed in 1..=args.paper_setup_seeds {
+        let dir = args.out.join(format!("ddqn-paper-setup/seed-{seed}"));
+        let summary_path = dir.join("summary.json");
+        if summary_path.exists() {
+            println!("  reusing {}", dir.display());
+        } else {
+            println!("  paper set-up (--ego-state false --n-step 1), seed {seed}:");
+            let _ = std::fs::remove_dir_all(&dir);
+            run_local(args, &paper_ddqn, &plan, &predictor_dir, &curriculum_path, seed, &dir)?;
+        }
+        let summary: Value = read_json(&summary_path)?;
+        let checkpoint = final_checkpoint(&dir.join("learner/checkpoints"))?;
+        paper_runs.push(json!({ "seed": seed, "summary": summary, "checkpoint": checkpoint }));
+    }
 
     stages.step(7, STEPS, "every policy on the test windows")?;
     let mut evaluations = Vec::new();
-    let ddqn_checkpoints: Vec<(u64, PathBuf)> = runs
-        .iter()
-        .filter_map(|r| Some((r["seed"].as_u64()?, PathBuf::from(r["checkpoint"].as_str()?))))
-        .collect();
+    let checkpoints = |runs: &[Value]| -> Vec<(u64, PathBuf)> {
+        runs.iter()
+            .filter_map(|r| Some((r["seed"].as_u64()?, PathBuf::from(r["checkpoint"].as_str()?))))
+            .collect()
+    };
+    let (ddqn_checkpoints, paper_checkpoints) = (checkpoints(&runs), checkpoints(&paper_runs));
     let mut targets: Vec<(String, String, Arc<Scenario>, Vec<u32>)> = Vec::new();
     for n in &plan.test {
         let name = DatasetName::parse(n)?;
@@ -414,7 +438,7 @@ pub fn run(args: &ReproduceArgs) -> anyhow::Result<()> {
     let cached: Vec<Value> =
         if eval_path.exists() { read_json(&eval_path).unwrap_or_default() } else { Vec::new() };
     for (name, provenance, sc, eps) in &targets {
-        for p in policy_list(args, &ddqn_checkpoints) {
+        for p in policy_list(args, &ddqn_checkpoints, &paper_checkpoints) {
             if let Some(v) = cached.iter().find(|v| {
                 v["dataset"] == json!(name)
                     && v["key"] == json!(p.key)
@@ -446,6 +470,7 @@ pub fn run(args: &ReproduceArgs) -> anyhow::Result<()> {
         "prediction_rmse": rmse,
         "imitation": imitation_reports,
         "ddqn_runs": runs,
+        "paper_setup_runs": paper_runs,
         "evaluations": evaluations,
     });
     write_json(&args.out.join("report.json"), &report)?;
@@ -492,6 +517,7 @@ fn make_plan(args: &ReproduceArgs) -> anyhow::Result<Plan> {
         "demonstrations": args.ddqn.demonstrations,
         "off_road_terminal": args.ddqn.off_road_terminal,
         "lr": args.ddqn.lr, "target_update_period": args.ddqn.target_update_period,
+        "paper_setup_seeds": args.paper_setup_seeds,
     });
     // Only when set, so that the plans of earlier studies still match theirs.
     if args.lenient {
@@ -635,6 +661,7 @@ fn window_tables(ds: &Dataset, plan: &Plan) -> Value {
 
 fn run_local(
     args: &ReproduceArgs,
+    ddqn: &crate::ddqn_args::DdqnArgs,
     plan: &Plan,
     predictor: &Path,
     curriculum: &Path,
@@ -665,7 +692,7 @@ fn run_local(
         .arg(args.eval_episodes.to_string())
         .arg("--actors")
         .arg(args.actors.to_string())
-        .args(args.ddqn.to_args())
+        .args(ddqn.to_args())
         .arg("--seed")
         .arg(seed.to_string())
         .arg("--progress-every")
@@ -736,7 +763,11 @@ struct PolicySpec {
     checkpoint: Option<PathBuf>,
 }
 
-fn policy_list(args: &ReproduceArgs, ddqn: &[(u64, PathBuf)]) -> Vec<PolicySpec> {
+fn policy_list(
+    args: &ReproduceArgs,
+    ddqn: &[(u64, PathBuf)],
+    paper_setup: &[(u64, PathBuf)],
+) -> Vec<PolicySpec> {
     let fixed = |key: &str, row: &str, kind: &'static str| PolicySpec {
         key: key.into(),
         row: row.into(),
@@ -772,8 +803,21 @@ fn policy_list(args: &ReproduceArgs, ddqn: &[(u64, PathBuf)]) -> Vec<PolicySpec>
             checkpoint: Some(ck.clone()),
         });
     }
+    for (seed, ck) in paper_setup {
+        v.push(PolicySpec {
+            key: format!("ddqn-paper-setup-seed-{seed}"),
+            row: PAPER_SETUP_ROW.into(),
+            kind: "ddqn",
+            grid: GridMode::PMP,
+            seed: Some(*seed),
+            checkpoint: Some(ck.clone()),
+        });
+    }
     v
 }
+
+/// The report's row of the ablation with the paper's state and target.
+pub const PAPER_SETUP_ROW: &str = "PMP-DRL (paper set-up)";
 
 fn evaluate_one(
     args: &ReproduceArgs,
