@@ -40,7 +40,7 @@ enum Command {
         #[arg(trailing_var_arg = true, allow_hyphen_values = true)]
         args: Vec<std::ffi::OsString>,
     },
-    /// Evaluate a model: `pmp eval predictor …` (see `pmp eval --help`).
+    /// Evaluate a model: `pmp eval predictor|encoder …` (see `pmp eval --help`).
     #[command(disable_help_flag = true)]
     Eval {
         /// Arguments passed on to the evaluation command.

@@ -479,3 +479,33 @@ fn report_on_the_excerpt() {
     .unwrap();
     println!("{}", confusion_table(&r));
 }
+
+#[test]
+fn the_linear_probe_reports_every_quantity_on_held_out_vehicles() {
+    let sc = excerpt();
+    let model = ImitationModel::new(&ImitationConfig::default()).unwrap();
+    let r = probe(&model, &sc, 3000, 1).unwrap();
+    assert_eq!(r.window, "us-101:0750-0805");
+    assert_eq!(r.train_samples + r.test_samples, 3000);
+    assert!(
+        r.test_samples > 300 && r.train_samples > 2000,
+        "{} / {}",
+        r.train_samples,
+        r.test_samples
+    );
+    let names: Vec<&str> = r.rows.iter().map(|r| r.quantity).collect();
+    assert_eq!(names.len(), 5, "{names:?}");
+    for row in &r.rows {
+        assert!(row.trained.is_finite() && row.untrained.is_finite(), "{row:?}");
+        if row.metric == "accuracy" {
+            assert!((0.0..=1.0).contains(&row.trained) && row.baseline > 0.3, "{row:?}");
+        } else {
+            assert!(row.trained <= 1.0 && row.baseline == 0.0, "{row:?}");
+        }
+    }
+    // The gap ahead is drawn in the grid's ego column: even features of untrained weights
+    // read some of it.
+    let gap = r.rows.iter().find(|r| r.quantity.starts_with("gap")).unwrap();
+    assert!(gap.untrained > 0.05, "{gap:?}");
+    assert!(r.table().contains("linear probe"));
+}

@@ -70,6 +70,10 @@ enum Command {
 enum EvalCommand {
     /// RMSE at 1, 2 and 3 s of the MNN and of constant velocity, side by side.
     Predictor(train::EvalPredictorArgs),
+    /// Linear probe of an imitation network's encoder (the DDQN's frozen state encoder): how
+    /// well its embedding reads the decisions, the lane offset, the speed and the gap ahead
+    /// on held-out vehicles, against an untrained encoder of the same shape.
+    Encoder(train::EvalEncoderArgs),
 }
 
 fn main() -> ExitCode {
@@ -93,6 +97,7 @@ fn main() -> ExitCode {
         Command::Learner(a) => serve::learner(a),
         Command::Actor(a) => serve::actor(a),
         Command::Eval(EvalCommand::Predictor(a)) => train::eval_predictor(&a),
+        Command::Eval(EvalCommand::Encoder(a)) => train::eval_encoder(&a),
         Command::Pipeline(a) => pipeline::run(&a),
         Command::Render(a) => render::run(&a),
         Command::Reproduce(a) => reproduce::run(&a),

@@ -771,6 +771,7 @@ pub fn write(report: &Value, out: &Path) -> anyhow::Result<Vec<PathBuf>> {
             .collect();
         doc.table(head, rows);
     }
+    encoder_probe_section(&mut doc, report);
     doc.h(2, "DDQN runs");
     {
         let head = [
@@ -954,4 +955,42 @@ fn synthetic_traffic_section(
         doc.img(&format!("figures/synthetic-vs-real-{slug}.png"), &title);
     }
     Ok(())
+}
+
+/// The linear probe of the PMP imitation encoders (the DDQN's frozen state): per quantity,
+/// the mean over seeds with its range, trained against untrained.
+fn encoder_probe_section(doc: &mut Doc, report: &Value) {
+    let probes: Vec<&Value> = report["encoder_probe"].as_array().into_iter().flatten().collect();
+    let Some(first) = probes.first() else { return };
+    doc.h(2, "What the frozen encoder carries: a linear probe");
+    doc.p(format!(
+        "Ridge regressions from the PMP imitation encoder's embedding, fitted on 80 % of the vehicles of {} (a test window: no imitation network trained on it) and scored on the other 20 % (`pmp eval encoder`). Decisions are read by the argmax of a one-hot regression (accuracy; the baseline is the majority class), continuous quantities by R² (the baseline, the training mean, scores 0). The untrained column is an encoder of the same shape with its initial weights: what the training added is the difference. Mean over {} seeds, range in brackets.",
+        first["report"]["window"].as_str().unwrap_or(""),
+        probes.len()
+    ));
+    let rows_of = |p: &Value| p["report"]["rows"].as_array().cloned().unwrap_or_default();
+    let n = rows_of(first).len();
+    let mut rows = Vec::new();
+    for i in 0..n {
+        let col = |key: &str| -> Vec<f64> {
+            probes
+                .iter()
+                .map(|p| f(&rows_of(p).get(i).map_or(Value::Null, |r| r[key].clone())))
+                .collect()
+        };
+        let r0 = &rows_of(first)[i];
+        rows.push(vec![
+            r0["quantity"].as_str().unwrap_or("").to_string(),
+            r0["metric"].as_str().unwrap_or("").to_string(),
+            spread_cell(&col("trained"), 3, ""),
+            spread_cell(&col("untrained"), 3, ""),
+            format!("{:.3}", f(&r0["baseline"])),
+        ]);
+    }
+    doc.table(
+        ["Quantity", "Metric", "Trained encoder", "Untrained encoder", "Baseline"]
+            .map(String::from)
+            .to_vec(),
+        rows,
+    );
 }

@@ -353,6 +353,20 @@ pub fn run(args: &ReproduceArgs) -> anyhow::Result<()> {
         }
     }
     drop(train_scs);
+    // What the DDQN's frozen encoder carries: a linear probe of each PMP seed's encoder on
+    // the first test window, which no imitation network trained on.
+    let mut probes = Vec::new();
+    if let Some(first_test) = plan.test.first() {
+        let sc = source.scenario(&DatasetName::parse(first_test)?)?;
+        for seed in 1..=args.seeds {
+            let model = ImitationModel::load(&imitation_dir(args, GridMode::PMP, seed))?;
+            let r = imitation::probe(&model, &sc, 20_000, seed)?;
+            if seed == 1 {
+                print!("{}", r.table());
+            }
+            probes.push(json!({ "seed": seed, "report": r }));
+        }
+    }
 
     stages.step(
         6,
@@ -469,6 +483,7 @@ pub fn run(args: &ReproduceArgs) -> anyhow::Result<()> {
         "synthetic_vs_real": synthetic_vs_real,
         "prediction_rmse": rmse,
         "imitation": imitation_reports,
+        "encoder_probe": probes,
         "ddqn_runs": runs,
         "paper_setup_runs": paper_runs,
         "evaluations": evaluations,

@@ -133,6 +133,44 @@ pub struct EvalPredictorArgs {
     pub json: bool,
 }
 
+/// Arguments of `pmp eval encoder`.
+#[derive(Debug, Args)]
+pub struct EvalEncoderArgs {
+    /// Imitation checkpoint whose encoder is probed.
+    #[arg(long, env = "PMP_IMITATION")]
+    pub model: PathBuf,
+    #[command(flatten)]
+    pub data: DataArgs,
+    /// Predictor (MNN) checkpoint for the future channels; constant velocity when absent.
+    #[arg(long, env = "PMP_PREDICTOR")]
+    pub predictor: Option<PathBuf>,
+    /// Directory of the prediction cache.
+    #[arg(long, env = "PMP_CACHE", default_value = "runs/cache")]
+    pub cache: PathBuf,
+    /// Samples drawn from the window (split 80 / 20 by vehicle).
+    #[arg(long, env = "PMP_PROBE_SAMPLES", default_value_t = 20_000)]
+    pub samples: usize,
+    /// Seed of the draw and the split.
+    #[arg(long, env = "PMP_SEED", default_value_t = 1)]
+    pub seed: u64,
+    /// Print JSON.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// `pmp eval encoder`: the linear probe of an imitation network's encoder.
+pub fn eval_encoder(args: &EvalEncoderArgs) -> anyhow::Result<()> {
+    let model = ImitationModel::load(&args.model)?;
+    let sc = scenario(args.data.load()?, args.predictor.as_deref(), &args.cache)?;
+    let report = imitation::probe(&model, &sc, args.samples, args.seed)?;
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&report)?);
+    } else {
+        print!("{}", report.table());
+    }
+    Ok(())
+}
+
 /// Default ε decay of `pmp train ddqn` (and the pipeline), environment steps.
 pub const EPSILON_DECAY_STEPS: u64 = 15_000;
 /// Default replay warm-up of `pmp train ddqn` (and the pipeline), transitions.
