@@ -73,7 +73,7 @@ fn a_trained_predictor_is_evaluated_and_loads_in_python() {
 
 /// Settings of a small but complete study: every stage runs, on one minute of synthetic
 /// traffic per window.
-const TINY_STUDY: [&str; 20] = [
+const TINY_STUDY: [&str; 22] = [
     "--synth-minutes",
     "1",
     "--seeds",
@@ -93,6 +93,8 @@ const TINY_STUDY: [&str; 20] = [
     "--resamples",
     "50",
     "--actors",
+    "1",
+    "--paper-setup-seeds",
     "1",
 ];
 
@@ -121,10 +123,20 @@ fn reproduce_runs_the_whole_study_and_resumes() {
         }
         assert!(!r["curve"].as_array().unwrap().is_empty(), "the learner logged no curve");
     }
+    // The ablation with the paper's state and target: one seed.
+    assert_eq!(report["paper_setup_runs"].as_array().map(Vec::len), Some(1));
     // 2 test windows + the real excerpt, × (rule, reactive, human, 3 grids × 2 seeds of
-    // imitation, 2 DDQN seeds).
+    // imitation, 2 DDQN seeds, 1 seed of the paper's set-up).
     let evals = report["evaluations"].as_array().unwrap();
-    assert_eq!(evals.len(), 3 * (3 + 6 + 2));
+    assert_eq!(evals.len(), 3 * (3 + 6 + 2 + 1));
+    // Every window is checked against the paper's tables; the synthetic US-101 07:50 window
+    // is set beside the real excerpt; each PMP encoder is probed.
+    for t in report["data_tables"].as_array().unwrap() {
+        assert!(!t["calibration"].as_array().unwrap().is_empty(), "{}", t["window"]);
+    }
+    let ks = report["synthetic_vs_real"]["ks"]["speed"].as_f64().unwrap();
+    assert!((0.0..=1.0).contains(&ks), "{ks}");
+    assert_eq!(report["encoder_probe"].as_array().map(Vec::len), Some(2));
     for e in evals {
         let ci = &e["metrics"]["all"]["uncomfortable_pct"]["ci95"];
         let v = e["metrics"]["all"]["uncomfortable_pct"]["value"].as_f64().unwrap();
@@ -140,6 +152,10 @@ fn reproduce_runs_the_whole_study_and_resumes() {
         "Comparisons of the effectiveness of prediction",
         "real NGSIM excerpt",
         "figures/training-loss.png",
+        "Traffic against NGSIM",
+        "Synthetic against real",
+        "linear probe",
+        "PMP-DRL (paper set-up)",
     ] {
         assert!(md.contains(needle), "report.md lacks `{needle}`");
     }
@@ -148,7 +164,9 @@ fn reproduce_runs_the_whole_study_and_resumes() {
     assert!(md.contains("90.45%") && md.contains("37.481"), "paper numbers missing");
     let html = std::fs::read_to_string(out.join("report.html")).unwrap();
     assert!(html.contains("<table>") && html.contains("DATA: SYNTHETIC"));
-    for fig in ["training-loss", "metrics-uncomfortable-pct", "prediction-rmse"] {
+    for fig in
+        ["training-loss", "metrics-uncomfortable-pct", "prediction-rmse", "synthetic-vs-real-speed"]
+    {
         for ext in ["png", "svg"] {
             let p = out.join(format!("figures/{fig}.{ext}"));
             assert!(std::fs::metadata(&p).map(|m| m.len() > 1000).unwrap_or(false), "{p:?}");

@@ -897,7 +897,7 @@ fn synthetic_traffic_section(
         2,
         "3c. Synthetic against real: the synthetic US-101 07:50 window beside the real excerpt",
     );
-    doc.p("Two-sample Kolmogorov–Smirnov distance (the largest gap between the two distribution functions; 0 is identical, 1 disjoint) per distribution. Acceleration is the speed difference over ±0.5 s in both; time headway is the gap to the nearest vehicle ahead within half a lane, for moving vehicles. The excerpt is a selection of about a fifth of the vehicles, so its headways are longer than the full traffic's: that row compares in kind only.");
+    doc.p("Two-sample Kolmogorov–Smirnov distance (the largest gap between the two distribution functions; 0 is identical, 1 disjoint) per distribution; the figures draw both distribution functions from the 1st to the 99th percentile. Acceleration is the speed difference over ±0.5 s in both; time headway is the gap to the nearest vehicle ahead within half a lane, for moving vehicles. The excerpt is a selection of about a fifth of the vehicles, so its headways are longer than the full traffic's: that row compares in kind only.");
     let names = ["speed (m/s)", "acceleration (m/s²)", "time headway (s)"];
     let keys = ["speed", "accel", "time_headway"];
     let mut rows = Vec::new();
@@ -936,11 +936,18 @@ fn synthetic_traffic_section(
             .iter()
             .enumerate()
             .map(|(k, label)| {
+                // The 1st to the 99th percentile: NGSIM's speed series has jumps whose
+                // differences (±25 m/s²) would squeeze the rest of the curve into a line.
                 let pts = c["quantiles"][i][k]
                     .as_array()
                     .map(|a| {
                         let n = a.len().max(2) - 1;
-                        a.iter().enumerate().map(|(j, v)| (f(v), j as f64 / n as f64)).collect()
+                        let (lo, hi) = (n / 100, n - n / 100);
+                        a.iter()
+                            .enumerate()
+                            .filter(|(j, _)| (lo..=hi).contains(j))
+                            .map(|(j, v)| (f(v), j as f64 / n as f64))
+                            .collect()
                     })
                     .unwrap_or_default();
                 pmp_viz::Series::new(*label, pts)

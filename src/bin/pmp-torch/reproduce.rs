@@ -575,11 +575,13 @@ fn make_plan(args: &ReproduceArgs) -> anyhow::Result<Plan> {
         return Ok(Plan {
             provenance: "synthetic".into(),
             data_note: format!(
-                "DATA: SYNTHETIC. Six windows of simulated traffic (IDM car following, MOBIL lane \
-                 changes; `pmp data synth`), {} min each, on the US-101 and I-80 geometries and \
-                 named after the paper's NGSIM windows. These are not NGSIM measurements: no \
-                 number below computed on them is an NGSIM result. The real NGSIM excerpt \
-                 shipped with pmp is evaluated in its own section.",
+                "DATA: SYNTHETIC. Six windows of simulated traffic (IDM car following with \
+                 reaction times, MOBIL lane changes, NGSIM-like recording errors; `pmp data \
+                 synth`), {} min each, on the US-101 and I-80 geometries, named after the \
+                 paper's NGSIM windows and each calibrated to the paper's tables for its window \
+                 (section 3b). These are not NGSIM measurements: no number below computed on \
+                 them is an NGSIM result. The real NGSIM excerpt shipped with pmp is evaluated \
+                 in its own section.",
                 args.synth_minutes
             ),
             files,
