@@ -173,6 +173,31 @@ fn reproduce_runs_the_whole_study_and_resumes() {
         }
     }
 
+    // `pmp eval encoder` probes one of the study's imitation encoders on the real excerpt.
+    let probe = pmp()
+        .args(["eval", "encoder", "--json", "--samples", "2000", "--model"])
+        .arg(out.join("imitation/pmp-seed-1"))
+        .arg("--data")
+        .arg(excerpt())
+        .arg("--cache")
+        .arg(dir.path().join("probe-cache"))
+        .output()
+        .unwrap();
+    assert!(probe.status.success(), "{}", String::from_utf8_lossy(&probe.stderr));
+    let p: serde_json::Value = serde_json::from_slice(&probe.stdout).unwrap();
+    assert_eq!(p["window"], "us-101:0750-0805");
+    assert_eq!(p["rows"].as_array().map(Vec::len), Some(5), "{p}");
+    // A checkpoint of another kind is refused with the reason.
+    let wrong = pmp()
+        .args(["eval", "encoder", "--model"])
+        .arg(out.join("predictor"))
+        .arg("--data")
+        .arg(excerpt())
+        .output()
+        .unwrap();
+    assert!(!wrong.status.success());
+    assert!(!String::from_utf8_lossy(&wrong.stderr).contains("panicked"));
+
     // A rerun reuses every finished stage.
     let again = pmp().arg("reproduce").args(TINY_STUDY).arg("--out").arg(&out).output().unwrap();
     let log = String::from_utf8_lossy(&again.stdout).into_owned();

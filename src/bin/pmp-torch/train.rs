@@ -140,13 +140,7 @@ pub struct EvalEncoderArgs {
     #[arg(long, env = "PMP_IMITATION")]
     pub model: PathBuf,
     #[command(flatten)]
-    pub data: DataArgs,
-    /// Predictor (MNN) checkpoint for the future channels; constant velocity when absent.
-    #[arg(long, env = "PMP_PREDICTOR")]
-    pub predictor: Option<PathBuf>,
-    /// Directory of the prediction cache.
-    #[arg(long, env = "PMP_CACHE", default_value = "runs/cache")]
-    pub cache: PathBuf,
+    pub source: crate::serve::SourceArgs,
     /// Samples drawn from the window (split 80 / 20 by vehicle).
     #[arg(long, env = "PMP_PROBE_SAMPLES", default_value_t = 20_000)]
     pub samples: usize,
@@ -161,7 +155,8 @@ pub struct EvalEncoderArgs {
 /// `pmp eval encoder`: the linear probe of an imitation network's encoder.
 pub fn eval_encoder(args: &EvalEncoderArgs) -> anyhow::Result<()> {
     let model = ImitationModel::load(&args.model)?;
-    let sc = scenario(args.data.load()?, args.predictor.as_deref(), &args.cache)?;
+    let src = &args.source;
+    let sc = scenario(src.data.load()?, src.predictor.as_deref(), &src.cache)?;
     let report = imitation::probe(&model, &sc, args.samples, args.seed)?;
     if args.json {
         println!("{}", serde_json::to_string_pretty(&report)?);
