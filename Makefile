@@ -13,6 +13,9 @@ PY_PACKAGES := torch==$(TORCH_VERSION) numpy pandas safetensors
 GRPC_VERSION := 1.85.1
 GRPC_PACKAGES := grpcio==$(GRPC_VERSION) grpcio-tools==$(GRPC_VERSION) grpcio-health-checking==$(GRPC_VERSION) grpcio-reflection==$(GRPC_VERSION) protobuf==7.37.0
 GRPC_STAMP := $(VENV)/.pmp-grpc-$(GRPC_VERSION)
+# TensorBoard's own reader checks the learner's event files in the test suite.
+TENSORBOARD_VERSION := 2.22.0
+TENSORBOARD_STAMP := $(VENV)/.pmp-tensorboard-$(TENSORBOARD_VERSION)
 # Validators of deploy/ used by the test suite (tests/tests/deploy.rs): Debian's docker-compose
 # (v1; `config` needs no engine) and PyPI's kubernetes-validate in the venv.
 K8S_VALIDATE_VERSION := 1.37.0
@@ -55,6 +58,11 @@ $(K8S_VALIDATE_STAMP): $(VENV_STAMP)
 	$(VENV)/bin/pip install --quiet --disable-pip-version-check kubernetes-validate==$(K8S_VALIDATE_VERSION)
 	@touch $@
 
+$(TENSORBOARD_STAMP): $(VENV_STAMP)
+	@echo "==> installing tensorboard $(TENSORBOARD_VERSION) into $(VENV) (first use only)"
+	$(VENV)/bin/pip install --quiet --disable-pip-version-check tensorboard==$(TENSORBOARD_VERSION)
+	@touch $@
+
 $(GRPC_STAMP): $(VENV_STAMP)
 	@echo "==> installing the Python gRPC tools into $(VENV) (first use only)"
 	$(VENV)/bin/pip install --quiet --disable-pip-version-check $(GRPC_PACKAGES)
@@ -91,7 +99,7 @@ reproduce: release
 # in the dev profile (debug assertions and overflow checks on, incremental rebuilds).
 TEST_PROFILE ?= --release
 
-test: $(VENV_STAMP) $(GRPC_STAMP) deploy-tools
+test: $(VENV_STAMP) $(GRPC_STAMP) $(TENSORBOARD_STAMP) deploy-tools
 	$(CARGO) build $(TEST_PROFILE) --workspace --bins
 	$(CARGO) test $(TEST_PROFILE) --workspace --no-fail-fast
 	$(CARGO) test $(TEST_PROFILE) --workspace --bench '*'

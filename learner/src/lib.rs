@@ -10,5 +10,6 @@
 pub mod coordinator;
 pub mod local;
 pub mod service;
+pub mod tensorboard;
 
 pub use pmp_model::{Error, Result};

@@ -173,6 +173,44 @@ fn reproduce_runs_the_whole_study_and_resumes() {
         }
     }
 
+    // The learner's TensorBoard events, read by TensorBoard's own reader, hold the training
+    // log's values at its update counts.
+    let learner = out.join("ddqn/seed-1/learner");
+    let script = "import sys, json\n\
+        from tensorboard.backend.event_processing.event_accumulator import EventAccumulator\n\
+        ea = EventAccumulator(sys.argv[1]); ea.Reload()\n\
+        print(json.dumps({'tags': ea.Tags()['scalars'],\n\
+                          'loss': [[e.step, e.value] for e in ea.Scalars('train/loss')]}))";
+    let py = std::process::Command::new(python())
+        .args(["-c", script])
+        .arg(learner.join("tensorboard"))
+        .output()
+        .expect("the project's Python (make test installs tensorboard)");
+    assert!(py.status.success(), "{}", String::from_utf8_lossy(&py.stderr));
+    let tb: serde_json::Value = serde_json::from_slice(&py.stdout).unwrap();
+    for tag in
+        ["train/loss", "train/td_error", "train/mean_q", "train/epsilon", "system/updates_per_s"]
+    {
+        assert!(tb["tags"].as_array().unwrap().iter().any(|t| t == tag), "{tag}: {tb}");
+    }
+    let log: Vec<serde_json::Value> = std::fs::read_to_string(learner.join("training.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    let loss = tb["loss"].as_array().unwrap();
+    assert!(!loss.is_empty(), "{tb}");
+    for p in loss {
+        let (step, value) = (p[0].as_u64().unwrap(), p[1].as_f64().unwrap());
+        assert!(
+            log.iter().any(|l| l["updates"].as_u64() == Some(step)
+                && l["loss"]
+                    .as_f64()
+                    .is_some_and(|x| (x - value).abs() <= 1e-4 * x.abs().max(1.0))),
+            "TensorBoard loss {value} at {step} is in no line of training.jsonl"
+        );
+    }
+
     // `pmp eval encoder` probes one of the study's imitation encoders on the real excerpt.
     let probe = pmp()
         .args(["eval", "encoder", "--json", "--samples", "2000", "--model"])

@@ -62,8 +62,8 @@ mod update;
 
 pub use rpc::LearnerService;
 pub use rpc_error::RpcError;
-pub use update::TRAINING_LOG;
 use update::{Prefetched, prefetch_loop, update_loop};
+pub use update::{TENSORBOARD_DIR, TRAINING_LOG};
 
 /// Bytes per chunk of streamed weights and checkpoint files.
 pub const CHUNK_BYTES: usize = 1 << 20;

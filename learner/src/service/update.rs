@@ -413,6 +413,23 @@ pub(super) fn update_loop(
 /// File name of the training log under the learner's output directory.
 pub const TRAINING_LOG: &str = "training.jsonl";
 
+/// The training-log fields written to TensorBoard: (tag, field of the log line).
+const TENSORBOARD_SCALARS: [(&str, &str); 10] = [
+    ("train/loss", "loss"),
+    ("train/td_error", "td_error"),
+    ("train/mean_q", "mean_q"),
+    ("train/mean_return", "mean_return"),
+    ("train/epsilon", "epsilon"),
+    ("train/phase", "phase"),
+    ("system/updates_per_s", "updates_per_s"),
+    ("system/policy_lag", "policy_lag"),
+    ("system/env_steps", "env_steps"),
+    ("system/episodes", "episodes"),
+];
+
+/// Directory of the TensorBoard event files under the learner's output directory.
+pub const TENSORBOARD_DIR: &str = "tensorboard";
+
 /// Seconds between two lines of the training log.
 const TRAINING_LOG_EVERY: Duration = Duration::from_secs(1);
 
@@ -422,8 +439,12 @@ const TRAINING_LOG_EVERY: Duration = Duration::from_secs(1);
 /// absolute TD error of the sampled batches) and `mean_return`,
 /// `updates_per_s`, the mean `policy_lag` (updates) since the previous line, and `epsilon`:
 /// the actors' mean ε from the schedule at their mean step count. Appended across restarts.
+///
+/// The same values go to TensorBoard event files in [`TENSORBOARD_DIR`] (one file per learner
+/// start), as scalars at the update count: `tensorboard --logdir <out>/tensorboard`.
 struct TrainingLog {
     file: Option<std::io::BufWriter<std::fs::File>>,
+    tensorboard: Option<crate::tensorboard::EventWriter>,
     t0: Instant,
     last: Option<Instant>,
     lag: (f64, u64),
@@ -440,7 +461,13 @@ impl TrainingLog {
             })
             .ok()
             .map(std::io::BufWriter::new);
-        TrainingLog { file, t0: Instant::now(), last: None, lag: (0.0, 0) }
+        let tb_dir = path.parent().unwrap_or(Path::new(".")).join(TENSORBOARD_DIR);
+        let tensorboard = crate::tensorboard::EventWriter::create(&tb_dir)
+            .map_err(|e| {
+                tracing::warn!(path = %tb_dir.display(), error = %e, "no TensorBoard events: cannot create them");
+            })
+            .ok();
+        TrainingLog { file, tensorboard, t0: Instant::now(), last: None, lag: (0.0, 0) }
     }
 
     fn maybe_write(&mut self, sh: &Shared) {
@@ -452,7 +479,9 @@ impl TrainingLog {
     fn write(&mut self, sh: &Shared) {
         use std::io::Write;
         self.last = Some(Instant::now());
-        let Some(f) = self.file.as_mut() else { return };
+        if self.file.is_none() && self.tensorboard.is_none() {
+            return;
+        }
         let env_steps = sh.metrics.env_steps.get();
         let actors = sh.settings.expected_actors.max(1);
         // Every actor follows the one schedule over all actors' environment steps.
@@ -480,10 +509,23 @@ impl TrainingLog {
                 "epsilon": epsilon,
             })
         };
-        let ok = writeln!(f, "{line}").and_then(|()| f.flush());
-        if let Err(e) = ok {
-            tracing::warn!(error = %e, "training log write failed; no further lines");
-            self.file = None;
+        if let Some(f) = self.file.as_mut() {
+            let ok = writeln!(f, "{line}").and_then(|()| f.flush());
+            if let Err(e) = ok {
+                tracing::warn!(error = %e, "training log write failed; no further lines");
+                self.file = None;
+            }
+        }
+        if let Some(tb) = self.tensorboard.as_mut() {
+            let step = line["updates"].as_i64().unwrap_or(0);
+            let values: Vec<(&str, f64)> = TENSORBOARD_SCALARS
+                .iter()
+                .filter_map(|&(tag, key)| line[key].as_f64().map(|v| (tag, v)))
+                .collect();
+            if let Err(e) = tb.scalars(step, &values) {
+                tracing::warn!(error = %e, "TensorBoard event write failed; no further events");
+                self.tensorboard = None;
+            }
         }
     }
 }
