@@ -180,7 +180,9 @@ fn reproduce_runs_the_whole_study_and_resumes() {
         from tensorboard.backend.event_processing.event_accumulator import EventAccumulator\n\
         ea = EventAccumulator(sys.argv[1]); ea.Reload()\n\
         print(json.dumps({'tags': ea.Tags()['scalars'],\n\
-                          'loss': [[e.step, e.value] for e in ea.Scalars('train/loss')]}))";
+                          'loss': [[e.step, e.value] for e in ea.Scalars('train/loss')],\n\
+                          'eval': [[e.step, e.value] for e in\n\
+                                   ea.Scalars('eval/i-80:1700-1715/mean_reward')]}))";
     let py = std::process::Command::new(python())
         .args(["-c", script])
         .arg(learner.join("tensorboard"))
@@ -198,6 +200,10 @@ fn reproduce_runs_the_whole_study_and_resumes() {
         .lines()
         .map(|l| serde_json::from_str(l).unwrap())
         .collect();
+    // One evaluation per curriculum phase, at increasing update counts.
+    let eval = tb["eval"].as_array().unwrap();
+    assert_eq!(eval.len(), 4, "{tb}");
+    assert!(eval.windows(2).all(|w| w[0][0].as_u64() < w[1][0].as_u64()), "{tb}");
     let loss = tb["loss"].as_array().unwrap();
     assert!(!loss.is_empty(), "{tb}");
     for p in loss {

@@ -177,6 +177,8 @@ struct Progress {
     rate: f64,
     rate_mark: Option<(Instant, u64)>,
     evaluations: HashMap<u32, serde_json::Value>,
+    /// The update count at which each phase's evaluation was taken.
+    evaluation_updates: HashMap<u32, u64>,
 }
 
 struct Metrics {

@@ -338,7 +338,9 @@ pub(super) fn update_loop(
                         if let Err(e) = std::fs::write(&path, serde_json::to_vec_pretty(&v).unwrap_or_default()) {
                             tracing::error!(path = %path.display(), error = %e, "cannot write the evaluation");
                         }
-                        lock(&sh2.progress).evaluations.insert(phase, v);
+                        let mut p = lock(&sh2.progress);
+                        p.evaluations.insert(phase, v);
+                        p.evaluation_updates.insert(phase, updates);
                     }
                     Err(e) => tracing::error!(phase, error = %e, "evaluation failed"),
                 }));
@@ -402,10 +404,11 @@ pub(super) fn update_loop(
             }
         }
     })();
-    log.write(&sh);
+    // The last phase's evaluation first, so that the final line's events include it.
     for e in evals {
         let _ = e.join();
     }
+    log.write(&sh);
     sh.done.store(true, Ordering::Release);
     result
 }
@@ -427,6 +430,10 @@ const TENSORBOARD_SCALARS: [(&str, &str); 10] = [
     ("system/episodes", "episodes"),
 ];
 
+/// The evaluation metrics written to TensorBoard after each phase (all steps).
+const EVAL_SCALARS: [&str; 5] =
+    ["mean_reward", "off_road_pct", "near_collision_pct", "uncomfortable_pct", "avg_accel"];
+
 /// Directory of the TensorBoard event files under the learner's output directory.
 pub const TENSORBOARD_DIR: &str = "tensorboard";
 
@@ -445,6 +452,8 @@ const TRAINING_LOG_EVERY: Duration = Duration::from_secs(1);
 struct TrainingLog {
     file: Option<std::io::BufWriter<std::fs::File>>,
     tensorboard: Option<crate::tensorboard::EventWriter>,
+    /// Phases whose evaluation is in the event files already.
+    evaluations_written: std::collections::BTreeSet<u32>,
     t0: Instant,
     last: Option<Instant>,
     lag: (f64, u64),
@@ -467,7 +476,14 @@ impl TrainingLog {
                 tracing::warn!(path = %tb_dir.display(), error = %e, "no TensorBoard events: cannot create them");
             })
             .ok();
-        TrainingLog { file, tensorboard, t0: Instant::now(), last: None, lag: (0.0, 0) }
+        TrainingLog {
+            file,
+            tensorboard,
+            evaluations_written: Default::default(),
+            t0: Instant::now(),
+            last: None,
+            lag: (0.0, 0),
+        }
     }
 
     fn maybe_write(&mut self, sh: &Shared) {
@@ -522,7 +538,34 @@ impl TrainingLog {
                 .iter()
                 .filter_map(|&(tag, key)| line[key].as_f64().map(|v| (tag, v)))
                 .collect();
-            if let Err(e) = tb.scalars(step, &values) {
+            // Each phase's evaluation once, at the update count it was taken at:
+            // `eval/<dataset>/<metric>` over all steps of its episodes.
+            let mut evals: Vec<(i64, Vec<(String, f64)>)> = Vec::new();
+            {
+                let p = lock(&sh.progress);
+                for (phase, v) in &p.evaluations {
+                    if self.evaluations_written.contains(phase) {
+                        continue;
+                    }
+                    self.evaluations_written.insert(*phase);
+                    let at = p.evaluation_updates.get(phase).copied().unwrap_or(0) as i64;
+                    let mut values = Vec::new();
+                    for (dataset, e) in v.as_object().into_iter().flatten() {
+                        for metric in EVAL_SCALARS {
+                            if let Some(x) = e["metrics"]["all"][metric].as_f64() {
+                                values.push((format!("eval/{dataset}/{metric}"), x));
+                            }
+                        }
+                    }
+                    evals.push((at, values));
+                }
+            }
+            let mut ok = tb.scalars(step, &values);
+            for (at, values) in &evals {
+                let refs: Vec<(&str, f64)> = values.iter().map(|(t, v)| (t.as_str(), *v)).collect();
+                ok = ok.and_then(|()| tb.scalars(*at, &refs));
+            }
+            if let Err(e) = ok {
                 tracing::warn!(error = %e, "TensorBoard event write failed; no further events");
                 self.tensorboard = None;
             }
