@@ -390,18 +390,23 @@ pub fn run(args: &ReproduceArgs) -> anyhow::Result<()> {
     };
     let curriculum_path = args.out.join("curriculum.json");
     write_json(&curriculum_path, &curriculum)?;
-    let mut runs = Vec::new();
-    for seed in 1..=args.seeds {
-        let dir = args.out.join(format!("ddqn/seed-{seed}"));
+    // One `pmp local` run per seed, reused when its summary exists: (summary, checkpoint).
+    let ddqn_run = |ddqn: &crate::ddqn_args::DdqnArgs, dir: &Path, seed: u64| {
         let summary_path = dir.join("summary.json");
         if summary_path.exists() {
             println!("  reusing {}", dir.display());
         } else {
-            let _ = std::fs::remove_dir_all(&dir);
-            run_local(args, &args.ddqn, &plan, &predictor_dir, &curriculum_path, seed, &dir)?;
+            let _ = std::fs::remove_dir_all(dir);
+            run_local(args, ddqn, &plan, &predictor_dir, &curriculum_path, seed, dir)?;
         }
         let summary: Value = read_json(&summary_path)?;
         let checkpoint = final_checkpoint(&dir.join("learner/checkpoints"))?;
+        anyhow::Ok((summary, checkpoint))
+    };
+    let mut runs = Vec::new();
+    for seed in 1..=args.seeds {
+        let dir = args.out.join(format!("ddqn/seed-{seed}"));
+        let (summary, checkpoint) = ddqn_run(&args.ddqn, &dir, seed)?;
         let curve =
             read_training_log(&dir.join("learner").join(pmp_learner::service::TRAINING_LOG));
         runs.push(json!({
@@ -415,17 +420,9 @@ pub fn run(args: &ReproduceArgs) -> anyhow::Result<()> {
     let paper_ddqn = args.ddqn.paper_setup();
     let mut paper_runs = Vec::new();
     for seed in 1..=args.paper_setup_seeds {
+        println!("  paper set-up (--ego-state false --n-step 1), seed {seed}:");
         let dir = args.out.join(format!("ddqn-paper-setup/seed-{seed}"));
-        let summary_path = dir.join("summary.json");
-        if summary_path.exists() {
-            println!("  reusing {}", dir.display());
-        } else {
-            println!("  paper set-up (--ego-state false --n-step 1), seed {seed}:");
-            let _ = std::fs::remove_dir_all(&dir);
-            run_local(args, &paper_ddqn, &plan, &predictor_dir, &curriculum_path, seed, &dir)?;
-        }
-        let summary: Value = read_json(&summary_path)?;
-        let checkpoint = final_checkpoint(&dir.join("learner/checkpoints"))?;
+        let (summary, checkpoint) = ddqn_run(&paper_ddqn, &dir, seed)?;
         paper_runs.push(json!({ "seed": seed, "summary": summary, "checkpoint": checkpoint }));
     }
 
