@@ -447,10 +447,7 @@ fn calibrate(args: &CalibrateArgs) -> anyhow::Result<()> {
             "window {}  ({:.1} min, {} rows, {} vehicles, {:.2} lane changes per vehicle-km)",
             s.window, s.minutes, s.rows, s.vehicles, s.lane_changes_per_km
         );
-        println!(
-            "  {:<32} {:>10} {:>10} {:>10}  {}",
-            "quantity", "measured", "paper", "tolerance", ""
-        );
+        println!("  {:<32} {:>10} {:>10} {:>10}", "quantity", "measured", "paper", "tolerance");
         for c in cs {
             println!(
                 "  {:<32} {:>10.3} {:>10.3} {:>10}  {}",
