@@ -1,0 +1,163 @@
+//! The report's sections on the data and the encoder: the calibration checks of every
+//! window, the synthetic window beside the real excerpt, and the linear probe of the frozen
+//! encoder.
+
+use std::path::{Path, PathBuf};
+
+use serde_json::Value;
+
+use super::{Doc, f, spread_cell};
+
+/// The calibration checks of every window against the paper's tables, and the synthetic
+/// window beside the real excerpt (distances and distribution functions).
+pub(super) fn synthetic_traffic_section(
+    doc: &mut Doc,
+    report: &Value,
+    tables: &[&Value],
+    col_name: &dyn Fn(&Value) -> String,
+    figs: &Path,
+    written: &mut Vec<PathBuf>,
+) -> anyhow::Result<()> {
+    doc.h(2, "3b. Traffic against NGSIM: the paper's per-window statistics");
+    doc.p("Each window's speeds, rule-based decision shares, logged drivers' near collisions and sample count (scaled to 15 minutes) against the paper's value for the window of the same name, with the calibration's tolerance (docs/design.md, \"Synthetic traffic\"; `pmp data calibrate` prints the same checks). US-101 07:50's mean speed is the real excerpt's, the paper's being a misprint.");
+    let mut rows = Vec::new();
+    let (mut pass, mut total) = (0, 0);
+    for t in tables {
+        for c in t["calibration"].as_array().into_iter().flatten() {
+            let ok = c["pass"].as_bool().unwrap_or(false);
+            pass += usize::from(ok);
+            total += 1;
+            let tol: Option<pmp_common::synth::calibrate::Tolerance> =
+                serde_json::from_value(c["tolerance"].clone()).ok();
+            rows.push(vec![
+                col_name(t),
+                c["quantity"].as_str().unwrap_or("").to_string(),
+                format!("{:.3}", f(&c["value"])),
+                format!("{:.3}", f(&c["target"])),
+                tol.map_or("–".into(), |t| t.describe()),
+                if ok { "yes".into() } else { "**no**".into() },
+            ]);
+        }
+    }
+    if rows.is_empty() {
+        return Ok(());
+    }
+    doc.p(format!("{pass} of {total} checks within tolerance."));
+    doc.table(
+        ["Window", "Quantity", "Measured", "Paper", "Tolerance", "Within"]
+            .map(String::from)
+            .to_vec(),
+        rows,
+    );
+    let c = &report["synthetic_vs_real"];
+    if !c.is_object() {
+        return Ok(());
+    }
+    doc.h(
+        2,
+        "3c. Synthetic against real: the synthetic US-101 07:50 window beside the real excerpt",
+    );
+    doc.p("Two-sample Kolmogorov–Smirnov distance (the largest gap between the two distribution functions; 0 is identical, 1 disjoint) per distribution; the figures draw both distribution functions from the 1st to the 99th percentile. Acceleration is the speed difference over ±0.5 s in both; time headway is the gap to the nearest vehicle ahead within half a lane, for moving vehicles. The excerpt is a selection of about a fifth of the vehicles, so its headways are longer than the full traffic's: that row compares in kind only.");
+    let names = ["speed (m/s)", "acceleration (m/s²)", "time headway (s)"];
+    let keys = ["speed", "accel", "time_headway"];
+    let mut rows = Vec::new();
+    for (i, (name, key)) in names.iter().zip(keys).enumerate() {
+        let q = &c["quantiles"][i];
+        let med = |k: usize| q[k].as_array().and_then(|a| a.get(50)).map_or(f64::NAN, f);
+        rows.push(vec![
+            name.to_string(),
+            format!("{:.3}", f(&c["ks"][key])),
+            format!("{:.2}", med(0)),
+            format!("{:.2}", med(1)),
+            format!("{} / {}", c["samples"][i][0], c["samples"][i][1]),
+        ]);
+    }
+    rows.push(vec![
+        "lane changes per vehicle-km".into(),
+        "–".into(),
+        format!("{:.2}", f(&c["lane_changes_per_km"][0])),
+        format!("{:.2}", f(&c["lane_changes_per_km"][1])),
+        "–".into(),
+    ]);
+    doc.table(
+        [
+            "Distribution",
+            "KS distance",
+            "synthetic median",
+            "real median",
+            "samples (synthetic / real)",
+        ]
+        .map(String::from)
+        .to_vec(),
+        rows,
+    );
+    for (i, (name, key)) in names.iter().zip(keys).enumerate() {
+        let series: Vec<pmp_viz::Series> = ["synthetic", "real NGSIM excerpt"]
+            .iter()
+            .enumerate()
+            .map(|(k, label)| {
+                // The 1st to the 99th percentile: NGSIM's speed series has jumps whose
+                // differences (±25 m/s²) would squeeze the rest of the curve into a line.
+                let pts = c["quantiles"][i][k]
+                    .as_array()
+                    .map(|a| {
+                        let n = a.len().max(2) - 1;
+                        let (lo, hi) = (n / 100, n - n / 100);
+                        a.iter()
+                            .enumerate()
+                            .filter(|(j, _)| (lo..=hi).contains(j))
+                            .map(|(j, v)| (f(v), j as f64 / n as f64))
+                            .collect()
+                    })
+                    .unwrap_or_default();
+                pmp_viz::Series::new(*label, pts)
+            })
+            .collect();
+        let slug = key.replace('_', "-");
+        let stem = figs.join(format!("synthetic-vs-real-{slug}"));
+        let title = format!("Distribution of {name}");
+        written.extend(pmp_viz::png_and_svg(&stem, |p| {
+            pmp_viz::line_chart(&series, &title, name, "share of samples ≤ x", p)
+        })?);
+        doc.img(&format!("figures/synthetic-vs-real-{slug}.png"), &title);
+    }
+    Ok(())
+}
+
+/// The linear probe of the PMP imitation encoders (the DDQN's frozen state): per quantity,
+/// the mean over seeds with its range, trained against untrained.
+pub(super) fn encoder_probe_section(doc: &mut Doc, report: &Value) {
+    let probes: Vec<&Value> = report["encoder_probe"].as_array().into_iter().flatten().collect();
+    let Some(first) = probes.first() else { return };
+    doc.h(2, "What the frozen encoder carries: a linear probe");
+    doc.p(format!(
+        "Ridge regressions from the PMP imitation encoder's embedding, fitted on 80 % of the vehicles of {} (a test window: no imitation network trained on it) and scored on the other 20 % (`pmp eval encoder`). Decisions are read by the argmax of a one-hot regression (accuracy; the baseline is the majority class), continuous quantities by R² (the baseline, the training mean, scores 0). The untrained column is an encoder of the same shape with its initial weights: what the training added is the difference. Mean over {} seeds, range in brackets.",
+        first["report"]["window"].as_str().unwrap_or(""),
+        probes.len()
+    ));
+    let rows_of = |p: &Value| p["report"]["rows"].as_array().cloned().unwrap_or_default();
+    let n = rows_of(first).len();
+    let mut rows = Vec::new();
+    for i in 0..n {
+        let col = |key: &str| -> Vec<f64> {
+            probes
+                .iter()
+                .map(|p| f(&rows_of(p).get(i).map_or(Value::Null, |r| r[key].clone())))
+                .collect()
+        };
+        let r0 = &rows_of(first)[i];
+        rows.push(vec![
+            r0["quantity"].as_str().unwrap_or("").to_string(),
+            r0["metric"].as_str().unwrap_or("").to_string(),
+            spread_cell(&col("trained"), 3, ""),
+            spread_cell(&col("untrained"), 3, ""),
+            format!("{:.3}", f(&r0["baseline"])),
+        ]);
+    }
+    doc.table(
+        ["Quantity", "Metric", "Trained encoder", "Untrained encoder", "Baseline"]
+            .map(String::from)
+            .to_vec(),
+        rows,
+    );
+}
