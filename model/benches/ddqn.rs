@@ -1,9 +1,10 @@
 //! Learner updates per second: one Double DQN update (online forward on s, online and target
-//! forwards on s′, Huber loss, backward, gradient clip, Adam) on a batch of 256 embeddings,
-//! libtorch on 2 threads, for the default head and a few other widths; and the actor's
+//! forwards on s′, Huber loss, backward, gradient clip, Adam) on a batch of 256 embeddings, on
+//! 2 threads, by both head backends (native, libtorch autograd), for the default head and a few
+//! other widths; and the actor's
 //! batched forward pass (frozen encoder + head over 16 grids), which bounds env steps/s.
 //!
-//! `cargo bench -p pmp-model --bench ddqn` (target: ≥ 1,000 updates/s at batch 256).
+//! `cargo bench -p pmp-model --bench ddqn` (target: ≥ 3,000 updates/s at batch 256, docs/performance.md).
 //! `PMP_BENCH_THREADS` overrides the libtorch thread count (default 2).
 
 use std::hint::black_box;
@@ -12,7 +13,7 @@ use criterion::{BenchmarkId, Criterion, Throughput, criterion_group, criterion_m
 use rand::{Rng, SeedableRng};
 
 use pmp_common::grid::{ContextGrid, LEN};
-use pmp_model::ddqn::{Batch, Ddqn, DdqnConfig};
+use pmp_model::ddqn::{Batch, Ddqn, DdqnConfig, HeadBackend};
 use pmp_model::encoder::EncoderConfig;
 
 fn threads() -> i32 {
@@ -41,13 +42,19 @@ fn updates(c: &mut Criterion) {
     let default_hidden = DdqnConfig::default().hidden;
     let mut group = c.benchmark_group(format!("ddqn_update_b256_t{}", tch::get_num_threads()));
     group.throughput(Throughput::Elements(1));
-    for hidden in [default_hidden, [64, 64], [128, 128], [256, 256]] {
-        let cfg = DdqnConfig { hidden, batch_size: 256, ..DdqnConfig::default() };
-        let mut d = Ddqn::new(&cfg, &enc, 0).expect("ddqn");
-        // The head's input: the embedding and, with the ego state, its features.
-        let batch = random_batch(d.embedding_dim(), 256, 1);
-        let id = BenchmarkId::from_parameter(format!("{}x{}", hidden[0], hidden[1]));
-        group.bench_function(id, |b| b.iter(|| black_box(d.update(&batch).expect("update"))));
+    for backend in [HeadBackend::Native, HeadBackend::Libtorch] {
+        for hidden in [default_hidden, [64, 64], [128, 128], [256, 256]] {
+            let cfg = DdqnConfig { hidden, batch_size: 256, backend, ..DdqnConfig::default() };
+            let mut d = Ddqn::new(&cfg, &enc, 0).expect("ddqn");
+            // The head's input: the embedding and, with the ego state, its features.
+            let batch = random_batch(d.embedding_dim(), 256, 1);
+            let name = match backend {
+                HeadBackend::Native => "native",
+                HeadBackend::Libtorch => "libtorch",
+            };
+            let id = BenchmarkId::new(name, format!("{}x{}", hidden[0], hidden[1]));
+            group.bench_function(id, |b| b.iter(|| black_box(d.update(&batch).expect("update"))));
+        }
     }
     group.finish();
 }

@@ -95,6 +95,21 @@ fn one_step() -> u32 {
     1
 }
 
+/// Which code runs the Q head's updates ([`Ddqn::update`](super::Ddqn::update)). Both compute
+/// the same step (the unit tests hold them to the same weights); inference, checkpoints and
+/// weights are libtorch tensors either way.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum HeadBackend {
+    /// Forward, backward and Adam in plain Rust over flat buffers (`ddqn/native.rs`): at the
+    /// head's size (≈19 k parameters) libtorch's per-operation overhead is most of an update,
+    /// and this is several times faster on a CPU (docs/performance.md, "Learner"). Default.
+    #[default]
+    Native,
+    /// libtorch autograd and tensor-level Adam: the reference, and the way to a GPU.
+    Libtorch,
+}
+
 /// Hyper-parameters of the Double DQN, its exploration and its replay.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -170,6 +185,10 @@ pub struct DdqnConfig {
     /// drives on, as the paper does (checkpoints without the field were trained so).
     #[serde(default)]
     pub off_road_terminal: bool,
+    /// Which code runs the updates. Default [`HeadBackend::Native`] (checkpoints without the
+    /// field load with it; the weights are the same tensors either way).
+    #[serde(default)]
+    pub backend: HeadBackend,
 }
 
 impl Default for DdqnConfig {
@@ -193,6 +212,7 @@ impl Default for DdqnConfig {
             seed: 0,
             ego_state: true,
             off_road_terminal: true,
+            backend: HeadBackend::Native,
         }
     }
 }

@@ -15,7 +15,9 @@
 //! Rewards enter the target multiplied by [`DdqnConfig::reward_scale`].
 //!
 //! Rooms: `config.rs` ([`DdqnConfig`], [`EpsilonConfig`]), `weights.rs` ([`Weights`]),
-//! `policy.rs` ([`GreedyPolicy`]), the rest here; unit tests in `tests.rs`.
+//! `policy.rs` ([`GreedyPolicy`]), `native.rs` (the update in plain Rust, the default
+//! [`HeadBackend`]), `adam.rs` (the libtorch backend's optimizer), the rest here; unit tests in
+//! `tests.rs`.
 //!
 //! Parts:
 //! - [`DdqnConfig`]: hyper-parameters, exploration (ε schedule and Ape-X spread), replay sizes.
@@ -44,10 +46,11 @@ use crate::{Error, Result};
 
 mod adam;
 mod config;
+mod native;
 mod policy;
 mod weights;
 
-pub use config::{DdqnConfig, EpsilonConfig};
+pub use config::{DdqnConfig, EpsilonConfig, HeadBackend};
 pub use policy::GreedyPolicy;
 use weights::has_prefix;
 pub use weights::{NamedTensor, Weights};
@@ -415,6 +418,11 @@ pub struct Ddqn {
     /// (target, online) tensors of the same name, for the hard sync.
     sync_pairs: Vec<(Tensor, Tensor)>,
     opt: adam::Adam,
+    /// The head's training state with [`HeadBackend::Native`]: it owns the online and target
+    /// parameters and Adam's moments, and writes the online parameters into `vs` after each
+    /// update (the target into `target_vs` at each sync), so everything that reads tensors
+    /// sees the current head.
+    native: Option<native::NativeHead>,
     updates: u64,
     input: Vec<f32>,
 }
@@ -508,10 +516,17 @@ impl Ddqn {
             target,
             sync_pairs,
             opt,
+            native: None,
             updates: 0,
             input: Vec::new(),
         };
+        if cfg.backend == HeadBackend::Native {
+            let hidden = cfg.hidden.map(|h| h as usize);
+            let threads = tch::get_num_threads().max(1) as usize;
+            d.native = Some(native::NativeHead::new(input as usize, hidden, threads));
+        }
         d.sync_target();
+        d.native_from_tensors()?;
         Ok(d)
     }
 
@@ -553,6 +568,53 @@ impl Ddqn {
                 t.copy_(o);
             }
         });
+        if let Some(n) = &mut self.native {
+            n.sync_target();
+        }
+    }
+
+    /// Reads the native head's online and target parameters from the tensors (after anything
+    /// wrote the tensors: construction, a load, an import).
+    fn native_from_tensors(&mut self) -> Result<()> {
+        let Some(n) = &mut self.native else { return Ok(()) };
+        let online = self.vs.variables();
+        let target = self.target_vs.variables();
+        for (k, name) in native::NAMES.iter().enumerate() {
+            for (vars, which) in [(&online, "online"), (&target, "target")] {
+                let t = vars.get(*name).ok_or_else(|| {
+                    Error::invalid("ddqn", format!("the {which} head has no `{name}`"))
+                })?;
+                let values = tensor_values(t);
+                if which == "online" {
+                    n.set_online(k, &values)?;
+                } else {
+                    n.set_target(k, &values)?;
+                }
+            }
+        }
+        Ok(())
+    }
+
+    /// Writes the native head's online parameters (and with `target` its target's) into the
+    /// tensors.
+    fn native_to_tensors(&mut self, target: bool) {
+        let Some(n) = &self.native else { return };
+        let shapes = n.shapes();
+        let write = |vs: &VarStore, values: [&[f32]; 6]| {
+            let vars = vs.variables();
+            tch::no_grad(|| {
+                for ((name, v), shape) in native::NAMES.iter().zip(values).zip(&shapes) {
+                    if let Some(t) = vars.get(*name) {
+                        let mut t = t.shallow_clone();
+                        t.copy_(&Tensor::from_slice(v).view(shape.as_slice()));
+                    }
+                }
+            });
+        };
+        write(&self.vs, n.online());
+        if target {
+            write(&self.target_vs, n.target());
+        }
     }
 
     /// The double-Q targets `y = reward_scale · r + γⁿ (1 − done) Q_target(s′, argmax_a
@@ -619,6 +681,9 @@ impl Ddqn {
                 format!("{} weights for {} transitions", w.len(), batch.len()),
             ));
         }
+        if self.native.is_some() {
+            return self.update_native(batch, weights);
+        }
         let (s, a, r, s2, done) = batch.tensors();
         let y = self.targets_of(&r, &s2, &done);
         let q = self.online.forward(&s).gather(1, &a.unsqueeze(1), false).squeeze_dim(1);
@@ -658,6 +723,71 @@ impl Ddqn {
             target_synced,
         };
         Ok((stats, td_abs))
+    }
+
+    /// [`update_weighted`](Self::update_weighted) by the native head.
+    fn update_native(
+        &mut self,
+        batch: &Batch,
+        weights: Option<&[f32]>,
+    ) -> Result<(UpdateStats, Vec<f32>)> {
+        let n = batch.len();
+        let dim = batch.dim();
+        if batch.embeddings.len() != n * dim
+            || batch.next_embeddings.len() != n * dim
+            || batch.rewards.len() != n
+            || batch.dones.len() != n
+        {
+            return Err(Error::invalid(
+                "batch",
+                format!(
+                    "{n} actions with {} rewards, {} dones and {} / {} embedding values (dim {dim})",
+                    batch.rewards.len(),
+                    batch.dones.len(),
+                    batch.embeddings.len(),
+                    batch.next_embeddings.len()
+                ),
+            ));
+        }
+        if let Some(a) = batch.actions.iter().find(|&&a| !(0..ACTIONS).contains(&a)) {
+            return Err(Error::invalid("batch", format!("action {a} is not in 0..{ACTIONS}")));
+        }
+        let step = native::StepConfig {
+            reward_scale: self.cfg.reward_scale as f32,
+            discount: self.bootstrap_discount() as f32,
+            huber_delta: self.cfg.huber_delta as f32,
+            grad_clip: self.cfg.grad_clip,
+            lr: self.cfg.lr,
+        };
+        let b = native::BatchRef {
+            s: &batch.embeddings,
+            a: &batch.actions,
+            r: &batch.rewards,
+            s2: &batch.next_embeddings,
+            done: &batch.dones,
+            weights,
+        };
+        let Some(head) = &mut self.native else {
+            return Err(Error::invalid("ddqn", "the native head is not set up"));
+        };
+        let out = head.update(&b, n, &step);
+        if !out.loss.is_finite() {
+            let fold = |f: fn(f32, f32) -> f32, init| batch.rewards.iter().copied().fold(init, f);
+            return Err(Error::NonFiniteLoss {
+                update: self.updates,
+                loss: out.loss,
+                reward_min: f64::from(fold(f32::min, f32::INFINITY)),
+                reward_max: f64::from(fold(f32::max, f32::NEG_INFINITY)),
+            });
+        }
+        self.updates += 1;
+        let target_synced = self.updates.is_multiple_of(self.cfg.target_update_period);
+        if target_synced && let Some(head) = &mut self.native {
+            head.sync_target();
+        }
+        self.native_to_tensors(target_synced);
+        let stats = UpdateStats { loss: out.loss, mean_q: out.mean_q, target_synced };
+        Ok((stats, out.td_abs))
     }
 
     /// Online Q values `[N, 20]` of embeddings `[N, E]` (no gradient).
@@ -716,7 +846,7 @@ impl Ddqn {
         w.apply_to(&self.vs)?;
         self.updates = w.version;
         self.sync_target();
-        Ok(())
+        self.native_from_tensors()
     }
 
     /// An inference copy of the current Q network (as an actor would hold it).
@@ -772,7 +902,20 @@ impl Ddqn {
         let mut manifest = Manifest::new(ModelKind::Ddqn, self.updates, self.manifest_config());
         manifest.data = data;
         manifest.metrics = metrics;
-        let (mut tensors, adam_step) = self.opt.state();
+        let (mut tensors, adam_step) = match &self.native {
+            Some(n) => {
+                let (m, v, step) = n.adam();
+                let shapes = n.shapes();
+                let mut out = Vec::with_capacity(12);
+                for (k, name) in native::NAMES.iter().enumerate() {
+                    let view = |x: &[f32]| Tensor::from_slice(x).view(shapes[k].as_slice());
+                    out.push((format!("adam.m.{name}"), view(m[k])));
+                    out.push((format!("adam.v.{name}"), view(v[k])));
+                }
+                (out, step)
+            }
+            None => self.opt.state(),
+        };
         for (n, t) in self.target_vs.variables() {
             tensors.push((format!("target.{n}"), t.detach().to_kind(Kind::Float).contiguous()));
         }
@@ -819,6 +962,14 @@ impl Ddqn {
         let stored: std::collections::HashMap<String, Tensor> =
             Tensor::read_safetensors(dir.join(TRAINING_TENSORS))?.into_iter().collect();
         self.opt.restore(&stored, adam_step).map_err(|e| Error::checkpoint(dir, e.to_string()))?;
+        if let Some(n) = &mut self.native {
+            for (k, name) in native::NAMES.iter().enumerate() {
+                let (m, v) =
+                    (&stored[&format!("adam.m.{name}")], &stored[&format!("adam.v.{name}")]);
+                n.set_adam(k, &tensor_values(m), &tensor_values(v), adam_step)
+                    .map_err(|e| Error::checkpoint(dir, e.to_string()))?;
+            }
+        }
         tch::no_grad(|| -> Result<()> {
             for (n, mut t) in self.target_vs.variables() {
                 let key = format!("target.{n}");
@@ -836,6 +987,7 @@ impl Ddqn {
             Ok(())
         })?;
         self.updates = updates;
+        self.native_from_tensors().map_err(|e| Error::checkpoint(dir, e.to_string()))?;
         Ok(state["extra"].clone())
     }
 
@@ -864,8 +1016,18 @@ impl Ddqn {
         let m = checkpoint::load(dir, ModelKind::Ddqn, &mut d.vs)?;
         d.updates = m.step;
         d.sync_target();
+        d.native_from_tensors()?;
         Ok(d)
     }
+}
+
+/// A tensor's values as `f32`, in row-major order.
+fn tensor_values(t: &Tensor) -> Vec<f32> {
+    let t = t.detach().to_kind(Kind::Float).contiguous();
+    let n = t.numel();
+    let mut out = vec![0f32; n];
+    t.copy_data(&mut out, n);
+    out
 }
 
 fn encoder_config_of(manifest: &Manifest, dir: &Path) -> Result<Option<EncoderConfig>> {

@@ -61,6 +61,7 @@ fn double_q_target_matches_a_hand_computation() {
     b_t[7] = 11.0;
     b_t[12] = 20.0;
     set_linear_head(&d.target_vs, &[0.0; 40], &b_t);
+    d.native_from_tensors().unwrap();
 
     let mut batch = Batch::new(2);
     batch.push_parts(&[0.5, 0.5], 0, 1.0, &[2.0, 1.0], false).unwrap();
@@ -415,4 +416,135 @@ fn bad_batches_and_configs_are_errors() {
     assert!(d.targets(&Batch::new(2)).is_err(), "empty");
     let bad = DdqnConfig { gamma: 1.5, ..DdqnConfig::default() };
     assert!(Ddqn::new(&bad, &tiny_encoder(), 0).is_err());
+}
+
+/// `count` batches of `n` random transitions of `dim` ReLU-like values (many zeros), rewards
+/// across the Huber loss's linear part, some terminals.
+fn random_batches(dim: usize, n: usize, count: usize, seed: u64) -> Vec<Batch> {
+    let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
+    (0..count)
+        .map(|_| {
+            let mut b = Batch::new(dim);
+            for _ in 0..n {
+                let mut emb = || -> Vec<f32> {
+                    (0..dim).map(|_| (rng.random::<f32>() * 2.0 - 0.8).max(0.0)).collect()
+                };
+                let (s, s2) = (emb(), emb());
+                let a = rng.random_range(0..20u8);
+                let r = rng.random_range(-30.0f32..10.0);
+                b.push_parts(&s, a, r, &s2, rng.random_bool(0.05)).unwrap();
+            }
+            b
+        })
+        .collect()
+}
+
+fn max_diff(a: &Weights, b: &Weights) -> f32 {
+    let mut worst = 0f32;
+    for (x, y) in a.tensors.iter().zip(&b.tensors) {
+        assert_eq!((&x.name, &x.shape), (&y.name, &y.shape));
+        for (p, q) in x.data.iter().zip(&y.data) {
+            worst = worst.max((p - q).abs());
+        }
+    }
+    worst
+}
+
+/// The native head (the default backend) makes libtorch autograd's update: from the same
+/// state (online and target heads, Adam's moments and step), the same loss, Q values, TD errors
+/// and new heads, through gradient clipping, target syncs, the n-step discount, terminals and
+/// importance weights, on one row block and on several. (Over many updates the two drift apart
+/// as any two summation orders do: Adam divides by the gradient's own scale, so rounding in a
+/// parameter whose gradient nearly cancels moves it by up to a learning rate.)
+#[test]
+fn the_native_head_makes_libtorchs_updates() {
+    let base = DdqnConfig {
+        hidden: [32, 16],
+        lr: 1e-3,
+        grad_clip: Some(2.0),
+        target_update_period: 7,
+        reward_scale: 0.1,
+        n_step: 3,
+        decision_period: 5,
+        ..DdqnConfig::default()
+    };
+    let enc = EncoderConfig { embedding: 9, ..tiny_encoder() };
+    let dir = tempfile::tempdir().unwrap();
+    for blocks in [1, 3] {
+        let reference = DdqnConfig { backend: HeadBackend::Libtorch, seed: 5, ..base.clone() };
+        let mut torch = Ddqn::new(&reference, &enc, 1).unwrap();
+        let native_cfg = DdqnConfig { backend: HeadBackend::Native, ..reference.clone() };
+        let mut ours = Ddqn::new(&native_cfg, &enc, 1).unwrap();
+        let dim = ours.embedding_dim();
+        ours.native = Some(native::NativeHead::new(dim, [32, 16], blocks));
+        ours.native_from_tensors().unwrap();
+        assert!(torch.native.is_none() && ours.native.is_some());
+        assert_eq!(max_diff(&torch.head_weights(), &ours.head_weights()), 0.0);
+        let initial = torch.head_weights();
+        let batches = random_batches(dim, 100, 30, 11);
+        for (k, b) in batches.iter().enumerate() {
+            let w: Vec<f32> = (0..b.len()).map(|i| 0.25 + ((i * 7 + k) % 8) as f32 / 8.0).collect();
+            let weights = (k % 2 == 1).then_some(w.as_slice());
+            let (st, tt) = torch.update_weighted(b, weights).unwrap();
+            let (so, to) = ours.update_weighted(b, weights).unwrap();
+            let close = |a: f64, b: f64| (a - b).abs() <= 1e-5 * a.abs().max(1.0);
+            assert!(close(st.loss, so.loss), "update {k}: loss {} vs {}", st.loss, so.loss);
+            assert!(close(st.mean_q, so.mean_q), "update {k}: Q {} vs {}", st.mean_q, so.mean_q);
+            assert_eq!(st.target_synced, so.target_synced);
+            let td = tt.iter().zip(&to).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
+            assert!(td < 1e-5, "update {k}: TD errors differ by {td}");
+            let online = max_diff(&torch.head_weights(), &ours.head_weights());
+            let target = max_diff(&torch.target_weights(), &ours.target_weights());
+            assert!(online < 1e-6 && target < 1e-6, "update {k}: online {online}, target {target}");
+            // The next update starts from libtorch's state exactly.
+            let ck = dir.path().join(format!("b{blocks}-u{k}"));
+            torch.save_training(&ck, vec![], serde_json::json!({}), serde_json::json!({})).unwrap();
+            ours.restore_training(&ck).unwrap();
+        }
+        assert!(max_diff(&initial, &torch.head_weights()) > 1e-2, "the heads moved");
+        // What reads tensors sees the native head's parameters.
+        let probe = Tensor::from_slice(&batches[0].embeddings).view([100, dim as i64]);
+        let dq = (torch.q_values(&probe) - ours.q_values(&probe)).abs().max().double_value(&[]);
+        assert!(dq < 1e-6, "Q values differ by {dq}");
+    }
+}
+
+/// A native head's training checkpoint restores into a libtorch one and back: the same tensors
+/// and Adam moments under the same names.
+#[test]
+fn training_checkpoints_move_between_the_backends() {
+    let cfg = DdqnConfig { hidden: [8, 8], lr: 1e-2, ..tiny_cfg() };
+    let batches = random_batches(2, 32, 10, 3);
+    let mut native = Ddqn::new(&cfg, &tiny_encoder(), 2).unwrap();
+    assert!(native.native.is_some(), "native is the default backend");
+    for b in &batches[..5] {
+        native.update(b).unwrap();
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let ck = dir.path().join("ck");
+    native.save_training(&ck, vec![], serde_json::json!({}), serde_json::json!({})).unwrap();
+    let torch_cfg = DdqnConfig { backend: HeadBackend::Libtorch, seed: 7, ..cfg.clone() };
+    let mut torch = Ddqn::new(&torch_cfg, &tiny_encoder(), 2).unwrap();
+    torch.restore_training(&ck).unwrap();
+    assert_eq!(torch.head_weights().tensors, native.head_weights().tensors);
+    for b in &batches[5..] {
+        let (a, t) = (native.update(b).unwrap(), torch.update(b).unwrap());
+        assert!(
+            (a.loss - t.loss).abs() <= 1e-4 * a.loss.abs().max(1.0),
+            "{} vs {}",
+            a.loss,
+            t.loss
+        );
+    }
+    assert!(max_diff(&torch.head_weights(), &native.head_weights()) < 1e-4);
+    // And a native model loaded from a plain checkpoint trains from the checkpoint's head.
+    let plain = dir.path().join("plain");
+    native.save(&plain, vec![], serde_json::json!({})).unwrap();
+    let mut loaded = Ddqn::load(&plain).unwrap();
+    assert!(loaded.native.is_some());
+    assert_eq!(loaded.head_weights().tensors, native.head_weights().tensors);
+    let before = loaded.head_weights();
+    loaded.update(&batches[0]).unwrap();
+    assert!(max_diff(&before, &loaded.head_weights()) > 0.0);
+    assert!(max_diff(&before, &loaded.head_weights()) < 0.1, "it continued from the checkpoint");
 }
