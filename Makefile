@@ -31,7 +31,7 @@ RUN_DIR ?= runs/default
 
 REPRODUCE_DIR ?= runs/reproduce
 
-.PHONY: all build release run reproduce test test-dev test-faults test-fast bench bench-parse fmt clippy clean venv deploy-tools test-compose bench-replay bench-loop bench-wal
+.PHONY: all build release run reproduce test test-dev test-faults test-fast bench bench-criterion bench-parse fmt clippy clean venv deploy-tools test-compose bench-replay bench-loop bench-wal
 
 all: build
 
@@ -118,7 +118,14 @@ test-faults: $(VENV_STAMP) $(GRPC_STAMP)
 test-compose: $(VENV_STAMP)
 	scripts/compose-test.sh
 
-bench: $(VENV_STAMP)
+# One benchmark table: criterion micro benchmarks, scripted end-to-end runs and their peers
+# (PyTorch, pandas, Reverb) side by side, with targets: bench-data/table/table.md
+# (docs/performance.md). QUICK=1 for short runs, SKIP_REPLAY=1 without Reverb.
+bench: release
+	scripts/bench-table.sh
+
+# Every criterion benchmark at its full settings, without the table.
+bench-criterion: $(VENV_STAMP)
 	$(CARGO) bench -p pmp-common
 	$(CARGO) bench -p pmp-model
 

@@ -131,3 +131,5 @@ for key, name in (("inserts_per_s", "inserts/s"), ("samples_per_s", "sampled ite
     ratio = p[key] / r[key] if r[key] else float("inf")
     print(f"| {name} | {p[key]:,.0f} | {r[key]:,.0f} | {ratio:.2f}x |")
 EOF
+# One machine-readable line for scripts/bench-table.sh.
+echo "{\"bench\": \"replay\", \"pmp\": $PMP_JSON, \"reverb\": $REVERB_JSON}"

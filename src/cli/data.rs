@@ -170,10 +170,14 @@ pub fn run(cmd: DataCommand) -> anyhow::Result<()> {
 }
 
 pub fn inspect(input: &Input, json: bool) -> anyhow::Result<()> {
+    // Parse and index, timed inside the process (scripts/bench-parse.sh reads this beside
+    // the whole process's time).
+    let started = std::time::Instant::now();
     let (sets, report) = input.load()?;
+    let load_s = started.elapsed().as_secs_f64();
     let summaries: Vec<stats::Summary> = sets.iter().map(stats::summarize).collect();
     if json {
-        let out = serde_json::json!({ "windows": summaries, "report": report });
+        let out = serde_json::json!({ "windows": summaries, "report": report, "parse_index_s": load_s });
         println!("{}", serde_json::to_string_pretty(&out)?);
         return Ok(());
     }
@@ -184,6 +188,10 @@ pub fn inspect(input: &Input, json: bool) -> anyhow::Result<()> {
         report.files.len(),
         report.rows_outside_selection,
         report.rows_skipped
+    );
+    println!(
+        "parse + index: {load_s:.3} s ({:.0} MB/s)",
+        report.bytes as f64 / 1e6 / load_s.max(1e-9)
     );
     for s in &summaries {
         println!();

@@ -94,6 +94,45 @@ pub struct LocalArgs {
 struct Proc {
     name: String,
     child: Child,
+    /// The latest reading of its peak resident memory and CPU time (Linux `/proc`).
+    usage: Option<Usage>,
+}
+
+/// What a process has used so far.
+#[derive(Debug, Clone, Copy, serde::Serialize)]
+struct Usage {
+    /// Peak resident set (`VmHWM`), MB.
+    peak_rss_mb: f64,
+    /// User + system CPU time, s.
+    cpu_s: f64,
+}
+
+/// Reads `/proc/PID/status` (VmHWM) and `/proc/PID/stat` (utime, stime); `None` where there
+/// is no such file (another OS, or the process is gone).
+fn read_usage(pid: u32) -> Option<Usage> {
+    let status = std::fs::read_to_string(format!("/proc/{pid}/status")).ok()?;
+    let kb: f64 = status
+        .lines()
+        .find_map(|l| l.strip_prefix("VmHWM:"))?
+        .split_whitespace()
+        .next()?
+        .parse()
+        .ok()?;
+    let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).ok()?;
+    // Fields after the command (which may hold spaces) end with ')'; utime and stime are the
+    // 14th and 15th fields of the line, the 12th and 13th after it.
+    let rest = stat.rsplit_once(')')?.1;
+    let f: Vec<&str> = rest.split_whitespace().collect();
+    let ticks = |i: usize| f.get(i).and_then(|v| v.parse::<f64>().ok());
+    let hz = clock_ticks_per_s();
+    Some(Usage { peak_rss_mb: kb / 1024.0, cpu_s: (ticks(11)? + ticks(12)?) / hz })
+}
+
+#[allow(unsafe_code)]
+fn clock_ticks_per_s() -> f64 {
+    // SAFETY: sysconf reads a configuration value; it has no memory effects.
+    let hz = unsafe { libc::sysconf(libc::_SC_CLK_TCK) };
+    if hz > 0 { hz as f64 } else { 100.0 }
 }
 
 #[allow(unsafe_code)]
@@ -136,7 +175,7 @@ fn start(name: &str, mut cmd: Command) -> anyhow::Result<(Proc, mpsc::Receiver<S
             }
         });
     }
-    Ok((Proc { name: name.to_string(), child }, rx))
+    Ok((Proc { name: name.to_string(), child, usage: None }, rx))
 }
 
 fn wait_addr(
@@ -333,6 +372,7 @@ fn monitor(
     // The training interval: from the first environment step to the end of the curriculum.
     let mut first_step: Option<(Instant, u64)> = None;
     let mut trained: Option<(Instant, u64, u64)> = None;
+    let mut bytes_per_item = 0.0;
     loop {
         if sig_rx.try_recv().is_ok() {
             bail!("interrupted; stopping every process");
@@ -342,6 +382,9 @@ fn monitor(
                 && !status.success()
             {
                 bail!("{} failed ({status}); stopping every process", p.name);
+            }
+            if let Some(u) = read_usage(p.child.id()) {
+                p.usage = Some(u);
             }
         }
         if t0.elapsed().as_secs_f64() > args.timeout_s {
@@ -372,6 +415,7 @@ fn monitor(
                 .and_then(|r| r.ok())
                 .map(|r| r.into_inner());
             let (size, per_item) = rs.map_or((0, 0.0), |r| (r.size, r.bytes_per_item));
+            bytes_per_item = per_item;
             let secs = t0.elapsed().as_secs_f64();
             println!(
                 "[local] {:>6.0} s  phase {}/{}  updates {} ({:.0}/s)  env steps {} ({:.0}/s)  episodes {}  weights v{}  policy lag {:.1}  replay {} ({:.0} B/item)  loss {:.4}  return {:.1}",
@@ -404,7 +448,14 @@ fn monitor(
                 }
                 _ => None,
             };
-            report(args, &st, &list, t0, train)?;
+            if let Ok(Ok(r)) = rt.block_on(async {
+                tokio::time::timeout(Duration::from_secs(5), replay.stats(StatsRequest {})).await
+            }) {
+                bytes_per_item = r.into_inner().bytes_per_item;
+            }
+            let usage: Vec<(String, Usage)> =
+                procs.iter().filter_map(|p| Some((p.name.clone(), p.usage?))).collect();
+            report(args, &st, &list, t0, train, &usage, bytes_per_item)?;
             return Ok(());
         }
         std::thread::sleep(Duration::from_millis(500));
@@ -417,6 +468,8 @@ fn report(
     list: &[pmp_proto::v1::CheckpointInfo],
     t0: Instant,
     train: Option<(f64, f64, f64)>,
+    usage: &[(String, Usage)],
+    bytes_per_item: f64,
 ) -> anyhow::Result<()> {
     let secs = t0.elapsed().as_secs_f64();
     println!();
@@ -463,6 +516,13 @@ fn report(
         "checkpoints: {}",
         list.iter().map(|c| c.name.as_str()).collect::<Vec<_>>().join(", ")
     );
+    if !usage.is_empty() {
+        let each: Vec<String> = usage
+            .iter()
+            .map(|(n, u)| format!("{n} {:.0} MB / {:.1} CPU-s", u.peak_rss_mb, u.cpu_s))
+            .collect();
+        println!("processes (peak resident memory / CPU time): {}", each.join(", "));
+    }
     let summary = serde_json::json!({
         "seconds": secs,
         "train_seconds": train.map(|t| t.2),
@@ -478,6 +538,11 @@ fn report(
         "policy_lag_mean": st.policy_lag_mean,
         "phases": phases,
         "checkpoints": list.iter().map(|c| c.name.clone()).collect::<Vec<_>>(),
+        "replay_bytes_per_item": bytes_per_item,
+        "processes": usage
+            .iter()
+            .map(|(n, u)| serde_json::json!({"name": n, "peak_rss_mb": u.peak_rss_mb, "cpu_s": u.cpu_s}))
+            .collect::<Vec<_>>(),
     });
     let path = args.out.join("summary.json");
     std::fs::write(&path, serde_json::to_vec_pretty(&summary)?)
