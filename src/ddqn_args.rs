@@ -37,6 +37,15 @@ pub struct DdqnArgs {
     /// off-road steps forever (`true` or `false`; the paper: false). Evaluations drive on.
     #[arg(long, env = "PMP_OFF_ROAD_TERMINAL", default_value_t = true, action = clap::ArgAction::Set)]
     pub off_road_terminal: bool,
+    /// Which code runs the learner's updates: `native` (plain Rust over flat buffers, several
+    /// times faster on a CPU) or `libtorch` (autograd; the reference, and the way to a GPU).
+    /// Both make the same update (docs/performance.md, "Learner").
+    #[arg(long, env = "PMP_HEAD_BACKEND", default_value = "native", value_parser = ["native", "libtorch"])]
+    pub head_backend: String,
+    /// Threads of the learner's updates (row blocks of the native backend, libtorch's
+    /// intra-op threads). 1 leaves the other core to the actors on a 2-core machine.
+    #[arg(long, env = "PMP_LEARNER_THREADS", default_value_t = 1)]
+    pub learner_threads: i32,
 }
 
 impl DdqnArgs {
@@ -70,6 +79,10 @@ impl DdqnArgs {
             self.demonstrations.to_string(),
             "--off-road-terminal".into(),
             self.off_road_terminal.to_string(),
+            "--head-backend".into(),
+            self.head_backend.clone(),
+            "--learner-threads".into(),
+            self.learner_threads.to_string(),
         ]
     }
 }

@@ -160,6 +160,12 @@ pub fn learner(args: LearnerArgs) -> anyhow::Result<()> {
     cfg.ddqn.ego_state = args.ddqn.ego_state;
     cfg.ddqn.epsilon.demonstrations = args.ddqn.demonstrations;
     cfg.ddqn.off_road_terminal = args.ddqn.off_road_terminal;
+    cfg.ddqn.backend = match args.ddqn.head_backend.as_str() {
+        "libtorch" => pmp_model::ddqn::HeadBackend::Libtorch,
+        _ => pmp_model::ddqn::HeadBackend::Native,
+    };
+    anyhow::ensure!(args.ddqn.learner_threads >= 1, "--learner-threads must be at least 1");
+    cfg.threads = args.ddqn.learner_threads;
     cfg.ddqn.seed = args.seed;
     cfg.ddqn.epsilon.decay_steps = args.epsilon_decay_steps;
     let encoder = match &args.imitation {
