@@ -20,6 +20,11 @@ TENSORBOARD_STAMP := $(VENV)/.pmp-tensorboard-$(TENSORBOARD_VERSION)
 # (v1; `config` needs no engine) and PyPI's kubernetes-validate in the venv.
 K8S_VALIDATE_VERSION := 1.37.0
 K8S_VALIDATE_STAMP := $(VENV)/.pmp-kubernetes-validate-$(K8S_VALIDATE_VERSION)
+# The Gymnasium environment (python/): built by maturin into a wheel, installed in the venv
+# with Gymnasium and, for its test, Stable-Baselines3.
+MATURIN_VERSION := 1.16.0
+GYM_PACKAGES := maturin==$(MATURIN_VERSION) gymnasium==1.4.0 stable-baselines3==2.9.2
+GYM_STAMP := $(VENV)/.pmp-gym-tools-$(MATURIN_VERSION)
 
 # .cargo/config.toml points tch at .venv/torch (a link to the wheel's package directory);
 # build.rs files embed its lib directory as an rpath, so nothing needs LD_LIBRARY_PATH.
@@ -31,7 +36,7 @@ RUN_DIR ?= runs/default
 
 REPRODUCE_DIR ?= runs/reproduce
 
-.PHONY: all build release run reproduce test test-dev test-faults test-fast bench bench-criterion bench-parse fmt clippy clean venv deploy-tools test-compose bench-replay bench-loop bench-wal
+.PHONY: python test-python all build release run reproduce test test-dev test-faults test-fast bench bench-criterion bench-parse fmt clippy clean venv deploy-tools test-compose bench-replay bench-loop bench-wal
 
 all: build
 
@@ -62,6 +67,25 @@ $(TENSORBOARD_STAMP): $(VENV_STAMP)
 	@echo "==> installing tensorboard $(TENSORBOARD_VERSION) into $(VENV) (first use only)"
 	$(VENV)/bin/pip install --quiet --disable-pip-version-check tensorboard==$(TENSORBOARD_VERSION)
 	@touch $@
+
+$(GYM_STAMP): $(VENV_STAMP)
+	@echo "==> installing maturin, gymnasium and stable-baselines3 into $(VENV) (first use only)"
+	$(VENV)/bin/pip install --quiet --disable-pip-version-check $(GYM_PACKAGES)
+	@touch $@
+
+# The wheel of the Gymnasium environment (pmp_gym, the Rust simulator through pyo3), with the
+# shipped NGSIM excerpt inside, built into target/wheels and installed in the venv.
+python: $(GYM_STAMP)
+	mkdir -p python/py/pmp_gym/data
+	cp data/ngsim/*.csv.gz data/ngsim/README.md python/py/pmp_gym/data/
+	cd python && CARGO_TARGET_DIR=$(CURDIR)/target/python PATH=$(VENV)/bin:$$PATH \
+		$(VENV)/bin/maturin build --release --quiet --out $(CURDIR)/target/wheels
+	$(VENV)/bin/pip install --quiet --disable-pip-version-check --force-reinstall --no-deps target/wheels/pmp_gym-0.1.0-*.whl
+
+# The Gymnasium environment's tests (python/tests): Gymnasium's checker, seeding, truncation,
+# bad input, vectorised use, Stable-Baselines3's DQN end to end.
+test-python: python
+	$(VENV)/bin/python -m unittest discover -s python/tests -v
 
 $(GRPC_STAMP): $(VENV_STAMP)
 	@echo "==> installing the Python gRPC tools into $(VENV) (first use only)"
@@ -103,6 +127,7 @@ test: $(VENV_STAMP) $(GRPC_STAMP) $(TENSORBOARD_STAMP) deploy-tools
 	$(CARGO) build $(TEST_PROFILE) --workspace --bins
 	$(CARGO) test $(TEST_PROFILE) --workspace --no-fail-fast
 	$(CARGO) test $(TEST_PROFILE) --workspace --bench '*'
+	$(MAKE) test-python
 
 test-dev:
 	$(MAKE) test TEST_PROFILE=
