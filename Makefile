@@ -36,7 +36,7 @@ RUN_DIR ?= runs/default
 
 REPRODUCE_DIR ?= runs/reproduce
 
-.PHONY: python test-python all build release run reproduce test test-dev test-faults test-fast bench bench-criterion bench-parse fmt clippy clean venv deploy-tools test-compose bench-replay bench-loop bench-wal
+.PHONY: python test-python bench-gym all build release run reproduce test test-dev test-faults test-fast bench bench-criterion bench-parse fmt clippy clean venv deploy-tools test-compose bench-replay bench-loop bench-wal
 
 all: build
 
@@ -86,6 +86,10 @@ python: $(GYM_STAMP)
 # bad input, vectorised use, Stable-Baselines3's DQN end to end.
 test-python: python
 	$(VENV)/bin/python -m unittest discover -s python/tests -v
+
+# pmp/NGSIM-v0 against highway-env through Gymnasium (its own venv, set up on first use).
+bench-gym: python
+	scripts/bench-gym.sh
 
 $(GRPC_STAMP): $(VENV_STAMP)
 	@echo "==> installing the Python gRPC tools into $(VENV) (first use only)"
