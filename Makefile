@@ -84,7 +84,7 @@ python: $(GYM_STAMP)
 
 # The Gymnasium environment's tests (python/tests): Gymnasium's checker, seeding, truncation,
 # bad input, vectorised use, Stable-Baselines3's DQN end to end.
-test-python: python
+test-python: python release
 	$(VENV)/bin/python -m unittest discover -s python/tests -v
 
 # pmp/NGSIM-v0 against highway-env through Gymnasium (its own venv, set up on first use).
