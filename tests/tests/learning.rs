@@ -71,6 +71,67 @@ fn a_trained_predictor_is_evaluated_and_loads_in_python() {
     );
 }
 
+/// The in-process trainer (`pmp train ddqn`) writes TensorBoard event files that TensorBoard's
+/// own reader reads back: every loss window it prints, at its update count, and the throughput
+/// and exploration tags beside it.
+#[test]
+fn the_in_process_trainer_writes_tensorboard_events() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = pmp()
+        .args(["train", "ddqn", "--env-steps", "8000", "--min-replay", "500", "--data"])
+        .arg(excerpt())
+        .arg("--out")
+        .arg(dir.path().join("ddqn"))
+        .arg("--cache")
+        .arg(dir.path().join("cache"))
+        .output()
+        .unwrap();
+    assert!(run.status.success(), "{}", String::from_utf8_lossy(&run.stderr));
+    let stdout = String::from_utf8_lossy(&run.stdout);
+    // The printed loss windows: "  update  mean loss  mean Q" then one line per window.
+    let printed: Vec<(u64, f64)> = stdout
+        .lines()
+        .skip_while(|l| !l.contains("mean loss"))
+        .skip(1)
+        .map_while(|l| {
+            let f: Vec<&str> = l.split_whitespace().collect();
+            (f.len() == 3).then(|| Some((f[0].parse().ok()?, f[1].parse().ok()?))).flatten()
+        })
+        .collect();
+    assert!(printed.len() >= 3, "loss windows printed: {stdout}");
+    let tb = dir.path().join("tensorboard");
+    assert!(stdout.contains(&format!("TensorBoard events: {}", tb.display())), "{stdout}");
+    let script = "import sys, json\n\
+        from tensorboard.backend.event_processing.event_accumulator import EventAccumulator\n\
+        ea = EventAccumulator(sys.argv[1]); ea.Reload()\n\
+        print(json.dumps({'tags': ea.Tags()['scalars'],\n\
+                          'loss': [[e.step, e.value] for e in ea.Scalars('train/loss')]}))";
+    let py = std::process::Command::new(python()).args(["-c", script]).arg(&tb).output().unwrap();
+    assert!(py.status.success(), "{}", String::from_utf8_lossy(&py.stderr));
+    let events: serde_json::Value = serde_json::from_slice(&py.stdout).unwrap();
+    for tag in [
+        "train/loss",
+        "train/mean_q",
+        "train/epsilon",
+        "system/updates_per_s",
+        "system/env_steps_per_s",
+        "system/policy_lag",
+    ] {
+        assert!(events["tags"].as_array().unwrap().iter().any(|t| t == tag), "{tag}: {events}");
+    }
+    let loss: Vec<(u64, f64)> = events["loss"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|p| (p[0].as_u64().unwrap(), p[1].as_f64().unwrap()))
+        .collect();
+    for (update, mean) in &printed {
+        let hit = loss.iter().find(|(s, _)| s == update);
+        let (_, v) = hit.unwrap_or_else(|| panic!("no loss event at update {update}: {loss:?}"));
+        assert!((v - mean).abs() < 1e-4 * mean.abs().max(1.0), "update {update}: {v} vs {mean}");
+    }
+}
+
 /// Settings of a small but complete study: every stage runs, on one minute of synthetic
 /// traffic per window.
 const TINY_STUDY: [&str; 22] = [

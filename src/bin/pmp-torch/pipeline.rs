@@ -74,6 +74,7 @@ pub fn run(args: &PipelineArgs) -> anyhow::Result<()> {
         epsilon_decay_steps: train::EPSILON_DECAY_STEPS,
         min_replay: train::MIN_REPLAY,
         out: args.out.join("ddqn"),
+        tensorboard: Some(args.out.join("tensorboard")),
         cache: cache.clone(),
         seed: args.seed,
     })?;

@@ -198,6 +198,11 @@ pub struct LocalArgs {
     /// Checkpoint directory to write.
     #[arg(long, env = "PMP_DDQN_OUT", default_value = "runs/default/ddqn")]
     pub out: PathBuf,
+    /// Directory of the TensorBoard event files of the run (loss, mean Q, mean return, ε,
+    /// throughput and policy lag at the update count); default `tensorboard` beside `--out`.
+    /// `tensorboard --logdir` it.
+    #[arg(long, env = "PMP_TENSORBOARD")]
+    pub tensorboard: Option<PathBuf>,
     /// Directory of the prediction cache.
     #[arg(long, env = "PMP_CACHE", default_value = "runs/default/cache")]
     pub cache: PathBuf,
@@ -334,17 +339,58 @@ pub fn run_local(args: &LocalArgs) -> anyhow::Result<PathBuf> {
         Some(p) => EncoderSource::Checkpoint(p.clone()),
         None => EncoderSource::Random { seed: args.seed },
     };
+    let tb_dir = args.tensorboard.clone().unwrap_or_else(|| {
+        args.out.parent().unwrap_or(std::path::Path::new(".")).join("tensorboard")
+    });
+    let mut tb = pmp_learner::tensorboard::EventWriter::create(&tb_dir)
+        .map_err(|e| eprintln!("no TensorBoard events in {}: {e}", tb_dir.display()))
+        .ok();
     let pb = Progress::new(args.env_steps, "ddqn");
     let report = local::run(&cfg, sc, encoder, &mut |p| {
         pb.set_position(p.env_steps);
         pb.set_message(format!("{} updates", p.updates));
+        if let Some(w) = tb.as_mut() {
+            let scalars = local_scalars(p);
+            let values: Vec<(&str, f64)> = scalars.iter().map(|(t, v)| (*t, *v)).collect();
+            if let Err(e) = w.scalars(p.updates as i64, &values) {
+                eprintln!("TensorBoard events stopped: {e}");
+                tb = None;
+            }
+        }
     })?;
     pb.finish();
+    if tb.is_some() {
+        println!("TensorBoard events: {}", tb_dir.display());
+    }
     let data = vec![pmp_model::checkpoint::DataFingerprint::of(&sc_data)];
     let path = report.ddqn.save(&args.out, data, serde_json::to_value(&report.stats)?)?;
     print_local_stats(&report.stats);
     println!("ddqn checkpoint: {}", path.display());
     Ok(path)
+}
+
+/// The in-process trainer's progress as TensorBoard scalars (the learner service's tags where
+/// the quantity is the same).
+fn local_scalars(p: &local::LocalProgress) -> Vec<(&'static str, f64)> {
+    let mut v = vec![
+        ("system/updates_per_s", p.updates_per_s),
+        ("system/env_steps_per_s", p.steps_per_s),
+        ("system/env_steps", p.env_steps as f64),
+        ("system/episodes", p.episodes as f64),
+        ("system/replay_size", p.replay_size as f64),
+        ("system/policy_lag", p.policy_lag.mean),
+    ];
+    if let Some(l) = &p.loss {
+        v.push(("train/loss", l.mean_loss));
+        v.push(("train/mean_q", l.mean_q));
+    }
+    if let Some(r) = &p.returns {
+        v.push(("train/mean_return", r.mean_return));
+    }
+    if !p.epsilon.is_empty() {
+        v.push(("train/epsilon", p.epsilon.iter().sum::<f64>() / p.epsilon.len() as f64));
+    }
+    v
 }
 
 /// Prints a trainer run's throughput, loss and return by window, exploration and policy lag.
