@@ -177,7 +177,8 @@ pub fn inspect(input: &Input, json: bool) -> anyhow::Result<()> {
     let load_s = started.elapsed().as_secs_f64();
     let summaries: Vec<stats::Summary> = sets.iter().map(stats::summarize).collect();
     if json {
-        let out = serde_json::json!({ "windows": summaries, "report": report, "parse_index_s": load_s });
+        let out =
+            serde_json::json!({ "windows": summaries, "report": report, "parse_index_s": load_s });
         println!("{}", serde_json::to_string_pretty(&out)?);
         return Ok(());
     }
