@@ -19,6 +19,7 @@ pub mod action;
 pub mod env;
 pub mod error;
 pub mod evaluate;
+pub mod fuzz;
 pub mod grid;
 pub mod labels;
 pub mod mem;

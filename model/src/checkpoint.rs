@@ -95,6 +95,11 @@ pub struct Manifest {
     pub metrics: serde_json::Value,
     /// Every stored tensor.
     pub tensors: Vec<TensorSpec>,
+    /// XXH3-64 of `weights.safetensors` (16 hex digits), checked when the checkpoint loads: a
+    /// damaged or truncated weights file is an error, never garbage weights. Checkpoints
+    /// written before the field load unchecked.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub weights_xxh3: Option<String>,
 }
 
 impl Manifest {
@@ -113,6 +118,7 @@ impl Manifest {
             data: Vec::new(),
             metrics: serde_json::Value::Null,
             tensors: Vec::new(),
+            weights_xxh3: None,
         }
     }
 }
@@ -166,6 +172,8 @@ pub fn save_with(
     let weights = tmp.join(WEIGHTS_FILE);
     Tensor::write_safetensors(&vars, &weights)?;
     fsync_file(&weights)?;
+    let written = std::fs::read(&weights).map_err(|e| Error::io(&weights, e))?;
+    manifest.weights_xxh3 = Some(format!("{:016x}", xxhash_rust::xxh3::xxh3_64(&written)));
     let manifest_path = tmp.join(MANIFEST_FILE);
     let json = serde_json::to_vec_pretty(&manifest)
         .map_err(|e| Error::checkpoint(dir, format!("manifest: {e}")))?;
@@ -227,8 +235,22 @@ fn load_inner(dir: &Path, kind: ModelKind, vs: &mut VarStore, partial: bool) -> 
     if !weights.exists() {
         return Err(Error::checkpoint(dir, format!("no {WEIGHTS_FILE}")));
     }
-    let stored: std::collections::HashMap<String, Tensor> =
-        Tensor::read_safetensors(&weights)?.into_iter().collect();
+    if let Some(want) = &manifest.weights_xxh3 {
+        let bytes = std::fs::read(&weights).map_err(|e| Error::io(&weights, e))?;
+        let got = format!("{:016x}", xxhash_rust::xxh3::xxh3_64(&bytes));
+        if &got != want {
+            return Err(Error::checkpoint(
+                dir,
+                format!(
+                    "{WEIGHTS_FILE}: checksum {got} is not the manifest's {want} (a damaged or truncated file)"
+                ),
+            ));
+        }
+    }
+    let stored: std::collections::HashMap<String, Tensor> = Tensor::read_safetensors(&weights)
+        .map_err(|e| Error::checkpoint(dir, format!("{WEIGHTS_FILE}: {e}")))?
+        .into_iter()
+        .collect();
     let vars = sorted_variables(vs);
     for (name, var) in &vars {
         let Some(t) = stored.get(name) else {
@@ -346,5 +368,58 @@ mod tests {
         let e = load(&path, ModelKind::Ddqn, &mut part).unwrap_err().to_string();
         assert!(e.contains("is not part of this model"), "{e}");
         load_partial(&path, ModelKind::Ddqn, &mut part).unwrap();
+    }
+
+    /// Fuzz harness of the checkpoint loader (pmp_common::fuzz): a real checkpoint's manifest
+    /// and weights, mutated, are refused with an error naming the directory or load into the
+    /// model, never a panic; a weights file changed under a manifest that carries its checksum
+    /// never loads; without the checksum (older checkpoints) the safetensors reader still
+    /// refuses what is not a valid file of the model's tensors.
+    #[test]
+    fn fuzz_the_checkpoint_loader() {
+        use pmp_common::fuzz;
+        let dir = tempfile::tempdir().unwrap();
+        let ck = dir.path().join("ck");
+        let vs = VarStore::new(tch::Device::Cpu);
+        let _m = model(&vs, 8);
+        save(&ck, Manifest::new(ModelKind::Ddqn, 3, serde_json::json!({"hidden": 8})), &vs)
+            .unwrap();
+        let manifest = std::fs::read(ck.join(MANIFEST_FILE)).unwrap();
+        let weights = std::fs::read(ck.join(WEIGHTS_FILE)).unwrap();
+        let shown = ck.display().to_string();
+        let mut target = VarStore::new(tch::Device::Cpu);
+        let _t = model(&target, 8);
+        let mut try_load = |m: &[u8], w: &[u8]| -> fuzz::Outcome {
+            std::fs::write(ck.join(MANIFEST_FILE), m).unwrap();
+            std::fs::write(ck.join(WEIGHTS_FILE), w).unwrap();
+            match load(&ck, ModelKind::Ddqn, &mut target) {
+                Ok(_) => Ok(()),
+                Err(e) => {
+                    let msg = e.to_string();
+                    assert!(msg.contains(&shown), "the error must name the checkpoint: {msg}");
+                    Err(msg)
+                }
+            }
+        };
+        let iters = fuzz::iterations(2_000);
+        let m = fuzz::run("checkpoint-manifest", &[manifest.clone()], iters, 31, |b| {
+            try_load(b, &weights)
+        });
+        assert!(m.refused > 0, "{m}");
+        let w = fuzz::run("checkpoint-weights", &[weights.clone()], iters, 32, |b| {
+            let r = try_load(&manifest, b);
+            assert!(r.is_err() || b == weights.as_slice(), "a changed weights file loaded");
+            r
+        });
+        // (Accepted cases are mutations that left the bytes as they were.)
+        assert!(w.refused > iters / 2, "{w}");
+        // An older manifest without the checksum: the safetensors reader is what stands.
+        let mut old: serde_json::Value = serde_json::from_slice(&manifest).unwrap();
+        old.as_object_mut().unwrap().remove("weights_xxh3");
+        let old = serde_json::to_vec(&old).unwrap();
+        let u = fuzz::run("checkpoint-weights-unchecked", &[weights.clone()], iters, 33, |b| {
+            try_load(&old, b)
+        });
+        assert!(u.refused > 0, "{u}");
     }
 }

@@ -22,8 +22,8 @@
 //! 2 a Reset to a phase (`u32`, then 1 when it kept the items, then the embedding size `u32`), 3 items sampled (`u64`, the rate limiter's counter),
 //! 4 an `UpdatePrioritiesRequest` (protobuf). A record cut short or failing its checksum at the
 //! end of the last segment is a write torn by a crash (never acknowledged): it is dropped, the
-//! file truncated before it, and the drop logged. Anywhere else it is corruption and the
-//! server refuses to start.
+//! file truncated before it, and the drop logged. Anywhere else (a closed segment, or a damaged
+//! record with bytes after its frame) it is corruption and the server refuses to start.
 
 use std::fs::{File, OpenOptions};
 use std::io::Write;
@@ -395,6 +395,21 @@ pub(crate) fn recover(base: &Path, first: u64, st: &mut State) -> Result<Recover
             if !whole {
                 if !last {
                     return Err(corrupt(at, "damaged record in a closed segment".into()));
+                }
+                // A torn write is the tail of the file: a record whose frame ends before the
+                // end of the file, with bytes after it, failed its checksum for another
+                // reason, and the records after it were acknowledged.
+                if rest.len() >= HEADER {
+                    let len = u32::from_le_bytes([rest[0], rest[1], rest[2], rest[3]]) as usize;
+                    if len <= MAX_RECORD && rest.len() > HEADER + len {
+                        return Err(corrupt(
+                            at,
+                            format!(
+                                "damaged record followed by {} more bytes (not a torn tail)",
+                                rest.len() - HEADER - len
+                            ),
+                        ));
+                    }
                 }
                 let torn = (bytes.len() - at) as u64;
                 tracing::warn!(

@@ -715,3 +715,34 @@ fn grid_timing_release() {
     time_steps("dense synthetic, stride 7", &dense, 7);
     time_steps_n("dense synthetic, 200 steps (hot caches)", &dense, 1, 200);
 }
+
+/// Fuzz harness of the compact grid decoder (crate::fuzz): mutated encodings of real grids are
+/// refused with an error or decode to valid grids (past values 0 or 1, future values in
+/// [0, 1]), never a panic; an accepted input re-encodes to the same bytes.
+#[test]
+fn fuzz_the_compact_grid_decoder() {
+    let ds = real();
+    let preds = PredictionCache::build(ds, &ConstantVelocity::default()).unwrap();
+    let mut grid = ContextGrid::new();
+    let corpus: Vec<Vec<u8>> = real_samples(ds, 97)
+        .into_iter()
+        .take(40)
+        .map(|s| {
+            real_grid(ds, &preds, s, &mut grid);
+            CompactGrid::encode(&grid).unwrap().as_bytes().to_vec()
+        })
+        .collect();
+    let mut out = ContextGrid::new();
+    let stats =
+        crate::fuzz::run("compact-grid", &corpus, crate::fuzz::iterations(20_000), 17, |b| {
+            let c = CompactGrid::from_bytes(b).map_err(|e| e.to_string())?;
+            c.decode(&mut out).map_err(|e| e.to_string())?;
+            let (past, future) = out.values().split_at(PAST * CELLS);
+            assert!(past.iter().all(|&v| v == 0.0 || v == 1.0), "past values must be 0 or 1");
+            assert!(future.iter().all(|v| (0.0..=1.0).contains(v)), "future values in [0, 1]");
+            let again = CompactGrid::encode(&out).map_err(|e| e.to_string())?;
+            assert_eq!(again.as_bytes(), b, "an accepted encoding must round-trip");
+            Ok(())
+        });
+    assert!(stats.refused > 0 && stats.accepted > 0, "{stats}");
+}

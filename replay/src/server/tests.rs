@@ -394,3 +394,101 @@ async fn a_snapshot_that_cannot_be_written_keeps_the_old_one_and_loses_nothing()
     let s = svc.shared.stats().unwrap();
     assert_eq!((s.size, s.actors[0].last_sequence), (15, 5));
 }
+
+/// Re-frames log records `[u32 length][u64 XXH3-64][payload]` (so that mutated payloads pass
+/// the checksum and reach the decoders).
+fn frame_payloads(payloads: &[Vec<u8>]) -> Vec<u8> {
+    let mut out = Vec::new();
+    for p in payloads {
+        out.extend_from_slice(&(p.len() as u32).to_le_bytes());
+        out.extend_from_slice(&xxhash_rust::xxh3::xxh3_64(p).to_le_bytes());
+        out.extend_from_slice(p);
+    }
+    out
+}
+
+/// The payloads of a log segment's records.
+fn payloads(seg: &[u8]) -> Vec<Vec<u8>> {
+    let mut out = Vec::new();
+    let mut at = 0;
+    while at + 12 <= seg.len() {
+        let len = u32::from_le_bytes(seg[at..at + 4].try_into().unwrap()) as usize;
+        out.push(seg[at + 12..at + 12 + len].to_vec());
+        at += 12 + len;
+    }
+    out
+}
+
+/// Fuzz harnesses of the replay's startup readers (pmp_common::fuzz): a snapshot and a log
+/// written by a real service, mutated (raw bytes, and with the checksums recomputed so that the
+/// mutations reach the decoders), then loaded by `ReplayService::new`. A damaged file is refused
+/// with an error naming it, or (a torn log tail) dropped; nothing panics; a service that starts
+/// answers its stats.
+#[tokio::test]
+async fn fuzz_the_snapshot_and_log_readers() {
+    use pmp_common::fuzz;
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = logged(dir.path(), WalSync::Write);
+    let base = cfg.snapshot.clone().unwrap();
+    let svc = ReplayService::new(cfg.clone(), &Registry::new()).unwrap();
+    insert_all(&svc, "a", 1..=3).await;
+    insert_all(&svc, "b", 1..=2).await;
+    svc.shared.save_snapshot().unwrap();
+    insert_all(&svc, "a", 4..=5).await;
+    svc.reset(Request::new(ResetRequest { phase: 1, keep_items: true, embedding_dim: 0 }))
+        .await
+        .unwrap();
+    svc.sample(Request::new(SampleRequest { batch_size: 4, timeout_ms: 100 })).await.unwrap();
+    drop(svc);
+    let snap = std::fs::read(&base).unwrap();
+    let (_, seg_path) = wal::segments(&base).unwrap().pop().unwrap();
+    let seg = std::fs::read(&seg_path).unwrap();
+    let records = payloads(&seg);
+    assert!(records.len() >= 4, "{} records", records.len());
+    let start = |snap_bytes: &[u8], seg_bytes: &[u8]| -> fuzz::Outcome {
+        // Only these two files: a service that started may have opened a new segment.
+        for (_, p) in wal::segments(&base).unwrap() {
+            std::fs::remove_file(p).unwrap();
+        }
+        std::fs::write(&base, snap_bytes).unwrap();
+        std::fs::write(&seg_path, seg_bytes).unwrap();
+        match ReplayService::new(cfg.clone(), &Registry::new()) {
+            Ok(svc) => {
+                svc.shared.stats().map_err(|e| format!("stats after start: {e}"))?;
+                Ok(())
+            }
+            Err(e) => {
+                let msg = e.to_string();
+                assert!(msg.contains("replay.snap"), "the error must name the file: {msg}");
+                Err(msg)
+            }
+        }
+    };
+    let iters = fuzz::iterations(1_500);
+    let raw = fuzz::run("replay-snapshot-raw", &[snap.clone()], iters, 5, |b| start(b, &seg));
+    assert!(raw.refused > 0, "{raw}");
+    let body = snap[..snap.len() - 8].to_vec();
+    let fixed = fuzz::run("replay-snapshot", &[body], iters, 6, |b| {
+        let mut file = b.to_vec();
+        file.extend_from_slice(&xxhash_rust::xxh3::xxh3_64(b).to_le_bytes());
+        start(&file, &seg)
+    });
+    assert!(fixed.refused > 0 && fixed.accepted > 0, "{fixed}");
+    let raw_log = fuzz::run("replay-log-raw", &[seg.clone()], iters, 7, |b| start(&snap, b));
+    // Cuts and damage at the tail are torn writes (dropped); damage before acknowledged
+    // records is refused.
+    assert!(raw_log.accepted > 0 && raw_log.refused > 0, "{raw_log}");
+    // One record's payload mutated, the frames' lengths and checksums made right.
+    let mut refused = 0;
+    for (i, rec) in records.iter().enumerate() {
+        let name = format!("replay-log-record-{i}");
+        let per = (iters / records.len()).max(1);
+        let framed = fuzz::run(&name, std::slice::from_ref(rec), per, 10 + i as u64, |payload| {
+            let mut recs = records.clone();
+            recs[i] = payload.to_vec();
+            start(&snap, &frame_payloads(&recs))
+        });
+        refused += framed.refused;
+    }
+    assert!(refused > 0, "no mutated record was refused");
+}

@@ -389,3 +389,71 @@ fn splits_both_layouts() {
     assert_eq!(split_fields(b"  1   2 3\t4  ", Layout::Research, &mut f), 4);
     assert_eq!(f[3], b"4");
 }
+
+/// The first `lines` lines of the shipped excerpt (header included), decompressed.
+fn excerpt_head(lines: usize) -> Vec<u8> {
+    use std::io::{BufRead, BufReader};
+    let path = std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+        .join("../data/ngsim/us101-0750-0805-subset.csv.gz");
+    let f = BufReader::new(flate2::read::GzDecoder::new(File::open(path).unwrap()));
+    let mut out = Vec::new();
+    for l in f.lines().take(lines) {
+        out.extend_from_slice(l.unwrap().as_bytes());
+        out.push(b'\n');
+    }
+    out
+}
+
+/// Fuzz harness of the NGSIM parsers (crate::fuzz): mutated pieces of the real excerpt (export
+/// layout) and of a synthetic research-release file go through `load`, strict and lenient.
+/// Every refusal names the file; nothing panics; what strict mode accepts, lenient mode accepts
+/// with the same rows.
+#[test]
+fn fuzz_the_ngsim_parsers() {
+    use crate::synth::{Congestion, SynthConfig, SynthFormat, simulate, write};
+    let dir = tempfile::tempdir().unwrap();
+    let export = excerpt_head(400);
+    let cfg = SynthConfig {
+        congestion: Some(Congestion::Low),
+        minutes: 0.05,
+        seed: 3,
+        ..SynthConfig::default()
+    };
+    let rows = simulate(&cfg).unwrap();
+    let mut research = Vec::new();
+    write(&rows[..rows.len().min(300)], Location::Us101, SynthFormat::Research, &mut research)
+        .unwrap();
+    for (name, corpus) in
+        [("trajectories-export.csv", export), ("trajectories-0750am-0805am.txt", research)]
+    {
+        let path = dir.path().join(name);
+        let paths = [path.clone()];
+        let strict = ParseOptions::default();
+        let lenient = ParseOptions { lenient: true, ..ParseOptions::default() };
+        let shown = path.display().to_string();
+        let stats = crate::fuzz::run(name, &[corpus], crate::fuzz::iterations(600), 23, |b| {
+            std::fs::write(&path, b).unwrap();
+            let got = crate::ngsim::load(&paths, &strict);
+            let loose = crate::ngsim::load(&paths, &lenient);
+            match got {
+                Ok((sets, _)) => {
+                    let (lsets, _) =
+                        loose.map_err(|e| format!("lenient refused what strict read: {e}"))?;
+                    let n: usize = sets.iter().map(|d| d.rows()).sum();
+                    let ln: usize = lsets.iter().map(|d| d.rows()).sum();
+                    assert_eq!(n, ln, "lenient mode must keep what strict mode keeps");
+                    Ok(())
+                }
+                Err(e) => {
+                    let msg = e.to_string();
+                    assert!(
+                        msg.contains(&shown) || msg.contains("no rows"),
+                        "the error must name the file: {msg}"
+                    );
+                    Err(msg)
+                }
+            }
+        });
+        assert!(stats.refused > 0 && stats.accepted > 0, "{name}: {stats}");
+    }
+}
