@@ -419,10 +419,12 @@ pub struct Ddqn {
     sync_pairs: Vec<(Tensor, Tensor)>,
     opt: adam::Adam,
     /// The head's training state with [`HeadBackend::Native`]: it owns the online and target
-    /// parameters and Adam's moments, and writes the online parameters into `vs` after each
-    /// update (the target into `target_vs` at each sync), so everything that reads tensors
-    /// sees the current head.
+    /// parameters and Adam's moments, and writes them into `vs` and `target_vs` before anything
+    /// reads those ([`Ddqn::fresh`]), so everything that reads tensors sees the current head.
     native: Option<native::NativeHead>,
+    /// Whether the native head has moved since its parameters were last written into the
+    /// tensors; whatever reads the tensors writes them first ([`Ddqn::fresh`]).
+    stale: std::sync::atomic::AtomicBool,
     updates: u64,
     input: Vec<f32>,
 }
@@ -517,6 +519,7 @@ impl Ddqn {
             sync_pairs,
             opt,
             native: None,
+            stale: std::sync::atomic::AtomicBool::new(false),
             updates: 0,
             input: Vec::new(),
         };
@@ -558,11 +561,13 @@ impl Ddqn {
 
     /// The variables: `encoder.*` (frozen) and the online head `q.*`.
     pub fn var_store(&self) -> &VarStore {
+        self.fresh();
         &self.vs
     }
 
     /// Copies the online head into the target head.
     pub fn sync_target(&mut self) {
+        self.fresh();
         tch::no_grad(|| {
             for (t, o) in &mut self.sync_pairs {
                 t.copy_(o);
@@ -576,6 +581,7 @@ impl Ddqn {
     /// Reads the native head's online and target parameters from the tensors (after anything
     /// wrote the tensors: construction, a load, an import).
     fn native_from_tensors(&mut self) -> Result<()> {
+        self.stale.store(false, std::sync::atomic::Ordering::Release);
         let Some(n) = &mut self.native else { return Ok(()) };
         let online = self.vs.variables();
         let target = self.target_vs.variables();
@@ -595,9 +601,17 @@ impl Ddqn {
         Ok(())
     }
 
+    /// Writes the native head's parameters into the tensors if it moved since they were last
+    /// written: called by everything that reads the head's tensors.
+    fn fresh(&self) {
+        if self.stale.swap(false, std::sync::atomic::Ordering::AcqRel) {
+            self.native_to_tensors(true);
+        }
+    }
+
     /// Writes the native head's online parameters (and with `target` its target's) into the
     /// tensors.
-    fn native_to_tensors(&mut self, target: bool) {
+    fn native_to_tensors(&self, target: bool) {
         let Some(n) = &self.native else { return };
         let shapes = n.shapes();
         let write = |vs: &VarStore, values: [&[f32]; 6]| {
@@ -626,6 +640,7 @@ impl Ddqn {
     }
 
     fn targets_of(&self, r: &Tensor, s2: &Tensor, done: &Tensor) -> Tensor {
+        self.fresh();
         tch::no_grad(|| {
             let a_star = self.online.forward(s2).argmax(1, true);
             let q_next = self.target.forward(s2).gather(1, &a_star, false).squeeze_dim(1);
@@ -785,18 +800,22 @@ impl Ddqn {
         if target_synced && let Some(head) = &mut self.native {
             head.sync_target();
         }
-        self.native_to_tensors(target_synced);
+        // The tensors are written when something reads them (checkpoints, weights for the
+        // actors, evaluations): every update would copy the head for nothing.
+        self.stale.store(true, std::sync::atomic::Ordering::Release);
         let stats = UpdateStats { loss: out.loss, mean_q: out.mean_q, target_synced };
         Ok((stats, out.td_abs))
     }
 
     /// Online Q values `[N, 20]` of embeddings `[N, E]` (no gradient).
     pub fn q_values(&self, embeddings: &Tensor) -> Tensor {
+        self.fresh();
         tch::no_grad(|| self.online.forward(embeddings))
     }
 
     /// Target Q values `[N, 20]` of embeddings `[N, E]`.
     pub fn target_q_values(&self, embeddings: &Tensor) -> Tensor {
+        self.fresh();
         tch::no_grad(|| self.target.forward(embeddings))
     }
 
@@ -827,22 +846,27 @@ impl Ddqn {
     /// The online head's weights (`q.*`) at the current version: what actors need after
     /// their first, full copy.
     pub fn head_weights(&self) -> Weights {
+        self.fresh();
         Weights::of(&self.vs, &[HEAD_PREFIX], self.updates)
     }
 
     /// The target head's weights (`q.*`).
     pub fn target_weights(&self) -> Weights {
+        self.fresh();
         Weights::of(&self.target_vs, &[], self.updates)
     }
 
     /// Every weight of the Q network (`encoder.*` and `q.*`) at the current version.
     pub fn weights(&self) -> Weights {
+        self.fresh();
         Weights::of(&self.vs, &[], self.updates)
     }
 
     /// Replaces the online weights (all or only the head's) and synchronises the target;
     /// the version becomes the blob's.
     pub fn import_weights(&mut self, w: &Weights) -> Result<()> {
+        // The tensors first made current, so that a partial blob keeps the rest of the head.
+        self.fresh();
         w.apply_to(&self.vs)?;
         self.updates = w.version;
         self.sync_target();
@@ -880,6 +904,7 @@ impl Ddqn {
         data: Vec<DataFingerprint>,
         metrics: serde_json::Value,
     ) -> Result<PathBuf> {
+        self.fresh();
         let mut manifest = Manifest::new(ModelKind::Ddqn, self.updates, self.manifest_config());
         manifest.data = data;
         manifest.metrics = metrics;
@@ -899,6 +924,7 @@ impl Ddqn {
         metrics: serde_json::Value,
         extra: serde_json::Value,
     ) -> Result<PathBuf> {
+        self.fresh();
         let mut manifest = Manifest::new(ModelKind::Ddqn, self.updates, self.manifest_config());
         manifest.data = data;
         manifest.metrics = metrics;
@@ -948,6 +974,7 @@ impl Ddqn {
     /// (encoder and head; shapes must match this model's), target head, Adam state and the
     /// update count; returns the caller's `extra`.
     pub fn restore_training(&mut self, dir: &Path) -> Result<serde_json::Value> {
+        self.fresh();
         checkpoint::load(dir, ModelKind::Ddqn, &mut self.vs)?;
         let j = dir.join(TRAINING_STATE);
         let bytes = std::fs::read(&j).map_err(|e| Error::io(&j, e))?;
