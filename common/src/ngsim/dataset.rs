@@ -193,6 +193,85 @@ impl FrameGrid {
     }
 }
 
+/// Frames one window may span: NGSIM's windows hold about 9,000 (15 minutes at 10 Hz); 200,000
+/// is five and a half hours. A larger span is a damaged `Frame_ID`, refused before the frame
+/// index is sized by it.
+pub const MAX_FRAME_SPAN: u32 = 200_000;
+/// Metres the longitudinal positions of one window may span: 100 km (NGSIM's sections are
+/// 500–640 m; tests and converted recordings drive longer tracks).
+pub const MAX_Y_SPAN_M: f32 = 100_000.0;
+/// Cells (frames × position bins) the frame index of one window may have: 20 M (80 MB of
+/// offsets); a 15-minute NGSIM window needs about 0.6 M.
+pub const MAX_INDEX_CELLS: u64 = 20_000_000;
+
+/// Refuses a window whose frames or positions span more than a recording can (the frame
+/// index's size follows from them), naming the two rows at the extremes by file and line.
+fn check_extent(name: &str, rows: &Rows, report: &ParseReport) -> Result<()> {
+    let mut it = rows.iter();
+    let Some(first) = it.next() else { return Ok(()) };
+    let (mut f_lo, mut f_hi, mut y_lo, mut y_hi) = (first, first, first, first);
+    for r in it {
+        if r.frame < f_lo.frame {
+            f_lo = r;
+        }
+        if r.frame > f_hi.frame {
+            f_hi = r;
+        }
+        if r.y < y_lo.y {
+            y_lo = r;
+        }
+        if r.y > y_hi.y {
+            y_hi = r;
+        }
+    }
+    let at = |r: &RawRow| {
+        let file = report.files.get(r.file as usize).map(|p| p.display().to_string());
+        format!("{}:{}", file.unwrap_or_else(|| "row".into()), r.line)
+    };
+    let frames = f_hi.frame - f_lo.frame;
+    if frames > MAX_FRAME_SPAN {
+        return Err(Error::invalid(
+            "data",
+            format!(
+                "window {name}: {} has Frame_ID {} and {} has Frame_ID {}: {frames} frames apart, \
+                 more than a window may span ({MAX_FRAME_SPAN})",
+                at(&f_lo),
+                f_lo.frame,
+                at(&f_hi),
+                f_hi.frame
+            ),
+        ));
+    }
+    let span = y_hi.y - y_lo.y;
+    if !(span <= MAX_Y_SPAN_M) {
+        return Err(Error::invalid(
+            "data",
+            format!(
+                "window {name}: {} has Local_Y {:.1} m and {} has {:.1} m: {span:.0} m apart, \
+                 more than a section may span ({MAX_Y_SPAN_M} m)",
+                at(&y_lo),
+                y_lo.y,
+                at(&y_hi),
+                y_hi.y
+            ),
+        ));
+    }
+    let cells = (u64::from(frames) + 1) * ((span / BIN_M).floor() as u64 + 1);
+    if cells > MAX_INDEX_CELLS {
+        return Err(Error::invalid(
+            "data",
+            format!(
+                "window {name}: {} frames over {span:.0} m would need a frame index of {cells} \
+                 cells, more than {MAX_INDEX_CELLS} (rows {} to {})",
+                frames + 1,
+                at(&f_lo),
+                at(&f_hi)
+            ),
+        ));
+    }
+    Ok(())
+}
+
 impl Dataset {
     /// Validates and indexes the rows of one window. `report` receives lenient-mode drops;
     /// in strict mode a duplicate (vehicle, frame) or a frame gap is an error naming both lines.
@@ -211,6 +290,7 @@ impl Dataset {
         if rows.len() > u32::MAX as usize {
             return Err(Error::invalid("rows", "more than 2^32 rows in one window"));
         }
+        check_extent(&name, &rows, report)?;
         if let Some(tracks) = Self::tracks(&rows, true) {
             return Ok(Self::build(name, location, origin_ms, report, &rows, tracks));
         }

@@ -457,3 +457,39 @@ fn fuzz_the_ngsim_parsers() {
         assert!(stats.refused > 0 && stats.accepted > 0, "{name}: {stats}");
     }
 }
+
+/// A damaged `Frame_ID` or `Local_Y` that would size the frame index beyond any recording is
+/// refused naming the file and the lines at both extremes, instead of an allocation of tens of
+/// gigabytes (found by `fuzz_the_ngsim_parsers`).
+#[test]
+fn a_window_spanning_more_than_a_recording_can_is_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let head = String::from_utf8(excerpt_head(50)).unwrap();
+    let lines: Vec<String> = head.lines().map(str::to_string).collect();
+    let path = dir.path().join("damaged.csv");
+    // A vehicle of one row at Frame_ID 4,000,000 of the same window (its Global_Time moved
+    // with it), appended as line 51; a Local_Y of 3e7 ft on line 21.
+    let f: Vec<&str> = lines[20].split(',').collect();
+    let frame: i64 = f[1].parse().unwrap();
+    let time: i64 = f[3].parse().unwrap();
+    let far_time = (time + (4_000_000 - frame) * 100).to_string();
+    let mut lone = f.clone();
+    lone[0] = "99999";
+    lone[1] = "4000000";
+    lone[3] = &far_time;
+    let mut with_lone = lines.clone();
+    with_lone.push(lone.join(","));
+    let mut far_y = lines.clone();
+    let mut g = f.clone();
+    g[5] = "3e7";
+    far_y[20] = g.join(",");
+    let load =
+        |p: &std::path::Path| crate::ngsim::load(&[p.to_path_buf()], &ParseOptions::default());
+    for (l, what, line) in [(with_lone, "Frame_ID", 51), (far_y, "Local_Y", 21)] {
+        std::fs::write(&path, l.join("\n") + "\n").unwrap();
+        let msg = load(&path).unwrap_err().to_string();
+        assert!(msg.contains(what) && msg.contains(&format!("{}:{line}", path.display())), "{msg}");
+    }
+    std::fs::write(&path, lines.join("\n") + "\n").unwrap();
+    assert!(load(&path).is_ok());
+}
