@@ -402,11 +402,11 @@ mod tests {
             }
         };
         let iters = fuzz::iterations(2_000);
-        let m = fuzz::run("checkpoint-manifest", &[manifest.clone()], iters, 31, |b| {
+        let m = fuzz::run("checkpoint-manifest", std::slice::from_ref(&manifest), iters, 31, |b| {
             try_load(b, &weights)
         });
         assert!(m.refused > 0, "{m}");
-        let w = fuzz::run("checkpoint-weights", &[weights.clone()], iters, 32, |b| {
+        let w = fuzz::run("checkpoint-weights", std::slice::from_ref(&weights), iters, 32, |b| {
             let r = try_load(&manifest, b);
             assert!(r.is_err() || b == weights.as_slice(), "a changed weights file loaded");
             r
@@ -417,9 +417,13 @@ mod tests {
         let mut old: serde_json::Value = serde_json::from_slice(&manifest).unwrap();
         old.as_object_mut().unwrap().remove("weights_xxh3");
         let old = serde_json::to_vec(&old).unwrap();
-        let u = fuzz::run("checkpoint-weights-unchecked", &[weights.clone()], iters, 33, |b| {
-            try_load(&old, b)
-        });
+        let u = fuzz::run(
+            "checkpoint-weights-unchecked",
+            std::slice::from_ref(&weights),
+            iters,
+            33,
+            |b| try_load(&old, b),
+        );
         assert!(u.refused > 0, "{u}");
     }
 }

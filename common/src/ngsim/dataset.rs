@@ -243,7 +243,7 @@ fn check_extent(name: &str, rows: &Rows, report: &ParseReport) -> Result<()> {
         ));
     }
     let span = y_hi.y - y_lo.y;
-    if !(span <= MAX_Y_SPAN_M) {
+    if !(span.is_finite() && span <= MAX_Y_SPAN_M) {
         return Err(Error::invalid(
             "data",
             format!(

@@ -338,11 +338,10 @@ impl NativeHead {
 
     /// Shapes of the six tensors (PyTorch's: weights `[out, in]`, biases `[out]`).
     pub(crate) fn shapes(&self) -> [Vec<i64>; 6] {
-        let mut k = 0;
-        self.layout.slots.map(|s| {
-            let bias = k % 2 == 1;
-            k += 1;
-            if bias { vec![s.rows as i64] } else { vec![s.rows as i64, s.cols as i64] }
+        // Weights and biases alternate: [w1, b1, w2, b2, w3, b3].
+        std::array::from_fn(|k| {
+            let s = self.layout.slots[k];
+            if k % 2 == 1 { vec![s.rows as i64] } else { vec![s.rows as i64, s.cols as i64] }
         })
     }
 

@@ -465,7 +465,8 @@ async fn fuzz_the_snapshot_and_log_readers() {
         }
     };
     let iters = fuzz::iterations(1_500);
-    let raw = fuzz::run("replay-snapshot-raw", &[snap.clone()], iters, 5, |b| start(b, &seg));
+    let raw =
+        fuzz::run("replay-snapshot-raw", std::slice::from_ref(&snap), iters, 5, |b| start(b, &seg));
     assert!(raw.refused > 0, "{raw}");
     let body = snap[..snap.len() - 8].to_vec();
     let fixed = fuzz::run("replay-snapshot", &[body], iters, 6, |b| {
@@ -474,7 +475,8 @@ async fn fuzz_the_snapshot_and_log_readers() {
         start(&file, &seg)
     });
     assert!(fixed.refused > 0 && fixed.accepted > 0, "{fixed}");
-    let raw_log = fuzz::run("replay-log-raw", &[seg.clone()], iters, 7, |b| start(&snap, b));
+    let raw_log =
+        fuzz::run("replay-log-raw", std::slice::from_ref(&seg), iters, 7, |b| start(&snap, b));
     // Cuts and damage at the tail are torn writes (dropped); damage before acknowledged
     // records is refused.
     assert!(raw_log.accepted > 0 && raw_log.refused > 0, "{raw_log}");
