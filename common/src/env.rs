@@ -27,6 +27,11 @@ use crate::reward::{self, RewardConfig, RewardTerms};
 use crate::units::{DT, LANE_WIDTH_M};
 use crate::{Error, Result};
 
+/// One in this many tracks (by index) is a held-out episode: the `test` split of a window
+/// (`pmp`'s `WINDOW@test` datasets and the Gymnasium environment's `split="test"`); the others
+/// are its `train` split.
+pub const TEST_EVERY: u32 = 5;
+
 /// Configuration of the environment, with the paper's defaults.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]

@@ -21,7 +21,7 @@ use crate::mnn::MnnModel;
 use crate::{Error, Result};
 
 /// One in this many tracks (by index) belongs to the `test` split.
-pub const TEST_EVERY: u32 = 5;
+pub use pmp_common::env::TEST_EVERY;
 
 /// A parsed dataset name.
 #[derive(Debug, Clone, PartialEq, Eq)]

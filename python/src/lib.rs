@@ -19,15 +19,11 @@ use pyo3::types::{PyBytes, PyDict};
 use rand::{Rng, SeedableRng};
 
 use pmp_common::action::{Action, ActionConfig};
-use pmp_common::env::{Env as RustEnv, EnvConfig, Scenario, Step};
+use pmp_common::env::{Env as RustEnv, EnvConfig, Scenario, Step, TEST_EVERY};
 use pmp_common::grid::{ContextGrid, EGO_FEATURES, GridMode, LEN};
 use pmp_common::labels::LabelConfig;
 use pmp_common::ngsim::{self, ParseOptions, WindowSpec};
 use pmp_common::predict::{ConstantVelocity, PredictionCache};
-
-/// One in this many tracks (by index) is a held-out (`test`) episode, as `pmp`'s
-/// `WINDOW@test` datasets.
-const TEST_EVERY: u32 = 5;
 
 fn value_error(what: &str, e: impl std::fmt::Display) -> PyErr {
     PyValueError::new_err(format!("{what}: {e}"))
