@@ -15,7 +15,7 @@
 //! Rewards enter the target multiplied by [`DdqnConfig::reward_scale`].
 //!
 //! Rooms: `config.rs` ([`DdqnConfig`], [`EpsilonConfig`]), `weights.rs` ([`Weights`]),
-//! `policy.rs` ([`GreedyPolicy`]), `native.rs` (the update in plain Rust, the default
+//! `policy.rs` ([`GreedyPolicy`]), `persist.rs` (checkpoints), `native.rs` (the update in plain Rust, the default
 //! [`HeadBackend`]), `adam.rs` (the libtorch backend's optimizer), the rest here; unit tests in
 //! `tests.rs`.
 //!
@@ -40,13 +40,15 @@ use crate::core::Item;
 use pmp_common::action::Action;
 use pmp_common::grid::{CHANNELS, COLS, ContextGrid, EGO_FEATURES, LEN, ROWS};
 
-use crate::checkpoint::{self, DataFingerprint, Manifest, ModelKind};
+use crate::checkpoint::{self, DataFingerprint, ModelKind};
 use crate::encoder::{Encoder, EncoderConfig};
 use crate::{Error, Result};
 
 mod adam;
 mod config;
 mod native;
+mod persist;
+use persist::encoder_config_of;
 mod policy;
 mod weights;
 
@@ -578,59 +580,6 @@ impl Ddqn {
         }
     }
 
-    /// Reads the native head's online and target parameters from the tensors (after anything
-    /// wrote the tensors: construction, a load, an import).
-    fn native_from_tensors(&mut self) -> Result<()> {
-        self.stale.store(false, std::sync::atomic::Ordering::Release);
-        let Some(n) = &mut self.native else { return Ok(()) };
-        let online = self.vs.variables();
-        let target = self.target_vs.variables();
-        for (k, name) in native::NAMES.iter().enumerate() {
-            for (vars, which) in [(&online, "online"), (&target, "target")] {
-                let t = vars.get(*name).ok_or_else(|| {
-                    Error::invalid("ddqn", format!("the {which} head has no `{name}`"))
-                })?;
-                let values = tensor_values(t);
-                if which == "online" {
-                    n.set_online(k, &values)?;
-                } else {
-                    n.set_target(k, &values)?;
-                }
-            }
-        }
-        Ok(())
-    }
-
-    /// Writes the native head's parameters into the tensors if it moved since they were last
-    /// written: called by everything that reads the head's tensors.
-    fn fresh(&self) {
-        if self.stale.swap(false, std::sync::atomic::Ordering::AcqRel) {
-            self.native_to_tensors(true);
-        }
-    }
-
-    /// Writes the native head's online parameters (and with `target` its target's) into the
-    /// tensors.
-    fn native_to_tensors(&self, target: bool) {
-        let Some(n) = &self.native else { return };
-        let shapes = n.shapes();
-        let write = |vs: &VarStore, values: [&[f32]; 6]| {
-            let vars = vs.variables();
-            tch::no_grad(|| {
-                for ((name, v), shape) in native::NAMES.iter().zip(values).zip(&shapes) {
-                    if let Some(t) = vars.get(*name) {
-                        let mut t = t.shallow_clone();
-                        t.copy_(&Tensor::from_slice(v).view(shape.as_slice()));
-                    }
-                }
-            });
-        };
-        write(&self.vs, n.online());
-        if target {
-            write(&self.target_vs, n.target());
-        }
-    }
-
     /// The double-Q targets `y = reward_scale · r + γⁿ (1 − done) Q_target(s′, argmax_a
     /// Q_online(s′, a))` of `batch` (n = [`DdqnConfig::n_step`]), `[N]`, without gradient.
     pub fn targets(&self, batch: &Batch) -> Result<Tensor> {
@@ -894,158 +843,6 @@ impl Ddqn {
             "target": "double_q_online_argmax_target_value",
         })
     }
-
-    /// Writes checkpoint `dir` ([`ModelKind::Ddqn`], step = version) with the encoder and the
-    /// online head (the target head equals the online head after a load; the optimizer state
-    /// is not kept).
-    pub fn save(
-        &self,
-        dir: &Path,
-        data: Vec<DataFingerprint>,
-        metrics: serde_json::Value,
-    ) -> Result<PathBuf> {
-        self.fresh();
-        let mut manifest = Manifest::new(ModelKind::Ddqn, self.updates, self.manifest_config());
-        manifest.data = data;
-        manifest.metrics = metrics;
-        let path = checkpoint::save(dir, manifest, &self.vs)?;
-        tracing::info!(checkpoint = %path.display(), version = self.updates, "DDQN checkpoint written");
-        Ok(path)
-    }
-
-    /// Like [`save`](Self::save), plus what continuing the training needs: the target head,
-    /// Adam's moments and step count (`training.safetensors`), and `extra` (the caller's own
-    /// state, e.g. the learner's curriculum) in `training.json`. [`restore_training`]
-    /// (Self::restore_training) continues from it exactly.
-    pub fn save_training(
-        &self,
-        dir: &Path,
-        data: Vec<DataFingerprint>,
-        metrics: serde_json::Value,
-        extra: serde_json::Value,
-    ) -> Result<PathBuf> {
-        self.fresh();
-        let mut manifest = Manifest::new(ModelKind::Ddqn, self.updates, self.manifest_config());
-        manifest.data = data;
-        manifest.metrics = metrics;
-        let (mut tensors, adam_step) = match &self.native {
-            Some(n) => {
-                let (m, v, step) = n.adam();
-                let shapes = n.shapes();
-                let mut out = Vec::with_capacity(12);
-                for (k, name) in native::NAMES.iter().enumerate() {
-                    let view = |x: &[f32]| Tensor::from_slice(x).view(shapes[k].as_slice());
-                    out.push((format!("adam.m.{name}"), view(m[k])));
-                    out.push((format!("adam.v.{name}"), view(v[k])));
-                }
-                (out, step)
-            }
-            None => self.opt.state(),
-        };
-        for (n, t) in self.target_vs.variables() {
-            tensors.push((format!("target.{n}"), t.detach().to_kind(Kind::Float).contiguous()));
-        }
-        tensors.sort_by(|a, b| a.0.cmp(&b.0));
-        let state = serde_json::json!({
-            "updates": self.updates,
-            "adam_step": adam_step,
-            "extra": extra,
-        });
-        let path = checkpoint::save_with(dir, manifest, &self.vs, |tmp| {
-            let t = tmp.join(TRAINING_TENSORS);
-            Tensor::write_safetensors(&tensors, &t)?;
-            checkpoint::fsync_file(&t)?;
-            let j = tmp.join(TRAINING_STATE);
-            let bytes = serde_json::to_vec_pretty(&state)
-                .map_err(|e| Error::checkpoint(dir, format!("{TRAINING_STATE}: {e}")))?;
-            std::fs::write(&j, bytes).map_err(|e| Error::io(&j, e))?;
-            checkpoint::fsync_file(&j)
-        })?;
-        tracing::info!(checkpoint = %path.display(), version = self.updates, "DDQN training checkpoint written");
-        Ok(path)
-    }
-
-    /// Whether checkpoint `dir` holds a training state ([`save_training`](Self::save_training)).
-    pub fn has_training_state(dir: &Path) -> bool {
-        dir.join(TRAINING_STATE).is_file() && dir.join(TRAINING_TENSORS).is_file()
-    }
-
-    /// Continues from a [`save_training`](Self::save_training) checkpoint: online weights
-    /// (encoder and head; shapes must match this model's), target head, Adam state and the
-    /// update count; returns the caller's `extra`.
-    pub fn restore_training(&mut self, dir: &Path) -> Result<serde_json::Value> {
-        self.fresh();
-        checkpoint::load(dir, ModelKind::Ddqn, &mut self.vs)?;
-        let j = dir.join(TRAINING_STATE);
-        let bytes = std::fs::read(&j).map_err(|e| Error::io(&j, e))?;
-        let state: serde_json::Value = serde_json::from_slice(&bytes)
-            .map_err(|e| Error::checkpoint(dir, format!("{TRAINING_STATE}: {e}")))?;
-        let field = |k: &str| {
-            state[k].as_u64().ok_or_else(|| {
-                Error::checkpoint(dir, format!("{TRAINING_STATE}: `{k}` is missing or not a count"))
-            })
-        };
-        let (updates, adam_step) = (field("updates")?, field("adam_step")?);
-        let stored: std::collections::HashMap<String, Tensor> =
-            Tensor::read_safetensors(dir.join(TRAINING_TENSORS))?.into_iter().collect();
-        self.opt.restore(&stored, adam_step).map_err(|e| Error::checkpoint(dir, e.to_string()))?;
-        if let Some(n) = &mut self.native {
-            for (k, name) in native::NAMES.iter().enumerate() {
-                let (m, v) =
-                    (&stored[&format!("adam.m.{name}")], &stored[&format!("adam.v.{name}")]);
-                n.set_adam(k, &tensor_values(m), &tensor_values(v), adam_step)
-                    .map_err(|e| Error::checkpoint(dir, e.to_string()))?;
-            }
-        }
-        tch::no_grad(|| -> Result<()> {
-            for (n, mut t) in self.target_vs.variables() {
-                let key = format!("target.{n}");
-                let src = stored.get(&key).ok_or_else(|| {
-                    Error::checkpoint(dir, format!("{TRAINING_TENSORS}: `{key}` is missing"))
-                })?;
-                if src.size() != t.size() {
-                    return Err(Error::checkpoint(
-                        dir,
-                        format!("`{key}` has shape {:?}, the model {:?}", src.size(), t.size()),
-                    ));
-                }
-                t.copy_(src);
-            }
-            Ok(())
-        })?;
-        self.updates = updates;
-        self.native_from_tensors().map_err(|e| Error::checkpoint(dir, e.to_string()))?;
-        Ok(state["extra"].clone())
-    }
-
-    /// Reads DDQN checkpoint `dir`: configuration from its manifest, weights, version = step.
-    pub fn load(dir: &Path) -> Result<Ddqn> {
-        let manifest = checkpoint::load_manifest(dir)?;
-        let mut ddqn = manifest.config.get("ddqn").cloned().unwrap_or_default();
-        // Checkpoints written before the ego state existed hold grid-only heads.
-        if let Some(o) = ddqn.as_object_mut() {
-            o.entry("ego_state").or_insert(serde_json::Value::Bool(false));
-        }
-        let cfg: DdqnConfig = serde_json::from_value(ddqn)
-            .map_err(|e| Error::checkpoint(dir, format!("config.ddqn: {e}")))?;
-        let enc_cfg = encoder_config_of(&manifest, dir)?
-            .ok_or_else(|| Error::checkpoint(dir, "manifest has no config.encoder"))?;
-        let inner: EncoderOrigin = manifest
-            .config
-            .get("encoder_origin")
-            .cloned()
-            .map(serde_json::from_value)
-            .transpose()
-            .map_err(|e| Error::checkpoint(dir, format!("config.encoder_origin: {e}")))?
-            .unwrap_or(EncoderOrigin::Random { seed: 0 });
-        let origin = EncoderOrigin::Ddqn { path: dir.to_path_buf(), from: Box::new(inner) };
-        let mut d = Ddqn::build(&cfg, &enc_cfg, origin)?;
-        let m = checkpoint::load(dir, ModelKind::Ddqn, &mut d.vs)?;
-        d.updates = m.step;
-        d.sync_target();
-        d.native_from_tensors()?;
-        Ok(d)
-    }
 }
 
 /// A tensor's values as `f32`, in row-major order.
@@ -1055,16 +852,6 @@ fn tensor_values(t: &Tensor) -> Vec<f32> {
     let mut out = vec![0f32; n];
     t.copy_data(&mut out, n);
     out
-}
-
-fn encoder_config_of(manifest: &Manifest, dir: &Path) -> Result<Option<EncoderConfig>> {
-    manifest
-        .config
-        .get("encoder")
-        .cloned()
-        .map(serde_json::from_value::<EncoderConfig>)
-        .transpose()
-        .map_err(|e| Error::checkpoint(dir, format!("config.encoder: {e}")))
 }
 
 #[cfg(test)]

@@ -497,3 +497,60 @@ impl NativeHead {
         }
     }
 }
+
+/// The native head beside the libtorch tensors of [`Ddqn`](super::Ddqn): reading them in after
+/// a load or an import, writing them out before something reads them.
+impl super::Ddqn {
+    /// Reads the native head's online and target parameters from the tensors (after anything
+    /// wrote the tensors: construction, a load, an import).
+    pub(super) fn native_from_tensors(&mut self) -> Result<()> {
+        self.stale.store(false, std::sync::atomic::Ordering::Release);
+        let Some(n) = &mut self.native else { return Ok(()) };
+        let online = self.vs.variables();
+        let target = self.target_vs.variables();
+        for (k, name) in NAMES.iter().enumerate() {
+            for (vars, which) in [(&online, "online"), (&target, "target")] {
+                let t = vars.get(*name).ok_or_else(|| {
+                    Error::invalid("ddqn", format!("the {which} head has no `{name}`"))
+                })?;
+                let values = super::tensor_values(t);
+                if which == "online" {
+                    n.set_online(k, &values)?;
+                } else {
+                    n.set_target(k, &values)?;
+                }
+            }
+        }
+        Ok(())
+    }
+
+    /// Writes the native head's parameters into the tensors if it moved since they were last
+    /// written: called by everything that reads the head's tensors.
+    pub(super) fn fresh(&self) {
+        if self.stale.swap(false, std::sync::atomic::Ordering::AcqRel) {
+            self.native_to_tensors(true);
+        }
+    }
+
+    /// Writes the native head's online parameters (and with `target` its target's) into the
+    /// tensors.
+    pub(super) fn native_to_tensors(&self, target: bool) {
+        let Some(n) = &self.native else { return };
+        let shapes = n.shapes();
+        let write = |vs: &tch::nn::VarStore, values: [&[f32]; 6]| {
+            let vars = vs.variables();
+            tch::no_grad(|| {
+                for ((name, v), shape) in NAMES.iter().zip(values).zip(&shapes) {
+                    if let Some(t) = vars.get(*name) {
+                        let mut t = t.shallow_clone();
+                        t.copy_(&tch::Tensor::from_slice(v).view(shape.as_slice()));
+                    }
+                }
+            });
+        };
+        write(&self.vs, n.online());
+        if target {
+            write(&self.target_vs, n.target());
+        }
+    }
+}

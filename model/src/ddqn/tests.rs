@@ -1,6 +1,7 @@
 //! Unit tests of the module.
 
 use super::*;
+use crate::checkpoint::Manifest;
 
 fn tiny_encoder() -> EncoderConfig {
     EncoderConfig { conv1_channels: 2, conv2_channels: 2, embedding: 2, ..EncoderConfig::default() }
