@@ -37,6 +37,11 @@ pub struct DdqnArgs {
     /// off-road steps forever (`true` or `false`; the paper: false). Evaluations drive on.
     #[arg(long, env = "PMP_OFF_ROAD_TERMINAL", default_value_t = true, action = clap::ArgAction::Set)]
     pub off_road_terminal: bool,
+    /// Training-only reward of a decision that is a jerk after the one before (its lateral or
+    /// longitudinal index moves by more than one), in Algorithm 2's units, ≤ 0 (the paper: 0).
+    /// Evaluations and reported rewards are Algorithm 2's alone.
+    #[arg(long, env = "PMP_JERK_PRICE", default_value_t = pmp_model::ddqn::DEFAULT_JERK_PRICE, allow_negative_numbers = true)]
+    pub jerk_price: f64,
     /// Which code runs the learner's updates: `native` (plain Rust over flat buffers, several
     /// times faster on a CPU) or `libtorch` (autograd; the reference, and the way to a GPU).
     /// Both make the same update (docs/performance.md, "Learner").
@@ -57,7 +62,7 @@ impl DdqnArgs {
         reason = "this file is compiled into both binaries; only pmp-torch's reproduce calls it"
     )]
     pub fn paper_setup(&self) -> DdqnArgs {
-        DdqnArgs { ego_state: false, n_step: 1, ..self.clone() }
+        DdqnArgs { ego_state: false, n_step: 1, jerk_price: 0.0, ..self.clone() }
     }
 
     /// The same options as command-line arguments of a child `pmp learner`.
@@ -79,6 +84,8 @@ impl DdqnArgs {
             self.demonstrations.to_string(),
             "--off-road-terminal".into(),
             self.off_road_terminal.to_string(),
+            "--jerk-price".into(),
+            self.jerk_price.to_string(),
             "--head-backend".into(),
             self.head_backend.clone(),
             "--learner-threads".into(),

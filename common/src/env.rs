@@ -20,7 +20,7 @@ use serde::{Deserialize, Serialize};
 use crate::action::{Action, ActionConfig};
 use crate::grid::{self, ContextGrid, FUTURE, FutureInput, GridGeometry, GridMode, PAST};
 use crate::labels::{LabelConfig, Labels};
-use crate::metrics::StepOutcome;
+use crate::metrics::{Detail, StepOutcome};
 use crate::ngsim::{Dataset, Location, ParseReport, RawRow, Track};
 use crate::predict::{ConstantVelocity, PredictionCache};
 use crate::reward::{self, RewardConfig, RewardTerms};
@@ -332,6 +332,7 @@ impl Env {
             route_lanes: route_lanes(ds, t, s.k, s.pos.0, lw),
             lead,
             traffic_speed,
+            prev_action: s.prev_action,
         };
         obs.set_ego(grid::ego_state(&pose, self.cfg.grid.lane_width_m, self.road_width));
     }
@@ -373,6 +374,13 @@ impl Env {
             near_collision: terms.n_count > 0,
             off_road: terms.r_off_road != 0.0,
             reward: terms.total,
+            detail: Detail {
+                r_dis: terms.r_dis,
+                r_imit: terms.r_imit,
+                r_off_road: terms.r_off_road,
+                log_gap_m: (next.0 - actual.0).hypot(next.1 - actual.1),
+                speed_diff: v_up - f64::from(ds.speed[row + 1]),
+            },
         };
 
         s.prev = s.pos;
@@ -468,6 +476,8 @@ pub fn logged_observations(
             route_lanes: route_lanes(ds, &t, k, p.0, geo.lane_width_m),
             lead,
             traffic_speed,
+            // The decision it was executing: the logged human decision one step before.
+            prev_action: (k > 0).then(|| sc.labels.human[(t.offset + k - 1) as usize]),
         };
         grid.set_ego(grid::ego_state(&pose, geo.lane_width_m, road_width));
         visit(k, (t.offset + k) as usize, &grid);
@@ -724,6 +734,11 @@ mod tests {
         assert!(e[1] < want[1] as f32, "{e:?}");
         assert!(e[2] < 0.0 && e[3] < -0.5, "{e:?}");
         assert_eq!(e[4], 0.5, "{e:?}");
+        // The decision it is executing: hard left & brake (before the first step: none, read
+        // as same lane & cruise).
+        assert_eq!((want.len(), e[8], e[9]), (7, -1.0, 1.0), "{e:?}");
+        env.reset(0, &mut obs).unwrap();
+        assert_eq!((obs.ego()[8], obs.ego()[9]), (0.0, 0.0));
     }
 
     #[test]

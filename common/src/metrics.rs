@@ -38,6 +38,42 @@ pub struct StepOutcome {
     pub off_road: bool,
     /// The step's total reward.
     pub reward: f64,
+    /// Algorithm 2's terms and the ego against its recorded vehicle.
+    pub detail: Detail,
+}
+
+/// What the metrics report beside the paper's: Algorithm 2's reward term by term and how the
+/// ego drives against its recorded vehicle. Per step in a [`StepOutcome`], summed in an
+/// [`EpisodeCounts`], averaged per step in a [`MetricSet`].
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+#[serde(default)]
+pub struct Detail {
+    /// Algorithm 2's distance term `r_dis`.
+    pub r_dis: f64,
+    /// Algorithm 2's imitation term `r_imit`.
+    pub r_imit: f64,
+    /// Algorithm 2's off-road term `r_off_road`.
+    pub r_off_road: f64,
+    /// Distance from the ego to its recorded vehicle's position at the same frame, m.
+    pub log_gap_m: f64,
+    /// The ego's speed minus its recorded vehicle's at the same frame, m/s.
+    pub speed_diff: f64,
+}
+
+impl Detail {
+    const LEN: usize = 5;
+
+    fn to_array(self) -> [f64; Self::LEN] {
+        [self.r_dis, self.r_imit, self.r_off_road, self.log_gap_m, self.speed_diff]
+    }
+
+    fn from_array(a: [f64; Self::LEN]) -> Detail {
+        Detail { r_dis: a[0], r_imit: a[1], r_off_road: a[2], log_gap_m: a[3], speed_diff: a[4] }
+    }
+
+    fn scaled(self, k: f64) -> Detail {
+        Detail::from_array(self.to_array().map(|v| v * k))
+    }
 }
 
 /// Whether `action` is a jerk after `prev`; the first step of an episode (`prev = None`) is not.
@@ -65,6 +101,10 @@ pub struct MetricSet {
     pub off_road_pct: f64,
     /// Mean reward per step (0 for an empty set).
     pub mean_reward: f64,
+    /// Means per step of Algorithm 2's terms and of the ego against its recorded vehicle (0
+    /// for an empty set; absent from metrics written before it: 0).
+    #[serde(default)]
+    pub detail: Detail,
 }
 
 /// The metrics of an evaluation: consensus steps, conflict steps and all steps.
@@ -95,6 +135,9 @@ pub struct EpisodeCounts {
     pub accel_sum: f64,
     /// Sum of the steps' rewards.
     pub reward_sum: f64,
+    /// Sums of the steps' [`Detail`]s.
+    #[serde(default)]
+    pub detail_sum: Detail,
 }
 
 impl EpisodeCounts {
@@ -105,6 +148,8 @@ impl EpisodeCounts {
         self.off_road += other.off_road;
         self.accel_sum += other.accel_sum;
         self.reward_sum += other.reward_sum;
+        let (a, b) = (self.detail_sum.to_array(), other.detail_sum.to_array());
+        self.detail_sum = Detail::from_array(std::array::from_fn(|i| a[i] + b[i]));
     }
 }
 
@@ -214,6 +259,7 @@ struct Totals {
     off_road: u64,
     accel: ExactSum,
     reward: ExactSum,
+    detail: [ExactSum; Detail::LEN],
 }
 
 impl Totals {
@@ -224,6 +270,9 @@ impl Totals {
         self.off_road += u64::from(s.off_road);
         self.accel.add(s.accel);
         self.reward.add(s.reward);
+        for (sum, v) in self.detail.iter_mut().zip(s.detail.to_array()) {
+            sum.add(v);
+        }
     }
 
     fn merge(&mut self, other: &Totals) {
@@ -233,6 +282,9 @@ impl Totals {
         self.off_road += other.off_road;
         self.accel.add_sum(&other.accel);
         self.reward.add_sum(&other.reward);
+        for (sum, o) in self.detail.iter_mut().zip(&other.detail) {
+            sum.add_sum(o);
+        }
     }
 
     fn counts(&self) -> EpisodeCounts {
@@ -243,6 +295,7 @@ impl Totals {
             off_road: self.off_road,
             accel_sum: self.accel.value(),
             reward_sum: self.reward.value(),
+            detail_sum: Detail::from_array(std::array::from_fn(|i| self.detail[i].value())),
         }
     }
 
@@ -265,6 +318,7 @@ fn metric_set(c: &EpisodeCounts) -> MetricSet {
         near_collision_pct: pct(c.near_collisions),
         off_road_pct: pct(c.off_road),
         mean_reward: c.reward_sum / n,
+        detail: c.detail_sum.scaled(1.0 / n),
     }
 }
 
@@ -492,7 +546,15 @@ mod tests {
     use crate::action::{Lateral, Longitudinal};
 
     fn step(consensus: bool, accel: f64, jerk: bool, near: bool) -> StepOutcome {
-        StepOutcome { consensus, accel, jerk, near_collision: near, off_road: false, reward: accel }
+        StepOutcome {
+            consensus,
+            accel,
+            jerk,
+            near_collision: near,
+            off_road: false,
+            reward: accel,
+            detail: Detail { r_dis: accel, log_gap_m: 2.0 * accel, ..Detail::default() },
+        }
     }
 
     /// Two episodes: 4 consensus and 2 conflict steps in the first, 1 conflict in the second.
@@ -548,6 +610,11 @@ mod tests {
         close(m.all.uncomfortable_pct, 300.0 / 7.0);
         close(m.all.near_collision_pct, 300.0 / 7.0);
         close(m.all.off_road_pct, 100.0 / 7.0);
+        // The details are per-step means too: r_dis = accel, log gap = 2 accel.
+        close(m.all.detail.r_dis, 1.3 / 7.0);
+        close(m.all.detail.log_gap_m, 2.6 / 7.0);
+        close(m.conflict.detail.log_gap_m, 0.6 / 3.0);
+        assert_eq!((m.all.detail.r_imit, m.all.detail.speed_diff), (0.0, 0.0));
     }
 
     #[test]
@@ -561,6 +628,7 @@ mod tests {
         );
         assert_eq!((e[0].conflict.steps, e[0].conflict.near_collisions), (2, 1));
         close(e[0].conflict.accel_sum, 0.0);
+        close(e[0].consensus.detail_sum.log_gap_m, 2.0);
         assert_eq!((e[1].consensus.steps, e[1].conflict.steps, e[1].conflict.jerks), (0, 1, 1));
         assert_eq!(e[0].subset(Subset::All).steps, 6);
         close(pooled(e, Stat::UncomfortablePct, Subset::All), 300.0 / 7.0);
@@ -618,6 +686,7 @@ mod tests {
                     near_collision: (e * t) % 5 == 2,
                     off_road: t == 3,
                     reward: 1e8 * a + 0.1,
+                    detail: Detail { r_imit: 1e8 * a - 0.1, speed_diff: a, ..Detail::default() },
                 });
             }
             episodes.push(steps);
@@ -684,6 +753,7 @@ mod tests {
                     near_collision: (e + 3 * t) % 9 == 0,
                     off_road: false,
                     reward: 0.0,
+                    detail: Detail::default(),
                 })
                 .collect();
             episodes.push(steps);

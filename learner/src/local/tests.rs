@@ -478,7 +478,8 @@ fn the_default_ddqn_beats_cruise_on_held_out_vehicles() {
 /// [`DdqnConfig::episode_steps`]; 0 drives whole pieces) [120], `PMP_SWEEP_PIECE` (frames per training piece; 100000 trains on
 /// whole tracks) [150], `PMP_SWEEP_DEMO` (share of demonstration episodes,
 /// [`pmp_model::ddqn::EpsilonConfig::demonstrations`]) [0.25], `PMP_SWEEP_CURVE` (evaluate the greedy policy every this many
-/// updates, for a learning curve; 0 = only at the end) [0]. E.g.
+/// updates, for a learning curve; 0 = only at the end) [0], `PMP_SWEEP_JERK` (the training-only
+/// price of a jerk decision, [`DdqnConfig::jerk_price`]) [the default]. E.g.
 /// `PMP_SWEEP_GAMMA=0.95,0.99 cargo test -p pmp-learner --lib local::tests::learning_sweep
 /// -- --ignored --nocapture`.
 #[test]
@@ -500,7 +501,10 @@ fn learning_sweep() {
         for lr in list("PMP_SWEEP_LR", "1e-4") {
             for target in list("PMP_SWEEP_TARGET", "500") {
                 for n in list("PMP_SWEEP_NSTEP", "3") {
-                    for period in list("PMP_SWEEP_PERIOD", "5") {
+                    for (period, jerk) in list("PMP_SWEEP_PERIOD", "5").into_iter().flat_map(|p| {
+                        let default = pmp_model::ddqn::DEFAULT_JERK_PRICE.to_string();
+                        list("PMP_SWEEP_JERK", &default).into_iter().map(move |j| (p, j))
+                    }) {
                         for (demo, seed) in
                             list("PMP_SWEEP_DEMO", "0.25").into_iter().flat_map(|d| {
                                 list("PMP_SWEEP_SEEDS", "1,2,3").into_iter().map(move |s| (d, s))
@@ -519,12 +523,13 @@ fn learning_sweep() {
                                 decision_period: period as u32,
                                 ego_state,
                                 episode_steps,
+                                jerk_price: jerk,
                                 ..base
                             };
                             let t0 = Instant::now();
                             let h = held_out_run(ddqn, updates, piece, curve);
                             let name = format!(
-                                "episode steps {episode_steps:?} ego state {ego_state} gamma {gamma} lr {lr} target {target} n {n} period {period} demo {demo} seed {seed}, {updates} updates, pieces of {piece} frames"
+                                "episode steps {episode_steps:?} ego state {ego_state} gamma {gamma} lr {lr} target {target} n {n} period {period} jerk price {jerk} demo {demo} seed {seed}, {updates} updates, pieces of {piece} frames"
                             );
                             eprintln!("{} ({:.0} s)", h.line(&name), t0.elapsed().as_secs_f64());
                             for (u, pieces, tracks) in &h.curve {

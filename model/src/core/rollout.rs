@@ -50,6 +50,9 @@ pub struct RolloutConfig {
     /// End an episode as a priced terminal at its first step off the road
     /// ([`crate::ddqn::DdqnConfig::off_road_terminal`]).
     pub off_road_terminal: bool,
+    /// Training-only reward added to a decision that is a jerk after the previous one
+    /// ([`crate::ddqn::DdqnConfig::jerk_price`]); the episode's return stays Algorithm 2's.
+    pub jerk_price: f64,
 }
 
 /// One environment slot.
@@ -366,6 +369,10 @@ impl Rollout {
             }
             let discount = self.discounts[slot.acc_steps as usize];
             slot.acc += discount * st.reward.total;
+            if st.outcome.jerk {
+                // Only a decision's first step can be a jerk (the action is held after it).
+                slot.acc += discount * self.cfg.jerk_price;
+            }
             // Off the road with the terminal rule: the rest of the episode is priced as
             // off-road steps forever, and the episode ends here.
             let off_road_end = self.cfg.off_road_terminal && st.outcome.off_road && !slot.demo;
@@ -481,6 +488,7 @@ mod tests {
             decision_period: 1,
             episode_steps: None,
             off_road_terminal: false,
+            jerk_price: 0.0,
         }
     }
 
@@ -556,6 +564,29 @@ mod tests {
         // Its own reward (k2 = −6 and the rest of Algorithm 2) plus k2 · γ / (1 − γ) = −54.
         let own = end.ret as f32;
         assert!((it.reward - (own - 54.0)).abs() < 1e-3, "reward {} own {own}", it.reward);
+    }
+
+    #[test]
+    fn a_jerk_decision_carries_its_price_and_the_return_stays_algorithm_2s() {
+        let sc = scenario(80);
+        let mut net = network();
+        let (free, free_end, _) = drive(&mut net, &sc, config(1, 3), 0);
+        let cfg = RolloutConfig { jerk_price: -10.0, ..config(1, 3) };
+        let (priced, priced_end, _) = drive(&mut net, &sc, cfg, 0);
+        assert_eq!(free_end, priced_end, "the episode's return is Algorithm 2's alone");
+        assert_eq!(free.len(), priced.len());
+        let mut jerks = 0;
+        for (i, (a, b)) in free.iter().zip(&priced).enumerate() {
+            assert_eq!(a.action, b.action, "the same seed explores the same way");
+            let jerk = i > 0 && {
+                let act = |k: u8| Action::from_index(usize::from(k)).unwrap();
+                act(a.action).is_jerk_after(act(free[i - 1].action))
+            };
+            jerks += usize::from(jerk);
+            let want = if jerk { -10.0 } else { 0.0 };
+            assert!((b.reward - a.reward - want).abs() < 1e-4, "step {i}: {} vs {}", b.reward, a.reward);
+        }
+        assert!(jerks > 5, "random exploration should jerk: {jerks}");
     }
 
     #[test]

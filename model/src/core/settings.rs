@@ -54,6 +54,9 @@ pub struct ActorSettings {
     /// ([`crate::ddqn::DdqnConfig::off_road_terminal`]).
     #[serde(default)]
     pub off_road_terminal: bool,
+    /// Training-only reward of a jerk decision ([`crate::ddqn::DdqnConfig::jerk_price`]).
+    #[serde(default)]
+    pub jerk_price: f64,
 }
 
 impl ActorSettings {
@@ -84,6 +87,7 @@ impl ActorSettings {
             send_batch,
             lease_timeout_s,
             off_road_terminal: ddqn.off_road_terminal,
+            jerk_price: ddqn.jerk_price,
         }
     }
 
@@ -100,6 +104,7 @@ impl ActorSettings {
             decision_period: self.decision_period,
             episode_steps: self.episode_steps,
             off_road_terminal: self.off_road_terminal,
+            jerk_price: self.jerk_price,
         }
     }
 }
@@ -203,6 +208,7 @@ impl ActorSettings {
             send_batch: u32::try_from(self.send_batch).unwrap_or(u32::MAX),
             lease_timeout_s: self.lease_timeout_s,
             off_road_terminal: self.off_road_terminal,
+            jerk_price: self.jerk_price,
         }
     }
 
@@ -302,6 +308,12 @@ impl ActorSettings {
                 format!("must be a positive number of seconds, got {}", p.lease_timeout_s),
             ));
         }
+        if !(p.jerk_price.is_finite() && p.jerk_price <= 0.0) {
+            return Err(invalid(
+                "jerk_price",
+                format!("must be finite and at most 0, got {}", p.jerk_price),
+            ));
+        }
         let eps = required("epsilon", &p.epsilon)?;
         let epsilon = EpsilonConfig {
             start: eps.start,
@@ -340,6 +352,7 @@ impl ActorSettings {
             send_batch: at_least_one("send_batch", p.send_batch)? as usize,
             lease_timeout_s: p.lease_timeout_s,
             off_road_terminal: p.off_road_terminal,
+            jerk_price: p.jerk_price,
         })
     }
 }
@@ -368,6 +381,7 @@ mod tests {
             send_batch: 256,
             lease_timeout_s: 30.0,
             off_road_terminal: true,
+            jerk_price: -2.0,
         }
     }
 

@@ -185,11 +185,25 @@ pub struct DdqnConfig {
     /// drives on, as the paper does (checkpoints without the field were trained so).
     #[serde(default)]
     pub off_road_terminal: bool,
+    /// Training-only reward added to every decision that is a jerk after the one before it
+    /// ([`Action::is_jerk_after`](pmp_common::action::Action::is_jerk_after): its lateral or
+    /// longitudinal index moves by more than one), in Algorithm 2's units per decision (before
+    /// [`Self::reward_scale`]). Algorithm 2 has no comfort term, so a policy trained on it
+    /// alone flips between actions whose values differ by less than their noise; the price
+    /// makes a jerk cost what it costs a passenger. It shapes training only: evaluations and
+    /// the reported rewards are Algorithm 2's. The ego state carries the decision being
+    /// executed, so the Q head can tell which actions would be jerks. Finite and ≤ 0; 0 is the
+    /// paper (checkpoints without the field were trained so).
+    #[serde(default)]
+    pub jerk_price: f64,
     /// Which code runs the updates. Default [`HeadBackend::Native`] (checkpoints without the
     /// field load with it; the weights are the same tensors either way).
     #[serde(default)]
     pub backend: HeadBackend,
 }
+
+/// [`DdqnConfig::jerk_price`]'s default.
+pub const DEFAULT_JERK_PRICE: f64 = -5.0;
 
 impl Default for DdqnConfig {
     fn default() -> Self {
@@ -212,6 +226,7 @@ impl Default for DdqnConfig {
             seed: 0,
             ego_state: true,
             off_road_terminal: true,
+            jerk_price: DEFAULT_JERK_PRICE,
             backend: HeadBackend::Native,
         }
     }
@@ -220,6 +235,12 @@ impl Default for DdqnConfig {
 impl DdqnConfig {
     /// Checks ranges.
     pub fn validate(&self) -> Result<()> {
+        if !(self.jerk_price.is_finite() && self.jerk_price <= 0.0) {
+            return Err(Error::invalid(
+                "ddqn.jerk_price",
+                format!("must be finite and at most 0, got {}", self.jerk_price),
+            ));
+        }
         if self.episode_steps == Some(0) {
             return Err(Error::invalid("ddqn.episode_steps", "must be at least 1 (or unset)"));
         }

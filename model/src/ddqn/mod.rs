@@ -52,7 +52,7 @@ use persist::encoder_config_of;
 mod policy;
 mod weights;
 
-pub use config::{DdqnConfig, EpsilonConfig, HeadBackend};
+pub use config::{DEFAULT_JERK_PRICE, DdqnConfig, EpsilonConfig, HeadBackend};
 pub use policy::GreedyPolicy;
 use weights::has_prefix;
 pub use weights::{NamedTensor, Weights};

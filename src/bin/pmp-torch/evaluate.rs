@@ -65,7 +65,8 @@ pub fn spread(all: &[u32], count: usize) -> Vec<u32> {
 }
 
 /// The paper's metrics of an evaluation as JSON: for `consensus`, `conflict` and `all`
-/// steps, `steps`, `mean_reward`, and `avg_accel`, `uncomfortable_pct`,
+/// steps, `steps`, `mean_reward`, `detail` (per-step means of Algorithm 2's terms and of the
+/// ego against its recorded vehicle, [`pmp_common::metrics::Detail`]), and `avg_accel`, `uncomfortable_pct`,
 /// `near_collision_pct`, `off_road_pct`, each `{value, ci95: [lo, hi]}` with a bootstrap
 /// interval over episodes (`resamples` draws seeded by `seed`).
 pub fn metrics_json(acc: &MetricsAccumulator, resamples: usize, seed: u64) -> serde_json::Value {
@@ -80,6 +81,7 @@ pub fn metrics_json(acc: &MetricsAccumulator, resamples: usize, seed: u64) -> se
         let mut o = serde_json::Map::new();
         o.insert("steps".into(), serde_json::json!(set.steps));
         o.insert("mean_reward".into(), serde_json::json!(set.mean_reward));
+        o.insert("detail".into(), serde_json::json!(set.detail));
         for (name, stat) in [
             ("avg_accel", Stat::AvgAccel),
             ("uncomfortable_pct", Stat::UncomfortablePct),
@@ -201,6 +203,30 @@ pub fn run(args: &EvaluateArgs) -> anyhow::Result<()> {
             cell("uncomfortable_pct", 1),
             cell("near_collision_pct", 1),
             cell("off_road_pct", 1)
+        );
+    }
+    println!(
+        "{:<10} {:>10} {:>10} {:>12} {:>10} {:>22} {:>24}",
+        "",
+        "reward",
+        "r_dis",
+        "r_imit",
+        "r_off_road",
+        "from recorded (m)",
+        "speed − recorded (m/s)"
+    );
+    for key in ["consensus", "conflict", "all"] {
+        let v = &report["metrics"][key];
+        let g = |k: &str| v["detail"][k].as_f64().unwrap_or(f64::NAN);
+        println!(
+            "{:<10} {:>10.3} {:>10.3} {:>12.3} {:>10.3} {:>22.2} {:>24.2}",
+            key,
+            v["mean_reward"].as_f64().unwrap_or(f64::NAN),
+            g("r_dis"),
+            g("r_imit"),
+            g("r_off_road"),
+            g("log_gap_m"),
+            g("speed_diff")
         );
     }
     Ok(())

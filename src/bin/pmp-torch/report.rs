@@ -11,7 +11,19 @@ use pmp_viz::{BarGroup, Series};
 use serde_json::Value;
 
 mod sections;
-use sections::{encoder_probe_section, synthetic_traffic_section};
+use sections::{encoder_probe_section, reward_terms_section, synthetic_traffic_section};
+
+/// Every policy row of the report's whole-study tables, in their order.
+const POLICY_ROWS: [&str; 8] = [
+    "Rule based",
+    "Reactive planner",
+    "Human (logged)",
+    "Imitation (P)",
+    "Imitation (PP)",
+    "Imitation (PMP)",
+    "PMP-DRL",
+    crate::reproduce::PAPER_SETUP_ROW,
+];
 
 /// One block of the document.
 enum Block {
@@ -312,16 +324,7 @@ pub fn write(report: &Value, out: &Path) -> anyhow::Result<Vec<PathBuf>> {
             }
         }
         let mut rows = Vec::new();
-        for row in [
-            "Rule based",
-            "Reactive planner",
-            "Human (logged)",
-            "Imitation (P)",
-            "Imitation (PP)",
-            "Imitation (PMP)",
-            "PMP-DRL",
-            crate::reproduce::PAPER_SETUP_ROW,
-        ] {
+        for row in POLICY_ROWS {
             let mut r = vec![row.to_string()];
             let mut any = false;
             for (d, _) in &datasets {
@@ -647,6 +650,15 @@ pub fn write(report: &Value, out: &Path) -> anyhow::Result<Vec<PathBuf>> {
             .map(|(r, _)| (r, None))
             .collect();
         comparison(&mut doc, report, "excerpt", "", &rows, &[]);
+    }
+
+    {
+        let mut datasets: Vec<(String, String)> =
+            tests.iter().map(|d| (d.clone(), window_label(report, d))).collect();
+        if report["excerpt_tables"].is_object() {
+            datasets.push(("excerpt".into(), "real NGSIM excerpt".into()));
+        }
+        reward_terms_section(&mut doc, report, &datasets, &POLICY_ROWS);
     }
 
     // Figures: metric bars.

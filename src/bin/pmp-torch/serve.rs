@@ -160,6 +160,7 @@ pub fn learner(args: LearnerArgs) -> anyhow::Result<()> {
     cfg.ddqn.ego_state = args.ddqn.ego_state;
     cfg.ddqn.epsilon.demonstrations = args.ddqn.demonstrations;
     cfg.ddqn.off_road_terminal = args.ddqn.off_road_terminal;
+    cfg.ddqn.jerk_price = args.ddqn.jerk_price;
     cfg.ddqn.backend = match args.ddqn.head_backend.as_str() {
         "libtorch" => pmp_model::ddqn::HeadBackend::Libtorch,
         _ => pmp_model::ddqn::HeadBackend::Native,

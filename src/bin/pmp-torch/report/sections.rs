@@ -1,12 +1,12 @@
-//! The report's sections on the data and the encoder: the calibration checks of every
-//! window, the synthetic window beside the real excerpt, and the linear probe of the frozen
-//! encoder.
+//! The report's sections on the data, the encoder and the reward: the calibration checks of
+//! every window, the synthetic window beside the real excerpt, the linear probe of the frozen
+//! encoder, and every policy's reward term by term.
 
 use std::path::{Path, PathBuf};
 
 use serde_json::Value;
 
-use super::{Doc, f, spread_cell};
+use super::{Doc, entries, f, spread_cell};
 
 /// The calibration checks of every window against the paper's tables, and the synthetic
 /// window beside the real excerpt (distances and distribution functions).
@@ -160,4 +160,63 @@ pub(super) fn encoder_probe_section(doc: &mut Doc, report: &Value) {
             .to_vec(),
         rows,
     );
+}
+
+/// Every policy's mean reward per step split into Algorithm 2's terms, beside how far it drives
+/// from its recorded vehicle and how much faster: one table per dataset (`(key, label)`), the
+/// mean over seeds with the range for learned policies. Evaluations written before the terms
+/// were recorded have none; the section is left out then.
+pub(super) fn reward_terms_section(
+    doc: &mut Doc,
+    report: &Value,
+    datasets: &[(String, String)],
+    rows: &[&str],
+) {
+    let has = |e: &&Value| e["metrics"]["all"]["detail"].is_object();
+    if !report["evaluations"].as_array().into_iter().flatten().any(|e| has(&e)) {
+        return;
+    }
+    doc.h(2, "9. Where the reward comes from: Algorithm 2 term by term");
+    doc.p("All steps of the same evaluations as above: mean per step of the reward and of its three terms (distance to the other vehicles `r_dis`, imitation `r_imit`, which grows with the distance from the recorded vehicle, and off road `r_off_road`), the mean distance from the ego to its recorded vehicle at the same frame and the mean speed difference from it. The logged drivers replay the human decisions through the ego's unicycle, so they too drift from the recorded positions.");
+    let cols =
+        [("r_dis", 3), ("r_imit", 3), ("r_off_road", 3), ("log_gap_m", 1), ("speed_diff", 2)];
+    for (key, label) in datasets {
+        let mut out = Vec::new();
+        for row in rows {
+            let es: Vec<&Value> = entries(report, key, row).into_iter().filter(has).collect();
+            if es.is_empty() {
+                continue;
+            }
+            let seeds = |v: Vec<f64>, d: usize| {
+                let suffix =
+                    if v.len() > 1 { format!(", {} seeds", v.len()) } else { String::new() };
+                spread_cell(&v, d, &suffix)
+            };
+            let all = |e: &Value| e["metrics"]["all"].clone();
+            let mut r = vec![row.to_string()];
+            r.push(seeds(es.iter().map(|e| f(&all(e)["mean_reward"])).collect(), 2));
+            for (name, d) in cols {
+                r.push(seeds(es.iter().map(|e| f(&all(e)["detail"][name])).collect(), d));
+            }
+            out.push(r);
+        }
+        if out.is_empty() {
+            continue;
+        }
+        doc.h(3, label.clone());
+        doc.table(
+            [
+                "Policy",
+                "Reward",
+                "r_dis",
+                "r_imit",
+                "r_off_road",
+                "From recorded (m)",
+                "Speed − recorded (m/s)",
+            ]
+            .map(String::from)
+            .to_vec(),
+            out,
+        );
+    }
 }
