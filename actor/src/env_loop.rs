@@ -266,6 +266,9 @@ impl EnvLoop {
                         episode_return: end.ret,
                         steps: end.steps,
                         demonstration: end.demonstration,
+                        r_dis: end.terms[0],
+                        r_imit: end.terms[1],
+                        r_off_road: end.terms[2],
                     });
                 }
             }

@@ -1297,6 +1297,7 @@ fn bad_messages_to_every_rpc_get_the_code_that_names_the_mistake() {
                 episode_return: ret,
                 steps: 1,
                 demonstration: false,
+                ..Default::default()
             }],
             env_steps,
             ..Default::default()
@@ -1312,6 +1313,14 @@ fn bad_messages_to_every_rpc_get_the_code_that_names_the_mistake() {
             l.complete_lease(done(1, f64::NAN, 1)).await.map(drop),
             InvalidArgument,
             "episode_return",
+        );
+        let mut poisoned = done(1, 0.0, 1);
+        poisoned.results[0].r_imit = f64::INFINITY;
+        check(
+            "CompleteLease infinite r_imit",
+            l.complete_lease(poisoned).await.map(drop),
+            InvalidArgument,
+            "results[0].r_imit",
         );
         check(
             "CompleteLease 10^18 steps",

@@ -43,7 +43,7 @@ use pmp_common::action::Action;
 use pmp_common::env::{Env, EnvConfig, EpisodeCycle, Scenario};
 use pmp_common::grid::ContextGrid;
 use pmp_model::core::{
-    ActorSettings, Cadence, Item, LearnerStep, ReplayTable, Rollout, StepOutcome,
+    ActorSettings, Cadence, EpisodeEnd, Item, LearnerStep, ReplayTable, Rollout, StepOutcome,
 };
 
 use crate::{Error, Result};
@@ -188,6 +188,8 @@ pub struct ReturnWindow {
     pub episodes: usize,
     /// Mean undiscounted return (sum of Algorithm 2's rewards).
     pub mean_return: f64,
+    /// Algorithm 2's `r_dis`, `r_imit` and `r_off_road` per step over the window's episodes.
+    pub terms: [f64; 3],
 }
 
 /// Policy lag of the received batches: learner version − actor's weights version.
@@ -314,7 +316,8 @@ struct ActorBatch {
     items: Vec<Item>,
     env_steps: u64,
     cruise_dropped: u64,
-    returns: Vec<f64>,
+    /// The policy's finished episodes (demonstrations left out).
+    returns: Vec<EpisodeEnd>,
     epsilon: f64,
 }
 
@@ -512,7 +515,7 @@ fn actor_loop(actor: usize, sh: &ActorShared, tx: Sender<ActorBatch>) -> Result<
         sh.global_steps.fetch_add(stepped, Ordering::Relaxed);
         out.items.extend(step.items.drain(..).map(|(_, item)| item));
         out.cruise_dropped += step.cruise_dropped();
-        out.returns.extend(step.ended.iter().filter(|e| !e.demonstration).map(|e| e.ret));
+        out.returns.extend(step.ended.iter().filter(|e| !e.demonstration).copied());
         out.env_steps += stepped;
         out.epsilon = step.epsilon;
         out.version = version;
@@ -544,7 +547,7 @@ struct Learner {
     lag_n: u64,
     lag_max: u64,
     loss_windows: Vec<LossWindow>,
-    open_returns: Vec<f64>,
+    open_returns: Vec<EpisodeEnd>,
     return_windows: Vec<ReturnWindow>,
     snapshots: Vec<Weights>,
 }
@@ -665,11 +668,17 @@ impl Learner {
             self.open_returns.push(r);
             if self.open_returns.len() >= self.cfg.return_window {
                 let n = self.open_returns.len();
-                let mean_return = self.open_returns.iter().sum::<f64>() / n as f64;
+                let mean_return = self.open_returns.iter().map(|e| e.ret).sum::<f64>() / n as f64;
+                let steps = self.open_returns.iter().map(|e| f64::from(e.steps)).sum::<f64>();
+                let terms = std::array::from_fn(|k| {
+                    let sum = self.open_returns.iter().map(|e| e.terms[k]).sum::<f64>();
+                    if steps > 0.0 { sum / steps } else { 0.0 }
+                });
                 self.return_windows.push(ReturnWindow {
                     end_env_steps: self.env_steps,
                     episodes: n,
                     mean_return,
+                    terms,
                 });
                 self.open_returns.clear();
             }

@@ -172,6 +172,8 @@ struct Progress {
     q_ema: f64,
     td_ema: f64,
     return_ema: f64,
+    /// Moving averages of the policy's episodes' `r_dis`, `r_imit` and `r_off_road` per step.
+    terms_ema: [f64; 3],
     lag_sum: f64,
     lag_n: u64,
     rate: f64,

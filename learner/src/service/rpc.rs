@@ -265,8 +265,13 @@ impl Learner for LearnerService {
     ) -> std::result::Result<Response<CompleteLeaseResponse>, Status> {
         let req = request.into_inner();
         check_completion(&req)?;
-        let returns: Vec<f64> =
-            req.results.iter().filter(|r| !r.demonstration).map(|r| r.episode_return).collect();
+        let policy = req.results.iter().filter(|r| !r.demonstration);
+        let returns: Vec<f64> = policy.clone().map(|r| r.episode_return).collect();
+        // Per step, of the policy's episodes that drove at least one step.
+        let terms: Vec<[f64; 3]> = policy
+            .filter(|r| r.steps > 0)
+            .map(|r| [r.r_dis, r.r_imit, r.r_off_road].map(|v| v / f64::from(r.steps)))
+            .collect();
         let (outcome, phase) = {
             let mut c = lock(&self.sh.coord);
             (c.complete(&req.actor_id, req.lease_id, &returns, Instant::now()), c.phase())
@@ -290,6 +295,11 @@ impl Learner for LearnerService {
             m.policy_lag.set(lag);
             for r in &returns {
                 p.return_ema += 0.05 * (r - p.return_ema);
+            }
+            for t in &terms {
+                for (ema, v) in p.terms_ema.iter_mut().zip(t) {
+                    *ema += 0.05 * (v - *ema);
+                }
             }
         }
         Ok(Response::new(CompleteLeaseResponse {
@@ -549,11 +559,15 @@ fn check_completion(req: &CompleteLeaseRequest) -> std::result::Result<(), RpcEr
         ));
     }
     for (i, r) in req.results.iter().enumerate() {
-        if !r.episode_return.is_finite() || r.episode_return.abs() > MAX_ABS_RETURN {
-            return bad(format!(
-                "results[{i}].episode_return is {}, outside ±{MAX_ABS_RETURN:e}",
-                r.episode_return
-            ));
+        for (field, v) in [
+            ("episode_return", r.episode_return),
+            ("r_dis", r.r_dis),
+            ("r_imit", r.r_imit),
+            ("r_off_road", r.r_off_road),
+        ] {
+            if !v.is_finite() || v.abs() > MAX_ABS_RETURN {
+                return bad(format!("results[{i}].{field} is {v}, outside ±{MAX_ABS_RETURN:e}"));
+            }
         }
     }
     if req.env_steps > MAX_LEASE_ENV_STEPS {

@@ -417,11 +417,14 @@ pub(super) fn update_loop(
 pub const TRAINING_LOG: &str = "training.jsonl";
 
 /// The training-log fields written to TensorBoard: (tag, field of the log line).
-const TENSORBOARD_SCALARS: [(&str, &str); 10] = [
+const TENSORBOARD_SCALARS: [(&str, &str); 13] = [
     ("train/loss", "loss"),
     ("train/td_error", "td_error"),
     ("train/mean_q", "mean_q"),
     ("train/mean_return", "mean_return"),
+    ("train/r_dis", "r_dis"),
+    ("train/r_imit", "r_imit"),
+    ("train/r_off_road", "r_off_road"),
     ("train/epsilon", "epsilon"),
     ("train/phase", "phase"),
     ("system/updates_per_s", "updates_per_s"),
@@ -443,7 +446,8 @@ const TRAINING_LOG_EVERY: Duration = Duration::from_secs(1);
 /// The training curves: one JSON object per line, every [`TRAINING_LOG_EVERY`], with the
 /// seconds since the learner started (`t_s`), `phase`, `updates`, `env_steps`,
 /// `transitions`, `episodes`, the moving averages `loss`, `mean_q`, `td_error` (mean
-/// absolute TD error of the sampled batches) and `mean_return`,
+/// absolute TD error of the sampled batches), `mean_return` and Algorithm 2's terms per step
+/// of the policy's episodes (`r_dis`, `r_imit`, `r_off_road`),
 /// `updates_per_s`, the mean `policy_lag` (updates) since the previous line, and `epsilon`:
 /// the actors' mean ε from the schedule at their mean step count. Appended across restarts.
 ///
@@ -520,6 +524,9 @@ impl TrainingLog {
                 "mean_q": p.q_ema,
                 "td_error": p.td_ema,
                 "mean_return": p.return_ema,
+                "r_dis": p.terms_ema[0],
+                "r_imit": p.terms_ema[1],
+                "r_off_road": p.terms_ema[2],
                 "updates_per_s": p.rate,
                 "policy_lag": if n > 0 { sum / n as f64 } else { f64::NAN },
                 "epsilon": epsilon,

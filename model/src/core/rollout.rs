@@ -62,6 +62,7 @@ struct Slot {
     window: NStepWindow,
     episode: u32,
     ret: f64,
+    terms: [f64; 3],
     steps: u32,
     active: bool,
     /// Whether the episode replays the logged human decisions (a demonstration).
@@ -88,6 +89,8 @@ pub struct EpisodeEnd {
     pub episode: u32,
     /// Undiscounted return (sum of Algorithm 2's rewards, exploration included).
     pub ret: f64,
+    /// The return term by term: sums of Algorithm 2's `r_dis`, `r_imit` and `r_off_road`.
+    pub terms: [f64; 3],
     /// Steps driven.
     pub steps: u32,
     /// Whether it ended by truncation (the recording ended) rather than a terminal state.
@@ -166,6 +169,7 @@ impl Rollout {
                 window: Self::window(&cfg),
                 episode: 0,
                 ret: 0.0,
+                terms: [0.0; 3],
                 steps: 0,
                 active: false,
                 demo: false,
@@ -264,6 +268,7 @@ impl Rollout {
         s.window = Self::window(&self.cfg);
         s.episode = episode;
         s.ret = 0.0;
+        s.terms = [0.0; 3];
         s.steps = 0;
         s.active = true;
         s.demo = self.cfg.epsilon.demonstrations > 0.0
@@ -385,6 +390,10 @@ impl Rollout {
             slot.left -= 1;
             self.out.stepped.push(i);
             slot.ret += st.reward.total;
+            let r = &st.reward;
+            for (sum, v) in slot.terms.iter_mut().zip([r.r_dis, r.r_imit, r.r_off_road]) {
+                *sum += v;
+            }
             slot.steps += 1;
             let a = slot.held.index() as u8;
             if slot.left == 0 {
@@ -403,6 +412,7 @@ impl Rollout {
                     slot: i,
                     episode: slot.episode,
                     ret: slot.ret,
+                    terms: slot.terms,
                     steps: slot.steps,
                     truncated,
                     demonstration: slot.demo,
@@ -574,6 +584,14 @@ mod tests {
         let cfg = RolloutConfig { jerk_price: -10.0, ..config(1, 3) };
         let (priced, priced_end, _) = drive(&mut net, &sc, cfg, 0);
         assert_eq!(free_end, priced_end, "the episode's return is Algorithm 2's alone");
+        let terms: f64 = free_end.terms.iter().sum();
+        assert!(
+            (terms - free_end.ret).abs() < 1e-9,
+            "terms {:?} ret {}",
+            free_end.terms,
+            free_end.ret
+        );
+        assert!(free_end.terms[1] < 0.0, "random driving drifts from the recorded vehicle");
         assert_eq!(free.len(), priced.len());
         let mut jerks = 0;
         for (i, (a, b)) in free.iter().zip(&priced).enumerate() {
@@ -584,7 +602,12 @@ mod tests {
             };
             jerks += usize::from(jerk);
             let want = if jerk { -10.0 } else { 0.0 };
-            assert!((b.reward - a.reward - want).abs() < 1e-4, "step {i}: {} vs {}", b.reward, a.reward);
+            assert!(
+                (b.reward - a.reward - want).abs() < 1e-4,
+                "step {i}: {} vs {}",
+                b.reward,
+                a.reward
+            );
         }
         assert!(jerks > 5, "random exploration should jerk: {jerks}");
     }

@@ -719,11 +719,29 @@ pub fn write(report: &Value, out: &Path) -> anyhow::Result<Vec<PathBuf>> {
     doc.p("Whiskers: bootstrap 95 % interval over episodes for one run, the range over seeds for learned policies.");
 
     // Training curves.
-    let curves: [(&str, &str, &str, &str); 7] = [
+    let curves: [(&str, &str, &str, &str); 10] = [
         ("loss", "updates", "Huber loss (moving average)", "updates"),
         ("mean_q", "updates", "Mean Q of the sampled actions (moving average)", "updates"),
         ("td_error", "updates", "Mean absolute TD error (moving average)", "updates"),
         ("mean_return", "env_steps", "Episode return (moving average)", "environment steps"),
+        (
+            "r_dis",
+            "env_steps",
+            "r_dis per step, policy episodes (moving average)",
+            "environment steps",
+        ),
+        (
+            "r_imit",
+            "env_steps",
+            "r_imit per step, policy episodes (moving average)",
+            "environment steps",
+        ),
+        (
+            "r_off_road",
+            "env_steps",
+            "r_off_road per step, policy episodes (moving average)",
+            "environment steps",
+        ),
         ("epsilon", "env_steps", "Exploration ε (actors' mean)", "environment steps"),
         ("updates_per_s", "t_s", "Learner updates per second", "seconds"),
         ("policy_lag", "t_s", "Policy lag (updates behind the learner)", "seconds"),

@@ -386,6 +386,9 @@ fn local_scalars(p: &local::LocalProgress) -> Vec<(&'static str, f64)> {
     }
     if let Some(r) = &p.returns {
         v.push(("train/mean_return", r.mean_return));
+        v.push(("train/r_dis", r.terms[0]));
+        v.push(("train/r_imit", r.terms[1]));
+        v.push(("train/r_off_road", r.terms[2]));
     }
     if !p.epsilon.is_empty() {
         v.push(("train/epsilon", p.epsilon.iter().sum::<f64>() / p.epsilon.len() as f64));
