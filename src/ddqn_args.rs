@@ -37,6 +37,11 @@ pub struct DdqnArgs {
     /// off-road steps forever (`true` or `false`; the paper: false). Evaluations drive on.
     #[arg(long, env = "PMP_OFF_ROAD_TERMINAL", default_value_t = true, action = clap::ArgAction::Set)]
     pub off_road_terminal: bool,
+    /// With `--off-road-terminal true`: charge the off-road price at each step that leaves the
+    /// road and drive on instead of ending the episode, so the policy learns to come back
+    /// (`true` or `false`).
+    #[arg(long, env = "PMP_OFF_ROAD_RECOVER", default_value_t = false, action = clap::ArgAction::Set)]
+    pub off_road_recover: bool,
     /// Training-only reward of a decision that is a jerk after the one before (its lateral or
     /// longitudinal index moves by more than one), in Algorithm 2's units, ≤ 0 (the paper: 0).
     /// Evaluations and reported rewards are Algorithm 2's alone.
@@ -84,6 +89,8 @@ impl DdqnArgs {
             self.demonstrations.to_string(),
             "--off-road-terminal".into(),
             self.off_road_terminal.to_string(),
+            "--off-road-recover".into(),
+            self.off_road_recover.to_string(),
             "--jerk-price".into(),
             self.jerk_price.to_string(),
             "--head-backend".into(),

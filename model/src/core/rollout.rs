@@ -50,6 +50,9 @@ pub struct RolloutConfig {
     /// End an episode as a priced terminal at its first step off the road
     /// ([`crate::ddqn::DdqnConfig::off_road_terminal`]).
     pub off_road_terminal: bool,
+    /// With `off_road_terminal`: charge its price at every step that leaves the road and drive
+    /// on instead of ending the episode ([`crate::ddqn::DdqnConfig::off_road_recover`]).
+    pub off_road_recover: bool,
     /// Training-only reward added to a decision that is a jerk after the previous one
     /// ([`crate::ddqn::DdqnConfig::jerk_price`]); the episode's return stays Algorithm 2's.
     pub jerk_price: f64,
@@ -67,6 +70,8 @@ struct Slot {
     active: bool,
     /// Whether the episode replays the logged human decisions (a demonstration).
     demo: bool,
+    /// Whether the ego was off the road after the previous step.
+    off: bool,
     /// Steps after which the episode ends by truncation (its piece's length).
     limit: Option<u32>,
     /// The decision being held, the embedding of the state it was taken in, the steps left
@@ -173,6 +178,7 @@ impl Rollout {
                 steps: 0,
                 active: false,
                 demo: false,
+                off: false,
                 limit: None,
                 held: Action::CRUISE,
                 decision_emb: Vec::new(),
@@ -269,6 +275,7 @@ impl Rollout {
         s.episode = episode;
         s.ret = 0.0;
         s.terms = [0.0; 3];
+        s.off = false;
         s.steps = 0;
         s.active = true;
         s.demo = self.cfg.epsilon.demonstrations > 0.0
@@ -379,9 +386,15 @@ impl Rollout {
                 slot.acc += discount * self.cfg.jerk_price;
             }
             // Off the road with the terminal rule: the rest of the episode is priced as
-            // off-road steps forever, and the episode ends here.
-            let off_road_end = self.cfg.off_road_terminal && st.outcome.off_road && !slot.demo;
-            if off_road_end {
+            // off-road steps forever, and the episode ends here; with recovery, that price is
+            // charged at each step that leaves the road and the episode drives on.
+            let priced = self.cfg.off_road_terminal
+                && st.outcome.off_road
+                && !slot.demo
+                && !(self.cfg.off_road_recover && slot.off);
+            slot.off = st.outcome.off_road;
+            let off_road_end = priced && !self.cfg.off_road_recover;
+            if priced {
                 let g = self.cfg.gamma;
                 let forever = if g < 1.0 { g / (1.0 - g) } else { f64::from(u16::MAX) };
                 slot.acc += discount * self.env_cfg.reward.k2 * forever;
@@ -498,6 +511,7 @@ mod tests {
             decision_period: 1,
             episode_steps: None,
             off_road_terminal: false,
+            off_road_recover: false,
             jerk_price: 0.0,
         }
     }
@@ -574,6 +588,25 @@ mod tests {
         // Its own reward (k2 = −6 and the rest of Algorithm 2) plus k2 · γ / (1 − γ) = −54.
         let own = end.ret as f32;
         assert!((it.reward - (own - 54.0)).abs() < 1e-3, "reward {} own {own}", it.reward);
+    }
+
+    #[test]
+    fn with_recovery_leaving_the_road_is_priced_once_and_the_episode_drives_on() {
+        let sc = scenario(80);
+        let mut net = network();
+        let env = EnvConfig { road_lanes: Some(1), ..EnvConfig::default() };
+        let (free, _, _) = drive_on(&mut net, &sc, config(1, 1), env.clone(), 1);
+        let cfg = RolloutConfig { off_road_terminal: true, off_road_recover: true, ..config(1, 1) };
+        let (items, end, _) = drive_on(&mut net, &sc, cfg, env, 1);
+        assert!(end.truncated && end.steps == 50, "it drives on to the data's end: {end:?}");
+        assert!(items.iter().all(|i| !i.done));
+        assert_eq!(items.len(), free.len());
+        // The vehicle at x = 9.15 m is off the one-lane road from its first step to its last:
+        // only that first step, which leaves the road, carries k2 · γ / (1 − γ) = −54.
+        assert!((items[0].reward - free[0].reward + 54.0).abs() < 1e-3, "{}", items[0].reward);
+        for (a, b) in items.iter().zip(&free).skip(1) {
+            assert!((a.reward - b.reward).abs() < 1e-4, "{} vs {}", a.reward, b.reward);
+        }
     }
 
     #[test]

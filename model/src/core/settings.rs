@@ -57,6 +57,9 @@ pub struct ActorSettings {
     /// Training-only reward of a jerk decision ([`crate::ddqn::DdqnConfig::jerk_price`]).
     #[serde(default)]
     pub jerk_price: f64,
+    /// Drive on after the off-road price ([`crate::ddqn::DdqnConfig::off_road_recover`]).
+    #[serde(default)]
+    pub off_road_recover: bool,
 }
 
 impl ActorSettings {
@@ -88,6 +91,7 @@ impl ActorSettings {
             lease_timeout_s,
             off_road_terminal: ddqn.off_road_terminal,
             jerk_price: ddqn.jerk_price,
+            off_road_recover: ddqn.off_road_recover,
         }
     }
 
@@ -104,6 +108,7 @@ impl ActorSettings {
             decision_period: self.decision_period,
             episode_steps: self.episode_steps,
             off_road_terminal: self.off_road_terminal,
+            off_road_recover: self.off_road_recover,
             jerk_price: self.jerk_price,
         }
     }
@@ -209,6 +214,7 @@ impl ActorSettings {
             lease_timeout_s: self.lease_timeout_s,
             off_road_terminal: self.off_road_terminal,
             jerk_price: self.jerk_price,
+            off_road_recover: self.off_road_recover,
         }
     }
 
@@ -353,6 +359,7 @@ impl ActorSettings {
             lease_timeout_s: p.lease_timeout_s,
             off_road_terminal: p.off_road_terminal,
             jerk_price: p.jerk_price,
+            off_road_recover: p.off_road_recover,
         })
     }
 }
@@ -382,6 +389,7 @@ mod tests {
             lease_timeout_s: 30.0,
             off_road_terminal: true,
             jerk_price: -2.0,
+            off_road_recover: true,
         }
     }
 

@@ -185,6 +185,15 @@ pub struct DdqnConfig {
     /// drives on, as the paper does (checkpoints without the field were trained so).
     #[serde(default)]
     pub off_road_terminal: bool,
+    /// With [`Self::off_road_terminal`]: charge its price at every step that leaves the road
+    /// (on the road before, off after) and drive on instead of ending the episode, so that the
+    /// replay also holds what follows a step off the road and the policy learns to come back.
+    /// Ended there, a training episode never shows an ego off the road, and a greedy policy
+    /// that leaves the road at evaluation acts on Q values never trained (seen in the study:
+    /// egos that left the road and stayed off it). Default false (checkpoints without the
+    /// field were trained so).
+    #[serde(default)]
+    pub off_road_recover: bool,
     /// Training-only reward added to every decision that is a jerk after the one before it
     /// ([`Action::is_jerk_after`](pmp_common::action::Action::is_jerk_after): its lateral or
     /// longitudinal index moves by more than one), in Algorithm 2's units per decision (before
@@ -226,6 +235,7 @@ impl Default for DdqnConfig {
             seed: 0,
             ego_state: true,
             off_road_terminal: true,
+            off_road_recover: false,
             jerk_price: DEFAULT_JERK_PRICE,
             backend: HeadBackend::Native,
         }

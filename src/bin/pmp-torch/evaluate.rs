@@ -53,6 +53,11 @@ pub struct EvaluateArgs {
     /// Print JSON.
     #[arg(long)]
     pub json: bool,
+    /// Also write one JSON line per episode to this file (vehicle id, steps, off-road, jerk and
+    /// near-collision steps, reward and its terms), worst reward first: the episodes to look
+    /// at with `pmp render --vehicle`.
+    #[arg(long, env = "PMP_EPISODES_OUT")]
+    pub episodes_out: Option<PathBuf>,
 }
 
 /// `count` episodes of `all`, evenly spread (all of them when `count` is 0 or not smaller).
@@ -94,6 +99,56 @@ pub fn metrics_json(acc: &MetricsAccumulator, resamples: usize, seed: u64) -> se
         subsets.insert(key.into(), serde_json::Value::Object(o));
     }
     serde_json::Value::Object(subsets)
+}
+
+/// One JSON line per evaluated episode, worst reward per step first. `episodes` are the track
+/// indices in the order evaluated (the accumulator keeps its episodes in that order).
+fn write_episodes(
+    path: &std::path::Path,
+    sc: &pmp_common::env::Scenario,
+    episodes: &[u32],
+    acc: &MetricsAccumulator,
+) -> anyhow::Result<()> {
+    use anyhow::Context;
+    use std::io::Write;
+    let per = acc.episodes();
+    anyhow::ensure!(
+        per.len() == episodes.len(),
+        "{} episodes evaluated but {} recorded (an episode without steps?)",
+        episodes.len(),
+        per.len()
+    );
+    let mut rows: Vec<(f64, serde_json::Value)> = episodes
+        .iter()
+        .zip(per)
+        .map(|(&ep, m)| {
+            let c = m.subset(Subset::All);
+            let n = c.steps.max(1) as f64;
+            let d = c.detail_sum;
+            let row = serde_json::json!({
+                "vehicle": sc.ds.tracks[ep as usize].vehicle,
+                "steps": c.steps,
+                "off_road_steps": c.off_road,
+                "jerk_steps": c.jerks,
+                "near_collision_steps": c.near_collisions,
+                "mean_reward": c.reward_sum / n,
+                "r_dis": d.r_dis / n,
+                "r_imit": d.r_imit / n,
+                "r_off_road": d.r_off_road / n,
+                "log_gap_m": d.log_gap_m / n,
+            });
+            (c.reward_sum / n, row)
+        })
+        .collect();
+    rows.sort_by(|a, b| a.0.total_cmp(&b.0));
+    let file =
+        std::fs::File::create(path).with_context(|| format!("creating {}", path.display()))?;
+    let mut w = std::io::BufWriter::new(file);
+    for (_, row) in rows {
+        writeln!(w, "{row}").with_context(|| format!("writing {}", path.display()))?;
+    }
+    w.flush().with_context(|| format!("writing {}", path.display()))?;
+    Ok(())
 }
 
 /// Runs the evaluation.
@@ -144,6 +199,9 @@ pub fn run(args: &EvaluateArgs) -> anyhow::Result<()> {
         &|| pb.inc(1),
     )?;
     pb.finish();
+    if let Some(path) = &args.episodes_out {
+        write_episodes(path, &sc, &episodes, &acc)?;
+    }
     let subsets = metrics_json(&acc, args.resamples, args.seed);
     let report = serde_json::json!({
         "policy": args.policy,

@@ -532,6 +532,9 @@ fn make_plan(args: &ReproduceArgs) -> anyhow::Result<Plan> {
         "paper_setup_seeds": args.paper_setup_seeds,
     });
     // Only when set, so that the plans of earlier studies still match theirs.
+    if args.ddqn.off_road_recover {
+        settings["off_road_recover"] = json!(true);
+    }
     if args.ddqn.jerk_price != 0.0 {
         settings["jerk_price"] = json!(args.ddqn.jerk_price);
     }
