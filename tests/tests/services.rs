@@ -7,6 +7,7 @@ use std::process::{Child, Command, Stdio};
 use std::sync::mpsc;
 use std::time::{Duration, Instant};
 
+use pmp_common::grid::EGO_FEATURES;
 use pmp_proto::v1::learner_client::LearnerClient;
 use pmp_proto::v1::replay_client::ReplayClient;
 use pmp_proto::v1::{ReplayStats, StatsRequest, StatusRequest};
@@ -247,7 +248,7 @@ async fn model_dim(l: &mut LearnerClient<tonic::transport::Channel>) -> usize {
         .unwrap()
         .into_inner();
     let s = r.settings.expect("RegisterResponse.settings");
-    let ego = if s.ego_state { pmp_common::grid::EGO_FEATURES } else { 0 };
+    let ego = if s.ego_state { EGO_FEATURES } else { 0 };
     s.encoder.expect("settings.encoder").embedding as usize + ego
 }
 
@@ -1384,7 +1385,7 @@ fn bad_messages_to_every_rpc_get_the_code_that_names_the_mistake() {
         );
         check(
             "Act ego 1e38",
-            l.act(act(vec![grid.clone()], vec![1e38; 8])).await.map(drop),
+            l.act(act(vec![grid.clone()], vec![1e38; EGO_FEATURES])).await.map(drop),
             InvalidArgument,
             "ego[0]",
         );
@@ -1402,9 +1403,13 @@ fn bad_messages_to_every_rpc_get_the_code_that_names_the_mistake() {
         );
         check(
             "Act unknown checkpoint",
-            l.act(ActRequest { checkpoint: "nope".into(), grids: vec![grid], ego: vec![0.0; 8] })
-                .await
-                .map(drop),
+            l.act(ActRequest {
+                checkpoint: "nope".into(),
+                grids: vec![grid],
+                ego: vec![0.0; EGO_FEATURES],
+            })
+            .await
+            .map(drop),
             NotFound,
             "nope",
         );
