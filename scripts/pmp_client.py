@@ -197,12 +197,11 @@ def main(argv=None):
 
         grid = bytes(4 * GRID_FLOATS)  # 60 x 13 x 3 float32 zeros, little endian
         # The ego state beside it: offset in lane, position on the road, heading, speed, route
-        # command, lead gap, lead closing speed, traffic speed against the ego's, the lateral and
-        # longitudinal index of the decision being executed (common::grid::ego_state). Here:
-        # centred in its lane, on the road's centre, straight ahead, at 20 m/s, no lane change
-        # asked for, a free lane ahead (gap 1, closing 0), no traffic around (0), holding same
-        # lane & cruise (0, 0). Networks trained without ego_state ignore it.
-        ego = [0.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0]
+        # command, lead gap, lead closing speed, traffic speed against the ego's
+        # (common::grid::ego_state). Here: centred in its lane, on the road's centre, straight
+        # ahead, at 20 m/s, no lane change asked for, a free lane ahead (gap 1, closing 0), no
+        # traffic around (0). Networks trained without ego_state ignore it.
+        ego = [0.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0]
         try:
             reply = stub.Act(pb2.ActRequest(checkpoint=chosen.name, grids=[grid], ego=ego),
                              timeout=args.timeout)

@@ -332,7 +332,6 @@ impl Env {
             route_lanes: route_lanes(ds, t, s.k, s.pos.0, lw),
             lead,
             traffic_speed,
-            prev_action: s.prev_action,
         };
         obs.set_ego(grid::ego_state(&pose, self.cfg.grid.lane_width_m, self.road_width));
     }
@@ -476,8 +475,6 @@ pub fn logged_observations(
             route_lanes: route_lanes(ds, &t, k, p.0, geo.lane_width_m),
             lead,
             traffic_speed,
-            // The decision it was executing: the logged human decision one step before.
-            prev_action: (k > 0).then(|| sc.labels.human[(t.offset + k - 1) as usize]),
         };
         grid.set_ego(grid::ego_state(&pose, geo.lane_width_m, road_width));
         visit(k, (t.offset + k) as usize, &grid);
@@ -734,11 +731,6 @@ mod tests {
         assert!(e[1] < want[1] as f32, "{e:?}");
         assert!(e[2] < 0.0 && e[3] < -0.5, "{e:?}");
         assert_eq!(e[4], 0.5, "{e:?}");
-        // The decision it is executing: hard left & brake (before the first step: none, read
-        // as same lane & cruise).
-        assert_eq!((want.len(), e[8], e[9]), (7, -1.0, 1.0), "{e:?}");
-        env.reset(0, &mut obs).unwrap();
-        assert_eq!((obs.ego()[8], obs.ego()[9]), (0.0, 0.0));
     }
 
     #[test]

@@ -1,11 +1,9 @@
 //! The ego state an observation carries beside its grid: [`EgoPose`] and [`ego_state`].
 
-use crate::action::Action;
-
 /// Ego-state features an observation carries beside its grid (see [`ContextGrid::ego`]).
 ///
 /// [`ContextGrid::ego`]: super::ContextGrid::ego
-pub const EGO_FEATURES: usize = 10;
+pub const EGO_FEATURES: usize = 8;
 
 /// Heading of one unit in the ego state's heading feature, radians (20°).
 pub const EGO_HEADING_UNIT: f64 = 0.35;
@@ -41,11 +39,6 @@ pub struct EgoPose {
     /// perception stack tracks and which tells a driver whose lane ahead is free how fast to
     /// go. `None` when the box is empty.
     pub traffic_speed: Option<f64>,
-    /// The decision the ego is executing (the one it took last), which the vehicle knows of
-    /// itself; `None` before its first (encoded as same lane & cruise). Whether the next
-    /// decision is a jerk ([`Action::is_jerk_after`]) depends on it, so a policy that is to
-    /// avoid jerks must see it.
-    pub prev_action: Option<Action>,
 }
 
 /// The ego state ([`ContextGrid::ego`]) of `pose` on a road `road_width_m` wide with lanes
@@ -64,9 +57,6 @@ pub fn ego_state(pose: &EgoPose, lane_width_m: f64, road_width_m: f64) -> [f32; 
         None => (1.0, 0.0),
     };
     let traffic = pose.traffic_speed.map_or(0.0, |u| ((u - pose.speed) / 5.0).tanh());
-    let prev = pose.prev_action.unwrap_or(Action::CRUISE);
-    let prev_lateral = (prev.lateral as i32 - 2) as f64 / 2.0;
-    let prev_longitudinal = (prev.longitudinal as i32 - 1) as f64 / 2.0;
     [
         in_lane as f32,
         on_road as f32,
@@ -76,7 +66,5 @@ pub fn ego_state(pose: &EgoPose, lane_width_m: f64, road_width_m: f64) -> [f32; 
         gap as f32,
         closing as f32,
         traffic as f32,
-        prev_lateral as f32,
-        prev_longitudinal as f32,
     ]
 }

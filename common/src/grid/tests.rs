@@ -1,7 +1,6 @@
 use super::compact::{FUTURE_AT, describe};
 use super::fill::REACH_SLACK_M;
 use super::*;
-use crate::action::{Action, Lateral, Longitudinal};
 use crate::ngsim::Dataset;
 use crate::units::{DT, LANE_WIDTH_M, M_PER_FT};
 
@@ -420,17 +419,14 @@ fn ego_state_features_by_hand() {
         route_lanes: 0,
         lead: None,
         traffic_speed: None,
-        prev_action: None,
     };
     let e = ego_state(&free, lane, road);
-    assert_eq!(e.len(), 10);
-    // No decision yet reads as same lane & cruise: both action features 0.
-    for (got, want) in e.iter().zip([0.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0]) {
+    for (got, want) in e.iter().zip([0.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0]) {
         assert!((got - want).abs() < 1e-6, "{e:?}");
     }
     // A quarter lane right of lane 0's centre, heading 0.35 rad right, 30 m/s, asked for
     // one lane to the right, a leader 14.86 m ahead approached at 5 m/s, traffic around at
-    // 25 m/s, executing hard right & brake.
+    // 25 m/s.
     let pose = EgoPose {
         x: 0.75 * lane,
         yaw: 0.35,
@@ -438,13 +434,9 @@ fn ego_state_features_by_hand() {
         route_lanes: 1,
         lead: Some((LEAD_RANGE_M / 2.0, 5.0)),
         traffic_speed: Some(25.0),
-        prev_action: Some(Action {
-            lateral: Lateral::HardRight,
-            longitudinal: Longitudinal::Brake,
-        }),
     };
     let e = ego_state(&pose, lane, road);
-    let want = [0.25, 0.75 / 5.0 - 0.5, 1.0, 0.5, 0.5, 0.5, 1f64.tanh(), (-1f64).tanh(), 1.0, 1.0];
+    let want = [0.25, 0.75 / 5.0 - 0.5, 1.0, 0.5, 0.5, 0.5, 1f64.tanh(), (-1f64).tanh()];
     for (got, want) in e.iter().zip(want) {
         assert!((f64::from(*got) - want).abs() < 1e-6, "{e:?} vs {want:?}");
     }
@@ -456,15 +448,10 @@ fn ego_state_features_by_hand() {
         route_lanes: -5,
         lead: Some((-3.0, -40.0)),
         traffic_speed: Some(0.0),
-        prev_action: Some(Action {
-            lateral: Lateral::HardLeft,
-            longitudinal: Longitudinal::Accelerate,
-        }),
     };
     let e = ego_state(&off, lane, road);
     assert_eq!((e[1], e[2], e[3], e[4], e[5]), (-1.0, -2.0, 1.0, -1.0, 0.0));
     assert!(e[6] < -0.99 && e[7] < -0.99, "{e:?}");
-    assert_eq!((e[8], e[9]), (-1.0, -0.5));
     // Clearing a grid clears its ego state.
     let mut g = ContextGrid::new();
     g.set_ego(e);

@@ -200,9 +200,11 @@ pub struct DdqnConfig {
     /// [`Self::reward_scale`]). Algorithm 2 has no comfort term, so a policy trained on it
     /// alone flips between actions whose values differ by less than their noise; the price
     /// makes a jerk cost what it costs a passenger. It shapes training only: evaluations and
-    /// the reported rewards are Algorithm 2's. The ego state carries the decision being
-    /// executed, so the Q head can tell which actions would be jerks. Finite and ≤ 0; 0 is the
-    /// paper (checkpoints without the field were trained so).
+    /// the reported rewards are Algorithm 2's. The ego state does not carry the previous
+    /// decision (with it the policies copied their last action and left the road more,
+    /// docs/design.md "A jerk costs something in training"), so the price lands on the actions
+    /// that are often jerks. Finite and ≤ 0; 0 is the paper (checkpoints without the field
+    /// were trained so).
     #[serde(default)]
     pub jerk_price: f64,
     /// Which code runs the updates. Default [`HeadBackend::Native`] (checkpoints without the
@@ -212,7 +214,7 @@ pub struct DdqnConfig {
 }
 
 /// [`DdqnConfig::jerk_price`]'s default.
-pub const DEFAULT_JERK_PRICE: f64 = -5.0;
+pub const DEFAULT_JERK_PRICE: f64 = 0.0;
 
 impl Default for DdqnConfig {
     fn default() -> Self {

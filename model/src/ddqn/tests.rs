@@ -129,8 +129,8 @@ fn the_ego_state_widens_the_head_input_and_reaches_the_q_values() {
     let (mut a, mut b) = (ContextGrid::new(), ContextGrid::new());
     a.values_mut()[100] = 1.0;
     b.values_mut()[100] = 1.0;
-    a.set_ego([0.1, -0.2, 0.0, 0.3, 0.0, 0.0, 0.0, 0.2, 0.5, -0.5]);
-    b.set_ego([-0.4, 0.4, 1.0, -0.5, 0.9, -0.9, 0.5, -0.7, -1.0, 1.0]);
+    a.set_ego([0.1, -0.2, 0.0, 0.3, 0.0, 0.0, 0.0, 0.2]);
+    b.set_ego([-0.4, 0.4, 1.0, -0.5, 0.9, -0.9, 0.5, -0.7]);
     let e = d.embed([&a, &b].into_iter());
     assert_eq!(e.size(), vec![2, (8 + EGO_FEATURES) as i64]);
     let mut tail = vec![0f32; 2 * EGO_FEATURES];
