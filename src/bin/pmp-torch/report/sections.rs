@@ -187,16 +187,15 @@ pub(super) fn reward_terms_section(
             if es.is_empty() {
                 continue;
             }
-            let seeds = |v: Vec<f64>, d: usize| {
-                let suffix =
-                    if v.len() > 1 { format!(", {} seeds", v.len()) } else { String::new() };
+            // One value alone for a single run (spread_cell leaves the suffix out then).
+            let suffix = format!(", {} seeds", es.len());
+            let cell = |at: &dyn Fn(&Value) -> &Value, d: usize| {
+                let v: Vec<f64> = es.iter().map(|e| f(at(&e["metrics"]["all"]))).collect();
                 spread_cell(&v, d, &suffix)
             };
-            let all = |e: &Value| e["metrics"]["all"].clone();
-            let mut r = vec![row.to_string()];
-            r.push(seeds(es.iter().map(|e| f(&all(e)["mean_reward"])).collect(), 2));
+            let mut r = vec![row.to_string(), cell(&|m| &m["mean_reward"], 2)];
             for (name, d) in cols {
-                r.push(seeds(es.iter().map(|e| f(&all(e)["detail"][name])).collect(), d));
+                r.push(cell(&|m| &m["detail"][name], d));
             }
             out.push(r);
         }
