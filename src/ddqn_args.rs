@@ -47,6 +47,12 @@ pub struct DdqnArgs {
     /// Evaluations and reported rewards are Algorithm 2's alone.
     #[arg(long, env = "PMP_JERK_PRICE", default_value_t = pmp_model::ddqn::DEFAULT_JERK_PRICE, allow_negative_numbers = true)]
     pub jerk_price: f64,
+    /// Near ties broken toward comfort by every greedy evaluation: when the best decision
+    /// would be a jerk after the one before and one that is not has a Q value within this
+    /// margin, that one is taken (Q's units; ≥ 0, 0 is the plain argmax, the paper's).
+    /// Decision time only: training is unchanged (docs/design.md, "Near ties go to comfort").
+    #[arg(long, env = "PMP_COMFORT_MARGIN", default_value_t = pmp_model::ddqn::DEFAULT_COMFORT_MARGIN)]
+    pub comfort_margin: f32,
     /// Which code runs the learner's updates: `native` (plain Rust over flat buffers, several
     /// times faster on a CPU) or `libtorch` (autograd; the reference, and the way to a GPU).
     /// Both make the same update (docs/performance.md, "Learner").
@@ -59,15 +65,16 @@ pub struct DdqnArgs {
 }
 
 impl DdqnArgs {
-    /// These options with the paper's state and target: the grid's embedding alone
-    /// (`ego_state` false) and the one-step target (`n_step` 1). `pmp reproduce` trains this
+    /// These options with the paper's state, target and decisions: the grid's embedding alone
+    /// (`ego_state` false), the one-step target (`n_step` 1), no jerk price and the plain
+    /// argmax. `pmp reproduce` trains this
     /// set-up beside the default as an ablation.
     #[allow(
         dead_code,
         reason = "this file is compiled into both binaries; only pmp-torch's reproduce calls it"
     )]
     pub fn paper_setup(&self) -> DdqnArgs {
-        DdqnArgs { ego_state: false, n_step: 1, jerk_price: 0.0, ..self.clone() }
+        DdqnArgs { ego_state: false, n_step: 1, jerk_price: 0.0, comfort_margin: 0.0, ..self.clone() }
     }
 
     /// The same options as command-line arguments of a child `pmp learner`.
@@ -93,6 +100,8 @@ impl DdqnArgs {
             self.off_road_recover.to_string(),
             "--jerk-price".into(),
             self.jerk_price.to_string(),
+            "--comfort-margin".into(),
+            self.comfort_margin.to_string(),
             "--head-backend".into(),
             self.head_backend.clone(),
             "--learner-threads".into(),

@@ -125,8 +125,16 @@ impl Action {
     /// Whether going from `prev` to `self` is a jerk: the lateral or the longitudinal index
     /// moves by more than one place (accelerate → decelerate is one, accelerate → cruise not).
     pub fn is_jerk_after(self, prev: Action) -> bool {
-        (self.lateral as i32 - prev.lateral as i32).abs() > 1
-            || (self.longitudinal as i32 - prev.longitudinal as i32).abs() > 1
+        let (lateral, longitudinal) = self.jerk_axes_after(prev);
+        lateral || longitudinal
+    }
+
+    /// Which axes of going from `prev` to `self` are jerks: (lateral, longitudinal).
+    pub fn jerk_axes_after(self, prev: Action) -> (bool, bool) {
+        (
+            (self.lateral as i32 - prev.lateral as i32).abs() > 1,
+            (self.longitudinal as i32 - prev.longitudinal as i32).abs() > 1,
+        )
     }
 }
 
@@ -274,6 +282,9 @@ mod tests {
         assert!(!a(SameLane, Cruise).is_jerk_after(a(SameLane, Accelerate)));
         assert!(a(SoftRight, Cruise).is_jerk_after(a(SoftLeft, Cruise)));
         assert!(!a(SoftLeft, Brake).is_jerk_after(a(HardLeft, Decelerate)));
+        assert_eq!(a(SoftRight, Brake).jerk_axes_after(a(SoftLeft, Accelerate)), (true, true));
+        assert_eq!(a(HardLeft, Cruise).jerk_axes_after(a(SameLane, Cruise)), (true, false));
+        assert_eq!(a(SameLane, Brake).jerk_axes_after(a(SameLane, Cruise)), (false, true));
     }
 
     #[test]

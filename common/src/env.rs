@@ -364,7 +364,8 @@ impl Env {
             }
         }
         let terms = reward::reward(&self.cfg.reward, next, actual, &self.others, self.road_width);
-        let jerk = s.prev_action.is_some_and(|p| action.is_jerk_after(p));
+        let (jerk_lat, jerk_lon) = s.prev_action.map_or((false, false), |p| action.jerk_axes_after(p));
+        let jerk = jerk_lat || jerk_lon;
         let labels = &sc.labels;
         let outcome = StepOutcome {
             consensus: labels.consensus(row),
@@ -379,6 +380,8 @@ impl Env {
                 r_off_road: terms.r_off_road,
                 log_gap_m: (next.0 - actual.0).hypot(next.1 - actual.1),
                 speed_diff: v_up - f64::from(ds.speed[row + 1]),
+                jerk_lateral_pct: if jerk_lat { 100.0 } else { 0.0 },
+                jerk_longitudinal_pct: if jerk_lon { 100.0 } else { 0.0 },
             },
         };
 

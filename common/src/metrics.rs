@@ -58,17 +58,39 @@ pub struct Detail {
     pub log_gap_m: f64,
     /// The ego's speed minus its recorded vehicle's at the same frame, m/s.
     pub speed_diff: f64,
+    /// 100 when this step's jerk comes from the lateral index (it moved by more than one place
+    /// from the previous step's), else 0: its mean is the lateral share of the steps, in %.
+    pub jerk_lateral_pct: f64,
+    /// 100 when this step's jerk comes from the longitudinal index, else 0 (a step can count on
+    /// both axes).
+    pub jerk_longitudinal_pct: f64,
 }
 
 impl Detail {
-    const LEN: usize = 5;
+    const LEN: usize = 7;
 
     fn to_array(self) -> [f64; Self::LEN] {
-        [self.r_dis, self.r_imit, self.r_off_road, self.log_gap_m, self.speed_diff]
+        [
+            self.r_dis,
+            self.r_imit,
+            self.r_off_road,
+            self.log_gap_m,
+            self.speed_diff,
+            self.jerk_lateral_pct,
+            self.jerk_longitudinal_pct,
+        ]
     }
 
     fn from_array(a: [f64; Self::LEN]) -> Detail {
-        Detail { r_dis: a[0], r_imit: a[1], r_off_road: a[2], log_gap_m: a[3], speed_diff: a[4] }
+        Detail {
+            r_dis: a[0],
+            r_imit: a[1],
+            r_off_road: a[2],
+            log_gap_m: a[3],
+            speed_diff: a[4],
+            jerk_lateral_pct: a[5],
+            jerk_longitudinal_pct: a[6],
+        }
     }
 
     fn scaled(self, k: f64) -> Detail {

@@ -30,6 +30,11 @@ impl Hold {
         Hold { period: period.max(1), action: Action::CRUISE }
     }
 
+    /// The decision before the one `act` makes now: `None` at an episode's first step.
+    pub fn previous(&self, env: &Env) -> Option<Action> {
+        (env.steps().unwrap_or(0) > 0).then_some(self.action)
+    }
+
     /// The action for `env`'s current step: `decide()` at a decision point, else the held one.
     pub fn act(&mut self, env: &Env, decide: impl FnOnce() -> Action) -> Action {
         if env.steps().unwrap_or(0).is_multiple_of(self.period) {

@@ -186,7 +186,7 @@ fn evaluate(sh: &Shared, weights: &Weights) -> Result<serde_json::Value> {
         let eps: Vec<u32> = all.iter().copied().step_by(step).collect();
         let t0 = Instant::now();
         let acc = evaluate_policy_on(&sc, &sh.cfg.env, &eps, || {
-            GreedyPolicy::new(&net, sh.settings.decision_period)
+            GreedyPolicy::for_config(&net, &sh.cfg.ddqn)
         })?;
         let m = acc.finish();
         tracing::info!(dataset = %name, episodes = eps.len(), seconds = t0.elapsed().as_secs_f64(), "evaluation done");

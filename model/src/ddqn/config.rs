@@ -207,6 +207,17 @@ pub struct DdqnConfig {
     /// were trained so).
     #[serde(default)]
     pub jerk_price: f64,
+    /// How the greedy policy of every evaluation breaks near ties toward comfort
+    /// ([`comfortable_greedy`](crate::ddqn::comfortable_greedy)): when the best decision would
+    /// be a jerk after the one before and a decision that is not has a Q value within this
+    /// margin of it (in Q's units, after [`Self::reward_scale`]), that one is taken. It acts at
+    /// decision time only; training and its targets are unchanged. Finite and ≥ 0; 0 is the
+    /// plain argmax, the paper's (checkpoints without the field decide so). Default
+    /// [`DEFAULT_COMFORT_MARGIN`] = 0.25: in the 5-seed study it cut the jerk share by 40–60 %
+    /// at the same near-collision and off-road shares (docs/design.md, "Near ties go to
+    /// comfort").
+    #[serde(default)]
+    pub comfort_margin: f32,
     /// Which code runs the updates. Default [`HeadBackend::Native`] (checkpoints without the
     /// field load with it; the weights are the same tensors either way).
     #[serde(default)]
@@ -215,6 +226,9 @@ pub struct DdqnConfig {
 
 /// [`DdqnConfig::jerk_price`]'s default.
 pub const DEFAULT_JERK_PRICE: f64 = 0.0;
+
+/// [`DdqnConfig::comfort_margin`]'s default.
+pub const DEFAULT_COMFORT_MARGIN: f32 = 0.25;
 
 impl Default for DdqnConfig {
     fn default() -> Self {
@@ -239,6 +253,7 @@ impl Default for DdqnConfig {
             off_road_terminal: true,
             off_road_recover: false,
             jerk_price: DEFAULT_JERK_PRICE,
+            comfort_margin: DEFAULT_COMFORT_MARGIN,
             backend: HeadBackend::Native,
         }
     }
@@ -251,6 +266,12 @@ impl DdqnConfig {
             return Err(Error::invalid(
                 "ddqn.jerk_price",
                 format!("must be finite and at most 0, got {}", self.jerk_price),
+            ));
+        }
+        if !(self.comfort_margin.is_finite() && self.comfort_margin >= 0.0) {
+            return Err(Error::invalid(
+                "ddqn.comfort_margin",
+                format!("must be finite and at least 0, got {}", self.comfort_margin),
             ));
         }
         if self.episode_steps == Some(0) {

@@ -58,6 +58,17 @@ pub struct EvaluateArgs {
     /// at with `pmp render --vehicle`.
     #[arg(long, env = "PMP_EPISODES_OUT")]
     pub episodes_out: Option<PathBuf>,
+    /// A DDQN policy's comfort margin instead of its checkpoint's (`DdqnConfig::comfort_margin`:
+    /// near ties broken toward a decision that is not a jerk; 0 is the plain argmax).
+    #[arg(long, env = "PMP_COMFORT_MARGIN", value_parser = parse_margin)]
+    pub comfort_margin: Option<f32>,
+}
+
+fn parse_margin(s: &str) -> Result<f32, String> {
+    match s.parse::<f32>() {
+        Ok(v) if v.is_finite() && v >= 0.0 => Ok(v),
+        _ => Err(format!("expected a finite number at least 0, got `{s}`")),
+    }
 }
 
 /// `count` episodes of `all`, evenly spread (all of them when `count` is 0 or not smaller).
@@ -153,7 +164,8 @@ fn write_episodes(
 
 /// Runs the evaluation.
 pub fn run(args: &EvaluateArgs) -> anyhow::Result<()> {
-    let policy = Named::load(&args.policy, args.checkpoint.as_deref())?;
+    let policy =
+        Named::load(&args.policy, args.checkpoint.as_deref())?.with_comfort_margin(args.comfort_margin);
     let mut env = EnvConfig::default();
     env.mode = match (&args.grid, policy.grid_mode()) {
         (Some(g), trained) => {
@@ -264,27 +276,31 @@ pub fn run(args: &EvaluateArgs) -> anyhow::Result<()> {
         );
     }
     println!(
-        "{:<10} {:>10} {:>10} {:>12} {:>10} {:>22} {:>24}",
+        "{:<10} {:>10} {:>10} {:>12} {:>10} {:>22} {:>24} {:>14} {:>14}",
         "",
         "reward",
         "r_dis",
         "r_imit",
         "r_off_road",
         "from recorded (m)",
-        "speed − recorded (m/s)"
+        "speed − recorded (m/s)",
+        "jerk lateral %",
+        "jerk long. %"
     );
     for key in ["consensus", "conflict", "all"] {
         let v = &report["metrics"][key];
         let g = |k: &str| v["detail"][k].as_f64().unwrap_or(f64::NAN);
         println!(
-            "{:<10} {:>10.3} {:>10.3} {:>12.3} {:>10.3} {:>22.2} {:>24.2}",
+            "{:<10} {:>10.3} {:>10.3} {:>12.3} {:>10.3} {:>22.2} {:>24.2} {:>14.1} {:>14.1}",
             key,
             v["mean_reward"].as_f64().unwrap_or(f64::NAN),
             g("r_dis"),
             g("r_imit"),
             g("r_off_road"),
             g("log_gap_m"),
-            g("speed_diff")
+            g("speed_diff"),
+            g("jerk_lateral_pct"),
+            g("jerk_longitudinal_pct")
         );
     }
     Ok(())

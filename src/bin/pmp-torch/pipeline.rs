@@ -87,7 +87,7 @@ pub fn run(args: &PipelineArgs) -> anyhow::Result<()> {
     let episodes: Vec<u32> = all.iter().copied().step_by(step).collect();
     let imitation_model = Arc::new(Mutex::new(ImitationModel::load(&imitation)?));
     let ddqn = Ddqn::load(&ddqn_dir)?;
-    let period = ddqn.config().decision_period;
+    let ddqn_cfg = ddqn.config().clone();
     let ddqn = Arc::new(Mutex::new(ddqn.inference_network()?));
     let mut rows: Vec<(String, Metrics)> = Vec::new();
     rows.push((
@@ -108,7 +108,7 @@ pub fn run(args: &PipelineArgs) -> anyhow::Result<()> {
     ));
     rows.push((
         "PMP-DRL (DDQN)".into(),
-        evaluate_policy_on(&sc, &cfg, &episodes, || GreedyPolicy::new(&ddqn, period))?.finish(),
+        evaluate_policy_on(&sc, &cfg, &episodes, || GreedyPolicy::for_config(&ddqn, &ddqn_cfg))?.finish(),
     ));
     println!(
         "{} of {} episodes of {} (the window the models were trained on: the embedded default has one)",

@@ -59,8 +59,8 @@ pub enum Named {
     Human,
     /// `imitation` with its checkpoint's grid mode.
     Imitation(Arc<Mutex<ImitationModel>>, GridMode),
-    /// `ddqn`: its network and decision period.
-    Ddqn(Arc<Mutex<QNetwork>>, u32),
+    /// `ddqn`: its network, decision period and comfort margin.
+    Ddqn(Arc<Mutex<QNetwork>>, u32, f32),
 }
 
 impl Named {
@@ -83,12 +83,21 @@ impl Named {
                 let d = Ddqn::load(dir)
                     .with_context(|| format!("loading DDQN checkpoint {}", dir.display()))?;
                 let net = d.inference_network()?;
-                Named::Ddqn(Arc::new(Mutex::new(net)), d.config().decision_period)
+                let c = d.config();
+                Named::Ddqn(Arc::new(Mutex::new(net)), c.decision_period, c.comfort_margin)
             }
             other => bail!(
                 "unknown policy `{other}` (expected rule, reactive, human, imitation or ddqn)"
             ),
         })
+    }
+
+    /// `self` with its DDQN comfort margin replaced by `margin` (other policies unchanged).
+    pub fn with_comfort_margin(self, margin: Option<f32>) -> Named {
+        match (self, margin) {
+            (Named::Ddqn(m, p, _), Some(c)) => Named::Ddqn(m, p, c),
+            (other, _) => other,
+        }
     }
 
     /// The grid mode the policy was trained on, if it has one.
@@ -116,7 +125,9 @@ impl Named {
             Named::Imitation(m, _) => {
                 Box::new(SharedImitation { net: Arc::clone(m), grid: ContextGrid::new() })
             }
-            Named::Ddqn(m, period) => Box::new(GreedyPolicy::new(m, *period)),
+            Named::Ddqn(m, period, margin) => {
+                Box::new(GreedyPolicy::new(m, *period).with_comfort_margin(*margin))
+            }
         }
     }
 }

@@ -14,7 +14,7 @@ mod sections;
 use sections::{encoder_probe_section, reward_terms_section, synthetic_traffic_section};
 
 /// Every policy row of the report's whole-study tables, in their order.
-const POLICY_ROWS: [&str; 8] = [
+const POLICY_ROWS: [&str; 9] = [
     "Rule based",
     "Reactive planner",
     "Human (logged)",
@@ -22,6 +22,7 @@ const POLICY_ROWS: [&str; 8] = [
     "Imitation (PP)",
     "Imitation (PMP)",
     "PMP-DRL",
+    crate::reproduce::ARGMAX_ROW,
     crate::reproduce::PAPER_SETUP_ROW,
 ];
 

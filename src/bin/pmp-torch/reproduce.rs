@@ -454,6 +454,7 @@ pub fn run(args: &ReproduceArgs) -> anyhow::Result<()> {
                 v["dataset"] == json!(name)
                     && v["key"] == json!(p.key)
                     && v["episodes"] == json!(eps.len())
+                    && cached_margin(v) == p.comfort_margin.unwrap_or(0.0)
             }) {
                 evaluations.push(v.clone());
                 continue;
@@ -500,6 +501,12 @@ pub fn run(args: &ReproduceArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// The comfort margin a cached evaluation ran with (evaluations from before the margin existed
+/// decided by the plain argmax).
+fn cached_margin(v: &Value) -> f32 {
+    v["comfort_margin"].as_f64().unwrap_or(0.0) as f32
+}
+
 fn load_window(files: &[PathBuf], window: &str, lenient: bool) -> anyhow::Result<Dataset> {
     let window = match window {
         "default" => None,
@@ -537,6 +544,9 @@ fn make_plan(args: &ReproduceArgs) -> anyhow::Result<Plan> {
     }
     if args.ddqn.jerk_price != 0.0 {
         settings["jerk_price"] = json!(args.ddqn.jerk_price);
+    }
+    if args.ddqn.comfort_margin != 0.0 {
+        settings["comfort_margin"] = json!(args.ddqn.comfort_margin);
     }
     if args.lenient {
         settings["lenient"] = json!(true);
@@ -781,6 +791,8 @@ struct PolicySpec {
     grid: GridMode,
     seed: Option<u64>,
     checkpoint: Option<PathBuf>,
+    /// A DDQN's comfort margin for this evaluation (the study's, not the checkpoint's).
+    comfort_margin: Option<f32>,
 }
 
 fn policy_list(
@@ -795,6 +807,7 @@ fn policy_list(
         grid: GridMode::PMP,
         seed: None,
         checkpoint: None,
+        comfort_margin: None,
     };
     let mut v = vec![
         fixed("rule", "Rule based", "rule"),
@@ -810,6 +823,7 @@ fn policy_list(
                 grid: mode,
                 seed: Some(seed),
                 checkpoint: Some(imitation_dir(args, mode, seed)),
+                comfort_margin: None,
             });
         }
     }
@@ -821,7 +835,22 @@ fn policy_list(
             grid: GridMode::PMP,
             seed: Some(*seed),
             checkpoint: Some(ck.clone()),
+            comfort_margin: Some(args.ddqn.comfort_margin),
         });
+    }
+    // The same checkpoints deciding by the plain argmax: what the comfort tie-break buys.
+    if args.ddqn.comfort_margin > 0.0 {
+        for (seed, ck) in ddqn {
+            v.push(PolicySpec {
+                key: format!("ddqn-argmax-seed-{seed}"),
+                row: ARGMAX_ROW.into(),
+                kind: "ddqn",
+                grid: GridMode::PMP,
+                seed: Some(*seed),
+                checkpoint: Some(ck.clone()),
+                comfort_margin: Some(0.0),
+            });
+        }
     }
     for (seed, ck) in paper_setup {
         v.push(PolicySpec {
@@ -831,6 +860,7 @@ fn policy_list(
             grid: GridMode::PMP,
             seed: Some(*seed),
             checkpoint: Some(ck.clone()),
+            comfort_margin: Some(0.0),
         });
     }
     v
@@ -838,6 +868,9 @@ fn policy_list(
 
 /// The report's row of the ablation with the paper's state and target.
 pub const PAPER_SETUP_ROW: &str = "PMP-DRL (paper set-up)";
+
+/// The report's row of the study's DDQN checkpoints deciding by the plain argmax.
+pub const ARGMAX_ROW: &str = "PMP-DRL (plain argmax)";
 
 fn evaluate_one(
     args: &ReproduceArgs,
@@ -848,7 +881,7 @@ fn evaluate_one(
     eps: &[u32],
 ) -> anyhow::Result<Value> {
     let env = EnvConfig { mode: p.grid, ..EnvConfig::default() };
-    let policy = Named::load(p.kind, p.checkpoint.as_deref())?;
+    let policy = Named::load(p.kind, p.checkpoint.as_deref())?.with_comfort_margin(p.comfort_margin);
     let pb = Progress::new(eps.len() as u64, &format!("{} on {dataset}", p.key));
     let t = Instant::now();
     let acc = evaluate_policy_with_progress(sc, &env, eps, || Boxed(policy.make()), &|| pb.inc(1))?;
@@ -874,6 +907,7 @@ fn evaluate_one(
         "grid": p.grid.to_string(),
         "seed": p.seed,
         "checkpoint": p.checkpoint,
+        "comfort_margin": p.comfort_margin,
         "episodes": eps.len(),
         "metrics": subsets,
     }))

@@ -162,6 +162,7 @@ pub fn learner(args: LearnerArgs) -> anyhow::Result<()> {
     cfg.ddqn.off_road_terminal = args.ddqn.off_road_terminal;
     cfg.ddqn.jerk_price = args.ddqn.jerk_price;
     cfg.ddqn.off_road_recover = args.ddqn.off_road_recover;
+    cfg.ddqn.comfort_margin = args.ddqn.comfort_margin;
     cfg.ddqn.backend = match args.ddqn.head_backend.as_str() {
         "libtorch" => pmp_model::ddqn::HeadBackend::Libtorch,
         _ => pmp_model::ddqn::HeadBackend::Native,

@@ -178,8 +178,24 @@ pub(super) fn reward_terms_section(
     }
     doc.h(2, "9. Where the reward comes from: Algorithm 2 term by term");
     doc.p("All steps of the same evaluations as above: mean per step of the reward and of its three terms (distance to the other vehicles `r_dis`, imitation `r_imit`, which grows with the distance from the recorded vehicle, and off road `r_off_road`), the mean distance from the ego to its recorded vehicle at the same frame and the mean speed difference from it. The logged drivers replay the human decisions through the ego's unicycle, so they too drift from the recorded positions.");
-    let cols =
-        [("r_dis", 3), ("r_imit", 3), ("r_off_road", 3), ("log_gap_m", 1), ("speed_diff", 2)];
+    let mut cols =
+        vec![("r_dis", 3), ("r_imit", 3), ("r_off_road", 3), ("log_gap_m", 1), ("speed_diff", 2)];
+    let mut headers = vec![
+        "Policy",
+        "Reward",
+        "r_dis",
+        "r_imit",
+        "r_off_road",
+        "From recorded (m)",
+        "Speed − recorded (m/s)",
+    ];
+    // Reports of runs from before the jerk's axes were measured leave those columns out.
+    let axes = |e: &Value| e["metrics"]["all"]["detail"]["jerk_lateral_pct"].is_number();
+    if report["evaluations"].as_array().into_iter().flatten().any(axes) {
+        cols.extend([("jerk_lateral_pct", 1), ("jerk_longitudinal_pct", 1)]);
+        headers.extend(["Jerk, lateral (% of steps)", "Jerk, longitudinal (% of steps)"]);
+        doc.p("The last two columns split the uncomfortable steps by axis: a step whose lateral index moved by more than one place from the step before (same lane → hard left, soft left → soft right), and one whose longitudinal index did (accelerate → decelerate, cruise → brake); a step can count on both.");
+    }
     for (key, label) in datasets {
         let mut out = Vec::new();
         for row in rows {
@@ -187,14 +203,18 @@ pub(super) fn reward_terms_section(
             if es.is_empty() {
                 continue;
             }
-            // One value alone for a single run (spread_cell leaves the suffix out then).
-            let suffix = format!(", {} seeds", es.len());
+            // One value alone for a single run (spread_cell leaves the suffix out then); a value
+            // an evaluation does not have (measured by a later version) is left out, "–" if none.
             let cell = |at: &dyn Fn(&Value) -> &Value, d: usize| {
-                let v: Vec<f64> = es.iter().map(|e| f(at(&e["metrics"]["all"]))).collect();
-                spread_cell(&v, d, &suffix)
+                let v: Vec<f64> = es
+                    .iter()
+                    .map(|e| f(at(&e["metrics"]["all"])))
+                    .filter(|x| x.is_finite())
+                    .collect();
+                spread_cell(&v, d, &format!(", {} seeds", v.len()))
             };
             let mut r = vec![row.to_string(), cell(&|m| &m["mean_reward"], 2)];
-            for (name, d) in cols {
+            for &(name, d) in &cols {
                 r.push(cell(&|m| &m["detail"][name], d));
             }
             out.push(r);
@@ -203,19 +223,6 @@ pub(super) fn reward_terms_section(
             continue;
         }
         doc.h(3, label.clone());
-        doc.table(
-            [
-                "Policy",
-                "Reward",
-                "r_dis",
-                "r_imit",
-                "r_off_road",
-                "From recorded (m)",
-                "Speed − recorded (m/s)",
-            ]
-            .map(String::from)
-            .to_vec(),
-            out,
-        );
+        doc.table(headers.iter().map(|h| h.to_string()).collect(), out);
     }
 }
