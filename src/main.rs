@@ -1,8 +1,6 @@
-//! `pmp`: the command line of PMP-DRL. Thin: parses arguments and calls into the crates.
-
-mod cli;
-mod ddqn_args;
+//! `pmp`: the command line of PMP-DRL (defined in `pmp-cli`). Runs the commands that need no
+//! libtorch itself and hands the others to its sibling `pmp-torch`.
 
 fn main() -> std::process::ExitCode {
-    cli::main()
+    pmp_cli::pmp_main()
 }

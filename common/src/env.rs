@@ -364,7 +364,8 @@ impl Env {
             }
         }
         let terms = reward::reward(&self.cfg.reward, next, actual, &self.others, self.road_width);
-        let (jerk_lat, jerk_lon) = s.prev_action.map_or((false, false), |p| action.jerk_axes_after(p));
+        let (jerk_lat, jerk_lon) =
+            s.prev_action.map_or((false, false), |p| action.jerk_axes_after(p));
         let jerk = jerk_lat || jerk_lon;
         let labels = &sc.labels;
         let outcome = StepOutcome {

@@ -60,6 +60,21 @@ impl Policy for RuleBased {
     }
 }
 
+/// The "Logged driver" decisions: plays the human decision label of the recorded vehicle at
+/// each step (what the driver did, read as one of the 20 meta-actions).
+#[derive(Debug, Default, Clone)]
+pub struct HumanDecisions;
+
+impl Policy for HumanDecisions {
+    fn name(&self) -> &str {
+        "human"
+    }
+
+    fn act(&mut self, env: &Env) -> Action {
+        env.row().map(|r| env.scenario().labels.human[r]).unwrap_or(Action::CRUISE)
+    }
+}
+
 /// Parameters of the reactive planner.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]

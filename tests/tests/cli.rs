@@ -52,6 +52,43 @@ fn json(out: &std::process::Output) -> serde_json::Value {
     serde_json::from_slice(&out.stdout).expect("json output")
 }
 
+/// The shared libraries an executable names (its ELF DT_NEEDED entries), read by `readelf`.
+fn needed_libraries(exe: &std::path::Path) -> Vec<String> {
+    let out = Command::new("readelf").arg("-d").arg(exe).output().expect("readelf runs");
+    assert!(
+        out.status.success(),
+        "readelf -d {}: {}",
+        exe.display(),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    String::from_utf8_lossy(&out.stdout)
+        .lines()
+        .filter(|l| l.contains("(NEEDED)"))
+        .filter_map(|l| l.split('[').nth(1).map(|n| n.trim_end_matches(']').to_string()))
+        .collect()
+}
+
+/// `pmp` parses every command but links no libtorch (its data commands and the replay server
+/// start without it); `pmp-torch`, which runs the networks, does.
+#[test]
+fn only_pmp_torch_links_libtorch() {
+    let exe = PathBuf::from(pmp().get_program());
+    let torch = exe.with_file_name("pmp-torch");
+    let is_torch = |l: &String| l.starts_with("libtorch") || l.starts_with("libc10");
+    let plain = needed_libraries(&exe);
+    assert!(!plain.is_empty(), "no NEEDED entries read from {}", exe.display());
+    assert!(!plain.iter().any(is_torch), "pmp links {plain:?}");
+    let with = needed_libraries(&torch);
+    assert!(with.iter().any(is_torch), "pmp-torch links {with:?}");
+    // pmp still knows the torch commands' options: it refuses a wrong one itself.
+    let out = pmp()
+        .args(["evaluate", "--policy", "rule", "--no-such-option"])
+        .output()
+        .expect("pmp runs");
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("--no-such-option"));
+}
+
 #[test]
 fn synthetic_data_in_both_layouts_reads_back_like_ngsim() {
     let dir = tempfile::tempdir().unwrap();

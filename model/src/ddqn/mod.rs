@@ -52,7 +52,9 @@ use persist::encoder_config_of;
 mod policy;
 mod weights;
 
-pub use config::{DEFAULT_COMFORT_MARGIN, DEFAULT_JERK_PRICE, DdqnConfig, EpsilonConfig, HeadBackend};
+pub use config::{
+    DEFAULT_COMFORT_MARGIN, DEFAULT_JERK_PRICE, DdqnConfig, EpsilonConfig, HeadBackend,
+};
 pub use policy::{GreedyPolicy, comfortable_greedy};
 use weights::has_prefix;
 pub use weights::{NamedTensor, Weights};

@@ -6,7 +6,8 @@ use std::path::{Path, PathBuf};
 
 use serde_json::Value;
 
-use super::{Doc, entries, f, spread_cell};
+use super::cells::{entries, f, spread_cell};
+use super::doc::Doc;
 
 /// The calibration checks of every window against the paper's tables, and the synthetic
 /// window beside the real excerpt (distances and distribution functions).

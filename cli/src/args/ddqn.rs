@@ -1,6 +1,6 @@
 //! The DDQN options that `pmp reproduce` and `pmp local` take and hand on to `pmp learner`,
-//! defined once for both binaries (`pmp` forwards them to the learner process it starts; `pmp-torch` applies
-//! them to the learner's configuration).
+//! defined once (`pmp local` forwards them to the learner process it starts; `pmp learner`
+//! applies them to the learner's configuration).
 
 use clap::Args;
 
@@ -69,12 +69,14 @@ impl DdqnArgs {
     /// (`ego_state` false), the one-step target (`n_step` 1), no jerk price and the plain
     /// argmax. `pmp reproduce` trains this
     /// set-up beside the default as an ablation.
-    #[allow(
-        dead_code,
-        reason = "this file is compiled into both binaries; only pmp-torch's reproduce calls it"
-    )]
     pub fn paper_setup(&self) -> DdqnArgs {
-        DdqnArgs { ego_state: false, n_step: 1, jerk_price: 0.0, comfort_margin: 0.0, ..self.clone() }
+        DdqnArgs {
+            ego_state: false,
+            n_step: 1,
+            jerk_price: 0.0,
+            comfort_margin: 0.0,
+            ..self.clone()
+        }
     }
 
     /// The same options as command-line arguments of a child `pmp learner`.

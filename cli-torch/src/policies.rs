@@ -9,23 +9,9 @@ use anyhow::{Context, bail};
 use pmp_common::action::Action;
 use pmp_common::env::Env;
 use pmp_common::grid::{ContextGrid, GridMode};
-use pmp_common::policy::{Policy, Reactive, RuleBased};
+use pmp_common::policy::{HumanDecisions, Policy, Reactive, RuleBased};
 use pmp_model::ddqn::{Ddqn, GreedyPolicy, QNetwork};
 use pmp_model::imitation::ImitationModel;
-
-/// Plays the logged driver's human decision at each step.
-#[derive(Debug, Default, Clone)]
-pub struct HumanDecisions;
-
-impl Policy for HumanDecisions {
-    fn name(&self) -> &str {
-        "human"
-    }
-
-    fn act(&mut self, env: &Env) -> Action {
-        env.row().map(|r| env.scenario().labels.human[r]).unwrap_or(Action::CRUISE)
-    }
-}
 
 /// Imitation actions on rebuilt observations.
 pub struct SharedImitation {

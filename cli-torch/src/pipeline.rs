@@ -2,10 +2,8 @@
 //! prediction cache → imitation network → DDQN (single-process trainer), then every policy
 //! evaluated with the paper's metrics. `make run` runs it on the embedded default.
 
-use std::path::PathBuf;
 use std::sync::{Arc, Mutex};
 
-use clap::Args;
 use pmp_common::env::EnvConfig;
 use pmp_common::evaluate::evaluate_policy_on;
 use pmp_common::grid::ContextGrid;
@@ -14,47 +12,23 @@ use pmp_common::policy::{Reactive, RuleBased};
 use pmp_model::ddqn::{Ddqn, GreedyPolicy};
 use pmp_model::imitation::ImitationModel;
 
-use crate::policies::SharedImitation;
-use crate::train::{self, DataArgs};
-
-/// Arguments of `pmp pipeline`.
-#[derive(Debug, Args)]
-pub struct PipelineArgs {
-    #[command(flatten)]
-    pub data: DataArgs,
-    /// Output directory: checkpoints, cache and reports.
-    #[arg(long, env = "PMP_OUT", default_value = "runs/default")]
-    pub out: PathBuf,
-    /// Predictor training epochs.
-    #[arg(long, env = "PMP_PREDICTOR_EPOCHS", default_value_t = 10)]
-    pub predictor_epochs: usize,
-    /// Imitation training epochs.
-    #[arg(long, env = "PMP_IMITATION_EPOCHS", default_value_t = 3)]
-    pub imitation_epochs: usize,
-    /// DDQN environment steps.
-    #[arg(long, env = "PMP_ENV_STEPS", default_value_t = 120_000)]
-    pub env_steps: u64,
-    /// Episodes the learned policies are evaluated on (every k-th episode of the window).
-    #[arg(long, env = "PMP_EVAL_EPISODES", default_value_t = 40)]
-    pub eval_episodes: usize,
-    /// Random seed.
-    #[arg(long, env = "PMP_SEED", default_value_t = 1)]
-    pub seed: u64,
-}
+use super::policies::SharedImitation;
+use super::train;
+use pmp_cli::args::{ImitationArgs, LocalArgs, PipelineArgs, PredictorArgs};
 
 /// Runs the pipeline.
 pub fn run(args: &PipelineArgs) -> anyhow::Result<()> {
     let t0 = std::time::Instant::now();
     let cache = args.out.join("cache");
     println!("== 1/4 predictor (Memory Neuron Network)");
-    let predictor = train::train_predictor(&train::PredictorArgs {
+    let predictor = train::train_predictor(&PredictorArgs {
         data: args.data.clone(),
         out: args.out.join("predictor"),
         epochs: Some(args.predictor_epochs),
         seed: args.seed,
     })?;
     println!("\n== 2/4 imitation network (PMP grids, rule-based labels)");
-    let imitation = train::train_imitation(&train::ImitationArgs {
+    let imitation = train::train_imitation(&ImitationArgs {
         data: args.data.clone(),
         predictor: Some(predictor.clone()),
         grid: "pmp".into(),
@@ -65,14 +39,14 @@ pub fn run(args: &PipelineArgs) -> anyhow::Result<()> {
         cache: cache.clone(),
     })?;
     println!("\n== 3/4 double DQN (single-process trainer, frozen imitation encoder)");
-    let ddqn_dir = train::run_local(&train::LocalArgs {
+    let ddqn_dir = train::run_local(&LocalArgs {
         data: args.data.clone(),
         imitation: Some(imitation.clone()),
         predictor: Some(predictor.clone()),
         actors: 2,
         env_steps: args.env_steps,
-        epsilon_decay_steps: train::EPSILON_DECAY_STEPS,
-        min_replay: train::MIN_REPLAY,
+        epsilon_decay_steps: pmp_cli::args::EPSILON_DECAY_STEPS,
+        min_replay: pmp_cli::args::MIN_REPLAY,
         out: args.out.join("ddqn"),
         tensorboard: Some(args.out.join("tensorboard")),
         cache: cache.clone(),
@@ -108,7 +82,8 @@ pub fn run(args: &PipelineArgs) -> anyhow::Result<()> {
     ));
     rows.push((
         "PMP-DRL (DDQN)".into(),
-        evaluate_policy_on(&sc, &cfg, &episodes, || GreedyPolicy::for_config(&ddqn, &ddqn_cfg))?.finish(),
+        evaluate_policy_on(&sc, &cfg, &episodes, || GreedyPolicy::for_config(&ddqn, &ddqn_cfg))?
+            .finish(),
     ));
     println!(
         "{} of {} episodes of {} (the window the models were trained on: the embedded default has one)",

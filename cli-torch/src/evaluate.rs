@@ -2,74 +2,18 @@
 //! progress bar), reported with the paper's metrics for consensus and conflict steps, each with
 //! a bootstrap confidence interval over episodes.
 
-use std::path::PathBuf;
 use std::sync::Arc;
 
-use crate::progress::Progress;
 use anyhow::bail;
-use clap::Args;
+use pmp_cli::progress::Progress;
 use pmp_common::env::EnvConfig;
 use pmp_common::evaluate::evaluate_policy_with_progress;
 use pmp_common::grid::GridMode;
 use pmp_common::metrics::{MetricsAccumulator, Stat, Subset, bootstrap_ci};
 use pmp_model::data::DatasetName;
 
-use crate::policies::{Boxed, Named};
-use crate::train::DataArgs;
-
-/// Arguments of `pmp evaluate`.
-#[derive(Debug, Args)]
-pub struct EvaluateArgs {
-    /// Policy: rule, reactive, human, imitation or ddqn.
-    #[arg(long, env = "PMP_POLICY")]
-    pub policy: String,
-    /// Checkpoint directory of a learned policy.
-    #[arg(long, env = "PMP_CHECKPOINT")]
-    pub checkpoint: Option<PathBuf>,
-    #[command(flatten)]
-    pub data: DataArgs,
-    /// Predictor (MNN) checkpoint for the future channels; constant velocity when absent.
-    #[arg(long, env = "PMP_PREDICTOR")]
-    pub predictor: Option<PathBuf>,
-    /// Directory of the prediction cache.
-    #[arg(long, env = "PMP_CACHE", default_value = "runs/cache")]
-    pub cache: PathBuf,
-    /// Grid mode of the environment: p, pp or pmp (default: the imitation checkpoint's, else
-    /// pmp).
-    #[arg(long, env = "PMP_GRID")]
-    pub grid: Option<String>,
-    /// Episodes: all, or the train or test split (one vehicle in five held out).
-    #[arg(long, env = "PMP_SPLIT", default_value = "all")]
-    pub split: String,
-    /// Evaluate at most this many episodes, evenly spread (0: all).
-    #[arg(long, env = "PMP_EVAL_EPISODES", default_value_t = 0)]
-    pub episodes: usize,
-    /// Bootstrap resamples of the confidence intervals.
-    #[arg(long, default_value_t = 1000)]
-    pub resamples: usize,
-    /// Seed of the bootstrap.
-    #[arg(long, env = "PMP_SEED", default_value_t = 1)]
-    pub seed: u64,
-    /// Print JSON.
-    #[arg(long)]
-    pub json: bool,
-    /// Also write one JSON line per episode to this file (vehicle id, steps, off-road, jerk and
-    /// near-collision steps, reward and its terms), worst reward first: the episodes to look
-    /// at with `pmp render --vehicle`.
-    #[arg(long, env = "PMP_EPISODES_OUT")]
-    pub episodes_out: Option<PathBuf>,
-    /// A DDQN policy's comfort margin instead of its checkpoint's (`DdqnConfig::comfort_margin`:
-    /// near ties broken toward a decision that is not a jerk; 0 is the plain argmax).
-    #[arg(long, env = "PMP_COMFORT_MARGIN", value_parser = parse_margin)]
-    pub comfort_margin: Option<f32>,
-}
-
-fn parse_margin(s: &str) -> Result<f32, String> {
-    match s.parse::<f32>() {
-        Ok(v) if v.is_finite() && v >= 0.0 => Ok(v),
-        _ => Err(format!("expected a finite number at least 0, got `{s}`")),
-    }
-}
+use super::policies::{Boxed, Named};
+use pmp_cli::args::EvaluateArgs;
 
 /// `count` episodes of `all`, evenly spread (all of them when `count` is 0 or not smaller).
 pub fn spread(all: &[u32], count: usize) -> Vec<u32> {
@@ -164,8 +108,8 @@ fn write_episodes(
 
 /// Runs the evaluation.
 pub fn run(args: &EvaluateArgs) -> anyhow::Result<()> {
-    let policy =
-        Named::load(&args.policy, args.checkpoint.as_deref())?.with_comfort_margin(args.comfort_margin);
+    let policy = Named::load(&args.policy, args.checkpoint.as_deref())?
+        .with_comfort_margin(args.comfort_margin);
     let mut env = EnvConfig::default();
     env.mode = match (&args.grid, policy.grid_mode()) {
         (Some(g), trained) => {
@@ -190,7 +134,7 @@ pub fn run(args: &EvaluateArgs) -> anyhow::Result<()> {
         "{}{split}",
         args.data.window.as_deref().unwrap_or("default")
     ))?;
-    let source = args.data.source(args.predictor.clone(), args.cache.clone());
+    let source = super::train::data_source(&args.data, args.predictor.clone(), args.cache.clone());
     let sc = source.scenario(&name)?;
     let all = name.episodes(&sc);
     let episodes = spread(&all, args.episodes);

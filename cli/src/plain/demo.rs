@@ -15,7 +15,7 @@ use pmp_common::evaluate::{evaluate_policy, human_near_collision};
 use pmp_common::labels::LabelConfig;
 use pmp_common::metrics::{Metrics, table};
 use pmp_common::ngsim::{self, ParseOptions, stats};
-use pmp_common::policy::{Policy, Reactive, RuleBased};
+use pmp_common::policy::{HumanDecisions, Reactive, RuleBased};
 use pmp_common::predict::{ConstantVelocity, PredictionCache, rmse_by_horizon};
 use pmp_common::reward::RewardConfig;
 
@@ -30,29 +30,9 @@ pub struct DemoArgs {
     pub data: Vec<PathBuf>,
 }
 
-/// The embedded default data: the real NGSIM US-101 excerpt.
-pub fn embedded_data() -> PathBuf {
-    let root = PathBuf::from(env!("CARGO_MANIFEST_DIR"));
-    root.join("data/ngsim/us101-0750-0805-subset.csv.gz")
-}
-
-/// Plays the logged driver's human decision at each step (the "human" row of the reports).
-#[derive(Debug, Default)]
-struct HumanDecisions;
-
-impl Policy for HumanDecisions {
-    fn name(&self) -> &str {
-        "human decisions"
-    }
-
-    fn act(&mut self, env: &pmp_common::env::Env) -> Action {
-        env.row().map(|r| env.scenario().labels.human[r]).unwrap_or(Action::CRUISE)
-    }
-}
-
 /// Runs the demo.
 pub fn run(args: DemoArgs) -> anyhow::Result<()> {
-    let files = if args.data.is_empty() { vec![embedded_data()] } else { args.data.clone() };
+    let files = if args.data.is_empty() { vec![crate::embedded_data()] } else { args.data.clone() };
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("creating {}", args.out.display()))?;
     let t0 = Instant::now();
@@ -147,7 +127,7 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
     });
     std::fs::write(&report_path, serde_json::to_string_pretty(&json)?)
         .with_context(|| format!("writing {}", report_path.display()))?;
-    let status = super::torch_process(["doctor"])?.status()?;
+    let status = crate::torch_process(["doctor"])?.status()?;
     anyhow::ensure!(status.success(), "pmp-torch doctor failed");
     println!("\nreport: {}   (total {:.1} s)", report_path.display(), t0.elapsed().as_secs_f64());
     Ok(())

@@ -3,153 +3,28 @@
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
-use crate::progress::Progress;
 use anyhow::Context;
-use clap::{Args, Subcommand};
+use pmp_cli::args::{
+    DataArgs, EvalEncoderArgs, EvalPredictorArgs, ImitationArgs, LocalArgs, PredictorArgs,
+};
+use pmp_cli::progress::Progress;
 use pmp_common::action::ActionConfig;
 use pmp_common::env::Scenario;
 use pmp_common::grid::GridMode;
 use pmp_common::labels::LabelConfig;
-use pmp_common::ngsim::{self, Dataset, ParseOptions, WindowSpec};
+use pmp_common::ngsim::Dataset;
 use pmp_common::predict::{ConstantVelocity, PredictionCache, Predictor};
 use pmp_learner::local::{self, EncoderSource, LocalConfig};
 use pmp_model::imitation::{self, ImitationConfig, ImitationModel, LabelSource};
 use pmp_model::mnn::{self, MnnConfig, MnnModel};
 
-/// Which data to read.
-#[derive(Debug, Args, Clone)]
-pub struct DataArgs {
-    /// NGSIM files (export CSV or research .txt, plain or .gz); one window is used per file
-    /// set. Defaults to the embedded real US-101 excerpt.
-    #[arg(long, env = "PMP_DATA", value_delimiter = ',')]
-    pub data: Vec<PathBuf>,
-    /// Window to select, e.g. `us-101:0750-0805`.
-    #[arg(long, env = "PMP_WINDOW")]
-    pub window: Option<String>,
-    /// Skip malformed rows and drop vehicles with frame gaps (each reported) instead of
-    /// failing on the first: public NGSIM releases have a few such vehicles.
-    #[arg(long, env = "PMP_LENIENT")]
-    pub lenient: bool,
-}
-
-impl DataArgs {
-    /// The files, or the embedded default.
-    pub fn files(&self) -> Vec<PathBuf> {
-        if self.data.is_empty() { vec![embedded_data()] } else { self.data.clone() }
-    }
-
-    /// Loads the one selected window.
-    pub fn load(&self) -> anyhow::Result<Dataset> {
-        let window = self.window.as_deref().map(WindowSpec::parse).transpose()?;
-        let opts = ParseOptions { window, lenient: self.lenient, ..ParseOptions::default() };
-        let (ds, report) = ngsim::load_one(&self.files(), &opts)?;
-        if let Some(d) = report.drops() {
-            eprintln!("{}: {d}", ds.name);
-        }
-        Ok(ds)
-    }
-
-    /// A scenario source over these files, parsing as `--lenient` says.
-    pub fn source(
-        &self,
-        predictor: Option<PathBuf>,
-        cache: PathBuf,
-    ) -> pmp_model::data::DataSource {
-        pmp_model::data::DataSource::new(self.files(), predictor, cache).lenient(self.lenient)
-    }
-}
-
-/// The embedded default data: the real NGSIM US-101 excerpt shipped in `data/ngsim`.
-pub fn embedded_data() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("data/ngsim/us101-0750-0805-subset.csv.gz")
-}
-
-/// `pmp train …`.
-#[derive(Debug, Subcommand)]
-pub enum TrainCommand {
-    /// Train the Memory Neuron Network trajectory predictor.
-    Predictor(PredictorArgs),
-    /// Train the imitation network (its encoder becomes the DDQN's state encoder).
-    Imitation(ImitationArgs),
-    /// Train a DDQN in one process: actor, replay and learner threads joined by in-memory
-    /// channels (`pmp local` runs the same as separate services).
-    Ddqn(LocalArgs),
-}
-
-/// Arguments of `pmp train predictor`.
-#[derive(Debug, Args, Clone)]
-pub struct PredictorArgs {
-    #[command(flatten)]
-    pub data: DataArgs,
-    /// Checkpoint directory to write.
-    #[arg(long, env = "PMP_PREDICTOR_OUT", default_value = "runs/default/predictor")]
-    pub out: PathBuf,
-    /// Training epochs (default: MnnConfig's).
-    #[arg(long, env = "PMP_PREDICTOR_EPOCHS")]
-    pub epochs: Option<usize>,
-    /// Random seed.
-    #[arg(long, env = "PMP_SEED", default_value_t = 1)]
-    pub seed: u64,
-}
-
-/// Arguments of `pmp train imitation`.
-#[derive(Debug, Args)]
-pub struct ImitationArgs {
-    #[command(flatten)]
-    pub data: DataArgs,
-    /// Predictor checkpoint for the future channels; constant velocity when absent.
-    #[arg(long, env = "PMP_PREDICTOR")]
-    pub predictor: Option<PathBuf>,
-    /// Grid mode: p (present), pp (past + present) or pmp (past + predicted future).
-    #[arg(long, env = "PMP_GRID", default_value = "pmp")]
-    pub grid: String,
-    /// Labels to imitate: rule (the paper's) or human.
-    #[arg(long, env = "PMP_LABELS", default_value = "rule")]
-    pub labels: String,
-    /// Checkpoint directory to write.
-    #[arg(long, env = "PMP_IMITATION_OUT", default_value = "runs/default/imitation")]
-    pub out: PathBuf,
-    /// Training epochs (default: ImitationConfig's).
-    #[arg(long, env = "PMP_IMITATION_EPOCHS")]
-    pub epochs: Option<usize>,
-    /// Random seed.
-    #[arg(long, env = "PMP_SEED", default_value_t = 1)]
-    pub seed: u64,
-    /// Directory of the prediction cache.
-    #[arg(long, env = "PMP_CACHE", default_value = "runs/default/cache")]
-    pub cache: PathBuf,
-}
-
-/// Arguments of `pmp eval predictor`.
-#[derive(Debug, Args)]
-pub struct EvalPredictorArgs {
-    /// Predictor checkpoint.
-    #[arg(long, env = "PMP_PREDICTOR")]
-    pub model: PathBuf,
-    #[command(flatten)]
-    pub data: DataArgs,
-    /// Print JSON.
-    #[arg(long)]
-    pub json: bool,
-}
-
-/// Arguments of `pmp eval encoder`.
-#[derive(Debug, Args)]
-pub struct EvalEncoderArgs {
-    /// Imitation checkpoint whose encoder is probed.
-    #[arg(long, env = "PMP_IMITATION")]
-    pub model: PathBuf,
-    #[command(flatten)]
-    pub source: crate::serve::SourceArgs,
-    /// Samples drawn from the window (split 80 / 20 by vehicle).
-    #[arg(long, env = "PMP_PROBE_SAMPLES", default_value_t = 20_000)]
-    pub samples: usize,
-    /// Seed of the draw and the split.
-    #[arg(long, env = "PMP_SEED", default_value_t = 1)]
-    pub seed: u64,
-    /// Print JSON.
-    #[arg(long)]
-    pub json: bool,
+/// A scenario source over `data`'s files, parsing as `--lenient` says.
+pub fn data_source(
+    data: &DataArgs,
+    predictor: Option<PathBuf>,
+    cache: PathBuf,
+) -> pmp_model::data::DataSource {
+    pmp_model::data::DataSource::new(data.files(), predictor, cache).lenient(data.lenient)
 }
 
 /// `pmp eval encoder`: the linear probe of an imitation network's encoder.
@@ -164,51 +39,6 @@ pub fn eval_encoder(args: &EvalEncoderArgs) -> anyhow::Result<()> {
         print!("{}", report.table());
     }
     Ok(())
-}
-
-/// Default ε decay of `pmp train ddqn` (and the pipeline), environment steps.
-pub const EPSILON_DECAY_STEPS: u64 = 15_000;
-/// Default replay warm-up of `pmp train ddqn` (and the pipeline), transitions.
-pub const MIN_REPLAY: usize = 2_000;
-
-/// Arguments of `pmp train ddqn`.
-#[derive(Debug, Args)]
-pub struct LocalArgs {
-    #[command(flatten)]
-    pub data: DataArgs,
-    /// Imitation checkpoint whose encoder is frozen into the DDQN; a random encoder if absent.
-    #[arg(long, env = "PMP_IMITATION")]
-    pub imitation: Option<PathBuf>,
-    /// Predictor checkpoint for the future channels; constant velocity when absent.
-    #[arg(long, env = "PMP_PREDICTOR")]
-    pub predictor: Option<PathBuf>,
-    /// Actor threads.
-    #[arg(long, env = "PMP_ACTORS", default_value_t = 2)]
-    pub actors: usize,
-    /// Environment steps to collect (all actors).
-    #[arg(long, env = "PMP_ENV_STEPS", default_value_t = 120_000)]
-    pub env_steps: u64,
-    /// Environment steps of the ε decay (an eighth of the default budget: the rest learns
-    /// from mostly greedy data, as the learning measurements did, README "Learning").
-    #[arg(long, env = "PMP_EPSILON_DECAY_STEPS", default_value_t = EPSILON_DECAY_STEPS)]
-    pub epsilon_decay_steps: u64,
-    /// Transitions before the first update.
-    #[arg(long, env = "PMP_MIN_REPLAY", default_value_t = MIN_REPLAY)]
-    pub min_replay: usize,
-    /// Checkpoint directory to write.
-    #[arg(long, env = "PMP_DDQN_OUT", default_value = "runs/default/ddqn")]
-    pub out: PathBuf,
-    /// Directory of the TensorBoard event files of the run (loss, mean Q, mean return, ε,
-    /// throughput and policy lag at the update count); default `tensorboard` beside `--out`.
-    /// `tensorboard --logdir` it.
-    #[arg(long, env = "PMP_TENSORBOARD")]
-    pub tensorboard: Option<PathBuf>,
-    /// Directory of the prediction cache.
-    #[arg(long, env = "PMP_CACHE", default_value = "runs/default/cache")]
-    pub cache: PathBuf,
-    /// Random seed.
-    #[arg(long, env = "PMP_SEED", default_value_t = 1)]
-    pub seed: u64,
 }
 
 /// Trains the MNN predictor and writes its checkpoint and report.

@@ -78,7 +78,7 @@ pub struct LocalArgs {
     #[arg(long, env = "PMP_EPSILON_DECAY_STEPS", default_value_t = 30_000)]
     pub epsilon_decay_steps: u64,
     #[command(flatten)]
-    pub ddqn: crate::ddqn_args::DdqnArgs,
+    pub ddqn: crate::args::DdqnArgs,
     /// Seconds between progress lines.
     #[arg(long, default_value_t = 5.0)]
     pub progress_every: f64,
@@ -276,7 +276,7 @@ pub fn run(args: LocalArgs) -> anyhow::Result<()> {
         procs.push(p);
         let replay_addr =
             wait_addr(procs.last_mut().context("replay")?, &rx, Duration::from_secs(30))?;
-        let mut learner = crate::cli::torch_process(["learner"])?;
+        let mut learner = crate::torch_process(["learner"])?;
         learner
             .args(["--listen", "127.0.0.1:0", "--metrics-listen", "127.0.0.1:0"])
             .arg("--replay")
@@ -315,7 +315,7 @@ pub fn run(args: LocalArgs) -> anyhow::Result<()> {
         let learner_addr =
             wait_addr(procs.last_mut().context("learner")?, &rx, Duration::from_secs(600))?;
         for i in 0..args.actors {
-            let mut actor = crate::cli::torch_process(["actor"])?;
+            let mut actor = crate::torch_process(["actor"])?;
             actor
                 .arg("--id")
                 .arg(format!("local-{i}"))

@@ -284,8 +284,7 @@ pub fn checkpoints(cmd: CheckpointsCommand) -> anyhow::Result<()> {
 }
 
 fn act(rt: &tokio::runtime::Runtime, a: ActArgs) -> anyhow::Result<()> {
-    let files =
-        if a.data.is_empty() { vec![crate::cli::demo::embedded_data()] } else { a.data.clone() };
+    let files = if a.data.is_empty() { vec![crate::embedded_data()] } else { a.data.clone() };
     let (ds, _) = ngsim::load_one(&files, &ParseOptions::default())?;
     let preds = PredictionCache::build(&ds, &ConstantVelocity::default())?;
     let sc = Scenario::new(ds, preds, &LabelConfig::default(), &ActionConfig::default())?;

@@ -1,0 +1,87 @@
+//! The report's last sections: the imitation networks' accuracies, the frozen encoder's
+//! probe (in `sections`) and the DDQN runs' budgets, throughput and final checkpoints.
+
+use std::path::Path;
+
+use serde_json::Value;
+
+use super::cells::f;
+use super::doc::Doc;
+use super::sections::encoder_probe_section;
+
+/// The imitation, encoder-probe and DDQN-run tables.
+pub(super) fn run_sections(doc: &mut Doc, report: &Value) {
+    // Imitation.
+    doc.h(2, "Imitation networks");
+    {
+        let head = [
+            "Grid",
+            "Seed",
+            "Lateral accuracy",
+            "Longitudinal accuracy",
+            "Joint accuracy",
+            "Train samples",
+            "Seconds",
+        ]
+        .map(String::from)
+        .to_vec();
+        let rows = report["imitation"]
+            .as_array()
+            .into_iter()
+            .flatten()
+            .map(|r| {
+                vec![
+                    r["grid"].as_str().unwrap_or("").to_uppercase(),
+                    r["seed"].to_string(),
+                    format!("{:.3}", f(&r["lateral_accuracy"])),
+                    format!("{:.3}", f(&r["longitudinal_accuracy"])),
+                    format!("{:.3}", f(&r["joint_accuracy"])),
+                    r["train_samples"].to_string(),
+                    format!("{:.0}", f(&r["seconds"])),
+                ]
+            })
+            .collect();
+        doc.table(head, rows);
+    }
+    encoder_probe_section(doc, report);
+    doc.h(2, "DDQN runs");
+    {
+        let head = [
+            "Seed",
+            "Updates",
+            "Env steps",
+            "Env steps/s",
+            "Updates/s",
+            "Policy lag",
+            "Seconds",
+            "Final checkpoint",
+        ]
+        .map(String::from)
+        .to_vec();
+        let rows = report["ddqn_runs"]
+            .as_array()
+            .into_iter()
+            .flatten()
+            .map(|r| {
+                let s = &r["summary"];
+                vec![
+                    r["seed"].to_string(),
+                    s["updates"].to_string(),
+                    s["env_steps"].to_string(),
+                    format!("{:.0}", f(&s["train_env_steps_per_s"])),
+                    format!("{:.0}", f(&s["train_updates_per_s"])),
+                    format!("{:.1}", f(&s["policy_lag_mean"])),
+                    format!("{:.0}", f(&s["seconds"])),
+                    format!(
+                        "`{}`",
+                        Path::new(r["checkpoint"].as_str().unwrap_or(""))
+                            .file_name()
+                            .map(|n| n.to_string_lossy().into_owned())
+                            .unwrap_or_default()
+                    ),
+                ]
+            })
+            .collect();
+        doc.table(head, rows);
+    }
+}

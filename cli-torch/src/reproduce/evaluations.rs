@@ -1,0 +1,213 @@
+//! The study's evaluations (stage 7): every policy (rule based, reactive, logged human,
+//! imitation P/PP/PMP per seed, PMP-DRL per seed with and without the comfort margin, the
+//! paper set-up) on the same episodes of each test window and the excerpt; evaluations of an
+//! earlier run with the same key, episodes and margin are reused.
+
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::time::Instant;
+
+use pmp_common::env::{EnvConfig, Scenario};
+use pmp_common::evaluate::evaluate_policy_with_progress;
+use pmp_common::grid::GridMode;
+use pmp_model::data::{DataSource, DatasetName};
+use serde_json::{Value, json};
+
+use super::super::evaluate::{metrics_json, spread};
+use super::super::policies::{Boxed, Named};
+use super::{Plan, ReproduceArgs, imitation_dir, read_json, write_json};
+use pmp_cli::progress::Progress;
+
+/// Evaluates (or reuses) every policy on every test window and the excerpt.
+pub(super) fn evaluate_all(
+    args: &ReproduceArgs,
+    plan: &Plan,
+    source: &DataSource,
+    excerpt_sc: Option<&Arc<Scenario>>,
+    runs: &[Value],
+    paper_runs: &[Value],
+) -> anyhow::Result<Vec<Value>> {
+    let mut evaluations = Vec::new();
+    let checkpoints = |runs: &[Value]| -> Vec<(u64, PathBuf)> {
+        runs.iter()
+            .filter_map(|r| Some((r["seed"].as_u64()?, PathBuf::from(r["checkpoint"].as_str()?))))
+            .collect()
+    };
+    let (ddqn_checkpoints, paper_checkpoints) = (checkpoints(&runs), checkpoints(&paper_runs));
+    let mut targets: Vec<(String, String, Arc<Scenario>, Vec<u32>)> = Vec::new();
+    for n in &plan.test {
+        let name = DatasetName::parse(n)?;
+        let sc = source.scenario(&name)?;
+        let eps = spread(&name.episodes(&sc), args.eval_episodes);
+        targets.push((n.clone(), plan.provenance.clone(), sc, eps));
+    }
+    if let Some(sc) = excerpt_sc {
+        let eps = spread(&sc.episodes(), args.eval_episodes);
+        targets.push(("excerpt".into(), "ngsim-excerpt".into(), Arc::clone(sc), eps));
+    }
+    let eval_path = args.out.join("evaluations.json");
+    let cached: Vec<Value> =
+        if eval_path.exists() { read_json(&eval_path).unwrap_or_default() } else { Vec::new() };
+    for (name, provenance, sc, eps) in &targets {
+        for p in policy_list(args, &ddqn_checkpoints, &paper_checkpoints) {
+            if let Some(v) = cached.iter().find(|v| {
+                v["dataset"] == json!(name)
+                    && v["key"] == json!(p.key)
+                    && v["episodes"] == json!(eps.len())
+                    && cached_margin(v) == p.comfort_margin.unwrap_or(0.0)
+            }) {
+                evaluations.push(v.clone());
+                continue;
+            }
+            let v = evaluate_one(args, &p, name, provenance, sc, eps)?;
+            evaluations.push(v);
+            write_json(&eval_path, &evaluations)?;
+        }
+    }
+    write_json(&eval_path, &evaluations)?;
+    Ok(evaluations)
+}
+
+/// The comfort margin a cached evaluation ran with (evaluations from before the margin existed
+/// decided by the plain argmax).
+pub(super) fn cached_margin(v: &Value) -> f32 {
+    v["comfort_margin"].as_f64().unwrap_or(0.0) as f32
+}
+
+/// One policy to evaluate.
+pub(super) struct PolicySpec {
+    /// Unique key, e.g. `imitation-pmp-seed-2`.
+    pub(super) key: String,
+    /// Row name in the tables, e.g. `Imitation (PMP)`.
+    pub(super) row: String,
+    /// `rule`, `reactive`, `human`, `imitation` or `ddqn`.
+    pub(super) kind: &'static str,
+    /// The grid the policy sees.
+    pub(super) grid: GridMode,
+    /// The training seed of a learned policy.
+    pub(super) seed: Option<u64>,
+    /// A learned policy's checkpoint (or imitation directory).
+    pub(super) checkpoint: Option<PathBuf>,
+    /// A DDQN's comfort margin for this evaluation (the study's, not the checkpoint's).
+    pub(super) comfort_margin: Option<f32>,
+}
+
+/// Every policy the study evaluates, in the report's order.
+pub(super) fn policy_list(
+    args: &ReproduceArgs,
+    ddqn: &[(u64, PathBuf)],
+    paper_setup: &[(u64, PathBuf)],
+) -> Vec<PolicySpec> {
+    let fixed = |key: &str, row: &str, kind: &'static str| PolicySpec {
+        key: key.into(),
+        row: row.into(),
+        kind,
+        grid: GridMode::PMP,
+        seed: None,
+        checkpoint: None,
+        comfort_margin: None,
+    };
+    let mut v = vec![
+        fixed("rule", "Rule based", "rule"),
+        fixed("reactive", "Reactive planner", "reactive"),
+        fixed("human", "Human (logged)", "human"),
+    ];
+    for mode in [GridMode::P, GridMode::PP, GridMode::PMP] {
+        for seed in 1..=args.seeds {
+            v.push(PolicySpec {
+                key: format!("imitation-{mode}-seed-{seed}"),
+                row: format!("Imitation ({})", mode.to_string().to_uppercase()),
+                kind: "imitation",
+                grid: mode,
+                seed: Some(seed),
+                checkpoint: Some(imitation_dir(args, mode, seed)),
+                comfort_margin: None,
+            });
+        }
+    }
+    for (seed, ck) in ddqn {
+        v.push(PolicySpec {
+            key: format!("ddqn-seed-{seed}"),
+            row: "PMP-DRL".into(),
+            kind: "ddqn",
+            grid: GridMode::PMP,
+            seed: Some(*seed),
+            checkpoint: Some(ck.clone()),
+            comfort_margin: Some(args.ddqn.comfort_margin),
+        });
+    }
+    // The same checkpoints deciding by the plain argmax: what the comfort tie-break buys.
+    if args.ddqn.comfort_margin > 0.0 {
+        for (seed, ck) in ddqn {
+            v.push(PolicySpec {
+                key: format!("ddqn-argmax-seed-{seed}"),
+                row: ARGMAX_ROW.into(),
+                kind: "ddqn",
+                grid: GridMode::PMP,
+                seed: Some(*seed),
+                checkpoint: Some(ck.clone()),
+                comfort_margin: Some(0.0),
+            });
+        }
+    }
+    for (seed, ck) in paper_setup {
+        v.push(PolicySpec {
+            key: format!("ddqn-paper-setup-seed-{seed}"),
+            row: PAPER_SETUP_ROW.into(),
+            kind: "ddqn",
+            grid: GridMode::PMP,
+            seed: Some(*seed),
+            checkpoint: Some(ck.clone()),
+            comfort_margin: Some(0.0),
+        });
+    }
+    v
+}
+
+/// The report's row of the ablation with the paper's state and target.
+pub const PAPER_SETUP_ROW: &str = "PMP-DRL (paper set-up)";
+
+/// The report's row of the study's DDQN checkpoints deciding by the plain argmax.
+pub const ARGMAX_ROW: &str = "PMP-DRL (plain argmax)";
+
+fn evaluate_one(
+    args: &ReproduceArgs,
+    p: &PolicySpec,
+    dataset: &str,
+    provenance: &str,
+    sc: &Arc<Scenario>,
+    eps: &[u32],
+) -> anyhow::Result<Value> {
+    let env = EnvConfig { mode: p.grid, ..EnvConfig::default() };
+    let policy =
+        Named::load(p.kind, p.checkpoint.as_deref())?.with_comfort_margin(p.comfort_margin);
+    let pb = Progress::new(eps.len() as u64, &format!("{} on {dataset}", p.key));
+    let t = Instant::now();
+    let acc = evaluate_policy_with_progress(sc, &env, eps, || Boxed(policy.make()), &|| pb.inc(1))?;
+    pb.finish();
+    let m = acc.finish();
+    let subsets = metrics_json(&acc, args.resamples, 1);
+    println!(
+        "  {:<24} {:<22} uncomfortable {:5.1} %  near collision {:5.1} %  off road {:5.1} %  ({:.1} s)",
+        p.key,
+        dataset,
+        m.all.uncomfortable_pct,
+        m.all.near_collision_pct,
+        m.all.off_road_pct,
+        t.elapsed().as_secs_f64()
+    );
+    Ok(json!({
+        "dataset": dataset,
+        "window": sc.ds.name,
+        "data": provenance,
+        "key": p.key,
+        "policy": p.row,
+        "kind": p.kind,
+        "grid": p.grid.to_string(),
+        "seed": p.seed,
+        "checkpoint": p.checkpoint,
+        "comfort_margin": p.comfort_margin,
+        "episodes": eps.len(),
+        "metrics": subsets,
+    }))
+}

@@ -1,0 +1,128 @@
+use std::path::{Path, PathBuf};
+
+use clap::Parser;
+use serde_json::json;
+
+use super::evaluations::{cached_margin, policy_list};
+use super::{ARGMAX_ROW, PAPER_SETUP_ROW, ReproduceArgs, Stages};
+
+#[derive(Parser)]
+struct Wrapper {
+    #[command(flatten)]
+    args: ReproduceArgs,
+}
+
+fn args(extra: &[&str]) -> ReproduceArgs {
+    let argv = std::iter::once("reproduce").chain(extra.iter().copied());
+    Wrapper::try_parse_from(argv).expect("arguments parse").args
+}
+
+fn checkpoints(n: u64, stem: &str) -> Vec<(u64, PathBuf)> {
+    (1..=n).map(|s| (s, PathBuf::from(format!("{stem}/seed-{s}")))).collect()
+}
+
+#[test]
+fn every_policy_is_evaluated_once_with_its_own_margin() {
+    let a = args(&["--seeds", "2", "--comfort-margin", "0.25"]);
+    let list = policy_list(&a, &checkpoints(2, "ddqn"), &checkpoints(1, "paper"));
+    // 3 fixed baselines, 3 grids × 2 imitation seeds, 2 PMP-DRL, 2 plain argmax, 1 paper set-up.
+    assert_eq!(list.len(), 3 + 6 + 2 + 2 + 1);
+    let mut keys: Vec<&str> = list.iter().map(|p| p.key.as_str()).collect();
+    keys.sort_unstable();
+    keys.dedup();
+    assert_eq!(keys.len(), list.len(), "keys are unique");
+    let margin = |row: &str| -> Vec<Option<f32>> {
+        list.iter().filter(|p| p.row == row).map(|p| p.comfort_margin).collect()
+    };
+    assert_eq!(margin("PMP-DRL"), vec![Some(0.25); 2]);
+    assert_eq!(margin(ARGMAX_ROW), vec![Some(0.0); 2]);
+    assert_eq!(margin(PAPER_SETUP_ROW), vec![Some(0.0)]);
+    assert_eq!(margin("Rule based"), vec![None]);
+    let argmax: Vec<_> = list.iter().filter(|p| p.row == ARGMAX_ROW).collect();
+    assert_eq!(argmax[1].checkpoint.as_deref(), Some(Path::new("ddqn/seed-2")));
+}
+
+#[test]
+fn the_plain_argmax_row_needs_a_margin() {
+    let a = args(&["--seeds", "1", "--comfort-margin", "0"]);
+    let list = policy_list(&a, &checkpoints(1, "ddqn"), &[]);
+    assert!(list.iter().all(|p| p.row != ARGMAX_ROW && p.row != PAPER_SETUP_ROW));
+    assert_eq!(list.len(), 3 + 3 + 1);
+}
+
+#[test]
+fn evaluations_from_before_the_margin_decided_by_argmax() {
+    assert_eq!(cached_margin(&json!({ "key": "ddqn-seed-1" })), 0.0);
+    assert_eq!(cached_margin(&json!({ "comfort_margin": null })), 0.0);
+    assert_eq!(cached_margin(&json!({ "comfort_margin": 0.25 })), 0.25);
+}
+
+#[test]
+fn the_final_checkpoint_is_the_last_phase() {
+    let dir = tempfile::tempdir().expect("temporary directory");
+    for name in ["ddqn-p2-000200", "ddqn-p10-000900", "ddqn-p9-001000", "ddqn-u000040000"] {
+        std::fs::create_dir(dir.path().join(name)).expect("checkpoint dir");
+    }
+    let last = super::ddqn::final_checkpoint(dir.path()).expect("a phase checkpoint");
+    assert!(last.ends_with("ddqn-p10-000900"), "{last}");
+    let empty = tempfile::tempdir().expect("temporary directory");
+    let err = super::ddqn::final_checkpoint(empty.path()).expect_err("none there");
+    assert!(err.to_string().contains("no phase checkpoint"), "{err}");
+}
+
+#[test]
+fn training_logs_are_thinned_to_400_points_keeping_the_last() {
+    let dir = tempfile::tempdir().expect("temporary directory");
+    let path = dir.path().join("training.jsonl");
+    let lines: Vec<String> = (0..1001).map(|i| format!("{{\"updates\":{i}}}")).collect();
+    std::fs::write(&path, lines.join("\n") + "\nnot json\n").expect("log written");
+    let curve = super::ddqn::read_training_log(&path);
+    assert!(curve.len() <= 401, "{}", curve.len());
+    assert_eq!(curve.first().map(|v| v["updates"].clone()), Some(json!(0)));
+    assert_eq!(curve.last().map(|v| v["updates"].clone()), Some(json!(1000)));
+    assert!(super::ddqn::read_training_log(&dir.path().join("missing")).is_empty());
+}
+
+#[test]
+fn stage_times_add_up_over_invocations() {
+    let dir = tempfile::tempdir().expect("temporary directory");
+    for _ in 0..2 {
+        let mut stages = Stages::new(dir.path());
+        stages.step(1, 2, "data").expect("stage");
+        std::thread::sleep(std::time::Duration::from_millis(20));
+        stages.finish().expect("finished");
+    }
+    let stages = Stages::new(dir.path());
+    assert_eq!(stages.seconds.len(), 1, "{:?}", stages.seconds);
+    assert!(stages.total() >= 0.04, "{}", stages.total());
+}
+
+#[test]
+fn a_data_directory_without_ngsim_files_is_refused() {
+    let dir = tempfile::tempdir().expect("temporary directory");
+    std::fs::write(dir.path().join("notes.md"), "no data").expect("file");
+    let out = dir.path().join("out");
+    let a =
+        args(&["--data", &dir.path().display().to_string(), "--out", &out.display().to_string()]);
+    let err = super::data::make_plan(&a).expect_err("no NGSIM files");
+    assert!(err.to_string().contains("no NGSIM files"), "{err}");
+}
+
+#[test]
+fn the_synthetic_plan_is_the_papers_curriculum_and_is_stable() {
+    let dir = tempfile::tempdir().expect("temporary directory");
+    let out = dir.path().display().to_string();
+    let a = args(&["--out", &out, "--synth-minutes", "0.2"]);
+    let plan = super::data::make_plan(&a).expect("plan");
+    assert_eq!(plan.provenance, "synthetic");
+    assert_eq!(
+        plan.train,
+        ["us-101:0750-0805", "i-80:1715-1730", "i-80:1600-1615", "us-101:0820-0835"]
+    );
+    assert_eq!(plan.test, ["i-80:1700-1715", "us-101:0805-0820"]);
+    assert_eq!(plan.files.len(), 6);
+    assert!(plan.files.iter().all(|f| f.is_file()), "{:?}", plan.files);
+    assert!(plan.excerpt.as_deref().is_some_and(Path::is_file));
+    // A second plan reuses the synthesised files and equals the first (a study resumes).
+    assert_eq!(super::data::make_plan(&a).expect("plan again"), plan);
+}

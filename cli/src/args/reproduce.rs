@@ -1,0 +1,69 @@
+//! Arguments of `pmp reproduce`.
+
+use std::path::PathBuf;
+
+use clap::Args;
+
+use super::DdqnArgs;
+
+/// Arguments of `pmp reproduce`.
+#[derive(Debug, Args)]
+pub struct ReproduceArgs {
+    /// Directory of NGSIM files (export CSV or research .txt, plain or .gz). With all six of
+    /// the paper's windows it runs the paper's curriculum; otherwise it trains on the train
+    /// split of every window found and tests on their held-out vehicles. Default: six
+    /// synthetic windows mirroring the paper's (the report says so on every table).
+    #[arg(long, env = "PMP_REPRODUCE_DATA")]
+    pub data: Option<PathBuf>,
+    /// Seeds of the ablation that trains the paper's set-up (grid-only state, one-step
+    /// target: `--ego-state false --n-step 1`, every other option as given) beside the
+    /// default; its row in the report is "PMP-DRL (paper set-up)". 0 leaves it out.
+    #[arg(long, env = "PMP_PAPER_SETUP_SEEDS", default_value_t = 2)]
+    pub paper_setup_seeds: u64,
+    /// Skip malformed rows and drop vehicles with frame gaps in `--data` (each reported)
+    /// instead of failing on the first: public NGSIM releases have a few such vehicles.
+    #[arg(long, env = "PMP_LENIENT")]
+    pub lenient: bool,
+    /// Output directory: data, checkpoints, caches, figures and the report.
+    #[arg(long, env = "PMP_OUT", default_value = "runs/reproduce")]
+    pub out: PathBuf,
+    /// Minutes of traffic per synthetic window.
+    #[arg(long, env = "PMP_SYNTH_MINUTES", default_value_t = 3.0)]
+    pub synth_minutes: f64,
+    /// Training seeds (imitation and DDQN are trained once per seed). Default 5: one seed in
+    /// five left the road on 15–30 % of the test steps in the checked-in study, which three
+    /// seeds could miss.
+    #[arg(long, env = "PMP_SEEDS", default_value_t = 5)]
+    pub seeds: u64,
+    /// Predictor (MNN) training epochs.
+    #[arg(long, env = "PMP_PREDICTOR_EPOCHS", default_value_t = 8)]
+    pub predictor_epochs: usize,
+    /// Imitation training epochs.
+    #[arg(long, env = "PMP_IMITATION_EPOCHS", default_value_t = 3)]
+    pub imitation_epochs: usize,
+    /// Imitation training samples at most (a seeded subset of all windows' samples).
+    #[arg(long, env = "PMP_IMITATION_SAMPLES", default_value_t = 40_000)]
+    pub imitation_samples: usize,
+    /// DDQN updates per curriculum phase (40,000 over the four phases: where the held-out
+    /// returns flatten, README "Learning").
+    #[arg(long, env = "PMP_UPDATES_PER_PHASE", default_value_t = 10_000)]
+    pub updates_per_phase: u64,
+    /// Episodes driven per curriculum phase at most.
+    #[arg(long, env = "PMP_MAX_EPISODES", default_value_t = 160)]
+    pub max_episodes: usize,
+    /// Actor processes of the DDQN runs.
+    #[arg(long, env = "PMP_ACTORS", default_value_t = 2)]
+    pub actors: usize,
+    /// Episodes evaluated per test window and policy (evenly spread).
+    #[arg(long, env = "PMP_EVAL_EPISODES", default_value_t = 60)]
+    pub eval_episodes: usize,
+    /// The DDQN's options, handed on to `pmp local`.
+    #[command(flatten)]
+    pub ddqn: DdqnArgs,
+    /// Bootstrap resamples of the confidence intervals.
+    #[arg(long, default_value_t = 1000)]
+    pub resamples: usize,
+    /// Leave out the section on the real NGSIM excerpt shipped with pmp (default data only).
+    #[arg(long)]
+    pub no_excerpt: bool,
+}

@@ -1,0 +1,156 @@
+//! The command line of PMP-DRL: one definition of every `pmp` subcommand (clap types) and
+//! their dispatch to the library crates, shared by the two thin binaries.
+//!
+//! - [`plain`]: the commands that run without libtorch (data, replay server, the distributed
+//!   launcher `pmp local`, the service clients, the demo).
+//! - [`args`]: the arguments of the commands that run neural networks (training, evaluation,
+//!   the learner and actor services, the study and its report, rendering); the `pmp-cli-torch`
+//!   crate runs them.
+//!
+//! `pmp` ([`pmp_main`]) parses the whole command line, runs the plain commands itself and hands
+//! the others to its sibling executable `pmp-torch` (`pmp_cli_torch::main`, which calls
+//! [`run`] with its runner) with the same arguments, so that data commands and the replay
+//! server never pay libtorch's start-up: this crate does not depend on libtorch at all. Both
+//! binaries parse the same [`Cli`], so `pmp train --help` and `pmp-torch train --help` agree.
+
+pub mod args;
+pub mod plain;
+pub mod progress;
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use clap::{Parser, Subcommand};
+
+/// PMP-DRL: predictive maneuver planning with deep reinforcement learning on NGSIM.
+#[derive(Debug, Parser)]
+#[command(name = "pmp", version, propagate_version = true)]
+pub struct Cli {
+    /// Log filter (tracing's EnvFilter syntax), e.g. `info` or `pmp_learner=debug`.
+    #[arg(long, global = true, env = "PMP_LOG", default_value = "warn")]
+    pub log: String,
+    /// libtorch intra-op threads of the main thread of the commands that run networks (the
+    /// trainers set their own per thread). One is fastest on small networks and on a busy
+    /// machine.
+    #[arg(long, global = true, env = "PMP_TORCH_THREADS", default_value_t = 1)]
+    pub torch_threads: i32,
+    /// This client's bearer token: a file whose first line is the token (or `ROLE TOKEN`),
+    /// sent on every call to servers started with --auth-tokens. A file, never the token
+    /// itself, so that `ps` does not show it.
+    #[arg(long, global = true, env = "PMP_TOKEN_FILE")]
+    pub token_file: Option<PathBuf>,
+    /// The command.
+    #[command(subcommand)]
+    pub command: Command,
+}
+
+/// Every subcommand: those that run without libtorch, then those that run networks.
+#[derive(Debug, Subcommand)]
+pub enum Command {
+    /// Commands that run without libtorch.
+    #[command(flatten)]
+    Plain(plain::PlainCommand),
+    /// Commands that run neural networks on libtorch (in `pmp-torch`).
+    #[command(flatten)]
+    Torch(args::TorchCommand),
+}
+
+/// `pmp`'s entry point: parses the command line, runs the plain commands and hands the torch
+/// commands to `pmp-torch` (exec on Unix); errors become a message and exit code 1.
+pub fn pmp_main() -> ExitCode {
+    run(|_, _| torch_command())
+}
+
+/// Parses the command line, sets up logging and the client token, and runs the command:
+/// plain commands here, the others by `torch` (with `--torch-threads`). Errors become a
+/// message and exit code 1.
+pub fn run(torch: impl FnOnce(args::TorchCommand, i32) -> anyhow::Result<()>) -> ExitCode {
+    let cli = Cli::parse();
+    let filter = tracing_subscriber::EnvFilter::try_new(&cli.log)
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn"));
+    tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).init();
+    if let Some(p) = &cli.token_file
+        && let Err(e) = pmp_proto::auth::set_client_token_file(p)
+    {
+        eprintln!("error: {e}");
+        return ExitCode::FAILURE;
+    }
+    let result = match cli.command {
+        Command::Plain(cmd) => plain::run(cmd),
+        Command::Torch(cmd) => torch(cmd, cli.torch_threads),
+    };
+    match result {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            ExitCode::FAILURE
+        }
+    }
+}
+
+/// Runs this invocation's command line in `pmp-torch`, the sibling executable that links
+/// libtorch. On Unix the process image is replaced (`exec`), so the service's pid, signals
+/// (SIGTERM, Ctrl-C) and exit status are pmp-torch's own.
+fn torch_command() -> anyhow::Result<()> {
+    let mut cmd = torch_process(std::env::args_os().skip(1))?;
+    #[cfg(unix)]
+    {
+        use std::os::unix::process::CommandExt;
+        let err = cmd.exec();
+        Err(anyhow::anyhow!("cannot run {:?}: {err}", cmd.get_program()))
+    }
+    #[cfg(not(unix))]
+    {
+        let status = cmd.status()?;
+        if status.success() { Ok(()) } else { std::process::exit(status.code().unwrap_or(1)) }
+    }
+}
+
+/// A command for `pmp-torch` (next to the running executable, else on `PATH`) with `args`.
+pub fn torch_process<I, S>(args: I) -> anyhow::Result<std::process::Command>
+where
+    I: IntoIterator<Item = S>,
+    S: AsRef<std::ffi::OsStr>,
+{
+    let sibling = std::env::current_exe()?.with_file_name("pmp-torch");
+    let exe = if sibling.exists() { sibling } else { PathBuf::from("pmp-torch") };
+    let mut cmd = std::process::Command::new(exe);
+    cmd.args(args);
+    Ok(cmd)
+}
+
+/// The embedded default data: the real NGSIM US-101 excerpt shipped in the repository's
+/// `data/ngsim` (what `make run` and the commands without `--data` use).
+pub fn embedded_data() -> PathBuf {
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR"));
+    root.parent().unwrap_or(root).join("data/ngsim/us101-0750-0805-subset.csv.gz")
+}
+
+#[cfg(test)]
+mod tests {
+    use clap::CommandFactory;
+
+    use super::*;
+
+    #[test]
+    fn the_command_line_is_consistent() {
+        Cli::command().debug_assert();
+    }
+
+    #[test]
+    fn embedded_data_is_in_the_repository() {
+        assert!(embedded_data().is_file(), "{} missing", embedded_data().display());
+    }
+
+    #[test]
+    fn torch_commands_parse_with_their_own_options() {
+        let cli = Cli::try_parse_from(["pmp", "evaluate", "--policy", "rule", "--episodes", "3"])
+            .expect("evaluate parses");
+        assert!(matches!(cli.command, Command::Torch(args::TorchCommand::Evaluate(_))));
+        let cli = Cli::try_parse_from(["pmp", "replay", "--help"]);
+        assert!(cli.is_err(), "--help ends parsing with its own message");
+        let err = Cli::try_parse_from(["pmp", "evaluate", "--no-such-option"])
+            .expect_err("unknown options are refused by pmp itself");
+        assert!(err.to_string().contains("--no-such-option"), "{err}");
+    }
+}
