@@ -132,9 +132,9 @@ pub fn run(args: &EvaluateArgs) -> anyhow::Result<()> {
     };
     let name = DatasetName::parse(&format!(
         "{}{split}",
-        args.data.window.as_deref().unwrap_or("default")
+        args.source.data.window.as_deref().unwrap_or("default")
     ))?;
-    let source = super::train::data_source(&args.data, args.predictor.clone(), args.cache.clone());
+    let source = super::serve::source(&args.source);
     let sc = source.scenario(&name)?;
     let all = name.episodes(&sc);
     let episodes = spread(&all, args.episodes);
@@ -165,7 +165,7 @@ pub fn run(args: &EvaluateArgs) -> anyhow::Result<()> {
         "window": sc.ds.name,
         "split": args.split,
         "grid": env.mode.to_string(),
-        "predictor": args.predictor,
+        "predictor": args.source.predictor,
         "episodes": episodes.len(),
         "episodes_available": all.len(),
         "seconds": t0.elapsed().as_secs_f64(),
@@ -184,7 +184,8 @@ pub fn run(args: &EvaluateArgs) -> anyhow::Result<()> {
         episodes.len(),
         all.len(),
         env.mode,
-        args.predictor
+        args.source
+            .predictor
             .as_ref()
             .map_or_else(|| "constant velocity".to_string(), |p| p.display().to_string()),
         t0.elapsed().as_secs_f64()

@@ -12,7 +12,7 @@ use pmp_model::data::DataSource;
 use pmp_cli::args::{ActorArgs, LearnerArgs, SourceArgs};
 
 /// The scenarios of `args`' data, predictor and cache.
-fn source(args: &SourceArgs) -> Arc<DataSource> {
+pub fn source(args: &SourceArgs) -> Arc<DataSource> {
     Arc::new(super::train::data_source(&args.data, args.predictor.clone(), args.cache.clone()))
 }
 

@@ -4,7 +4,7 @@ use std::path::PathBuf;
 
 use clap::Args;
 
-use super::DataArgs;
+use super::SourceArgs;
 
 /// Arguments of `pmp evaluate`.
 #[derive(Debug, Args)]
@@ -15,15 +15,9 @@ pub struct EvaluateArgs {
     /// Checkpoint directory of a learned policy.
     #[arg(long, env = "PMP_CHECKPOINT")]
     pub checkpoint: Option<PathBuf>,
-    /// The NGSIM data to read.
+    /// The data, predictor and prediction cache.
     #[command(flatten)]
-    pub data: DataArgs,
-    /// Predictor (MNN) checkpoint for the future channels; constant velocity when absent.
-    #[arg(long, env = "PMP_PREDICTOR")]
-    pub predictor: Option<PathBuf>,
-    /// Directory of the prediction cache.
-    #[arg(long, env = "PMP_CACHE", default_value = "runs/cache")]
-    pub cache: PathBuf,
+    pub source: SourceArgs,
     /// Grid mode of the environment: p, pp or pmp (default: the imitation checkpoint's, else
     /// pmp).
     #[arg(long, env = "PMP_GRID")]
