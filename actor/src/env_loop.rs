@@ -101,8 +101,8 @@ impl EnvLoop {
         };
         let mut applied = 1u64;
         let n = cfg.envs.max(1);
-        let seed = cfg.seed ^ (0x9E37_79B9 * (u64::from(self.index) + 1));
-        let mut rollout = Rollout::new(s.rollout(self.index as usize, seed), s.env.clone(), n);
+        let rollout_cfg = s.actor_rollout(self.index as usize, cfg.seed);
+        let mut rollout = Rollout::new(rollout_cfg, s.env.clone(), n);
         let mut slot_lease = vec![SlotLease::default(); n];
         let mut leases: Vec<OpenLease> = Vec::new();
         let mut out: Vec<Transition> = Vec::with_capacity(s.send_batch * 2);

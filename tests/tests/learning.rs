@@ -187,9 +187,20 @@ fn reproduce_runs_the_whole_study_and_resumes() {
     // The ablation with the paper's state and target: one seed.
     assert_eq!(report["paper_setup_runs"].as_array().map(Vec::len), Some(1));
     // 2 test windows + the real excerpt, × (rule, reactive, human, 3 grids × 2 seeds of
-    // imitation, 2 DDQN seeds, 1 seed of the paper's set-up).
+    // imitation, 2 DDQN seeds with the comfort margin and the same 2 by the plain argmax, 1
+    // seed of the paper's set-up).
     let evals = report["evaluations"].as_array().unwrap();
-    assert_eq!(evals.len(), 3 * (3 + 6 + 2 + 1));
+    assert_eq!(evals.len(), 3 * (3 + 6 + 2 + 2 + 1));
+    let margins = |row: &str| -> Vec<f64> {
+        evals
+            .iter()
+            .filter(|e| e["policy"] == row)
+            .map(|e| e["comfort_margin"].as_f64().unwrap())
+            .collect()
+    };
+    assert_eq!(margins("PMP-DRL"), vec![0.25; 6]);
+    assert_eq!(margins("PMP-DRL (plain argmax)"), vec![0.0; 6]);
+    assert_eq!(margins("PMP-DRL (paper set-up)"), vec![0.0; 3]);
     // Every window is checked against the paper's tables; the synthetic US-101 07:50 window
     // is set beside the real excerpt; each PMP encoder is probed.
     for t in report["data_tables"].as_array().unwrap() {
@@ -217,6 +228,8 @@ fn reproduce_runs_the_whole_study_and_resumes() {
         "Synthetic against real",
         "linear probe",
         "PMP-DRL (paper set-up)",
+        "PMP-DRL (plain argmax)",
+        "Jerk, lateral (% of steps)",
     ] {
         assert!(md.contains(needle), "report.md lacks `{needle}`");
     }

@@ -325,8 +325,10 @@ pub fn run(args: LocalArgs) -> anyhow::Result<()> {
                 .arg(format!("http://{replay_addr}"))
                 .arg("--envs")
                 .arg(args.envs.to_string())
+                // The run's seed: each actor mixes in the index its learner gives it, as the
+                // in-process trainer's actor threads do (pmp_model::core::actor_seed).
                 .arg("--seed")
-                .arg((args.seed + i as u64).to_string());
+                .arg(args.seed.to_string());
             common(&mut actor);
             let (p, _) = start(&format!("actor-{i}"), actor)?;
             procs.push(p);

@@ -36,14 +36,12 @@ use std::sync::{Arc, RwLock};
 use std::time::{Duration, Instant};
 
 use crossbeam_channel::{RecvTimeoutError, Sender};
-use rand::{Rng, SeedableRng};
 use serde::{Deserialize, Serialize};
 
-use pmp_common::action::Action;
-use pmp_common::env::{Env, EnvConfig, EpisodeCycle, Scenario};
-use pmp_common::grid::ContextGrid;
+use pmp_common::env::{EnvConfig, EpisodeCycle, Scenario};
 use pmp_model::core::{
     ActorSettings, Cadence, EpisodeEnd, Item, LearnerStep, ReplayTable, Rollout, StepOutcome,
+    actor_seed,
 };
 
 use crate::{Error, Result};
@@ -470,7 +468,8 @@ fn join_actors(handles: Vec<std::thread::JoinHandle<Result<()>>>) -> Result<()> 
 fn actor_loop(actor: usize, sh: &ActorShared, tx: Sender<ActorBatch>) -> Result<()> {
     let cfg = &sh.cfg;
     tch::set_num_threads(cfg.actor_threads);
-    let seed = cfg.ddqn.seed.wrapping_add(0x9E37_79B9 * (actor as u64 + 1));
+    // Episodes on their own stream; exploration on the one every path derives.
+    let seed = actor_seed(cfg.ddqn.seed, actor) ^ 0xAC70;
     let mut net =
         QNetwork::from_weights(&sh.encoder, sh.hidden, sh.ego_state, &*sh.published.latest()?)?;
     // The same settings, and the same derivation of the actor step's, as the service's.
@@ -483,7 +482,7 @@ fn actor_loop(actor: usize, sh: &ActorShared, tx: Sender<ActorBatch>) -> Result<
         cfg.send_batch,
         0.0,
     )
-    .rollout(actor, seed ^ 0xAC70);
+    .actor_rollout(actor, cfg.ddqn.seed);
     let mut rollout = Rollout::new(rollout_cfg, cfg.env.clone(), cfg.envs_per_actor);
     let mut episodes = match &cfg.episodes {
         Some(list) => EpisodeCycle::of(&sh.scenario, list.clone(), seed)?,
@@ -530,341 +529,10 @@ fn actor_loop(actor: usize, sh: &ActorShared, tx: Sender<ActorBatch>) -> Result<
     Ok(())
 }
 
-/// The learner's side of a run.
-struct Learner {
-    cfg: LocalConfig,
-    step: LearnerStep,
-    replay: ReplayTable,
-    batch: Batch,
-    start: Instant,
-    learn_start: Option<(Instant, u64)>,
-    env_steps: u64,
-    transitions: u64,
-    cruise_dropped: u64,
-    episodes: u64,
-    epsilon: Vec<f64>,
-    lag_sum: f64,
-    lag_n: u64,
-    lag_max: u64,
-    loss_windows: Vec<LossWindow>,
-    open_returns: Vec<EpisodeEnd>,
-    return_windows: Vec<ReturnWindow>,
-    snapshots: Vec<Weights>,
-}
-
-impl Learner {
-    fn new(cfg: &LocalConfig, ddqn: Ddqn) -> Result<Learner> {
-        let replay = ReplayTable::new(cfg.ddqn.replay_capacity, cfg.ddqn.seed)
-            .map_err(|e| Error::invalid("ddqn.replay_capacity", e.to_string()))?;
-        let batch = Batch::new(ddqn.embedding_dim());
-        let cadence = Cadence {
-            publish_every: cfg.publish_every,
-            checkpoint_every: cfg.snapshot_every,
-            loss_window: cfg.loss_window,
-            ..Cadence::default()
-        };
-        Ok(Learner {
-            cfg: cfg.clone(),
-            step: LearnerStep::new(ddqn, cadence)?,
-            replay,
-            batch,
-            start: Instant::now(),
-            learn_start: None,
-            env_steps: 0,
-            transitions: 0,
-            cruise_dropped: 0,
-            episodes: 0,
-            epsilon: vec![cfg.ddqn.epsilon.start; cfg.actors],
-            lag_sum: 0.0,
-            lag_n: 0,
-            lag_max: 0,
-            loss_windows: Vec::new(),
-            open_returns: Vec::new(),
-            return_windows: Vec::new(),
-            snapshots: Vec::new(),
-        })
-    }
-
-    fn budget_reached(&self) -> Option<&'static str> {
-        if self.cfg.max_env_steps.is_some_and(|m| self.env_steps >= m) {
-            Some("env_steps")
-        } else if self.cfg.max_updates.is_some_and(|m| self.step.version() >= m) {
-            Some("updates")
-        } else if self.cfg.max_seconds.is_some_and(|s| self.start.elapsed().as_secs_f64() >= s) {
-            Some("seconds")
-        } else {
-            None
-        }
-    }
-
-    /// Runs until a budget is reached; returns which, or an error (an actor failed, all
-    /// actors ended, or an update failed).
-    fn run(
-        &mut self,
-        rx: &crossbeam_channel::Receiver<ActorBatch>,
-        published: &Published,
-        failed: &AtomicBool,
-        progress: &mut dyn FnMut(&LocalProgress),
-    ) -> Result<String> {
-        let min_replay = self.cfg.ddqn.min_replay.max(1);
-        loop {
-            if failed.load(Ordering::Acquire) {
-                // The actor's own error is returned by the join.
-                return Ok("actor_failed".into());
-            }
-            if let Some(why) = self.budget_reached() {
-                return Ok(why.into());
-            }
-            if self.learn_start.is_none() && self.replay.len() >= min_replay {
-                self.learn_start = Some((Instant::now(), self.env_steps));
-                tracing::info!(
-                    env_steps = self.env_steps,
-                    replay = self.replay.len(),
-                    "learning starts"
-                );
-            }
-            let owed = self.learn_start.is_some_and(|(_, s0)| {
-                (self.step.version() as f64)
-                    < self.cfg.ddqn.updates_per_step * (self.env_steps - s0) as f64
-            });
-            if owed {
-                self.update_once(published, progress)?;
-                continue;
-            }
-            match rx.recv_timeout(Duration::from_millis(100)) {
-                Ok(msg) => self.ingest(msg)?,
-                Err(RecvTimeoutError::Timeout) => {}
-                Err(RecvTimeoutError::Disconnected) => return Ok("actors_finished".into()),
-            }
-        }
-    }
-
-    fn ingest(&mut self, msg: ActorBatch) -> Result<()> {
-        let dim = self.step.ddqn().embedding_dim();
-        for item in msg.items {
-            if item.embedding.len() != dim || item.next_embedding.len() != dim {
-                return Err(Error::invalid(
-                    format!("actor {}", msg.actor),
-                    format!(
-                        "sent an embedding of {} values, the model takes {dim}",
-                        item.embedding.len()
-                    ),
-                ));
-            }
-            self.replay.insert(item);
-            self.transitions += 1;
-        }
-        self.env_steps += msg.env_steps;
-        self.cruise_dropped += msg.cruise_dropped;
-        if let Some(e) = self.epsilon.get_mut(msg.actor) {
-            *e = msg.epsilon;
-        }
-        let lag = self.step.version().saturating_sub(msg.version);
-        self.lag_sum += lag as f64;
-        self.lag_n += 1;
-        self.lag_max = self.lag_max.max(lag);
-        for r in msg.returns {
-            self.episodes += 1;
-            self.open_returns.push(r);
-            if self.open_returns.len() >= self.cfg.return_window {
-                let n = self.open_returns.len();
-                let mean_return = self.open_returns.iter().map(|e| e.ret).sum::<f64>() / n as f64;
-                let steps = self.open_returns.iter().map(|e| f64::from(e.steps)).sum::<f64>();
-                let terms = std::array::from_fn(|k| {
-                    let sum = self.open_returns.iter().map(|e| e.terms[k]).sum::<f64>();
-                    if steps > 0.0 { sum / steps } else { 0.0 }
-                });
-                self.return_windows.push(ReturnWindow {
-                    end_env_steps: self.env_steps,
-                    episodes: n,
-                    mean_return,
-                    terms,
-                });
-                self.open_returns.clear();
-            }
-        }
-        Ok(())
-    }
-
-    fn update_once(
-        &mut self,
-        published: &Published,
-        progress: &mut dyn FnMut(&LocalProgress),
-    ) -> Result<()> {
-        self.batch.clear();
-        let mut bad = None;
-        let batch = &mut self.batch;
-        self.replay
-            .sample_with(self.cfg.ddqn.batch_size, |_, it| {
-                if let Err(e) = batch.push(it) {
-                    bad.get_or_insert(e);
-                }
-            })
-            .map_err(|e| Error::invalid("replay", e.to_string()))?;
-        if let Some(e) = bad {
-            return Err(e);
-        }
-        let st = match self.step.step(&self.batch, None)? {
-            StepOutcome::Updated(st) => st,
-            StepOutcome::Skipped { error, in_a_row } => {
-                tracing::warn!(error = %error, in_a_row, "batch skipped");
-                return Ok(());
-            }
-        };
-        if st.publish {
-            published.publish(self.step.ddqn().head_weights())?;
-        }
-        if st.checkpoint {
-            self.snapshots.push(self.step.ddqn().head_weights());
-        }
-        if let Some(w) = st.window {
-            self.loss_windows.push(w);
-            let p = self.progress();
-            tracing::debug!(
-                updates = p.updates,
-                env_steps = p.env_steps,
-                loss = p.loss.map(|l| l.mean_loss),
-                mean_return = p.returns.map(|r| r.mean_return),
-                "local training progress"
-            );
-            progress(&p);
-        }
-        Ok(())
-    }
-
-    fn updates_per_s(&self) -> f64 {
-        match self.learn_start {
-            Some((t0, _)) => {
-                let dt = t0.elapsed().as_secs_f64();
-                if dt > 0.0 { self.step.version() as f64 / dt } else { 0.0 }
-            }
-            None => 0.0,
-        }
-    }
-
-    fn lag(&self) -> LagStats {
-        LagStats {
-            mean: if self.lag_n == 0 { 0.0 } else { self.lag_sum / self.lag_n as f64 },
-            max: self.lag_max,
-        }
-    }
-
-    fn progress(&self) -> LocalProgress {
-        let elapsed_s = self.start.elapsed().as_secs_f64();
-        LocalProgress {
-            elapsed_s,
-            env_steps: self.env_steps,
-            transitions: self.transitions,
-            updates: self.step.version(),
-            episodes: self.episodes,
-            replay_size: self.replay.len(),
-            updates_per_s: self.updates_per_s(),
-            steps_per_s: if elapsed_s > 0.0 { self.env_steps as f64 / elapsed_s } else { 0.0 },
-            loss: self.loss_windows.last().copied(),
-            returns: self.return_windows.last().copied(),
-            epsilon: self.epsilon.clone(),
-            policy_lag: self.lag(),
-        }
-    }
-
-    fn finish(&mut self, stopped_by: String) -> LocalStats {
-        let elapsed_s = self.start.elapsed().as_secs_f64();
-        let rs = self.replay.stats();
-        LocalStats {
-            env_steps: self.env_steps,
-            transitions: self.transitions,
-            cruise_dropped: self.cruise_dropped,
-            updates: self.step.version(),
-            episodes: self.episodes,
-            elapsed_s,
-            learning_started_at: self.learn_start.map(|(_, s)| s),
-            updates_per_s: self.updates_per_s(),
-            steps_per_s: if elapsed_s > 0.0 { self.env_steps as f64 / elapsed_s } else { 0.0 },
-            loss_windows: self.loss_windows.clone(),
-            return_windows: self.return_windows.clone(),
-            epsilon: self.epsilon.clone(),
-            policy_lag: self.lag(),
-            replay_size: rs.size,
-            replay_samples: rs.samples,
-            stopped_by,
-        }
-    }
-}
-
-/// A policy for [`episode_returns`].
-pub enum EvalPolicy<'a> {
-    /// Greedy with respect to a Q network, each decision held for the given number of steps
-    /// (the network's `decision_period`).
-    Greedy(&'a mut QNetwork, u32),
-    /// Uniformly random joint actions from a seeded generator.
-    Uniform {
-        /// Seed of the generator.
-        seed: u64,
-    },
-    /// The same action at every step.
-    Fixed(Action),
-}
-
-/// Plays `policy` on each of `episodes` (track indices of `scenario`) from its start, for at
-/// most `max_steps` steps each, and returns each episode's undiscounted return (sum of
-/// Algorithm 2's rewards), in the order of `episodes`. The episodes run side by side so that
-/// a greedy policy's network calls are batched.
-pub fn episode_returns(
-    scenario: &Arc<Scenario>,
-    env_cfg: &EnvConfig,
-    episodes: &[u32],
-    max_steps: Option<u32>,
-    mut policy: EvalPolicy<'_>,
-) -> Result<Vec<f64>> {
-    let n = episodes.len();
-    let mut envs: Vec<Env> =
-        (0..n).map(|_| Env::new(Arc::clone(scenario), env_cfg.clone())).collect();
-    let mut obs: Vec<ContextGrid> = (0..n).map(|_| ContextGrid::new()).collect();
-    for ((env, o), &ep) in envs.iter_mut().zip(obs.iter_mut()).zip(episodes) {
-        env.reset(ep, o)?;
-    }
-    let mut returns = vec![0f64; n];
-    let mut steps = vec![0u32; n];
-    let mut active: Vec<usize> = (0..n).collect();
-    let mut rng = match policy {
-        EvalPolicy::Uniform { seed } => rand::rngs::StdRng::seed_from_u64(seed),
-        _ => rand::rngs::StdRng::seed_from_u64(0),
-    };
-    let (mut emb, mut greedy) = (Vec::new(), Vec::new());
-    let mut held = vec![Action::CRUISE; n];
-    while !active.is_empty() {
-        let actions: Vec<Action> = match &mut policy {
-            EvalPolicy::Greedy(net, period) => {
-                let period = (*period).max(1);
-                net.embed_and_act(active.iter().map(|&i| &obs[i]), &mut emb, &mut greedy);
-                for (&i, &a) in active.iter().zip(&greedy) {
-                    if steps[i].is_multiple_of(period) {
-                        held[i] = Action::from_index(a as usize).unwrap_or(Action::CRUISE);
-                    }
-                }
-                active.iter().map(|&i| held[i]).collect()
-            }
-            EvalPolicy::Uniform { .. } => active
-                .iter()
-                .map(|_| {
-                    Action::from_index(rng.random_range(0..Action::COUNT)).unwrap_or(Action::CRUISE)
-                })
-                .collect(),
-            EvalPolicy::Fixed(a) => vec![*a; active.len()],
-        };
-        let mut still = Vec::with_capacity(active.len());
-        for (&i, &a) in active.iter().zip(&actions) {
-            let st = envs[i].step(a, &mut obs[i])?;
-            returns[i] += st.reward.total;
-            steps[i] += 1;
-            if !st.done && max_steps.is_none_or(|m| steps[i] < m) {
-                still.push(i);
-            }
-        }
-        active = still;
-    }
-    Ok(returns)
-}
-
+mod eval;
+mod learner;
 #[cfg(test)]
 mod tests;
+
+pub use eval::{EvalPolicy, episode_returns};
+use learner::Learner;

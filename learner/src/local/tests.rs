@@ -1,7 +1,10 @@
 //! Unit tests of the module.
 
 use super::*;
+use pmp_common::action::Action;
 use pmp_common::action::ActionConfig;
+use pmp_common::env::Env;
+use pmp_common::grid::ContextGrid;
 use pmp_common::labels::LabelConfig;
 use pmp_common::ngsim::{self, ParseOptions};
 use pmp_common::policy::Hold;

@@ -17,9 +17,11 @@ pub mod learner;
 pub mod nstep;
 pub mod rollout;
 pub mod settings;
+#[cfg(test)]
+mod test_support;
 
 pub use buffer::{Item, ReplayTable};
 pub use learner::{Cadence, LearnerStep, LossWindow, StepOutcome, Stepped};
 pub use nstep::NStepWindow;
 pub use rollout::{EpisodeEnd, Rollout, RolloutConfig, StepOutput};
-pub use settings::ActorSettings;
+pub use settings::{ActorSettings, actor_seed};

@@ -62,6 +62,12 @@ pub struct ActorSettings {
     pub off_road_recover: bool,
 }
 
+/// The exploration seed of actor `actor` of a run seeded `run_seed` (one derivation for every
+/// path; each actor's draws differ).
+pub fn actor_seed(run_seed: u64, actor: usize) -> u64 {
+    run_seed ^ 0x9E37_79B9u64.wrapping_mul(actor as u64 + 1)
+}
+
 impl ActorSettings {
     /// The settings of a run of `ddqn` with `actors` actors: what the learner service sends
     /// at registration, and what the in-process trainer gives its actor threads (with a
@@ -95,7 +101,15 @@ impl ActorSettings {
         }
     }
 
-    /// The rollout settings of actor `actor` under these settings.
+    /// The actor step of actor `actor` of a run seeded `run_seed`, exploring on
+    /// [`actor_seed`]`(run_seed, actor)`: what the actor service (its `--seed`, the index its
+    /// learner gave it) and the in-process trainer's actor threads (the run's seed, their
+    /// index) both drive, so the two paths draw the same decisions for the same seed.
+    pub fn actor_rollout(&self, actor: usize, run_seed: u64) -> super::RolloutConfig {
+        self.rollout(actor, actor_seed(run_seed, actor))
+    }
+
+    /// The rollout settings of actor `actor` under these settings, exploring on `seed`.
     pub fn rollout(&self, actor: usize, seed: u64) -> super::RolloutConfig {
         super::RolloutConfig {
             n_step: self.n_step,
@@ -430,5 +444,53 @@ mod tests {
             let e = ActorSettings::from_proto(&p).unwrap_err().to_string();
             assert!(e.starts_with(field), "{field}: {e}");
         }
+    }
+
+    /// The actor service and the in-process trainer drive one actor step. For the same run
+    /// seed, actor index and episode, an actor with the settings of its registration answer
+    /// (through the proto message) makes exactly the transitions of the in-process trainer's
+    /// actor thread with the run's settings, and their wire form (what the actor inserts, what
+    /// the learner samples) carries them unchanged into the learner's batch.
+    #[test]
+    fn the_service_and_the_in_process_trainer_make_the_same_transitions() {
+        use super::super::test_support::{drive_on, network, scenario};
+        use crate::ddqn::{Batch, DdqnConfig};
+
+        let ddqn = DdqnConfig { hidden: [16, 16], seed: 7, ..DdqnConfig::default() };
+        let enc = EncoderConfig { embedding: 8, ..EncoderConfig::default() };
+        let env = EnvConfig::default();
+        // In process: no leases. The service: leases of 30 s, sent at registration.
+        let local = ActorSettings::of_run(&ddqn, enc.clone(), env.clone(), 2, 2, 64, 0.0);
+        let sent = ActorSettings::of_run(&ddqn, enc, env.clone(), 2, 2, 64, 30.0);
+        let received = ActorSettings::from_proto(&sent.to_proto()).unwrap();
+        let sc = scenario(150);
+        let mut net = network();
+        let mut per_actor = Vec::new();
+        for actor in 0..2 {
+            let in_process = local.actor_rollout(actor, ddqn.seed);
+            let service = received.actor_rollout(actor, ddqn.seed);
+            assert_eq!(in_process, service);
+            let (a, end_a, _) = drive_on(&mut net, &sc, in_process, env.clone(), 1);
+            let (b, end_b, _) = drive_on(&mut net, &sc, service, received.env.clone(), 1);
+            assert!(a.len() > 10, "{} transitions", a.len());
+            assert_eq!(a, b, "actor {actor}");
+            assert_eq!(end_a, end_b);
+            let dim = a[0].embedding.len();
+            let wire: Vec<_> = b.iter().map(crate::wire::item_to_transition).collect();
+            let mut sampled = Batch::new(dim);
+            crate::wire::push_transitions(&mut sampled, &wire).unwrap();
+            let mut direct = Batch::new(dim);
+            for it in &a {
+                direct.push(it).unwrap();
+            }
+            assert_eq!(sampled.embeddings, direct.embeddings);
+            assert_eq!(sampled.actions, direct.actions);
+            assert_eq!(sampled.rewards, direct.rewards);
+            assert_eq!(sampled.next_embeddings, direct.next_embeddings);
+            assert_eq!(sampled.dones, direct.dones);
+            per_actor.push(a);
+        }
+        // Each actor explores on its own draws.
+        assert_ne!(per_actor[0], per_actor[1]);
     }
 }
