@@ -4,6 +4,7 @@
 #   docker compose logs -f learner        # progress: updates/s, replay fill, evaluations
 #   docker compose up -d --scale actor=3  # 3 actors
 #   docker compose down                   # keeps the volumes (`down -v` drops them)
+#   docker compose --profile monitoring up -d   # also Prometheus (:9090) and Grafana (:3000)
 #
 # The CPU limits add up to the two cores of the reference machine with one actor; more actors
 # share what the machine has. Settings are the services' environment variables (`pmp replay
@@ -95,6 +96,49 @@ services:
         condition: service_healthy
     cpus: 0.75
 
+  # The `monitoring` profile (`docker compose --profile monitoring up -d`): Prometheus on
+  # http://localhost:9090 scraping the replay, the learner and every actor replica
+  # (deploy/monitoring/prometheus.yml), and Grafana on http://localhost:3000 with the "PMP-DRL
+  # training" dashboard provisioned from deploy/monitoring/grafana (open to viewers without a
+  # login; admin/admin to edit). Both images come from Docker Hub.
+  prometheus:
+    image: docker.io/prom/prometheus:v2.53.2
+    profiles: ["monitoring"]
+    command:
+      - --config.file=/etc/prometheus/prometheus.yml
+      - --storage.tsdb.path=/prometheus
+      - --storage.tsdb.retention.time=7d
+    volumes:
+      - ./deploy/monitoring/prometheus.yml:/etc/prometheus/prometheus.yml:ro
+      - prometheus-data:/prometheus
+    ports:
+      - "9090:9090"
+    depends_on:
+      - replay
+      - learner
+    restart: unless-stopped
+    cpus: 0.25
+
+  grafana:
+    image: docker.io/grafana/grafana:11.2.2
+    profiles: ["monitoring"]
+    environment:
+      GF_AUTH_ANONYMOUS_ENABLED: "true"
+      GF_AUTH_ANONYMOUS_ORG_ROLE: Viewer
+      GF_DASHBOARDS_DEFAULT_HOME_DASHBOARD_PATH: /etc/grafana/dashboards/pmp-drl.json
+    volumes:
+      - ./deploy/monitoring/grafana/provisioning:/etc/grafana/provisioning:ro
+      - ./deploy/monitoring/grafana/dashboards:/etc/grafana/dashboards:ro
+      - grafana-data:/var/lib/grafana
+    ports:
+      - "3000:3000"
+    depends_on:
+      - prometheus
+    restart: unless-stopped
+    cpus: 0.25
+
 volumes:
   replay-data:
   learner-data:
+  prometheus-data:
+  grafana-data:

@@ -232,7 +232,9 @@ head -n 3 <<<"$inspect"
 # --- 4. the services -------------------------------------------------------------------------
 step "podman-compose up"
 started=1
-compose up -d --no-build >"$work/up.log" 2>&1 || {
+# The services by name: podman-compose 1.0.6 does not know compose profiles, so naming them
+# leaves the `monitoring` profile's Prometheus and Grafana (Docker Hub images) out.
+compose up -d --no-build replay learner actor actor-2 >"$work/up.log" 2>&1 || {
     cat "$work/up.log" >&2
     fail "podman-compose up failed"
 }

@@ -71,7 +71,69 @@ fn compose_file_is_valid() {
         base.display(),
         text(&out)
     );
-    assert_eq!(services(&[base]), set(&["actor", "learner", "replay"]));
+    assert_eq!(
+        services(std::slice::from_ref(&base)),
+        set(&["actor", "grafana", "learner", "prometheus", "replay"])
+    );
+    // Prometheus and Grafana are the optional `monitoring` profile; the system runs without.
+    let out = docker_compose(std::slice::from_ref(&base), &["config", "--profiles"]);
+    assert!(out.status.success(), "{}", text(&out));
+    assert_eq!(String::from_utf8_lossy(&out.stdout).trim(), "monitoring");
+    let out = docker_compose(&[base], &["config"]);
+    let merged = String::from_utf8_lossy(&out.stdout).into_owned();
+    for name in ["prometheus", "grafana"] {
+        let b = service_block(&merged, name);
+        assert!(b.contains("profiles:") && b.contains("- monitoring"), "{name}:\n{b}");
+    }
+    for name in ["replay", "learner", "actor"] {
+        assert!(!service_block(&merged, name).contains("profiles:"), "{name} needs no profile");
+    }
+}
+
+/// The lines of service `name` in a `docker-compose config` output (two-space indentation).
+fn service_block(merged: &str, name: &str) -> String {
+    let header = format!("  {name}:");
+    merged
+        .lines()
+        .skip_while(|l| *l != header)
+        .skip(1)
+        .take_while(|l| l.starts_with("    ") || l.is_empty())
+        .collect::<Vec<_>>()
+        .join("\n")
+}
+
+/// The monitoring profile's files: Prometheus scrapes each service on the metrics port the
+/// compose file gives it, Grafana's provisioned data source is the one the dashboard uses,
+/// and every file the compose file mounts exists.
+#[test]
+fn monitoring_profile_scrapes_every_service_and_provisions_its_dashboard() {
+    let compose = read(&root().join("compose.yaml"));
+    let mon = deploy().join("monitoring");
+    let prom = read(&mon.join("prometheus.yml"));
+    for (service, port) in [("replay", 9101), ("learner", 9102)] {
+        assert!(compose.contains(&format!("PMP_METRICS_LISTEN: 0.0.0.0:{port}")), "{service}");
+        assert!(prom.contains(&format!("\"{service}:{port}\"")), "{service}:{port} not scraped");
+    }
+    assert!(compose.contains("PMP_METRICS_LISTEN: 0.0.0.0:9103"));
+    assert!(prom.contains("names: [\"actor\"]") && prom.contains("port: 9103"), "{prom}");
+    let datasource = read(&mon.join("grafana/provisioning/datasources/prometheus.yml"));
+    assert!(
+        datasource.contains("uid: pmp-prometheus") && datasource.contains("http://prometheus:9090")
+    );
+    let dashboard: serde_json::Value =
+        serde_json::from_str(&read(&mon.join("grafana/dashboards/pmp-drl.json"))).unwrap();
+    let panels = dashboard["panels"].as_array().unwrap();
+    assert!(panels.len() >= 8, "{} panels", panels.len());
+    for p in panels {
+        assert_eq!(p["datasource"]["uid"], "pmp-prometheus", "{}", p["title"]);
+        assert!(!p["targets"].as_array().unwrap().is_empty(), "{}", p["title"]);
+    }
+    for line in compose.lines() {
+        if let Some(mount) = line.trim().strip_prefix("- ./") {
+            let host = mount.split(':').next().unwrap();
+            assert!(root().join(host).exists(), "compose.yaml mounts {host}, which is missing");
+        }
+    }
 }
 
 #[test]
@@ -84,7 +146,10 @@ fn compose_test_override_is_valid() {
         text(&out)
     );
     let merged = String::from_utf8_lossy(&out.stdout);
-    assert_eq!(services(&files), set(&["actor", "actor-2", "learner", "replay"]));
+    assert_eq!(
+        services(&files),
+        set(&["actor", "actor-2", "grafana", "learner", "prometheus", "replay"])
+    );
     assert_eq!(
         merged.matches("network_mode: host").count(),
         4,

@@ -78,7 +78,7 @@ fn a_trained_predictor_is_evaluated_and_loads_in_python() {
 fn the_in_process_trainer_writes_tensorboard_events() {
     let dir = tempfile::tempdir().unwrap();
     let run = pmp()
-        .args(["train", "ddqn", "--env-steps", "8000", "--min-replay", "500", "--data"])
+        .args(["train", "ddqn", "--env-steps", "12000", "--min-replay", "500", "--data"])
         .arg(excerpt())
         .arg("--out")
         .arg(dir.path().join("ddqn"))

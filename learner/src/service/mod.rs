@@ -200,6 +200,45 @@ struct Metrics {
     dropped_priorities: Counter,
     skipped_batches: Counter,
     checkpoint_failures: Counter,
+    /// The last phase evaluation, mean over the test windows (all steps).
+    eval: EvalGauges,
+}
+
+/// The learner's last phase evaluation as gauges: each the mean over the curriculum's test
+/// windows of one metric over all steps of their episodes.
+struct EvalGauges {
+    phase: Gauge,
+    mean_reward: Gauge,
+    off_road_pct: Gauge,
+    near_collision_pct: Gauge,
+    uncomfortable_pct: Gauge,
+}
+
+impl EvalGauges {
+    /// Sets the gauges from one phase's evaluation (`evaluation.json`'s layout: one entry per
+    /// test window with its `metrics`).
+    fn record(&self, phase: u32, evaluation: &serde_json::Value) {
+        let mean = |metric: &str| -> Option<f64> {
+            let v: Vec<f64> = evaluation
+                .as_object()?
+                .values()
+                .filter_map(|e| e["metrics"]["all"][metric].as_f64())
+                .filter(|x| x.is_finite())
+                .collect();
+            (!v.is_empty()).then(|| v.iter().sum::<f64>() / v.len() as f64)
+        };
+        for (gauge, metric) in [
+            (&self.mean_reward, "mean_reward"),
+            (&self.off_road_pct, "off_road_pct"),
+            (&self.near_collision_pct, "near_collision_pct"),
+            (&self.uncomfortable_pct, "uncomfortable_pct"),
+        ] {
+            if let Some(x) = mean(metric) {
+                gauge.set(x);
+            }
+        }
+        self.phase.set(f64::from(phase));
+    }
 }
 
 /// State shared by the gRPC handlers and the threads.
@@ -421,6 +460,28 @@ pub async fn spawn(
             "pmp_learner_checkpoint_failures_total",
             "Checkpoints that could not be written (the previous ones are kept).",
         ),
+        eval: EvalGauges {
+            phase: registry.gauge(
+                "pmp_learner_eval_phase",
+                "Curriculum phase of the last evaluation (the gauges pmp_learner_eval_*).",
+            ),
+            mean_reward: registry.gauge(
+                "pmp_learner_eval_mean_reward",
+                "Last phase evaluation: mean reward per step, mean over the test windows.",
+            ),
+            off_road_pct: registry.gauge(
+                "pmp_learner_eval_off_road_pct",
+                "Last phase evaluation: off-road steps, percent, mean over the test windows.",
+            ),
+            near_collision_pct: registry.gauge(
+                "pmp_learner_eval_near_collision_pct",
+                "Last phase evaluation: near-collision steps, percent, mean over the test windows.",
+            ),
+            uncomfortable_pct: registry.gauge(
+                "pmp_learner_eval_uncomfortable_pct",
+                "Last phase evaluation: uncomfortable (jerk) steps, percent, mean over the test windows.",
+            ),
+        },
         skipped_batches: registry.counter(
             "pmp_learner_skipped_batches_total",
             "Sampled batches whose loss was not finite (not applied).",

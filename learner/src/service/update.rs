@@ -338,6 +338,7 @@ pub(super) fn update_loop(
                         if let Err(e) = std::fs::write(&path, serde_json::to_vec_pretty(&v).unwrap_or_default()) {
                             tracing::error!(path = %path.display(), error = %e, "cannot write the evaluation");
                         }
+                        sh2.metrics.eval.record(phase, &v);
                         let mut p = lock(&sh2.progress);
                         p.evaluations.insert(phase, v);
                         p.evaluation_updates.insert(phase, updates);

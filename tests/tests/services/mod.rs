@@ -311,6 +311,32 @@ fn http_get(addr: &str, path: &str) -> String {
     out
 }
 
+/// The value of an unlabelled sample `name` in a Prometheus text exposition.
+fn sample(text: &str, name: &str) -> Option<f64> {
+    text.lines().find_map(|l| l.strip_prefix(name)?.strip_prefix(' ')?.trim().parse().ok())
+}
+
+/// The metric names (`pmp_…`) in the expressions of a Grafana dashboard's panels.
+fn dashboard_metrics(json: &str) -> std::collections::BTreeSet<String> {
+    let v: serde_json::Value = serde_json::from_str(json).expect("the dashboard is JSON");
+    let mut names = std::collections::BTreeSet::new();
+    for panel in v["panels"].as_array().expect("panels") {
+        for t in panel["targets"].as_array().expect("targets") {
+            let expr = t["expr"].as_str().expect("expr");
+            let mut rest = expr;
+            while let Some(i) = rest.find("pmp_") {
+                let tail = &rest[i..];
+                let end = tail
+                    .find(|c: char| !(c.is_ascii_alphanumeric() || c == '_'))
+                    .unwrap_or(tail.len());
+                names.insert(tail[..end].to_string());
+                rest = &tail[end..];
+            }
+        }
+    }
+    names
+}
+
 fn metrics_addr(p: &mut Proc) -> String {
     let text = p.text();
     let line = text.lines().find(|l| l.contains(" listening on ")).unwrap().to_string();

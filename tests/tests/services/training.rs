@@ -18,7 +18,24 @@ fn replay_learner_and_two_actors_train_and_serve_checkpoints() {
     );
     let laddr = learner.wait_addr(Duration::from_secs(120));
     let mut a0 = Proc::start("actor-0", actor_cmd("a0", &raddr, &laddr, &cache));
-    let mut a1 = Proc::start("actor-1", actor_cmd("a1", &raddr, &laddr, &cache));
+    let mut a1_cmd = actor_cmd("a1", &raddr, &laddr, &cache);
+    a1_cmd.args(["--metrics-listen", "127.0.0.1:0"]);
+    let mut a1 = Proc::start("actor-1", a1_cmd);
+    // The actor's metrics while it drives (the dashboard reads them; checked below).
+    let actor_metrics = {
+        let t0 = Instant::now();
+        loop {
+            let text = a1.text();
+            if let Some(addr) = text.lines().find_map(|l| l.strip_prefix("pmp actor metrics on ")) {
+                let m = http_get(addr.trim(), "/metrics");
+                if sample(&m, "pmp_actor_env_steps_total").is_some_and(|v| v > 0.0) {
+                    break m;
+                }
+            }
+            assert!(t0.elapsed() < Duration::from_secs(120), "no actor metrics:\n{text}");
+            std::thread::sleep(Duration::from_millis(200));
+        }
+    };
     let st = wait_done(
         &rt,
         &laddr,
@@ -149,8 +166,29 @@ fn replay_learner_and_two_actors_train_and_serve_checkpoints() {
         .parse()
         .unwrap();
     assert!(v > 0.0);
-    let m = http_get(&metrics_addr(&mut replay), "/metrics");
-    assert!(m.contains("pmp_replay_size "), "{m}");
+    let rm = http_get(&metrics_addr(&mut replay), "/metrics");
+    assert!(rm.contains("pmp_replay_size "), "{rm}");
+    // The learner's last phase evaluation is on its endpoint.
+    let reward = sample(&m, "pmp_learner_eval_mean_reward").expect("evaluation gauge");
+    assert!(reward.is_finite() && reward != 0.0, "{m}");
+    let off = sample(&m, "pmp_learner_eval_off_road_pct").expect("evaluation gauge");
+    assert!((0.0..=100.0).contains(&off), "{m}");
+    // Every metric the compose monitoring profile's Grafana dashboard queries is one these
+    // services export.
+    let exported = format!("{m}{rm}{actor_metrics}");
+    let dashboard = std::fs::read_to_string(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/../deploy/monitoring/grafana/dashboards/pmp-drl.json"
+    ))
+    .unwrap();
+    let names = dashboard_metrics(&dashboard);
+    assert!(names.len() >= 15, "{names:?}");
+    for name in &names {
+        assert!(
+            exported.lines().any(|l| l.split([' ', '{']).next() == Some(name.as_str())),
+            "the dashboard queries {name}, which no service exports"
+        );
+    }
 
     // Clean shutdown on SIGTERM; the replay leaves a snapshot.
     learner.stop();
