@@ -5,13 +5,15 @@ A checkpoint directory (`pmp checkpoints download`, or a learner's `checkpoints/
 `weights.safetensors` (the frozen encoder under `encoder.*`, the Q head under `q.*`) and
 `manifest.json` (the architecture under `config`). This file rebuilds the network from the
 manifest with torch.nn, loads the tensors by name, and acts greedily on the environment's
-observations, each decision held for the checkpoint's decision period, as `pmp evaluate` does.
+observations, each decision held for the checkpoint's decision period and near ties broken
+toward comfort by its comfort margin, as `pmp evaluate` does.
 
     .venv/bin/python python/examples/torch_policy.py CHECKPOINT_DIR [--split test] [--episodes 5]
 """
 
 import argparse
 import json
+import math
 import os
 
 import gymnasium as gym
@@ -52,6 +54,8 @@ class QNetwork(torch.nn.Module):
         ddqn = config["ddqn"]
         self.ego_state = bool(ddqn.get("ego_state", False))
         self.decision_period = int(ddqn.get("decision_period", 1))
+        # Checkpoints from before the margin existed decided by the plain argmax.
+        self.comfort_margin = float(ddqn.get("comfort_margin", 0.0))
         self.encoder = Encoder(config["encoder"])
         width = config["encoder"]["embedding"] + (pmp_gym.EGO_FEATURES if self.ego_state else 0)
         h1, h2 = ddqn["hidden"]
@@ -84,6 +88,30 @@ def load_policy(checkpoint_dir):
     return net.eval()
 
 
+def is_jerk_after(action, prev):
+    """Whether joint action `action` (lateral * 4 + longitudinal) after `prev` is a jerk: either
+    index moves by more than one place."""
+    return abs(action // 4 - prev // 4) > 1 or abs(action % 4 - prev % 4) > 1
+
+
+def comfortable_greedy(q, prev, margin):
+    """pmp's greedy decision (`pmp_model::ddqn::comfortable_greedy`): the argmax of `q` (the first
+    of equal values, finite values only), except that when it would be a jerk after `prev` and a
+    decision that is not one has a Q value within `margin` of the best, the best of those."""
+    q = [float(v) for v in q]
+    finite = [i for i, v in enumerate(q) if math.isfinite(v)]
+    if not finite:
+        return pmp_gym.CRUISE
+    best = lambda ids: max(ids, key=lambda i: (q[i], -i))
+    top = best(finite)
+    if prev is None or margin <= 0.0 or not is_jerk_after(top, prev):
+        return top
+    smooth = [i for i in finite if not is_jerk_after(i, prev)]
+    if smooth and q[best(smooth)] >= q[top] - margin:
+        return best(smooth)
+    return top
+
+
 def drive(net, env, episode):
     """One episode of `env` (index `episode` of its split) under the greedy policy; returns the
     per-step info dicts."""
@@ -94,7 +122,8 @@ def drive(net, env, episode):
             if steps % net.decision_period == 0:
                 grid = torch.from_numpy(np.array(obs["grid"])).unsqueeze(0)
                 ego = torch.from_numpy(np.array(obs["ego"])).unsqueeze(0)
-                action = int(net(grid, ego).argmax(1))
+                prev = action if steps > 0 else None
+                action = comfortable_greedy(net(grid, ego)[0].tolist(), prev, net.comfort_margin)
             obs, _, terminated, truncated, info = env.step(action)
             steps += 1
             infos.append(info)
