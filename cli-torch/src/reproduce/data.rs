@@ -134,6 +134,9 @@ pub(super) fn make_plan(args: &ReproduceArgs) -> anyhow::Result<Plan> {
     if args.ddqn.comfort_margin != 0.0 {
         settings["comfort_margin"] = json!(args.ddqn.comfort_margin);
     }
+    if args.keep_replay {
+        settings["keep_replay"] = json!(true);
+    }
     if args.lenient {
         settings["lenient"] = json!(true);
     }

@@ -66,4 +66,8 @@ pub struct ReproduceArgs {
     /// Leave out the section on the real NGSIM excerpt shipped with pmp (default data only).
     #[arg(long)]
     pub no_excerpt: bool,
+    /// Keep the replay's transitions across curriculum phases (FIFO at its capacity) instead
+    /// of clearing it at each phase as the paper trains per dataset.
+    #[arg(long, env = "PMP_KEEP_REPLAY")]
+    pub keep_replay: bool,
 }
