@@ -134,7 +134,8 @@ pub(super) fn make_plan(args: &ReproduceArgs) -> anyhow::Result<Plan> {
     if args.ddqn.comfort_margin != 0.0 {
         settings["comfort_margin"] = json!(args.ddqn.comfort_margin);
     }
-    if args.keep_replay {
+    // Studies from before the replay was kept across phases cleared it (no key).
+    if !args.reset_replay {
         settings["keep_replay"] = json!(true);
     }
     if args.lenient {

@@ -32,7 +32,7 @@ pub(super) fn curriculum_runs(
             .collect(),
         test: plan.test.clone(),
         eval_episodes: args.eval_episodes,
-        reset_replay: !args.keep_replay,
+        reset_replay: args.reset_replay,
         ..CurriculumConfig::default()
     };
     let curriculum_path = args.out.join("curriculum.json");

@@ -126,3 +126,17 @@ fn the_synthetic_plan_is_the_papers_curriculum_and_is_stable() {
     // A second plan reuses the synthesised files and equals the first (a study resumes).
     assert_eq!(super::data::make_plan(&a).expect("plan again"), plan);
 }
+
+#[test]
+fn the_replay_is_kept_across_phases_unless_reset_and_the_plan_says_which() {
+    let dir = tempfile::tempdir().expect("temporary directory");
+    let out = dir.path().join("out").display().to_string();
+    let kept = args(&["--out", &out, "--synth-minutes", "0.2"]);
+    assert!(!kept.reset_replay);
+    let plan = super::data::make_plan(&kept).expect("plan");
+    assert_eq!(plan.settings["keep_replay"], json!(true));
+    let reset = args(&["--out", &out, "--synth-minutes", "0.2", "--reset-replay"]);
+    let plan = super::data::make_plan(&reset).expect("plan");
+    // As the plans of studies from before the replay was kept: no key.
+    assert!(plan.settings.get("keep_replay").is_none(), "{}", plan.settings);
+}

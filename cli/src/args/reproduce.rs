@@ -66,8 +66,10 @@ pub struct ReproduceArgs {
     /// Leave out the section on the real NGSIM excerpt shipped with pmp (default data only).
     #[arg(long)]
     pub no_excerpt: bool,
-    /// Keep the replay's transitions across curriculum phases (FIFO at its capacity) instead
-    /// of clearing it at each phase as the paper trains per dataset.
-    #[arg(long, env = "PMP_KEEP_REPLAY")]
-    pub keep_replay: bool,
+    /// Clear the replay at each curriculum phase, as the paper trains per dataset. By default
+    /// the replay keeps its transitions across phases (FIFO at its capacity): over 5 seeds that
+    /// kept every seed on the road and raised the synthetic windows' reward (README,
+    /// "Reproducing the paper").
+    #[arg(long, env = "PMP_RESET_REPLAY")]
+    pub reset_replay: bool,
 }
