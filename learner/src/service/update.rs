@@ -332,7 +332,16 @@ pub(super) fn update_loop(
                 }
                 let weights = step.ddqn().weights();
                 let sh2 = Arc::clone(&sh);
-                evals.push(std::thread::spawn(move || match evaluate(&sh2, &weights) {
+                // Evaluations overlap (with the replay kept, phases follow each other at
+                // once); their results land in phase order, as the training log, TensorBoard
+                // (steps must grow) and the gauges read them.
+                let before = evals.pop();
+                evals.push(std::thread::spawn(move || {
+                    let result = evaluate(&sh2, &weights);
+                    if let Some(h) = before {
+                        let _ = h.join();
+                    }
+                    match result {
                     Ok(v) => {
                         let path = dir.join("evaluation.json");
                         if let Err(e) = std::fs::write(&path, serde_json::to_vec_pretty(&v).unwrap_or_default()) {
@@ -344,6 +353,7 @@ pub(super) fn update_loop(
                         p.evaluation_updates.insert(phase, updates);
                     }
                     Err(e) => tracing::error!(phase, error = %e, "evaluation failed"),
+                    }
                 }));
                 if finished {
                     publish(&sh, step.ddqn())?;
