@@ -274,13 +274,11 @@ fn reproduce_runs_the_whole_study_and_resumes() {
         .lines()
         .map(|l| serde_json::from_str(l).unwrap())
         .collect();
-    // One evaluation per curriculum phase, each at its own update count. (With the replay
-    // kept across phases the reader has returned them out of step order; the order is an open
-    // question, so only the counts are checked here.)
+    // One evaluation per curriculum phase, in the files in phase order, at growing update
+    // counts (two phases that finish between two log lines included).
     let eval = tb["eval"].as_array().unwrap();
     assert_eq!(eval.len(), 4, "{tb}");
-    let mut steps: Vec<u64> = eval.iter().map(|e| e[0].as_u64().unwrap()).collect();
-    steps.sort_unstable();
+    let steps: Vec<u64> = eval.iter().map(|e| e[0].as_u64().unwrap()).collect();
     assert!(steps.windows(2).all(|w| w[0] < w[1]), "{tb}");
     let loss = tb["loss"].as_array().unwrap();
     assert!(!loss.is_empty(), "{tb}");

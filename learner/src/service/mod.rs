@@ -17,7 +17,7 @@
 //! Rooms: this file (configuration, shared state, [`spawn`]), `update.rs` (prefetch, the
 //! update loop, evaluation, the training log), `rpc.rs` (the gRPC handlers).
 
-use std::collections::HashMap;
+use std::collections::{BTreeMap, HashMap};
 use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
 use std::pin::Pin;
@@ -178,9 +178,11 @@ struct Progress {
     lag_n: u64,
     rate: f64,
     rate_mark: Option<(Instant, u64)>,
-    evaluations: HashMap<u32, serde_json::Value>,
+    /// Each finished phase's evaluation, in phase order (TensorBoard's steps must grow, so
+    /// the training log writes them in this order).
+    evaluations: BTreeMap<u32, serde_json::Value>,
     /// The update count at which each phase's evaluation was taken.
-    evaluation_updates: HashMap<u32, u64>,
+    evaluation_updates: BTreeMap<u32, u64>,
 }
 
 struct Metrics {

@@ -556,28 +556,10 @@ impl TrainingLog {
                 .iter()
                 .filter_map(|&(tag, key)| line[key].as_f64().map(|v| (tag, v)))
                 .collect();
-            // Each phase's evaluation once, at the update count it was taken at:
-            // `eval/<dataset>/<metric>` over all steps of its episodes.
-            let mut evals: Vec<(i64, Vec<(String, f64)>)> = Vec::new();
-            {
+            let evals = {
                 let p = lock(&sh.progress);
-                for (phase, v) in &p.evaluations {
-                    if self.evaluations_written.contains(phase) {
-                        continue;
-                    }
-                    self.evaluations_written.insert(*phase);
-                    let at = p.evaluation_updates.get(phase).copied().unwrap_or(0) as i64;
-                    let mut values = Vec::new();
-                    for (dataset, e) in v.as_object().into_iter().flatten() {
-                        for metric in EVAL_SCALARS {
-                            if let Some(x) = e["metrics"]["all"][metric].as_f64() {
-                                values.push((format!("eval/{dataset}/{metric}"), x));
-                            }
-                        }
-                    }
-                    evals.push((at, values));
-                }
-            }
+                pending_evaluations(&p.evaluations, &p.evaluation_updates, &mut self.evaluations_written)
+            };
             let mut ok = tb.scalars(step, &values);
             for (at, values) in &evals {
                 let refs: Vec<(&str, f64)> = values.iter().map(|(t, v)| (t.as_str(), *v)).collect();
@@ -588,5 +570,70 @@ impl TrainingLog {
                 self.tensorboard = None;
             }
         }
+    }
+}
+
+/// The phase evaluations not yet in the event files, in phase order, each at the update count
+/// it was taken at, as `eval/<dataset>/<metric>` over all steps of its episodes; marks them
+/// written.
+fn pending_evaluations(
+    evaluations: &std::collections::BTreeMap<u32, serde_json::Value>,
+    at: &std::collections::BTreeMap<u32, u64>,
+    written: &mut std::collections::BTreeSet<u32>,
+) -> Vec<(i64, Vec<(String, f64)>)> {
+    let mut out = Vec::new();
+    for (phase, v) in evaluations {
+        if !written.insert(*phase) {
+            continue;
+        }
+        let step = at.get(phase).copied().unwrap_or(0) as i64;
+        let mut values = Vec::new();
+        for (dataset, e) in v.as_object().into_iter().flatten() {
+            for metric in EVAL_SCALARS {
+                if let Some(x) = e["metrics"]["all"][metric].as_f64() {
+                    values.push((format!("eval/{dataset}/{metric}"), x));
+                }
+            }
+        }
+        out.push((step, values));
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::collections::{BTreeMap, BTreeSet};
+
+    fn evaluation(reward: f64) -> serde_json::Value {
+        serde_json::json!({"i-80:1700-1715": {"metrics": {"all": {"mean_reward": reward, "off_road_pct": 1.0}}}})
+    }
+
+    #[test]
+    fn phase_evaluations_that_arrive_together_are_written_in_phase_order_once() {
+        // Several phases finish between two log lines (the kept replay lets phases follow
+        // each other at once): their events must come out with growing steps.
+        let mut evaluations = BTreeMap::new();
+        let mut at = BTreeMap::new();
+        for phase in (0..16u32).rev() {
+            evaluations.insert(phase, evaluation(-f64::from(phase)));
+            at.insert(phase, 100 * u64::from(phase) + 7);
+        }
+        let mut written = BTreeSet::new();
+        let first = pending_evaluations(&evaluations, &at, &mut written);
+        let steps: Vec<i64> = first.iter().map(|(s, _)| *s).collect();
+        assert_eq!(steps, (0..16).map(|p| 100 * p + 7).collect::<Vec<i64>>());
+        assert_eq!(
+            first[3].1,
+            vec![
+                ("eval/i-80:1700-1715/mean_reward".to_string(), -3.0),
+                ("eval/i-80:1700-1715/off_road_pct".to_string(), 1.0)
+            ]
+        );
+        // Written once: a later line adds only the new phase.
+        evaluations.insert(16, evaluation(-16.0));
+        at.insert(16, 1607);
+        let second = pending_evaluations(&evaluations, &at, &mut written);
+        assert_eq!(second.iter().map(|(s, _)| *s).collect::<Vec<_>>(), vec![1607]);
     }
 }
