@@ -480,11 +480,13 @@ fn report(
         st.updates, st.env_steps, st.episodes, st.transitions
     );
     println!(
-        "{:<6} {:<20} {:<22} {:>9} {:>13} {:>15} {:>16}",
+        "{:<6} {:<20} {:<22} {:>9} {:>12} {:>11} {:>13} {:>15} {:>16}",
         "phase",
         "trained on",
         "evaluated on",
         "episodes",
+        "reward/step",
+        "off road %",
         "avg acc m/s²",
         "uncomfortable %",
         "near collision %"
@@ -496,11 +498,13 @@ fn report(
             for (test, v) in obj {
                 let m = &v["metrics"]["all"];
                 println!(
-                    "{:<6} {:<20} {:<22} {:>9} {:>13.3} {:>15.1} {:>16.1}",
+                    "{:<6} {:<20} {:<22} {:>9} {:>12.2} {:>11.1} {:>13.3} {:>15.1} {:>16.1}",
                     p.phase,
                     p.dataset,
                     test,
                     v["episodes"].as_u64().unwrap_or(0),
+                    m["mean_reward"].as_f64().unwrap_or(f64::NAN),
+                    m["off_road_pct"].as_f64().unwrap_or(f64::NAN),
                     m["avg_accel"].as_f64().unwrap_or(f64::NAN),
                     m["uncomfortable_pct"].as_f64().unwrap_or(f64::NAN),
                     m["near_collision_pct"].as_f64().unwrap_or(f64::NAN),

@@ -17,6 +17,7 @@ use pmp_proto::v1::{ReplayStats, StatsRequest, StatusRequest};
 use crate::cli::{excerpt, pmp};
 
 mod faults;
+mod full_disk;
 mod load;
 mod rpc;
 mod training;
