@@ -20,6 +20,7 @@ mod faults;
 mod full_disk;
 mod load;
 mod rpc;
+mod stalls;
 mod training;
 
 /// A child process killed when dropped, with its output collected.
