@@ -56,6 +56,8 @@ pub fn learner(args: LearnerArgs) -> anyhow::Result<()> {
         exit_when_done: args.exit_when_done,
         resume: !args.fresh,
         auth_tokens: args.auth_tokens.clone(),
+        tls_cert: args.tls.tls_cert.clone(),
+        tls_key: args.tls.tls_key.clone(),
         ..LearnerConfig::default()
     };
     cfg.ddqn.batch_size = args.batch_size;
@@ -65,6 +67,7 @@ pub fn learner(args: LearnerArgs) -> anyhow::Result<()> {
     cfg.ddqn.n_step = args.ddqn.n_step;
     cfg.ddqn.gamma = args.ddqn.gamma;
     cfg.ddqn.decision_period = args.ddqn.decision_period;
+    cfg.ddqn.episode_steps = (args.ddqn.episode_steps > 0).then_some(args.ddqn.episode_steps);
     cfg.ddqn.ego_state = args.ddqn.ego_state;
     cfg.ddqn.epsilon.demonstrations = args.ddqn.demonstrations;
     cfg.ddqn.off_road_terminal = args.ddqn.off_road_terminal;

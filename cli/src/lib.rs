@@ -39,6 +39,10 @@ pub struct Cli {
     /// itself, so that `ps` does not show it.
     #[arg(long, global = true, env = "PMP_TOKEN_FILE")]
     pub token_file: Option<PathBuf>,
+    /// CA certificate (PEM) that this process's clients check `https://` servers against
+    /// (servers started with --tls-cert); without it, the system's roots.
+    #[arg(long, global = true, env = "PMP_TLS_CA")]
+    pub tls_ca: Option<PathBuf>,
     /// The command.
     #[command(subcommand)]
     pub command: Command,
@@ -71,6 +75,12 @@ pub fn run(torch: impl FnOnce(args::TorchCommand, i32) -> anyhow::Result<()>) ->
     tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).init();
     if let Some(p) = &cli.token_file
         && let Err(e) = pmp_proto::auth::set_client_token_file(p)
+    {
+        eprintln!("error: {e}");
+        return ExitCode::FAILURE;
+    }
+    if let Some(p) = &cli.tls_ca
+        && let Err(e) = pmp_proto::tls::set_client_ca_file(p)
     {
         eprintln!("error: {e}");
         return ExitCode::FAILURE;

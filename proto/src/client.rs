@@ -28,15 +28,22 @@ pub enum ConnectError {
 }
 
 /// Normalises `addr` (`host:port` gets `http://`) into an endpoint with keep-alive and
-/// connect timeouts.
+/// connect timeouts; an `https://` address speaks TLS and checks the server's certificate
+/// ([`crate::tls::client_config`]: the `--tls-ca` CA, else the system's roots).
 pub fn endpoint(addr: &str) -> Result<Endpoint, ConnectError> {
     let uri = if addr.contains("://") { addr.to_string() } else { format!("http://{addr}") };
-    Ok(Endpoint::from_shared(uri)
-        .map_err(|e| ConnectError::Address { addr: addr.to_string(), reason: e.to_string() })?
+    let bad = |reason: String| ConnectError::Address { addr: addr.to_string(), reason };
+    let tls = uri.starts_with("https://");
+    let mut ep = Endpoint::from_shared(uri)
+        .map_err(|e| bad(e.to_string()))?
         .connect_timeout(Duration::from_secs(5))
         .tcp_nodelay(true)
         .http2_keep_alive_interval(Duration::from_secs(20))
-        .keep_alive_timeout(Duration::from_secs(20)))
+        .keep_alive_timeout(Duration::from_secs(20));
+    if tls {
+        ep = ep.tls_config(crate::tls::client_config()).map_err(|e| bad(error_chain(&e)))?;
+    }
+    Ok(ep)
 }
 
 /// Backoff between attempts: starts at `initial`, doubles up to `max`.

@@ -11,6 +11,7 @@ pub mod auth;
 pub mod client;
 pub mod metrics;
 pub mod serve;
+pub mod tls;
 
 /// Version 1 of the protocol (`package pmp.v1`).
 #[allow(missing_docs, clippy::all)]

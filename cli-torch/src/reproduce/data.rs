@@ -134,6 +134,9 @@ pub(super) fn make_plan(args: &ReproduceArgs) -> anyhow::Result<Plan> {
     if args.ddqn.comfort_margin != 0.0 {
         settings["comfort_margin"] = json!(args.ddqn.comfort_margin);
     }
+    if args.ddqn.episode_steps != pmp_model::ddqn::DEFAULT_EPISODE_STEPS {
+        settings["episode_steps"] = json!(args.ddqn.episode_steps);
+    }
     // Studies from before the replay was kept across phases cleared it (no key).
     if !args.reset_replay {
         settings["keep_replay"] = json!(true);

@@ -24,6 +24,10 @@ pub struct DdqnArgs {
     /// transitions per step, so scale `pmp local`'s `--samples-per-insert` with it).
     #[arg(long, env = "PMP_DECISION_PERIOD", default_value_t = 5)]
     pub decision_period: u32,
+    /// Environment steps (0.1 s) of a training episode: an actor drives a piece of this many
+    /// steps of a track, drawn uniformly (0: whole tracks). Evaluations drive whole tracks.
+    #[arg(long, env = "PMP_EPISODE_STEPS", default_value_t = pmp_model::ddqn::DEFAULT_EPISODE_STEPS)]
+    pub episode_steps: u32,
     /// Whether the Q head also takes the ego state (offset in its lane, position on the road,
     /// heading, speed, route command, lead-vehicle gap and closing speed, the traffic's speed:
     /// what a vehicle observes) beside the grid's embedding (`true` or `false`; the paper: false).
@@ -92,6 +96,8 @@ impl DdqnArgs {
             self.n_step.to_string(),
             "--decision-period".into(),
             self.decision_period.to_string(),
+            "--episode-steps".into(),
+            self.episode_steps.to_string(),
             "--ego-state".into(),
             self.ego_state.to_string(),
             "--demonstrations".into(),

@@ -19,7 +19,7 @@ pub use evaluate::EvaluateArgs;
 pub use pipeline::PipelineArgs;
 pub use render::{PolicyKind, RenderArgs};
 pub use reproduce::ReproduceArgs;
-pub use serve::{ActorArgs, LearnerArgs};
+pub use serve::{ActorArgs, LearnerArgs, TlsArgs};
 pub use train::{
     EPSILON_DECAY_STEPS, EvalEncoderArgs, EvalPredictorArgs, ImitationArgs, LocalArgs, MIN_REPLAY,
     PredictorArgs, TrainCommand,

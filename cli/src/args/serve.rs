@@ -75,6 +75,9 @@ pub struct LearnerArgs {
     /// every call but health and reflection needs a token of a role that may make it.
     #[arg(long, env = "PMP_AUTH_TOKENS")]
     pub auth_tokens: Option<PathBuf>,
+    /// TLS of the server.
+    #[command(flatten)]
+    pub tls: TlsArgs,
     /// Start afresh even when --out holds a training checkpoint (by default the learner
     /// resumes from the newest one: weights, optimizer, update count, curriculum, leases).
     #[arg(long, env = "PMP_FRESH")]
@@ -114,4 +117,16 @@ pub struct ActorArgs {
     /// Print the final report as JSON.
     #[arg(long)]
     pub json: bool,
+}
+
+/// A server's TLS certificate and key (`pmp replay`, `pmp learner`; SECURITY.md).
+#[derive(Debug, Clone, Default, Args)]
+pub struct TlsArgs {
+    /// TLS certificate chain (PEM, leaf first): with --tls-key the server speaks TLS only and
+    /// clients use `https://` addresses (with --tls-ca when the CA is not a system root).
+    #[arg(long, env = "PMP_TLS_CERT", requires = "tls_key")]
+    pub tls_cert: Option<PathBuf>,
+    /// The private key of --tls-cert (PEM: PKCS#8, PKCS#1 or SEC1).
+    #[arg(long, env = "PMP_TLS_KEY", requires = "tls_cert")]
+    pub tls_key: Option<PathBuf>,
 }

@@ -57,6 +57,9 @@ pub struct ReplayArgs {
     /// every call but health and reflection needs a token of a role that may make it.
     #[arg(long, env = "PMP_AUTH_TOKENS")]
     pub auth_tokens: Option<PathBuf>,
+    /// TLS of the server.
+    #[command(flatten)]
+    pub tls: crate::args::TlsArgs,
     /// Embedding size of the table (0: the learner sets it when it starts, the size of its
     /// model; a table configured here refuses a learner with another).
     #[arg(long, env = "PMP_REPLAY_EMBEDDING_DIM", default_value_t = 0)]
@@ -90,6 +93,8 @@ impl ReplayArgs {
             wal_sync: self.wal_sync,
             max_abs_value: self.max_abs_value,
             auth_tokens: self.auth_tokens.clone(),
+            tls_cert: self.tls.tls_cert.clone(),
+            tls_key: self.tls.tls_key.clone(),
             max_streams: self.max_streams,
             embedding_dim: self.embedding_dim,
             seed: self.seed,

@@ -122,6 +122,11 @@ pub struct LearnerConfig {
     /// Token table (`ROLE TOKEN` lines, [`pmp_proto::auth`]): when set, every call but health
     /// and reflection needs a bearer token of a role that may make it. Default none.
     pub auth_tokens: Option<PathBuf>,
+    /// TLS certificate chain (PEM, [`pmp_proto::tls`]): with `tls_key`, the learner speaks
+    /// TLS only (clients use `https://` addresses). Default none (plain text).
+    pub tls_cert: Option<PathBuf>,
+    /// The private key of `tls_cert` (PEM). Default none.
+    pub tls_key: Option<PathBuf>,
     /// Continue from the newest training checkpoint under `out` when there is one (weights,
     /// target head, optimizer, update count, curriculum progress and open leases). Default
     /// true; false starts afresh (old checkpoints stay until pruned).
@@ -151,6 +156,8 @@ impl Default for LearnerConfig {
             send_batch: 64,
             threads: 1,
             auth_tokens: None,
+            tls_cert: None,
+            tls_key: None,
             resume: true,
         }
     }
@@ -313,6 +320,13 @@ pub async fn spawn(
     cfg.curriculum.validate()?;
     let auth = pmp_proto::auth::AuthLayer::from_file(cfg.auth_tokens.as_deref())
         .map_err(|e| Error::invalid("learner.auth_tokens", e.to_string()))?;
+    let tls = pmp_proto::tls::ServerTlsFiles::from_options(
+        cfg.tls_cert.as_deref(),
+        cfg.tls_key.as_deref(),
+    )
+    .map_err(|e| Error::invalid("learner.tls", e.to_string()))?;
+    let grpc = pmp_proto::tls::server_builder(tls.as_ref())
+        .map_err(|e| Error::invalid("learner.tls", e.to_string()))?;
     for (what, v) in [
         ("learner.publish_every", cfg.publish_every),
         ("learner.checkpoint_every", cfg.checkpoint_every),
@@ -654,7 +668,7 @@ pub async fn spawn(
             }
             let _ = fired_tx.send(());
         };
-        let serve = tonic::transport::Server::builder()
+        let serve = grpc
             .trace_fn(pmp_proto::serve::request_span)
             .layer(auth)
             .add_service(health)

@@ -558,7 +558,11 @@ impl TrainingLog {
                 .collect();
             let evals = {
                 let p = lock(&sh.progress);
-                pending_evaluations(&p.evaluations, &p.evaluation_updates, &mut self.evaluations_written)
+                pending_evaluations(
+                    &p.evaluations,
+                    &p.evaluation_updates,
+                    &mut self.evaluations_written,
+                )
             };
             let mut ok = tb.scalars(step, &values);
             for (at, values) in &evals {

@@ -224,6 +224,9 @@ pub struct DdqnConfig {
     pub backend: HeadBackend,
 }
 
+/// [`DdqnConfig::episode_steps`]'s default: 12 s pieces of a track.
+pub const DEFAULT_EPISODE_STEPS: u32 = 120;
+
 /// [`DdqnConfig::jerk_price`]'s default.
 pub const DEFAULT_JERK_PRICE: f64 = 0.0;
 
@@ -242,7 +245,7 @@ impl Default for DdqnConfig {
             grad_clip: Some(10.0),
             n_step: 3,
             decision_period: 5,
-            episode_steps: Some(120),
+            episode_steps: Some(DEFAULT_EPISODE_STEPS),
             reward_scale: 0.1,
             epsilon: EpsilonConfig::default(),
             replay_capacity: 200_000,

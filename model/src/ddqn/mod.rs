@@ -54,7 +54,8 @@ mod weights;
 
 pub use batch::Batch;
 pub use config::{
-    DEFAULT_COMFORT_MARGIN, DEFAULT_JERK_PRICE, DdqnConfig, EpsilonConfig, HeadBackend,
+    DEFAULT_COMFORT_MARGIN, DEFAULT_EPISODE_STEPS, DEFAULT_JERK_PRICE, DdqnConfig, EpsilonConfig,
+    HeadBackend,
 };
 pub use policy::{GreedyPolicy, comfortable_greedy};
 use weights::has_prefix;

@@ -91,6 +91,11 @@ pub struct ReplayConfig {
     /// and reflection needs a bearer token of a role that may make it. Default none (all
     /// calls let through: keep the port on loopback or a trusted network).
     pub auth_tokens: Option<PathBuf>,
+    /// TLS certificate chain (PEM, [`pmp_proto::tls`]): with `tls_key`, the server speaks
+    /// TLS only (clients use `https://` addresses). Default none (plain text).
+    pub tls_cert: Option<PathBuf>,
+    /// The private key of `tls_cert` (PEM). Default none.
+    pub tls_key: Option<PathBuf>,
     /// Seed of the sampler. Default 0.
     pub seed: u64,
 }
@@ -114,6 +119,8 @@ impl Default for ReplayConfig {
             max_abs_value: crate::store::DEFAULT_MAX_ABS,
             auth_tokens: None,
             max_streams: crate::state::DEFAULT_MAX_STREAMS,
+            tls_cert: None,
+            tls_key: None,
             seed: 0,
         }
     }

@@ -1,7 +1,7 @@
 //! The distributed system as real processes on 127.0.0.1: replay, learner and two actors,
 //! a short training, the checkpoint API, and faults (a replay restart, an actor killed, a full
 //! disk, a stalled learner). This file holds the helpers (processes, commands, clients); the
-//! tests are in `training`, `faults`, `full_disk`, `stalls`, `load` and `rpc`.
+//! tests are in `training`, `faults`, `full_disk`, `stalls`, `tls`, `load` and `rpc`.
 
 use std::io::{BufRead, BufReader};
 use std::path::Path;
@@ -21,6 +21,7 @@ mod full_disk;
 mod load;
 mod rpc;
 mod stalls;
+mod tls;
 mod training;
 
 /// A child process killed when dropped, with its output collected.
@@ -130,6 +131,11 @@ impl Drop for Proc {
     }
 }
 
+/// `addr` as a client address: `host:port` is plain text (`http://`), a URL stays as it is.
+fn url(addr: &str) -> String {
+    if addr.contains("://") { addr.to_string() } else { format!("http://{addr}") }
+}
+
 fn replay_cmd(listen: &str, snapshot: &Path) -> Command {
     let mut c = pmp();
     c.args([
@@ -169,7 +175,7 @@ fn learner_cmd_on(
     let mut c = pmp();
     c.args(["learner", "--listen", listen, "--metrics-listen", "127.0.0.1:0"])
         .arg("--replay")
-        .arg(format!("http://{replay}"))
+        .arg(url(replay))
         .arg("--out")
         .arg(out)
         .arg("--data")
@@ -204,9 +210,9 @@ fn actor_cmd(id: &str, replay: &str, learner: &str, cache: &Path) -> Command {
     let mut c = pmp();
     c.args(["actor", "--id", id, "--envs", "4", "--json"])
         .arg("--replay")
-        .arg(format!("http://{replay}"))
+        .arg(url(replay))
         .arg("--learner")
-        .arg(format!("http://{learner}"))
+        .arg(url(learner))
         .arg("--data")
         .arg(excerpt())
         .arg("--cache")
