@@ -49,8 +49,9 @@ pub struct LocalArgs {
     #[arg(long, env = "PMP_CURRICULUM", default_value = "default")]
     pub curriculum: String,
     /// Update budget of each phase (the held-out returns flatten after 30,000–40,000
-    /// updates in all, README "Learning").
-    #[arg(long, env = "PMP_UPDATES_PER_PHASE", default_value_t = 20_000)]
+    /// updates in all; with 20,000 two of four seeds left the road on 1.4–1.8 % of the
+    /// held-out steps, with 40,000 none above 0.7 %: README "Learning").
+    #[arg(long, env = "PMP_UPDATES_PER_PHASE", default_value_t = 40_000)]
     pub updates_per_phase: u64,
     /// Passes over each phase's episodes.
     #[arg(long, env = "PMP_PASSES", default_value_t = 1)]
