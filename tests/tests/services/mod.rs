@@ -1,7 +1,7 @@
 //! The distributed system as real processes on 127.0.0.1: replay, learner and two actors,
 //! a short training, the checkpoint API, and faults (a replay restart, an actor killed, a full
-//! disk, a stalled learner). This file holds the helpers (processes, commands, clients); the
-//! tests are in `training`, `faults`, `full_disk`, `stalls`, `tls`, `load` and `rpc`.
+//! disk, a stalled learner, an actor cut off). This file holds the helpers (processes, commands, clients); the
+//! tests are in `training`, `faults`, `full_disk`, `partition`, `stalls`, `tls`, `load` and `rpc`.
 
 use std::io::{BufRead, BufReader};
 use std::path::Path;
@@ -19,6 +19,7 @@ use crate::cli::{excerpt, pmp};
 mod faults;
 mod full_disk;
 mod load;
+mod partition;
 mod rpc;
 mod stalls;
 mod tls;
