@@ -25,6 +25,15 @@ x-pmp: &pmp
   # SIGTERM starts a graceful shutdown: the replay writes its snapshot, the learner a checkpoint.
   stop_grace_period: 30s
 
+# Tokens (SECURITY.md): the replay (or the learner, whichever starts first) creates a token
+# table with a random token per role on the `auth` volume; both servers refuse calls without
+# a token of the right role. Clients outside read theirs from the volume, e.g.
+#   docker compose exec learner cat /var/lib/pmp/auth/reader.token > reader.token
+#   pmp checkpoints list --learner http://127.0.0.1:50052 --token-file reader.token
+x-server-auth: &server-auth
+  PMP_AUTH_TOKENS: /var/lib/pmp/auth/tokens
+  PMP_AUTH_INIT: "true"
+
 services:
   replay:
     <<: *pmp
@@ -34,8 +43,10 @@ services:
       PMP_METRICS_LISTEN: 0.0.0.0:9101
       PMP_REPLAY_CAPACITY: "100000"
       PMP_REPLAY_SNAPSHOT: /var/lib/pmp/replay/snapshot
+      <<: *server-auth
     volumes:
       - replay-data:/var/lib/pmp/replay
+      - auth:/var/lib/pmp/auth
     ports:
       - "50051:50051"
       - "9101:9101"
@@ -57,8 +68,13 @@ services:
       PMP_OUT: /var/lib/pmp/learner
       PMP_CACHE: /var/lib/pmp/learner/cache
       PMP_TORCH_THREADS: "1"
+      <<: *server-auth
+      # the learner samples and resets the replay: the admin role
+      PMP_TOKEN_FILE: /var/lib/pmp/auth/admin.token
+      PMP_TOKEN_FILE_WAIT_S: "60"
     volumes:
       - learner-data:/var/lib/pmp/learner
+      - auth:/var/lib/pmp/auth
     ports:
       - "50052:50052"
       - "9102:9102"
@@ -87,6 +103,10 @@ services:
       PMP_ENVS: "16"
       PMP_METRICS_LISTEN: 0.0.0.0:9103
       PMP_TORCH_THREADS: "1"
+      PMP_TOKEN_FILE: /var/lib/pmp/auth/actor.token
+      PMP_TOKEN_FILE_WAIT_S: "60"
+    volumes:
+      - auth:/var/lib/pmp/auth:ro
     expose:
       - "9103"
     depends_on:
@@ -140,5 +160,6 @@ services:
 volumes:
   replay-data:
   learner-data:
+  auth:
   prometheus-data:
   grafana-data:

@@ -64,7 +64,8 @@ LABEL org.opencontainers.image.title="pmp-drl" \
 RUN groupadd --gid "${PMP_UID}" pmp \
     && useradd --uid "${PMP_UID}" --gid pmp --home-dir /var/lib/pmp --no-create-home \
        --shell /usr/sbin/nologin pmp \
-    && mkdir -p /var/lib/pmp/replay /var/lib/pmp/learner \
+    && mkdir -p /var/lib/pmp/replay /var/lib/pmp/learner /var/lib/pmp/auth \
+    && chmod 700 /var/lib/pmp/auth \
     && chown -R pmp:pmp /var/lib/pmp
 COPY --from=binaries /out/lib/ /opt/pmp/lib/
 COPY --from=binaries /out/bin/ /usr/local/bin/

@@ -20,6 +20,8 @@ x-test-actor-env: &test-actor-env
   PMP_ENVS: "4"
   PMP_TORCH_THREADS: "1"
   PMP_LOG: info
+  PMP_TOKEN_FILE: /var/lib/pmp/auth/actor.token
+  PMP_TOKEN_FILE_WAIT_S: "60"
 
 services:
   replay:
@@ -70,6 +72,9 @@ services:
       PMP_ACTOR_ID: test-actor-2
       PMP_SEED: "2"
       PMP_METRICS_LISTEN: 127.0.0.1:59104
+    # the token made by the servers (compose.yaml's `auth` volume)
+    volumes:
+      - auth:/var/lib/pmp/auth:ro
     depends_on:
       replay:
         condition: service_healthy

@@ -10,7 +10,8 @@
 #     libraries collected into deploy/prebuilt/), checks that `pmp` and `pmp-torch` start in it;
 #  4. `podman-compose up -d`, then waits, with a deadline, until the learner's weights version
 #     advances, both actors report env steps and the replay holds items; queries a checkpoint
-#     (`pmp checkpoints list`, then `act`); stops the services (SIGTERM) and checks that each
+#     (`pmp checkpoints list`, then `act`) with the reader token the servers made on the auth
+#     volume, after checking that a call without it is refused; stops the services (SIGTERM) and checks that each
 #     exited within its grace period;
 #  5. always removes the containers and volumes; on failure prints the containers' logs.
 #
@@ -281,6 +282,20 @@ for svc in replay learner; do
         fail "the healthcheck of $svc in compose.yaml does not pass"
 done
 echo "replay and learner SERVING; compose healthchecks pass"
+
+step "tokens"
+# The servers made a token table on the auth volume; a client outside reads its token there.
+podman exec "${PROJECT}_learner_1" cat /var/lib/pmp/auth/reader.token >"$work/reader.token" ||
+    fail "no reader token on the auth volume"
+chmod 600 "$work/reader.token"
+if "$PMP" status --learner "$LEARNER" >"$work/no-token.log" 2>&1; then
+    fail "the learner answered Status without a token"
+fi
+grep -q "Unauthenticated\|UNAUTHENTICATED\|needs .authorization" "$work/no-token.log" ||
+    fail "Status without a token was refused for another reason: $(cat "$work/no-token.log")"
+export PMP_TOKEN_FILE=$work/reader.token
+"$PMP" status --learner "$LEARNER" >/dev/null || fail "Status with the reader token failed"
+echo "calls without a token are refused (UNAUTHENTICATED); the reader token from the volume works"
 
 step "training progress (deadline ${TIMEOUT}s)"
 deadline=$((SECONDS + TIMEOUT))

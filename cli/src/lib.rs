@@ -43,6 +43,10 @@ pub struct Cli {
     /// (servers started with --tls-cert); without it, the system's roots.
     #[arg(long, global = true, env = "PMP_TLS_CA")]
     pub tls_ca: Option<PathBuf>,
+    /// Seconds to wait for --token-file to appear before failing (0: fail at once). For
+    /// containers that start beside the one that creates the token table (`--auth-init`).
+    #[arg(long, global = true, env = "PMP_TOKEN_FILE_WAIT_S", default_value_t = 0.0)]
+    pub token_file_wait_s: f64,
     /// The command.
     #[command(subcommand)]
     pub command: Command,
@@ -73,8 +77,15 @@ pub fn run(torch: impl FnOnce(args::TorchCommand, i32) -> anyhow::Result<()>) ->
     let filter = tracing_subscriber::EnvFilter::try_new(&cli.log)
         .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn"));
     tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).init();
+    if let Some((init, tokens)) = cli.command.auth_init()
+        && let Err(e) = auth_init(init, Some(tokens))
+    {
+        eprintln!("error: {e:#}");
+        return ExitCode::FAILURE;
+    }
     if let Some(p) = &cli.token_file
-        && let Err(e) = pmp_proto::auth::set_client_token_file(p)
+        && let Err(e) = wait_for(p, cli.token_file_wait_s)
+            .and_then(|()| Ok(pmp_proto::auth::set_client_token_file(p)?))
     {
         eprintln!("error: {e}");
         return ExitCode::FAILURE;
@@ -162,5 +173,48 @@ mod tests {
         let err = Cli::try_parse_from(["pmp", "evaluate", "--no-such-option"])
             .expect_err("unknown options are refused by pmp itself");
         assert!(err.to_string().contains("--no-such-option"), "{err}");
+    }
+}
+
+/// `--auth-init`: creates the token table at `tokens` (and the role token files beside it)
+/// when it does not exist yet.
+pub fn auth_init(init: bool, tokens: Option<&std::path::Path>) -> anyhow::Result<()> {
+    let (true, Some(path)) = (init, tokens) else { return Ok(()) };
+    if pmp_proto::auth::init_table(path)? {
+        eprintln!(
+            "token table created: {} (client token files {} beside it)",
+            path.display(),
+            pmp_proto::auth::ROLES.map(|r| format!("{r}.token")).join(", ")
+        );
+    }
+    Ok(())
+}
+
+/// Waits up to `seconds` for `path` to exist, saying so every 5 s.
+fn wait_for(path: &std::path::Path, seconds: f64) -> anyhow::Result<()> {
+    let t0 = std::time::Instant::now();
+    let mut said = None::<std::time::Instant>;
+    while !path.exists() && t0.elapsed().as_secs_f64() < seconds {
+        if said.is_none_or(|t| t.elapsed().as_secs() >= 5) {
+            eprintln!("waiting for the token file {} ({seconds:.0} s at most)", path.display());
+            said = Some(std::time::Instant::now());
+        }
+        std::thread::sleep(std::time::Duration::from_millis(100));
+    }
+    Ok(())
+}
+
+impl Command {
+    /// `--auth-init` and `--auth-tokens` of the servers' commands.
+    fn auth_init(&self) -> Option<(bool, &std::path::Path)> {
+        match self {
+            Command::Plain(plain::PlainCommand::Replay(a)) => {
+                a.auth_tokens.as_deref().map(|t| (a.auth_init, t))
+            }
+            Command::Torch(args::TorchCommand::Learner(a)) => {
+                a.auth_tokens.as_deref().map(|t| (a.auth_init, t))
+            }
+            _ => None,
+        }
     }
 }

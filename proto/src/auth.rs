@@ -293,6 +293,75 @@ impl Bearer {
     }
 }
 
+/// The roles [`init_table`] makes a token for, with their client token files beside the table.
+pub const ROLES: [&str; 3] = ["admin", "actor", "reader"];
+
+/// Creates a token table at `path` when there is none: a fresh random token (32 bytes of the
+/// OS's randomness, hex) per role of [`ROLES`], and beside it `ROLE.token` files that clients
+/// pass as `--token-file`, all readable by the owner only. Returns whether it created the
+/// table; an existing one is kept as it is (several services may share it), and token files
+/// missing beside it are written from it. Atomic: two processes that race see one table.
+pub fn init_table(path: &Path) -> Result<bool, AuthError> {
+    use std::io::{Read, Write};
+    use std::os::unix::fs::OpenOptionsExt;
+    let io = |p: &Path| {
+        let p = p.to_path_buf();
+        move |source| AuthError::Io { path: p, source }
+    };
+    let dir = path.parent().filter(|d| !d.as_os_str().is_empty()).unwrap_or(Path::new("."));
+    std::fs::create_dir_all(dir).map_err(io(dir))?;
+    let mut created = false;
+    if !path.exists() {
+        let mut random = [0u8; 32 * ROLES.len()];
+        std::fs::File::open("/dev/urandom")
+            .and_then(|mut f| f.read_exact(&mut random))
+            .map_err(io(Path::new("/dev/urandom")))?;
+        let mut text = String::from("# made by `--auth-init`: ROLE TOKEN\n");
+        for (role, bytes) in ROLES.iter().zip(random.chunks(32)) {
+            let hex: String = bytes.iter().map(|b| format!("{b:02x}")).collect();
+            text.push_str(&format!("{role} {hex}\n"));
+        }
+        let tmp = path.with_extension(format!("tmp.{}", std::process::id()));
+        let mut f = std::fs::OpenOptions::new()
+            .write(true)
+            .create_new(true)
+            .mode(0o600)
+            .open(&tmp)
+            .map_err(io(&tmp))?;
+        f.write_all(text.as_bytes()).and_then(|()| f.sync_all()).map_err(io(&tmp))?;
+        // A hard link fails if another process made the table first: theirs stands.
+        created = std::fs::hard_link(&tmp, path).is_ok();
+        let _ = std::fs::remove_file(&tmp);
+    }
+    let table = TokenTable::load(path)?;
+    for (line, l) in lines(path)? {
+        let mut parts = l.split_whitespace();
+        let (Some(role), Some(_)) = (parts.next(), parts.next()) else {
+            return Err(AuthError::Format {
+                path: path.into(),
+                line,
+                what: "expected `ROLE TOKEN`".into(),
+            });
+        };
+        let file = dir.join(format!("{role}.token"));
+        if !file.exists() {
+            // Whole or not at all: a client never reads half a file.
+            let tmp = file.with_extension(format!("tmp.{}", std::process::id()));
+            let mut f = std::fs::OpenOptions::new()
+                .write(true)
+                .create_new(true)
+                .mode(0o600)
+                .open(&tmp)
+                .map_err(io(&tmp))?;
+            f.write_all(format!("{l}\n").as_bytes()).map_err(io(&tmp))?;
+            let _ = std::fs::hard_link(&tmp, &file);
+            let _ = std::fs::remove_file(&tmp);
+        }
+    }
+    drop(table);
+    Ok(created)
+}
+
 static CLIENT: OnceLock<Bearer> = OnceLock::new();
 
 /// Sets the process's client credential from `path` (the `--token-file` option); call before
@@ -324,6 +393,36 @@ pub fn transport(channel: tonic::transport::Channel) -> Transport {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn an_initialised_table_gives_each_role_a_working_token_once() {
+        let dir = std::env::temp_dir().join(format!("pmp-auth-init-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        let table = dir.join("auth/tokens");
+        assert!(init_table(&table).unwrap());
+        let t = TokenTable::load(&table).unwrap();
+        assert_eq!(t.len(), 3);
+        for (role, path) in [
+            ("admin", "/pmp.v1.Replay/Sample"),
+            ("actor", "/pmp.v1.Replay/Insert"),
+            ("reader", "/pmp.v1.Learner/Status"),
+        ] {
+            let b = Bearer::from_file(&dir.join(format!("auth/{role}.token"))).unwrap();
+            let header = b.0.as_ref().unwrap().to_str().unwrap().to_string();
+            assert!(t.authorize(path, Some(&header)).is_ok(), "{role} on {path}");
+        }
+        let reader = Bearer::from_file(&dir.join("auth/reader.token")).unwrap();
+        let header = reader.0.as_ref().unwrap().to_str().unwrap().to_string();
+        assert!(t.authorize("/pmp.v1.Replay/Sample", Some(&header)).is_err());
+        use std::os::unix::fs::PermissionsExt;
+        let mode = std::fs::metadata(&table).unwrap().permissions().mode() & 0o777;
+        assert_eq!(mode, 0o600);
+        // A second call keeps the table and its tokens.
+        let before = std::fs::read_to_string(&table).unwrap();
+        assert!(!init_table(&table).unwrap());
+        assert_eq!(std::fs::read_to_string(&table).unwrap(), before);
+        let _ = std::fs::remove_dir_all(&dir);
+    }
 
     #[test]
     fn roles_and_tables() {

@@ -57,6 +57,12 @@ pub struct ReplayArgs {
     /// every call but health and reflection needs a token of a role that may make it.
     #[arg(long, env = "PMP_AUTH_TOKENS")]
     pub auth_tokens: Option<PathBuf>,
+    /// Create the --auth-tokens table when it does not exist: a random token for each role
+    /// (admin, actor, reader), and beside it `admin.token`, `actor.token`, `reader.token` for
+    /// clients' --token-file (owner-only files). An existing table is kept. Made for
+    /// containers that share the table on a volume (compose.yaml).
+    #[arg(long, env = "PMP_AUTH_INIT", requires = "auth_tokens")]
+    pub auth_init: bool,
     /// TLS of the server.
     #[command(flatten)]
     pub tls: crate::args::TlsArgs,
