@@ -50,6 +50,8 @@ spec:
                   fieldPath: metadata.name
             - name: PMP_METRICS_LISTEN
               value: 0.0.0.0:9103
+            - name: PMP_TOKEN_FILE
+              value: /var/run/pmp/auth/actor.token
           ports:
             - name: metrics
               containerPort: 9103
@@ -77,3 +79,12 @@ spec:
             allowPrivilegeEscalation: false
             capabilities:
               drop: ["ALL"]
+          volumeMounts:
+            - name: auth
+              mountPath: /var/run/pmp/auth
+              readOnly: true
+      volumes:
+        - name: auth
+          secret:
+            secretName: pmp-auth
+            defaultMode: 0440

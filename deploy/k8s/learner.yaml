@@ -81,6 +81,11 @@ spec:
               value: /var/lib/pmp/learner
             - name: PMP_CACHE
               value: /var/lib/pmp/learner/cache
+            - name: PMP_AUTH_TOKENS
+              value: /var/run/pmp/auth/tokens
+            # the learner samples and resets the replay: the admin role
+            - name: PMP_TOKEN_FILE
+              value: /var/run/pmp/auth/admin.token
           ports:
             - name: grpc
               containerPort: 50052
@@ -117,7 +122,14 @@ spec:
           volumeMounts:
             - name: checkpoints
               mountPath: /var/lib/pmp/learner
+            - name: auth
+              mountPath: /var/run/pmp/auth
+              readOnly: true
       volumes:
         - name: checkpoints
           persistentVolumeClaim:
             claimName: learner-checkpoints
+        - name: auth
+          secret:
+            secretName: pmp-auth
+            defaultMode: 0440

@@ -65,6 +65,8 @@ spec:
               value: 0.0.0.0:9101
             - name: PMP_REPLAY_SNAPSHOT
               value: /var/lib/pmp/replay/snapshot
+            - name: PMP_AUTH_TOKENS
+              value: /var/run/pmp/auth/tokens
           ports:
             - name: grpc
               containerPort: 50051
@@ -101,6 +103,14 @@ spec:
           volumeMounts:
             - name: data
               mountPath: /var/lib/pmp/replay
+            - name: auth
+              mountPath: /var/run/pmp/auth
+              readOnly: true
+      volumes:
+        - name: auth
+          secret:
+            secretName: pmp-auth
+            defaultMode: 0440
   volumeClaimTemplates:
     - metadata:
         name: data

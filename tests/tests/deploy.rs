@@ -297,3 +297,47 @@ fn dockerfile_builds_against_the_makefiles_torch() {
         assert!(ignore.lines().any(|l| l.trim() == entry), ".dockerignore excludes {entry}");
     }
 }
+
+/// Every Kubernetes server reads its token table from the `pmp-auth` Secret and every client
+/// its token file (admin for the learner, actor for the actors) from the same mount, and the
+/// files `pmp auth init` writes are the Secret's keys, with tokens that the table accepts.
+#[test]
+fn k8s_servers_and_clients_use_the_tokens_of_the_pmp_auth_secret() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = crate::cli::pmp()
+        .args(["auth", "init", "--out"])
+        .arg(dir.path())
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let mut keys: Vec<String> = std::fs::read_dir(dir.path())
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .collect();
+    keys.sort();
+    assert_eq!(keys, ["actor.token", "admin.token", "reader.token", "tokens"]);
+    let table = read(&dir.path().join("tokens"));
+    for role in ["admin", "actor", "reader"] {
+        let line = read(&dir.path().join(format!("{role}.token")));
+        assert!(line.starts_with(&format!("{role} ")) && table.contains(line.trim()), "{role}");
+    }
+    // A second run keeps the table.
+    let again = crate::cli::pmp().args(["auth", "init", "--out"]).arg(dir.path()).output().unwrap();
+    assert!(String::from_utf8_lossy(&again.stdout).contains("token table kept"));
+    assert_eq!(read(&dir.path().join("tokens")), table);
+
+    let mount = "mountPath: /var/run/pmp/auth";
+    for (file, tokens, token_file) in [
+        ("replay.yaml", true, None),
+        ("learner.yaml", true, Some("admin.token")),
+        ("actor.yaml", false, Some("actor.token")),
+    ] {
+        let m = read(&deploy().join("k8s").join(file));
+        assert!(m.contains("secretName: pmp-auth") && m.contains(mount), "{file}");
+        assert_eq!(m.contains("value: /var/run/pmp/auth/tokens"), tokens, "{file}: PMP_AUTH_TOKENS");
+        if let Some(t) = token_file {
+            assert!(m.contains(&format!("value: /var/run/pmp/auth/{t}")), "{file}: {t}");
+            assert!(keys.iter().any(|k| k == t));
+        }
+    }
+}

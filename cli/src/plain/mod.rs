@@ -29,6 +29,22 @@ pub enum PlainCommand {
     /// The learner's checkpoints: list, show, download, act.
     #[command(subcommand)]
     Checkpoints(client::CheckpointsCommand),
+    /// Tokens for the servers' `--auth-tokens` (SECURITY.md).
+    #[command(subcommand)]
+    Auth(AuthCommand),
+}
+
+/// `pmp auth`.
+#[derive(Debug, Subcommand)]
+pub enum AuthCommand {
+    /// Write a token table `DIR/tokens` with a random token per role (admin, actor, reader)
+    /// and the clients' `DIR/ROLE.token` files (owner-only); an existing table is kept. For a
+    /// Kubernetes Secret: `kubectl create secret generic pmp-auth --from-file=DIR/`.
+    Init {
+        /// Directory of the files.
+        #[arg(long, env = "PMP_AUTH_DIR")]
+        out: std::path::PathBuf,
+    },
 }
 
 /// Runs one plain command.
@@ -41,5 +57,16 @@ pub fn run(cmd: PlainCommand) -> anyhow::Result<()> {
         PlainCommand::Health(args) => client::health(args),
         PlainCommand::Status(args) => client::status(args),
         PlainCommand::Checkpoints(cmd) => client::checkpoints(cmd),
+        PlainCommand::Auth(AuthCommand::Init { out }) => {
+            let table = out.join("tokens");
+            let made = pmp_proto::auth::init_table(&table)?;
+            println!(
+                "{} {} ({} beside it)",
+                if made { "token table written:" } else { "token table kept:" },
+                table.display(),
+                pmp_proto::auth::ROLES.map(|r| format!("{r}.token")).join(", ")
+            );
+            Ok(())
+        }
     }
 }
