@@ -91,6 +91,8 @@ fn write_episodes(
                 "r_imit": d.r_imit / n,
                 "r_off_road": d.r_off_road / n,
                 "log_gap_m": d.log_gap_m / n,
+                "lateral_gap_m": d.lateral_gap_m / n,
+                "longitudinal_gap_m": d.longitudinal_gap_m / n,
             });
             (c.reward_sum / n, row)
         })

@@ -380,6 +380,8 @@ impl Env {
                 r_imit: terms.r_imit,
                 r_off_road: terms.r_off_road,
                 log_gap_m: (next.0 - actual.0).hypot(next.1 - actual.1),
+                lateral_gap_m: (next.0 - actual.0).abs(),
+                longitudinal_gap_m: (next.1 - actual.1).abs(),
                 speed_diff: v_up - f64::from(ds.speed[row + 1]),
                 jerk_lateral_pct: if jerk_lat { 100.0 } else { 0.0 },
                 jerk_longitudinal_pct: if jerk_lon { 100.0 } else { 0.0 },

@@ -56,6 +56,10 @@ pub struct Detail {
     pub r_off_road: f64,
     /// Distance from the ego to its recorded vehicle's position at the same frame, m.
     pub log_gap_m: f64,
+    /// Its lateral part, |x_ego − x_recorded|, m (Algorithm 2 weighs it 2.5× the longitudinal).
+    pub lateral_gap_m: f64,
+    /// Its longitudinal part, |y_ego − y_recorded|, m.
+    pub longitudinal_gap_m: f64,
     /// The ego's speed minus its recorded vehicle's at the same frame, m/s.
     pub speed_diff: f64,
     /// 100 when this step's jerk comes from the lateral index (it moved by more than one place
@@ -67,7 +71,7 @@ pub struct Detail {
 }
 
 impl Detail {
-    const LEN: usize = 7;
+    const LEN: usize = 9;
 
     fn to_array(self) -> [f64; Self::LEN] {
         [
@@ -78,6 +82,8 @@ impl Detail {
             self.speed_diff,
             self.jerk_lateral_pct,
             self.jerk_longitudinal_pct,
+            self.lateral_gap_m,
+            self.longitudinal_gap_m,
         ]
     }
 
@@ -90,6 +96,8 @@ impl Detail {
             speed_diff: a[4],
             jerk_lateral_pct: a[5],
             jerk_longitudinal_pct: a[6],
+            lateral_gap_m: a[7],
+            longitudinal_gap_m: a[8],
         }
     }
 
