@@ -293,6 +293,26 @@ impl Bearer {
     }
 }
 
+/// Writes `text` to `path` unless it exists, owner-only, whole or not at all (a temporary file
+/// hard-linked into place, which fails when another process was first: theirs stands).
+/// Returns whether this call wrote it.
+fn write_once(path: &Path, text: &str) -> Result<bool, AuthError> {
+    use std::io::Write;
+    use std::os::unix::fs::OpenOptionsExt;
+    let tmp = path.with_extension(format!("tmp.{}", std::process::id()));
+    let io = |source| AuthError::Io { path: tmp.clone(), source };
+    let mut f = std::fs::OpenOptions::new()
+        .write(true)
+        .create_new(true)
+        .mode(0o600)
+        .open(&tmp)
+        .map_err(io)?;
+    f.write_all(text.as_bytes()).and_then(|()| f.sync_all()).map_err(io)?;
+    let written = std::fs::hard_link(&tmp, path).is_ok();
+    let _ = std::fs::remove_file(&tmp);
+    Ok(written)
+}
+
 /// The roles [`init_table`] makes a token for, with their client token files beside the table.
 pub const ROLES: [&str; 3] = ["admin", "actor", "reader"];
 
@@ -302,8 +322,7 @@ pub const ROLES: [&str; 3] = ["admin", "actor", "reader"];
 /// table; an existing one is kept as it is (several services may share it), and token files
 /// missing beside it are written from it. Atomic: two processes that race see one table.
 pub fn init_table(path: &Path) -> Result<bool, AuthError> {
-    use std::io::{Read, Write};
-    use std::os::unix::fs::OpenOptionsExt;
+    use std::io::Read;
     let io = |p: &Path| {
         let p = p.to_path_buf();
         move |source| AuthError::Io { path: p, source }
@@ -321,17 +340,7 @@ pub fn init_table(path: &Path) -> Result<bool, AuthError> {
             let hex: String = bytes.iter().map(|b| format!("{b:02x}")).collect();
             text.push_str(&format!("{role} {hex}\n"));
         }
-        let tmp = path.with_extension(format!("tmp.{}", std::process::id()));
-        let mut f = std::fs::OpenOptions::new()
-            .write(true)
-            .create_new(true)
-            .mode(0o600)
-            .open(&tmp)
-            .map_err(io(&tmp))?;
-        f.write_all(text.as_bytes()).and_then(|()| f.sync_all()).map_err(io(&tmp))?;
-        // A hard link fails if another process made the table first: theirs stands.
-        created = std::fs::hard_link(&tmp, path).is_ok();
-        let _ = std::fs::remove_file(&tmp);
+        created = write_once(path, &text)?;
     }
     let table = TokenTable::load(path)?;
     for (line, l) in lines(path)? {
@@ -345,17 +354,7 @@ pub fn init_table(path: &Path) -> Result<bool, AuthError> {
         };
         let file = dir.join(format!("{role}.token"));
         if !file.exists() {
-            // Whole or not at all: a client never reads half a file.
-            let tmp = file.with_extension(format!("tmp.{}", std::process::id()));
-            let mut f = std::fs::OpenOptions::new()
-                .write(true)
-                .create_new(true)
-                .mode(0o600)
-                .open(&tmp)
-                .map_err(io(&tmp))?;
-            f.write_all(format!("{l}\n").as_bytes()).map_err(io(&tmp))?;
-            let _ = std::fs::hard_link(&tmp, &file);
-            let _ = std::fs::remove_file(&tmp);
+            write_once(&file, &format!("{l}\n"))?;
         }
     }
     drop(table);

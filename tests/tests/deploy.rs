@@ -304,11 +304,7 @@ fn dockerfile_builds_against_the_makefiles_torch() {
 #[test]
 fn k8s_servers_and_clients_use_the_tokens_of_the_pmp_auth_secret() {
     let dir = tempfile::tempdir().unwrap();
-    let out = crate::cli::pmp()
-        .args(["auth", "init", "--out"])
-        .arg(dir.path())
-        .output()
-        .unwrap();
+    let out = crate::cli::pmp().args(["auth", "init", "--out"]).arg(dir.path()).output().unwrap();
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let mut keys: Vec<String> = std::fs::read_dir(dir.path())
         .unwrap()
@@ -334,7 +330,11 @@ fn k8s_servers_and_clients_use_the_tokens_of_the_pmp_auth_secret() {
     ] {
         let m = read(&deploy().join("k8s").join(file));
         assert!(m.contains("secretName: pmp-auth") && m.contains(mount), "{file}");
-        assert_eq!(m.contains("value: /var/run/pmp/auth/tokens"), tokens, "{file}: PMP_AUTH_TOKENS");
+        assert_eq!(
+            m.contains("value: /var/run/pmp/auth/tokens"),
+            tokens,
+            "{file}: PMP_AUTH_TOKENS"
+        );
         if let Some(t) = token_file {
             assert!(m.contains(&format!("value: /var/run/pmp/auth/{t}")), "{file}: {t}");
             assert!(keys.iter().any(|k| k == t));

@@ -74,7 +74,7 @@ async fn insert_until_gone(
     acked: std::sync::Arc<std::sync::atomic::AtomicU64>,
     sent: std::sync::Arc<std::sync::atomic::AtomicU64>,
 ) {
-    use pmp_proto::v1::{InsertBatch, Transition};
+    use pmp_proto::v1::InsertBatch;
     let mut c = ReplayClient::connect(format!("http://{addr}")).await.unwrap();
     let (tx, rx) = tokio::sync::mpsc::channel(8);
     let Ok(acks) = c.insert(tokio_stream::wrappers::ReceiverStream::new(rx)).await else {
@@ -83,20 +83,7 @@ async fn insert_until_gone(
     let mut acks = acks.into_inner();
     let sender = tokio::spawn(async move {
         for sequence in 1u64.. {
-            let transitions = (0..n)
-                .map(|i| {
-                    let v = (sequence * 1000 + i as u64) as f32;
-                    let b: Vec<u8> = (0..8).flat_map(|_| v.to_le_bytes()).collect();
-                    Transition {
-                        embedding: b.clone(),
-                        action: (i % 20) as u32,
-                        reward: -1.0,
-                        next_embedding: b,
-                        done: false,
-                        priority: 0.0,
-                    }
-                })
-                .collect();
+            let transitions = numbered_transitions(sequence, n, 8);
             let b = InsertBatch {
                 actor_id: id.clone(),
                 sequence,

@@ -4,7 +4,7 @@
 
 use super::*;
 
-use pmp_proto::v1::{InsertAck, InsertBatch, Transition};
+use pmp_proto::v1::{InsertAck, InsertBatch};
 
 /// Transitions per batch; 8-value embeddings, so about 5 KB of log per batch.
 const N: usize = 64;
@@ -59,20 +59,7 @@ fn replay_on(disk: &Proc, snapshot: &Path, listen: &str) -> Proc {
 }
 
 fn batch(sequence: u64) -> InsertBatch {
-    let transitions = (0..N)
-        .map(|i| {
-            let v = (sequence * 1000 + i as u64) as f32;
-            let b: Vec<u8> = (0..8).flat_map(|_| v.to_le_bytes()).collect();
-            Transition {
-                embedding: b.clone(),
-                action: (i % 20) as u32,
-                reward: -1.0,
-                next_embedding: b,
-                done: false,
-                priority: 0.0,
-            }
-        })
-        .collect();
+    let transitions = numbered_transitions(sequence, N, 8);
     InsertBatch { actor_id: "disk#secret".into(), sequence, phase: 0, transitions, timeout_ms: 0 }
 }
 

@@ -132,6 +132,25 @@ impl Drop for Proc {
     }
 }
 
+/// `n` transitions whose embeddings hold `dim` values numbered by the batch's `sequence`
+/// (reward −1, actions cycling through the 20), for clients that insert on their own.
+fn numbered_transitions(sequence: u64, n: usize, dim: usize) -> Vec<pmp_proto::v1::Transition> {
+    (0..n)
+        .map(|i| {
+            let v = (sequence * 1000 + i as u64) as f32;
+            let b: Vec<u8> = (0..dim).flat_map(|_| v.to_le_bytes()).collect();
+            pmp_proto::v1::Transition {
+                embedding: b.clone(),
+                action: (i % 20) as u32,
+                reward: -1.0,
+                next_embedding: b,
+                done: false,
+                priority: 0.0,
+            }
+        })
+        .collect()
+}
+
 /// `addr` as a client address: `host:port` is plain text (`http://`), a URL stays as it is.
 fn url(addr: &str) -> String {
     if addr.contains("://") { addr.to_string() } else { format!("http://{addr}") }

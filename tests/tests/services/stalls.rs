@@ -30,25 +30,13 @@ async fn insert_as_allowed(
     dim: usize,
     acked: std::sync::Arc<std::sync::atomic::AtomicU64>,
 ) {
-    use pmp_proto::v1::{InsertBatch, Transition};
+    use pmp_proto::v1::InsertBatch;
     let mut c = ReplayClient::connect(format!("http://{addr}")).await.unwrap();
     let (tx, rx) = tokio::sync::mpsc::channel(1);
     let mut acks =
         c.insert(tokio_stream::wrappers::ReceiverStream::new(rx)).await.unwrap().into_inner();
     for sequence in 1u64.. {
-        let transitions = (0..64)
-            .map(|i| {
-                let b: Vec<u8> = (0..dim).flat_map(|k| ((i + k) as f32).to_le_bytes()).collect();
-                Transition {
-                    embedding: b.clone(),
-                    action: (i % 20) as u32,
-                    reward: -1.0,
-                    next_embedding: b,
-                    done: false,
-                    priority: 0.0,
-                }
-            })
-            .collect();
+        let transitions = numbered_transitions(sequence, 64, dim);
         let b = InsertBatch { actor_id: id.into(), sequence, phase: 0, transitions, timeout_ms: 0 };
         if tx.send(b).await.is_err() {
             return;
