@@ -451,18 +451,20 @@ fn held_out_ddqn(seed: u64) -> DdqnConfig {
 
 /// Learning on the default set-up (lateral-speed steering, the ego state, decisions held
 /// for 0.5 s, 3-decision returns, γ = 0.99, a quarter of the episodes demonstrations, a
-/// random frozen encoder), judged on vehicles it never drove ([`held_out_run`]). After 30,000
+/// random frozen encoder), judged on vehicles it never drove ([`held_out_run`]). After 40,000
 /// updates the greedy policy must beat always-cruise on the held-out vehicles' whole tracks
-/// by 2 standard errors of the paired difference of returns (runs measured 2.8 to 5: the
-/// actor threads' scheduling changes the data from run to run), beat the uniformly random
+/// by 2 standard errors of the paired difference of returns (the actor threads' scheduling
+/// changes the data from run to run; after 30,000 runs measured 2.8 to 5 alone, but one inside
+/// a busy `make test` 1.3, so the budget is the 40,000 where the curves flatten, README
+/// "Learning"), beat the uniformly random
 /// policy on their 15 s pieces by 4, and stay on the road on 99 % of the pieces' steps.
 /// (Every seed measured beat the logged human decisions on the whole tracks too; README,
 /// "Learning". That is printed, not asserted: it is a margin of a few per cent.)
 #[test]
 fn the_default_ddqn_beats_cruise_on_held_out_vehicles() {
     let t0 = Instant::now();
-    let h = held_out_run(held_out_ddqn(3), 30_000, 150, None);
-    eprintln!("{} ({:.1} s)", h.line("default set-up, 30,000 updates"), t0.elapsed().as_secs_f64());
+    let h = held_out_run(held_out_ddqn(3), 40_000, 150, None);
+    eprintln!("{} ({:.1} s)", h.line("default set-up, 40,000 updates"), t0.elapsed().as_secs_f64());
     let (mc, sec) = h.whole_vs_cruise();
     assert!(mc > 2.0 * sec, "whole tracks: trained − cruise {mc:.1} ± {sec:.1}");
     let (mr, ser) = h.paired(&h.random);
