@@ -77,8 +77,8 @@ pub fn run(torch: impl FnOnce(args::TorchCommand, i32) -> anyhow::Result<()>) ->
     let filter = tracing_subscriber::EnvFilter::try_new(&cli.log)
         .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn"));
     tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).init();
-    if let Some((init, tokens)) = cli.command.auth_init()
-        && let Err(e) = auth_init(init, Some(tokens))
+    if let Some(table) = cli.command.token_table_to_init()
+        && let Err(e) = init_token_table(table)
     {
         eprintln!("error: {e:#}");
         return ExitCode::FAILURE;
@@ -176,10 +176,9 @@ mod tests {
     }
 }
 
-/// `--auth-init`: creates the token table at `tokens` (and the role token files beside it)
+/// `--auth-init`: creates the token table at `path` (and the role token files beside it)
 /// when it does not exist yet.
-pub fn auth_init(init: bool, tokens: Option<&std::path::Path>) -> anyhow::Result<()> {
-    let (true, Some(path)) = (init, tokens) else { return Ok(()) };
+fn init_token_table(path: &std::path::Path) -> anyhow::Result<()> {
     if pmp_proto::auth::init_table(path)? {
         eprintln!(
             "token table created: {} (client token files {} beside it)",
@@ -205,16 +204,14 @@ fn wait_for(path: &std::path::Path, seconds: f64) -> anyhow::Result<()> {
 }
 
 impl Command {
-    /// `--auth-init` and `--auth-tokens` of the servers' commands.
-    fn auth_init(&self) -> Option<(bool, &std::path::Path)> {
-        match self {
-            Command::Plain(plain::PlainCommand::Replay(a)) => {
-                a.auth_tokens.as_deref().map(|t| (a.auth_init, t))
-            }
-            Command::Torch(args::TorchCommand::Learner(a)) => {
-                a.auth_tokens.as_deref().map(|t| (a.auth_init, t))
-            }
-            _ => None,
-        }
+    /// The `--auth-tokens` table a server command was told to create (`--auth-init`). Made
+    /// before the client token is read, so that a learner that starts first finds its token.
+    fn token_table_to_init(&self) -> Option<&std::path::Path> {
+        let (init, table) = match self {
+            Command::Plain(plain::PlainCommand::Replay(a)) => (a.auth_init, &a.auth_tokens),
+            Command::Torch(args::TorchCommand::Learner(a)) => (a.auth_init, &a.auth_tokens),
+            _ => return None,
+        };
+        table.as_deref().filter(|_| init)
     }
 }

@@ -113,10 +113,14 @@ impl ServerTlsFiles {
     }
 }
 
-/// A tonic server builder with TLS when `tls` is given.
-pub fn server_builder(tls: Option<&ServerTlsFiles>) -> Result<tonic::transport::Server, TlsError> {
+/// A tonic server builder: with TLS from a configuration's certificate and key paths when
+/// both are given, plain text when neither is, an error when only one is.
+pub fn server_builder(
+    cert: Option<&Path>,
+    key: Option<&Path>,
+) -> Result<tonic::transport::Server, TlsError> {
     let b = tonic::transport::Server::builder();
-    match tls {
+    match ServerTlsFiles::from_options(cert, key)? {
         None => Ok(b),
         Some(files) => b.tls_config(files.load()?).map_err(|e| files.refused(&e)),
     }

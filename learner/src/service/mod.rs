@@ -320,12 +320,7 @@ pub async fn spawn(
     cfg.curriculum.validate()?;
     let auth = pmp_proto::auth::AuthLayer::from_file(cfg.auth_tokens.as_deref())
         .map_err(|e| Error::invalid("learner.auth_tokens", e.to_string()))?;
-    let tls = pmp_proto::tls::ServerTlsFiles::from_options(
-        cfg.tls_cert.as_deref(),
-        cfg.tls_key.as_deref(),
-    )
-    .map_err(|e| Error::invalid("learner.tls", e.to_string()))?;
-    let grpc = pmp_proto::tls::server_builder(tls.as_ref())
+    let grpc = pmp_proto::tls::server_builder(cfg.tls_cert.as_deref(), cfg.tls_key.as_deref())
         .map_err(|e| Error::invalid("learner.tls", e.to_string()))?;
     for (what, v) in [
         ("learner.publish_every", cfg.publish_every),

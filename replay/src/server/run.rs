@@ -40,12 +40,7 @@ pub async fn spawn(cfg: ReplayConfig, on_signal: bool) -> Result<ReplayHandle, R
     let registry = Registry::new();
     let auth = pmp_proto::auth::AuthLayer::from_file(cfg.auth_tokens.as_deref())
         .map_err(|e| ReplayError::Config(e.to_string()))?;
-    let tls = pmp_proto::tls::ServerTlsFiles::from_options(
-        cfg.tls_cert.as_deref(),
-        cfg.tls_key.as_deref(),
-    )
-    .map_err(|e| ReplayError::Config(e.to_string()))?;
-    let builder = pmp_proto::tls::server_builder(tls.as_ref())
+    let builder = pmp_proto::tls::server_builder(cfg.tls_cert.as_deref(), cfg.tls_key.as_deref())
         .map_err(|e| ReplayError::Config(e.to_string()))?;
     let svc = ReplayService::new(cfg.clone(), &registry)?;
     let shared = svc.shared();
@@ -82,7 +77,7 @@ pub async fn spawn(cfg: ReplayConfig, on_signal: bool) -> Result<ReplayHandle, R
             }
         })
     });
-    tracing::info!(%addr, metrics = ?metrics_addr, capacity = cfg.capacity, sampler = cfg.sampler.name(), tls = tls.is_some(), "replay server listening");
+    tracing::info!(%addr, metrics = ?metrics_addr, capacity = cfg.capacity, sampler = cfg.sampler.name(), tls = cfg.tls_cert.is_some(), "replay server listening");
     let task = tokio::spawn(async move {
         let (fired_tx, fired_rx) = tokio::sync::oneshot::channel::<()>();
         let closing = Arc::clone(&snap_shared);
