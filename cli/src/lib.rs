@@ -84,8 +84,10 @@ pub fn run(torch: impl FnOnce(args::TorchCommand, i32) -> anyhow::Result<()>) ->
         return ExitCode::FAILURE;
     }
     if let Some(p) = &cli.token_file
-        && let Err(e) = wait_for(p, cli.token_file_wait_s)
-            .and_then(|()| Ok(pmp_proto::auth::set_client_token_file(p)?))
+        && let Err(e) = {
+            wait_for(p, cli.token_file_wait_s);
+            pmp_proto::auth::set_client_token_file(p)
+        }
     {
         eprintln!("error: {e}");
         return ExitCode::FAILURE;
@@ -190,7 +192,7 @@ fn init_token_table(path: &std::path::Path) -> anyhow::Result<()> {
 }
 
 /// Waits up to `seconds` for `path` to exist, saying so every 5 s.
-fn wait_for(path: &std::path::Path, seconds: f64) -> anyhow::Result<()> {
+fn wait_for(path: &std::path::Path, seconds: f64) {
     let t0 = std::time::Instant::now();
     let mut said = None::<std::time::Instant>;
     while !path.exists() && t0.elapsed().as_secs_f64() < seconds {
@@ -200,7 +202,6 @@ fn wait_for(path: &std::path::Path, seconds: f64) -> anyhow::Result<()> {
         }
         std::thread::sleep(std::time::Duration::from_millis(100));
     }
-    Ok(())
 }
 
 impl Command {
