@@ -112,9 +112,9 @@ def comfortable_greedy(q, prev, margin):
     return top
 
 
-def drive(net, env, episode):
+def drive(net, env, episode, decisions=None):
     """One episode of `env` (index `episode` of its split) under the greedy policy; returns the
-    per-step info dicts."""
+    per-step info dicts. Each decision taken is appended to `decisions` when one is given."""
     obs, _ = env.reset(options={"episode": episode})
     steps, infos, action = 0, [], pmp_gym.CRUISE
     with torch.no_grad():
@@ -124,6 +124,8 @@ def drive(net, env, episode):
                 ego = torch.from_numpy(np.array(obs["ego"])).unsqueeze(0)
                 prev = action if steps > 0 else None
                 action = comfortable_greedy(net(grid, ego)[0].tolist(), prev, net.comfort_margin)
+                if decisions is not None:
+                    decisions.append(action)
             obs, _, terminated, truncated, info = env.step(action)
             steps += 1
             infos.append(info)

@@ -33,9 +33,9 @@ class CheckpointTest(unittest.TestCase):
 
             net = torch_policy.load_policy(path)
             env = gym.make("pmp/NGSIM-v0", split="test").unwrapped
-            infos, actions = [], collections.Counter()
+            infos, decisions = [], []
             for e in range(env.episodes):
-                for info in torch_policy.drive(net, env, e):
+                for info in torch_policy.drive(net, env, e, decisions):
                     infos.append(info)
             ours = {
                 "steps": len(infos),
@@ -44,18 +44,9 @@ class CheckpointTest(unittest.TestCase):
                 "uncomfortable_pct": 100.0 * sum(i["uncomfortable"] for i in infos) / len(infos),
                 "mean_reward": sum(i["r_dis"] + i["r_imit"] + i["r_off_road"] for i in infos) / len(infos),
             }
-            # The greedy decisions must vary, or the comparison would say little.
-            obs, _ = env.reset(options={"episode": 0})
-            import numpy as np
-            import torch
-            for _ in range(300):
-                with torch.no_grad():
-                    a = int(net(torch.from_numpy(np.array(obs["grid"]))[None],
-                                torch.from_numpy(np.array(obs["ego"]))[None]).argmax(1))
-                actions[a] += 1
-                obs, _, term, trunc, _ = env.step(a)
-                if term or trunc:
-                    obs, _ = env.reset()
+            # The greedy decisions over the held-out vehicles must vary, or the comparison would
+            # say little (one vehicle's episode alone may be driven by one decision throughout).
+            actions = collections.Counter(decisions)
 
             ev = subprocess.run([PMP, "evaluate", "--policy", "ddqn", "--checkpoint", path, "--split", "test",
                                  "--json", "--resamples", "10"], check=True, capture_output=True, text=True,
