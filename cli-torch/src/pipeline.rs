@@ -8,7 +8,7 @@ use pmp_common::env::EnvConfig;
 use pmp_common::evaluate::evaluate_policy_on;
 use pmp_common::grid::ContextGrid;
 use pmp_common::metrics::{Metrics, table};
-use pmp_common::policy::{Reactive, RuleBased};
+use pmp_common::policy::{Follower, Reactive, RuleBased};
 use pmp_model::ddqn::{Ddqn, GreedyPolicy};
 use pmp_model::imitation::ImitationModel;
 
@@ -71,6 +71,10 @@ pub fn run(args: &PipelineArgs) -> anyhow::Result<()> {
     rows.push((
         "Reactive planner".into(),
         evaluate_policy_on(&sc, &cfg, &episodes, Reactive::default)?.finish(),
+    ));
+    rows.push((
+        "Car-follower".into(),
+        evaluate_policy_on(&sc, &cfg, &episodes, Follower::default)?.finish(),
     ));
     rows.push((
         "Imitation".into(),

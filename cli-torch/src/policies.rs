@@ -1,6 +1,6 @@
 //! The policies by name, as `pmp evaluate` (and the pipeline) run them: the rule-based
-//! decisions, the reactive planner, the logged human decisions, the imitation network and the
-//! DDQN (greedy). Learned models are shared by the evaluation workers behind a mutex.
+//! decisions, the reactive planner, the logged human decisions, the car-follower on the ego
+//! state, the imitation network and the DDQN (greedy). Learned models are shared by the evaluation workers behind a mutex.
 
 use std::path::Path;
 use std::sync::{Arc, Mutex};
@@ -9,7 +9,7 @@ use anyhow::{Context, bail};
 use pmp_common::action::Action;
 use pmp_common::env::Env;
 use pmp_common::grid::{ContextGrid, GridMode};
-use pmp_common::policy::{HumanDecisions, Policy, Reactive, RuleBased};
+use pmp_common::policy::{Follower, HumanDecisions, Policy, Reactive, RuleBased};
 use pmp_model::ddqn::{Ddqn, GreedyPolicy, QNetwork};
 use pmp_model::imitation::ImitationModel;
 
@@ -43,6 +43,8 @@ pub enum Named {
     Reactive,
     /// `human`.
     Human,
+    /// `follower`.
+    Follower,
     /// `imitation` with its checkpoint's grid mode.
     Imitation(Arc<Mutex<ImitationModel>>, GridMode),
     /// `ddqn`: its network, decision period and comfort margin.
@@ -50,13 +52,14 @@ pub enum Named {
 }
 
 impl Named {
-    /// Loads `name` (`rule|reactive|human|imitation|ddqn`); learned policies need `checkpoint`.
+    /// Loads `name` (`rule|reactive|human|follower|imitation|ddqn`); learned policies need `checkpoint`.
     pub fn load(name: &str, checkpoint: Option<&Path>) -> anyhow::Result<Named> {
         let need = || checkpoint.with_context(|| format!("--policy {name} needs --checkpoint DIR"));
         Ok(match name {
             "rule" => Named::Rule,
             "reactive" => Named::Reactive,
             "human" => Named::Human,
+            "follower" => Named::Follower,
             "imitation" => {
                 let dir = need()?;
                 let m = ImitationModel::load(dir)
@@ -73,7 +76,7 @@ impl Named {
                 Named::Ddqn(Arc::new(Mutex::new(net)), c.decision_period, c.comfort_margin)
             }
             other => bail!(
-                "unknown policy `{other}` (expected rule, reactive, human, imitation or ddqn)"
+                "unknown policy `{other}` (expected rule, reactive, human, follower, imitation or ddqn)"
             ),
         })
     }
@@ -108,6 +111,7 @@ impl Named {
             Named::Rule => Box::new(RuleBased),
             Named::Reactive => Box::new(Reactive::default()),
             Named::Human => Box::new(HumanDecisions),
+            Named::Follower => Box::new(Follower::default()),
             Named::Imitation(m, _) => {
                 Box::new(SharedImitation { net: Arc::clone(m), grid: ContextGrid::new() })
             }

@@ -70,10 +70,13 @@ pub fn learner(args: LearnerArgs) -> anyhow::Result<()> {
     cfg.ddqn.episode_steps = (args.ddqn.episode_steps > 0).then_some(args.ddqn.episode_steps);
     cfg.ddqn.ego_state = args.ddqn.ego_state;
     cfg.ddqn.epsilon.demonstrations = args.ddqn.demonstrations;
+    cfg.ddqn.epsilon.demonstrator =
+        pmp_model::ddqn::Demonstrator::from_name(&args.ddqn.demonstrator)?;
     cfg.ddqn.off_road_terminal = args.ddqn.off_road_terminal;
     cfg.ddqn.jerk_price = args.ddqn.jerk_price;
     cfg.ddqn.off_road_recover = args.ddqn.off_road_recover;
     cfg.ddqn.comfort_margin = args.ddqn.comfort_margin;
+    cfg.ddqn.expert_weight = args.ddqn.expert_weight;
     cfg.ddqn.backend = match args.ddqn.head_backend.as_str() {
         "libtorch" => pmp_model::ddqn::HeadBackend::Libtorch,
         _ => pmp_model::ddqn::HeadBackend::Native,

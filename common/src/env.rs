@@ -323,7 +323,22 @@ impl Env {
         };
         let fut = if self.cfg.mode == GridMode::PMP { Some(&future) } else { None };
         grid::build(&masks, fut, self.cfg.mode, &self.cfg.grid, obs);
+        obs.set_ego(self.ego_state_of(s));
+    }
+
+    /// The ego state of the current state ([`ContextGrid::ego`] of [`Env::observe`]) without
+    /// building the grid; `None` without a running episode.
+    pub fn ego_state(&self) -> Option<[f32; grid::EGO_FEATURES]> {
+        self.state.as_ref().map(|s| self.ego_state_of(s))
+    }
+
+    fn ego_state_of(&self, s: &EgoState) -> [f32; grid::EGO_FEATURES] {
+        let (v, yaw) = self.speed_yaw(s);
+        let ds = &self.scenario.ds;
+        let t = &ds.tracks[s.track as usize];
+        let frame = t.first_frame + s.k;
         let lw = self.cfg.grid.lane_width_m;
+        let vy = v * yaw.cos();
         let (lead, traffic_speed) = surroundings(ds, frame, s.pos, vy, s.track, lw);
         let pose = grid::EgoPose {
             x: s.pos.0,
@@ -333,7 +348,7 @@ impl Env {
             lead,
             traffic_speed,
         };
-        obs.set_ego(grid::ego_state(&pose, self.cfg.grid.lane_width_m, self.road_width));
+        grid::ego_state(&pose, lw, self.road_width)
     }
 
     /// Applies `action` for one step and writes the next observation into `obs` (when the

@@ -5,6 +5,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::action::{Action, Lateral, Longitudinal};
 use crate::env::Env;
+use crate::grid::{EGO_FEATURES, LEAD_RANGE_M};
 use crate::units::{DT, LANE_WIDTH_M};
 
 /// Something that picks an action for an environment's current state.
@@ -72,6 +73,109 @@ impl Policy for HumanDecisions {
 
     fn act(&mut self, env: &Env) -> Action {
         env.row().map(|r| env.scenario().labels.human[r]).unwrap_or(Action::CRUISE)
+    }
+}
+
+/// Parameters of the [`Follower`].
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct FollowerConfig {
+    /// Gap kept to the lead vehicle at standstill, m (centre to centre). Default 8.
+    pub min_gap_m: f64,
+    /// Time gap added to it per m/s of the ego's speed, s. Default 1.
+    pub time_gap_s: f64,
+    /// With the lane ahead free, match the traffic's speed (true) or accelerate (false).
+    /// Default true.
+    pub flow: bool,
+    /// Steps each decision is held for, as the DDQN's are (`DdqnConfig::decision_period`).
+    /// Default 5.
+    pub decision_period: u32,
+}
+
+impl Default for FollowerConfig {
+    fn default() -> Self {
+        FollowerConfig { min_gap_m: 8.0, time_gap_s: 1.0, flow: true, decision_period: 5 }
+    }
+}
+
+/// A car-follower on the ego state alone (the eight values the Q head sees beside the grid's
+/// embedding, [`crate::grid::ego_state`]): keep a gap of `min_gap + v · time_gap` to the lead
+/// vehicle (a linear law on the gap error and the closing speed, braking when the gap is below
+/// 60 % of it or the time to collision below 2 s); with the lane ahead free, match the
+/// traffic's speed; steer to the centre of the route command's lane. It reads nothing of the
+/// recorded driver but the route command, so it is a fair planner, and a reference for what
+/// the ego state alone permits (docs/design.md, "What the policy sees").
+pub fn follower_decision(ego: &[f32; EGO_FEATURES], cfg: &FollowerConfig) -> Action {
+    let v = (f64::from(ego[3]) + 1.0) * 20.0;
+    let gap = f64::from(ego[5]) * LEAD_RANGE_M;
+    // The features store tanh(x / 5) of the speeds; clamped away from ±1 before the inverse.
+    let untanh = |f: f32| 5.0 * f64::from(f).clamp(-0.999, 0.999).atanh();
+    let closing = untanh(ego[6]);
+    let free = ego[5] >= 1.0;
+    let want = cfg.min_gap_m + v * cfg.time_gap_s;
+    let long = if !free && (gap < 0.6 * want || (closing > 0.0 && gap / closing < 2.0)) {
+        Longitudinal::Brake
+    } else {
+        // The traffic's speed against the ego's, m/s (0 also when no vehicle is around).
+        let traffic = untanh(ego[7]);
+        let acc = match (free, cfg.flow) {
+            (true, true) => 0.5 * traffic,
+            (true, false) => 0.5,
+            _ => 0.3 * (gap - want) - 0.8 * closing,
+        };
+        // The nearest meta-action to that acceleration (m/s²).
+        if acc > 0.5 {
+            Longitudinal::Accelerate
+        } else if acc < -0.5 {
+            Longitudinal::Decelerate
+        } else {
+            Longitudinal::Cruise
+        }
+    };
+    // Lateral: towards the centre of the route's lane (route lanes − in-lane offset, in lanes).
+    let err_m = (f64::from(ego[4]) * 2.0 - f64::from(ego[0])) * LANE_WIDTH_M;
+    let lat = if err_m > 1.5 {
+        Lateral::SoftRight
+    } else if err_m < -1.5 {
+        Lateral::SoftLeft
+    } else {
+        Lateral::SameLane
+    };
+    Action::new(lat, long)
+}
+
+/// [`follower_decision`] as a policy (`pmp evaluate --policy follower`), each decision held
+/// for [`FollowerConfig::decision_period`] steps.
+#[derive(Debug, Clone)]
+pub struct Follower {
+    cfg: FollowerConfig,
+    hold: Hold,
+}
+
+impl Follower {
+    /// A follower with `cfg`.
+    pub fn new(cfg: FollowerConfig) -> Follower {
+        let hold = Hold::new(cfg.decision_period);
+        Follower { cfg, hold }
+    }
+}
+
+impl Default for Follower {
+    fn default() -> Self {
+        Follower::new(FollowerConfig::default())
+    }
+}
+
+impl Policy for Follower {
+    fn name(&self) -> &str {
+        "follower"
+    }
+
+    fn act(&mut self, env: &Env) -> Action {
+        let cfg = &self.cfg;
+        self.hold.act(env, || {
+            env.ego_state().map_or(Action::CRUISE, |ego| follower_decision(&ego, cfg))
+        })
     }
 }
 
@@ -257,5 +361,49 @@ impl Policy for Reactive {
             }
         }
         Action::new(lateral, longitudinal)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::grid::{EgoPose, ego_state};
+
+    /// The follower's decision for an ego at the centre of lane 2 (of 6) at `speed`.
+    fn decide(speed: f64, lead: Option<(f64, f64)>, traffic: Option<f64>, route: i32) -> Action {
+        let pose = EgoPose {
+            x: 2.5 * LANE_WIDTH_M,
+            yaw: 0.0,
+            speed,
+            route_lanes: route,
+            lead,
+            traffic_speed: traffic,
+        };
+        follower_decision(&ego_state(&pose, LANE_WIDTH_M, 6.0 * LANE_WIDTH_M), &Default::default())
+    }
+
+    #[test]
+    fn the_follower_keeps_its_gap_and_goes_with_the_traffic() {
+        let long = |a: Action| a.longitudinal;
+        // 20 m/s wants 8 + 20 = 28 m: 10 m while closing at 5 m/s is a brake.
+        assert_eq!(long(decide(20.0, Some((10.0, 5.0)), None, 0)), Longitudinal::Brake);
+        // At the gap it wants and not closing: cruise; well short of it: decelerate.
+        assert_eq!(long(decide(15.0, Some((23.0, 0.0)), None, 0)), Longitudinal::Cruise);
+        assert_eq!(long(decide(15.0, Some((17.0, 0.0)), None, 0)), Longitudinal::Decelerate);
+        // Opening away from the leader: accelerate.
+        assert_eq!(long(decide(10.0, Some((25.0, -3.0)), None, 0)), Longitudinal::Accelerate);
+        // A free lane: the traffic's speed, within 1 m/s of it cruise.
+        assert_eq!(long(decide(10.0, None, Some(14.0), 0)), Longitudinal::Accelerate);
+        assert_eq!(long(decide(10.0, None, Some(6.0), 0)), Longitudinal::Decelerate);
+        assert_eq!(long(decide(10.0, None, Some(10.5), 0)), Longitudinal::Cruise);
+        assert_eq!(long(decide(10.0, None, None, 0)), Longitudinal::Cruise);
+    }
+
+    #[test]
+    fn the_follower_steers_to_the_route_lane() {
+        let lat = |a: Action| a.lateral;
+        assert_eq!(lat(decide(10.0, None, None, 0)), Lateral::SameLane);
+        assert_eq!(lat(decide(10.0, None, None, 1)), Lateral::SoftRight);
+        assert_eq!(lat(decide(10.0, None, None, -1)), Lateral::SoftLeft);
     }
 }

@@ -23,6 +23,7 @@ pub(super) fn metric_figures(
     let bar_rows = [
         "Rule based",
         "Reactive planner",
+        "Car-follower (ego state)",
         "Imitation (P)",
         "Imitation (PP)",
         "Imitation (PMP)",

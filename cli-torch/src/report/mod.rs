@@ -27,10 +27,11 @@ use cells::{entries, f, mean_of, test_windows, window_label};
 use doc::Doc;
 
 /// Every policy row of the report's whole-study tables, in their order.
-const POLICY_ROWS: [&str; 9] = [
+const POLICY_ROWS: [&str; 10] = [
     "Rule based",
     "Reactive planner",
     "Human (logged)",
+    "Car-follower (ego state)",
     "Imitation (P)",
     "Imitation (PP)",
     "Imitation (PMP)",

@@ -128,6 +128,12 @@ pub(super) fn make_plan(args: &ReproduceArgs) -> anyhow::Result<Plan> {
     if args.ddqn.off_road_recover {
         settings["off_road_recover"] = json!(true);
     }
+    if args.ddqn.expert_weight != 0.0 {
+        settings["expert_weight"] = json!(args.ddqn.expert_weight);
+    }
+    if args.ddqn.demonstrator != "human" {
+        settings["demonstrator"] = json!(args.ddqn.demonstrator);
+    }
     if args.ddqn.jerk_price != 0.0 {
         settings["jerk_price"] = json!(args.ddqn.jerk_price);
     }

@@ -111,6 +111,7 @@ pub(super) fn policy_list(
         fixed("rule", "Rule based", "rule"),
         fixed("reactive", "Reactive planner", "reactive"),
         fixed("human", "Human (logged)", "human"),
+        fixed("follower", "Car-follower (ego state)", "follower"),
     ];
     for mode in [GridMode::P, GridMode::PP, GridMode::PMP] {
         for seed in 1..=args.seeds {

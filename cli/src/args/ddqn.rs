@@ -37,6 +37,10 @@ pub struct DdqnArgs {
     /// the replay; 0: every episode ε-greedy, as the paper).
     #[arg(long, env = "PMP_DEMONSTRATIONS", default_value_t = 0.25)]
     pub demonstrations: f64,
+    /// Who drives the demonstration episodes: `human` (the logged decisions) or `follower` (the
+    /// car-follower on the ego state, `pmp evaluate --policy follower`).
+    #[arg(long, env = "PMP_DEMONSTRATOR", default_value = "human", value_parser = ["human", "follower"])]
+    pub demonstrator: String,
     /// End a training episode at its first step off the road, its transition priced as
     /// off-road steps forever (`true` or `false`; the paper: false). Evaluations drive on.
     #[arg(long, env = "PMP_OFF_ROAD_TERMINAL", default_value_t = true, action = clap::ArgAction::Set)]
@@ -51,6 +55,11 @@ pub struct DdqnArgs {
     /// Evaluations and reported rewards are Algorithm 2's alone.
     #[arg(long, env = "PMP_JERK_PRICE", default_value_t = pmp_model::ddqn::DEFAULT_JERK_PRICE, allow_negative_numbers = true)]
     pub jerk_price: f64,
+    /// Weight of a large-margin loss toward the car-follower's decision on every sampled state
+    /// (DQfD's supervised loss with the follower, which reads only the ego state, as the
+    /// expert; `DdqnConfig::expert_weight`; ≥ 0, 0 is the paper's loss). Needs `--ego-state true`.
+    #[arg(long, env = "PMP_EXPERT_WEIGHT", default_value_t = pmp_model::ddqn::DEFAULT_EXPERT_WEIGHT)]
+    pub expert_weight: f64,
     /// Near ties broken toward comfort by every greedy evaluation: when the best decision
     /// would be a jerk after the one before and one that is not has a Q value within this
     /// margin, that one is taken (Q's units; ≥ 0, 0 is the plain argmax, the paper's).
@@ -70,8 +79,8 @@ pub struct DdqnArgs {
 
 impl DdqnArgs {
     /// These options with the paper's state, target and decisions: the grid's embedding alone
-    /// (`ego_state` false), the one-step target (`n_step` 1), no jerk price and the plain
-    /// argmax. `pmp reproduce` trains this
+    /// (`ego_state` false), the one-step target (`n_step` 1), no jerk price, no margin loss
+    /// toward the follower and the plain argmax. `pmp reproduce` trains this
     /// set-up beside the default as an ablation.
     pub fn paper_setup(&self) -> DdqnArgs {
         DdqnArgs {
@@ -79,6 +88,7 @@ impl DdqnArgs {
             n_step: 1,
             jerk_price: 0.0,
             comfort_margin: 0.0,
+            expert_weight: 0.0,
             ..self.clone()
         }
     }
@@ -102,6 +112,8 @@ impl DdqnArgs {
             self.ego_state.to_string(),
             "--demonstrations".into(),
             self.demonstrations.to_string(),
+            "--demonstrator".into(),
+            self.demonstrator.clone(),
             "--off-road-terminal".into(),
             self.off_road_terminal.to_string(),
             "--off-road-recover".into(),
@@ -110,6 +122,8 @@ impl DdqnArgs {
             self.jerk_price.to_string(),
             "--comfort-margin".into(),
             self.comfort_margin.to_string(),
+            "--expert-weight".into(),
+            self.expert_weight.to_string(),
             "--head-backend".into(),
             self.head_backend.clone(),
             "--learner-threads".into(),

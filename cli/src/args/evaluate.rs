@@ -9,7 +9,7 @@ use super::SourceArgs;
 /// Arguments of `pmp evaluate`.
 #[derive(Debug, Args)]
 pub struct EvaluateArgs {
-    /// Policy: rule, reactive, human, imitation or ddqn.
+    /// Policy: rule, reactive, human, follower (the car-follower on the ego state), imitation or ddqn.
     #[arg(long, env = "PMP_POLICY")]
     pub policy: String,
     /// Checkpoint directory of a learned policy.

@@ -15,6 +15,8 @@ pub enum PolicyKind {
     Reactive,
     /// The logged driver's human decisions.
     Human,
+    /// The car-follower on the ego state.
+    Follower,
     /// An imitation network checkpoint (`--checkpoint`).
     Imitation,
     /// A DDQN checkpoint (`--checkpoint`), greedy.
@@ -28,6 +30,7 @@ impl PolicyKind {
             PolicyKind::Rule => "rule",
             PolicyKind::Reactive => "reactive",
             PolicyKind::Human => "human",
+            PolicyKind::Follower => "follower",
             PolicyKind::Imitation => "imitation",
             PolicyKind::Ddqn => "ddqn",
         }
@@ -39,6 +42,7 @@ impl PolicyKind {
             PolicyKind::Rule => "rule-based policy",
             PolicyKind::Reactive => "reactive planner",
             PolicyKind::Human => "human decisions",
+            PolicyKind::Follower => "car-follower",
             PolicyKind::Imitation => "imitation network",
             PolicyKind::Ddqn => "DDQN (greedy)",
         }

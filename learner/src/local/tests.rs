@@ -482,7 +482,10 @@ fn the_default_ddqn_beats_cruise_on_held_out_vehicles() {
 /// [1], `PMP_SWEEP_EPISODE` (steps of a training episode from a random start,
 /// [`DdqnConfig::episode_steps`]; 0 drives whole pieces) [120], `PMP_SWEEP_PIECE` (frames per training piece; 100000 trains on
 /// whole tracks) [150], `PMP_SWEEP_DEMO` (share of demonstration episodes,
-/// [`pmp_model::ddqn::EpsilonConfig::demonstrations`]) [0.25], `PMP_SWEEP_CURVE` (evaluate the greedy policy every this many
+/// [`pmp_model::ddqn::EpsilonConfig::demonstrations`]) [0.25], `PMP_SWEEP_FOLLOWER` (1: the
+/// demonstrations are driven by the follower, [`pmp_model::ddqn::Demonstrator`]) [0],
+/// `PMP_SWEEP_EXPERT` (the margin loss's weight toward the follower,
+/// [`DdqnConfig::expert_weight`]) [0], `PMP_SWEEP_CURVE` (evaluate the greedy policy every this many
 /// updates, for a learning curve; 0 = only at the end) [0], `PMP_SWEEP_JERK` (the training-only
 /// price of a jerk decision, [`DdqnConfig::jerk_price`]) [the default]. E.g.
 /// `PMP_SWEEP_GAMMA=0.95,0.99 cargo test -p pmp-learner --lib local::tests::learning_sweep
@@ -502,6 +505,12 @@ fn learning_sweep() {
     let curve = Some(list("PMP_SWEEP_CURVE", "0")[0] as u64).filter(|&k| k > 0);
     let ego_state = list("PMP_SWEEP_EGO", "1")[0] != 0.0;
     let episode_steps = Some(list("PMP_SWEEP_EPISODE", "120")[0] as u32).filter(|&k| k > 0);
+    let expert_weight = list("PMP_SWEEP_EXPERT", "0")[0];
+    let demonstrator = if list("PMP_SWEEP_FOLLOWER", "0")[0] != 0.0 {
+        pmp_model::ddqn::Demonstrator::Follower
+    } else {
+        pmp_model::ddqn::Demonstrator::Human
+    };
     for gamma in list("PMP_SWEEP_GAMMA", "0.99") {
         for lr in list("PMP_SWEEP_LR", "1e-4") {
             for target in list("PMP_SWEEP_TARGET", "500") {
@@ -519,6 +528,7 @@ fn learning_sweep() {
                             let ddqn = DdqnConfig {
                                 epsilon: pmp_model::ddqn::EpsilonConfig {
                                     demonstrations: demo,
+                                    demonstrator,
                                     ..base.epsilon.clone()
                                 },
                                 gamma,
@@ -529,12 +539,14 @@ fn learning_sweep() {
                                 ego_state,
                                 episode_steps,
                                 jerk_price: jerk,
+                                expert_weight,
                                 ..base
                             };
                             let t0 = Instant::now();
                             let h = held_out_run(ddqn, updates, piece, curve);
                             let name = format!(
-                                "episode steps {episode_steps:?} ego state {ego_state} gamma {gamma} lr {lr} target {target} n {n} period {period} jerk price {jerk} demo {demo} seed {seed}, {updates} updates, pieces of {piece} frames"
+                                "episode steps {episode_steps:?} ego state {ego_state} gamma {gamma} lr {lr} target {target} n {n} period {period} jerk price {jerk} demo {demo} by {} expert weight {expert_weight} seed {seed}, {updates} updates, pieces of {piece} frames",
+                                demonstrator.name()
                             );
                             eprintln!("{} ({:.0} s)", h.line(&name), t0.elapsed().as_secs_f64());
                             for (u, pieces, tracks) in &h.curve {
@@ -668,48 +680,15 @@ fn held_out_baselines() {
     }
 }
 
-/// A car-follower that reads only the observation's ego state (what the Q head sees beside
-/// the embedding): keep a gap of `g0 + v·t_gap` to the lead vehicle; with `flow`, match the
-/// traffic's speed when the lane ahead is free (else accelerate); follow the route command's
-/// lane, steer to the lane centre. A reference for what the ego state alone permits.
+/// [`pmp_common::policy::follower_decision`] on the observation's ego state.
 fn follower(obs: &ContextGrid, g0: f64, t_gap: f64, flow: bool) -> Action {
-    use pmp_common::action::{Lateral, Longitudinal};
-    let f = obs.ego();
-    let v = (f64::from(f[3]) + 1.0) * 20.0;
-    let gap = f64::from(f[5]) * pmp_common::grid::LEAD_RANGE_M;
-    let closing = 5.0 * f64::from(f[6]).clamp(-0.999, 0.999).atanh();
-    let free = f[5] >= 1.0;
-    let want = g0 + v * t_gap;
-    let long = if !free && (gap < 0.6 * want || (closing > 0.0 && gap / closing < 2.0)) {
-        Longitudinal::Brake
-    } else {
-        // A linear car-following law in m/s² (gap error and closing speed), then the
-        // nearest meta-action.
-        // The traffic's speed against the ego's, m/s (0 also when no vehicle is around).
-        let traffic = 5.0 * f64::from(f[7]).clamp(-0.999, 0.999).atanh();
-        let acc = match (free, flow) {
-            (true, true) => 0.5 * traffic,
-            (true, false) => 0.5,
-            _ => 0.3 * (gap - want) - 0.8 * closing,
-        };
-        if acc > 0.5 {
-            Longitudinal::Accelerate
-        } else if acc < -0.5 {
-            Longitudinal::Decelerate
-        } else {
-            Longitudinal::Cruise
-        }
+    let cfg = pmp_common::policy::FollowerConfig {
+        min_gap_m: g0,
+        time_gap_s: t_gap,
+        flow,
+        ..Default::default()
     };
-    // Lateral: towards the centre of the route's lane (in lanes: route − in-lane offset).
-    let err_m = (f64::from(f[4]) * 2.0 - f64::from(f[0])) * 3.66;
-    let lat = if err_m > 1.5 {
-        Lateral::SoftRight
-    } else if err_m < -1.5 {
-        Lateral::SoftLeft
-    } else {
-        Lateral::SameLane
-    };
-    Action::new(lat, long)
+    pmp_common::policy::follower_decision(&obs.ego(), &cfg)
 }
 
 /// [`follower`] on the held-out set-up, for a few gaps.

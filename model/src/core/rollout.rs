@@ -18,10 +18,11 @@ use rand::{Rng, SeedableRng};
 use pmp_common::action::Action;
 use pmp_common::env::{Env, EnvConfig, Scenario};
 use pmp_common::grid::{ContextGrid, PAST};
+use pmp_common::policy::{FollowerConfig, follower_decision};
 
 use super::buffer::Item;
 use super::nstep::NStepWindow;
-use crate::ddqn::{EpsilonConfig, QNetwork};
+use crate::ddqn::{Demonstrator, EpsilonConfig, QNetwork};
 use crate::{Error, Result};
 
 /// How one actor explores and what it keeps.
@@ -342,11 +343,14 @@ impl Rollout {
             if let Some(item) = slot.window.observe(e) {
                 self.out.items.push((i, item));
             }
-            let demo = slot
-                .env
-                .as_ref()
-                .filter(|_| slot.demo)
-                .and_then(|env| env.row().map(|r| env.scenario().labels.human[r]));
+            let demo = slot.env.as_ref().filter(|_| slot.demo).and_then(|env| {
+                match self.cfg.epsilon.demonstrator {
+                    Demonstrator::Human => env.row().map(|r| env.scenario().labels.human[r]),
+                    Demonstrator::Follower => {
+                        Some(follower_decision(&slot.obs.ego(), &FollowerConfig::default()))
+                    }
+                }
+            });
             let idx = if let Some(a) = demo {
                 a.index()
             } else if self.rng.random::<f64>() < eps {
@@ -685,6 +689,46 @@ mod tests {
         let (items, end, _) = drive(&mut net, &sc, demo(0.0), 0);
         assert!(!end.demonstration);
         assert_ne!(items.iter().map(|i| i.action).collect::<Vec<_>>(), human);
+    }
+
+    #[test]
+    fn a_follower_demonstration_plays_the_followers_decisions() {
+        // The ego at 10 m/s closes on a slower vehicle (5 m/s) ahead in its lane: the follower
+        // slows down, so its decisions are not all cruise.
+        let tracks: [(u32, f32, &dyn Fn(u32) -> f32); 2] =
+            [(1, 5.49, &|k| k as f32), (2, 5.49, &|k| 25.0 + 0.5 * k as f32)];
+        let sc = Arc::new(Scenario::straight(&tracks, 90).unwrap());
+        let mut net = network();
+        let cfg = RolloutConfig {
+            epsilon: EpsilonConfig {
+                demonstrations: 1.0,
+                demonstrator: Demonstrator::Follower,
+                ..config(1, 4).epsilon
+            },
+            ..config(1, 4)
+        };
+        let (items, end, _) = drive(&mut net, &sc, cfg, 0);
+        assert!(end.demonstration);
+        // The same episode driven by the follower policy itself, a decision every step.
+        let mut env = Env::new(Arc::clone(&sc), EnvConfig::default());
+        let mut obs = ContextGrid::new();
+        env.reset(0, &mut obs).unwrap();
+        let mut policy = pmp_common::policy::Follower::new(FollowerConfig {
+            decision_period: 1,
+            ..FollowerConfig::default()
+        });
+        let mut follower = Vec::new();
+        loop {
+            let a = pmp_common::policy::Policy::act(&mut policy, &env);
+            follower.push(a.index() as u8);
+            if env.step(a, &mut obs).unwrap().done {
+                break;
+            }
+        }
+        assert!(follower.iter().any(|&a| a != Action::CRUISE.index() as u8), "{follower:?}");
+        let acted: Vec<u8> = items.iter().map(|i| i.action).collect();
+        assert!(!acted.is_empty());
+        assert_eq!(acted, follower[..acted.len()], "the transitions carry the follower's decisions");
     }
 
     #[test]

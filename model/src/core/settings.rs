@@ -9,7 +9,7 @@ use pmp_common::grid::{GridGeometry, GridMode};
 use pmp_common::reward::RewardConfig;
 use pmp_proto::v1 as pb;
 
-use crate::ddqn::{DdqnConfig, EpsilonConfig};
+use crate::ddqn::{DdqnConfig, Demonstrator, EpsilonConfig};
 use crate::encoder::EncoderConfig;
 use crate::{Error, Result};
 
@@ -221,6 +221,7 @@ impl ActorSettings {
                 apex_base: eps.apex_base,
                 apex_alpha: eps.apex_alpha,
                 demonstrations: eps.demonstrations,
+                demonstrator: eps.demonstrator.name().into(),
             }),
             expected_actors: u32::try_from(self.expected_actors).unwrap_or(u32::MAX),
             cruise_keep_every: self.cruise_keep_every,
@@ -343,6 +344,11 @@ impl ActorSettings {
             apex_base: eps.apex_base,
             apex_alpha: eps.apex_alpha,
             demonstrations: eps.demonstrations,
+            demonstrator: match eps.demonstrator.as_str() {
+                "" => Demonstrator::Human,
+                name => Demonstrator::from_name(name)
+                    .map_err(|_| invalid("epsilon.demonstrator", format!("unknown demonstrator `{name}` (expected human or follower)")))?,
+            },
         };
         for (field, v) in [
             ("epsilon.start", epsilon.start),

@@ -32,6 +32,42 @@ pub struct EpsilonConfig {
     /// Default 0.25, which raised held-out returns and lowered jerk on every seed (README,
     /// "Learning"); 0 drives every episode ε-greedy.
     pub demonstrations: f64,
+    /// Who drives the demonstration episodes. Default [`Demonstrator::Human`].
+    pub demonstrator: Demonstrator,
+}
+
+/// The driver of demonstration episodes ([`EpsilonConfig::demonstrations`]).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Demonstrator {
+    /// The logged human decisions of the recorded vehicle (the imitation network's labels).
+    #[default]
+    Human,
+    /// The car-follower on the ego state ([`pmp_common::policy::follower_decision`], default
+    /// parameters), deciding at the episode's decision points like the policy.
+    Follower,
+}
+
+impl Demonstrator {
+    /// The name the command line and the settings use.
+    pub fn name(self) -> &'static str {
+        match self {
+            Demonstrator::Human => "human",
+            Demonstrator::Follower => "follower",
+        }
+    }
+
+    /// The demonstrator called `name` (`human` or `follower`).
+    pub fn from_name(name: &str) -> Result<Demonstrator> {
+        match name {
+            "human" => Ok(Demonstrator::Human),
+            "follower" => Ok(Demonstrator::Follower),
+            other => Err(Error::invalid(
+                "epsilon.demonstrator",
+                format!("unknown demonstrator `{other}` (expected human or follower)"),
+            )),
+        }
+    }
 }
 
 impl Default for EpsilonConfig {
@@ -44,6 +80,7 @@ impl Default for EpsilonConfig {
             apex_base: 0.4,
             apex_alpha: 7.0,
             demonstrations: 0.25,
+            demonstrator: Demonstrator::Human,
         }
     }
 }
@@ -222,6 +259,25 @@ pub struct DdqnConfig {
     /// field load with it; the weights are the same tensors either way).
     #[serde(default)]
     pub backend: HeadBackend,
+    /// Weight λ of a large-margin loss toward the car-follower's decision on every sampled
+    /// state, DQfD's supervised loss (Hester et al. 2018) with the follower
+    /// ([`pmp_common::policy::follower_decision`], default parameters, read from the state's
+    /// ego features) as the expert: `λ · (max_a [Q(s, a) + l · (a ≠ a_F)] − Q(s, a_F))` beside
+    /// the Huber loss, `l` = [`Self::expert_margin`]. It pushes the follower's decision above
+    /// the others by a margin wherever the TD targets do not set them apart by more; the
+    /// follower reads only what a vehicle observes, so the policy stays a fair one. Needs
+    /// [`Self::ego_state`]. Finite and ≥ 0; 0 is the paper's loss (checkpoints without the
+    /// field were trained so).
+    #[serde(default)]
+    pub expert_weight: f64,
+    /// Margin `l` of [`Self::expert_weight`]'s loss, in Q's units (after
+    /// [`Self::reward_scale`]). Default 0.8 (DQfD's).
+    #[serde(default = "default_expert_margin")]
+    pub expert_margin: f64,
+}
+
+fn default_expert_margin() -> f64 {
+    0.8
 }
 
 /// [`DdqnConfig::episode_steps`]'s default: 12 s pieces of a track.
@@ -229,6 +285,9 @@ pub const DEFAULT_EPISODE_STEPS: u32 = 120;
 
 /// [`DdqnConfig::jerk_price`]'s default.
 pub const DEFAULT_JERK_PRICE: f64 = 0.0;
+
+/// [`DdqnConfig::expert_weight`]'s default.
+pub const DEFAULT_EXPERT_WEIGHT: f64 = 0.0;
 
 /// [`DdqnConfig::comfort_margin`]'s default.
 pub const DEFAULT_COMFORT_MARGIN: f32 = 0.25;
@@ -258,6 +317,8 @@ impl Default for DdqnConfig {
             jerk_price: DEFAULT_JERK_PRICE,
             comfort_margin: DEFAULT_COMFORT_MARGIN,
             backend: HeadBackend::Native,
+            expert_weight: DEFAULT_EXPERT_WEIGHT,
+            expert_margin: default_expert_margin(),
         }
     }
 }
@@ -337,6 +398,20 @@ impl DdqnConfig {
             return Err(Error::invalid(
                 "ddqn.updates_per_step",
                 format!("must be positive, got {}", self.updates_per_step),
+            ));
+        }
+        for (what, v) in [
+            ("ddqn.expert_weight", self.expert_weight),
+            ("ddqn.expert_margin", self.expert_margin),
+        ] {
+            if !(v.is_finite() && v >= 0.0) {
+                return Err(Error::invalid(what, format!("must be finite and ≥ 0, got {v}")));
+            }
+        }
+        if self.expert_weight > 0.0 && !self.ego_state {
+            return Err(Error::invalid(
+                "ddqn.expert_weight",
+                "the follower's decision is read from the ego state: needs ego_state true",
             ));
         }
         self.epsilon.validate()

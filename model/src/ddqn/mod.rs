@@ -38,6 +38,7 @@ use tch::{Device, Kind, Reduction, Tensor};
 
 use pmp_common::action::Action;
 use pmp_common::grid::{CHANNELS, COLS, ContextGrid, EGO_FEATURES, LEN, ROWS};
+use pmp_common::policy::{FollowerConfig, follower_decision};
 
 use crate::checkpoint::{self, DataFingerprint, ModelKind};
 use crate::encoder::{Encoder, EncoderConfig};
@@ -54,7 +55,8 @@ mod weights;
 
 pub use batch::Batch;
 pub use config::{
-    DEFAULT_COMFORT_MARGIN, DEFAULT_EPISODE_STEPS, DEFAULT_JERK_PRICE, DdqnConfig, EpsilonConfig,
+    DEFAULT_COMFORT_MARGIN, DEFAULT_EPISODE_STEPS, DEFAULT_EXPERT_WEIGHT, DEFAULT_JERK_PRICE,
+    DdqnConfig, Demonstrator, EpsilonConfig,
     HeadBackend,
 };
 pub use policy::{GreedyPolicy, comfortable_greedy};
@@ -547,17 +549,27 @@ impl Ddqn {
                 format!("{} weights for {} transitions", w.len(), batch.len()),
             ));
         }
+        let expert = self.expert_actions(batch);
         if self.native.is_some() {
-            return self.update_native(batch, weights);
+            return self.update_native(batch, weights, expert.as_deref());
         }
         let (s, a, r, s2, done) = batch.tensors();
         let y = self.targets_of(&r, &s2, &done);
-        let q = self.online.forward(&s).gather(1, &a.unsqueeze(1), false).squeeze_dim(1);
+        let q_all = self.online.forward(&s);
+        let q = q_all.gather(1, &a.unsqueeze(1), false).squeeze_dim(1);
         let per_item = q.f_huber_loss(&y, Reduction::None, self.cfg.huber_delta)?;
-        let loss = match weights {
+        let mut loss = match weights {
             Some(w) => (per_item * Tensor::from_slice(w)).mean(Kind::Float),
             None => per_item.mean(Kind::Float),
         };
+        if let Some(e) = &expert {
+            // DQfD's large-margin loss: max_a [Q(s, a) + l·(a ≠ a_E)] − Q(s, a_E).
+            let e = Tensor::from_slice(e).unsqueeze(1);
+            let margins = (q_all.ones_like() * self.cfg.expert_margin).scatter_value(1, &e, 0.0);
+            let (best, _) = (&q_all + margins).max_dim(1, false);
+            let q_e = q_all.gather(1, &e, false).squeeze_dim(1);
+            loss = loss + (best - q_e).mean(Kind::Float) * self.cfg.expert_weight;
+        }
         // Checked before the step: one poisoned batch must not reach the weights.
         let loss_v = loss.double_value(&[]);
         if !loss_v.is_finite() {
@@ -591,11 +603,32 @@ impl Ddqn {
         Ok((stats, td_abs))
     }
 
+    /// The car-follower's decision on each state of `batch`, from the state's ego features
+    /// (its last values), when [`DdqnConfig::expert_weight`] asks for the margin loss.
+    fn expert_actions(&self, batch: &Batch) -> Option<Vec<i64>> {
+        if !(self.cfg.expert_weight > 0.0 && self.cfg.ego_state) {
+            return None;
+        }
+        let dim = batch.dim();
+        let cfg = FollowerConfig::default();
+        let actions = batch
+            .embeddings
+            .chunks_exact(dim)
+            .map(|row| {
+                let mut ego = [0f32; EGO_FEATURES];
+                ego.copy_from_slice(&row[dim - EGO_FEATURES..]);
+                follower_decision(&ego, &cfg).index() as i64
+            })
+            .collect();
+        Some(actions)
+    }
+
     /// [`update_weighted`](Self::update_weighted) by the native head.
     fn update_native(
         &mut self,
         batch: &Batch,
         weights: Option<&[f32]>,
+        expert: Option<&[i64]>,
     ) -> Result<(UpdateStats, Vec<f32>)> {
         let n = batch.len();
         let dim = batch.dim();
@@ -624,6 +657,8 @@ impl Ddqn {
             huber_delta: self.cfg.huber_delta as f32,
             grad_clip: self.cfg.grad_clip,
             lr: self.cfg.lr,
+            expert_weight: self.cfg.expert_weight as f32,
+            expert_margin: self.cfg.expert_margin as f32,
         };
         let b = native::BatchRef {
             s: &batch.embeddings,
@@ -632,6 +667,7 @@ impl Ddqn {
             s2: &batch.next_embeddings,
             done: &batch.dones,
             weights,
+            expert,
         };
         let Some(head) = &mut self.native else {
             return Err(Error::invalid("ddqn", "the native head is not set up"));

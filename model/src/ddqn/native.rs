@@ -85,6 +85,9 @@ pub(crate) struct StepConfig {
     pub huber_delta: f32,
     pub grad_clip: Option<f64>,
     pub lr: f64,
+    /// λ and l of the large-margin loss toward [`BatchRef::expert`].
+    pub expert_weight: f32,
+    pub expert_margin: f32,
 }
 
 /// What one update measured (before the step).
@@ -104,6 +107,8 @@ pub(crate) struct BatchRef<'a> {
     pub s2: &'a [f32],
     pub done: &'a [f32],
     pub weights: Option<&'a [f32]>,
+    /// The expert's action per row, for the large-margin loss (none: no such loss).
+    pub expert: Option<&'a [i64]>,
 }
 
 /// Per row block scratch: activations of the online head on `[s; s′]`, of the target head on
@@ -126,6 +131,8 @@ struct Block {
     /// Per row: q(s, a), y, the loss term and its derivative.
     q_sa: Vec<f32>,
     y: Vec<f32>,
+    /// Per row, with an expert: the action of `max_a [Q(s, a) + l·(a ≠ a_E)]`.
+    best: Vec<usize>,
     loss: f64,
 }
 
@@ -230,6 +237,7 @@ impl Block {
         self.grad.resize(l.len, 0.0);
         self.q_sa.resize(rows, 0.0);
         self.y.resize(rows, 0.0);
+        self.best.resize(rows, 0);
     }
 
     /// Forward passes, targets and the block's loss sum (`Σ w·huber`, not yet divided by N).
@@ -261,6 +269,26 @@ impl Block {
             self.q_sa[i] = q;
             self.y[i] = y;
         }
+        if let Some(expert) = b.expert {
+            // DQfD's large-margin loss, λ · (max_a [Q(s, a) + l·(a ≠ a_E)] − Q(s, a_E)), summed
+            // over the rows in f32 as libtorch's mean does, then weighted.
+            let mut sum = 0f32;
+            for i in 0..rows {
+                let e = expert[start + i] as usize;
+                let row = &self.q[i * OUT..(i + 1) * OUT];
+                let mut best = 0;
+                let mut best_v = f32::NEG_INFINITY;
+                for (a, &v) in row.iter().enumerate() {
+                    let v = if a == e { v } else { v + cfg.expert_margin };
+                    if v > best_v {
+                        (best, best_v) = (a, v);
+                    }
+                }
+                self.best[i] = best;
+                sum += best_v - row[e];
+            }
+            self.loss += f64::from(sum * cfg.expert_weight);
+        }
     }
 
     /// The block's gradient of the mean loss over `n` rows into `self.grad`.
@@ -269,23 +297,43 @@ impl Block {
         let (rows, h1, h2) = (self.rows, l.h1, l.h2);
         self.grad.fill(0.0);
         let inv_n = 1.0 / n as f32;
-        // fc3: only the taken action's output has a gradient, so dW3 and dA2 are row updates.
+        // fc3: only the taken action's output has a gradient (and, with the margin loss, the
+        // best margin action's and the expert's), so dW3 and dA2 are row updates.
+        let margin = inv_n * cfg.expert_weight;
         for i in 0..rows {
             let g = self.start + i;
             let d = self.q_sa[i] - self.y[i];
             let w = b.weights.map_or(1.0, |w| w[g]);
             let gi = w * d.clamp(-cfg.huber_delta, cfg.huber_delta) * inv_n;
-            let a = b.a[g] as usize;
             let a2 = &self.a2[i * h2..(i + 1) * h2];
-            let dw3 = &mut self.grad[w3.offset + a * h2..w3.offset + (a + 1) * h2];
-            for (dw, &x) in dw3.iter_mut().zip(a2) {
-                *dw += gi * x;
-            }
-            self.grad[b3.offset + a] += gi;
-            let w3row = &online[w3.offset + a * h2..w3.offset + (a + 1) * h2];
             let d2 = &mut self.d2[i * h2..(i + 1) * h2];
-            for ((d, &w), &x) in d2.iter_mut().zip(w3row).zip(a2) {
-                *d = if x > 0.0 { gi * w } else { 0.0 };
+            d2.fill(0.0);
+            let mut outputs = [(b.a[g] as usize, gi), (0, 0.0), (0, 0.0)];
+            if let Some(expert) = b.expert {
+                let e = expert[g] as usize;
+                if self.best[i] != e {
+                    outputs[1] = (self.best[i], margin);
+                    outputs[2] = (e, -margin);
+                }
+            }
+            for (a, ga) in outputs {
+                if ga == 0.0 {
+                    continue;
+                }
+                let dw3 = &mut self.grad[w3.offset + a * h2..w3.offset + (a + 1) * h2];
+                for (dw, &x) in dw3.iter_mut().zip(a2) {
+                    *dw += ga * x;
+                }
+                self.grad[b3.offset + a] += ga;
+                let w3row = &online[w3.offset + a * h2..w3.offset + (a + 1) * h2];
+                for (d, &w) in d2.iter_mut().zip(w3row) {
+                    *d += ga * w;
+                }
+            }
+            for (d, &x) in d2.iter_mut().zip(a2) {
+                if x <= 0.0 {
+                    *d = 0.0;
+                }
             }
         }
         let d2 = ArrayView2::from_shape((rows, h2), &self.d2[..]).expect("d2");

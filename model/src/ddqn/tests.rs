@@ -454,7 +454,8 @@ fn max_diff(a: &Weights, b: &Weights) -> f32 {
 /// The native head (the default backend) makes libtorch autograd's update: from the same
 /// state (online and target heads, Adam's moments and step), the same loss, Q values, TD errors
 /// and new heads, through gradient clipping, target syncs, the n-step discount, terminals and
-/// importance weights, on one row block and on several. (Over many updates the two drift apart
+/// importance weights, with and without the large-margin loss toward the follower, on one row
+/// block and on several. (Over many updates the two drift apart
 /// as any two summation orders do: Adam divides by the gradient's own scale, so rounding in a
 /// parameter whose gradient nearly cancels moves it by up to a learning rate.)
 #[test]
@@ -471,8 +472,13 @@ fn the_native_head_makes_libtorchs_updates() {
     };
     let enc = EncoderConfig { embedding: 9, ..tiny_encoder() };
     let dir = tempfile::tempdir().unwrap();
-    for blocks in [1, 3] {
-        let reference = DdqnConfig { backend: HeadBackend::Libtorch, seed: 5, ..base.clone() };
+    for (blocks, expert_weight) in [(1, 0.0), (3, 0.0), (1, 0.5), (3, 0.5)] {
+        let reference = DdqnConfig {
+            backend: HeadBackend::Libtorch,
+            seed: 5,
+            expert_weight,
+            ..base.clone()
+        };
         let mut torch = Ddqn::new(&reference, &enc, 1).unwrap();
         let native_cfg = DdqnConfig { backend: HeadBackend::Native, ..reference.clone() };
         let mut ours = Ddqn::new(&native_cfg, &enc, 1).unwrap();
@@ -498,7 +504,7 @@ fn the_native_head_makes_libtorchs_updates() {
             let target = max_diff(&torch.target_weights(), &ours.target_weights());
             assert!(online < 1e-6 && target < 1e-6, "update {k}: online {online}, target {target}");
             // The next update starts from libtorch's state exactly.
-            let ck = dir.path().join(format!("b{blocks}-u{k}"));
+            let ck = dir.path().join(format!("b{blocks}-e{expert_weight}-u{k}"));
             torch.save_training(&ck, vec![], serde_json::json!({}), serde_json::json!({})).unwrap();
             ours.restore_training(&ck).unwrap();
         }
