@@ -173,9 +173,8 @@ impl Policy for Follower {
 
     fn act(&mut self, env: &Env) -> Action {
         let cfg = &self.cfg;
-        self.hold.act(env, || {
-            env.ego_state().map_or(Action::CRUISE, |ego| follower_decision(&ego, cfg))
-        })
+        self.hold
+            .act(env, || env.ego_state().map_or(Action::CRUISE, |ego| follower_decision(&ego, cfg)))
     }
 }
 

@@ -485,7 +485,7 @@ fn the_default_ddqn_beats_cruise_on_held_out_vehicles() {
 /// [`pmp_model::ddqn::EpsilonConfig::demonstrations`]) [0.25], `PMP_SWEEP_FOLLOWER` (1: the
 /// demonstrations are driven by the follower, [`pmp_model::ddqn::Demonstrator`]) [0],
 /// `PMP_SWEEP_EXPERT` (the margin loss's weight toward the follower,
-/// [`DdqnConfig::expert_weight`]) [0], `PMP_SWEEP_CURVE` (evaluate the greedy policy every this many
+/// [`DdqnConfig::expert_weight`]) [the default], `PMP_SWEEP_CURVE` (evaluate the greedy policy every this many
 /// updates, for a learning curve; 0 = only at the end) [0], `PMP_SWEEP_JERK` (the training-only
 /// price of a jerk decision, [`DdqnConfig::jerk_price`]) [the default]. E.g.
 /// `PMP_SWEEP_GAMMA=0.95,0.99 cargo test -p pmp-learner --lib local::tests::learning_sweep
@@ -505,7 +505,8 @@ fn learning_sweep() {
     let curve = Some(list("PMP_SWEEP_CURVE", "0")[0] as u64).filter(|&k| k > 0);
     let ego_state = list("PMP_SWEEP_EGO", "1")[0] != 0.0;
     let episode_steps = Some(list("PMP_SWEEP_EPISODE", "120")[0] as u32).filter(|&k| k > 0);
-    let expert_weight = list("PMP_SWEEP_EXPERT", "0")[0];
+    let expert_weight =
+        list("PMP_SWEEP_EXPERT", &pmp_model::ddqn::DEFAULT_EXPERT_WEIGHT.to_string())[0];
     let demonstrator = if list("PMP_SWEEP_FOLLOWER", "0")[0] != 0.0 {
         pmp_model::ddqn::Demonstrator::Follower
     } else {

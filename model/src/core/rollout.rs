@@ -728,7 +728,11 @@ mod tests {
         assert!(follower.iter().any(|&a| a != Action::CRUISE.index() as u8), "{follower:?}");
         let acted: Vec<u8> = items.iter().map(|i| i.action).collect();
         assert!(!acted.is_empty());
-        assert_eq!(acted, follower[..acted.len()], "the transitions carry the follower's decisions");
+        assert_eq!(
+            acted,
+            follower[..acted.len()],
+            "the transitions carry the follower's decisions"
+        );
     }
 
     #[test]

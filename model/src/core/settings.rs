@@ -346,8 +346,12 @@ impl ActorSettings {
             demonstrations: eps.demonstrations,
             demonstrator: match eps.demonstrator.as_str() {
                 "" => Demonstrator::Human,
-                name => Demonstrator::from_name(name)
-                    .map_err(|_| invalid("epsilon.demonstrator", format!("unknown demonstrator `{name}` (expected human or follower)")))?,
+                name => Demonstrator::from_name(name).map_err(|_| {
+                    invalid(
+                        "epsilon.demonstrator",
+                        format!("unknown demonstrator `{name}` (expected human or follower)"),
+                    )
+                })?,
             },
         };
         for (field, v) in [
@@ -421,6 +425,13 @@ mod tests {
         whole.episode_steps = None;
         whole.env.road_lanes = None;
         assert_eq!(ActorSettings::from_proto(&whole.to_proto()).unwrap(), whole);
+        let mut follower = settings();
+        follower.epsilon.demonstrator = Demonstrator::Follower;
+        assert_eq!(ActorSettings::from_proto(&follower.to_proto()).unwrap(), follower);
+        // A learner that predates the field sends none: the logged human decisions.
+        let mut old = settings().to_proto();
+        old.epsilon.as_mut().unwrap().demonstrator.clear();
+        assert_eq!(ActorSettings::from_proto(&old).unwrap(), settings());
     }
 
     #[test]
@@ -437,6 +448,10 @@ mod tests {
             ("RegisterResponse.settings.n_step", Box::new(|p| p.n_step = 0)),
             ("RegisterResponse.settings.hidden", Box::new(|p| p.hidden = vec![128])),
             ("RegisterResponse.settings.gamma", Box::new(|p| p.gamma = f64::NAN)),
+            (
+                "RegisterResponse.settings.epsilon.demonstrator",
+                Box::new(|p| p.epsilon.as_mut().unwrap().demonstrator = "robot".into()),
+            ),
             (
                 "RegisterResponse.settings.encoder.embedding",
                 Box::new(|p| {

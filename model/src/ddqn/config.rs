@@ -400,10 +400,9 @@ impl DdqnConfig {
                 format!("must be positive, got {}", self.updates_per_step),
             ));
         }
-        for (what, v) in [
-            ("ddqn.expert_weight", self.expert_weight),
-            ("ddqn.expert_margin", self.expert_margin),
-        ] {
+        for (what, v) in
+            [("ddqn.expert_weight", self.expert_weight), ("ddqn.expert_margin", self.expert_margin)]
+        {
             if !(v.is_finite() && v >= 0.0) {
                 return Err(Error::invalid(what, format!("must be finite and ≥ 0, got {v}")));
             }

@@ -56,8 +56,7 @@ mod weights;
 pub use batch::Batch;
 pub use config::{
     DEFAULT_COMFORT_MARGIN, DEFAULT_EPISODE_STEPS, DEFAULT_EXPERT_WEIGHT, DEFAULT_JERK_PRICE,
-    DdqnConfig, Demonstrator, EpsilonConfig,
-    HeadBackend,
+    DdqnConfig, Demonstrator, EpsilonConfig, HeadBackend,
 };
 pub use policy::{GreedyPolicy, comfortable_greedy};
 use weights::has_prefix;
@@ -568,7 +567,7 @@ impl Ddqn {
             let margins = (q_all.ones_like() * self.cfg.expert_margin).scatter_value(1, &e, 0.0);
             let (best, _) = (&q_all + margins).max_dim(1, false);
             let q_e = q_all.gather(1, &e, false).squeeze_dim(1);
-            loss = loss + (best - q_e).mean(Kind::Float) * self.cfg.expert_weight;
+            loss += (best - q_e).mean(Kind::Float) * self.cfg.expert_weight;
         }
         // Checked before the step: one poisoned batch must not reach the weights.
         let loss_v = loss.double_value(&[]);

@@ -473,12 +473,8 @@ fn the_native_head_makes_libtorchs_updates() {
     let enc = EncoderConfig { embedding: 9, ..tiny_encoder() };
     let dir = tempfile::tempdir().unwrap();
     for (blocks, expert_weight) in [(1, 0.0), (3, 0.0), (1, 0.5), (3, 0.5)] {
-        let reference = DdqnConfig {
-            backend: HeadBackend::Libtorch,
-            seed: 5,
-            expert_weight,
-            ..base.clone()
-        };
+        let reference =
+            DdqnConfig { backend: HeadBackend::Libtorch, seed: 5, expert_weight, ..base.clone() };
         let mut torch = Ddqn::new(&reference, &enc, 1).unwrap();
         let native_cfg = DdqnConfig { backend: HeadBackend::Native, ..reference.clone() };
         let mut ours = Ddqn::new(&native_cfg, &enc, 1).unwrap();
