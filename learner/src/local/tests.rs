@@ -450,16 +450,18 @@ fn held_out_ddqn(seed: u64) -> DdqnConfig {
 }
 
 /// Learning on the default set-up (lateral-speed steering, the ego state, decisions held
-/// for 0.5 s, 3-decision returns, γ = 0.99, a quarter of the episodes demonstrations, a
-/// random frozen encoder), judged on vehicles it never drove ([`held_out_run`]). After 40,000
-/// updates the greedy policy must beat always-cruise on the held-out vehicles' whole tracks
-/// by 2 standard errors of the paired difference of returns (the actor threads' scheduling
-/// changes the data from run to run; after 30,000 runs measured 2.8 to 5 alone, but one inside
-/// a busy `make test` 1.3, so the budget is the 40,000 where the curves flatten, README
-/// "Learning"), beat the uniformly random
-/// policy on their 15 s pieces by 4, and stay on the road on 99 % of the pieces' steps.
-/// (Every seed measured beat the logged human decisions on the whole tracks too; README,
-/// "Learning". That is printed, not asserted: it is a margin of a few per cent.)
+/// for 0.5 s, 3-decision returns, γ = 0.99, a quarter of the episodes demonstrations, the
+/// margin toward the car-follower, a random frozen encoder), judged on vehicles it never drove
+/// ([`held_out_run`]). After 40,000 updates the greedy policy must beat always-cruise on the
+/// held-out vehicles' whole tracks by 2 standard errors of the paired difference of returns
+/// (the actor threads' scheduling changes the data from run to run; before the margin, after
+/// 30,000 updates, runs measured 2.8 to 5 alone but one inside a busy `make test` 1.3, so the
+/// budget is the 40,000 where the curves flatten, README "Learning"; with the margin 5.5),
+/// beat the uniformly random policy on their 15 s pieces by 4, stay on the road on 99 % of the
+/// pieces' steps, jerk on at most 4 % of them (without the margin 3.9 to 6.2 %, with it 1.9 %),
+/// and do no worse than the logged human decisions on the whole tracks by more than one
+/// standard error (with the margin it beat them by 1.7 standard errors; the in-process
+/// sweep's seeds by 1.4 to 2.7, README "Learning").
 #[test]
 fn the_default_ddqn_beats_cruise_on_held_out_vehicles() {
     let t0 = Instant::now();
@@ -471,6 +473,10 @@ fn the_default_ddqn_beats_cruise_on_held_out_vehicles() {
     assert!(mr > 4.0 * ser, "pieces: trained − random {mr:.1} ± {ser:.1}");
     let off = h.trained_terms[3];
     assert!(off <= 0.01, "off road on {:.1} % of held-out steps", 100.0 * off);
+    let jerk = h.trained_terms[5];
+    assert!(jerk <= 0.04, "jerks on {:.1} % of held-out steps", 100.0 * jerk);
+    let (mh, seh) = h.whole_vs_human();
+    assert!(mh > -seh, "whole tracks: trained − human decisions {mh:.1} ± {seh:.1}");
 }
 
 /// The held-out set-up over seeds and settings, for choosing them: each setting of

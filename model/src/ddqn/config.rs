@@ -267,7 +267,11 @@ pub struct DdqnConfig {
     /// the others by a margin wherever the TD targets do not set them apart by more; the
     /// follower reads only what a vehicle observes, so the policy stays a fair one. Needs
     /// [`Self::ego_state`]. Finite and ≥ 0; 0 is the paper's loss (checkpoints without the
-    /// field were trained so).
+    /// field were trained so). Default [`DEFAULT_EXPERT_WEIGHT`] = 0.1: over four seeds of
+    /// `pmp local` on the excerpt's 58 held-out vehicles it took the reward per step from
+    /// −5.16 to −3.56 (the logged human decisions: −3.77) and the jerk share from 3.2 to
+    /// 1.3 % (README, "Learning"); 0.3 and 1 follow the follower more closely, with fewer jerks
+    /// and a lower reward.
     #[serde(default)]
     pub expert_weight: f64,
     /// Margin `l` of [`Self::expert_weight`]'s loss, in Q's units (after
@@ -287,7 +291,7 @@ pub const DEFAULT_EPISODE_STEPS: u32 = 120;
 pub const DEFAULT_JERK_PRICE: f64 = 0.0;
 
 /// [`DdqnConfig::expert_weight`]'s default.
-pub const DEFAULT_EXPERT_WEIGHT: f64 = 0.0;
+pub const DEFAULT_EXPERT_WEIGHT: f64 = 0.1;
 
 /// [`DdqnConfig::comfort_margin`]'s default.
 pub const DEFAULT_COMFORT_MARGIN: f32 = 0.25;
