@@ -186,11 +186,11 @@ fn reproduce_runs_the_whole_study_and_resumes() {
     }
     // The ablation with the paper's state and target: one seed.
     assert_eq!(report["paper_setup_runs"].as_array().map(Vec::len), Some(1));
-    // 2 test windows + the real excerpt, × (rule, reactive, human, 3 grids × 2 seeds of
+    // 2 test windows + the real excerpt, × (rule, reactive, human, follower, 3 grids × 2 seeds of
     // imitation, 2 DDQN seeds with the comfort margin and the same 2 by the plain argmax, 1
     // seed of the paper's set-up).
     let evals = report["evaluations"].as_array().unwrap();
-    assert_eq!(evals.len(), 3 * (3 + 6 + 2 + 2 + 1));
+    assert_eq!(evals.len(), 3 * (4 + 6 + 2 + 2 + 1));
     let margins = |row: &str| -> Vec<f64> {
         evals
             .iter()

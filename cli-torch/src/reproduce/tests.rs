@@ -25,8 +25,8 @@ fn checkpoints(n: u64, stem: &str) -> Vec<(u64, PathBuf)> {
 fn every_policy_is_evaluated_once_with_its_own_margin() {
     let a = args(&["--seeds", "2", "--comfort-margin", "0.25"]);
     let list = policy_list(&a, &checkpoints(2, "ddqn"), &checkpoints(1, "paper"));
-    // 3 fixed baselines, 3 grids × 2 imitation seeds, 2 PMP-DRL, 2 plain argmax, 1 paper set-up.
-    assert_eq!(list.len(), 3 + 6 + 2 + 2 + 1);
+    // 4 fixed baselines, 3 grids × 2 imitation seeds, 2 PMP-DRL, 2 plain argmax, 1 paper set-up.
+    assert_eq!(list.len(), 4 + 6 + 2 + 2 + 1);
     let mut keys: Vec<&str> = list.iter().map(|p| p.key.as_str()).collect();
     keys.sort_unstable();
     keys.dedup();
@@ -47,7 +47,7 @@ fn the_plain_argmax_row_needs_a_margin() {
     let a = args(&["--seeds", "1", "--comfort-margin", "0"]);
     let list = policy_list(&a, &checkpoints(1, "ddqn"), &[]);
     assert!(list.iter().all(|p| p.row != ARGMAX_ROW && p.row != PAPER_SETUP_ROW));
-    assert_eq!(list.len(), 3 + 3 + 1);
+    assert_eq!(list.len(), 4 + 3 + 1);
 }
 
 #[test]

@@ -57,7 +57,8 @@ pub struct DdqnArgs {
     pub jerk_price: f64,
     /// Weight of a large-margin loss toward the car-follower's decision on every sampled state
     /// (DQfD's supervised loss with the follower, which reads only the ego state, as the
-    /// expert; `DdqnConfig::expert_weight`; ≥ 0, 0 is the paper's loss). Needs `--ego-state true`.
+    /// expert; `DdqnConfig::expert_weight`; ≥ 0, 0 is the paper's loss). It applies only with
+    /// `--ego-state true`, the follower's inputs.
     #[arg(long, env = "PMP_EXPERT_WEIGHT", default_value_t = pmp_model::ddqn::DEFAULT_EXPERT_WEIGHT)]
     pub expert_weight: f64,
     /// Near ties broken toward comfort by every greedy evaluation: when the best decision

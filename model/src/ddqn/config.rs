@@ -265,8 +265,9 @@ pub struct DdqnConfig {
     /// ego features) as the expert: `λ · (max_a [Q(s, a) + l · (a ≠ a_F)] − Q(s, a_F))` beside
     /// the Huber loss, `l` = [`Self::expert_margin`]. It pushes the follower's decision above
     /// the others by a margin wherever the TD targets do not set them apart by more; the
-    /// follower reads only what a vehicle observes, so the policy stays a fair one. Needs
-    /// [`Self::ego_state`]. Finite and ≥ 0; 0 is the paper's loss (checkpoints without the
+    /// follower reads only what a vehicle observes, so the policy stays a fair one. It
+    /// applies only with [`Self::ego_state`] (the follower's inputs); on the grid alone (the
+    /// paper's state) there is no margin, whatever the weight. Finite and ≥ 0; 0 is the paper's loss (checkpoints without the
     /// field were trained so). Default [`DEFAULT_EXPERT_WEIGHT`] = 0.1: over four seeds of
     /// `pmp local` on the excerpt's 58 held-out vehicles it took the reward per step from
     /// −5.16 to −3.56 (the logged human decisions: −3.77) and the jerk share from 3.2 to
@@ -410,12 +411,6 @@ impl DdqnConfig {
             if !(v.is_finite() && v >= 0.0) {
                 return Err(Error::invalid(what, format!("must be finite and ≥ 0, got {v}")));
             }
-        }
-        if self.expert_weight > 0.0 && !self.ego_state {
-            return Err(Error::invalid(
-                "ddqn.expert_weight",
-                "the follower's decision is read from the ego state: needs ego_state true",
-            ));
         }
         self.epsilon.validate()
     }

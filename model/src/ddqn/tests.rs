@@ -551,3 +551,34 @@ fn training_checkpoints_move_between_the_backends() {
     assert!(max_diff(&before, &loaded.head_weights()) > 0.0);
     assert!(max_diff(&before, &loaded.head_weights()) < 0.1, "it continued from the checkpoint");
 }
+
+/// The margin toward the follower reads the ego state: on the grid's embedding alone (the
+/// paper's state) there is none, whatever its weight, and the updates are the plain ones.
+#[test]
+fn without_the_ego_state_there_is_no_margin() {
+    let enc = EncoderConfig { embedding: 9, ..tiny_encoder() };
+    let plain_cfg = DdqnConfig {
+        hidden: [16, 8],
+        ego_state: false,
+        expert_weight: 0.0,
+        ..DdqnConfig::default()
+    };
+    let mut plain = Ddqn::new(&plain_cfg, &enc, 1).unwrap();
+    let mut weighted =
+        Ddqn::new(&DdqnConfig { expert_weight: 5.0, ..plain_cfg.clone() }, &enc, 1).unwrap();
+    for b in random_batches(plain.embedding_dim(), 64, 5, 3) {
+        let (a, _) = plain.update_weighted(&b, None).unwrap();
+        let (c, _) = weighted.update_weighted(&b, None).unwrap();
+        assert_eq!(a.loss, c.loss);
+    }
+    assert_eq!(max_diff(&plain.head_weights(), &weighted.head_weights()), 0.0);
+    // With the ego state the same weight changes the loss.
+    let ego_cfg = DdqnConfig { ego_state: true, ..plain_cfg };
+    let mut plain = Ddqn::new(&ego_cfg, &enc, 1).unwrap();
+    let mut weighted =
+        Ddqn::new(&DdqnConfig { expert_weight: 5.0, ..ego_cfg.clone() }, &enc, 1).unwrap();
+    let b = &random_batches(plain.embedding_dim(), 64, 1, 3)[0];
+    let (a, _) = plain.update_weighted(b, None).unwrap();
+    let (c, _) = weighted.update_weighted(b, None).unwrap();
+    assert!(c.loss > a.loss, "margin loss {} over plain {}", c.loss, a.loss);
+}
