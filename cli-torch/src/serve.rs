@@ -71,7 +71,9 @@ pub fn learner(args: LearnerArgs) -> anyhow::Result<()> {
     cfg.ddqn.ego_state = args.ddqn.ego_state;
     cfg.ddqn.epsilon.demonstrations = args.ddqn.demonstrations;
     cfg.ddqn.epsilon.demonstrator =
-        pmp_model::ddqn::Demonstrator::from_name(&args.ddqn.demonstrator)?;
+        pmp_model::ddqn::Demonstrator::from_name(&args.ddqn.demonstrator).with_context(|| {
+            format!("--demonstrator {}: expected human or follower", args.ddqn.demonstrator)
+        })?;
     cfg.ddqn.off_road_terminal = args.ddqn.off_road_terminal;
     cfg.ddqn.jerk_price = args.ddqn.jerk_price;
     cfg.ddqn.off_road_recover = args.ddqn.off_road_recover;

@@ -323,17 +323,20 @@ impl Env {
         };
         let fut = if self.cfg.mode == GridMode::PMP { Some(&future) } else { None };
         grid::build(&masks, fut, self.cfg.mode, &self.cfg.grid, obs);
-        obs.set_ego(self.ego_state_of(s));
+        obs.set_ego(self.ego_state_of(s, v, yaw));
     }
 
     /// The ego state of the current state ([`ContextGrid::ego`] of [`Env::observe`]) without
     /// building the grid; `None` without a running episode.
     pub fn ego_state(&self) -> Option<[f32; grid::EGO_FEATURES]> {
-        self.state.as_ref().map(|s| self.ego_state_of(s))
+        self.state.as_ref().map(|s| {
+            let (v, yaw) = self.speed_yaw(s);
+            self.ego_state_of(s, v, yaw)
+        })
     }
 
-    fn ego_state_of(&self, s: &EgoState) -> [f32; grid::EGO_FEATURES] {
-        let (v, yaw) = self.speed_yaw(s);
+    /// The ego state of `s`, whose speed and heading ([`Env::speed_yaw`]) are `v`, `yaw`.
+    fn ego_state_of(&self, s: &EgoState, v: f64, yaw: f64) -> [f32; grid::EGO_FEATURES] {
         let ds = &self.scenario.ds;
         let t = &ds.tracks[s.track as usize];
         let frame = t.first_frame + s.k;

@@ -346,7 +346,7 @@ impl ActorSettings {
             demonstrations: eps.demonstrations,
             demonstrator: match eps.demonstrator.as_str() {
                 "" => Demonstrator::Human,
-                name => Demonstrator::from_name(name).map_err(|_| {
+                name => Demonstrator::from_name(name).ok_or_else(|| {
                     invalid(
                         "epsilon.demonstrator",
                         format!("unknown demonstrator `{name}` (expected human or follower)"),

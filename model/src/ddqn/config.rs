@@ -57,15 +57,12 @@ impl Demonstrator {
         }
     }
 
-    /// The demonstrator called `name` (`human` or `follower`).
-    pub fn from_name(name: &str) -> Result<Demonstrator> {
+    /// The demonstrator called `name` (`human` or `follower`), if there is one.
+    pub fn from_name(name: &str) -> Option<Demonstrator> {
         match name {
-            "human" => Ok(Demonstrator::Human),
-            "follower" => Ok(Demonstrator::Follower),
-            other => Err(Error::invalid(
-                "epsilon.demonstrator",
-                format!("unknown demonstrator `{other}` (expected human or follower)"),
-            )),
+            "human" => Some(Demonstrator::Human),
+            "follower" => Some(Demonstrator::Follower),
+            _ => None,
         }
     }
 }
