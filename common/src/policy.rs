@@ -5,7 +5,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::action::{Action, Lateral, Longitudinal};
 use crate::env::Env;
-use crate::grid::{EGO_FEATURES, LEAD_RANGE_M};
+use crate::grid::{EGO_FEATURES, read_ego_state};
 use crate::units::{DT, LANE_WIDTH_M};
 
 /// Something that picks an action for an environment's current state.
@@ -106,34 +106,31 @@ impl Default for FollowerConfig {
 /// recorded driver but the route command, so it is a fair planner, and a reference for what
 /// the ego state alone permits (docs/design.md, "What the policy sees").
 pub fn follower_decision(ego: &[f32; EGO_FEATURES], cfg: &FollowerConfig) -> Action {
-    let v = (f64::from(ego[3]) + 1.0) * 20.0;
-    let gap = f64::from(ego[5]) * LEAD_RANGE_M;
-    // The features store tanh(x / 5) of the speeds; clamped away from ±1 before the inverse.
-    let untanh = |f: f32| 5.0 * f64::from(f).clamp(-0.999, 0.999).atanh();
-    let closing = untanh(ego[6]);
-    let free = ego[5] >= 1.0;
+    let r = read_ego_state(ego);
+    let v = r.speed;
     let want = cfg.min_gap_m + v * cfg.time_gap_s;
-    let long = if !free && (gap < 0.6 * want || (closing > 0.0 && gap / closing < 2.0)) {
-        Longitudinal::Brake
-    } else {
-        // The traffic's speed against the ego's, m/s (0 also when no vehicle is around).
-        let traffic = untanh(ego[7]);
-        let acc = match (free, cfg.flow) {
-            (true, true) => 0.5 * traffic,
-            (true, false) => 0.5,
-            _ => 0.3 * (gap - want) - 0.8 * closing,
-        };
-        // The nearest meta-action to that acceleration (m/s²).
-        if acc > 0.5 {
-            Longitudinal::Accelerate
-        } else if acc < -0.5 {
-            Longitudinal::Decelerate
-        } else {
-            Longitudinal::Cruise
+    let long = match r.lead {
+        Some((gap, closing)) if gap < 0.6 * want || (closing > 0.0 && gap / closing < 2.0) => {
+            Longitudinal::Brake
+        }
+        lead => {
+            let acc = match (lead, cfg.flow) {
+                (None, true) => 0.5 * r.traffic_delta,
+                (None, false) => 0.5,
+                (Some((gap, closing)), _) => 0.3 * (gap - want) - 0.8 * closing,
+            };
+            // The nearest meta-action to that acceleration (m/s²).
+            if acc > 0.5 {
+                Longitudinal::Accelerate
+            } else if acc < -0.5 {
+                Longitudinal::Decelerate
+            } else {
+                Longitudinal::Cruise
+            }
         }
     };
     // Lateral: towards the centre of the route's lane (route lanes − in-lane offset, in lanes).
-    let err_m = (f64::from(ego[4]) * 2.0 - f64::from(ego[0])) * LANE_WIDTH_M;
+    let err_m = (r.route_lanes - r.in_lane) * LANE_WIDTH_M;
     let lat = if err_m > 1.5 {
         Lateral::SoftRight
     } else if err_m < -1.5 {

@@ -53,7 +53,10 @@ mod fill;
 mod geometry;
 
 pub use compact::{COMPACT_LEN, CompactGrid};
-pub use ego::{EGO_FEATURES, EGO_HEADING_UNIT, EgoPose, LEAD_RANGE_M, ROUTE_HORIZON_S, ego_state};
+pub use ego::{
+    EGO_FEATURES, EGO_HEADING_UNIT, EgoPose, EgoReading, LEAD_RANGE_M, ROUTE_HORIZON_S, ego_state,
+    read_ego_state,
+};
 pub use fill::{FutureInput, build, ego_projection, occupancy_mask, road_edge_mask};
 pub use geometry::GridGeometry;
 
