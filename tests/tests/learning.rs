@@ -173,12 +173,20 @@ fn reproduce_runs_the_whole_study_and_resumes() {
     assert_eq!(report["plan"]["provenance"], "synthetic");
     assert_eq!(report["plan"]["train"].as_array().unwrap().len(), 4);
     assert_eq!(report["data_tables"].as_array().unwrap().len(), 6);
-    // Two DDQN seeds, each through the four phases, each phase evaluated on both tests.
+    // Two DDQN seeds, each through the four synthetic windows and a last phase on the real
+    // excerpt's training vehicles, each phase evaluated on both tests.
+    assert_eq!(report["plan"]["excerpt_phase"], true);
     let runs = report["ddqn_runs"].as_array().unwrap();
     assert_eq!(runs.len(), 2);
     for r in runs {
         let phases = r["summary"]["phases"].as_array().unwrap();
-        assert_eq!(phases.len(), 4, "{r}");
+        assert_eq!(phases.len(), 5, "{r}");
+        assert_eq!(phases[0]["dataset"], "us-101:0750-0805", "{r}");
+        assert_eq!(phases[4]["dataset"], "excerpt@train", "{r}");
+        // Each phase ran the budget the study's curriculum file gives it: the excerpt's twice
+        // the synthetic windows'.
+        let budgets: Vec<u64> = phases.iter().map(|p| p["updates"].as_u64().unwrap()).collect();
+        assert_eq!(budgets, [60, 60, 60, 60, 120], "{r}");
         for p in phases {
             assert_eq!(p["evaluation"].as_object().unwrap().len(), 2, "{p}");
         }
@@ -191,6 +199,12 @@ fn reproduce_runs_the_whole_study_and_resumes() {
     // seed of the paper's set-up).
     let evals = report["evaluations"].as_array().unwrap();
     assert_eq!(evals.len(), 3 * (4 + 6 + 2 + 2 + 1));
+    // The excerpt's rows are its held-out vehicles only; the test windows' all of theirs.
+    for e in evals {
+        let split = if e["dataset"] == "excerpt" { "test" } else { "all" };
+        assert_eq!(e["split"], split, "{e}");
+        assert_eq!(e["episodes"], 6, "{e}");
+    }
     let margins = |row: &str| -> Vec<f64> {
         evals
             .iter()
@@ -222,7 +236,8 @@ fn reproduce_runs_the_whole_study_and_resumes() {
         "PMP-DRL performance during training sequence",
         "Comparative results",
         "Comparisons of the effectiveness of prediction",
-        "real NGSIM excerpt",
+        "real NGSIM excerpt, held-out vehicles",
+        "trained their last curriculum phase on its training vehicles",
         "figures/training-loss.png",
         "Traffic against NGSIM",
         "Synthetic against real",
@@ -277,7 +292,7 @@ fn reproduce_runs_the_whole_study_and_resumes() {
     // One evaluation per curriculum phase, in the files in phase order, at growing update
     // counts (two phases that finish between two log lines included).
     let eval = tb["eval"].as_array().unwrap();
-    assert_eq!(eval.len(), 4, "{tb}");
+    assert_eq!(eval.len(), 5, "{tb}");
     let steps: Vec<u64> = eval.iter().map(|e| e[0].as_u64().unwrap()).collect();
     assert!(steps.windows(2).all(|w| w[0] < w[1]), "{tb}");
     let loss = tb["loss"].as_array().unwrap();

@@ -66,6 +66,9 @@ pub(super) fn window_label(report: &Value, w: &str) -> String {
         .and_then(|c| c[1].as_str());
     match cong {
         Some(c) => format!("{w} (synthetic, {c})"),
+        None if w == crate::reproduce::EXCERPT_PHASE => {
+            "real NGSIM excerpt, training vehicles".to_string()
+        }
         None => w.to_string(),
     }
 }

@@ -57,7 +57,7 @@ pub fn write(report: &Value, out: &Path) -> anyhow::Result<Vec<PathBuf>> {
         plan["settings"]
     ));
     doc.p(format!(
-        "Curriculum: {}. Test: {}. Learned policies are trained {} time(s) with different \
+        "Curriculum: {}{}. Test: {}. Learned policies are trained {} time(s) with different \
          seeds; their rows give the mean over seeds with the range. Rows of one run give the \
          value with a bootstrap 95 % interval over episodes. \"paper\" columns are the \
          published numbers, as printed, for the window of the same name{}.",
@@ -65,6 +65,11 @@ pub fn write(report: &Value, out: &Path) -> anyhow::Result<Vec<PathBuf>> {
             .as_array()
             .map(|a| a.iter().filter_map(|v| v.as_str()).collect::<Vec<_>>().join(" → "))
             .unwrap_or_default(),
+        if plan["excerpt_phase"] == true {
+            " → (DDQN only) the real excerpt's training vehicles (4 in 5)"
+        } else {
+            ""
+        },
         plan["test"]
             .as_array()
             .map(|a| a.iter().filter_map(|v| v.as_str()).collect::<Vec<_>>().join(", "))
@@ -96,6 +101,15 @@ pub fn write(report: &Value, out: &Path) -> anyhow::Result<Vec<PathBuf>> {
     Ok(written)
 }
 
+/// The excerpt's column label: its held-out vehicles when the DDQN trained on the others.
+pub(crate) fn excerpt_label(report: &Value) -> String {
+    if report["plan"]["excerpt_phase"] == true {
+        "real NGSIM excerpt, held-out vehicles".into()
+    } else {
+        "real NGSIM excerpt".into()
+    }
+}
+
 /// The headline table: every policy's uncomfortable, near-collision and off-road shares and
 /// mean reward on each test window and the excerpt, all steps.
 fn headline(doc: &mut Doc, report: &Value) {
@@ -107,7 +121,7 @@ fn headline(doc: &mut Doc, report: &Value) {
         let mut datasets: Vec<(String, String)> =
             tests.iter().map(|d| (d.clone(), window_label(report, d))).collect();
         if report["excerpt_tables"].is_object() {
-            datasets.push(("excerpt".into(), "real NGSIM excerpt".into()));
+            datasets.push(("excerpt".into(), excerpt_label(report)));
         }
         let mut head = vec!["Policy".to_string()];
         for (_, label) in &datasets {

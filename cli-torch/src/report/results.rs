@@ -108,8 +108,13 @@ pub(super) fn comparison_sections(doc: &mut Doc, report: &Value) {
     // 8. Real excerpt.
     if report["excerpt_tables"].is_object() {
         doc.h(2, "8. Every policy on the real NGSIM excerpt");
+        let seen = if report["plan"]["excerpt_phase"] == true {
+            "The DDQN policies (PMP-DRL, its plain argmax and the paper set-up) trained their last curriculum phase on its training vehicles (4 in 5); the rows below are its held-out vehicles (1 in 5), which no model saw. The predictor and the imitation networks trained on the synthetic windows only."
+        } else {
+            "No model above saw it in training."
+        };
         doc.p(format!(
-            "The US-101 07:50–08:05 excerpt shipped with pmp (real NGSIM, {} vehicles). No model above saw it in training. The paper has no numbers for this exact set (07:50 is one of its training windows).",
+            "The US-101 07:50–08:05 excerpt shipped with pmp (real NGSIM, {} vehicles). {seen} The paper has no numbers for this exact set (07:50 is one of its training windows).",
             report["excerpt_tables"]["vehicles"]
         ));
         let rows: Vec<(&str, Option<&str>)> = comp_rows
@@ -126,7 +131,7 @@ pub(super) fn comparison_sections(doc: &mut Doc, report: &Value) {
         let mut datasets: Vec<(String, String)> =
             tests.iter().map(|d| (d.clone(), window_label(report, d))).collect();
         if report["excerpt_tables"].is_object() {
-            datasets.push(("excerpt".into(), "real NGSIM excerpt".into()));
+            datasets.push(("excerpt".into(), super::excerpt_label(report)));
         }
         reward_terms_section(doc, report, &datasets, &POLICY_ROWS);
     }

@@ -184,6 +184,10 @@ pub(super) fn make_plan(args: &ReproduceArgs) -> anyhow::Result<Plan> {
             congestion.push((window.clone(), level.to_string()));
             if *is_train { train.push(window) } else { test.push(window) }
         }
+        let excerpt_phase = !args.no_excerpt && !args.no_excerpt_training;
+        if excerpt_phase {
+            settings["excerpt_updates"] = json!(super::ddqn::excerpt_updates(args));
+        }
         return Ok(Plan {
             provenance: "synthetic".into(),
             data_note: format!(
@@ -201,6 +205,7 @@ pub(super) fn make_plan(args: &ReproduceArgs) -> anyhow::Result<Plan> {
             test,
             congestion,
             excerpt: (!args.no_excerpt).then(embedded_data),
+            excerpt_phase,
             settings,
         });
     };
@@ -256,6 +261,7 @@ pub(super) fn make_plan(args: &ReproduceArgs) -> anyhow::Result<Plan> {
         test,
         congestion: Vec::new(),
         excerpt: None,
+        excerpt_phase: false,
         settings,
     })
 }

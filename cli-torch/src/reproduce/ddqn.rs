@@ -19,17 +19,19 @@ pub(super) fn curriculum_runs(
     plan: &Plan,
     predictor_dir: &Path,
 ) -> anyhow::Result<(Vec<Value>, Vec<Value>)> {
+    let phase = |d: &str, updates: u64| PhaseConfig {
+        dataset: d.to_string(),
+        passes: 1,
+        updates,
+        max_episodes: Some(args.max_episodes),
+    };
+    let mut phases: Vec<PhaseConfig> =
+        plan.train.iter().map(|d| phase(d, args.updates_per_phase)).collect();
+    if plan.excerpt_phase {
+        phases.push(phase(super::EXCERPT_PHASE, excerpt_updates(args)));
+    }
     let curriculum = CurriculumConfig {
-        phases: plan
-            .train
-            .iter()
-            .map(|d| PhaseConfig {
-                dataset: d.clone(),
-                passes: 1,
-                updates: args.updates_per_phase,
-                max_episodes: Some(args.max_episodes),
-            })
-            .collect(),
+        phases,
         test: plan.test.clone(),
         eval_episodes: args.eval_episodes,
         reset_replay: args.reset_replay,
@@ -75,6 +77,11 @@ pub(super) fn curriculum_runs(
     Ok((runs, paper_runs))
 }
 
+/// The budget of the phase on the excerpt's training vehicles.
+pub(super) fn excerpt_updates(args: &ReproduceArgs) -> u64 {
+    args.excerpt_updates.unwrap_or(2 * args.updates_per_phase)
+}
+
 fn run_local(
     args: &ReproduceArgs,
     ddqn: &pmp_cli::args::DdqnArgs,
@@ -87,7 +94,10 @@ fn run_local(
     let pmp = std::env::current_exe()?.with_file_name("pmp");
     let pmp = if pmp.exists() { pmp } else { PathBuf::from("pmp") };
     let imitation = imitation_dir(args, GridMode::PMP, seed);
-    let data: Vec<String> = plan.files.iter().map(|p| p.display().to_string()).collect();
+    let mut data: Vec<String> = plan.files.iter().map(|p| p.display().to_string()).collect();
+    if let (true, Some(excerpt)) = (plan.excerpt_phase, &plan.excerpt) {
+        data.push(format!("{}={}", super::EXCERPT_SOURCE, excerpt.display()));
+    }
     let mut cmd = Command::new(&pmp);
     cmd.arg("local")
         .arg("--out")
@@ -100,8 +110,6 @@ fn run_local(
         .arg(&imitation)
         .arg("--curriculum")
         .arg(curriculum)
-        .arg("--updates-per-phase")
-        .arg(args.updates_per_phase.to_string())
         .arg("--max-episodes")
         .arg(args.max_episodes.to_string())
         .arg("--eval-episodes")

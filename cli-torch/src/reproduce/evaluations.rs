@@ -34,38 +34,72 @@ pub(super) fn evaluate_all(
             .collect()
     };
     let (ddqn_checkpoints, paper_checkpoints) = (checkpoints(&runs), checkpoints(&paper_runs));
-    let mut targets: Vec<(String, String, Arc<Scenario>, Vec<u32>)> = Vec::new();
+    let mut targets: Vec<Target> = Vec::new();
     for n in &plan.test {
         let name = DatasetName::parse(n)?;
         let sc = source.scenario(&name)?;
         let eps = spread(&name.episodes(&sc), args.eval_episodes);
-        targets.push((n.clone(), plan.provenance.clone(), sc, eps));
+        let split = split_name(&name);
+        targets.push((n.clone(), plan.provenance.clone(), sc, eps, split));
     }
     if let Some(sc) = excerpt_sc {
-        let eps = spread(&sc.episodes(), args.eval_episodes);
-        targets.push(("excerpt".into(), "ngsim-excerpt".into(), Arc::clone(sc), eps));
+        // Its held-out vehicles when the DDQN trained on the others, else every vehicle.
+        let name = DatasetName::parse(if plan.excerpt_phase {
+            super::EXCERPT_TEST
+        } else {
+            super::EXCERPT_SOURCE
+        })?;
+        let eps = spread(&name.episodes(sc), args.eval_episodes);
+        let split = split_name(&name);
+        targets.push(("excerpt".into(), "ngsim-excerpt".into(), Arc::clone(sc), eps, split));
     }
     let eval_path = args.out.join("evaluations.json");
     let cached: Vec<Value> =
         if eval_path.exists() { read_json(&eval_path).unwrap_or_default() } else { Vec::new() };
-    for (name, provenance, sc, eps) in &targets {
+    for (name, provenance, sc, eps, split) in &targets {
         for p in policy_list(args, &ddqn_checkpoints, &paper_checkpoints) {
             if let Some(v) = cached.iter().find(|v| {
                 v["dataset"] == json!(name)
                     && v["key"] == json!(p.key)
                     && v["episodes"] == json!(eps.len())
+                    && cached_split(v) == *split
                     && cached_margin(v) == p.comfort_margin.unwrap_or(0.0)
             }) {
                 evaluations.push(v.clone());
                 continue;
             }
-            let v = evaluate_one(args, &p, name, provenance, sc, eps)?;
+            let mut v = evaluate_one(args, &p, name, provenance, sc, eps)?;
+            v["split"] = json!(split);
             evaluations.push(v);
             write_json(&eval_path, &evaluations)?;
         }
     }
     write_json(&eval_path, &evaluations)?;
     Ok(evaluations)
+}
+
+/// One evaluation target: dataset key, provenance, scenario, episodes and their split.
+type Target = (String, String, Arc<Scenario>, Vec<u32>, &'static str);
+
+/// `test`, `train` or `all`: which of a window's vehicles a dataset name evaluates.
+fn split_name(name: &DatasetName) -> &'static str {
+    match name.test {
+        Some(true) => "test",
+        Some(false) => "train",
+        None => "all",
+    }
+}
+
+/// The split a cached evaluation ran on (evaluations from before splits were recorded ran
+/// on the test windows' names and on every vehicle of the excerpt).
+fn cached_split(v: &Value) -> &str {
+    match v["split"].as_str() {
+        Some(s) => s,
+        None if v["dataset"] == "excerpt" => "all",
+        None => v["dataset"]
+            .as_str()
+            .map_or("all", |d| DatasetName::parse(d).map_or("all", |n| split_name(&n))),
+    }
 }
 
 /// The comfort margin a cached evaluation ran with (evaluations from before the margin existed

@@ -35,6 +35,14 @@ use serde::{Deserialize, Serialize};
 use serde_json::{Value, json};
 
 use data::Windows;
+
+/// The name of the real excerpt among a study's data (`excerpt=FILE`, see
+/// `pmp_common::ngsim::split_entry`).
+pub const EXCERPT_SOURCE: &str = "excerpt";
+/// The DDQN's curriculum phase on the excerpt's training vehicles.
+pub const EXCERPT_PHASE: &str = "excerpt@train";
+/// The excerpt's held-out vehicles: its split in the study's evaluations.
+pub const EXCERPT_TEST: &str = "excerpt@test";
 pub use evaluations::{ARGMAX_ROW, PAPER_SETUP_ROW};
 
 /// What a study runs on and with which settings; `plan.json` under `--out`.
@@ -54,6 +62,10 @@ pub struct Plan {
     pub congestion: Vec<(String, String)>,
     /// The real excerpt evaluated besides (synthetic studies only).
     pub excerpt: Option<PathBuf>,
+    /// Whether the DDQN curriculum ends with a phase on the excerpt's training vehicles
+    /// ([`EXCERPT_PHASE`]; the excerpt's section then evaluates its held-out vehicles).
+    #[serde(default)]
+    pub excerpt_phase: bool,
     /// Seeds, epochs, budgets: every argument that changes a result.
     pub settings: Value,
 }

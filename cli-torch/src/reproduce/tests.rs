@@ -123,6 +123,15 @@ fn the_synthetic_plan_is_the_papers_curriculum_and_is_stable() {
     assert_eq!(plan.files.len(), 6);
     assert!(plan.files.iter().all(|f| f.is_file()), "{:?}", plan.files);
     assert!(plan.excerpt.as_deref().is_some_and(Path::is_file));
+    // The DDQN starts on the excerpt's training vehicles unless told not to, and never
+    // without the excerpt.
+    assert!(plan.excerpt_phase);
+    assert_eq!(plan.settings["excerpt_updates"], json!(2 * a.updates_per_phase));
+    let no_training = args(&["--out", &out, "--synth-minutes", "0.2", "--no-excerpt-training"]);
+    assert!(!super::data::make_plan(&no_training).expect("plan").excerpt_phase);
+    let no_excerpt = args(&["--out", &out, "--synth-minutes", "0.2", "--no-excerpt"]);
+    let p = super::data::make_plan(&no_excerpt).expect("plan");
+    assert!(p.excerpt.is_none() && !p.excerpt_phase);
     // A second plan reuses the synthesised files and equals the first (a study resumes).
     assert_eq!(super::data::make_plan(&a).expect("plan again"), plan);
 }

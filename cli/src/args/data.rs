@@ -9,7 +9,9 @@ use pmp_common::ngsim::{self, Dataset, ParseOptions, WindowSpec};
 #[derive(Debug, Args, Clone)]
 pub struct DataArgs {
     /// NGSIM files (export CSV or research .txt, plain or .gz); one window is used per file
-    /// set. Defaults to the embedded real US-101 excerpt.
+    /// set. An entry `NAME=FILE` is a named file, reached by the dataset name `NAME` (e.g.
+    /// `excerpt@train` in a curriculum) and by `--window NAME`, never by a window name.
+    /// Defaults to the embedded real US-101 excerpt.
     #[arg(long, env = "PMP_DATA", value_delimiter = ',')]
     pub data: Vec<PathBuf>,
     /// Window to select, e.g. `us-101:0750-0805`.
@@ -27,11 +29,25 @@ impl DataArgs {
         if self.data.is_empty() { vec![crate::embedded_data()] } else { self.data.clone() }
     }
 
-    /// Loads the one selected window.
+    /// Loads the one selected window (`--window NAME` selects a named file's).
     pub fn load(&self) -> anyhow::Result<Dataset> {
-        let window = self.window.as_deref().map(WindowSpec::parse).transpose()?;
+        let entries = self.files();
+        let split: Vec<(Option<&str>, &std::path::Path)> =
+            entries.iter().map(|e| ngsim::split_entry(e)).collect();
+        let named = self.window.as_deref().and_then(|w| split.iter().find(|(n, _)| *n == Some(w)));
+        let (files, window) = match named {
+            Some((_, f)) => (vec![f.to_path_buf()], None),
+            None => {
+                let unnamed: Vec<PathBuf> = split
+                    .iter()
+                    .filter(|(n, _)| n.is_none())
+                    .map(|(_, f)| f.to_path_buf())
+                    .collect();
+                (unnamed, self.window.as_deref().map(WindowSpec::parse).transpose()?)
+            }
+        };
         let opts = ParseOptions { window, lenient: self.lenient, ..ParseOptions::default() };
-        let (ds, report) = ngsim::load_one(&self.files(), &opts)?;
+        let (ds, report) = ngsim::load_one(&files, &opts)?;
         if let Some(d) = report.drops() {
             eprintln!("{}: {d}", ds.name);
         }
@@ -51,4 +67,24 @@ pub struct SourceArgs {
     /// Directory of the prediction cache.
     #[arg(long, env = "PMP_CACHE", default_value = "runs/cache")]
     pub cache: PathBuf,
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_named_file_is_loaded_by_its_name_and_the_unnamed_by_window() {
+        let named = PathBuf::from(format!("excerpt={}", crate::embedded_data().display()));
+        let args = |window: Option<&str>| DataArgs {
+            data: vec![named.clone()],
+            window: window.map(String::from),
+            lenient: false,
+        };
+        let ds = args(Some("excerpt")).load().expect("the named file");
+        assert_eq!(ds.name, "us-101:0750-0805");
+        // Without its name it is not among the files a window is chosen from.
+        let err = args(Some("us-101:0750-0805")).load().unwrap_err().to_string();
+        assert!(err.contains("no rows selected"), "{err}");
+    }
 }

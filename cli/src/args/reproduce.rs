@@ -66,6 +66,17 @@ pub struct ReproduceArgs {
     /// Leave out the section on the real NGSIM excerpt shipped with pmp (default data only).
     #[arg(long)]
     pub no_excerpt: bool,
+    /// Leave the real excerpt out of the DDQN's training. By default (synthetic studies with
+    /// the excerpt) the DDQN curriculum ends with a phase on the excerpt's training vehicles
+    /// (4 in 5), and the excerpt's section evaluates its held-out vehicles (1 in 5) only.
+    #[arg(long, env = "PMP_NO_EXCERPT_TRAINING")]
+    pub no_excerpt_training: bool,
+    /// Update budget of the phase on the excerpt's training vehicles; default twice
+    /// `--updates-per-phase` (with the same budget as the synthetic phases the held-out
+    /// vehicles' reward was -3.74 per step over 5 seeds, with twice -3.14 over 3: README,
+    /// "Reproducing the paper").
+    #[arg(long, env = "PMP_EXCERPT_UPDATES")]
+    pub excerpt_updates: Option<u64>,
     /// Clear the replay at each curriculum phase, as the paper trains per dataset. By default
     /// the replay keeps its transitions across phases (FIFO at its capacity): over 5 seeds that
     /// kept every seed on the road and raised the synthetic windows' reward (README,

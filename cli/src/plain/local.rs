@@ -11,6 +11,11 @@ use std::sync::mpsc;
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, bail};
+
+/// The update budget of each phase of the built-in curricula (the held-out returns flatten
+/// after 30,000–40,000 updates in all; with 20,000 two of four seeds left the road on
+/// 1.4–1.8 % of the held-out steps, with 40,000 none above 0.7 %: README "Learning").
+pub const DEFAULT_UPDATES_PER_PHASE: u64 = 40_000;
 use clap::Args;
 use pmp_proto::v1::learner_client::LearnerClient;
 use pmp_proto::v1::replay_client::ReplayClient;
@@ -48,11 +53,10 @@ pub struct LocalArgs {
     /// Curriculum of the learner (`default`, `paper` or a JSON file).
     #[arg(long, env = "PMP_CURRICULUM", default_value = "default")]
     pub curriculum: String,
-    /// Update budget of each phase (the held-out returns flatten after 30,000–40,000
-    /// updates in all; with 20,000 two of four seeds left the road on 1.4–1.8 % of the
-    /// held-out steps, with 40,000 none above 0.7 %: README "Learning").
-    #[arg(long, env = "PMP_UPDATES_PER_PHASE", default_value_t = 40_000)]
-    pub updates_per_phase: u64,
+    /// Update budget of each phase; default [`DEFAULT_UPDATES_PER_PHASE`] for the `default`
+    /// and `paper` curricula, and a curriculum file's own budgets per phase unless given.
+    #[arg(long, env = "PMP_UPDATES_PER_PHASE")]
+    pub updates_per_phase: Option<u64>,
     /// Passes over each phase's episodes.
     #[arg(long, env = "PMP_PASSES", default_value_t = 1)]
     pub passes: u32,
@@ -286,8 +290,6 @@ pub fn run(args: LocalArgs) -> anyhow::Result<()> {
             .arg(args.out.join("learner"))
             .arg("--curriculum")
             .arg(&args.curriculum)
-            .arg("--updates-per-phase")
-            .arg(args.updates_per_phase.to_string())
             .arg("--passes")
             .arg(args.passes.to_string())
             .arg("--eval-episodes")
@@ -301,6 +303,10 @@ pub fn run(args: LocalArgs) -> anyhow::Result<()> {
             .args(args.ddqn.to_args())
             .arg("--seed")
             .arg(args.seed.to_string());
+        let builtin = matches!(args.curriculum.as_str(), "default" | "paper");
+        if let Some(u) = args.updates_per_phase.or(builtin.then_some(DEFAULT_UPDATES_PER_PHASE)) {
+            learner.arg("--updates-per-phase").arg(u.to_string());
+        }
         if let Some(m) = args.max_episodes {
             learner.arg("--max-episodes").arg(m.to_string());
         }

@@ -17,9 +17,31 @@ pub use parse::{
 };
 pub use window::{Location, WindowSelect, WindowSpec, nominal_start_ms, window_name};
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 use crate::Result;
+
+/// Whether `s` names a data file (`NAME=FILE`) rather than a window: lower-case letters,
+/// digits, `-` and `_`, starting with a letter (a window name has a `:`, a path a `/` or a
+/// `.`).
+pub fn is_source_name(s: &str) -> bool {
+    s.starts_with(|c: char| c.is_ascii_lowercase())
+        && s.chars().all(|c| c.is_ascii_lowercase() || c.is_ascii_digit() || c == '-' || c == '_')
+}
+
+/// Splits a data entry into its name and file: `NAME=FILE` gives `(Some(NAME), FILE)`, any
+/// other entry is an unnamed file. A named file is reached only by its name, so a real
+/// recording can sit beside a synthetic window of the same time and place.
+pub fn split_entry(entry: &Path) -> (Option<&str>, &Path) {
+    if let Some((name, file)) = entry.to_str().and_then(|s| s.split_once('='))
+        && is_source_name(name)
+        && name != "default"
+        && !file.is_empty()
+    {
+        return (Some(name), Path::new(file));
+    }
+    (None, entry)
+}
 
 /// Reads `paths` and returns one indexed [`Dataset`] per (site, window) found, ordered by site
 /// and time, with the report of what was read and skipped.
@@ -65,5 +87,20 @@ pub fn load_one(paths: &[PathBuf], opts: &ParseOptions) -> Result<(Dataset, Pars
                 sets.iter().map(|d| d.name.as_str()).collect::<Vec<_>>().join(", ")
             ),
         )),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn entries_split_into_names_and_files() {
+        let e = PathBuf::from("excerpt=data/a.csv");
+        assert_eq!(split_entry(&e), (Some("excerpt"), Path::new("data/a.csv")));
+        for plain in ["data/a=b.csv", "a.csv", "default=a.csv", "Excerpt=a.csv", "x="] {
+            let p = PathBuf::from(plain);
+            assert_eq!(split_entry(&p), (None, p.as_path()), "{plain}");
+        }
     }
 }
