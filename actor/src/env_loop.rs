@@ -59,7 +59,10 @@ impl EnvLoop {
         }
     }
 
-    fn complete(&mut self, l: OpenLease, version: u64) {
+    /// Completes a lease on the runtime, without waiting for the answer (the environments
+    /// go on stepping for the round trip); the task is returned so that the loop can wait
+    /// for every completion before it reports.
+    fn complete(&mut self, l: OpenLease, version: u64) -> tokio::task::JoinHandle<()> {
         let req = CompleteLeaseRequest {
             actor_id: self.sh.cfg.id.clone(),
             lease_id: l.id,
@@ -69,15 +72,52 @@ impl EnvLoop {
             cruise_dropped: l.cruise_dropped,
             weights_version: version,
         };
-        let c = self.learner.clone();
-        let r = self.rt.block_on(retry("CompleteLease", 20, &self.sh.stop, || {
-            let mut c = c.clone();
-            let req = req.clone();
-            async move { c.complete_lease(req).await }
-        }));
-        if let Err(e) = r {
-            tracing::warn!(lease = l.id, error = %e, "lease completion failed (it will expire)");
-        }
+        let (c, sh, id) = (self.learner.clone(), Arc::clone(&self.sh), l.id);
+        self.rt.spawn(async move {
+            let r = retry("CompleteLease", 20, &sh.stop, || {
+                let mut c = c.clone();
+                let req = req.clone();
+                async move { c.complete_lease(req).await }
+            })
+            .await;
+            if let Err(e) = r {
+                tracing::warn!(lease = id, error = %e, "lease completion failed (it will expire)");
+            }
+        })
+    }
+
+    /// Asks the learner for episodes and renewals on the runtime; the answer comes on the
+    /// returned channel while the environments step.
+    fn ask_lease(&self, req: LeaseRequest) -> std::sync::mpsc::Receiver<Result<Lease>> {
+        let (tx, rx) = std::sync::mpsc::sync_channel(1);
+        let (lc, sh, envs) = (self.learner.clone(), Arc::clone(&self.sh), self.sh.cfg.envs as u32);
+        self.rt.spawn(async move {
+            let r = retry("LeaseEpisodes", 60, &sh.stop, || {
+                let mut c = lc.clone();
+                let req = req.clone();
+                async move {
+                    match c.lease_episodes(req.clone()).await {
+                        // A learner restarted from a checkpoint older than this actor's
+                        // registration: register again, then ask again.
+                        Err(s)
+                            if s.code() == tonic::Code::FailedPrecondition
+                                && s.message().contains("not registered") =>
+                        {
+                            tracing::warn!(
+                                "the learner does not know this actor; registering again"
+                            );
+                            let r = RegisterRequest { actor_id: req.actor_id.clone(), envs };
+                            c.register(r).await?;
+                            c.lease_episodes(req).await
+                        }
+                        other => other,
+                    }
+                }
+            })
+            .await;
+            let _ = tx.send(r.map(tonic::Response::into_inner));
+        });
+        rx
     }
 
     pub(super) fn run(mut self) -> Result<ActorReport> {
@@ -111,6 +151,10 @@ impl EnvLoop {
         let renew_every = Duration::from_secs_f64((s.lease_timeout_s / 3.0).max(0.2));
         let mut last_renewal = Instant::now();
         let mut next_lease_at = Instant::now();
+        // The lease request on its way (its answer, and whether it asked for episodes), and
+        // the lease completions not yet answered.
+        let mut asking: Option<(std::sync::mpsc::Receiver<Result<Lease>>, bool)> = None;
+        let mut completing: Vec<tokio::task::JoinHandle<()>> = Vec::new();
         let mut env_steps = 0u64;
         // The exploration clock: all actors' environment steps as the learner last counted
         // them, plus this actor's own since that answer.
@@ -141,80 +185,81 @@ impl EnvLoop {
                 }
             }
             self.sh.metrics.weights_version.set(net.version() as f64);
-            // Lease ahead (keep at least one episode waiting per environment), and renew the
-            // open leases every third of their timeout.
+            // Lease ahead (keep two episodes waiting per environment), and renew the open
+            // leases every third of their timeout. The request runs on the runtime while
+            // the environments step; the loop waits for the answer only when it has nothing
+            // to step (an actor far from its learner loses no time to the round trip).
             let waiting: usize = leases.iter().map(|l| l.pending.len()).sum();
-            let renew_due = !leases.is_empty() && last_renewal.elapsed() >= renew_every;
-            if renew_due || (waiting < n && Instant::now() >= next_lease_at) {
-                request_id += 1;
-                let want =
-                    if waiting < n && Instant::now() >= next_lease_at { n as u32 } else { 0 };
-                let req = LeaseRequest {
-                    actor_id: cfg.id.clone(),
-                    request_id,
-                    max_episodes: want,
-                    renew: if renew_due {
-                        leases.iter().map(|l| l.id).collect()
-                    } else {
-                        Vec::new()
-                    },
-                };
-                if renew_due {
-                    last_renewal = Instant::now();
+            if asking.is_none() {
+                let renew_due = !leases.is_empty() && last_renewal.elapsed() >= renew_every;
+                let more = waiting < 2 * n && Instant::now() >= next_lease_at;
+                if renew_due || more {
+                    request_id += 1;
+                    let req = LeaseRequest {
+                        actor_id: cfg.id.clone(),
+                        request_id,
+                        max_episodes: if more { 2 * n as u32 } else { 0 },
+                        renew: if renew_due {
+                            leases.iter().map(|l| l.id).collect()
+                        } else {
+                            Vec::new()
+                        },
+                    };
+                    if renew_due {
+                        last_renewal = Instant::now();
+                    }
+                    asking = Some((self.ask_lease(req), more));
                 }
-                let lc = self.learner.clone();
-                let envs = n as u32;
-                let lease = self
-                    .rt
-                    .block_on(retry("LeaseEpisodes", 60, &self.sh.stop, || {
-                        let mut c = lc.clone();
-                        let req = req.clone();
-                        async move {
-                            match c.lease_episodes(req.clone()).await {
-                                // A learner restarted from a checkpoint older than this actor's
-                                // registration: register again, then ask again.
-                                Err(s)
-                                    if s.code() == tonic::Code::FailedPrecondition
-                                        && s.message().contains("not registered") =>
-                                {
-                                    tracing::warn!(
-                                        "the learner does not know this actor; registering again"
-                                    );
-                                    let r =
-                                        RegisterRequest { actor_id: req.actor_id.clone(), envs };
-                                    c.register(r).await?;
-                                    c.lease_episodes(req).await
-                                }
-                                other => other,
-                            }
-                        }
-                    }))?
-                    .into_inner();
-                if lease.env_steps > clock_base {
-                    clock_base = lease.env_steps;
-                    clock_own_at = env_steps;
-                }
-                if lease.finished {
-                    // The curriculum is over: running episodes are of no use any more.
-                    break "finished";
-                } else if want == 0 {
-                    // A renewal only.
-                } else if lease.lease_id == 0 {
-                    next_lease_at =
-                        Instant::now() + Duration::from_millis(lease.retry_after_ms.max(50));
+            }
+            if let Some((rx, more)) = &asking {
+                let idle = waiting == 0 && rollout.active() == 0;
+                let answer = if idle {
+                    rx.recv_timeout(Duration::from_millis(20)).map_err(|e| match e {
+                        std::sync::mpsc::RecvTimeoutError::Timeout => None,
+                        std::sync::mpsc::RecvTimeoutError::Disconnected => Some(()),
+                    })
                 } else {
-                    self.sh.metrics.leases.inc();
-                    leases.push(OpenLease {
-                        id: lease.lease_id,
-                        phase: lease.phase,
-                        dataset: lease.dataset,
-                        pending: lease.episodes.into(),
-                        running: 0,
-                        results: Vec::new(),
-                        env_steps: 0,
-                        transitions: 0,
-                        cruise_dropped: 0,
-                    });
+                    rx.try_recv().map_err(|e| match e {
+                        std::sync::mpsc::TryRecvError::Empty => None,
+                        std::sync::mpsc::TryRecvError::Disconnected => Some(()),
+                    })
+                };
+                let more = *more;
+                match answer {
+                    Err(None) => {}
+                    Err(Some(())) => {
+                        return Err(ActorError::Config("the lease request was dropped".into()));
+                    }
+                    Ok(lease) => {
+                        asking = None;
+                        let lease = lease?;
+                        if lease.env_steps > clock_base {
+                            clock_base = lease.env_steps;
+                            clock_own_at = env_steps;
+                        }
+                        if lease.finished {
+                            // The curriculum is over: running episodes are of no use any more.
+                            break 'run "finished";
+                        } else if !more {
+                            // A renewal only.
+                        } else if lease.lease_id == 0 {
+                            next_lease_at = Instant::now()
+                                + Duration::from_millis(lease.retry_after_ms.max(50));
+                        } else {
+                            self.sh.metrics.leases.inc();
+                            leases.push(OpenLease {
+                                id: lease.lease_id,
+                                phase: lease.phase,
+                                dataset: lease.dataset,
+                                pending: lease.episodes.into(),
+                                running: 0,
+                                results: Vec::new(),
+                                env_steps: 0,
+                                transitions: 0,
+                                cruise_dropped: 0,
+                            });
+                        }
+                    }
                 }
             }
             // Start episodes on idle slots.
@@ -227,7 +272,9 @@ impl EnvLoop {
                 l.running += 1;
             }
             if rollout.active() == 0 {
-                std::thread::sleep(Duration::from_millis(20));
+                if asking.is_none() {
+                    std::thread::sleep(Duration::from_millis(20));
+                }
                 continue;
             }
             let clock = clock_base + (env_steps - clock_own_at);
@@ -300,12 +347,17 @@ impl EnvLoop {
             while k < leases.len() {
                 if leases[k].pending.is_empty() && leases[k].running == 0 {
                     let l = leases.remove(k);
-                    self.complete(l, net.version());
+                    completing.retain(|h| !h.is_finished());
+                    completing.push(self.complete(l, net.version()));
                 } else {
                     k += 1;
                 }
             }
         };
+        // Every completed lease's answer before the report (each retries for a bounded time).
+        for h in completing {
+            let _ = self.rt.block_on(h);
+        }
         // What is left goes to the replay unless the curriculum is over (it would be of no
         // use, and a replay whose learner stopped sampling may hold it back forever).
         if !out.is_empty() && stopped_by != "finished" {

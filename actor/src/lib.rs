@@ -44,8 +44,8 @@ use pmp_proto::metrics::{Counter, Gauge, Registry};
 use pmp_proto::v1::learner_client::LearnerClient;
 use pmp_proto::v1::replay_client::ReplayClient;
 use pmp_proto::v1::{
-    CompleteLeaseRequest, EpisodeResult, InsertBatch, LeaseRequest, RegisterRequest, Transition,
-    WeightsRequest,
+    CompleteLeaseRequest, EpisodeResult, InsertBatch, Lease, LeaseRequest, RegisterRequest,
+    Transition, WeightsRequest,
 };
 
 mod env_loop;

@@ -18,6 +18,7 @@ use crate::cli::{excerpt, pmp};
 
 mod faults;
 mod full_disk;
+mod latency;
 mod load;
 mod partition;
 mod rpc;
