@@ -58,6 +58,7 @@ pub fn learner(args: LearnerArgs) -> anyhow::Result<()> {
         auth_tokens: args.auth_tokens.clone(),
         tls_cert: args.tls.tls_cert.clone(),
         tls_key: args.tls.tls_key.clone(),
+        tls_client_ca: args.tls.tls_client_ca.clone(),
         ..LearnerConfig::default()
     };
     cfg.ddqn.batch_size = args.batch_size;

@@ -43,6 +43,13 @@ pub struct Cli {
     /// (servers started with --tls-cert); without it, the system's roots.
     #[arg(long, global = true, env = "PMP_TLS_CA")]
     pub tls_ca: Option<PathBuf>,
+    /// Certificate (PEM) this process's clients show to servers started with
+    /// --tls-client-ca (mutual TLS); with --tls-client-key.
+    #[arg(long, global = true, env = "PMP_TLS_CLIENT_CERT", requires = "tls_client_key")]
+    pub tls_client_cert: Option<PathBuf>,
+    /// The private key of --tls-client-cert (PEM).
+    #[arg(long, global = true, env = "PMP_TLS_CLIENT_KEY", requires = "tls_client_cert")]
+    pub tls_client_key: Option<PathBuf>,
     /// Seconds to wait for --token-file to appear before failing (0: fail at once). For
     /// containers that start beside the one that creates the token table (`--auth-init`).
     #[arg(long, global = true, env = "PMP_TOKEN_FILE_WAIT_S", default_value_t = 0.0)]
@@ -94,6 +101,12 @@ pub fn run(torch: impl FnOnce(args::TorchCommand, i32) -> anyhow::Result<()>) ->
     }
     if let Some(p) = &cli.tls_ca
         && let Err(e) = pmp_proto::tls::set_client_ca_file(p)
+    {
+        eprintln!("error: {e}");
+        return ExitCode::FAILURE;
+    }
+    if let (Some(c), Some(k)) = (&cli.tls_client_cert, &cli.tls_client_key)
+        && let Err(e) = pmp_proto::tls::set_client_identity_files(c, k)
     {
         eprintln!("error: {e}");
         return ExitCode::FAILURE;

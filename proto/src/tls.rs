@@ -6,6 +6,11 @@
 //! the CA of `--tls-ca FILE` (PEM) when given, else against the system's roots. A token (see
 //! [`crate::auth`]) then crosses the network encrypted. The Prometheus endpoints stay plain
 //! HTTP (read-only, no tokens).
+//!
+//! Mutual TLS: a server also given `--tls-client-ca FILE` accepts only clients that show a
+//! certificate that CA signed; a client shows the one of `--tls-client-cert FILE
+//! --tls-client-key FILE`. A client without one is turned away at the handshake, before any
+//! call (tokens still decide what an admitted client may do).
 
 use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
@@ -35,7 +40,8 @@ pub enum TlsError {
         /// The block expected, e.g. `BEGIN CERTIFICATE`.
         marker: &'static str,
     },
-    /// A certificate without its key, or a key without its certificate.
+    /// A certificate without its key, a key without its certificate, or a client CA
+    /// without the server's own certificate.
     #[error("TLS needs both a certificate and its key: {given} given, {missing} missing")]
     Incomplete {
         /// The option given.
@@ -55,13 +61,16 @@ pub enum TlsError {
     },
 }
 
-/// A server's certificate chain and private key, PEM files.
+/// A server's certificate chain and private key, PEM files, and the CA its clients'
+/// certificates must be signed by (mutual TLS), if any.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct ServerTlsFiles {
     /// The certificate chain, leaf first.
     pub cert: PathBuf,
     /// Its private key (PKCS#8, PKCS#1 or SEC1).
     pub key: PathBuf,
+    /// The CA of the clients' certificates: with it, a client without one is refused.
+    pub client_ca: Option<PathBuf>,
 }
 
 fn read_pem(what: &'static str, path: &Path, marker: &'static str) -> Result<Vec<u8>, TlsError> {
@@ -84,11 +93,18 @@ impl ServerTlsFiles {
     pub fn from_options(
         cert: Option<&Path>,
         key: Option<&Path>,
+        client_ca: Option<&Path>,
     ) -> Result<Option<ServerTlsFiles>, TlsError> {
         match (cert, key) {
-            (Some(c), Some(k)) => {
-                Ok(Some(ServerTlsFiles { cert: c.to_path_buf(), key: k.to_path_buf() }))
-            }
+            (Some(c), Some(k)) => Ok(Some(ServerTlsFiles {
+                cert: c.to_path_buf(),
+                key: k.to_path_buf(),
+                client_ca: client_ca.map(Path::to_path_buf),
+            })),
+            (None, None) if client_ca.is_some() => Err(TlsError::Incomplete {
+                given: "tls_client_ca",
+                missing: "tls_cert and tls_key",
+            }),
             (None, None) => Ok(None),
             (Some(_), None) => Err(TlsError::Incomplete { given: "tls_cert", missing: "tls_key" }),
             (None, Some(_)) => Err(TlsError::Incomplete { given: "tls_key", missing: "tls_cert" }),
@@ -99,7 +115,15 @@ impl ServerTlsFiles {
     pub fn load(&self) -> Result<ServerTlsConfig, TlsError> {
         let cert = read_pem("certificate", &self.cert, "CERTIFICATE")?;
         let key = read_pem("key", &self.key, "PRIVATE KEY")?;
-        Ok(ServerTlsConfig::new().identity(Identity::from_pem(cert, key)))
+        let config = ServerTlsConfig::new().identity(Identity::from_pem(cert, key));
+        Ok(match &self.client_ca {
+            Some(ca) => config.client_ca_root(Certificate::from_pem(read_pem(
+                "client CA",
+                ca,
+                "CERTIFICATE",
+            )?)),
+            None => config,
+        })
     }
 
     /// The error of a configuration rustls refused (a key that is not the certificate's, a
@@ -114,19 +138,31 @@ impl ServerTlsFiles {
 }
 
 /// A tonic server builder: with TLS from a configuration's certificate and key paths when
-/// both are given, plain text when neither is, an error when only one is.
+/// both are given (and client certificates required when `client_ca` is), plain text when
+/// neither is, an error when only one is.
 pub fn server_builder(
     cert: Option<&Path>,
     key: Option<&Path>,
+    client_ca: Option<&Path>,
 ) -> Result<tonic::transport::Server, TlsError> {
     let b = tonic::transport::Server::builder();
-    match ServerTlsFiles::from_options(cert, key)? {
+    match ServerTlsFiles::from_options(cert, key, client_ca)? {
         None => Ok(b),
         Some(files) => b.tls_config(files.load()?).map_err(|e| files.refused(&e)),
     }
 }
 
 static CLIENT_CA: OnceLock<Certificate> = OnceLock::new();
+static CLIENT_IDENTITY: OnceLock<Identity> = OnceLock::new();
+
+/// Sets the certificate and key this process's clients show to `https://` servers that
+/// require one (`--tls-client-cert`, `--tls-client-key`); call before any client is made.
+pub fn set_client_identity_files(cert: &Path, key: &Path) -> Result<(), TlsError> {
+    let c = read_pem("client certificate", cert, "CERTIFICATE")?;
+    let k = read_pem("client key", key, "PRIVATE KEY")?;
+    let _ = CLIENT_IDENTITY.set(Identity::from_pem(c, k));
+    Ok(())
+}
 
 /// Sets the CA that this process's clients check `https://` servers against (the `--tls-ca`
 /// option); call before any client is made.
@@ -139,9 +175,13 @@ pub fn set_client_ca_file(path: &Path) -> Result<(), TlsError> {
 /// The client TLS configuration of an `https://` address: the process's CA, else the
 /// system's roots.
 pub fn client_config() -> ClientTlsConfig {
-    match CLIENT_CA.get() {
+    let c = match CLIENT_CA.get() {
         Some(ca) => ClientTlsConfig::new().ca_certificate(ca.clone()),
         None => ClientTlsConfig::new().with_native_roots(),
+    };
+    match CLIENT_IDENTITY.get() {
+        Some(id) => c.identity(id.clone()),
+        None => c,
     }
 }
 
@@ -156,10 +196,21 @@ mod tests {
         let junk = dir.join("junk.pem");
         std::fs::write(&junk, "not a certificate\n").unwrap();
         let missing = dir.join("missing.pem");
-        let e = ServerTlsFiles { cert: missing.clone(), key: junk.clone() }.load().unwrap_err();
+        let files = |cert: &Path, key: &Path, client_ca: Option<&Path>| ServerTlsFiles {
+            cert: cert.to_path_buf(),
+            key: key.to_path_buf(),
+            client_ca: client_ca.map(Path::to_path_buf),
+        };
+        let e = files(&missing, &junk, None).load().unwrap_err();
         assert!(e.to_string().contains("TLS certificate") && e.to_string().contains("missing.pem"));
-        let e = ServerTlsFiles { cert: junk.clone(), key: junk.clone() }.load().unwrap_err();
+        let e = files(&junk, &junk, None).load().unwrap_err();
         assert!(matches!(e, TlsError::NotPem { marker: "CERTIFICATE", .. }), "{e}");
+        // A client CA without the server's own certificate is half a set-up.
+        let e = ServerTlsFiles::from_options(None, None, Some(&junk)).unwrap_err();
+        assert!(e.to_string().contains("tls_client_ca given"), "{e}");
+        assert!(
+            set_client_identity_files(&junk, &junk).unwrap_err().to_string().contains("junk.pem")
+        );
         assert!(set_client_ca_file(&junk).unwrap_err().to_string().contains("junk.pem"));
         let _ = std::fs::remove_dir_all(&dir);
     }

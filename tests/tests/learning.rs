@@ -176,6 +176,15 @@ fn reproduce_runs_the_whole_study_and_resumes() {
     // Two DDQN seeds, each through the four synthetic windows and a last phase on the real
     // excerpt's training vehicles, each phase evaluated on both tests.
     assert_eq!(report["plan"]["excerpt_phase"], true);
+    let curriculum: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.join("curriculum.json")).unwrap()).unwrap();
+    let budgets: Vec<u64> = curriculum["phases"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|p| p["updates"].as_u64().unwrap())
+        .collect();
+    assert_eq!(budgets, [60, 60, 60, 60, 120], "{curriculum}");
     let runs = report["ddqn_runs"].as_array().unwrap();
     assert_eq!(runs.len(), 2);
     for r in runs {
@@ -183,10 +192,16 @@ fn reproduce_runs_the_whole_study_and_resumes() {
         assert_eq!(phases.len(), 5, "{r}");
         assert_eq!(phases[0]["dataset"], "us-101:0750-0805", "{r}");
         assert_eq!(phases[4]["dataset"], "excerpt@train", "{r}");
-        // Each phase ran the budget the study's curriculum file gives it: the excerpt's twice
-        // the synthetic windows'.
-        let budgets: Vec<u64> = phases.iter().map(|p| p["updates"].as_u64().unwrap()).collect();
-        assert_eq!(budgets, [60, 60, 60, 60, 120], "{r}");
+        // Each phase ran at least the budget the study's curriculum file gives it (the
+        // excerpt's twice the synthetic windows'; a phase also runs until its episodes are
+        // collected), not `pmp local`'s default of 40,000.
+        for (p, budget) in phases.iter().zip(&budgets) {
+            let done = p["updates"].as_u64().unwrap();
+            assert!(
+                done >= *budget && done < 40_000,
+                "{done} updates for a budget of {budget}: {r}"
+            );
+        }
         for p in phases {
             assert_eq!(p["evaluation"].as_object().unwrap().len(), 2, "{p}");
         }

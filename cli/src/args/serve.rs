@@ -135,4 +135,8 @@ pub struct TlsArgs {
     /// The private key of --tls-cert (PEM: PKCS#8, PKCS#1 or SEC1).
     #[arg(long, env = "PMP_TLS_KEY", requires = "tls_cert")]
     pub tls_key: Option<PathBuf>,
+    /// Mutual TLS: the CA (PEM) whose certificates clients must show (--tls-client-cert);
+    /// a client without one is turned away at the handshake.
+    #[arg(long, env = "PMP_TLS_CLIENT_CA", requires = "tls_cert")]
+    pub tls_client_ca: Option<PathBuf>,
 }

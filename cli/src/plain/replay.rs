@@ -101,6 +101,7 @@ impl ReplayArgs {
             auth_tokens: self.auth_tokens.clone(),
             tls_cert: self.tls.tls_cert.clone(),
             tls_key: self.tls.tls_key.clone(),
+            tls_client_ca: self.tls.tls_client_ca.clone(),
             max_streams: self.max_streams,
             embedding_dim: self.embedding_dim,
             seed: self.seed,

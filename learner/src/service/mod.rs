@@ -127,6 +127,10 @@ pub struct LearnerConfig {
     pub tls_cert: Option<PathBuf>,
     /// The private key of `tls_cert` (PEM). Default none.
     pub tls_key: Option<PathBuf>,
+    /// CA of the clients' certificates (PEM): with it, only clients showing a certificate it
+    /// signed get past the handshake (mutual TLS). Default none.
+    #[serde(default)]
+    pub tls_client_ca: Option<PathBuf>,
     /// Continue from the newest training checkpoint under `out` when there is one (weights,
     /// target head, optimizer, update count, curriculum progress and open leases). Default
     /// true; false starts afresh (old checkpoints stay until pruned).
@@ -158,6 +162,7 @@ impl Default for LearnerConfig {
             auth_tokens: None,
             tls_cert: None,
             tls_key: None,
+            tls_client_ca: None,
             resume: true,
         }
     }
@@ -320,8 +325,12 @@ pub async fn spawn(
     cfg.curriculum.validate()?;
     let auth = pmp_proto::auth::AuthLayer::from_file(cfg.auth_tokens.as_deref())
         .map_err(|e| Error::invalid("learner.auth_tokens", e.to_string()))?;
-    let grpc = pmp_proto::tls::server_builder(cfg.tls_cert.as_deref(), cfg.tls_key.as_deref())
-        .map_err(|e| Error::invalid("learner.tls", e.to_string()))?;
+    let grpc = pmp_proto::tls::server_builder(
+        cfg.tls_cert.as_deref(),
+        cfg.tls_key.as_deref(),
+        cfg.tls_client_ca.as_deref(),
+    )
+    .map_err(|e| Error::invalid("learner.tls", e.to_string()))?;
     for (what, v) in [
         ("learner.publish_every", cfg.publish_every),
         ("learner.checkpoint_every", cfg.checkpoint_every),

@@ -96,6 +96,10 @@ pub struct ReplayConfig {
     pub tls_cert: Option<PathBuf>,
     /// The private key of `tls_cert` (PEM). Default none.
     pub tls_key: Option<PathBuf>,
+    /// CA of the clients' certificates (PEM): with it, only clients showing a certificate it
+    /// signed get past the handshake (mutual TLS). Default none.
+    #[serde(default)]
+    pub tls_client_ca: Option<PathBuf>,
     /// Seed of the sampler. Default 0.
     pub seed: u64,
 }
@@ -121,6 +125,7 @@ impl Default for ReplayConfig {
             max_streams: crate::state::DEFAULT_MAX_STREAMS,
             tls_cert: None,
             tls_key: None,
+            tls_client_ca: None,
             seed: 0,
         }
     }

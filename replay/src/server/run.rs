@@ -40,8 +40,12 @@ pub async fn spawn(cfg: ReplayConfig, on_signal: bool) -> Result<ReplayHandle, R
     let registry = Registry::new();
     let auth = pmp_proto::auth::AuthLayer::from_file(cfg.auth_tokens.as_deref())
         .map_err(|e| ReplayError::Config(e.to_string()))?;
-    let builder = pmp_proto::tls::server_builder(cfg.tls_cert.as_deref(), cfg.tls_key.as_deref())
-        .map_err(|e| ReplayError::Config(e.to_string()))?;
+    let builder = pmp_proto::tls::server_builder(
+        cfg.tls_cert.as_deref(),
+        cfg.tls_key.as_deref(),
+        cfg.tls_client_ca.as_deref(),
+    )
+    .map_err(|e| ReplayError::Config(e.to_string()))?;
     let svc = ReplayService::new(cfg.clone(), &registry)?;
     let shared = svc.shared();
     let (listener, addr) = pmp_proto::serve::bind(&cfg.listen).await?;

@@ -148,3 +148,154 @@ fn replay_learner_and_actor_train_over_tls_and_plain_or_untrusted_clients_are_re
     learner.stop();
     replay.stop();
 }
+
+/// A client certificate `dir/NAME.pem` (key `dir/NAME.key`) signed by `dir/ca.pem`, for
+/// client authentication.
+fn make_client_certificate(dir: &Path, name: &str) {
+    let run = |args: &[&str]| {
+        let out = Command::new("openssl").args(args).current_dir(dir).output().expect("openssl");
+        assert!(out.status.success(), "openssl {args:?}: {}", String::from_utf8_lossy(&out.stderr));
+    };
+    let (key, csr, pem) = (format!("{name}.key"), format!("{name}.csr"), format!("{name}.pem"));
+    let subject = format!("/CN={name}");
+    run(&[
+        "req",
+        "-newkey",
+        "ec",
+        "-pkeyopt",
+        "ec_paramgen_curve:P-256",
+        "-nodes",
+        "-keyout",
+        &key,
+        "-out",
+        &csr,
+        "-subj",
+        &subject,
+    ]);
+    std::fs::write(
+        dir.join("client.cnf"),
+        "basicConstraints=CA:FALSE\nkeyUsage=digitalSignature\nextendedKeyUsage=clientAuth\n",
+    )
+    .unwrap();
+    run(&[
+        "x509",
+        "-req",
+        "-in",
+        &csr,
+        "-CA",
+        "ca.pem",
+        "-CAkey",
+        "ca.key",
+        "-CAcreateserial",
+        "-out",
+        &pem,
+        "-days",
+        "2",
+        "-extfile",
+        "client.cnf",
+    ]);
+}
+
+/// Mutual TLS: a replay and a learner started with `--tls-client-ca` train with an actor that
+/// shows a certificate that CA signed (the learner shows one to the replay too); a client
+/// without a certificate, or with one another CA signed, is turned away at the handshake; a
+/// client CA without the server's own certificate is refused before listening.
+#[test]
+fn with_a_client_ca_only_clients_with_its_certificates_get_in() {
+    let dir = tempfile::tempdir().unwrap();
+    let certs = dir.path().join("certs");
+    let other = dir.path().join("other");
+    for d in [&certs, &other] {
+        std::fs::create_dir(d).unwrap();
+        make_certificates(d);
+    }
+    make_client_certificate(&certs, "actor");
+    make_client_certificate(&other, "stranger");
+    let ca = certs.join("ca.pem");
+    let path = |d: &Path, f: &str| d.join(f).into_os_string();
+    let identity = |d: &Path, name: &str| -> Vec<std::ffi::OsString> {
+        vec![
+            "--tls-ca".into(),
+            ca.clone().into_os_string(),
+            "--tls-client-cert".into(),
+            path(d, &format!("{name}.pem")),
+            "--tls-client-key".into(),
+            path(d, &format!("{name}.key")),
+        ]
+    };
+    let server_args = |c: &mut Command| {
+        c.arg("--tls-cert")
+            .arg(certs.join("server.pem"))
+            .arg("--tls-key")
+            .arg(certs.join("server.key"))
+            .arg("--tls-client-ca")
+            .arg(&ca)
+            .args(identity(&certs, "actor"));
+    };
+    let cache = dir.path().join("cache");
+    let mut rc = replay_cmd("127.0.0.1:0", &dir.path().join("replay.snap"));
+    server_args(&mut rc);
+    let mut replay = Proc::start("replay", rc);
+    let replay_url = format!("https://{}", replay.wait_addr(Duration::from_secs(30)));
+    let mut lc = learner_cmd(&replay_url, &dir.path().join("learner"), &cache, 1_000_000, 60.0);
+    server_args(&mut lc);
+    let mut learner = Proc::start("learner", lc);
+    let learner_url = format!("https://{}", learner.wait_addr(Duration::from_secs(120)));
+    let mut ac = actor_cmd("a0", &replay_url, &learner_url, &cache);
+    ac.args(identity(&certs, "actor"));
+    let mut a0 = Proc::start("actor-0", ac);
+
+    let with_cert: Vec<std::ffi::OsString> = identity(&certs, "actor");
+    let with_cert: Vec<&std::ffi::OsStr> = with_cert.iter().map(|s| s.as_os_str()).collect();
+    let t0 = Instant::now();
+    loop {
+        let out = pmp()
+            .args(["status", "--json", "--learner"])
+            .arg(&learner_url)
+            .args(&with_cert)
+            .output()
+            .unwrap();
+        let updates = serde_json::from_slice::<serde_json::Value>(&out.stdout)
+            .ok()
+            .and_then(|v| v["updates"].as_u64())
+            .unwrap_or(0);
+        if updates >= 50 {
+            break;
+        }
+        assert!(
+            t0.elapsed() < Duration::from_secs(240),
+            "no updates over mutual TLS ({}):\n{}\n{}",
+            String::from_utf8_lossy(&out.stderr),
+            learner.text(),
+            a0.text()
+        );
+        std::thread::sleep(Duration::from_millis(500));
+    }
+    let ca_only = [std::ffi::OsStr::new("--tls-ca"), ca.as_os_str()];
+    let stranger: Vec<std::ffi::OsString> = identity(&other, "stranger");
+    let stranger: Vec<&std::ffi::OsStr> = stranger.iter().map(|s| s.as_os_str()).collect();
+    for addr in [&replay_url, &learner_url] {
+        let (ok, text) = health(addr, &with_cert);
+        assert!(ok && text.contains("SERVING"), "{addr}: {text}");
+        let (ok, text) = health(addr, &ca_only);
+        assert!(
+            !ok && !text.contains("panicked"),
+            "{addr} let in a client without a certificate: {text}"
+        );
+        let (ok, text) = health(addr, &stranger);
+        assert!(!ok && !text.contains("panicked"), "{addr} let in another CA's client: {text}");
+    }
+    // A client CA without the server's own certificate is half a set-up.
+    let out = pmp()
+        .args(["replay", "--listen", "127.0.0.1:0", "--metrics-listen", "off", "--tls-client-ca"])
+        .arg(&ca)
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && err.contains("--tls-cert"), "{err}");
+
+    a0.term();
+    let _ = a0.wait_exit(Duration::from_secs(30));
+    learner.stop();
+    replay.stop();
+}
