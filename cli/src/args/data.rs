@@ -43,6 +43,13 @@ impl DataArgs {
                     .filter(|(n, _)| n.is_none())
                     .map(|(_, f)| f.to_path_buf())
                     .collect();
+                if unnamed.is_empty() {
+                    let names: Vec<&str> = split.iter().filter_map(|(n, _)| *n).collect();
+                    anyhow::bail!(
+                        "--data holds only named files ({}): select one with --window NAME",
+                        names.join(", ")
+                    );
+                }
                 (unnamed, self.window.as_deref().map(WindowSpec::parse).transpose()?)
             }
         };
@@ -85,6 +92,6 @@ mod tests {
         assert_eq!(ds.name, "us-101:0750-0805");
         // Without its name it is not among the files a window is chosen from.
         let err = args(Some("us-101:0750-0805")).load().unwrap_err().to_string();
-        assert!(err.contains("no rows selected"), "{err}");
+        assert!(err.contains("only named files (excerpt)") && err.contains("--window"), "{err}");
     }
 }
