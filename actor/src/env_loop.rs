@@ -212,53 +212,50 @@ impl EnvLoop {
                 }
             }
             if let Some((rx, more)) = &asking {
-                let idle = waiting == 0 && rollout.active() == 0;
-                let answer = if idle {
-                    rx.recv_timeout(Duration::from_millis(20)).map_err(|e| match e {
-                        std::sync::mpsc::RecvTimeoutError::Timeout => None,
-                        std::sync::mpsc::RecvTimeoutError::Disconnected => Some(()),
-                    })
+                use std::sync::mpsc::{RecvTimeoutError, TryRecvError};
+                let dropped = || ActorError::Config("the lease request was dropped".into());
+                let answer = if waiting == 0 && rollout.active() == 0 {
+                    match rx.recv_timeout(Duration::from_millis(20)) {
+                        Ok(a) => Some(a),
+                        Err(RecvTimeoutError::Timeout) => None,
+                        Err(RecvTimeoutError::Disconnected) => return Err(dropped()),
+                    }
                 } else {
-                    rx.try_recv().map_err(|e| match e {
-                        std::sync::mpsc::TryRecvError::Empty => None,
-                        std::sync::mpsc::TryRecvError::Disconnected => Some(()),
-                    })
+                    match rx.try_recv() {
+                        Ok(a) => Some(a),
+                        Err(TryRecvError::Empty) => None,
+                        Err(TryRecvError::Disconnected) => return Err(dropped()),
+                    }
                 };
                 let more = *more;
-                match answer {
-                    Err(None) => {}
-                    Err(Some(())) => {
-                        return Err(ActorError::Config("the lease request was dropped".into()));
+                if let Some(lease) = answer {
+                    asking = None;
+                    let lease = lease?;
+                    if lease.env_steps > clock_base {
+                        clock_base = lease.env_steps;
+                        clock_own_at = env_steps;
                     }
-                    Ok(lease) => {
-                        asking = None;
-                        let lease = lease?;
-                        if lease.env_steps > clock_base {
-                            clock_base = lease.env_steps;
-                            clock_own_at = env_steps;
-                        }
-                        if lease.finished {
-                            // The curriculum is over: running episodes are of no use any more.
-                            break 'run "finished";
-                        } else if !more {
-                            // A renewal only.
-                        } else if lease.lease_id == 0 {
-                            next_lease_at = Instant::now()
-                                + Duration::from_millis(lease.retry_after_ms.max(50));
-                        } else {
-                            self.sh.metrics.leases.inc();
-                            leases.push(OpenLease {
-                                id: lease.lease_id,
-                                phase: lease.phase,
-                                dataset: lease.dataset,
-                                pending: lease.episodes.into(),
-                                running: 0,
-                                results: Vec::new(),
-                                env_steps: 0,
-                                transitions: 0,
-                                cruise_dropped: 0,
-                            });
-                        }
+                    if lease.finished {
+                        // The curriculum is over: running episodes are of no use any more.
+                        break 'run "finished";
+                    } else if !more {
+                        // A renewal only.
+                    } else if lease.lease_id == 0 {
+                        next_lease_at =
+                            Instant::now() + Duration::from_millis(lease.retry_after_ms.max(50));
+                    } else {
+                        self.sh.metrics.leases.inc();
+                        leases.push(OpenLease {
+                            id: lease.lease_id,
+                            phase: lease.phase,
+                            dataset: lease.dataset,
+                            pending: lease.episodes.into(),
+                            running: 0,
+                            results: Vec::new(),
+                            env_steps: 0,
+                            transitions: 0,
+                            cruise_dropped: 0,
+                        });
                     }
                 }
             }

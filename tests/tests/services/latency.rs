@@ -76,13 +76,6 @@ async fn pipe(mut from: OwnedReadHalf, mut to: OwnedWriteHalf, link: Link, mut s
     let _ = writer.await;
 }
 
-fn stream(st: &ReplayStats, id: &str) -> u64 {
-    st.actors
-        .iter()
-        .find(|a| a.actor_id.starts_with(&format!("{id}#")))
-        .map_or(0, |a| a.transitions)
-}
-
 /// Three actors: one beside the servers, one behind a 50 ms one-way link (100 ms round
 /// trip), one behind the same link with a 200 ms stall on 1 % of its chunks. Over 30 s all
 /// stream and apply weights; at the end each one's acknowledged transitions are exactly what

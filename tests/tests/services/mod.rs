@@ -372,6 +372,14 @@ fn metrics_addr(p: &mut Proc) -> String {
     line.split("(metrics ").nth(1).unwrap().trim_end_matches(')').to_string()
 }
 
+/// The transitions the replay holds of the stream of actor `id` (its stream ids are `id#…`).
+fn stream(st: &ReplayStats, id: &str) -> u64 {
+    st.actors
+        .iter()
+        .find(|a| a.actor_id.starts_with(&format!("{id}#")))
+        .map_or(0, |a| a.transitions)
+}
+
 fn actor_report(p: &mut Proc) -> serde_json::Value {
     let text = p.text();
     let line = text

@@ -88,13 +88,6 @@ impl Drop for Netns {
     }
 }
 
-fn stream(st: &ReplayStats, id: &str) -> u64 {
-    st.actors
-        .iter()
-        .find(|a| a.actor_id.starts_with(&format!("{id}#")))
-        .map_or(0, |a| a.transitions)
-}
-
 /// One actor beside the replay and the learner, one across a veth pair in its own namespace.
 /// Cut off for 30 s, the far actor sends nothing and the near one keeps training going;
 /// healed, the far actor reconnects by itself and streams again; at the end

@@ -4,15 +4,19 @@
 
 use super::*;
 
+/// Runs the `openssl` command in `dir`.
+fn openssl(dir: &Path, args: &[&str]) {
+    let out =
+        Command::new("openssl").args(args).current_dir(dir).output().expect(
+            "the `openssl` command (Debian's openssl package) makes the test's certificates",
+        );
+    assert!(out.status.success(), "openssl {args:?}: {}", String::from_utf8_lossy(&out.stderr));
+}
+
 /// `dir/ca.pem` and a server certificate `dir/server.pem` (key `dir/server.key`) it signed,
 /// for 127.0.0.1 and localhost.
 fn make_certificates(dir: &Path) {
-    let run = |args: &[&str]| {
-        let out = Command::new("openssl").args(args).current_dir(dir).output().expect(
-            "the `openssl` command (Debian's openssl package) makes the test's certificates",
-        );
-        assert!(out.status.success(), "openssl {args:?}: {}", String::from_utf8_lossy(&out.stderr));
-    };
+    let run = |args: &[&str]| openssl(dir, args);
     let ec = ["-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:P-256", "-nodes"];
     let mut ca = vec!["req", "-x509"];
     ca.extend(ec);
@@ -45,6 +49,31 @@ fn make_certificates(dir: &Path) {
         "-extfile",
         "ext.cnf",
     ]);
+}
+
+/// Waits until `pmp status` (with the client options `opts`) reports 50 updates of the
+/// learner at `url` (within 240 s, else the logs of `learner` and `actor`).
+fn wait_for_updates(url: &str, opts: &[&std::ffi::OsStr], learner: &mut Proc, actor: &mut Proc) {
+    let t0 = Instant::now();
+    loop {
+        let out =
+            pmp().args(["status", "--json", "--learner"]).arg(url).args(opts).output().unwrap();
+        let updates = serde_json::from_slice::<serde_json::Value>(&out.stdout)
+            .ok()
+            .and_then(|v| v["updates"].as_u64())
+            .unwrap_or(0);
+        if updates >= 50 {
+            return;
+        }
+        assert!(
+            t0.elapsed() < Duration::from_secs(240),
+            "no updates over TLS ({}):\n{}\n{}",
+            String::from_utf8_lossy(&out.stderr),
+            learner.text(),
+            actor.text()
+        );
+        std::thread::sleep(Duration::from_millis(500));
+    }
 }
 
 /// `pmp health ADDR` with `extra` options: its exit status and output.
@@ -88,30 +117,7 @@ fn replay_learner_and_actor_train_over_tls_and_plain_or_untrusted_clients_are_re
 
     // Training goes on over TLS: the learner samples what the actor inserted.
     let ca_opt = [std::ffi::OsStr::new("--tls-ca"), ca.as_os_str()];
-    let t0 = Instant::now();
-    loop {
-        let out = pmp()
-            .args(["status", "--json", "--learner"])
-            .arg(&learner_url)
-            .args(ca_opt)
-            .output()
-            .unwrap();
-        let updates = serde_json::from_slice::<serde_json::Value>(&out.stdout)
-            .ok()
-            .and_then(|v| v["updates"].as_u64())
-            .unwrap_or(0);
-        if updates >= 50 {
-            break;
-        }
-        assert!(
-            t0.elapsed() < Duration::from_secs(240),
-            "no updates over TLS ({}):\n{}\n{}",
-            String::from_utf8_lossy(&out.stderr),
-            learner.text(),
-            a0.text()
-        );
-        std::thread::sleep(Duration::from_millis(500));
-    }
+    wait_for_updates(&learner_url, &ca_opt, &mut learner, &mut a0);
     for addr in [&replay_url, &learner_url] {
         let (ok, text) = health(addr, &ca_opt);
         assert!(ok && text.contains("SERVING"), "{addr}: {text}");
@@ -152,10 +158,7 @@ fn replay_learner_and_actor_train_over_tls_and_plain_or_untrusted_clients_are_re
 /// A client certificate `dir/NAME.pem` (key `dir/NAME.key`) signed by `dir/ca.pem`, for
 /// client authentication.
 fn make_client_certificate(dir: &Path, name: &str) {
-    let run = |args: &[&str]| {
-        let out = Command::new("openssl").args(args).current_dir(dir).output().expect("openssl");
-        assert!(out.status.success(), "openssl {args:?}: {}", String::from_utf8_lossy(&out.stderr));
-    };
+    let run = |args: &[&str]| openssl(dir, args);
     let (key, csr, pem) = (format!("{name}.key"), format!("{name}.csr"), format!("{name}.pem"));
     let subject = format!("/CN={name}");
     run(&[
@@ -247,30 +250,7 @@ fn with_a_client_ca_only_clients_with_its_certificates_get_in() {
 
     let with_cert: Vec<std::ffi::OsString> = identity(&certs, "actor");
     let with_cert: Vec<&std::ffi::OsStr> = with_cert.iter().map(|s| s.as_os_str()).collect();
-    let t0 = Instant::now();
-    loop {
-        let out = pmp()
-            .args(["status", "--json", "--learner"])
-            .arg(&learner_url)
-            .args(&with_cert)
-            .output()
-            .unwrap();
-        let updates = serde_json::from_slice::<serde_json::Value>(&out.stdout)
-            .ok()
-            .and_then(|v| v["updates"].as_u64())
-            .unwrap_or(0);
-        if updates >= 50 {
-            break;
-        }
-        assert!(
-            t0.elapsed() < Duration::from_secs(240),
-            "no updates over mutual TLS ({}):\n{}\n{}",
-            String::from_utf8_lossy(&out.stderr),
-            learner.text(),
-            a0.text()
-        );
-        std::thread::sleep(Duration::from_millis(500));
-    }
+    wait_for_updates(&learner_url, &with_cert, &mut learner, &mut a0);
     let ca_only = [std::ffi::OsStr::new("--tls-ca"), ca.as_os_str()];
     let stranger: Vec<std::ffi::OsString> = identity(&other, "stranger");
     let stranger: Vec<&std::ffi::OsStr> = stranger.iter().map(|s| s.as_os_str()).collect();
