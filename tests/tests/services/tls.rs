@@ -13,42 +13,59 @@ fn openssl(dir: &Path, args: &[&str]) {
     assert!(out.status.success(), "openssl {args:?}: {}", String::from_utf8_lossy(&out.stderr));
 }
 
+/// The key options of every key the tests make.
+const EC_KEY: [&str; 5] = ["-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:P-256", "-nodes"];
+
+/// `dir/NAME.pem` (key `dir/NAME.key`) for `subject`, signed by `dir/ca.pem` with the X.509
+/// extensions `ext` (lines of an openssl extension file).
+fn signed_certificate(dir: &Path, name: &str, subject: &str, ext: &str) {
+    let (key, csr, pem, cnf) = (
+        format!("{name}.key"),
+        format!("{name}.csr"),
+        format!("{name}.pem"),
+        format!("{name}.cnf"),
+    );
+    let mut req = vec!["req"];
+    req.extend(EC_KEY);
+    req.extend(["-keyout", &key, "-out", &csr, "-subj", subject]);
+    openssl(dir, &req);
+    std::fs::write(dir.join(&cnf), ext).unwrap();
+    openssl(
+        dir,
+        &[
+            "x509",
+            "-req",
+            "-in",
+            &csr,
+            "-CA",
+            "ca.pem",
+            "-CAkey",
+            "ca.key",
+            "-CAcreateserial",
+            "-out",
+            &pem,
+            "-days",
+            "2",
+            "-extfile",
+            &cnf,
+        ],
+    );
+}
+
 /// `dir/ca.pem` and a server certificate `dir/server.pem` (key `dir/server.key`) it signed,
 /// for 127.0.0.1 and localhost.
 fn make_certificates(dir: &Path) {
-    let run = |args: &[&str]| openssl(dir, args);
-    let ec = ["-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:P-256", "-nodes"];
     let mut ca = vec!["req", "-x509"];
-    ca.extend(ec);
+    ca.extend(EC_KEY);
     ca.extend(["-keyout", "ca.key", "-out", "ca.pem", "-days", "2", "-subj", "/CN=pmp test CA"]);
-    run(&ca);
-    let mut csr = vec!["req"];
-    csr.extend(ec);
-    csr.extend(["-keyout", "server.key", "-out", "server.csr", "-subj", "/CN=localhost"]);
-    run(&csr);
-    std::fs::write(
-        dir.join("ext.cnf"),
+    openssl(dir, &ca);
+    signed_certificate(
+        dir,
+        "server",
+        "/CN=localhost",
         "subjectAltName=IP:127.0.0.1,DNS:localhost\nbasicConstraints=CA:FALSE\n\
          keyUsage=digitalSignature\nextendedKeyUsage=serverAuth\n",
-    )
-    .unwrap();
-    run(&[
-        "x509",
-        "-req",
-        "-in",
-        "server.csr",
-        "-CA",
-        "ca.pem",
-        "-CAkey",
-        "ca.key",
-        "-CAcreateserial",
-        "-out",
-        "server.pem",
-        "-days",
-        "2",
-        "-extfile",
-        "ext.cnf",
-    ]);
+    );
 }
 
 /// Waits until `pmp status` (with the client options `opts`) reports 50 updates of the
@@ -158,45 +175,12 @@ fn replay_learner_and_actor_train_over_tls_and_plain_or_untrusted_clients_are_re
 /// A client certificate `dir/NAME.pem` (key `dir/NAME.key`) signed by `dir/ca.pem`, for
 /// client authentication.
 fn make_client_certificate(dir: &Path, name: &str) {
-    let run = |args: &[&str]| openssl(dir, args);
-    let (key, csr, pem) = (format!("{name}.key"), format!("{name}.csr"), format!("{name}.pem"));
-    let subject = format!("/CN={name}");
-    run(&[
-        "req",
-        "-newkey",
-        "ec",
-        "-pkeyopt",
-        "ec_paramgen_curve:P-256",
-        "-nodes",
-        "-keyout",
-        &key,
-        "-out",
-        &csr,
-        "-subj",
-        &subject,
-    ]);
-    std::fs::write(
-        dir.join("client.cnf"),
+    signed_certificate(
+        dir,
+        name,
+        &format!("/CN={name}"),
         "basicConstraints=CA:FALSE\nkeyUsage=digitalSignature\nextendedKeyUsage=clientAuth\n",
-    )
-    .unwrap();
-    run(&[
-        "x509",
-        "-req",
-        "-in",
-        &csr,
-        "-CA",
-        "ca.pem",
-        "-CAkey",
-        "ca.key",
-        "-CAcreateserial",
-        "-out",
-        &pem,
-        "-days",
-        "2",
-        "-extfile",
-        "client.cnf",
-    ]);
+    );
 }
 
 /// Mutual TLS: a replay and a learner started with `--tls-client-ca` train with an actor that
