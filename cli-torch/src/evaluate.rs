@@ -111,7 +111,8 @@ fn write_episodes(
 /// Runs the evaluation.
 pub fn run(args: &EvaluateArgs) -> anyhow::Result<()> {
     let policy = Named::load(&args.policy, args.checkpoint.as_deref())?
-        .with_comfort_margin(args.comfort_margin);
+        .with_comfort_margin(args.comfort_margin)
+        .with_road_guard(args.road_guard);
     let mut env = EnvConfig::default();
     env.mode = match (&args.grid, policy.grid_mode()) {
         (Some(g), trained) => {

@@ -47,8 +47,20 @@ pub enum Named {
     Follower,
     /// `imitation` with its checkpoint's grid mode.
     Imitation(Arc<Mutex<ImitationModel>>, GridMode),
-    /// `ddqn`: its network, decision period and comfort margin.
-    Ddqn(Arc<Mutex<QNetwork>>, u32, f32),
+    /// `ddqn`: its network and how it decides.
+    Ddqn(Arc<Mutex<QNetwork>>, Decide),
+}
+
+/// How a DDQN checkpoint's greedy policy decides (from its `DdqnConfig`, overridable per
+/// evaluation).
+#[derive(Debug, Clone, Copy)]
+pub struct Decide {
+    /// Environment steps a decision holds for.
+    pub period: u32,
+    /// Near ties broken toward comfort by this margin (0: the plain argmax).
+    pub comfort_margin: f32,
+    /// Whether each decision is guarded against leaving the road.
+    pub road_guard: bool,
 }
 
 impl Named {
@@ -73,7 +85,12 @@ impl Named {
                     .with_context(|| format!("loading DDQN checkpoint {}", dir.display()))?;
                 let net = d.inference_network()?;
                 let c = d.config();
-                Named::Ddqn(Arc::new(Mutex::new(net)), c.decision_period, c.comfort_margin)
+                let decide = Decide {
+                    period: c.decision_period,
+                    comfort_margin: c.comfort_margin,
+                    road_guard: c.road_guard,
+                };
+                Named::Ddqn(Arc::new(Mutex::new(net)), decide)
             }
             other => bail!(
                 "unknown policy `{other}` (expected rule, reactive, human, follower, imitation or ddqn)"
@@ -84,7 +101,15 @@ impl Named {
     /// `self` with its DDQN comfort margin replaced by `margin` (other policies unchanged).
     pub fn with_comfort_margin(self, margin: Option<f32>) -> Named {
         match (self, margin) {
-            (Named::Ddqn(m, p, _), Some(c)) => Named::Ddqn(m, p, c),
+            (Named::Ddqn(m, d), Some(c)) => Named::Ddqn(m, Decide { comfort_margin: c, ..d }),
+            (other, _) => other,
+        }
+    }
+
+    /// `self` with its DDQN road guard switched to `on` (other policies unchanged).
+    pub fn with_road_guard(self, on: Option<bool>) -> Named {
+        match (self, on) {
+            (Named::Ddqn(m, d), Some(g)) => Named::Ddqn(m, Decide { road_guard: g, ..d }),
             (other, _) => other,
         }
     }
@@ -115,9 +140,11 @@ impl Named {
             Named::Imitation(m, _) => {
                 Box::new(SharedImitation { net: Arc::clone(m), grid: ContextGrid::new() })
             }
-            Named::Ddqn(m, period, margin) => {
-                Box::new(GreedyPolicy::new(m, *period).with_comfort_margin(*margin))
-            }
+            Named::Ddqn(m, d) => Box::new(
+                GreedyPolicy::new(m, d.period)
+                    .with_comfort_margin(d.comfort_margin)
+                    .with_road_guard(d.road_guard),
+            ),
         }
     }
 }

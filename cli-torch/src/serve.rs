@@ -79,6 +79,7 @@ pub fn learner(args: LearnerArgs) -> anyhow::Result<()> {
     cfg.ddqn.jerk_price = args.ddqn.jerk_price;
     cfg.ddqn.off_road_recover = args.ddqn.off_road_recover;
     cfg.ddqn.comfort_margin = args.ddqn.comfort_margin;
+    cfg.ddqn.road_guard = args.ddqn.road_guard;
     cfg.ddqn.expert_weight = args.ddqn.expert_weight;
     cfg.ddqn.backend = match args.ddqn.head_backend.as_str() {
         "libtorch" => pmp_model::ddqn::HeadBackend::Libtorch,

@@ -217,6 +217,9 @@ impl ActionConfig {
                 let want = self.lateral_speed[a.lateral as usize];
                 let target = if v > 0.5 {
                     (want / v).clamp(-1.0, 1.0).asin()
+                } else if want == 0.0 {
+                    // Same lane at a crawl: the road's direction (0.0's signum is +1).
+                    0.0
                 } else {
                     want.signum() * self.max_yaw
                 };

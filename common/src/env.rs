@@ -17,7 +17,7 @@ use rand::SeedableRng;
 use rand::seq::SliceRandom;
 use serde::{Deserialize, Serialize};
 
-use crate::action::{Action, ActionConfig};
+use crate::action::{Action, ActionConfig, Lateral, Longitudinal};
 use crate::grid::{self, ContextGrid, FUTURE, FutureInput, GridGeometry, GridMode, PAST};
 use crate::labels::{LabelConfig, Labels};
 use crate::metrics::{Detail, StepOutcome};
@@ -31,6 +31,15 @@ use crate::{Error, Result};
 /// (`pmp`'s `WINDOW@test` datasets and the Gymnasium environment's `split="test"`); the others
 /// are its `train` split.
 pub const TEST_EVERY: u32 = 5;
+
+/// The road guard's lines lie this far inside the road's edges, metres ([`Env::road_guard`]):
+/// a decision is kept only if the ego's centre stays that far inside.
+pub const ROAD_GUARD_MARGIN_M: f64 = 0.2;
+
+/// Steps the road guard follows a decision with "same lane & cruise" ([`Env::road_excursion`]):
+/// 2 s, longer than the lateral-speed controller takes to straighten from its largest yaw
+/// (0.35 rad at 0.03 rad per step: 12 steps).
+pub const ROAD_GUARD_SETTLE_STEPS: u32 = 20;
 
 /// Configuration of the environment, with the paper's defaults.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -285,10 +294,84 @@ impl Env {
     }
 
     fn speed_yaw(&self, s: &EgoState) -> (f64, f64) {
-        let (dx, dy) = (s.pos.0 - s.prev.0, s.pos.1 - s.prev.1);
+        self.speed_yaw_of(s.pos, s.prev, s.yaw)
+    }
+
+    /// Speed (m/s) and yaw of an ego at `pos` that was at `prev` one step before, with yaw
+    /// `yaw` kept when it barely moved.
+    fn speed_yaw_of(&self, pos: (f64, f64), prev: (f64, f64), yaw: f64) -> (f64, f64) {
+        let (dx, dy) = (pos.0 - prev.0, pos.1 - prev.1);
         let d = dx.hypot(dy);
-        let yaw = if d < self.cfg.min_displacement { s.yaw } else { dx.atan2(dy) };
+        let yaw = if d < self.cfg.min_displacement { yaw } else { dx.atan2(dy) };
         (d / DT, yaw)
+    }
+
+    /// The unicycle step (the paper's equation "update_equ") of an ego at `pos` with speed `v`
+    /// and yaw `yaw` under `action`: its next position, yaw and speed.
+    fn advance(&self, pos: (f64, f64), v: f64, yaw: f64, action: Action) -> ((f64, f64), f64, f64) {
+        let (dv, dphi) = self.cfg.actions.steer(action, v, yaw);
+        let v_up = (v + dv).clamp(0.0, self.cfg.max_speed);
+        let yaw_up = yaw + dphi;
+        ((pos.0 + v_up * yaw_up.sin() * DT, pos.1 + v_up * yaw_up.cos() * DT), yaw_up, v_up)
+    }
+
+    /// How far and how long the ego's centre would be beyond the road guard's lines
+    /// ([`ROAD_GUARD_MARGIN_M`] inside either road edge) if it held `action` for `hold` steps
+    /// and then kept its lane at cruise for [`ROAD_GUARD_SETTLE_STEPS`] more: the sum over
+    /// those steps of its distance beyond them (metre-steps), 0 when it stays inside. Only the ego's own kinematics and
+    /// the road's edges enter (what a vehicle knows of itself and the road; no recording, no
+    /// other vehicle). `None` without a running episode.
+    pub fn road_excursion(&self, action: Action, hold: u32) -> Option<f64> {
+        let s = self.state.as_ref()?;
+        let (lo, hi) = (ROAD_GUARD_MARGIN_M, self.road_width - ROAD_GUARD_MARGIN_M);
+        let (mut pos, mut prev, mut yaw) = (s.pos, s.prev, s.yaw);
+        let mut outside = 0.0f64;
+        for k in 0..hold.max(1) + ROAD_GUARD_SETTLE_STEPS {
+            let a = if k < hold.max(1) {
+                action
+            } else {
+                Action::new(Lateral::SameLane, Longitudinal::Cruise)
+            };
+            let (v, y) = self.speed_yaw_of(pos, prev, yaw);
+            let (next, yaw_up, _) = self.advance(pos, v, y, a);
+            (prev, pos, yaw) = (pos, next, yaw_up);
+            outside += (lo - pos.0).max(pos.0 - hi).max(0.0);
+        }
+        Some(outside)
+    }
+
+    /// The road guard, a safety layer over a planner's decision (the DDQN's, when
+    /// `DdqnConfig::road_guard` is on; docs/design.md "The road guard"): `action` itself when
+    /// holding it for `hold` steps keeps the ego inside the road ([`Env::road_excursion`] 0);
+    /// otherwise the same longitudinal action with the nearest lateral one that does (nearest
+    /// by index, ties toward the road's middle); when none does, the one that leaves it least.
+    /// `action` without a running episode.
+    pub fn road_guard(&self, action: Action, hold: u32) -> Action {
+        let Some(first) = self.road_excursion(action, hold) else { return action };
+        if first == 0.0 {
+            return action;
+        }
+        let x = self.state.as_ref().map_or(0.0, |s| s.pos.0);
+        // Toward the middle: right (higher index) when left of it.
+        let toward = if x < self.road_width / 2.0 { 1 } else { -1 };
+        let own = action.lateral as i32;
+        let mut best = (action, first);
+        for d in 1..Lateral::ALL.len() as i32 {
+            for i in [own + toward * d, own - toward * d] {
+                let Some(lateral) = usize::try_from(i).ok().and_then(Lateral::from_index) else {
+                    continue;
+                };
+                let candidate = Action::new(lateral, action.longitudinal);
+                let e = self.road_excursion(candidate, hold).unwrap_or(f64::INFINITY);
+                if e == 0.0 {
+                    return candidate;
+                }
+                if e < best.1 {
+                    best = (candidate, e);
+                }
+            }
+        }
+        best.0
     }
 
     /// Writes the observation of the current state into `obs`.
@@ -367,10 +450,7 @@ impl Env {
         let row = (t.offset + s.k) as usize;
 
         let (v, yaw) = self.speed_yaw(&s);
-        let (dv, dphi) = self.cfg.actions.steer(action, v, yaw);
-        let v_up = (v + dv).clamp(0.0, self.cfg.max_speed);
-        let yaw_up = yaw + dphi;
-        let next = (s.pos.0 + v_up * yaw_up.sin() * DT, s.pos.1 + v_up * yaw_up.cos() * DT);
+        let (next, yaw_up, v_up) = self.advance(s.pos, v, yaw, action);
         let next_frame = t.first_frame + s.k + 1;
         let actual = (f64::from(ds.x[row + 1]), f64::from(ds.y[row + 1]));
 

@@ -6,7 +6,8 @@ A checkpoint directory (`pmp checkpoints download`, or a learner's `checkpoints/
 `manifest.json` (the architecture under `config`). This file rebuilds the network from the
 manifest with torch.nn, loads the tensors by name, and acts greedily on the environment's
 observations, each decision held for the checkpoint's decision period and near ties broken
-toward comfort by its comfort margin, as `pmp evaluate` does.
+toward comfort by its comfort margin and guarded against leaving the road when it was trained
+so, as `pmp evaluate` does.
 
     .venv/bin/python python/examples/torch_policy.py CHECKPOINT_DIR [--split test] [--episodes 5]
 """
@@ -56,6 +57,8 @@ class QNetwork(torch.nn.Module):
         self.decision_period = int(ddqn.get("decision_period", 1))
         # Checkpoints from before the margin existed decided by the plain argmax.
         self.comfort_margin = float(ddqn.get("comfort_margin", 0.0))
+        # Checkpoints from before the road guard existed decided without it.
+        self.road_guard = bool(ddqn.get("road_guard", False))
         self.encoder = Encoder(config["encoder"])
         width = config["encoder"]["embedding"] + (pmp_gym.EGO_FEATURES if self.ego_state else 0)
         h1, h2 = ddqn["hidden"]
@@ -124,6 +127,8 @@ def drive(net, env, episode, decisions=None):
                 ego = torch.from_numpy(np.array(obs["ego"])).unsqueeze(0)
                 prev = action if steps > 0 else None
                 action = comfortable_greedy(net(grid, ego)[0].tolist(), prev, net.comfort_margin)
+                if net.road_guard:
+                    action = env.unwrapped.road_guard(action, net.decision_period)
                 if decisions is not None:
                     decisions.append(action)
             obs, _, terminated, truncated, info = env.step(action)

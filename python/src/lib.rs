@@ -224,6 +224,20 @@ impl Env {
         Ok((g, e, s.reward.total, terminated, truncated, info))
     }
 
+    /// The road guard over a decision (pmp's `Env::road_guard`, what a DDQN checkpoint trained
+    /// with `road_guard` drives): `action` (0..20) itself when holding it for `hold` steps and
+    /// then keeping the lane keeps the ego on the road, else the same longitudinal action with
+    /// the nearest lateral one that does.
+    fn road_guard(&self, action: usize, hold: u32) -> PyResult<usize> {
+        let a = Action::from_index(action).ok_or_else(|| {
+            PyValueError::new_err(format!("action {action} is not in 0..{}", Action::COUNT))
+        })?;
+        if !self.env.running() {
+            return Err(PyRuntimeError::new_err("no running episode: call reset first"));
+        }
+        Ok(self.env.road_guard(a, hold).index())
+    }
+
     /// Episodes of the split.
     #[getter]
     fn episodes(&self) -> usize {

@@ -210,10 +210,10 @@ fn reproduce_runs_the_whole_study_and_resumes() {
     // The ablation with the paper's state and target: one seed.
     assert_eq!(report["paper_setup_runs"].as_array().map(Vec::len), Some(1));
     // 2 test windows + the real excerpt, × (rule, reactive, human, follower, 3 grids × 2 seeds of
-    // imitation, 2 DDQN seeds with the comfort margin and the same 2 by the plain argmax, 1
-    // seed of the paper's set-up).
+    // imitation, 2 DDQN seeds with the comfort margin, the same 2 by the plain argmax and
+    // without the road guard, 1 seed of the paper's set-up).
     let evals = report["evaluations"].as_array().unwrap();
-    assert_eq!(evals.len(), 3 * (4 + 6 + 2 + 2 + 1));
+    assert_eq!(evals.len(), 3 * (4 + 6 + 2 + 2 + 2 + 1));
     // The excerpt's rows are its held-out vehicles only; the test windows' all of theirs.
     for e in evals {
         let split = if e["dataset"] == "excerpt" { "test" } else { "all" };
@@ -230,6 +230,16 @@ fn reproduce_runs_the_whole_study_and_resumes() {
     assert_eq!(margins("PMP-DRL"), vec![0.25; 6]);
     assert_eq!(margins("PMP-DRL (plain argmax)"), vec![0.0; 6]);
     assert_eq!(margins("PMP-DRL (paper set-up)"), vec![0.0; 3]);
+    assert_eq!(margins("PMP-DRL (no road guard)"), vec![0.25; 6]);
+    let guarded =
+        |row: &str| evals.iter().filter(|e| e["policy"] == row).all(|e| e["road_guard"] == true);
+    assert!(guarded("PMP-DRL") && guarded("PMP-DRL (plain argmax)"));
+    assert!(
+        evals
+            .iter()
+            .filter(|e| e["policy"] == "PMP-DRL (no road guard)")
+            .all(|e| e["road_guard"] == false)
+    );
     // Every window is checked against the paper's tables; the synthetic US-101 07:50 window
     // is set beside the real excerpt; each PMP encoder is probed.
     for t in report["data_tables"].as_array().unwrap() {
@@ -259,6 +269,7 @@ fn reproduce_runs_the_whole_study_and_resumes() {
         "linear probe",
         "PMP-DRL (paper set-up)",
         "PMP-DRL (plain argmax)",
+        "PMP-DRL (no road guard)",
         "Jerk, lateral (% of steps)",
     ] {
         assert!(md.contains(needle), "report.md lacks `{needle}`");

@@ -27,7 +27,7 @@ use cells::{entries, f, mean_of, test_windows, window_label};
 use doc::Doc;
 
 /// Every policy row of the report's whole-study tables, in their order.
-const POLICY_ROWS: [&str; 10] = [
+const POLICY_ROWS: [&str; 11] = [
     "Rule based",
     "Reactive planner",
     "Human (logged)",
@@ -37,6 +37,7 @@ const POLICY_ROWS: [&str; 10] = [
     "Imitation (PMP)",
     "PMP-DRL",
     super::reproduce::ARGMAX_ROW,
+    super::reproduce::UNGUARDED_ROW,
     super::reproduce::PAPER_SETUP_ROW,
 ];
 

@@ -140,6 +140,9 @@ pub(super) fn make_plan(args: &ReproduceArgs) -> anyhow::Result<Plan> {
     if args.ddqn.comfort_margin != 0.0 {
         settings["comfort_margin"] = json!(args.ddqn.comfort_margin);
     }
+    if args.ddqn.road_guard {
+        settings["road_guard"] = json!(true);
+    }
     if args.ddqn.episode_steps != pmp_model::ddqn::DEFAULT_EPISODE_STEPS {
         settings["episode_steps"] = json!(args.ddqn.episode_steps);
     }

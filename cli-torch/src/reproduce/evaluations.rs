@@ -64,6 +64,7 @@ pub(super) fn evaluate_all(
                     && v["episodes"] == json!(eps.len())
                     && cached_split(v) == *split
                     && cached_margin(v) == p.comfort_margin.unwrap_or(0.0)
+                    && cached_guard(v) == p.road_guard.unwrap_or(false)
             }) {
                 evaluations.push(v.clone());
                 continue;
@@ -108,6 +109,12 @@ pub(super) fn cached_margin(v: &Value) -> f32 {
     v["comfort_margin"].as_f64().unwrap_or(0.0) as f32
 }
 
+/// Whether a cached evaluation's decisions were road-guarded (evaluations from before the
+/// guard existed were not).
+pub(super) fn cached_guard(v: &Value) -> bool {
+    v["road_guard"].as_bool().unwrap_or(false)
+}
+
 /// One policy to evaluate.
 pub(super) struct PolicySpec {
     /// Unique key, e.g. `imitation-pmp-seed-2`.
@@ -124,6 +131,9 @@ pub(super) struct PolicySpec {
     pub(super) checkpoint: Option<PathBuf>,
     /// A DDQN's comfort margin for this evaluation (the study's, not the checkpoint's).
     pub(super) comfort_margin: Option<f32>,
+    /// Whether a DDQN's decisions are guarded against leaving the road in this evaluation
+    /// (the study's, not the checkpoint's).
+    pub(super) road_guard: Option<bool>,
 }
 
 /// Every policy the study evaluates, in the report's order.
@@ -140,6 +150,7 @@ pub(super) fn policy_list(
         seed: None,
         checkpoint: None,
         comfort_margin: None,
+        road_guard: None,
     };
     let mut v = vec![
         fixed("rule", "Rule based", "rule"),
@@ -157,6 +168,7 @@ pub(super) fn policy_list(
                 seed: Some(seed),
                 checkpoint: Some(imitation_dir(args, mode, seed)),
                 comfort_margin: None,
+                road_guard: None,
             });
         }
     }
@@ -169,6 +181,7 @@ pub(super) fn policy_list(
             seed: Some(*seed),
             checkpoint: Some(ck.clone()),
             comfort_margin: Some(args.ddqn.comfort_margin),
+            road_guard: Some(args.ddqn.road_guard),
         });
     }
     // The same checkpoints deciding by the plain argmax: what the comfort tie-break buys.
@@ -182,6 +195,22 @@ pub(super) fn policy_list(
                 seed: Some(*seed),
                 checkpoint: Some(ck.clone()),
                 comfort_margin: Some(0.0),
+                road_guard: Some(args.ddqn.road_guard),
+            });
+        }
+    }
+    // The same checkpoints without the road guard: what the guard buys at decision time.
+    if args.ddqn.road_guard {
+        for (seed, ck) in ddqn {
+            v.push(PolicySpec {
+                key: format!("ddqn-unguarded-seed-{seed}"),
+                row: UNGUARDED_ROW.into(),
+                kind: "ddqn",
+                grid: GridMode::PMP,
+                seed: Some(*seed),
+                checkpoint: Some(ck.clone()),
+                comfort_margin: Some(args.ddqn.comfort_margin),
+                road_guard: Some(false),
             });
         }
     }
@@ -194,6 +223,7 @@ pub(super) fn policy_list(
             seed: Some(*seed),
             checkpoint: Some(ck.clone()),
             comfort_margin: Some(0.0),
+            road_guard: Some(false),
         });
     }
     v
@@ -205,6 +235,9 @@ pub const PAPER_SETUP_ROW: &str = "PMP-DRL (paper set-up)";
 /// The report's row of the study's DDQN checkpoints deciding by the plain argmax.
 pub const ARGMAX_ROW: &str = "PMP-DRL (plain argmax)";
 
+/// The report's row of the study's DDQN checkpoints deciding without the road guard.
+pub const UNGUARDED_ROW: &str = "PMP-DRL (no road guard)";
+
 fn evaluate_one(
     args: &ReproduceArgs,
     p: &PolicySpec,
@@ -214,8 +247,9 @@ fn evaluate_one(
     eps: &[u32],
 ) -> anyhow::Result<Value> {
     let env = EnvConfig { mode: p.grid, ..EnvConfig::default() };
-    let policy =
-        Named::load(p.kind, p.checkpoint.as_deref())?.with_comfort_margin(p.comfort_margin);
+    let policy = Named::load(p.kind, p.checkpoint.as_deref())?
+        .with_comfort_margin(p.comfort_margin)
+        .with_road_guard(p.road_guard);
     let pb = Progress::new(eps.len() as u64, &format!("{} on {dataset}", p.key));
     let t = Instant::now();
     let acc = evaluate_policy_with_progress(sc, &env, eps, || Boxed(policy.make()), &|| pb.inc(1))?;
@@ -242,6 +276,7 @@ fn evaluate_one(
         "seed": p.seed,
         "checkpoint": p.checkpoint,
         "comfort_margin": p.comfort_margin,
+        "road_guard": p.road_guard,
         "episodes": eps.len(),
         "metrics": subsets,
     }))

@@ -3,8 +3,8 @@ use std::path::{Path, PathBuf};
 use clap::Parser;
 use serde_json::json;
 
-use super::evaluations::{cached_margin, policy_list};
-use super::{ARGMAX_ROW, PAPER_SETUP_ROW, ReproduceArgs, Stages};
+use super::evaluations::{cached_guard, cached_margin, policy_list};
+use super::{ARGMAX_ROW, PAPER_SETUP_ROW, ReproduceArgs, Stages, UNGUARDED_ROW};
 
 #[derive(Parser)]
 struct Wrapper {
@@ -25,8 +25,9 @@ fn checkpoints(n: u64, stem: &str) -> Vec<(u64, PathBuf)> {
 fn every_policy_is_evaluated_once_with_its_own_margin() {
     let a = args(&["--seeds", "2", "--comfort-margin", "0.25"]);
     let list = policy_list(&a, &checkpoints(2, "ddqn"), &checkpoints(1, "paper"));
-    // 4 fixed baselines, 3 grids × 2 imitation seeds, 2 PMP-DRL, 2 plain argmax, 1 paper set-up.
-    assert_eq!(list.len(), 4 + 6 + 2 + 2 + 1);
+    // 4 fixed baselines, 3 grids × 2 imitation seeds, 2 PMP-DRL, 2 plain argmax, 2 without the
+    // road guard, 1 paper set-up.
+    assert_eq!(list.len(), 4 + 6 + 2 + 2 + 2 + 1);
     let mut keys: Vec<&str> = list.iter().map(|p| p.key.as_str()).collect();
     keys.sort_unstable();
     keys.dedup();
@@ -38,6 +39,19 @@ fn every_policy_is_evaluated_once_with_its_own_margin() {
     assert_eq!(margin(ARGMAX_ROW), vec![Some(0.0); 2]);
     assert_eq!(margin(PAPER_SETUP_ROW), vec![Some(0.0)]);
     assert_eq!(margin("Rule based"), vec![None]);
+    assert_eq!(margin(UNGUARDED_ROW), vec![Some(0.25); 2]);
+    let guard = |row: &str| -> Vec<Option<bool>> {
+        list.iter().filter(|p| p.row == row).map(|p| p.road_guard).collect()
+    };
+    assert_eq!(guard("PMP-DRL"), vec![Some(true); 2]);
+    assert_eq!(guard(ARGMAX_ROW), vec![Some(true); 2]);
+    assert_eq!(guard(UNGUARDED_ROW), vec![Some(false); 2]);
+    assert_eq!(guard(PAPER_SETUP_ROW), vec![Some(false)]);
+    assert_eq!(guard("Imitation (PMP)"), vec![None; 2]);
+    // Without the guard in training there is no unguarded row.
+    let a = args(&["--seeds", "2", "--road-guard", "false"]);
+    let list = policy_list(&a, &checkpoints(2, "ddqn"), &[]);
+    assert!(list.iter().all(|p| p.row != UNGUARDED_ROW && p.road_guard != Some(true)));
     let argmax: Vec<_> = list.iter().filter(|p| p.row == ARGMAX_ROW).collect();
     assert_eq!(argmax[1].checkpoint.as_deref(), Some(Path::new("ddqn/seed-2")));
 }
@@ -47,7 +61,7 @@ fn the_plain_argmax_row_needs_a_margin() {
     let a = args(&["--seeds", "1", "--comfort-margin", "0"]);
     let list = policy_list(&a, &checkpoints(1, "ddqn"), &[]);
     assert!(list.iter().all(|p| p.row != ARGMAX_ROW && p.row != PAPER_SETUP_ROW));
-    assert_eq!(list.len(), 4 + 3 + 1);
+    assert_eq!(list.len(), 4 + 3 + 1 + 1);
 }
 
 #[test]
@@ -55,6 +69,8 @@ fn evaluations_from_before_the_margin_decided_by_argmax() {
     assert_eq!(cached_margin(&json!({ "key": "ddqn-seed-1" })), 0.0);
     assert_eq!(cached_margin(&json!({ "comfort_margin": null })), 0.0);
     assert_eq!(cached_margin(&json!({ "comfort_margin": 0.25 })), 0.25);
+    assert!(!cached_guard(&json!({ "key": "ddqn-seed-1" })), "before the guard: unguarded");
+    assert!(cached_guard(&json!({ "road_guard": true })));
 }
 
 #[test]

@@ -67,6 +67,13 @@ pub struct DdqnArgs {
     /// Decision time only: training is unchanged (docs/design.md, "Near ties go to comfort").
     #[arg(long, env = "PMP_COMFORT_MARGIN", default_value_t = pmp_model::ddqn::DEFAULT_COMFORT_MARGIN)]
     pub comfort_margin: f32,
+    /// The road guard over every decision, in training and at evaluation: a decision that
+    /// would take the ego off the road (held for the decision period, then keeping the lane
+    /// for 2 s) is replaced by the nearest lateral decision that keeps it on, with the same
+    /// longitudinal part (`true` or `false`; the paper: false; docs/design.md "The road
+    /// guard").
+    #[arg(long, env = "PMP_ROAD_GUARD", default_value_t = true, action = clap::ArgAction::Set)]
+    pub road_guard: bool,
     /// Which code runs the learner's updates: `native` (plain Rust over flat buffers, several
     /// times faster on a CPU) or `libtorch` (autograd; the reference, and the way to a GPU).
     /// Both make the same update (docs/performance.md, "Learner").
@@ -81,7 +88,7 @@ pub struct DdqnArgs {
 impl DdqnArgs {
     /// These options with the paper's state, target and decisions: the grid's embedding alone
     /// (`ego_state` false), the one-step target (`n_step` 1), no jerk price, no margin loss
-    /// toward the follower and the plain argmax. `pmp reproduce` trains this
+    /// toward the follower, the plain argmax and no road guard. `pmp reproduce` trains this
     /// set-up beside the default as an ablation.
     pub fn paper_setup(&self) -> DdqnArgs {
         DdqnArgs {
@@ -90,6 +97,7 @@ impl DdqnArgs {
             jerk_price: 0.0,
             comfort_margin: 0.0,
             expert_weight: 0.0,
+            road_guard: false,
             ..self.clone()
         }
     }
@@ -123,6 +131,8 @@ impl DdqnArgs {
             self.jerk_price.to_string(),
             "--comfort-margin".into(),
             self.comfort_margin.to_string(),
+            "--road-guard".into(),
+            self.road_guard.to_string(),
             "--expert-weight".into(),
             self.expert_weight.to_string(),
             "--head-backend".into(),

@@ -46,6 +46,11 @@ pub struct EvaluateArgs {
     /// near ties broken toward a decision that is not a jerk; 0 is the plain argmax).
     #[arg(long, env = "PMP_COMFORT_MARGIN", value_parser = parse_margin)]
     pub comfort_margin: Option<f32>,
+    /// Switch a DDQN policy's road guard on or off instead of taking its checkpoint's
+    /// (`DdqnConfig::road_guard`: decisions that would leave the road are replaced by the
+    /// nearest lateral decision that stays on; `true` or `false`).
+    #[arg(long, env = "PMP_ROAD_GUARD", action = clap::ArgAction::Set)]
+    pub road_guard: Option<bool>,
 }
 
 fn parse_margin(s: &str) -> Result<f32, String> {

@@ -199,3 +199,52 @@ fn vec_env_restarts_finished_episodes() {
     assert_eq!(out.len(), 3);
     assert!(v.episodes_done >= 6, "{}", v.episodes_done);
 }
+
+#[test]
+fn the_road_guard_keeps_decisions_that_stay_on_the_road_and_turns_the_others_back() {
+    // Vehicle 1 drives 1.2 m from the left edge (x = 0), vehicle 2 1.2 m from the right one.
+    let width = 6.0 * LANE_WIDTH_M;
+    let sc = scenario_of(&[(1, 1.2, 0.0), (2, width as f32 - 1.2, 0.0)]);
+    let mut env = Env::new(Arc::clone(&sc), EnvConfig::default());
+    let mut obs = ContextGrid::new();
+    let hard_left = Action::new(Lateral::HardLeft, Longitudinal::Accelerate);
+    let hard_right = Action::new(Lateral::HardRight, Longitudinal::Decelerate);
+    env.reset(0, &mut obs).unwrap();
+    // Held for 1 s, hard left (1.8 m/s) crosses the left edge; soft left (0.7 m/s, then
+    // straightening) does not; the longitudinal part is kept.
+    assert!(env.road_excursion(hard_left, 10).unwrap() > 0.0);
+    assert_eq!(env.road_excursion(Action::CRUISE, 10), Some(0.0));
+    assert_eq!(env.road_guard(hard_right, 10), hard_right, "away from the edge: kept");
+    assert_eq!(env.road_guard(Action::CRUISE, 10), Action::CRUISE);
+    let guarded = env.road_guard(hard_left, 10);
+    assert_eq!(guarded.longitudinal, Longitudinal::Accelerate);
+    assert_eq!(guarded.lateral, Lateral::SoftLeft, "the nearest lateral action that stays on");
+    // Driving what the guard lets through never leaves the road, even when asked to.
+    for _ in 0..15 {
+        let a = env.road_guard(hard_left, 10);
+        for _ in 0..10 {
+            let s = env.step(a, &mut obs).unwrap();
+            assert!(!s.outcome.off_road, "{:?}", env.ego_position());
+        }
+    }
+    // The same on the right edge.
+    env.reset(1, &mut obs).unwrap();
+    assert_eq!(env.road_guard(hard_right, 10).lateral, Lateral::SoftRight);
+    assert_eq!(env.road_guard(hard_left, 10), hard_left);
+    // Unguarded, hard left leaves the road within the first second.
+    env.reset(0, &mut obs).unwrap();
+    let off = (0..10).any(|_| env.step(hard_left, &mut obs).unwrap().outcome.off_road);
+    assert!(off, "the test's hard left must leave the road unguarded");
+    // Off the road already, the guard steers back: the action that leaves it least.
+    let back = env.road_guard(Action::CRUISE, 10);
+    assert!(back.lateral > Lateral::SameLane, "{back}");
+}
+
+#[test]
+fn same_lane_at_a_crawl_keeps_the_roads_direction() {
+    // A standing vehicle: "same lane" must not turn it (0.0's signum is +1).
+    let (dv, dphi) = ActionConfig::default().steer(Action::CRUISE, 0.0, 0.0);
+    assert_eq!((dv, dphi), (0.0, 0.0));
+    let (_, dphi) = ActionConfig::default().steer(Action::CRUISE, 0.3, 0.1);
+    assert!(dphi < 0.0, "steers back toward the road's direction: {dphi}");
+}

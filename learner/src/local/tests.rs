@@ -151,6 +151,8 @@ fn learning_config(env: EnvConfig, lr: f64, updates: u64) -> LocalConfig {
         epsilon: pmp_model::ddqn::EpsilonConfig { decay_steps: 20_000, ..Default::default() },
         seed: 7,
         ego_state: false,
+        // Its greedy policy is compared with random ones unguarded, as the paper's.
+        road_guard: false,
         ..DdqnConfig::default()
     };
     LocalConfig {

@@ -57,6 +57,9 @@ pub struct RolloutConfig {
     /// Training-only reward added to a decision that is a jerk after the previous one
     /// ([`crate::ddqn::DdqnConfig::jerk_price`]); the episode's return stays Algorithm 2's.
     pub jerk_price: f64,
+    /// Guard every decision but a demonstration's against leaving the road
+    /// ([`crate::ddqn::DdqnConfig::road_guard`]).
+    pub road_guard: bool,
 }
 
 /// One environment slot.
@@ -358,7 +361,14 @@ impl Rollout {
             } else {
                 self.greedy[k] as usize
             };
-            slot.held = Action::from_index(idx).unwrap_or(Action::CRUISE);
+            let mut held = Action::from_index(idx).unwrap_or(Action::CRUISE);
+            if self.cfg.road_guard
+                && demo.is_none()
+                && let Some(env) = slot.env.as_ref()
+            {
+                held = env.road_guard(held, period);
+            }
+            slot.held = held;
             slot.decision_emb.clear();
             slot.decision_emb.extend_from_slice(e);
             slot.left = period;
@@ -519,6 +529,25 @@ mod tests {
         // Its own reward (k2 = −6 and the rest of Algorithm 2) plus k2 · γ / (1 − γ) = −54.
         let own = end.ret as f32;
         assert!((it.reward - (own - 54.0)).abs() < 1e-3, "reward {} own {own}", it.reward);
+    }
+
+    #[test]
+    fn with_the_road_guard_even_random_decisions_stay_on_the_road() {
+        // Vehicle 3 drives in the leftmost lane; ε = 1 picks every decision at random.
+        let sc = scenario(200);
+        let mut net = network();
+        let random = |seed, road_guard| RolloutConfig {
+            epsilon: EpsilonConfig { start: 1.0, end: 1.0, ..config(1, seed).epsilon },
+            decision_period: 5,
+            road_guard,
+            ..config(1, seed)
+        };
+        let off_road = |net: &mut QNetwork, guard| {
+            (0..8).filter(|&seed| drive(net, &sc, random(seed, guard), 2).1.terms[2] < 0.0).count()
+        };
+        let unguarded = off_road(&mut net, false);
+        assert!(unguarded >= 2, "random decisions must leave the road unguarded: {unguarded} of 8");
+        assert_eq!(off_road(&mut net, true), 0, "guarded, no episode leaves the road");
     }
 
     #[test]

@@ -60,6 +60,9 @@ pub struct ActorSettings {
     /// Drive on after the off-road price ([`crate::ddqn::DdqnConfig::off_road_recover`]).
     #[serde(default)]
     pub off_road_recover: bool,
+    /// Guard every decision against leaving the road ([`crate::ddqn::DdqnConfig::road_guard`]).
+    #[serde(default)]
+    pub road_guard: bool,
 }
 
 /// The exploration seed of actor `actor` of a run seeded `run_seed` (one derivation for every
@@ -98,6 +101,7 @@ impl ActorSettings {
             off_road_terminal: ddqn.off_road_terminal,
             jerk_price: ddqn.jerk_price,
             off_road_recover: ddqn.off_road_recover,
+            road_guard: ddqn.road_guard,
         }
     }
 
@@ -124,6 +128,7 @@ impl ActorSettings {
             off_road_terminal: self.off_road_terminal,
             off_road_recover: self.off_road_recover,
             jerk_price: self.jerk_price,
+            road_guard: self.road_guard,
         }
     }
 }
@@ -230,6 +235,7 @@ impl ActorSettings {
             off_road_terminal: self.off_road_terminal,
             jerk_price: self.jerk_price,
             off_road_recover: self.off_road_recover,
+            road_guard: self.road_guard,
         }
     }
 
@@ -384,6 +390,7 @@ impl ActorSettings {
             off_road_terminal: p.off_road_terminal,
             jerk_price: p.jerk_price,
             off_road_recover: p.off_road_recover,
+            road_guard: p.road_guard,
         })
     }
 }
@@ -414,6 +421,7 @@ mod tests {
             off_road_terminal: true,
             jerk_price: -2.0,
             off_road_recover: true,
+            road_guard: true,
         }
     }
 

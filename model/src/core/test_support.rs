@@ -44,6 +44,7 @@ pub(crate) fn config(n_step: usize, seed: u64) -> RolloutConfig {
         off_road_terminal: false,
         off_road_recover: false,
         jerk_price: 0.0,
+        road_guard: false,
     }
 }
 

@@ -252,6 +252,16 @@ pub struct DdqnConfig {
     /// comfort").
     #[serde(default)]
     pub comfort_margin: f32,
+    /// The road guard over every decision the policy drives, in training (the actors' greedy
+    /// and exploratory decisions alike) and at evaluation: a decision that would take the
+    /// ego's centre off the road within its decision period and 2 s of keeping the lane
+    /// afterwards is replaced by the same longitudinal decision with the nearest lateral one
+    /// that stays on ([`Env::road_guard`](pmp_common::env::Env::road_guard); it reads only
+    /// the ego's own pose and the road's edges). Demonstrations are not guarded. Default true;
+    /// false is the paper's (checkpoints without the field decide so). docs/design.md
+    /// "The road guard".
+    #[serde(default)]
+    pub road_guard: bool,
     /// Which code runs the updates. Default [`HeadBackend::Native`] (checkpoints without the
     /// field load with it; the weights are the same tensors either way).
     #[serde(default)]
@@ -318,6 +328,7 @@ impl Default for DdqnConfig {
             off_road_recover: false,
             jerk_price: DEFAULT_JERK_PRICE,
             comfort_margin: DEFAULT_COMFORT_MARGIN,
+            road_guard: true,
             backend: HeadBackend::Native,
             expert_weight: DEFAULT_EXPERT_WEIGHT,
             expert_margin: default_expert_margin(),

@@ -17,7 +17,9 @@ pub struct GreedyPolicy {
     net: Arc<Mutex<QNetwork>>,
     grid: ContextGrid,
     hold: Hold,
+    period: u32,
     comfort_margin: f32,
+    road_guard: bool,
 }
 
 impl GreedyPolicy {
@@ -27,14 +29,25 @@ impl GreedyPolicy {
             net: Arc::clone(net),
             grid: ContextGrid::new(),
             hold: Hold::new(decision_period),
+            period: decision_period.max(1),
             comfort_margin: 0.0,
+            road_guard: false,
         }
     }
 
     /// Greedy decisions of `net` as `cfg` trains and evaluates them: held for its
-    /// `decision_period`, near ties broken by its `comfort_margin`.
+    /// `decision_period`, near ties broken by its `comfort_margin`, guarded by its `road_guard`.
     pub fn for_config(net: &Arc<Mutex<QNetwork>>, cfg: &super::DdqnConfig) -> GreedyPolicy {
-        GreedyPolicy::new(net, cfg.decision_period).with_comfort_margin(cfg.comfort_margin)
+        GreedyPolicy::new(net, cfg.decision_period)
+            .with_comfort_margin(cfg.comfort_margin)
+            .with_road_guard(cfg.road_guard)
+    }
+
+    /// Guards each decision against leaving the road ([`Env::road_guard`], held for the
+    /// decision period), as [`super::DdqnConfig::road_guard`] trains them.
+    pub fn with_road_guard(mut self, on: bool) -> GreedyPolicy {
+        self.road_guard = on;
+        self
     }
 
     /// Breaks near ties toward comfort: see [`comfortable_greedy`]. 0 is the plain argmax.
@@ -139,6 +152,7 @@ impl Policy for GreedyPolicy {
 
     fn act(&mut self, env: &Env) -> Action {
         let (net, grid, margin) = (&self.net, &mut self.grid, self.comfort_margin);
+        let (guard, period) = (self.road_guard, self.period);
         let prev = self.hold.previous(env);
         self.hold.act(env, || {
             env.observe(grid);
@@ -148,7 +162,8 @@ impl Policy for GreedyPolicy {
             let mut values = [f32::NAN; Action::COUNT];
             let n = values.len().min(q.numel());
             q.view([-1]).copy_data(&mut values[..n], n);
-            comfortable_greedy(&values, prev, margin)
+            let a = comfortable_greedy(&values, prev, margin);
+            if guard { env.road_guard(a, period) } else { a }
         })
     }
 }

@@ -131,6 +131,13 @@ class NgsimEnv(gym.Env):
         grid, ego, reward, terminated, truncated, info = self._env.step(int(action))
         return self._obs(grid, ego), float(reward), bool(terminated), bool(truncated), info
 
+    def road_guard(self, action: int, hold: int) -> int:
+        """pmp's road guard over a decision: ``action`` itself when holding it for ``hold`` steps
+        (then keeping the lane) keeps the ego on the road, else the same longitudinal action with
+        the nearest lateral one that does (what a DDQN checkpoint trained with ``road_guard``
+        drives)."""
+        return self._env.road_guard(int(action), int(hold))
+
     def render(self):
         """The current grid as an RGB image: past occupancy in blue, predicted future in red,
         rows scaled up so that the 13 x 3 cells are visible."""
