@@ -240,8 +240,16 @@ impl Env {
         }
         let row = (t.offset + k) as usize;
         let pos = (f64::from(ds.x[row]), f64::from(ds.y[row]));
-        let prev = (f64::from(ds.x[row - 1]), f64::from(ds.y[row - 1]));
-        let yaw = (pos.0 - prev.0).atan2(pos.1 - prev.1);
+        let logged_prev = (f64::from(ds.x[row - 1]), f64::from(ds.y[row - 1]));
+        // A logged step that does not go forward is measurement noise of a standing vehicle
+        // (NGSIM's positions, and the synthetic windows', jitter at a standstill): started
+        // from it, the unicycle would drive backwards and swing round off the road. Such an
+        // ego starts standing, heading along the road.
+        let (prev, yaw) = if pos.1 - logged_prev.1 > 0.0 {
+            (logged_prev, (pos.0 - logged_prev.0).atan2(pos.1 - logged_prev.1))
+        } else {
+            (pos, 0.0)
+        };
         self.state = Some(EgoState {
             track: episode,
             k,

@@ -248,3 +248,27 @@ fn same_lane_at_a_crawl_keeps_the_roads_direction() {
     let (_, dphi) = ActionConfig::default().steer(Action::CRUISE, 0.3, 0.1);
     assert!(dphi < 0.0, "steers back toward the road's direction: {dphi}");
 }
+
+#[test]
+fn an_ego_whose_log_steps_backwards_starts_standing_along_the_road() {
+    // Vehicle 1 creeps backwards (position noise of a standing vehicle) for its first 40
+    // frames, then drives on at 10 m/s.
+    let y = |k: u32| if k < 40 { -0.02 * k as f32 } else { -0.8 + (k - 40) as f32 };
+    let tracks: [(u32, f32, &dyn Fn(u32) -> f32); 1] = [(1, 5.49, &y)];
+    let sc = Arc::new(Scenario::straight(&tracks, 200).unwrap());
+    let mut env = Env::new(Arc::clone(&sc), EnvConfig::default());
+    let mut obs = ContextGrid::new();
+    env.reset(0, &mut obs).unwrap();
+    assert_eq!(env.ego_kinematics(), Some((0.0, 0.0)), "standing, heading along the road");
+    // Cruising it stays put; accelerating it drives forward, in its lane.
+    let (x0, y0) = env.ego_position().unwrap();
+    for _ in 0..30 {
+        env.step(Action::new(Lateral::SameLane, Longitudinal::Accelerate), &mut obs).unwrap();
+    }
+    let (x1, y1) = env.ego_position().unwrap();
+    assert!(y1 > y0 + 1.0 && (x1 - x0).abs() < 1e-6, "({x0}, {y0}) → ({x1}, {y1})");
+    // A forward log keeps its speed and heading.
+    env.reset_at(0, 45, &mut obs).unwrap();
+    let (v, yaw) = env.ego_kinematics().unwrap();
+    assert!((v - 10.0).abs() < 1e-3 && yaw.abs() < 1e-9, "{v} {yaw}");
+}
