@@ -27,6 +27,8 @@ use crate::ngsim::Dataset;
 use crate::units::DT;
 use crate::{Error, Result};
 
+pub mod mnn;
+
 /// Prediction horizon in frames (3 s at 10 Hz).
 pub const HORIZON: usize = 30;
 

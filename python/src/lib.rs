@@ -23,6 +23,7 @@ use pmp_common::env::{Env as RustEnv, EnvConfig, Scenario, Step, TEST_EVERY};
 use pmp_common::grid::{ContextGrid, EGO_FEATURES, GridMode, LEN};
 use pmp_common::labels::LabelConfig;
 use pmp_common::ngsim::{self, ParseOptions, WindowSpec};
+use pmp_common::predict::mnn::NativeMnn;
 use pmp_common::predict::{ConstantVelocity, PredictionCache};
 
 fn value_error(what: &str, e: impl std::fmt::Display) -> PyErr {
@@ -92,11 +93,12 @@ impl Env {
     /// one window (`us-101:0750-0805` style; `None` when the files hold one), `split` the
     /// episodes (`"train"`, `"test"` or `None` for all), `grid` the observation's channels
     /// (`"pmp"`, `"pp"` or `"p"`), `lenient` skips malformed rows instead of failing. Future
-    /// channels are predicted at constant velocity unless `prediction_cache` names a cache file
-    /// written by `pmp` (e.g. with an MNN predictor) for the same window; `predictor_id` is the
-    /// model id that file was written for.
+    /// channels are predicted at constant velocity unless `predictor` names an MNN checkpoint
+    /// directory (`pmp train predictor`, `pmp pipeline`'s `predictor/`; run here without
+    /// libtorch) or `prediction_cache` names a cache file written by `pmp` for the same window,
+    /// with `predictor_id` the model id that file was written for.
     #[new]
-    #[pyo3(signature = (files, window=None, split=None, grid="pmp", lenient=false, off_road_terminal=false, prediction_cache=None, predictor_id=None, seed=0))]
+    #[pyo3(signature = (files, window=None, split=None, grid="pmp", lenient=false, off_road_terminal=false, prediction_cache=None, predictor_id=None, seed=0, predictor=None))]
     #[allow(clippy::too_many_arguments)]
     fn new(
         files: Vec<PathBuf>,
@@ -108,6 +110,7 @@ impl Env {
         prediction_cache: Option<PathBuf>,
         predictor_id: Option<String>,
         seed: u64,
+        predictor: Option<PathBuf>,
     ) -> PyResult<Self> {
         if files.is_empty() {
             return Err(PyValueError::new_err("files: give at least one NGSIM file"));
@@ -120,13 +123,23 @@ impl Env {
             .map_err(|e| value_error("window", e))?;
         let opts = ParseOptions { window, lenient, ..ParseOptions::default() };
         let (ds, _report) = ngsim::load_one(&files, &opts).map_err(|e| value_error("data", e))?;
-        let preds = match &prediction_cache {
-            Some(path) => {
+        let preds = match (&prediction_cache, &predictor) {
+            (Some(_), Some(_)) => {
+                return Err(PyValueError::new_err(
+                    "predictor and prediction_cache: give one of them, not both",
+                ));
+            }
+            (None, Some(dir)) => {
+                let mnn = NativeMnn::load(dir).map_err(|e| value_error("predictor", e))?;
+                PredictionCache::build(&ds, &mnn)
+                    .map_err(|e| PyRuntimeError::new_err(format!("predictions: {e}")))?
+            }
+            (Some(path), None) => {
                 let id = predictor_id.as_deref().unwrap_or("cv");
                 PredictionCache::load(path, &ds, id)
                     .map_err(|e| value_error("prediction_cache", e))?
             }
-            None => PredictionCache::build(&ds, &ConstantVelocity::default())
+            (None, None) => PredictionCache::build(&ds, &ConstantVelocity::default())
                 .map_err(|e| PyRuntimeError::new_err(format!("predictions: {e}")))?,
         };
         let scenario = Arc::new(
@@ -236,6 +249,13 @@ impl Env {
             return Err(PyRuntimeError::new_err("no running episode: call reset first"));
         }
         Ok(self.env.road_guard(a, hold).index())
+    }
+
+    /// The id of the model whose predictions fill the future channels (`cv-h5` style for
+    /// constant velocity, `mnn-…` for an MNN): what a `pmp`-written cache is keyed on.
+    #[getter]
+    fn predictor_id(&self) -> String {
+        self.scenario.preds.model_id().to_string()
     }
 
     /// Episodes of the split.

@@ -72,6 +72,15 @@ impl Default for MnnConfig {
 }
 
 impl MnnConfig {
+    /// The network's shape (what inference needs of the configuration).
+    pub fn shape(&self) -> pmp_common::predict::mnn::MnnShape {
+        pmp_common::predict::mnn::MnnShape {
+            hidden: self.hidden,
+            hidden_layers: self.hidden_layers,
+            history: self.history,
+        }
+    }
+
     /// Checks every field's range.
     pub fn validate(&self) -> Result<()> {
         let bad = |what: &str, msg: String| Err(Error::invalid(format!("mnn.{what}"), msg));

@@ -4,7 +4,6 @@
 use serde::{Deserialize, Serialize};
 
 use pmp_common::ngsim::Dataset;
-use pmp_common::units::DT;
 
 use crate::{Error, Result};
 
@@ -77,7 +76,8 @@ pub(super) fn track(ds: &Dataset, t: u32) -> Result<&pmp_common::ngsim::Track> {
 }
 
 /// Writes the `history` normalised increments ending at row `r` to `dst` (`history × 2`,
-/// oldest first), padded at a track start as the module documentation says.
+/// oldest first), padded at a track start as the module documentation says
+/// ([`pmp_common::predict::mnn::fill_history`]).
 pub(super) fn fill_history(
     ds: &Dataset,
     r: usize,
@@ -85,28 +85,7 @@ pub(super) fn fill_history(
     norm: &Normalisation,
     dst: &mut [f32],
 ) {
-    let tr = &ds.tracks[ds.track_of_row[r] as usize];
-    let first = tr.offset as usize;
-    let inc = |k: usize| -> [f64; 2] {
-        if k <= first {
-            [0.0, f64::from(ds.speed[first]) * DT]
-        } else {
-            [
-                f64::from(ds.x[k]) - f64::from(ds.x[k - 1]),
-                f64::from(ds.y[k]) - f64::from(ds.y[k - 1]),
-            ]
-        }
-    };
-    // Increment k is the step from row k − 1 to row k; the earliest recorded one is first + 1
-    // (or, for a track's first row, the speed-based stand-in of `inc(first)`).
-    let earliest = (first + 1).min(r);
-    for i in 0..history {
-        let k = (r + 1 + i).saturating_sub(history).max(earliest);
-        let d = inc(k);
-        for a in 0..2 {
-            dst[2 * i + a] = ((d[a] - f64::from(norm.mean[a])) / f64::from(norm.std[a])) as f32;
-        }
-    }
+    pmp_common::predict::mnn::fill_history(ds, r, history, norm.mean, norm.std, dst);
 }
 
 /// Writes the recorded offsets of rows `r + 1 ..= r + len` relative to row `r` to `dst`

@@ -1,5 +1,5 @@
 //! A model and its predictor: [`MnnModel`] (new, save, load) and [`MnnPredictor`], the
-//! lock-free [`Predictor`] of the prediction cache, with the stable hash of its id.
+//! lock-free [`Predictor`] of the prediction cache (its id: [`pmp_common::predict::mnn::model_id`]).
 
 use std::path::{Path, PathBuf};
 
@@ -10,6 +10,7 @@ use tch::nn::VarStore;
 use tch::{Device, Kind, Tensor};
 
 use pmp_common::ngsim::Dataset;
+use pmp_common::predict::mnn::NativeMnn;
 use pmp_common::predict::{BATCH_ROWS, HORIZON, Predictor, check_batch};
 
 use super::inputs::fill_history;
@@ -109,29 +110,11 @@ impl MnnModel {
     /// A [`Predictor`] with a copy of the current weights.
     pub fn predictor(&self) -> Result<MnnPredictor> {
         let params = self.params()?;
-        let mut h = StableHasher::new();
-        h.write(b"mnn-v1");
-        h.write(&(self.cfg.hidden as u64).to_le_bytes());
-        h.write(&(self.cfg.hidden_layers as u64).to_le_bytes());
-        h.write(&(self.cfg.history as u64).to_le_bytes());
-        for v in self.norm.mean.iter().chain(&self.norm.std) {
-            h.write(&v.to_bits().to_le_bytes());
-        }
-        for (name, shape, values) in &params {
-            h.write(name.as_bytes());
-            for d in shape {
-                h.write(&d.to_le_bytes());
-            }
-            for v in values {
-                h.write(&v.to_bits().to_le_bytes());
-            }
-        }
-        let id = format!(
-            "mnn-l{}h{}k{}-{:016x}",
-            self.cfg.hidden_layers,
-            self.cfg.hidden,
-            self.cfg.history,
-            h.finish()
+        let id = pmp_common::predict::mnn::model_id(
+            self.cfg.shape(),
+            self.norm.mean,
+            self.norm.std,
+            &params,
         );
         Ok(MnnPredictor { id, cfg: self.cfg.clone(), norm: self.norm, params })
     }
@@ -229,6 +212,12 @@ impl MnnPredictor {
         }))
     }
 
+    /// The same predictor without libtorch ([`NativeMnn`], what the Gymnasium environment
+    /// loads from a checkpoint): the same id and, to float rounding, the same predictions.
+    pub fn native(&self) -> Result<NativeMnn> {
+        Ok(NativeMnn::new(self.cfg.shape(), self.norm.mean, self.norm.std, &self.params)?)
+    }
+
     /// [`Predictor::predict`] with this crate's error type.
     pub fn predict_rows(&self, ds: &Dataset, rows: &[u32], out: &mut [[f32; 2]]) -> Result<()> {
         check_batch(ds, rows, out.len())?;
@@ -265,26 +254,5 @@ impl Predictor for MnnPredictor {
     }
 }
 
-/// A stable 64-bit hash (FNV-1a with a final avalanche), the same on every platform and
-/// release, for model ids that key on-disk caches.
-pub(super) struct StableHasher(u64);
-
-impl StableHasher {
-    pub(super) fn new() -> Self {
-        StableHasher(0xcbf2_9ce4_8422_2325)
-    }
-
-    pub(super) fn write(&mut self, bytes: &[u8]) {
-        for &b in bytes {
-            self.0 ^= u64::from(b);
-            self.0 = self.0.wrapping_mul(0x0000_0100_0000_01b3);
-        }
-    }
-
-    pub(super) fn finish(&self) -> u64 {
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
-        z ^ (z >> 31)
-    }
-}
+/// The stable hash of model ids and of the vehicle split.
+pub(super) use pmp_common::predict::mnn::StableHasher;

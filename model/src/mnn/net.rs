@@ -31,21 +31,7 @@ pub(super) struct Net {
 
 /// Names and shapes of every parameter of a network of `cfg`, in store order.
 pub(super) fn param_shapes(cfg: &MnnConfig) -> Vec<(String, Vec<i64>)> {
-    let h = cfg.hidden as i64;
-    let mut v = vec![("input.alpha_logit".to_string(), vec![2])];
-    for l in 0..cfg.hidden_layers {
-        let below = if l == 0 { 2 } else { h };
-        v.push((format!("hidden{l}.w"), vec![below, h]));
-        v.push((format!("hidden{l}.v"), vec![below, h]));
-        v.push((format!("hidden{l}.b"), vec![h]));
-        v.push((format!("hidden{l}.alpha_logit"), vec![h]));
-    }
-    v.push(("output.w".into(), vec![h, 2]));
-    v.push(("output.v".into(), vec![h, 2]));
-    v.push(("output.b".into(), vec![2]));
-    v.push(("output.alpha_logit".into(), vec![2]));
-    v.push(("output.beta".into(), vec![2]));
-    v
+    pmp_common::predict::mnn::param_shapes(cfg.shape())
 }
 
 /// Slope of the two hidden neurons that start as copies of the input memories (small, so

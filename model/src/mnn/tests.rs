@@ -203,6 +203,25 @@ fn mnn_save_load_round_trip_gives_identical_predictions() {
     p.predict(ds, &rows, &mut a).unwrap();
     q.predict(ds, &rows, &mut b).unwrap();
     assert!(a == b, "predictions differ after the round trip");
+    // The checkpoint read without libtorch (the Gymnasium environment's predictor): the same
+    // id, the same predictions to float rounding.
+    let native = pmp_common::predict::mnn::NativeMnn::load(&path).unwrap();
+    assert_eq!(native.id(), p.id());
+    assert_eq!(p.native().unwrap().id(), p.id());
+    let mut c = a.clone();
+    native.predict(ds, &rows, &mut c).unwrap();
+    let worst = a
+        .iter()
+        .zip(&c)
+        .map(|(x, y)| (x[0] - y[0]).abs().max((x[1] - y[1]).abs()))
+        .fold(0.0f32, f32::max);
+    assert!(worst < 1e-3, "native and libtorch predictions differ by {worst} m");
+    let moving = a.iter().filter(|o| o[1].abs() > 1.0).count();
+    assert!(
+        moving > a.len() / 4,
+        "the check must compare real predictions: {moving} of {}",
+        a.len()
+    );
     // The report and the manifest.
     let r: TrainReport =
         serde_json::from_slice(&std::fs::read(path.join(REPORT_FILE)).unwrap()).unwrap();
@@ -228,6 +247,13 @@ fn mnn_save_load_round_trip_gives_identical_predictions() {
     std::fs::write(path.join(checkpoint::MANIFEST_FILE), serde_json::to_vec(&m).unwrap()).unwrap();
     let e = MnnModel::load(&path).unwrap_err().to_string();
     assert!(e.contains("has shape") && e.contains("[32]") && e.contains("[16]"), "{e}");
+    let e = pmp_common::predict::mnn::NativeMnn::load(&path).unwrap_err().to_string();
+    assert!(
+        e.contains("weights.safetensors") && e.contains("hidden0.w") && e.contains("[2, 16]"),
+        "{e}"
+    );
+    let e = pmp_common::predict::mnn::NativeMnn::load(&other).unwrap_err().to_string();
+    assert!(e.contains("not an MNN predictor"), "{e}");
     m.config = serde_json::json!({"mnn": {"hidden": "wide"}});
     std::fs::write(path.join(checkpoint::MANIFEST_FILE), serde_json::to_vec(&m).unwrap()).unwrap();
     let e = MnnModel::load(&path).unwrap_err().to_string();

@@ -24,6 +24,11 @@ alone (the paper's state). ``info`` holds the step's reward terms (``r_dis``, ``
 ``off_road``), ``consensus`` / ``conflict`` (whether the recorded driver's decision equals the
 rule-based one), the rule-based and human actions, the ego's pose.
 
+The future channels come from constant-velocity predictions by default; ``predictor=DIR`` takes
+a Memory Neuron Network checkpoint written by ``pmp`` (``pmp train predictor``, or the
+``predictor/`` folder of ``pmp pipeline`` and ``pmp reproduce``) and predicts with it here, in Rust,
+without libtorch; ``prediction_cache`` reads a cache file ``pmp`` wrote instead.
+
 An episode is one recorded vehicle; it is ``truncated`` when the recording of that vehicle ends
 (a time limit, so value targets should bootstrap), ``terminated`` only with
 ``off_road_terminal=True`` at the first step off the road.
@@ -72,6 +77,7 @@ class NgsimEnv(gym.Env):
         prediction_cache: Optional[str] = None,
         predictor_id: Optional[str] = None,
         render_mode: Optional[str] = None,
+        predictor: Optional[str] = None,
     ):
         super().__init__()
         if observation not in ("dict", "grid"):
@@ -88,6 +94,7 @@ class NgsimEnv(gym.Env):
             off_road_terminal=off_road_terminal,
             prediction_cache=prediction_cache,
             predictor_id=predictor_id,
+            predictor=None if predictor is None else os.fspath(predictor),
         )
         self._observation = observation
         self.render_mode = render_mode
@@ -130,6 +137,11 @@ class NgsimEnv(gym.Env):
     def step(self, action):
         grid, ego, reward, terminated, truncated, info = self._env.step(int(action))
         return self._obs(grid, ego), float(reward), bool(terminated), bool(truncated), info
+
+    @property
+    def predictor_id(self) -> str:
+        """The id of the model whose predictions fill the future channels (``cv-…`` or ``mnn-…``)."""
+        return self._env.predictor_id
 
     def road_guard(self, action: int, hold: int) -> int:
         """pmp's road guard over a decision: ``action`` itself when holding it for ``hold`` steps
