@@ -109,7 +109,7 @@ pub(super) fn comparison_sections(doc: &mut Doc, report: &Value) {
     if report["excerpt_tables"].is_object() {
         doc.h(2, "8. Every policy on the real NGSIM excerpt");
         let seen = if report["plan"]["excerpt_phase"] == true {
-            "The DDQN policies (PMP-DRL, its plain argmax and the paper set-up) trained their last curriculum phase on its training vehicles (4 in 5); the rows below are its held-out vehicles (1 in 5), which no model saw. The predictor and the imitation networks trained on the synthetic windows only."
+            "The DDQN policies (PMP-DRL, its plain argmax, its unguarded decisions and the paper set-up) trained their last curriculum phase on its training vehicles (4 in 5); the rows below are its held-out vehicles (1 in 5), which no model saw. The predictor and the imitation networks trained on the synthetic windows only."
         } else {
             "No model above saw it in training."
         };
