@@ -58,6 +58,7 @@ pub(super) fn evaluate_all(
         if eval_path.exists() { read_json(&eval_path).unwrap_or_default() } else { Vec::new() };
     for (name, provenance, sc, eps, split) in &targets {
         for p in policy_list(args, &ddqn_checkpoints, &paper_checkpoints) {
+            let weights = weights_hash(&p);
             if let Some(v) = cached.iter().find(|v| {
                 v["dataset"] == json!(name)
                     && v["key"] == json!(p.key)
@@ -65,12 +66,14 @@ pub(super) fn evaluate_all(
                     && cached_split(v) == *split
                     && cached_margin(v) == p.comfort_margin.unwrap_or(0.0)
                     && cached_guard(v) == p.road_guard.unwrap_or(false)
+                    && cached_weights(v) == weights.as_deref()
             }) {
                 evaluations.push(v.clone());
                 continue;
             }
             let mut v = evaluate_one(args, &p, name, provenance, sc, eps)?;
             v["split"] = json!(split);
+            v["weights_xxh3"] = json!(weights);
             evaluations.push(v);
             write_json(&eval_path, &evaluations)?;
         }
@@ -107,6 +110,21 @@ fn cached_split(v: &Value) -> &str {
 /// decided by the plain argmax).
 pub(super) fn cached_margin(v: &Value) -> f32 {
     v["comfort_margin"].as_f64().unwrap_or(0.0) as f32
+}
+
+/// The XXH3 of a learned policy's weights as its checkpoint's manifest records it (`None`
+/// for the fixed baselines and for checkpoints without one): a cached evaluation stands only
+/// for the weights it evaluated, so a model retrained in the same directory is evaluated anew.
+pub(super) fn weights_hash(p: &PolicySpec) -> Option<String> {
+    let dir = p.checkpoint.as_ref()?;
+    let m: Value = read_json(&dir.join("manifest.json")).ok()?;
+    m["weights_xxh3"].as_str().map(str::to_string)
+}
+
+/// The weights a cached evaluation evaluated (`None`: a baseline, or an evaluation from
+/// before the hash was recorded, which matches a checkpoint without one only).
+pub(super) fn cached_weights(v: &Value) -> Option<&str> {
+    v["weights_xxh3"].as_str()
 }
 
 /// Whether a cached evaluation's decisions were road-guarded (evaluations from before the

@@ -3,7 +3,7 @@ use std::path::{Path, PathBuf};
 use clap::Parser;
 use serde_json::json;
 
-use super::evaluations::{cached_guard, cached_margin, policy_list};
+use super::evaluations::{cached_guard, cached_margin, cached_weights, policy_list, weights_hash};
 use super::{ARGMAX_ROW, PAPER_SETUP_ROW, ReproduceArgs, Stages, UNGUARDED_ROW};
 
 #[derive(Parser)]
@@ -62,6 +62,25 @@ fn the_plain_argmax_row_needs_a_margin() {
     let list = policy_list(&a, &checkpoints(1, "ddqn"), &[]);
     assert!(list.iter().all(|p| p.row != ARGMAX_ROW && p.row != PAPER_SETUP_ROW));
     assert_eq!(list.len(), 4 + 3 + 1 + 1);
+}
+
+#[test]
+fn a_cached_evaluation_stands_for_the_weights_it_evaluated() {
+    let dir = tempfile::tempdir().unwrap();
+    let ck = dir.path().join("ddqn/seed-1");
+    std::fs::create_dir_all(&ck).unwrap();
+    std::fs::write(ck.join("manifest.json"), r#"{"weights_xxh3": "00ff00ff00ff00ff"}"#).unwrap();
+    let a = args(&["--seeds", "1"]);
+    let list = policy_list(&a, &[(1, ck.clone())], &[]);
+    let ddqn = list.iter().find(|p| p.row == "PMP-DRL").unwrap();
+    assert_eq!(weights_hash(ddqn).as_deref(), Some("00ff00ff00ff00ff"));
+    let rule = list.iter().find(|p| p.row == "Rule based").unwrap();
+    assert_eq!(weights_hash(rule), None, "a baseline has no weights");
+    // Retrained: another hash, so the cached evaluation no longer matches.
+    std::fs::write(ck.join("manifest.json"), r#"{"weights_xxh3": "1111222233334444"}"#).unwrap();
+    let cached = json!({ "key": "ddqn-seed-1", "weights_xxh3": "00ff00ff00ff00ff" });
+    assert_ne!(cached_weights(&cached), weights_hash(ddqn).as_deref());
+    assert_eq!(cached_weights(&json!({ "key": "rule" })), None);
 }
 
 #[test]
