@@ -23,6 +23,17 @@ struct OpenLease {
     cruise_dropped: u64,
 }
 
+/// Lease requests in flight at most (renewals aside): with the learner's default cap of 8
+/// episodes a lease, enough to keep 16 environments supplied by one round trip.
+const MAX_LEASE_REQUESTS: usize = 4;
+
+/// A lease request on its way: its answer, whether it asked for episodes, whether it renews.
+struct Asking {
+    rx: std::sync::mpsc::Receiver<Result<Lease>>,
+    more: bool,
+    renew: bool,
+}
+
 pub(super) struct EnvLoop {
     pub(super) sh: Arc<Shared>,
     pub(super) settings: ActorSettings,
@@ -151,9 +162,10 @@ impl EnvLoop {
         let renew_every = Duration::from_secs_f64((s.lease_timeout_s / 3.0).max(0.2));
         let mut last_renewal = Instant::now();
         let mut next_lease_at = Instant::now();
-        // The lease request on its way (its answer, and whether it asked for episodes), and
-        // the lease completions not yet answered.
-        let mut asking: Option<(std::sync::mpsc::Receiver<Result<Lease>>, bool)> = None;
+        // The lease requests on their way, the episodes the last lease brought (the first
+        // request flies alone), and the lease completions not yet answered.
+        let mut asking: Vec<Asking> = Vec::new();
+        let mut lease_size = 2 * n;
         let mut completing: Vec<tokio::task::JoinHandle<()>> = Vec::new();
         let mut env_steps = 0u64;
         // The exploration clock: all actors' environment steps as the learner last counted
@@ -186,35 +198,43 @@ impl EnvLoop {
             }
             self.sh.metrics.weights_version.set(net.version() as f64);
             // Lease ahead (keep two episodes waiting per environment), and renew the open
-            // leases every third of their timeout. The request runs on the runtime while
-            // the environments step; the loop waits for the answer only when it has nothing
-            // to step (an actor far from its learner loses no time to the round trip).
+            // leases every third of their timeout. The requests run on the runtime while
+            // the environments step; the loop waits for an answer only when it has nothing
+            // to step (an actor far from its learner loses no time to the round trip). As
+            // many requests fly at once as it takes to fill the environments at the size of
+            // the last lease (the learner caps a lease at its `lease_episodes`), at most
+            // MAX_LEASE_REQUESTS: a far actor is not held to one lease per round trip.
             let waiting: usize = leases.iter().map(|l| l.pending.len()).sum();
-            if asking.is_none() {
-                let renew_due = !leases.is_empty() && last_renewal.elapsed() >= renew_every;
-                let more = waiting < 2 * n && Instant::now() >= next_lease_at;
-                if renew_due || more {
-                    request_id += 1;
-                    let req = LeaseRequest {
-                        actor_id: cfg.id.clone(),
-                        request_id,
-                        max_episodes: if more { 2 * n as u32 } else { 0 },
-                        renew: if renew_due {
-                            leases.iter().map(|l| l.id).collect()
-                        } else {
-                            Vec::new()
-                        },
-                    };
-                    if renew_due {
-                        last_renewal = Instant::now();
-                    }
-                    asking = Some((self.ask_lease(req), more));
+            let flying = asking.iter().filter(|a| a.more).count();
+            let renew_due = !leases.is_empty()
+                && last_renewal.elapsed() >= renew_every
+                && !asking.iter().any(|a| a.renew);
+            let more = flying < MAX_LEASE_REQUESTS
+                && waiting + flying * lease_size < 2 * n
+                && Instant::now() >= next_lease_at;
+            if renew_due || more {
+                request_id += 1;
+                let req = LeaseRequest {
+                    actor_id: cfg.id.clone(),
+                    request_id,
+                    max_episodes: if more { 2 * n as u32 } else { 0 },
+                    renew: if renew_due {
+                        leases.iter().map(|l| l.id).collect()
+                    } else {
+                        Vec::new()
+                    },
+                };
+                if renew_due {
+                    last_renewal = Instant::now();
                 }
+                asking.push(Asking { rx: self.ask_lease(req), more, renew: renew_due });
             }
-            if let Some((rx, more)) = &asking {
+            let mut k = 0;
+            while k < asking.len() {
                 use std::sync::mpsc::{RecvTimeoutError, TryRecvError};
                 let dropped = || ActorError::Config("the lease request was dropped".into());
-                let answer = if waiting == 0 && rollout.active() == 0 {
+                let rx = &asking[k].rx;
+                let answer = if k == 0 && waiting == 0 && rollout.active() == 0 {
                     match rx.recv_timeout(Duration::from_millis(20)) {
                         Ok(a) => Some(a),
                         Err(RecvTimeoutError::Timeout) => None,
@@ -227,36 +247,38 @@ impl EnvLoop {
                         Err(TryRecvError::Disconnected) => return Err(dropped()),
                     }
                 };
-                let more = *more;
-                if let Some(lease) = answer {
-                    asking = None;
-                    let lease = lease?;
-                    if lease.env_steps > clock_base {
-                        clock_base = lease.env_steps;
-                        clock_own_at = env_steps;
-                    }
-                    if lease.finished {
-                        // The curriculum is over: running episodes are of no use any more.
-                        break 'run "finished";
-                    } else if !more {
-                        // A renewal only.
-                    } else if lease.lease_id == 0 {
-                        next_lease_at =
-                            Instant::now() + Duration::from_millis(lease.retry_after_ms.max(50));
-                    } else {
-                        self.sh.metrics.leases.inc();
-                        leases.push(OpenLease {
-                            id: lease.lease_id,
-                            phase: lease.phase,
-                            dataset: lease.dataset,
-                            pending: lease.episodes.into(),
-                            running: 0,
-                            results: Vec::new(),
-                            env_steps: 0,
-                            transitions: 0,
-                            cruise_dropped: 0,
-                        });
-                    }
+                let Some(lease) = answer else {
+                    k += 1;
+                    continue;
+                };
+                let more = asking.remove(k).more;
+                let lease = lease?;
+                if lease.env_steps > clock_base {
+                    clock_base = lease.env_steps;
+                    clock_own_at = env_steps;
+                }
+                if lease.finished {
+                    // The curriculum is over: running episodes are of no use any more.
+                    break 'run "finished";
+                } else if !more {
+                    // A renewal only.
+                } else if lease.lease_id == 0 {
+                    next_lease_at =
+                        Instant::now() + Duration::from_millis(lease.retry_after_ms.max(50));
+                } else {
+                    self.sh.metrics.leases.inc();
+                    lease_size = lease.episodes.len().max(1);
+                    leases.push(OpenLease {
+                        id: lease.lease_id,
+                        phase: lease.phase,
+                        dataset: lease.dataset,
+                        pending: lease.episodes.into(),
+                        running: 0,
+                        results: Vec::new(),
+                        env_steps: 0,
+                        transitions: 0,
+                        cruise_dropped: 0,
+                    });
                 }
             }
             // Start episodes on idle slots.
@@ -269,7 +291,7 @@ impl EnvLoop {
                 l.running += 1;
             }
             if rollout.active() == 0 {
-                if asking.is_none() {
+                if asking.is_empty() {
                     std::thread::sleep(Duration::from_millis(20));
                 }
                 continue;

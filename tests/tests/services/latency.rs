@@ -83,7 +83,8 @@ async fn pipe(mut from: OwnedReadHalf, mut to: OwnedWriteHalf, link: Link, mut s
 /// pace.
 /// The replay runs without a samples-per-insert ratio, so that each actor runs at its own
 /// pace; every actor's env steps/s and policy lag are printed (the figures in
-/// docs/performance.md come from this test).
+/// docs/performance.md come from this test). `PMP_LATENCY_ONE_WAY_MS` (default 50) and
+/// `PMP_LATENCY_ENVS` (environments per actor, default 4) measure other links and actors.
 #[test]
 fn actors_a_hundred_milliseconds_away_stream_learn_and_lose_nothing_acknowledged() {
     let dir = tempfile::tempdir().unwrap();
@@ -124,7 +125,12 @@ fn actors_a_hundred_milliseconds_away_stream_learn_and_lose_nothing_acknowledged
     let mut learner = Proc::start("learner", learner_cmd);
 
     let laddr = learner.wait_addr(Duration::from_secs(120));
-    let far_link = Link { delay: Duration::from_millis(50), stall_p: 0.0, stall: Duration::ZERO };
+    let knob = |name: &str, default: u64| {
+        std::env::var(name).ok().and_then(|v| v.parse().ok()).unwrap_or(default)
+    };
+    let one_way = Duration::from_millis(knob("PMP_LATENCY_ONE_WAY_MS", 50));
+    let envs = knob("PMP_LATENCY_ENVS", 4) as u32;
+    let far_link = Link { delay: one_way, stall_p: 0.0, stall: Duration::ZERO };
     let lossy_link = Link { stall_p: 0.01, stall: Duration::from_millis(200), ..far_link };
     let (far_addrs, lossy_addrs) = proxies.block_on(async {
         (
@@ -138,10 +144,14 @@ fn actors_a_hundred_milliseconds_away_stream_learn_and_lose_nothing_acknowledged
             ),
         )
     });
-    let mut near = Proc::start("actor-near", actor_cmd("near", &raddr, &laddr, &cache));
-    let mut far = Proc::start("actor-far", actor_cmd("far", &far_addrs.0, &far_addrs.1, &cache));
-    let mut lossy =
-        Proc::start("actor-lossy", actor_cmd("lossy", &lossy_addrs.0, &lossy_addrs.1, &cache));
+    let actor = |id: &str, (r, l): (&str, &str)| actor_cmd_with(id, r, l, &cache, envs);
+    let mut near = Proc::start("actor-near", actor("near", (raddr.as_str(), laddr.as_str())));
+    let mut far =
+        Proc::start("actor-far", actor("far", (far_addrs.0.as_str(), far_addrs.1.as_str())));
+    let mut lossy = Proc::start(
+        "actor-lossy",
+        actor("lossy", (lossy_addrs.0.as_str(), lossy_addrs.1.as_str())),
+    );
     let links = [("near", None), ("far", Some(far_link)), ("lossy", Some(lossy_link))];
     let updates =
         |rt: &tokio::runtime::Runtime| learner_status(rt, &laddr).map_or(0, |s| s.updates);

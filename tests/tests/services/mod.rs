@@ -228,8 +228,13 @@ fn learner_cmd_on(
 }
 
 fn actor_cmd(id: &str, replay: &str, learner: &str, cache: &Path) -> Command {
+    actor_cmd_with(id, replay, learner, cache, 4)
+}
+
+/// [`actor_cmd`] with `envs` environments.
+fn actor_cmd_with(id: &str, replay: &str, learner: &str, cache: &Path, envs: u32) -> Command {
     let mut c = pmp();
-    c.args(["actor", "--id", id, "--envs", "4", "--json"])
+    c.args(["actor", "--id", id, "--envs", &envs.to_string(), "--json"])
         .arg("--replay")
         .arg(url(replay))
         .arg("--learner")
