@@ -17,7 +17,7 @@ use rand::SeedableRng;
 use rand::seq::SliceRandom;
 use serde::{Deserialize, Serialize};
 
-use crate::action::{Action, ActionConfig, Lateral, Longitudinal};
+use crate::action::{Action, ActionConfig, Lateral};
 use crate::grid::{self, ContextGrid, FUTURE, FutureInput, GridGeometry, GridMode, PAST};
 use crate::labels::{LabelConfig, Labels};
 use crate::metrics::{Detail, StepOutcome};
@@ -335,11 +335,7 @@ impl Env {
         let (mut pos, mut prev, mut yaw) = (s.pos, s.prev, s.yaw);
         let mut outside = 0.0f64;
         for k in 0..hold.max(1) + ROAD_GUARD_SETTLE_STEPS {
-            let a = if k < hold.max(1) {
-                action
-            } else {
-                Action::new(Lateral::SameLane, Longitudinal::Cruise)
-            };
+            let a = if k < hold.max(1) { action } else { Action::CRUISE };
             let (v, y) = self.speed_yaw_of(pos, prev, yaw);
             let (next, yaw_up, _) = self.advance(pos, v, y, a);
             (prev, pos, yaw) = (pos, next, yaw_up);

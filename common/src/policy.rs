@@ -31,6 +31,11 @@ impl Hold {
         Hold { period: period.max(1), action: Action::CRUISE }
     }
 
+    /// Steps each decision holds for.
+    pub fn period(&self) -> u32 {
+        self.period
+    }
+
     /// The decision before the one `act` makes now: `None` at an episode's first step.
     pub fn previous(&self, env: &Env) -> Option<Action> {
         (env.steps().unwrap_or(0) > 0).then_some(self.action)

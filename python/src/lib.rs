@@ -26,6 +26,13 @@ use pmp_common::ngsim::{self, ParseOptions, WindowSpec};
 use pmp_common::predict::mnn::NativeMnn;
 use pmp_common::predict::{ConstantVelocity, PredictionCache};
 
+/// The action of index `action`, or a `ValueError` saying the range.
+fn action_of(action: usize) -> PyResult<Action> {
+    Action::from_index(action).ok_or_else(|| {
+        PyValueError::new_err(format!("action {action} is not in 0..{}", Action::COUNT))
+    })
+}
+
 fn value_error(what: &str, e: impl std::fmt::Display) -> PyErr {
     PyValueError::new_err(format!("{what}: {e}"))
 }
@@ -215,9 +222,7 @@ impl Env {
         action: usize,
     ) -> PyResult<(Bound<'py, PyBytes>, Bound<'py, PyBytes>, f64, bool, bool, Bound<'py, PyDict>)>
     {
-        let a = Action::from_index(action).ok_or_else(|| {
-            PyValueError::new_err(format!("action {action} is not in 0..{}", Action::COUNT))
-        })?;
+        let a = action_of(action)?;
         if !self.env.running() {
             return Err(PyRuntimeError::new_err("no running episode: call reset first"));
         }
@@ -242,9 +247,7 @@ impl Env {
     /// then keeping the lane keeps the ego on the road, else the same longitudinal action with
     /// the nearest lateral one that does.
     fn road_guard(&self, action: usize, hold: u32) -> PyResult<usize> {
-        let a = Action::from_index(action).ok_or_else(|| {
-            PyValueError::new_err(format!("action {action} is not in 0..{}", Action::COUNT))
-        })?;
+        let a = action_of(action)?;
         if !self.env.running() {
             return Err(PyRuntimeError::new_err("no running episode: call reset first"));
         }

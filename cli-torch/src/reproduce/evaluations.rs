@@ -190,60 +190,36 @@ pub(super) fn policy_list(
             });
         }
     }
-    for (seed, ck) in ddqn {
-        v.push(PolicySpec {
-            key: format!("ddqn-seed-{seed}"),
-            row: "PMP-DRL".into(),
+    // The study's DDQN checkpoints `list`, keyed `{stem}-seed-{seed}`, deciding with `margin`
+    // and `guard`: PMP-DRL, then the same checkpoints by the plain argmax (what the comfort
+    // tie-break buys) and without the road guard (what the guard buys at decision time), then
+    // the paper set-up.
+    let ddqn_rows = |v: &mut Vec<PolicySpec>,
+                     list: &[(u64, PathBuf)],
+                     stem: &str,
+                     row: &str,
+                     margin: f32,
+                     guard: bool| {
+        v.extend(list.iter().map(|(seed, ck)| PolicySpec {
+            key: format!("{stem}-seed-{seed}"),
+            row: row.into(),
             kind: "ddqn",
             grid: GridMode::PMP,
             seed: Some(*seed),
             checkpoint: Some(ck.clone()),
-            comfort_margin: Some(args.ddqn.comfort_margin),
-            road_guard: Some(args.ddqn.road_guard),
-        });
+            comfort_margin: Some(margin),
+            road_guard: Some(guard),
+        }));
+    };
+    let (margin, guard) = (args.ddqn.comfort_margin, args.ddqn.road_guard);
+    ddqn_rows(&mut v, ddqn, "ddqn", "PMP-DRL", margin, guard);
+    if margin > 0.0 {
+        ddqn_rows(&mut v, ddqn, "ddqn-argmax", ARGMAX_ROW, 0.0, guard);
     }
-    // The same checkpoints deciding by the plain argmax: what the comfort tie-break buys.
-    if args.ddqn.comfort_margin > 0.0 {
-        for (seed, ck) in ddqn {
-            v.push(PolicySpec {
-                key: format!("ddqn-argmax-seed-{seed}"),
-                row: ARGMAX_ROW.into(),
-                kind: "ddqn",
-                grid: GridMode::PMP,
-                seed: Some(*seed),
-                checkpoint: Some(ck.clone()),
-                comfort_margin: Some(0.0),
-                road_guard: Some(args.ddqn.road_guard),
-            });
-        }
+    if guard {
+        ddqn_rows(&mut v, ddqn, "ddqn-unguarded", UNGUARDED_ROW, margin, false);
     }
-    // The same checkpoints without the road guard: what the guard buys at decision time.
-    if args.ddqn.road_guard {
-        for (seed, ck) in ddqn {
-            v.push(PolicySpec {
-                key: format!("ddqn-unguarded-seed-{seed}"),
-                row: UNGUARDED_ROW.into(),
-                kind: "ddqn",
-                grid: GridMode::PMP,
-                seed: Some(*seed),
-                checkpoint: Some(ck.clone()),
-                comfort_margin: Some(args.ddqn.comfort_margin),
-                road_guard: Some(false),
-            });
-        }
-    }
-    for (seed, ck) in paper_setup {
-        v.push(PolicySpec {
-            key: format!("ddqn-paper-setup-seed-{seed}"),
-            row: PAPER_SETUP_ROW.into(),
-            kind: "ddqn",
-            grid: GridMode::PMP,
-            seed: Some(*seed),
-            checkpoint: Some(ck.clone()),
-            comfort_margin: Some(0.0),
-            road_guard: Some(false),
-        });
-    }
+    ddqn_rows(&mut v, paper_setup, "ddqn-paper-setup", PAPER_SETUP_ROW, 0.0, false);
     v
 }
 

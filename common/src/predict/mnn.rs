@@ -196,11 +196,15 @@ impl Memory {
     /// Records `value` and `mem` as the neurons' value and memory at `t`.
     fn set(&mut self, value: &[f32], mem: &[f32]) {
         self.started = true;
-        self.value.clear();
-        self.value.extend_from_slice(value);
-        self.mem.clear();
-        self.mem.extend_from_slice(mem);
+        refill(&mut self.value, value);
+        refill(&mut self.mem, mem);
     }
+}
+
+/// `dst` becomes a copy of `src`, in its own allocation once it is large enough.
+fn refill(dst: &mut Vec<f32>, src: &[f32]) {
+    dst.clear();
+    dst.extend_from_slice(src);
 }
 
 /// An MNN's weights as plain `f32` values, predicting without libtorch.
@@ -364,19 +368,15 @@ impl NativeMnn {
         for t in 0..k + HORIZON - 1 {
             mem_in.at(&self.in_alpha, &x, &mut m_in);
             mem_in.set(&x, &m_in);
-            in_x.clear();
-            in_x.extend_from_slice(&x);
-            in_m.clear();
-            in_m.extend_from_slice(&m_in);
+            refill(&mut in_x, &x);
+            refill(&mut in_m, &m_in);
             for (layer, mem) in self.hidden.iter().zip(&mut mem_hidden) {
                 layer.affine(&in_x, &in_m, &mut act);
                 act.iter_mut().for_each(|a| *a = a.tanh());
                 mem.at(&layer.alpha, &act, &mut m_act);
                 mem.set(&act, &m_act);
-                in_x.clear();
-                in_x.extend_from_slice(&act);
-                in_m.clear();
-                in_m.extend_from_slice(&m_act);
+                refill(&mut in_x, &act);
+                refill(&mut in_m, &m_act);
             }
             mem_out.at(&self.out.alpha, &first, &mut m_out);
             let mut y = [0.0f32; 2];

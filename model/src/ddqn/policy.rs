@@ -17,7 +17,6 @@ pub struct GreedyPolicy {
     net: Arc<Mutex<QNetwork>>,
     grid: ContextGrid,
     hold: Hold,
-    period: u32,
     comfort_margin: f32,
     road_guard: bool,
 }
@@ -29,7 +28,6 @@ impl GreedyPolicy {
             net: Arc::clone(net),
             grid: ContextGrid::new(),
             hold: Hold::new(decision_period),
-            period: decision_period.max(1),
             comfort_margin: 0.0,
             road_guard: false,
         }
@@ -152,7 +150,7 @@ impl Policy for GreedyPolicy {
 
     fn act(&mut self, env: &Env) -> Action {
         let (net, grid, margin) = (&self.net, &mut self.grid, self.comfort_margin);
-        let (guard, period) = (self.road_guard, self.period);
+        let (guard, period) = (self.road_guard, self.hold.period());
         let prev = self.hold.previous(env);
         self.hold.act(env, || {
             env.observe(grid);
