@@ -34,6 +34,19 @@ x-server-auth: &server-auth
   PMP_AUTH_TOKENS: /var/lib/pmp/auth/tokens
   PMP_AUTH_INIT: "true"
 
+# TLS (SECURITY.md): the replay (or the learner, whichever starts first) makes a development
+# CA and one server certificate (for replay, learner, localhost and 127.0.0.1) on the `tls`
+# volume (`--tls-init`, as `pmp certs` does); the servers speak TLS only and every client
+# checks them against that CA. Clients outside fetch it from the volume, e.g.
+#   docker compose exec learner cat /var/lib/pmp/tls/ca.pem > ca.pem
+#   pmp status --learner https://127.0.0.1:50052 --tls-ca ca.pem --token-file reader.token
+# With certificates of your own, mount them instead and drop PMP_TLS_INIT.
+x-server-tls: &server-tls
+  PMP_TLS_CERT: /var/lib/pmp/tls/server.pem
+  PMP_TLS_KEY: /var/lib/pmp/tls/server.key
+  PMP_TLS_INIT: "true"
+  PMP_TLS_CA: /var/lib/pmp/tls/ca.pem
+
 services:
   replay:
     <<: *pmp
@@ -43,15 +56,16 @@ services:
       PMP_METRICS_LISTEN: 0.0.0.0:9101
       PMP_REPLAY_CAPACITY: "100000"
       PMP_REPLAY_SNAPSHOT: /var/lib/pmp/replay/snapshot
-      <<: *server-auth
+      <<: [*server-auth, *server-tls]
     volumes:
       - replay-data:/var/lib/pmp/replay
       - auth:/var/lib/pmp/auth
+      - tls:/var/lib/pmp/tls
     ports:
       - "50051:50051"
       - "9101:9101"
     healthcheck:
-      test: ["CMD-SHELL", "pmp health http://127.0.0.1:$${PMP_LISTEN##*:}"]
+      test: ["CMD-SHELL", "pmp health https://127.0.0.1:$${PMP_LISTEN##*:}"]
       interval: 5s
       timeout: 3s
       retries: 12
@@ -64,17 +78,18 @@ services:
     environment:
       PMP_LISTEN: 0.0.0.0:50052
       PMP_METRICS_LISTEN: 0.0.0.0:9102
-      PMP_REPLAY_ADDR: http://replay:50051
+      PMP_REPLAY_ADDR: https://replay:50051
       PMP_OUT: /var/lib/pmp/learner
       PMP_CACHE: /var/lib/pmp/learner/cache
       PMP_TORCH_THREADS: "1"
-      <<: *server-auth
+      <<: [*server-auth, *server-tls]
       # the learner samples and resets the replay: the admin role
       PMP_TOKEN_FILE: /var/lib/pmp/auth/admin.token
       PMP_TOKEN_FILE_WAIT_S: "60"
     volumes:
       - learner-data:/var/lib/pmp/learner
       - auth:/var/lib/pmp/auth
+      - tls:/var/lib/pmp/tls
     ports:
       - "50052:50052"
       - "9102:9102"
@@ -82,7 +97,7 @@ services:
       replay:
         condition: service_healthy
     healthcheck:
-      test: ["CMD-SHELL", "pmp health http://127.0.0.1:$${PMP_LISTEN##*:}"]
+      test: ["CMD-SHELL", "pmp health https://127.0.0.1:$${PMP_LISTEN##*:}"]
       interval: 5s
       timeout: 3s
       retries: 12
@@ -98,15 +113,18 @@ services:
     # "finished" again
     restart: on-failure
     environment:
-      PMP_REPLAY_ADDR: http://replay:50051
-      PMP_LEARNER_ADDR: http://learner:50052
+      PMP_REPLAY_ADDR: https://replay:50051
+      PMP_LEARNER_ADDR: https://learner:50052
       PMP_ENVS: "16"
       PMP_METRICS_LISTEN: 0.0.0.0:9103
       PMP_TORCH_THREADS: "1"
       PMP_TOKEN_FILE: /var/lib/pmp/auth/actor.token
+      PMP_TLS_CA: /var/lib/pmp/tls/ca.pem
+      # the token and the CA the servers make (waited for, as the servers start beside it)
       PMP_TOKEN_FILE_WAIT_S: "60"
     volumes:
       - auth:/var/lib/pmp/auth:ro
+      - tls:/var/lib/pmp/tls:ro
     expose:
       - "9103"
     depends_on:
@@ -161,5 +179,6 @@ volumes:
   replay-data:
   learner-data:
   auth:
+  tls:
   prometheus-data:
   grafana-data:

@@ -15,12 +15,13 @@
 # of compose.yaml follow PMP_LISTEN, and published ports are ignored under host networking.
 
 x-test-actor-env: &test-actor-env
-  PMP_REPLAY_ADDR: http://127.0.0.1:55051
-  PMP_LEARNER_ADDR: http://127.0.0.1:55052
+  PMP_REPLAY_ADDR: https://127.0.0.1:55051
+  PMP_LEARNER_ADDR: https://127.0.0.1:55052
   PMP_ENVS: "4"
   PMP_TORCH_THREADS: "1"
   PMP_LOG: info
   PMP_TOKEN_FILE: /var/lib/pmp/auth/actor.token
+  PMP_TLS_CA: /var/lib/pmp/tls/ca.pem
   PMP_TOKEN_FILE_WAIT_S: "60"
 
 services:
@@ -41,7 +42,7 @@ services:
     environment:
       PMP_LISTEN: 127.0.0.1:55052
       PMP_METRICS_LISTEN: 127.0.0.1:59102
-      PMP_REPLAY_ADDR: http://127.0.0.1:55051
+      PMP_REPLAY_ADDR: https://127.0.0.1:55051
       PMP_LOG: info
       PMP_EXPECTED_ACTORS: "2"
       # the first update early; the test queries a checkpoint within seconds
@@ -72,9 +73,10 @@ services:
       PMP_ACTOR_ID: test-actor-2
       PMP_SEED: "2"
       PMP_METRICS_LISTEN: 127.0.0.1:59104
-    # the token made by the servers (compose.yaml's `auth` volume)
+    # the token and the CA made by the servers (compose.yaml's `auth` and `tls` volumes)
     volumes:
       - auth:/var/lib/pmp/auth:ro
+      - tls:/var/lib/pmp/tls:ro
     depends_on:
       replay:
         condition: service_healthy

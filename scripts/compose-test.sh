@@ -10,8 +10,9 @@
 #     libraries collected into deploy/prebuilt/), checks that `pmp` and `pmp-torch` start in it;
 #  4. `podman-compose up -d`, then waits, with a deadline, until the learner's weights version
 #     advances, both actors report env steps and the replay holds items; queries a checkpoint
-#     (`pmp checkpoints list`, then `act`) with the reader token the servers made on the auth
-#     volume, after checking that a call without it is refused; stops the services (SIGTERM) and checks that each
+#     (`pmp checkpoints list`, then `act`) over TLS with the CA the servers made on the tls
+#     volume and the reader token they made on the auth volume, after checking that plain
+#     text, a client without the CA and a call without the token are refused; stops the services (SIGTERM) and checks that each
 #     exited within its grace period;
 #  5. always removes the containers and volumes; on failure prints the containers' logs.
 #
@@ -35,8 +36,8 @@ TIMEOUT=${PMP_COMPOSE_TEST_TIMEOUT:-600}
 MIRROR=${DEBIAN_MIRROR:-http://deb.debian.org/debian}
 MAKE=${MAKE:-make}
 
-REPLAY=http://127.0.0.1:55051
-LEARNER=http://127.0.0.1:55052
+REPLAY=https://127.0.0.1:55051
+LEARNER=https://127.0.0.1:55052
 REPLAY_METRICS=http://127.0.0.1:59101/metrics
 LEARNER_METRICS=http://127.0.0.1:59102/metrics
 ACTOR_METRICS=(http://127.0.0.1:59103/metrics http://127.0.0.1:59104/metrics)
@@ -269,8 +270,17 @@ all_running() {
     done
 }
 
-step "servers healthy"
+step "servers healthy (TLS)"
 deadline=$((SECONDS + 120))
+# The servers made a development CA on the tls volume (--tls-init); a client outside takes
+# it from there, as the README says.
+until podman exec "${PROJECT}_replay_1" cat /var/lib/pmp/tls/ca.pem >"$work/ca.pem" 2>/dev/null &&
+    [[ -s $work/ca.pem ]]; do
+    all_running || fail "a service stopped before it made its certificates"
+    ((SECONDS < deadline)) || fail "no CA on the tls volume within 120 s"
+    sleep 1
+done
+export PMP_TLS_CA=$work/ca.pem
 until "$PMP" health "$REPLAY" >/dev/null 2>&1 && "$PMP" health "$LEARNER" >/dev/null 2>&1; do
     all_running || fail "a service stopped before it was healthy"
     ((SECONDS < deadline)) || fail "replay and learner not SERVING within 120 s"
@@ -281,7 +291,18 @@ for svc in replay learner; do
     podman healthcheck run "${PROJECT}_${svc}_1" >/dev/null ||
         fail "the healthcheck of $svc in compose.yaml does not pass"
 done
-echo "replay and learner SERVING; compose healthchecks pass"
+# TLS only: plain text gets no answer, and a client that does not know the CA refuses them.
+for addr in "$REPLAY" "$LEARNER"; do
+    if "$PMP" health "${addr/https:/http:}" >/dev/null 2>&1; then
+        fail "$addr answered plain text"
+    fi
+    if env -u PMP_TLS_CA "$PMP" health "$addr" >"$work/untrusted.log" 2>&1; then
+        fail "a client without the CA trusted $addr"
+    fi
+    grep -q "UnknownIssuer\|certificate" "$work/untrusted.log" ||
+        fail "a client without the CA failed for another reason: $(cat "$work/untrusted.log")"
+done
+echo "replay and learner SERVING over TLS only; compose healthchecks pass"
 
 step "tokens"
 # The servers made a token table on the auth volume; a client outside reads its token there.

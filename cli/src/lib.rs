@@ -50,8 +50,9 @@ pub struct Cli {
     /// The private key of --tls-client-cert (PEM).
     #[arg(long, global = true, env = "PMP_TLS_CLIENT_KEY", requires = "tls_client_cert")]
     pub tls_client_key: Option<PathBuf>,
-    /// Seconds to wait for --token-file to appear before failing (0: fail at once). For
-    /// containers that start beside the one that creates the token table (`--auth-init`).
+    /// Seconds to wait for --token-file and --tls-ca to appear before failing (0: fail at
+    /// once). For containers that start beside the one that creates the token table
+    /// (`--auth-init`) and the certificates (`--tls-init`).
     #[arg(long, global = true, env = "PMP_TOKEN_FILE_WAIT_S", default_value_t = 0.0)]
     pub token_file_wait_s: f64,
     /// The command.
@@ -90,9 +91,15 @@ pub fn run(torch: impl FnOnce(args::TorchCommand, i32) -> anyhow::Result<()>) ->
         eprintln!("error: {e:#}");
         return ExitCode::FAILURE;
     }
+    if let Some(tls) = cli.command.tls_to_init()
+        && let Err(e) = tls.init()
+    {
+        eprintln!("error: {e:#}");
+        return ExitCode::FAILURE;
+    }
     if let Some(p) = &cli.token_file
         && let Err(e) = {
-            wait_for(p, cli.token_file_wait_s);
+            wait_for("token file", p, cli.token_file_wait_s);
             pmp_proto::auth::set_client_token_file(p)
         }
     {
@@ -100,7 +107,10 @@ pub fn run(torch: impl FnOnce(args::TorchCommand, i32) -> anyhow::Result<()>) ->
         return ExitCode::FAILURE;
     }
     if let Some(p) = &cli.tls_ca
-        && let Err(e) = pmp_proto::tls::set_client_ca_file(p)
+        && let Err(e) = {
+            wait_for("TLS CA", p, cli.token_file_wait_s);
+            pmp_proto::tls::set_client_ca_file(p)
+        }
     {
         eprintln!("error: {e}");
         return ExitCode::FAILURE;
@@ -204,13 +214,13 @@ fn init_token_table(path: &std::path::Path) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// Waits up to `seconds` for `path` to exist, saying so every 5 s.
-fn wait_for(path: &std::path::Path, seconds: f64) {
+/// Waits up to `seconds` for `path` (a `what`) to exist, saying so every 5 s.
+fn wait_for(what: &str, path: &std::path::Path, seconds: f64) {
     let t0 = std::time::Instant::now();
     let mut said = None::<std::time::Instant>;
     while !path.exists() && t0.elapsed().as_secs_f64() < seconds {
         if said.is_none_or(|t| t.elapsed().as_secs() >= 5) {
-            eprintln!("waiting for the token file {} ({seconds:.0} s at most)", path.display());
+            eprintln!("waiting for the {what} {} ({seconds:.0} s at most)", path.display());
             said = Some(std::time::Instant::now());
         }
         std::thread::sleep(std::time::Duration::from_millis(100));
@@ -227,5 +237,16 @@ impl Command {
             _ => return None,
         };
         table.as_deref().filter(|_| init)
+    }
+
+    /// The TLS settings of a server command told to create its certificates (`--tls-init`).
+    /// Made before the client CA is read, so that a learner that starts first finds it.
+    fn tls_to_init(&self) -> Option<&args::TlsArgs> {
+        let tls = match self {
+            Command::Plain(plain::PlainCommand::Replay(a)) => &a.tls,
+            Command::Torch(args::TorchCommand::Learner(a)) => &a.tls,
+            _ => return None,
+        };
+        tls.tls_init.then_some(tls)
     }
 }

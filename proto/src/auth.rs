@@ -293,21 +293,32 @@ impl Bearer {
     }
 }
 
-/// Writes `text` to `path` unless it exists, owner-only, whole or not at all (a temporary file
-/// hard-linked into place, which fails when another process was first: theirs stands).
-/// Returns whether this call wrote it.
+/// [`write_file_once`] with the error naming the file.
 fn write_once(path: &Path, text: &str) -> Result<bool, AuthError> {
+    write_file_once(path, text.as_bytes())
+        .map_err(|(path, source)| AuthError::Io { path, source })
+}
+
+/// Writes `bytes` to `path` unless it exists, owner-only, whole or not at all (a temporary
+/// file hard-linked into place, which fails when another process was first: theirs stands).
+/// Returns whether this call wrote it; an error comes with the file it concerns.
+pub(crate) fn write_file_once(
+    path: &Path,
+    bytes: &[u8],
+) -> Result<bool, (std::path::PathBuf, std::io::Error)> {
     use std::io::Write;
     use std::os::unix::fs::OpenOptionsExt;
-    let tmp = path.with_extension(format!("tmp.{}", std::process::id()));
-    let io = |source| AuthError::Io { path: tmp.clone(), source };
+    static WRITES: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+    let n = WRITES.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+    let tmp = path.with_extension(format!("tmp.{}.{n}", std::process::id()));
+    let io = |source| (tmp.clone(), source);
     let mut f = std::fs::OpenOptions::new()
         .write(true)
         .create_new(true)
         .mode(0o600)
         .open(&tmp)
         .map_err(io)?;
-    f.write_all(text.as_bytes()).and_then(|()| f.sync_all()).map_err(io)?;
+    f.write_all(bytes).and_then(|()| f.sync_all()).map_err(io)?;
     let written = std::fs::hard_link(&tmp, path).is_ok();
     let _ = std::fs::remove_file(&tmp);
     Ok(written)

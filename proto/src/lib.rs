@@ -8,6 +8,7 @@
 //! - [`auth`]: bearer tokens and roles (server layer, client credential).
 
 pub mod auth;
+pub mod certs;
 pub mod client;
 pub mod metrics;
 pub mod serve;

@@ -1,6 +1,6 @@
 //! Arguments of `pmp learner` and `pmp actor`.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 use clap::Args;
 
@@ -139,4 +139,39 @@ pub struct TlsArgs {
     /// a client without one is turned away at the handshake.
     #[arg(long, env = "PMP_TLS_CLIENT_CA", requires = "tls_cert")]
     pub tls_client_ca: Option<PathBuf>,
+    /// Create a development CA and certificates (as `pmp certs`) in the directory of
+    /// --tls-cert when it has none: --tls-cert and --tls-key must then be that directory's
+    /// `server.pem` and `server.key`, and its `ca.pem` is the CA clients need (--tls-ca). An
+    /// existing set is kept; servers that start together share one set. Made for containers
+    /// that share the directory on a volume (compose.yaml).
+    #[arg(long, env = "PMP_TLS_INIT", requires = "tls_cert")]
+    pub tls_init: bool,
+    /// With --tls-init: the host names and IP addresses of the server certificate,
+    /// comma-separated.
+    #[arg(
+        long,
+        env = "PMP_TLS_INIT_HOSTS",
+        value_delimiter = ',',
+        default_values_t = pmp_proto::certs::default_hosts()
+    )]
+    pub tls_init_hosts: Vec<String>,
+}
+
+impl TlsArgs {
+    /// `--tls-init`: the development set in the directory of --tls-cert, unless it is there.
+    pub fn init(&self) -> anyhow::Result<()> {
+        use pmp_proto::certs::{SERVER_CERT, SERVER_KEY};
+        let (Some(cert), Some(key)) = (&self.tls_cert, &self.tls_key) else {
+            anyhow::bail!("--tls-init needs --tls-cert and --tls-key");
+        };
+        let dir = cert.parent().filter(|d| !d.as_os_str().is_empty()).unwrap_or(Path::new("."));
+        if cert.file_name() != Some(SERVER_CERT.as_ref()) || key != &dir.join(SERVER_KEY) {
+            anyhow::bail!(
+                "--tls-init writes DIR/{SERVER_CERT} and DIR/{SERVER_KEY}: --tls-cert {} and --tls-key {} are not such a pair",
+                cert.display(),
+                key.display()
+            );
+        }
+        crate::plain::make_certificates(dir, &self.tls_init_hosts, 365)
+    }
 }

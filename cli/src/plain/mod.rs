@@ -32,6 +32,50 @@ pub enum PlainCommand {
     /// Tokens for the servers' `--auth-tokens` (SECURITY.md).
     #[command(subcommand)]
     Auth(AuthCommand),
+    /// Development TLS certificates: a private CA, a server and a client certificate
+    /// (SECURITY.md).
+    Certs(CertsArgs),
+}
+
+/// `pmp certs`.
+#[derive(Debug, clap::Args)]
+pub struct CertsArgs {
+    /// Directory of the files: ca.pem and ca.key (the CA: clients' --tls-ca, servers'
+    /// --tls-client-ca), server.pem and server.key (servers' --tls-cert and --tls-key),
+    /// client.pem and client.key (clients' --tls-client-cert and --tls-client-key). Keys are
+    /// the owner's only. A whole set already there is kept; part of one is an error.
+    #[arg(long, env = "PMP_CERTS_DIR")]
+    pub out: std::path::PathBuf,
+    /// Host names and IP addresses the server certificate is valid for, comma-separated:
+    /// every address clients use to reach a server (`https://HOST:PORT`).
+    #[arg(
+        long,
+        env = "PMP_CERTS_HOSTS",
+        value_delimiter = ',',
+        default_values_t = pmp_proto::certs::default_hosts()
+    )]
+    pub hosts: Vec<String>,
+    /// Days the certificates are valid.
+    #[arg(long, env = "PMP_CERTS_DAYS", default_value_t = 365)]
+    pub days: u32,
+}
+
+/// `pmp certs` and the servers' `--tls-init`: the set in `dir`; says what it did.
+pub fn make_certificates(
+    dir: &std::path::Path,
+    hosts: &[String],
+    days: u32,
+) -> anyhow::Result<()> {
+    use pmp_proto::certs::{CA_CERT, CertificateSet, Created, SERVER_CERT, SERVER_KEY};
+    match CertificateSet::create(dir, hosts, days)? {
+        Created::Written => eprintln!(
+            "TLS certificates written to {}: CA {CA_CERT}, server {SERVER_CERT} + {SERVER_KEY} (for {}), client client.pem + client.key",
+            dir.display(),
+            hosts.join(", ")
+        ),
+        Created::Kept => eprintln!("TLS certificates kept in {} (already there)", dir.display()),
+    }
+    Ok(())
 }
 
 /// `pmp auth`.
@@ -68,5 +112,6 @@ pub fn run(cmd: PlainCommand) -> anyhow::Result<()> {
             );
             Ok(())
         }
+        PlainCommand::Certs(a) => make_certificates(&a.out, &a.hosts, a.days),
     }
 }

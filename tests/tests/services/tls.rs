@@ -1,6 +1,7 @@
 //! TLS end to end: a CA and a server certificate for 127.0.0.1 made with the `openssl`
-//! command, a replay and a learner that speak TLS only, an actor that reaches both by
-//! `https://` with that CA, and the clients that must be turned away.
+//! command (and, for mutual TLS, the development set of `pmp certs` / `--tls-init`), a replay
+//! and a learner that speak TLS only, an actor that reaches both by `https://` with that CA,
+//! and the clients that must be turned away.
 
 use super::*;
 
@@ -172,42 +173,30 @@ fn replay_learner_and_actor_train_over_tls_and_plain_or_untrusted_clients_are_re
     replay.stop();
 }
 
-/// A client certificate `dir/NAME.pem` (key `dir/NAME.key`) signed by `dir/ca.pem`, for
-/// client authentication.
-fn make_client_certificate(dir: &Path, name: &str) {
-    signed_certificate(
-        dir,
-        name,
-        &format!("/CN={name}"),
-        "basicConstraints=CA:FALSE\nkeyUsage=digitalSignature\nextendedKeyUsage=clientAuth\n",
-    );
-}
-
-/// Mutual TLS: a replay and a learner started with `--tls-client-ca` train with an actor that
-/// shows a certificate that CA signed (the learner shows one to the replay too); a client
-/// without a certificate, or with one another CA signed, is turned away at the handshake; a
-/// client CA without the server's own certificate is refused before listening.
+/// Mutual TLS with the development certificates of `pmp certs` / `--tls-init`: a replay and
+/// a learner started with `--tls-init` on one empty directory share the set the first one
+/// makes, and with `--tls-client-ca` train with an actor that shows the set's client
+/// certificate (the learner shows it to the replay too); a client without a certificate, or
+/// with one another set's CA signed, is turned away at the handshake; a client CA without the
+/// server's own certificate is refused before listening.
 #[test]
 fn with_a_client_ca_only_clients_with_its_certificates_get_in() {
     let dir = tempfile::tempdir().unwrap();
     let certs = dir.path().join("certs");
     let other = dir.path().join("other");
-    for d in [&certs, &other] {
-        std::fs::create_dir(d).unwrap();
-        make_certificates(d);
-    }
-    make_client_certificate(&certs, "actor");
-    make_client_certificate(&other, "stranger");
+    let out = pmp().arg("certs").arg("--out").arg(&other).output().unwrap();
+    let said = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success() && said.contains("written"), "{said}");
     let ca = certs.join("ca.pem");
     let path = |d: &Path, f: &str| d.join(f).into_os_string();
-    let identity = |d: &Path, name: &str| -> Vec<std::ffi::OsString> {
+    let identity = |d: &Path| -> Vec<std::ffi::OsString> {
         vec![
             "--tls-ca".into(),
             ca.clone().into_os_string(),
             "--tls-client-cert".into(),
-            path(d, &format!("{name}.pem")),
+            path(d, "client.pem"),
             "--tls-client-key".into(),
-            path(d, &format!("{name}.key")),
+            path(d, "client.key"),
         ]
     };
     let server_args = |c: &mut Command| {
@@ -215,9 +204,10 @@ fn with_a_client_ca_only_clients_with_its_certificates_get_in() {
             .arg(certs.join("server.pem"))
             .arg("--tls-key")
             .arg(certs.join("server.key"))
+            .arg("--tls-init")
             .arg("--tls-client-ca")
             .arg(&ca)
-            .args(identity(&certs, "actor"));
+            .args(identity(&certs));
     };
     let cache = dir.path().join("cache");
     let mut rc = replay_cmd("127.0.0.1:0", &dir.path().join("replay.snap"));
@@ -228,15 +218,18 @@ fn with_a_client_ca_only_clients_with_its_certificates_get_in() {
     server_args(&mut lc);
     let mut learner = Proc::start("learner", lc);
     let learner_url = format!("https://{}", learner.wait_addr(Duration::from_secs(120)));
+    // The replay made the set; the learner kept it.
+    assert!(replay.text().contains("TLS certificates written"), "{}", replay.text());
+    assert!(learner.text().contains("TLS certificates kept"), "{}", learner.text());
     let mut ac = actor_cmd("a0", &replay_url, &learner_url, &cache);
-    ac.args(identity(&certs, "actor"));
+    ac.args(identity(&certs));
     let mut a0 = Proc::start("actor-0", ac);
 
-    let with_cert: Vec<std::ffi::OsString> = identity(&certs, "actor");
+    let with_cert: Vec<std::ffi::OsString> = identity(&certs);
     let with_cert: Vec<&std::ffi::OsStr> = with_cert.iter().map(|s| s.as_os_str()).collect();
     wait_for_updates(&learner_url, &with_cert, &mut learner, &mut a0);
     let ca_only = [std::ffi::OsStr::new("--tls-ca"), ca.as_os_str()];
-    let stranger: Vec<std::ffi::OsString> = identity(&other, "stranger");
+    let stranger: Vec<std::ffi::OsString> = identity(&other);
     let stranger: Vec<&std::ffi::OsStr> = stranger.iter().map(|s| s.as_os_str()).collect();
     for addr in [&replay_url, &learner_url] {
         let (ok, text) = health(addr, &with_cert);
