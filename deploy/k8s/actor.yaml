@@ -83,8 +83,19 @@ spec:
             - name: auth
               mountPath: /var/run/pmp/auth
               readOnly: true
+            - name: tls
+              mountPath: /var/run/pmp/tls
+              readOnly: true
       volumes:
         - name: auth
           secret:
             secretName: pmp-auth
             defaultMode: 0440
+        # the CA only: an actor checks the servers, it holds no server key
+        - name: tls
+          secret:
+            secretName: pmp-tls
+            defaultMode: 0440
+            items:
+              - key: ca.pem
+                path: ca.pem

@@ -11,7 +11,10 @@ metadata:
 data:
   PMP_LOG: info
   PMP_TORCH_THREADS: "1"
-  PMP_REPLAY_ADDR: http://replay:50051
-  PMP_LEARNER_ADDR: http://learner:50052
+  # TLS only: the servers show the pmp-tls Secret's certificate, every client (the learner
+  # toward the replay, the actors, the probes' `pmp health`) checks it against its CA
+  PMP_REPLAY_ADDR: https://replay:50051
+  PMP_LEARNER_ADDR: https://learner:50052
+  PMP_TLS_CA: /var/run/pmp/tls/ca.pem
   PMP_REPLAY_CAPACITY: "100000"
   PMP_ENVS: "16"

@@ -83,6 +83,11 @@ spec:
               value: /var/lib/pmp/learner/cache
             - name: PMP_AUTH_TOKENS
               value: /var/run/pmp/auth/tokens
+            # TLS only, with the certificate of the pmp-tls Secret
+            - name: PMP_TLS_CERT
+              value: /var/run/pmp/tls/server.pem
+            - name: PMP_TLS_KEY
+              value: /var/run/pmp/tls/server.key
             # the learner samples and resets the replay: the admin role
             - name: PMP_TOKEN_FILE
               value: /var/run/pmp/auth/admin.token
@@ -92,20 +97,17 @@ spec:
             - name: metrics
               containerPort: 9102
           startupProbe:
-            grpc:
-              port: 50052
-              service: pmp.v1.Learner
+            exec:
+              command: ["pmp", "health", "https://127.0.0.1:50052"]
             periodSeconds: 5
             failureThreshold: 60
           readinessProbe:
-            grpc:
-              port: 50052
-              service: pmp.v1.Learner
+            exec:
+              command: ["pmp", "health", "https://127.0.0.1:50052"]
             periodSeconds: 10
           livenessProbe:
-            grpc:
-              port: 50052
-              service: pmp.v1.Learner
+            exec:
+              command: ["pmp", "health", "https://127.0.0.1:50052"]
             periodSeconds: 20
             failureThreshold: 3
           resources:
@@ -125,6 +127,9 @@ spec:
             - name: auth
               mountPath: /var/run/pmp/auth
               readOnly: true
+            - name: tls
+              mountPath: /var/run/pmp/tls
+              readOnly: true
       volumes:
         - name: checkpoints
           persistentVolumeClaim:
@@ -133,3 +138,14 @@ spec:
           secret:
             secretName: pmp-auth
             defaultMode: 0440
+        - name: tls
+          secret:
+            secretName: pmp-tls
+            defaultMode: 0440
+            items:
+              - key: ca.pem
+                path: ca.pem
+              - key: server.pem
+                path: server.pem
+              - key: server.key
+                path: server.key

@@ -67,26 +67,28 @@ spec:
               value: /var/lib/pmp/replay/snapshot
             - name: PMP_AUTH_TOKENS
               value: /var/run/pmp/auth/tokens
+            # TLS only, with the certificate of the pmp-tls Secret
+            - name: PMP_TLS_CERT
+              value: /var/run/pmp/tls/server.pem
+            - name: PMP_TLS_KEY
+              value: /var/run/pmp/tls/server.key
           ports:
             - name: grpc
               containerPort: 50051
             - name: metrics
               containerPort: 9101
           startupProbe:
-            grpc:
-              port: 50051
-              service: pmp.v1.Replay
+            exec:
+              command: ["pmp", "health", "https://127.0.0.1:50051"]
             periodSeconds: 5
             failureThreshold: 60
           readinessProbe:
-            grpc:
-              port: 50051
-              service: pmp.v1.Replay
+            exec:
+              command: ["pmp", "health", "https://127.0.0.1:50051"]
             periodSeconds: 10
           livenessProbe:
-            grpc:
-              port: 50051
-              service: pmp.v1.Replay
+            exec:
+              command: ["pmp", "health", "https://127.0.0.1:50051"]
             periodSeconds: 20
             failureThreshold: 3
           resources:
@@ -106,11 +108,25 @@ spec:
             - name: auth
               mountPath: /var/run/pmp/auth
               readOnly: true
+            - name: tls
+              mountPath: /var/run/pmp/tls
+              readOnly: true
       volumes:
         - name: auth
           secret:
             secretName: pmp-auth
             defaultMode: 0440
+        - name: tls
+          secret:
+            secretName: pmp-tls
+            defaultMode: 0440
+            items:
+              - key: ca.pem
+                path: ca.pem
+              - key: server.pem
+                path: server.pem
+              - key: server.key
+                path: server.key
   volumeClaimTemplates:
     - metadata:
         name: data

@@ -341,3 +341,84 @@ fn k8s_servers_and_clients_use_the_tokens_of_the_pmp_auth_secret() {
         }
     }
 }
+
+/// TLS everywhere in Kubernetes: the servers show the certificate of the `pmp-tls` Secret, the
+/// clients (the shared addresses, the probes) use `https://` and its CA, the actors mount the
+/// CA alone, and the files `pmp certs` writes are the Secret's keys.
+#[test]
+fn k8s_servers_and_clients_speak_tls_with_the_pmp_tls_secret() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = crate::cli::pmp().args(["certs", "--out"]).arg(dir.path()).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let keys: BTreeSet<String> = std::fs::read_dir(dir.path())
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .collect();
+    assert_eq!(
+        keys,
+        set(&["ca.key", "ca.pem", "client.key", "client.pem", "server.key", "server.pem"])
+    );
+    let config = read(&deploy().join("k8s/configmap.yaml"));
+    for line in [
+        "PMP_REPLAY_ADDR: https://replay:50051",
+        "PMP_LEARNER_ADDR: https://learner:50052",
+        "PMP_TLS_CA: /var/run/pmp/tls/ca.pem",
+    ] {
+        assert!(config.contains(line), "configmap.yaml: {line}");
+    }
+    assert!(!config.contains("http://"), "configmap.yaml: a plain-text address");
+    for (file, port) in
+        [("replay.yaml", Some(50051)), ("learner.yaml", Some(50052)), ("actor.yaml", None)]
+    {
+        let m = read(&deploy().join("k8s").join(file));
+        assert!(m.contains("secretName: pmp-tls") && m.contains("mountPath: /var/run/pmp/tls"));
+        assert!(m.contains("- key: ca.pem"), "{file}: the CA");
+        assert_eq!(m.contains("- key: server.key"), port.is_some(), "{file}: the server key");
+        assert!(!m.contains("ca.key"), "{file}: the CA's key stays out of the cluster");
+        if let Some(port) = port {
+            for v in ["/var/run/pmp/tls/server.pem", "/var/run/pmp/tls/server.key"] {
+                assert!(m.contains(&format!("value: {v}")), "{file}: {v}");
+            }
+            // Kubernetes' gRPC probe speaks plain text only.
+            assert!(!m.contains("grpc:"), "{file}: a plain-text gRPC probe");
+            let probe = format!("command: [\"pmp\", \"health\", \"https://127.0.0.1:{port}\"]");
+            assert_eq!(m.matches(&probe).count(), 3, "{file}: startup, readiness, liveness");
+        }
+        for key in ["ca.pem", "server.pem", "server.key"] {
+            assert!(keys.contains(key));
+        }
+    }
+}
+
+/// compose.yaml runs TLS only: the replay and the learner make the development set on the
+/// `tls` volume and show it, every client address is `https://` and checks the volume's CA,
+/// and the healthchecks speak TLS.
+#[test]
+fn compose_servers_and_clients_speak_tls() {
+    let out = docker_compose(&[root().join("compose.yaml")], &["config"]);
+    assert!(out.status.success(), "{}", text(&out));
+    let merged = String::from_utf8_lossy(&out.stdout).into_owned();
+    for name in ["replay", "learner"] {
+        let b = service_block(&merged, name);
+        for needle in [
+            "PMP_TLS_CERT: /var/lib/pmp/tls/server.pem",
+            "PMP_TLS_KEY: /var/lib/pmp/tls/server.key",
+            "PMP_TLS_INIT: \"true\"",
+            "PMP_TLS_CA: /var/lib/pmp/tls/ca.pem",
+            "pmp health https://127.0.0.1:",
+            "tls:/var/lib/pmp/tls:rw",
+        ] {
+            assert!(b.contains(needle), "{name}: {needle} missing:\n{b}");
+        }
+    }
+    let actor = service_block(&merged, "actor");
+    for needle in [
+        "PMP_REPLAY_ADDR: https://replay:50051",
+        "PMP_LEARNER_ADDR: https://learner:50052",
+        "PMP_TLS_CA: /var/lib/pmp/tls/ca.pem",
+        "tls:/var/lib/pmp/tls:ro",
+    ] {
+        assert!(actor.contains(needle), "actor: {needle} missing:\n{actor}");
+    }
+    assert!(service_block(&merged, "learner").contains("PMP_REPLAY_ADDR: https://replay:50051"));
+}
