@@ -295,8 +295,7 @@ impl Bearer {
 
 /// [`write_file_once`] with the error naming the file.
 fn write_once(path: &Path, text: &str) -> Result<bool, AuthError> {
-    write_file_once(path, text.as_bytes())
-        .map_err(|(path, source)| AuthError::Io { path, source })
+    write_file_once(path, text.as_bytes()).map_err(|(path, source)| AuthError::Io { path, source })
 }
 
 /// Writes `bytes` to `path` unless it exists, owner-only, whole or not at all (a temporary

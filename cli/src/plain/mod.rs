@@ -61,11 +61,7 @@ pub struct CertsArgs {
 }
 
 /// `pmp certs` and the servers' `--tls-init`: the set in `dir`; says what it did.
-pub fn make_certificates(
-    dir: &std::path::Path,
-    hosts: &[String],
-    days: u32,
-) -> anyhow::Result<()> {
+pub fn make_certificates(dir: &std::path::Path, hosts: &[String], days: u32) -> anyhow::Result<()> {
     use pmp_proto::certs::{CA_CERT, CertificateSet, Created, SERVER_CERT, SERVER_KEY};
     match CertificateSet::create(dir, hosts, days)? {
         Created::Written => eprintln!(
