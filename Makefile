@@ -36,7 +36,7 @@ RUN_DIR ?= runs/default
 
 REPRODUCE_DIR ?= runs/reproduce
 
-.PHONY: python test-python bench-gym all build release run reproduce test test-dev test-faults test-fast bench bench-criterion bench-parse fmt clippy clean venv deploy-tools test-compose bench-replay bench-loop bench-wal
+.PHONY: fuzz python test-python bench-gym all build release run reproduce test test-dev test-faults test-fast bench bench-criterion bench-parse fmt clippy clean venv deploy-tools test-compose bench-replay bench-loop bench-wal
 
 all: build
 
@@ -141,6 +141,12 @@ test-dev:
 test-faults: $(VENV_STAMP) $(GRPC_STAMP)
 	$(CARGO) build $(TEST_PROFILE) --workspace --bins
 	$(CARGO) test $(TEST_PROFILE) -p pmp-tests --test tests -- services::
+
+# Coverage-guided fuzzing (cargo-fuzz, libFuzzer; needs a nightly toolchain, installs
+# cargo-fuzz on first use) of the readers of untrusted bytes, FUZZ_SECONDS per target
+# (default 60); the seed corpora come from the stable harnesses (scripts/fuzz.sh).
+fuzz: $(VENV_STAMP)
+	scripts/fuzz.sh
 
 # compose.yaml run for real under podman: image, replay, learner, two actors
 # (installs podman, runc, debootstrap and podman-compose on first use; needs root for apt).

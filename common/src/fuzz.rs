@@ -10,6 +10,10 @@
 //! check case by case where they can (e.g. an accepted compact grid decodes to values in
 //! [0, 1]).
 //!
+//! With `PMP_FUZZ_SEEDS_OUT=DIR`, each harness also writes its corpus (the valid inputs it
+//! starts from) to `DIR/NAME/seed-I`: the seed corpora of the coverage-guided targets in
+//! `fuzz/` (`make fuzz`, libFuzzer through cargo-fuzz).
+//!
 //! Runs are reproducible from their seed. `make test` runs every harness briefly (their default
 //! iteration counts); `PMP_FUZZ_ITERS=N` sets the count of every harness for a long run, and
 //! the stats each prints (cases tried, accepted, refused, distinct refusals) are what the long
@@ -41,6 +45,18 @@ const INTERESTING_TEXT: [&str; 12] = [
     "0x1F",
     "",
 ];
+
+/// `PMP_FUZZ_SEEDS_OUT`: the corpus of harness `name` as files `DIR/NAME/seed-I`.
+fn write_seeds(name: &str, corpus: &[Vec<u8>]) {
+    let Some(dir) = std::env::var_os("PMP_FUZZ_SEEDS_OUT") else { return };
+    let dir = PathBuf::from(dir).join(name);
+    let written = std::fs::create_dir_all(&dir).and_then(|()| {
+        corpus.iter().enumerate().try_for_each(|(i, c)| std::fs::write(dir.join(format!("seed-{i}")), c))
+    });
+    if let Err(e) = written {
+        panic!("fuzz harness {name}: cannot write its seeds to {}: {e}", dir.display());
+    }
+}
 
 /// Mutations of valid inputs, from a seed.
 #[derive(Debug)]
@@ -174,6 +190,7 @@ pub fn run(
     mut reader: impl FnMut(&[u8]) -> Outcome,
 ) -> Stats {
     assert!(!corpus.is_empty(), "fuzz harness {name}: empty corpus");
+    write_seeds(name, corpus);
     let mut stats = Stats::default();
     for (i, input) in corpus.iter().enumerate() {
         if let Err(e) = reader(input) {
