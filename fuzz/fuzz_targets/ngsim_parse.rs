@@ -9,19 +9,12 @@ use std::sync::OnceLock;
 use libfuzzer_sys::fuzz_target;
 use pmp_common::ngsim::{self, ParseOptions};
 
-/// A directory of this process's own on tmpfs where possible (the parsers read files).
+#[path = "scratch.rs"]
+mod scratch;
+
 fn dir() -> &'static PathBuf {
     static DIR: OnceLock<PathBuf> = OnceLock::new();
-    DIR.get_or_init(|| {
-        let base = if std::path::Path::new("/dev/shm").is_dir() {
-            PathBuf::from("/dev/shm")
-        } else {
-            std::env::temp_dir()
-        };
-        let d = base.join(format!("pmp-fuzz-ngsim-{}", std::process::id()));
-        std::fs::create_dir_all(&d).expect("a scratch directory");
-        d
-    })
+    DIR.get_or_init(|| scratch::scratch_dir("ngsim"))
 }
 
 fuzz_target!(|data: &[u8]| {

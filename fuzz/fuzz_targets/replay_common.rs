@@ -7,18 +7,12 @@ use std::sync::OnceLock;
 use pmp_proto::metrics::Registry;
 use pmp_replay::server::{ReplayConfig, ReplayService};
 
+#[path = "scratch.rs"]
+mod scratch;
+
 pub fn dir() -> &'static PathBuf {
     static DIR: OnceLock<PathBuf> = OnceLock::new();
-    DIR.get_or_init(|| {
-        let base = if std::path::Path::new("/dev/shm").is_dir() {
-            PathBuf::from("/dev/shm")
-        } else {
-            std::env::temp_dir()
-        };
-        let d = base.join(format!("pmp-fuzz-replay-{}", std::process::id()));
-        std::fs::create_dir_all(&d).expect("a scratch directory");
-        d
-    })
+    DIR.get_or_init(|| scratch::scratch_dir("replay"))
 }
 
 pub fn config() -> ReplayConfig {
