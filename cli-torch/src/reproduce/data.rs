@@ -116,6 +116,7 @@ pub(super) fn make_plan(args: &ReproduceArgs) -> anyhow::Result<Plan> {
         "predictor_epochs": args.predictor_epochs, "imitation_epochs": args.imitation_epochs,
         "imitation_samples": args.imitation_samples, "updates_per_phase": args.updates_per_phase,
         "max_episodes": args.max_episodes, "actors": args.actors,
+        "replay_capacity": args.replay_capacity,
         "eval_episodes": args.eval_episodes, "resamples": args.resamples,
         "n_step": args.ddqn.n_step, "ego_state": args.ddqn.ego_state,
         "gamma": args.ddqn.gamma, "decision_period": args.ddqn.decision_period,

@@ -116,6 +116,8 @@ fn run_local(
         .arg(args.eval_episodes.to_string())
         .arg("--actors")
         .arg(args.actors.to_string())
+        .arg("--replay-capacity")
+        .arg(args.replay_capacity.to_string())
         .args(ddqn.to_args())
         .arg("--seed")
         .arg(seed.to_string())

@@ -45,9 +45,16 @@ pub struct ReproduceArgs {
     #[arg(long, env = "PMP_IMITATION_SAMPLES", default_value_t = 40_000)]
     pub imitation_samples: usize,
     /// DDQN updates per curriculum phase (40,000 over the four phases: where the held-out
-    /// returns flatten, README "Learning").
+    /// returns flatten, README "Learning"). Twice that with `--replay-capacity 400000` raised
+    /// every test window's reward over 5 seeds of `pmp local` (README, "Reproducing the
+    /// paper"); the checked-in study has not been rerun with it yet.
     #[arg(long, env = "PMP_UPDATES_PER_PHASE", default_value_t = 10_000)]
     pub updates_per_phase: u64,
+    /// Replay capacity of the DDQN runs (transitions, FIFO beyond). The default curriculum
+    /// makes about 200,000 at the default budget, 390,000 at twice it: a smaller capacity lets
+    /// the last phases evict the first ones' traffic.
+    #[arg(long, env = "PMP_REPRODUCE_REPLAY_CAPACITY", default_value_t = 200_000)]
+    pub replay_capacity: usize,
     /// Episodes driven per curriculum phase at most.
     #[arg(long, env = "PMP_MAX_EPISODES", default_value_t = 160)]
     pub max_episodes: usize,
