@@ -51,7 +51,10 @@ fn write_seeds(name: &str, corpus: &[Vec<u8>]) {
     let Some(dir) = std::env::var_os("PMP_FUZZ_SEEDS_OUT") else { return };
     let dir = PathBuf::from(dir).join(name);
     let written = std::fs::create_dir_all(&dir).and_then(|()| {
-        corpus.iter().enumerate().try_for_each(|(i, c)| std::fs::write(dir.join(format!("seed-{i}")), c))
+        corpus
+            .iter()
+            .enumerate()
+            .try_for_each(|(i, c)| std::fs::write(dir.join(format!("seed-{i}")), c))
     });
     if let Err(e) = written {
         panic!("fuzz harness {name}: cannot write its seeds to {}: {e}", dir.display());
