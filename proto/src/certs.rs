@@ -255,21 +255,17 @@ impl CertificateSet {
         if !write(CA_CERT)? {
             return wait_for_set(dir);
         }
-        for file in &FILES[1..] {
+        for &file in &FILES[1..] {
             if !write(file)? {
                 return Err(CertsError::Partial {
                     dir: dir.to_path_buf(),
-                    present: file_name(file),
+                    present: file,
                     missing: SERVER_CERT,
                 });
             }
         }
         Ok(Created::Written)
     }
-}
-
-fn file_name(file: &str) -> &'static str {
-    FILES.into_iter().find(|f| *f == file).unwrap_or(CA_CERT)
 }
 
 /// Waits for another process's set in `dir` to be whole.
