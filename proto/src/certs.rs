@@ -39,6 +39,9 @@ pub const CLIENT_KEY: &str = "client.key";
 pub const DEFAULT_HOSTS: [&str; 7] =
     ["localhost", "127.0.0.1", "::1", "replay", "learner", "pmp-replay", "pmp-learner"];
 
+/// Days a set is valid unless told otherwise (`pmp certs --days`; `--tls-init` always).
+pub const DEFAULT_DAYS: u32 = 365;
+
 /// How long a process that lost the race waits for the winner's last file.
 const RACE_WAIT: Duration = Duration::from_secs(60);
 

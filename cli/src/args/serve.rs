@@ -172,6 +172,6 @@ impl TlsArgs {
                 key.display()
             );
         }
-        crate::plain::make_certificates(dir, &self.tls_init_hosts, 365)
+        crate::plain::make_certificates(dir, &self.tls_init_hosts, pmp_proto::certs::DEFAULT_DAYS)
     }
 }

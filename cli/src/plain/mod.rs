@@ -56,7 +56,7 @@ pub struct CertsArgs {
     )]
     pub hosts: Vec<String>,
     /// Days the certificates are valid.
-    #[arg(long, env = "PMP_CERTS_DAYS", default_value_t = 365)]
+    #[arg(long, env = "PMP_CERTS_DAYS", default_value_t = pmp_proto::certs::DEFAULT_DAYS)]
     pub days: u32,
 }
 
