@@ -7,12 +7,12 @@ use std::sync::Arc;
 use anyhow::bail;
 use pmp_cli::progress::Progress;
 use pmp_common::env::EnvConfig;
-use pmp_common::evaluate::evaluate_policy_with_progress;
+use pmp_common::evaluate::evaluate_batched_with_progress;
 use pmp_common::grid::GridMode;
 use pmp_common::metrics::{MetricsAccumulator, Stat, Subset, bootstrap_ci};
 use pmp_model::data::DatasetName;
 
-use super::policies::{Boxed, Named};
+use super::policies::Named;
 use pmp_cli::args::EvaluateArgs;
 
 /// `count` episodes of `all`, evenly spread (all of them when `count` is 0 or not smaller).
@@ -150,11 +150,11 @@ pub fn run(args: &EvaluateArgs) -> anyhow::Result<()> {
         Progress::new(episodes.len() as u64, "evaluate")
     };
     let t0 = std::time::Instant::now();
-    let acc = evaluate_policy_with_progress(
+    let acc = evaluate_batched_with_progress(
         &Arc::clone(&sc),
         &env,
         &episodes,
-        || Boxed(policy.make()),
+        |lanes| policy.make_lanes(lanes),
         &|| pb.inc(1),
     )?;
     pb.finish();

@@ -5,11 +5,10 @@
 use std::sync::{Arc, Mutex};
 
 use pmp_common::env::EnvConfig;
-use pmp_common::evaluate::evaluate_policy_on;
-use pmp_common::grid::ContextGrid;
+use pmp_common::evaluate::{evaluate_batched_with_progress, evaluate_policy_on};
 use pmp_common::metrics::{Metrics, table};
 use pmp_common::policy::{Follower, Reactive, RuleBased};
-use pmp_model::ddqn::{Ddqn, GreedyPolicy};
+use pmp_model::ddqn::{Ddqn, GreedyBatch};
 use pmp_model::imitation::ImitationModel;
 
 use super::policies::SharedImitation;
@@ -78,16 +77,25 @@ pub fn run(args: &PipelineArgs) -> anyhow::Result<()> {
     ));
     rows.push((
         "Imitation".into(),
-        evaluate_policy_on(&sc, &cfg, &episodes, || SharedImitation {
-            net: Arc::clone(&imitation_model),
-            grid: ContextGrid::new(),
-        })?
+        evaluate_batched_with_progress(
+            &sc,
+            &cfg,
+            &episodes,
+            |k| SharedImitation::new(&imitation_model, k),
+            &|| {},
+        )?
         .finish(),
     ));
     rows.push((
         "PMP-DRL (DDQN)".into(),
-        evaluate_policy_on(&sc, &cfg, &episodes, || GreedyPolicy::for_config(&ddqn, &ddqn_cfg))?
-            .finish(),
+        evaluate_batched_with_progress(
+            &sc,
+            &cfg,
+            &episodes,
+            |k| GreedyBatch::for_config(&ddqn, &ddqn_cfg, k),
+            &|| {},
+        )?
+        .finish(),
     ));
     println!(
         "{} of {} episodes of {} (the window the models were trained on: the embedded default has one)",

@@ -9,28 +9,52 @@ use anyhow::{Context, bail};
 use pmp_common::action::Action;
 use pmp_common::env::Env;
 use pmp_common::grid::{ContextGrid, GridMode};
-use pmp_common::policy::{Follower, HumanDecisions, Policy, Reactive, RuleBased};
-use pmp_model::ddqn::{Ddqn, GreedyPolicy, QNetwork};
+use pmp_common::policy::{
+    BatchPolicy, Follower, HumanDecisions, Lanes, Policy, Reactive, RuleBased,
+};
+use pmp_model::ddqn::{Ddqn, GreedyBatch, GreedyPolicy, QNetwork};
 use pmp_model::imitation::ImitationModel;
 
-/// Imitation actions on rebuilt observations.
+/// Imitation actions on rebuilt observations, for every running lane of a batched evaluation
+/// in one network call.
 pub struct SharedImitation {
     /// The shared network.
     pub net: Arc<Mutex<ImitationModel>>,
-    /// Observation buffer.
-    pub grid: ContextGrid,
+    /// Observation buffers, one per running lane.
+    pub grids: Vec<ContextGrid>,
 }
 
-impl Policy for SharedImitation {
-    fn name(&self) -> &str {
-        "imitation"
+impl SharedImitation {
+    /// `net`'s actions for `lanes` environments.
+    pub fn new(net: &Arc<Mutex<ImitationModel>>, lanes: usize) -> SharedImitation {
+        SharedImitation {
+            net: Arc::clone(net),
+            grids: (0..lanes).map(|_| ContextGrid::new()).collect(),
+        }
     }
+}
 
-    fn act(&mut self, env: &Env) -> Action {
-        env.observe(&mut self.grid);
-        match self.net.lock() {
-            Ok(net) => net.act(&self.grid),
-            Err(_) => Action::CRUISE,
+impl BatchPolicy for SharedImitation {
+    fn act_lanes(&mut self, active: &[(usize, &Env)], actions: &mut Vec<Action>) {
+        if self.grids.len() < active.len() {
+            self.grids.resize_with(active.len(), ContextGrid::new);
+        }
+        for (grid, &(_, env)) in self.grids.iter_mut().zip(active) {
+            env.observe(grid);
+        }
+        let acted = match self.net.lock() {
+            Ok(net) => net.act_batch(&self.grids[..active.len()]),
+            Err(_) => Ok(Vec::new()),
+        };
+        actions.clear();
+        match acted {
+            Ok(a) if a.len() == active.len() => actions.extend(a),
+            other => {
+                if let Err(e) = other {
+                    tracing::warn!(error = %e, "imitation model failed to act; cruising");
+                }
+                actions.resize(active.len(), Action::CRUISE);
+            }
         }
     }
 }
@@ -130,22 +154,56 @@ impl Named {
         }
     }
 
-    /// A fresh per-worker policy.
+    /// A fresh policy for one environment.
     pub fn make(&self) -> Box<dyn Policy + Send> {
         match self {
             Named::Rule => Box::new(RuleBased),
             Named::Reactive => Box::new(Reactive::default()),
             Named::Human => Box::new(HumanDecisions),
             Named::Follower => Box::new(Follower::default()),
-            Named::Imitation(m, _) => {
-                Box::new(SharedImitation { net: Arc::clone(m), grid: ContextGrid::new() })
-            }
+            Named::Imitation(m, _) => Box::new(Single {
+                batch: SharedImitation::new(m, 1),
+                actions: Vec::new(),
+                name: "imitation",
+            }),
             Named::Ddqn(m, d) => Box::new(
                 GreedyPolicy::new(m, d.period)
                     .with_comfort_margin(d.comfort_margin)
                     .with_road_guard(d.road_guard),
             ),
         }
+    }
+
+    /// A fresh policy for `lanes` environments stepped in lockstep (the batched evaluation):
+    /// the learned ones run their network once per step for all of them.
+    pub fn make_lanes(&self, lanes: usize) -> Box<dyn BatchPolicy + Send> {
+        match self {
+            Named::Imitation(m, _) => Box::new(SharedImitation::new(m, lanes)),
+            Named::Ddqn(m, d) => Box::new(
+                GreedyBatch::new(m, d.period, lanes)
+                    .with_comfort_margin(d.comfort_margin)
+                    .with_road_guard(d.road_guard),
+            ),
+            other => Box::new(Lanes((0..lanes).map(|_| Boxed(other.make())).collect())),
+        }
+    }
+}
+
+/// A batch policy driving one environment.
+struct Single<B> {
+    batch: B,
+    actions: Vec<Action>,
+    name: &'static str,
+}
+
+impl<B: BatchPolicy> Policy for Single<B> {
+    fn name(&self) -> &str {
+        self.name
+    }
+
+    fn act(&mut self, env: &Env) -> Action {
+        self.batch.act_lanes(&[(0, env)], &mut self.actions);
+        self.actions.first().copied().unwrap_or(Action::CRUISE)
     }
 }
 

@@ -16,6 +16,37 @@ pub trait Policy {
     fn act(&mut self, env: &Env) -> Action;
 }
 
+/// A policy that decides for several environments at once, so that a learned one runs its
+/// network once for all of them: the batched evaluation
+/// ([`crate::evaluate::evaluate_batched_with_progress`]) steps a group of episodes in lockstep
+/// and asks for all their actions together. A batch policy is made for a number of lanes; each
+/// environment keeps its lane for its whole episode, and lanes whose episode ended are left out.
+pub trait BatchPolicy {
+    /// Sets `actions` to one action per entry of `active` (`(lane, environment)`, each with a
+    /// running episode), in order.
+    fn act_lanes(&mut self, active: &[(usize, &Env)], actions: &mut Vec<Action>);
+}
+
+impl<B: BatchPolicy + ?Sized> BatchPolicy for Box<B> {
+    fn act_lanes(&mut self, active: &[(usize, &Env)], actions: &mut Vec<Action>) {
+        (**self).act_lanes(active, actions);
+    }
+}
+
+/// One [`Policy`] per lane, as a [`BatchPolicy`] (each decides for its own environment).
+#[derive(Debug, Clone)]
+pub struct Lanes<P>(pub Vec<P>);
+
+impl<P: Policy> BatchPolicy for Lanes<P> {
+    fn act_lanes(&mut self, active: &[(usize, &Env)], actions: &mut Vec<Action>) {
+        actions.clear();
+        actions.extend(active.iter().map(|&(lane, env)| match self.0.get_mut(lane) {
+            Some(p) => p.act(env),
+            None => Action::CRUISE,
+        }));
+    }
+}
+
 /// Holds a decision for `period` steps: a learned policy decides at steps 0, P, 2P, … of an
 /// episode and repeats its decision in between, as it was trained
 /// (`DdqnConfig::decision_period`). With period 1 it decides at every step.
@@ -41,9 +72,14 @@ impl Hold {
         (env.steps().unwrap_or(0) > 0).then_some(self.action)
     }
 
+    /// Whether `env`'s current step is a decision point (where [`Hold::act`] calls `decide`).
+    pub fn due(&self, env: &Env) -> bool {
+        env.steps().unwrap_or(0).is_multiple_of(self.period)
+    }
+
     /// The action for `env`'s current step: `decide()` at a decision point, else the held one.
     pub fn act(&mut self, env: &Env, decide: impl FnOnce() -> Action) -> Action {
-        if env.steps().unwrap_or(0).is_multiple_of(self.period) {
+        if self.due(env) {
             self.action = decide();
         }
         self.action

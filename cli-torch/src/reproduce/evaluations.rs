@@ -8,13 +8,13 @@ use std::sync::Arc;
 use std::time::Instant;
 
 use pmp_common::env::{EnvConfig, Scenario};
-use pmp_common::evaluate::evaluate_policy_with_progress;
+use pmp_common::evaluate::evaluate_batched_with_progress;
 use pmp_common::grid::GridMode;
 use pmp_model::data::{DataSource, DatasetName};
 use serde_json::{Value, json};
 
 use super::super::evaluate::{metrics_json, spread};
-use super::super::policies::{Boxed, Named};
+use super::super::policies::Named;
 use super::{Plan, ReproduceArgs, imitation_dir, read_json, write_json};
 use pmp_cli::progress::Progress;
 
@@ -246,7 +246,7 @@ fn evaluate_one(
         .with_road_guard(p.road_guard);
     let pb = Progress::new(eps.len() as u64, &format!("{} on {dataset}", p.key));
     let t = Instant::now();
-    let acc = evaluate_policy_with_progress(sc, &env, eps, || Boxed(policy.make()), &|| pb.inc(1))?;
+    let acc = evaluate_batched_with_progress(sc, &env, eps, |k| policy.make_lanes(k), &|| pb.inc(1))?;
     pb.finish();
     let m = acc.finish();
     let subsets = metrics_json(&acc, args.resamples, 1);

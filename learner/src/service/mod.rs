@@ -33,7 +33,7 @@ use tonic::{Request, Response, Status};
 
 use pmp_common::action::{Action, Lateral, Longitudinal};
 use pmp_common::env::EnvConfig;
-use pmp_common::evaluate::evaluate_policy_on;
+use pmp_common::evaluate::evaluate_batched_with_progress;
 use pmp_common::grid::{ContextGrid, EGO_FEATURES};
 use pmp_proto::metrics::{Counter, Gauge, Registry};
 use pmp_proto::v1::learner_server::{Learner, LearnerServer};

@@ -3,7 +3,7 @@
 
 use super::*;
 use pmp_model::core::{Cadence, LearnerStep, StepOutcome};
-use pmp_model::ddqn::GreedyPolicy;
+use pmp_model::ddqn::GreedyBatch;
 
 fn publish(sh: &Shared, ddqn: &Ddqn) -> Result<()> {
     let head = wire::weights_to_safetensors(&ddqn.head_weights())?;
@@ -185,9 +185,8 @@ fn evaluate(sh: &Shared, weights: &Weights) -> Result<serde_json::Value> {
         let step = all.len().div_ceil(k).max(1);
         let eps: Vec<u32> = all.iter().copied().step_by(step).collect();
         let t0 = Instant::now();
-        let acc = evaluate_policy_on(&sc, &sh.cfg.env, &eps, || {
-            GreedyPolicy::for_config(&net, &sh.cfg.ddqn)
-        })?;
+        let lanes = |k| GreedyBatch::for_config(&net, &sh.cfg.ddqn, k);
+        let acc = evaluate_batched_with_progress(&sc, &sh.cfg.env, &eps, lanes, &|| {})?;
         let m = acc.finish();
         tracing::info!(dataset = %name, episodes = eps.len(), seconds = t0.elapsed().as_secs_f64(), "evaluation done");
         out.insert(

@@ -58,7 +58,7 @@ pub use config::{
     DEFAULT_COMFORT_MARGIN, DEFAULT_EPISODE_STEPS, DEFAULT_EXPERT_WEIGHT, DEFAULT_JERK_PRICE,
     DdqnConfig, Demonstrator, EpsilonConfig, HeadBackend,
 };
-pub use policy::{GreedyPolicy, comfortable_greedy};
+pub use policy::{GreedyBatch, GreedyPolicy, comfortable_greedy};
 use weights::has_prefix;
 pub use weights::{NamedTensor, Weights};
 

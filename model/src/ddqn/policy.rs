@@ -5,53 +5,156 @@ use std::sync::{Arc, Mutex};
 use pmp_common::action::Action;
 use pmp_common::env::Env;
 use pmp_common::grid::ContextGrid;
-use pmp_common::policy::{Hold, Policy};
+use pmp_common::policy::{BatchPolicy, Hold, Policy};
 
 use super::QNetwork;
 
 /// Greedy actions of a shared Q network on the environment's observations, each decision held
-/// for the network's decision period (as it was trained): the DDQN row of the learner's phase
-/// evaluations, `pmp evaluate`, `pmp reproduce`, `pmp render` and `pmp pipeline`.
+/// for the network's decision period (as it was trained): the DDQN row of `pmp render` and of
+/// anything that drives one environment. It is a [`GreedyBatch`] of one lane.
 #[derive(Debug)]
 pub struct GreedyPolicy {
-    net: Arc<Mutex<QNetwork>>,
-    grid: ContextGrid,
-    hold: Hold,
-    comfort_margin: f32,
-    road_guard: bool,
+    batch: GreedyBatch,
+    actions: Vec<Action>,
 }
 
 impl GreedyPolicy {
     /// Greedy decisions of `net`, each held for `decision_period` steps.
     pub fn new(net: &Arc<Mutex<QNetwork>>, decision_period: u32) -> GreedyPolicy {
-        GreedyPolicy {
-            net: Arc::clone(net),
-            grid: ContextGrid::new(),
-            hold: Hold::new(decision_period),
-            comfort_margin: 0.0,
-            road_guard: false,
-        }
+        GreedyPolicy { batch: GreedyBatch::new(net, decision_period, 1), actions: Vec::new() }
     }
 
     /// Greedy decisions of `net` as `cfg` trains and evaluates them: held for its
     /// `decision_period`, near ties broken by its `comfort_margin`, guarded by its `road_guard`.
     pub fn for_config(net: &Arc<Mutex<QNetwork>>, cfg: &super::DdqnConfig) -> GreedyPolicy {
-        GreedyPolicy::new(net, cfg.decision_period)
-            .with_comfort_margin(cfg.comfort_margin)
-            .with_road_guard(cfg.road_guard)
+        GreedyPolicy { batch: GreedyBatch::for_config(net, cfg, 1), actions: Vec::new() }
     }
 
     /// Guards each decision against leaving the road ([`Env::road_guard`], held for the
     /// decision period), as [`super::DdqnConfig::road_guard`] trains them.
     pub fn with_road_guard(mut self, on: bool) -> GreedyPolicy {
-        self.road_guard = on;
+        self.batch = self.batch.with_road_guard(on);
         self
     }
 
     /// Breaks near ties toward comfort: see [`comfortable_greedy`]. 0 is the plain argmax.
     pub fn with_comfort_margin(mut self, margin: f32) -> GreedyPolicy {
+        self.batch = self.batch.with_comfort_margin(margin);
+        self
+    }
+}
+
+impl Policy for GreedyPolicy {
+    fn name(&self) -> &str {
+        "ddqn"
+    }
+
+    fn act(&mut self, env: &Env) -> Action {
+        self.batch.act_lanes(&[(0, env)], &mut self.actions);
+        self.actions.first().copied().unwrap_or(Action::CRUISE)
+    }
+}
+
+/// [`GreedyPolicy`] for several environments at once: at each step the lanes at a decision
+/// point are encoded and scored in one network call (the batched evaluations of the learner's
+/// phases, `pmp evaluate`, `pmp reproduce` and `pmp pipeline`). Each lane holds its own
+/// decision; the decisions are those of [`GreedyPolicy`] up to the network's float rounding
+/// in a batch.
+#[derive(Debug)]
+pub struct GreedyBatch {
+    net: Arc<Mutex<QNetwork>>,
+    grids: Vec<ContextGrid>,
+    holds: Vec<Hold>,
+    comfort_margin: f32,
+    road_guard: bool,
+    due: Vec<usize>,
+    q: Vec<f32>,
+}
+
+impl GreedyBatch {
+    /// Greedy decisions of `net` for `lanes` environments, each held for `decision_period`
+    /// steps.
+    pub fn new(net: &Arc<Mutex<QNetwork>>, decision_period: u32, lanes: usize) -> GreedyBatch {
+        GreedyBatch {
+            net: Arc::clone(net),
+            grids: (0..lanes).map(|_| ContextGrid::new()).collect(),
+            holds: vec![Hold::new(decision_period); lanes],
+            comfort_margin: 0.0,
+            road_guard: false,
+            due: Vec::with_capacity(lanes),
+            q: Vec::new(),
+        }
+    }
+
+    /// [`GreedyPolicy::for_config`] for `lanes` environments.
+    pub fn for_config(
+        net: &Arc<Mutex<QNetwork>>,
+        cfg: &super::DdqnConfig,
+        lanes: usize,
+    ) -> GreedyBatch {
+        GreedyBatch::new(net, cfg.decision_period, lanes)
+            .with_comfort_margin(cfg.comfort_margin)
+            .with_road_guard(cfg.road_guard)
+    }
+
+    /// See [`GreedyPolicy::with_road_guard`].
+    pub fn with_road_guard(mut self, on: bool) -> GreedyBatch {
+        self.road_guard = on;
+        self
+    }
+
+    /// See [`GreedyPolicy::with_comfort_margin`].
+    pub fn with_comfort_margin(mut self, margin: f32) -> GreedyBatch {
         self.comfort_margin = if margin.is_finite() { margin.max(0.0) } else { 0.0 };
         self
+    }
+}
+
+impl BatchPolicy for GreedyBatch {
+    fn act_lanes(&mut self, active: &[(usize, &Env)], actions: &mut Vec<Action>) {
+        let n = Action::COUNT;
+        self.due.clear();
+        for (j, &(lane, env)) in active.iter().enumerate() {
+            if let (Some(hold), Some(grid)) = (self.holds.get(lane), self.grids.get_mut(lane))
+                && hold.due(env)
+            {
+                env.observe(grid);
+                self.due.push(j);
+            }
+        }
+        self.q.clear();
+        self.q.resize(self.due.len() * n, f32::NAN);
+        if !self.due.is_empty() {
+            let grids = self.due.iter().map(|&j| &self.grids[active[j].0]);
+            // A poisoned lock means another evaluation thread panicked; its network is intact.
+            let mut net = self.net.lock().unwrap_or_else(|p| p.into_inner());
+            let (_, q) = net.forward(grids);
+            let len = self.q.len().min(q.numel());
+            q.view([-1]).copy_data(&mut self.q[..len], len);
+        }
+        actions.clear();
+        let mut next_due = self.due.iter().enumerate().peekable();
+        for (j, &(lane, env)) in active.iter().enumerate() {
+            let Some(hold) = self.holds.get_mut(lane) else {
+                actions.push(Action::CRUISE);
+                continue;
+            };
+            let row = match next_due.peek() {
+                Some(&(r, &d)) if d == j => {
+                    next_due.next();
+                    Some(r)
+                }
+                _ => None,
+            };
+            let (margin, guard, period) = (self.comfort_margin, self.road_guard, hold.period());
+            let prev = hold.previous(env);
+            let q = &self.q;
+            actions.push(hold.act(env, || {
+                let values = row.map_or(&[][..], |r| &q[r * n..(r + 1) * n]);
+                let a = comfortable_greedy(values, prev, margin);
+                if guard { env.road_guard(a, period) } else { a }
+            }));
+        }
     }
 }
 
@@ -140,28 +243,5 @@ mod tests {
         q[Action::CRUISE.index()] = f32::INFINITY;
         assert_eq!(comfortable_greedy(&q, None, 0.0), left);
         assert_eq!(comfortable_greedy(&[f32::NAN; 20], None, 0.0), Action::CRUISE);
-    }
-}
-
-impl Policy for GreedyPolicy {
-    fn name(&self) -> &str {
-        "ddqn"
-    }
-
-    fn act(&mut self, env: &Env) -> Action {
-        let (net, grid, margin) = (&self.net, &mut self.grid, self.comfort_margin);
-        let (guard, period) = (self.road_guard, self.hold.period());
-        let prev = self.hold.previous(env);
-        self.hold.act(env, || {
-            env.observe(grid);
-            // A poisoned lock means another evaluation thread panicked; its network is intact.
-            let mut net = net.lock().unwrap_or_else(|p| p.into_inner());
-            let (_, q) = net.forward(std::iter::once(&*grid));
-            let mut values = [f32::NAN; Action::COUNT];
-            let n = values.len().min(q.numel());
-            q.view([-1]).copy_data(&mut values[..n], n);
-            let a = comfortable_greedy(&values, prev, margin);
-            if guard { env.road_guard(a, period) } else { a }
-        })
     }
 }

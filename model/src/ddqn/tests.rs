@@ -582,3 +582,66 @@ fn without_the_ego_state_there_is_no_margin() {
     let (c, _) = weighted.update_weighted(b, None).unwrap();
     assert!(c.loss > a.loss, "margin loss {} over plain {}", c.loss, a.loss);
 }
+
+#[test]
+fn the_batch_decides_as_each_lane_alone() {
+    use pmp_common::action::ActionConfig;
+    use pmp_common::env::{Env, EnvConfig, Scenario};
+    use pmp_common::labels::LabelConfig;
+    use pmp_common::ngsim::ParseOptions;
+    use pmp_common::policy::{BatchPolicy, Policy};
+    use pmp_common::predict::{ConstantVelocity, PredictionCache};
+    use std::sync::{Arc, Mutex};
+
+    let path = PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+        .join("../data/ngsim/us101-0750-0805-subset.csv.gz");
+    let (mut sets, _) = pmp_common::ngsim::load(&[path], &ParseOptions::default()).unwrap();
+    let ds = sets.remove(0);
+    let preds = PredictionCache::build(&ds, &ConstantVelocity::default()).unwrap();
+    let sc = Arc::new(
+        Scenario::new(ds, preds, &LabelConfig::default(), &ActionConfig::default()).unwrap(),
+    );
+    let cfg = DdqnConfig { hidden: [16, 8], decision_period: 3, ..DdqnConfig::default() };
+    let enc = tiny_encoder();
+    let net = Arc::new(Mutex::new(Ddqn::new(&cfg, &enc, 5).unwrap().inference_network().unwrap()));
+    let lanes = 6;
+    let mut batch = GreedyBatch::new(&net, cfg.decision_period, lanes)
+        .with_comfort_margin(0.25)
+        .with_road_guard(true);
+    let mut alone: Vec<GreedyPolicy> = (0..lanes)
+        .map(|_| {
+            GreedyPolicy::new(&net, cfg.decision_period)
+                .with_comfort_margin(0.25)
+                .with_road_guard(true)
+        })
+        .collect();
+    let mut envs: Vec<Env> =
+        (0..lanes).map(|_| Env::new(Arc::clone(&sc), EnvConfig::default())).collect();
+    let mut obs = ContextGrid::new();
+    for (i, env) in envs.iter_mut().enumerate() {
+        env.reset(sc.episodes()[i * 7], &mut obs).unwrap();
+    }
+    let (mut actions, mut steps, mut ends) = (Vec::new(), 0, Vec::new());
+    let mut live: Vec<usize> = (0..lanes).collect();
+    while !live.is_empty() {
+        let active: Vec<(usize, &Env)> = live.iter().map(|&i| (i, &envs[i])).collect();
+        batch.act_lanes(&active, &mut actions);
+        assert_eq!(actions.len(), active.len());
+        for (&(i, env), &a) in active.iter().zip(&actions) {
+            assert_eq!(alone[i].act(env), a, "lane {i} at step {steps}");
+        }
+        let mut still = Vec::new();
+        for (&i, &a) in live.iter().zip(&actions) {
+            if envs[i].step(a, &mut obs).unwrap().done {
+                ends.push(steps);
+            } else {
+                still.push(i);
+            }
+        }
+        live = still;
+        steps += 1;
+    }
+    // The lanes' episodes ended at different steps: later batches left lanes out.
+    ends.dedup();
+    assert!(ends.len() > 1, "episodes ended at steps {ends:?}");
+}
