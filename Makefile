@@ -111,7 +111,7 @@ run: release
 	./target/release/pmp pipeline --out $(RUN_DIR)
 	./target/release/pmp local --out $(RUN_DIR)/local --predictor $(RUN_DIR)/predictor --imitation $(RUN_DIR)/imitation
 
-# The paper's whole study on the embedded synthetic default (about 35 minutes on 2 cores, 5 seeds
+# The paper's whole study on the embedded synthetic default (about 50 minutes on 2 cores, 5 seeds
 # and 2 of the paper's set-up),
 # then its report, JSON and figures copied to docs/reproduce (the checked-in example).
 reproduce: release

@@ -44,16 +44,16 @@ pub struct ReproduceArgs {
     /// Imitation training samples at most (a seeded subset of all windows' samples).
     #[arg(long, env = "PMP_IMITATION_SAMPLES", default_value_t = 40_000)]
     pub imitation_samples: usize,
-    /// DDQN updates per curriculum phase (40,000 over the four phases: where the held-out
-    /// returns flatten, README "Learning"). Twice that with `--replay-capacity 400000` raised
-    /// every test window's reward over 5 seeds of `pmp local` (README, "Reproducing the
-    /// paper"); the checked-in study has not been rerun with it yet.
-    #[arg(long, env = "PMP_UPDATES_PER_PHASE", default_value_t = 10_000)]
+    /// DDQN updates per curriculum phase (80,000 over the four synthetic phases, 40,000 more on
+    /// the excerpt). Against half of it (with a replay of 200,000) this raised every test
+    /// window's reward and lowered its near collisions over 5 seeds of `pmp local` (README,
+    /// "Reproducing the paper"); the learning curves in the report show where it flattens.
+    #[arg(long, env = "PMP_UPDATES_PER_PHASE", default_value_t = 20_000)]
     pub updates_per_phase: u64,
     /// Replay capacity of the DDQN runs (transitions, FIFO beyond). The default curriculum
-    /// makes about 200,000 at the default budget, 390,000 at twice it: a smaller capacity lets
-    /// the last phases evict the first ones' traffic.
-    #[arg(long, env = "PMP_REPRODUCE_REPLAY_CAPACITY", default_value_t = 200_000)]
+    /// makes about 390,000 at the default budget: a smaller capacity lets the last phases
+    /// evict the first ones' traffic.
+    #[arg(long, env = "PMP_REPRODUCE_REPLAY_CAPACITY", default_value_t = 400_000)]
     pub replay_capacity: usize,
     /// Episodes driven per curriculum phase at most.
     #[arg(long, env = "PMP_MAX_EPISODES", default_value_t = 160)]
