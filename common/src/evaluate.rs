@@ -249,15 +249,12 @@ mod tests {
     }
 
     /// Each episode alone, one after the other: what the lockstep groups must reproduce.
-    fn one_at_a_time(
-        sc: &Arc<Scenario>,
-        cfg: &EnvConfig,
-        episodes: &[u32],
-    ) -> MetricsAccumulator {
+    fn one_at_a_time(sc: &Arc<Scenario>, cfg: &EnvConfig, episodes: &[u32]) -> MetricsAccumulator {
         let mut total = MetricsAccumulator::new();
         let mut obs = ContextGrid::new();
         for &ep in episodes {
-            let (mut env, mut policy) = (Env::new(Arc::clone(sc), cfg.clone()), Reactive::default());
+            let (mut env, mut policy) =
+                (Env::new(Arc::clone(sc), cfg.clone()), Reactive::default());
             let mut acc = MetricsAccumulator::new();
             env.reset(ep, &mut obs).unwrap();
             loop {
@@ -302,7 +299,11 @@ mod tests {
     }
 
     impl BatchPolicy for Recorder {
-        fn act_lanes(&mut self, active: &[(usize, &Env)], actions: &mut Vec<crate::action::Action>) {
+        fn act_lanes(
+            &mut self,
+            active: &[(usize, &Env)],
+            actions: &mut Vec<crate::action::Action>,
+        ) {
             let mut seen = self.seen.lock().unwrap();
             for &(lane, env) in active {
                 seen.push((lane, env.episode().unwrap(), active.len()));

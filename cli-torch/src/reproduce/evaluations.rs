@@ -246,7 +246,8 @@ fn evaluate_one(
         .with_road_guard(p.road_guard);
     let pb = Progress::new(eps.len() as u64, &format!("{} on {dataset}", p.key));
     let t = Instant::now();
-    let acc = evaluate_batched_with_progress(sc, &env, eps, |k| policy.make_lanes(k), &|| pb.inc(1))?;
+    let acc =
+        evaluate_batched_with_progress(sc, &env, eps, |k| policy.make_lanes(k), &|| pb.inc(1))?;
     pb.finish();
     let m = acc.finish();
     let subsets = metrics_json(&acc, args.resamples, 1);
