@@ -120,6 +120,12 @@ impl Scenario {
             );
         }
         let ds = Dataset::from_rows(Location::Us101, 0, rows, &mut ParseReport::default(), false)?;
+        Scenario::constant_velocity(ds)
+    }
+
+    /// `ds` predicted at constant velocity, with the default labels and actions (tests,
+    /// benchmarks and examples on real data without a trained predictor).
+    pub fn constant_velocity(ds: Dataset) -> Result<Scenario> {
         let preds = PredictionCache::build(&ds, &ConstantVelocity::default())?;
         Scenario::new(ds, preds, &LabelConfig::default(), &ActionConfig::default())
     }

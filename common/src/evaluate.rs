@@ -228,24 +228,18 @@ mod tests {
     use std::sync::{Arc, Mutex};
 
     use super::*;
-    use crate::action::ActionConfig;
     use crate::env::{Env, EnvConfig, Scenario};
     use crate::grid::ContextGrid;
     use crate::metrics::MetricsAccumulator;
     use crate::ngsim::ParseOptions;
     use crate::policy::{BatchPolicy, Policy, Reactive};
-    use crate::predict::{ConstantVelocity, PredictionCache};
 
     /// The real excerpt, predicted at constant velocity: tracks of many lengths.
     fn excerpt() -> Arc<Scenario> {
         let path = PathBuf::from(env!("CARGO_MANIFEST_DIR"))
             .join("../data/ngsim/us101-0750-0805-subset.csv.gz");
         let (mut sets, _) = crate::ngsim::load(&[path], &ParseOptions::default()).unwrap();
-        let ds = sets.remove(0);
-        let preds = PredictionCache::build(&ds, &ConstantVelocity::default()).unwrap();
-        Arc::new(
-            Scenario::new(ds, preds, &LabelConfig::default(), &ActionConfig::default()).unwrap(),
-        )
+        Arc::new(Scenario::constant_velocity(sets.remove(0)).unwrap())
     }
 
     /// Each episode alone, one after the other: what the lockstep groups must reproduce.

@@ -11,12 +11,9 @@ use std::path::PathBuf;
 use std::sync::{Arc, Mutex};
 
 use criterion::{BenchmarkId, Criterion, Throughput, criterion_group, criterion_main};
-use pmp_common::action::ActionConfig;
 use pmp_common::env::{EnvConfig, Scenario};
 use pmp_common::evaluate::{EVAL_LANES, evaluate_in_groups};
-use pmp_common::labels::LabelConfig;
 use pmp_common::ngsim::ParseOptions;
-use pmp_common::predict::{ConstantVelocity, PredictionCache};
 use pmp_model::ddqn::{Ddqn, DdqnConfig, GreedyBatch};
 use pmp_model::encoder::EncoderConfig;
 
@@ -24,11 +21,7 @@ fn evaluate(c: &mut Criterion) {
     let path = PathBuf::from(env!("CARGO_MANIFEST_DIR"))
         .join("../data/ngsim/us101-0750-0805-subset.csv.gz");
     let (mut sets, _) = pmp_common::ngsim::load(&[path], &ParseOptions::default()).unwrap();
-    let ds = sets.remove(0);
-    let preds = PredictionCache::build(&ds, &ConstantVelocity::default()).unwrap();
-    let sc = Arc::new(
-        Scenario::new(ds, preds, &LabelConfig::default(), &ActionConfig::default()).unwrap(),
-    );
+    let sc = Arc::new(Scenario::constant_velocity(sets.remove(0)).unwrap());
     let cfg = DdqnConfig::default();
     let net = Ddqn::new(&cfg, &EncoderConfig::default(), 1).unwrap().inference_network().unwrap();
     let net = Arc::new(Mutex::new(net));

@@ -585,22 +585,15 @@ fn without_the_ego_state_there_is_no_margin() {
 
 #[test]
 fn the_batch_decides_as_each_lane_alone() {
-    use pmp_common::action::ActionConfig;
     use pmp_common::env::{Env, EnvConfig, Scenario};
-    use pmp_common::labels::LabelConfig;
     use pmp_common::ngsim::ParseOptions;
     use pmp_common::policy::{BatchPolicy, Policy};
-    use pmp_common::predict::{ConstantVelocity, PredictionCache};
     use std::sync::{Arc, Mutex};
 
     let path = PathBuf::from(env!("CARGO_MANIFEST_DIR"))
         .join("../data/ngsim/us101-0750-0805-subset.csv.gz");
     let (mut sets, _) = pmp_common::ngsim::load(&[path], &ParseOptions::default()).unwrap();
-    let ds = sets.remove(0);
-    let preds = PredictionCache::build(&ds, &ConstantVelocity::default()).unwrap();
-    let sc = Arc::new(
-        Scenario::new(ds, preds, &LabelConfig::default(), &ActionConfig::default()).unwrap(),
-    );
+    let sc = Arc::new(Scenario::constant_velocity(sets.remove(0)).unwrap());
     let cfg = DdqnConfig { hidden: [16, 8], decision_period: 3, ..DdqnConfig::default() };
     let enc = tiny_encoder();
     let net = Arc::new(Mutex::new(Ddqn::new(&cfg, &enc, 5).unwrap().inference_network().unwrap()));
