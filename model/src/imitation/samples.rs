@@ -167,6 +167,9 @@ impl SampleSet {
             })
             .collect();
         let before = self.samples.len();
+        // One allocation of the final size: growing by doubling would hold the old and the
+        // new buffer beside every track's samples (a full-density window has millions).
+        self.samples.reserve(per_track.iter().map(|r| r.as_ref().map_or(0, Vec::len)).sum());
         for r in per_track {
             self.samples.extend(r?);
         }
@@ -267,9 +270,11 @@ impl SampleSet {
             n_val = n_val.clamp(1, n - 1);
         }
         let val_keys: BTreeSet<(u16, u32)> = keys[..n_val.min(n)].iter().copied().collect();
-        let SampleSet { mode, source, windows, samples } = self;
-        let (val, train): (Vec<Sample>, Vec<Sample>) =
-            samples.into_iter().partition(|s| val_keys.contains(&s.vehicle_key()));
+        let SampleSet { mode, source, windows, samples: mut train } = self;
+        // In place: the validation samples move out and the rest stay where they are, both in
+        // their order, so the peak is the set plus its validation part, not twice the set.
+        let val: Vec<Sample> =
+            train.extract_if(.., |s| val_keys.contains(&s.vehicle_key())).collect();
         let set = |samples| SampleSet { mode, source, windows: windows.clone(), samples };
         Ok((set(train), set(val)))
     }
