@@ -10,9 +10,9 @@ use pmp_common::action::Action;
 use pmp_common::env::Env;
 use pmp_common::grid::{ContextGrid, GridMode};
 use pmp_common::policy::{
-    BatchPolicy, Follower, HumanDecisions, Lanes, Policy, Reactive, RuleBased,
+    BatchPolicy, Follower, HumanDecisions, Lanes, OneLane, Policy, Reactive, RuleBased,
 };
-use pmp_model::ddqn::{Ddqn, GreedyBatch, GreedyPolicy, QNetwork};
+use pmp_model::ddqn::{Ddqn, GreedyBatch, QNetwork};
 use pmp_model::imitation::ImitationModel;
 
 /// Imitation actions on rebuilt observations, for every running lane of a batched evaluation
@@ -161,16 +161,8 @@ impl Named {
             Named::Reactive => Box::new(Reactive::default()),
             Named::Human => Box::new(HumanDecisions),
             Named::Follower => Box::new(Follower::default()),
-            Named::Imitation(m, _) => Box::new(Single {
-                batch: SharedImitation::new(m, 1),
-                actions: Vec::new(),
-                name: "imitation",
-            }),
-            Named::Ddqn(m, d) => Box::new(
-                GreedyPolicy::new(m, d.period)
-                    .with_comfort_margin(d.comfort_margin)
-                    .with_road_guard(d.road_guard),
-            ),
+            Named::Imitation(..) => Box::new(OneLane::new(self.make_lanes(1), "imitation")),
+            Named::Ddqn(..) => Box::new(OneLane::new(self.make_lanes(1), "ddqn")),
         }
     }
 
@@ -186,24 +178,6 @@ impl Named {
             ),
             other => Box::new(Lanes((0..lanes).map(|_| Boxed(other.make())).collect())),
         }
-    }
-}
-
-/// A batch policy driving one environment.
-struct Single<B> {
-    batch: B,
-    actions: Vec<Action>,
-    name: &'static str,
-}
-
-impl<B: BatchPolicy> Policy for Single<B> {
-    fn name(&self) -> &str {
-        self.name
-    }
-
-    fn act(&mut self, env: &Env) -> Action {
-        self.batch.act_lanes(&[(0, env)], &mut self.actions);
-        self.actions.first().copied().unwrap_or(Action::CRUISE)
     }
 }
 

@@ -33,6 +33,38 @@ impl<B: BatchPolicy + ?Sized> BatchPolicy for Box<B> {
     }
 }
 
+/// A [`BatchPolicy`] of one lane as a [`Policy`] for one environment (rendering, anything that
+/// drives a single episode).
+#[derive(Debug, Clone)]
+pub struct OneLane<B> {
+    batch: B,
+    name: &'static str,
+    actions: Vec<Action>,
+}
+
+impl<B: BatchPolicy> OneLane<B> {
+    /// `batch` (made for at least one lane) deciding for one environment, named `name`.
+    pub fn new(batch: B, name: &'static str) -> OneLane<B> {
+        OneLane { batch, name, actions: Vec::with_capacity(1) }
+    }
+
+    /// The batch policy.
+    pub fn batch_mut(&mut self) -> &mut B {
+        &mut self.batch
+    }
+}
+
+impl<B: BatchPolicy> Policy for OneLane<B> {
+    fn name(&self) -> &str {
+        self.name
+    }
+
+    fn act(&mut self, env: &Env) -> Action {
+        self.batch.act_lanes(&[(0, env)], &mut self.actions);
+        self.actions.first().copied().unwrap_or(Action::CRUISE)
+    }
+}
+
 /// One [`Policy`] per lane, as a [`BatchPolicy`] (each decides for its own environment).
 #[derive(Debug, Clone)]
 pub struct Lanes<P>(pub Vec<P>);

@@ -15,7 +15,7 @@
 //! Rewards enter the target multiplied by [`DdqnConfig::reward_scale`].
 //!
 //! Rooms: `config.rs` ([`DdqnConfig`], [`EpsilonConfig`]), `weights.rs` ([`Weights`]),
-//! `policy.rs` ([`GreedyPolicy`]), `persist.rs` (checkpoints), `native.rs` (the update in plain Rust, the default
+//! `policy.rs` ([`GreedyBatch`], [`GreedyPolicy`]), `persist.rs` (checkpoints), `native.rs` (the update in plain Rust, the default
 //! [`HeadBackend`]), `adam.rs` (the libtorch backend's optimizer), the rest here; unit tests in
 //! `tests.rs`.
 //!

@@ -5,61 +5,21 @@ use std::sync::{Arc, Mutex};
 use pmp_common::action::Action;
 use pmp_common::env::Env;
 use pmp_common::grid::ContextGrid;
-use pmp_common::policy::{BatchPolicy, Hold, Policy};
+use pmp_common::policy::{BatchPolicy, Hold, OneLane};
 
 use super::QNetwork;
 
-/// Greedy actions of a shared Q network on the environment's observations, each decision held
-/// for the network's decision period (as it was trained): the DDQN row of `pmp render` and of
-/// anything that drives one environment. It is a [`GreedyBatch`] of one lane.
-#[derive(Debug)]
-pub struct GreedyPolicy {
-    batch: GreedyBatch,
-    actions: Vec<Action>,
-}
+/// The DDQN's greedy policy for one environment (`pmp render`, anything that drives one
+/// episode): a [`GreedyBatch`] of one lane ([`GreedyBatch::into_policy`]).
+pub type GreedyPolicy = OneLane<GreedyBatch>;
 
-impl GreedyPolicy {
-    /// Greedy decisions of `net`, each held for `decision_period` steps.
-    pub fn new(net: &Arc<Mutex<QNetwork>>, decision_period: u32) -> GreedyPolicy {
-        GreedyPolicy { batch: GreedyBatch::new(net, decision_period, 1), actions: Vec::new() }
-    }
-
-    /// Greedy decisions of `net` as `cfg` trains and evaluates them: held for its
-    /// `decision_period`, near ties broken by its `comfort_margin`, guarded by its `road_guard`.
-    pub fn for_config(net: &Arc<Mutex<QNetwork>>, cfg: &super::DdqnConfig) -> GreedyPolicy {
-        GreedyPolicy { batch: GreedyBatch::for_config(net, cfg, 1), actions: Vec::new() }
-    }
-
-    /// Guards each decision against leaving the road ([`Env::road_guard`], held for the
-    /// decision period), as [`super::DdqnConfig::road_guard`] trains them.
-    pub fn with_road_guard(mut self, on: bool) -> GreedyPolicy {
-        self.batch = self.batch.with_road_guard(on);
-        self
-    }
-
-    /// Breaks near ties toward comfort: see [`comfortable_greedy`]. 0 is the plain argmax.
-    pub fn with_comfort_margin(mut self, margin: f32) -> GreedyPolicy {
-        self.batch = self.batch.with_comfort_margin(margin);
-        self
-    }
-}
-
-impl Policy for GreedyPolicy {
-    fn name(&self) -> &str {
-        "ddqn"
-    }
-
-    fn act(&mut self, env: &Env) -> Action {
-        self.batch.act_lanes(&[(0, env)], &mut self.actions);
-        self.actions.first().copied().unwrap_or(Action::CRUISE)
-    }
-}
-
-/// [`GreedyPolicy`] for several environments at once: at each step the lanes at a decision
-/// point are encoded and scored in one network call (the batched evaluations of the learner's
-/// phases, `pmp evaluate`, `pmp reproduce` and `pmp pipeline`). Each lane holds its own
-/// decision; the decisions are those of [`GreedyPolicy`] up to the network's float rounding
-/// in a batch.
+/// Greedy actions of a shared Q network on the environments' observations, each decision held
+/// for the network's decision period (as it was trained), for several environments at once:
+/// at each step the lanes at a decision point are encoded and scored in one network call (the
+/// batched evaluations of the learner's phases, `pmp evaluate`, `pmp reproduce` and `pmp
+/// pipeline`). Each lane holds its own decision; the decisions of a lane are those of the
+/// same policy deciding for its environment alone, up to the network's float rounding in a
+/// batch.
 #[derive(Debug)]
 pub struct GreedyBatch {
     net: Arc<Mutex<QNetwork>>,
@@ -86,7 +46,9 @@ impl GreedyBatch {
         }
     }
 
-    /// [`GreedyPolicy::for_config`] for `lanes` environments.
+    /// Greedy decisions of `net` for `lanes` environments as `cfg` trains and evaluates them:
+    /// held for its `decision_period`, near ties broken by its `comfort_margin`, guarded by its
+    /// `road_guard`.
     pub fn for_config(
         net: &Arc<Mutex<QNetwork>>,
         cfg: &super::DdqnConfig,
@@ -97,13 +59,19 @@ impl GreedyBatch {
             .with_road_guard(cfg.road_guard)
     }
 
-    /// See [`GreedyPolicy::with_road_guard`].
+    /// This batch (of one lane) deciding for one environment, as a policy named `ddqn`.
+    pub fn into_policy(self) -> GreedyPolicy {
+        OneLane::new(self, "ddqn")
+    }
+
+    /// Guards each decision against leaving the road ([`Env::road_guard`], held for the
+    /// decision period), as [`super::DdqnConfig::road_guard`] trains them.
     pub fn with_road_guard(mut self, on: bool) -> GreedyBatch {
         self.road_guard = on;
         self
     }
 
-    /// See [`GreedyPolicy::with_comfort_margin`].
+    /// Breaks near ties toward comfort: see [`comfortable_greedy`]. 0 is the plain argmax.
     pub fn with_comfort_margin(mut self, margin: f32) -> GreedyBatch {
         self.comfort_margin = if margin.is_finite() { margin.max(0.0) } else { 0.0 };
         self

@@ -603,9 +603,10 @@ fn the_batch_decides_as_each_lane_alone() {
         .with_road_guard(true);
     let mut alone: Vec<GreedyPolicy> = (0..lanes)
         .map(|_| {
-            GreedyPolicy::new(&net, cfg.decision_period)
+            GreedyBatch::new(&net, cfg.decision_period, 1)
                 .with_comfort_margin(0.25)
                 .with_road_guard(true)
+                .into_policy()
         })
         .collect();
     let mut envs: Vec<Env> =
