@@ -47,11 +47,6 @@ impl<B: BatchPolicy> OneLane<B> {
     pub fn new(batch: B, name: &'static str) -> OneLane<B> {
         OneLane { batch, name, actions: Vec::with_capacity(1) }
     }
-
-    /// The batch policy.
-    pub fn batch_mut(&mut self) -> &mut B {
-        &mut self.batch
-    }
 }
 
 impl<B: BatchPolicy> Policy for OneLane<B> {
