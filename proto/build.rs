@@ -6,6 +6,10 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let out = std::path::PathBuf::from(std::env::var("OUT_DIR")?);
     tonic_prost_build::configure()
         .file_descriptor_set_path(out.join("pmp_v1_descriptor.bin"))
+        // Embeddings as `bytes::Bytes`: a sampled batch is one buffer that its transitions
+        // share, and a client decodes them without a copy per field (docs/performance.md,
+        // "The replay's sample path").
+        .bytes(".pmp.v1.Transition")
         .compile_protos(&["proto/pmp/v1/replay.proto", "proto/pmp/v1/learner.proto"], &["proto"])?;
     println!("cargo:rerun-if-changed=proto");
     Ok(())

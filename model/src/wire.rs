@@ -104,10 +104,10 @@ pub fn push_transitions(batch: &mut Batch, ts: &[Transition]) -> Result<()> {
 pub fn item_to_transition(it: &Item) -> Transition {
     let enc = |v: &[f32]| v.iter().flat_map(|x| x.to_le_bytes()).collect::<Vec<u8>>();
     Transition {
-        embedding: enc(&it.embedding),
+        embedding: enc(&it.embedding).into(),
         action: u32::from(it.action),
         reward: it.reward,
-        next_embedding: enc(&it.next_embedding),
+        next_embedding: enc(&it.next_embedding).into(),
         done: it.done,
         priority: 0.0,
     }

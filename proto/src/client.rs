@@ -38,6 +38,7 @@ pub fn endpoint(addr: &str) -> Result<Endpoint, ConnectError> {
         .map_err(|e| bad(e.to_string()))?
         .connect_timeout(Duration::from_secs(5))
         .tcp_nodelay(true)
+        .max_frame_size(crate::MAX_FRAME_BYTES)
         .http2_keep_alive_interval(Duration::from_secs(20))
         .keep_alive_timeout(Duration::from_secs(20));
     if tls {

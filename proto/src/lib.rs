@@ -27,6 +27,13 @@ pub const FILE_DESCRIPTOR_SET: &[u8] = tonic::include_file_descriptor_set!("pmp_
 /// below it).
 pub const MAX_MESSAGE_BYTES: usize = 64 << 20;
 
+/// Largest HTTP/2 frame the servers and clients accept (`SETTINGS_MAX_FRAME_SIZE`; the
+/// protocol's default is 16 KiB). A sampled batch of 256 transitions is 134 KB: in 16 KiB
+/// frames it crosses the loopback in nine frames and as many reads, in one at this size,
+/// which took the replay's sampled items/s from 0.67 M to 0.98 M in `make bench-replay`
+/// (docs/performance.md, "The replay's sample path").
+pub const MAX_FRAME_BYTES: u32 = 1 << 20;
+
 /// Metadata key of the replay's `FAILED_PRECONDITION` answer to an insert batch that skips
 /// ahead: the sequence number it expects next on that stream.
 pub const EXPECTED_SEQUENCE: &str = "pmp-expected-sequence";

@@ -145,7 +145,7 @@ pub fn server_builder(
     key: Option<&Path>,
     client_ca: Option<&Path>,
 ) -> Result<tonic::transport::Server, TlsError> {
-    let b = tonic::transport::Server::builder();
+    let b = tonic::transport::Server::builder().max_frame_size(crate::MAX_FRAME_BYTES);
     match ServerTlsFiles::from_options(cert, key, client_ca)? {
         None => Ok(b),
         Some(files) => b.tls_config(files.load()?).map_err(|e| files.refused(&e)),

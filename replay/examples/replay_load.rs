@@ -106,6 +106,7 @@ async fn run(args: Args) -> anyhow::Result<()> {
     let endpoint = Endpoint::from_shared(args.addr.clone())?
         .tcp_nodelay(true)
         .initial_stream_window_size(4 << 20)
+        .max_frame_size(pmp_proto::MAX_FRAME_BYTES)
         .initial_connection_window_size(8 << 20)
         .connect_timeout(Duration::from_secs(5));
     let mut channels = Vec::with_capacity(args.clients);
@@ -209,10 +210,10 @@ fn template_batch(args: &Args, client_index: usize, actor_id: &str, phase: u32) 
     };
     let transitions = (0..args.batch)
         .map(|i| Transition {
-            embedding: embedding(args.dim),
+            embedding: embedding(args.dim).into(),
             action: (i % 20) as u32,
             reward: i as f32 * 0.01,
-            next_embedding: embedding(args.dim),
+            next_embedding: embedding(args.dim).into(),
             done: i % 50 == 49,
             priority: 0.0,
         })

@@ -11,6 +11,9 @@
 //! Sampling draws with replacement with the store's seeded generator: reproducible given the
 //! seed and the sequence of calls.
 
+use std::hint::black_box;
+
+use prost::bytes::BytesMut;
 use rand::rngs::SmallRng;
 use rand::{Rng, SeedableRng};
 use serde::{Deserialize, Serialize};
@@ -140,7 +143,9 @@ impl SumTree {
         }
     }
 
-    /// The leaf whose cumulative range holds `u` (`0 ≤ u < total`).
+    /// The leaf whose cumulative range holds `u` (`0 ≤ u < total`): one descent, the
+    /// reference for [`SumTree::find_many`].
+    #[cfg(test)]
     fn find(&self, mut u: f64) -> usize {
         let mut j = 1;
         while j < self.n {
@@ -153,6 +158,28 @@ impl SumTree {
             }
         }
         j - self.n
+    }
+
+    /// [`SumTree::find`] of every value in `us`, the descents taken one level at a time for
+    /// all of them: the reads of one level do not depend on one another, so their cache misses
+    /// overlap instead of following one another down each path.
+    fn find_many(&self, us: &[f64]) -> Vec<usize> {
+        let mut u = us.to_vec();
+        let mut j = vec![1usize; us.len()];
+        let mut width = 1;
+        while width < self.n {
+            for (j, u) in j.iter_mut().zip(u.iter_mut()) {
+                let left = self.nodes[2 * *j];
+                if *u < left {
+                    *j *= 2;
+                } else {
+                    *u -= left;
+                    *j = 2 * *j + 1;
+                }
+            }
+            width *= 2;
+        }
+        j.into_iter().map(|j| j - self.n).collect()
     }
 
     fn clear(&mut self) {
@@ -449,9 +476,8 @@ impl TransitionStore {
         if self.dim == 0 {
             self.dim = s.len();
         }
-        let b = |v: &[f32]| v.iter().flat_map(|x| x.to_le_bytes()).collect::<Vec<u8>>();
         let prio = if priority > 0.0 { priority } else { self.max_priority };
-        self.push(&b(s), &b(s2), action, reward, done, prio);
+        self.push(&le_bytes(s), &le_bytes(s2), action, reward, done, prio);
     }
 
     /// The item of `key` as `(s, s′, action, reward, done, priority)`, if live.
@@ -470,6 +496,14 @@ impl TransitionStore {
     }
 
     /// Draws `n` items with replacement.
+    ///
+    /// Three passes over the batch: the draws (the generator's calls in the same order as
+    /// one item at a time, so a seed gives the same batch), then one read of every cache line
+    /// the drawn items occupy, issued back to back so that the memory system serves them in
+    /// parallel rather than one miss per field per item, then the copy into the wire form,
+    /// from the caches. A table larger than the caches made the copy loop wait on main memory
+    /// for most of its time (`replay/benches/sample.rs`; docs/performance.md, "The replay's
+    /// sample path").
     pub fn sample(&mut self, n: usize) -> Result<Drawn, StoreError> {
         let len = self.len();
         if len == 0 {
@@ -480,45 +514,79 @@ impl TransitionStore {
             keys: Vec::with_capacity(n),
             probabilities: Vec::with_capacity(n),
         };
-        let d = self.dim;
         let front_slot = self.slot(self.front);
-        for _ in 0..n {
-            let uniform = self.front + self.rng.random_range(0..len as u64);
-            let (key, p) = match &self.tree {
-                Some(tree) if tree.total() > 0.0 => {
-                    let total = tree.total();
-                    let mut slot = tree.find(self.rng.random::<f64>() * total);
+        let mut slots = Vec::with_capacity(n);
+        match &self.tree {
+            Some(tree) if tree.total() > 0.0 => {
+                let total = tree.total();
+                let (mut uniform, mut targets) = (Vec::with_capacity(n), Vec::with_capacity(n));
+                for _ in 0..n {
+                    uniform.push(self.front + self.rng.random_range(0..len as u64));
+                    targets.push(self.rng.random::<f64>() * total);
+                }
+                let leaves = tree.find_many(&targets);
+                for (mut slot, u) in leaves.into_iter().zip(uniform) {
                     // Guard against rounding landing on an empty leaf at the far end.
                     if slot >= self.action.len() || tree.get(slot) <= 0.0 {
-                        slot = ((uniform - self.origin) % self.capacity as u64) as usize;
+                        slot = ((u - self.origin) % self.capacity as u64) as usize;
                     }
                     let off = (slot + self.capacity - front_slot) % self.capacity;
-                    (self.front + off as u64, tree.get(slot) / total)
+                    out.keys.push(self.front + off as u64);
+                    out.probabilities.push(tree.get(slot) / total);
+                    slots.push(slot);
                 }
-                _ => (uniform, 1.0 / len as f64),
-            };
-            let slot = self.slot(key);
-            let st = &self.states[slot * 2 * d..(slot + 1) * 2 * d];
-            let enc = |v: &[f32]| {
-                let mut b = Vec::with_capacity(4 * v.len());
-                for x in v {
-                    b.extend_from_slice(&x.to_le_bytes());
+            }
+            _ => {
+                for _ in 0..n {
+                    let key = self.front + self.rng.random_range(0..len as u64);
+                    out.keys.push(key);
+                    out.probabilities.push(1.0 / len as f64);
+                    slots.push(self.slot(key));
                 }
-                b
-            };
+            }
+        }
+        black_box(self.touch(&slots));
+        // One buffer for the whole batch; each transition's two fields are views into it.
+        let d = self.dim;
+        let mut buf = BytesMut::zeroed(n * 8 * d);
+        for (row, &slot) in buf.chunks_exact_mut(8 * d).zip(&slots) {
+            write_le(row, &self.states[slot * 2 * d..(slot + 1) * 2 * d]);
+        }
+        let mut buf = buf.freeze();
+        for &slot in &slots {
+            let embedding = buf.split_to(4 * d);
+            let next_embedding = buf.split_to(4 * d);
             out.transitions.push(Transition {
-                embedding: enc(&st[..d]),
+                embedding,
                 action: u32::from(self.action[slot]),
                 reward: self.reward[slot],
-                next_embedding: enc(&st[d..]),
+                next_embedding,
                 done: self.done[slot],
                 priority: 0.0,
             });
-            out.keys.push(key);
-            out.probabilities.push(p);
         }
         self.counters.samples += n as u64;
         Ok(out)
+    }
+
+    /// Reads one value from every cache line of the items in `slots` (their embeddings, then
+    /// their action, reward and done entries). The loads do not depend on one another, so
+    /// the processor keeps many misses in flight at once; the sum only keeps them from being
+    /// optimised away.
+    fn touch(&self, slots: &[usize]) -> f32 {
+        const LINE: usize = 64 / std::mem::size_of::<f32>();
+        let row = 2 * self.dim;
+        let mut acc = 0.0f32;
+        for &slot in slots {
+            let st = &self.states[slot * row..(slot + 1) * row];
+            acc += st.iter().step_by(LINE).sum::<f32>() + st.last().copied().unwrap_or(0.0);
+        }
+        let mut flags = 0u32;
+        for &slot in slots {
+            flags += u32::from(self.action[slot]) + u32::from(self.done[slot]);
+            acc += self.reward[slot];
+        }
+        acc + flags as f32
     }
 
     /// Counts `n` items as sampled without drawing them (recovery from the log replays the
@@ -611,6 +679,20 @@ impl TransitionStore {
     }
 }
 
+/// `values` as little-endian bytes, the wire form of an embedding.
+fn le_bytes(values: &[f32]) -> Vec<u8> {
+    let mut out = vec![0u8; 4 * values.len()];
+    write_le(&mut out, values);
+    out
+}
+
+/// Writes `values` as little-endian bytes into `out` (`4 · values.len()` bytes).
+fn write_le(out: &mut [u8], values: &[f32]) {
+    for (b, v) in out.chunks_exact_mut(4).zip(values) {
+        b.copy_from_slice(&v.to_le_bytes());
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -618,10 +700,10 @@ mod tests {
     fn t(dim: usize, v: f32, action: u32) -> Transition {
         let b: Vec<u8> = (0..dim).flat_map(|_| v.to_le_bytes()).collect();
         Transition {
-            embedding: b.clone(),
+            embedding: b.clone().into(),
             action,
             reward: v,
-            next_embedding: b,
+            next_embedding: b.into(),
             done: false,
             priority: 0.0,
         }
@@ -649,7 +731,7 @@ mod tests {
     fn a_bad_item_rejects_the_whole_batch() {
         let mut s = TransitionStore::new(10, 4, SamplerKind::Uniform, 0.6, 1).unwrap();
         let mut bad = t(4, 1.0, 1);
-        bad.next_embedding.pop();
+        bad.next_embedding.truncate(15);
         let e = s.insert(&[t(4, 0.0, 0), bad]).unwrap_err();
         assert!(e.to_string().contains("transitions[1].next_embedding: 15 bytes"), "{e}");
         assert_eq!(s.len(), 0);
@@ -707,6 +789,53 @@ mod tests {
             assert!((8..13).contains(k), "key {k} is not live");
             assert_eq!(tr.reward, *k as f32);
         }
+    }
+
+    #[test]
+    fn every_drawn_item_carries_its_own_fields() {
+        // 37 values: rows that do not fill whole cache lines; 50 slots filled twice over, so
+        // the ring has wrapped and slot and key differ.
+        let dim = 37;
+        let item = |k: u64| {
+            let v = |off: f32| -> Vec<f32> {
+                (0..dim).map(|j| k as f32 * 100.0 + off + j as f32 * 1e-2).collect()
+            };
+            (v(0.0), v(50.0), (k % 20) as u8, k % 3 == 0)
+        };
+        for sampler in [SamplerKind::Uniform, SamplerKind::Prioritized] {
+            let mut stores: Vec<TransitionStore> =
+                (0..2).map(|_| TransitionStore::new(50, dim, sampler, 0.6, 11).unwrap()).collect();
+            for s in &mut stores {
+                for k in 0..120u64 {
+                    let (a, b, action, done) = item(k);
+                    s.push_values(&a, &b, action, k as f32, done, 1.0 + (k % 7) as f64);
+                }
+            }
+            let d = stores[0].sample(500).unwrap();
+            assert_eq!(d.keys, stores[1].sample(500).unwrap().keys, "{sampler:?}: same seed");
+            let floats = |b: &[u8]| -> Vec<f32> {
+                b.chunks_exact(4).map(|c| f32::from_le_bytes(c.try_into().unwrap())).collect()
+            };
+            for (k, tr) in d.keys.iter().zip(&d.transitions) {
+                assert!((70..120).contains(k), "{sampler:?}: key {k} is not live");
+                let (a, b, action, done) = item(*k);
+                assert_eq!(floats(&tr.embedding), a, "{sampler:?}: embedding of key {k}");
+                assert_eq!(floats(&tr.next_embedding), b, "{sampler:?}: next of key {k}");
+                assert_eq!((tr.action, tr.done, tr.reward), (u32::from(action), done, *k as f32));
+            }
+        }
+    }
+
+    #[test]
+    fn descents_taken_together_find_what_each_finds_alone() {
+        let mut tree = SumTree::new(1000);
+        for i in 0..1000 {
+            tree.set(i, ((i * 37) % 11) as f64 * 0.25);
+        }
+        let us: Vec<f64> = (0..777).map(|i| tree.total() * i as f64 / 777.0).collect();
+        let alone: Vec<usize> = us.iter().map(|&u| tree.find(u)).collect();
+        assert_eq!(tree.find_many(&us), alone);
+        assert!(alone.iter().all(|&i| tree.get(i) > 0.0), "a zero leaf was found");
     }
 
     #[test]

@@ -489,10 +489,10 @@ mod tests {
                 sequence: 7,
                 phase: 2,
                 transitions: vec![pmp_proto::v1::Transition {
-                    embedding: vec![0, 0, 128, 63],
+                    embedding: vec![0, 0, 128, 63].into(),
                     action: 3,
                     reward: -1.5,
-                    next_embedding: vec![0, 0, 0, 64],
+                    next_embedding: vec![0, 0, 0, 64].into(),
                     done: true,
                     priority: 0.0,
                 }],

@@ -7,10 +7,10 @@ use pmp_proto::v1::replay_client::ReplayClient;
 fn t(v: f32) -> Transition {
     let b: Vec<u8> = (0..4).flat_map(|_| v.to_le_bytes()).collect();
     Transition {
-        embedding: b.clone(),
+        embedding: b.clone().into(),
         action: 1,
         reward: v,
-        next_embedding: b,
+        next_embedding: b.into(),
         done: false,
         priority: 0.0,
     }
@@ -303,7 +303,7 @@ async fn a_gap_answer_carries_the_expected_sequence() {
 async fn an_insert_over_the_message_limit_is_an_error_the_client_hears() {
     let (h, mut c) = server(ReplayConfig::default()).await;
     let mut big = batch("a", 1, 1);
-    big.transitions[0].embedding = vec![0; pmp_proto::MAX_MESSAGE_BYTES + 1024];
+    big.transitions[0].embedding = vec![0; pmp_proto::MAX_MESSAGE_BYTES + 1024].into();
     let r = send(&mut c, vec![big]).await;
     let e = r.into_iter().next().expect("an answer").unwrap_err();
     assert_eq!(e.code(), tonic::Code::ResourceExhausted, "{e:?}");

@@ -203,10 +203,10 @@ fn a_learner_fed_only_poisoned_batches_skips_them_then_exits_with_an_error() {
         let mut c = ReplayClient::connect(format!("http://{raddr}")).await.unwrap();
         let b: Vec<u8> = (0..dim).flat_map(|_| 0.5f32.to_le_bytes()).collect();
         let t = Transition {
-            embedding: b.clone(),
+            embedding: b.clone().into(),
             action: 1,
             reward: 3e38,
-            next_embedding: b,
+            next_embedding: b.into(),
             done: false,
             priority: 0.0,
         };

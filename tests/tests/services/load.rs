@@ -58,10 +58,10 @@ fn thirty_two_streams_against_one_replay_store_exactly_what_was_acknowledged() {
                 let sender = tokio::spawn(async move {
                     let v: Vec<u8> = (0..DIM).flat_map(|i| (i as f32).to_le_bytes()).collect();
                     let t = Transition {
-                        embedding: v.clone(),
+                        embedding: v.clone().into(),
                         action: 2,
                         reward: -1.0,
-                        next_embedding: v,
+                        next_embedding: v.into(),
                         done: false,
                         priority: 0.0,
                     };

@@ -141,10 +141,10 @@ fn numbered_transitions(sequence: u64, n: usize, dim: usize) -> Vec<pmp_proto::v
             let v = (sequence * 1000 + i as u64) as f32;
             let b: Vec<u8> = (0..dim).flat_map(|_| v.to_le_bytes()).collect();
             pmp_proto::v1::Transition {
-                embedding: b.clone(),
+                embedding: b.clone().into(),
                 action: (i % 20) as u32,
                 reward: -1.0,
-                next_embedding: b,
+                next_embedding: b.into(),
                 done: false,
                 priority: 0.0,
             }
