@@ -163,6 +163,7 @@ bench: release
 bench-criterion: $(VENV_STAMP)
 	$(CARGO) bench -p pmp-common
 	$(CARGO) bench -p pmp-model
+	$(CARGO) bench -p pmp-replay
 
 # Parse + index of a full-density 15-minute window against pandas.read_csv, whole process.
 bench-parse: release

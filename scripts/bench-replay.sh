@@ -12,7 +12,8 @@
 # 2. builds the release `pmp` binary and the `replay_load` example of pmp-replay;
 # 3. starts `pmp replay --listen 127.0.0.1:PORT`, runs replay_load against it, stops it;
 # 4. runs scripts/reverb_bench.py (a reverb.Server process + C client processes);
-# 5. prints a Markdown table with inserts/s, samples/s and the ratios pmp / reverb.
+# 5. prints a Markdown table with inserts/s, samples/s and the ratios pmp / reverb, and what
+#    one loopback TCP stream carries on this machine (the ceiling of any replay here).
 # Logs of both servers and of Reverb's clients go to $LOG_DIR (default bench-data/replay);
 # PMP=path runs another `pmp` binary.
 set -euo pipefail
@@ -113,13 +114,14 @@ REVERB_OUT=$("$REVERB_VENV/bin/python" scripts/reverb_bench.py --capacity "$CAPA
 }
 echo "$REVERB_OUT" | grep -v '^{'
 
+LOOPBACK_JSON=$("$PYTHON" scripts/bench_table.py --loopback)
 PMP_JSON=$(echo "$PMP_OUT" | grep '^{.*"system"' | tail -1)
 REVERB_JSON=$(echo "$REVERB_OUT" | grep '^{.*"system"' | tail -1)
 echo
-"$PYTHON" - "$PMP_JSON" "$REVERB_JSON" <<'EOF'
+"$PYTHON" - "$PMP_JSON" "$REVERB_JSON" "$LOOPBACK_JSON" <<'EOF'
 import json, sys
 
-p, r = json.loads(sys.argv[1]), json.loads(sys.argv[2])
+p, r, wire = json.loads(sys.argv[1]), json.loads(sys.argv[2]), json.loads(sys.argv[3])["loopback_gb_s"]
 assert p["item_bytes"] == r["item_bytes"] and p["clients"] == r["clients"], (p, r)
 print(f"{p['clients']} clients, {p['item_bytes']} B/item (dim {p['dim']}), insert batch "
       f"{p['batch']}, sample batch {p['sample_batch']}, {p['seconds']:g} s per phase, loopback; "
@@ -130,6 +132,12 @@ print("|---|---:|---:|---:|")
 for key, name in (("inserts_per_s", "inserts/s"), ("samples_per_s", "sampled items/s")):
     ratio = p[key] / r[key] if r[key] else float("inf")
     print(f"| {name} | {p[key]:,.0f} | {r[key]:,.0f} | {ratio:.2f}x |")
+ceiling = wire * 1e9 / p["item_bytes"]
+print()
+print(f"The wire: one loopback TCP stream carries {wire:.2f} GB/s here (scripts/bench_table.py "
+      f"--loopback), {ceiling:,.0f} items/s of {p['item_bytes']} B before any framing or copying; "
+      f"pmp's samples use {p['samples_per_s'] / ceiling:.0%} of it, 50x Reverb would be "
+      f"{50 * r['samples_per_s'] / ceiling:.0%}.")
 EOF
 # One machine-readable line for scripts/bench-table.sh.
 echo "{\"bench\": \"replay\", \"pmp\": $PMP_JSON, \"reverb\": $REVERB_JSON}"

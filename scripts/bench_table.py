@@ -74,6 +74,7 @@ def main():
     machine = (load(os.path.join(out_dir, "machine.json")) or [{}])[0]
     peak1, peak2 = machine.get("sgemm_gflops_1"), machine.get("sgemm_gflops_2")
     copy_gbs = machine.get("copy_gb_s_1")
+    loop_gbs = machine.get("loopback_gb_s")
     peers = {p["threads"]: p for p in load(os.path.join(out_dir, "ddqn-peer.json"))}
     parse = (load(os.path.join(out_dir, "parse.json")) or [None])[0]
     loops = {r["samples_per_insert"]: r for r in load(os.path.join(out_dir, "loop.json"))}
@@ -91,6 +92,8 @@ def main():
         "the FLOP peak the network rows are measured against", "–", "–", "–", "scripts/bench_table.py --probe")
     row("machine: memory copy, 256 MB, 1 thread", fmt(copy_gbs, " GB/s", 1), "the bandwidth the parse row is measured against",
         "–", "–", "–", "scripts/bench_table.py --probe")
+    row("machine: loopback TCP, one stream between two processes, 128 KiB writes", fmt(loop_gbs, " GB/s", 2),
+        "the wire the replay rows are measured against", "–", "–", "–", "scripts/bench_table.py --loopback")
 
     # Parse.
     if parse:
@@ -147,11 +150,21 @@ def main():
             verdict(nat >= 3000) if t == 2 else "–", "cargo bench -p pmp-model --bench ddqn; scripts/ddqn_torch_bench.py")
 
     # Replay.
+    draw = crit.get("replay_sample/draw_uniform/1048576")
+    if draw:
+        us = draw[0] * 1e6
+        row("replay draw under the table's lock, 256 items from a 1 M-item table (uniform)",
+            f"{us:,.0f} µs ({draw[1] / draw[0]:,.0f} items/s)", "the memory latency: 4 misses per item read one by one took 288–323 µs",
+            "–", "–", "–", "cargo bench -p pmp-replay --bench sample")
     if replay:
         p, r = replay["pmp"], replay["reverb"]
         for key, name in (("inserts_per_s", "inserts/s"), ("samples_per_s", "sampled items/s")):
             ratio = p[key] / r[key] if r[key] else float("inf")
-            row(f"replay {name}, {p['clients']} clients, {p['item_bytes']} B items, loopback", f"{p[key]:,.0f}",
+            wire = ""
+            if loop_gbs:
+                mbs = p[key] * p["item_bytes"] / 1e6
+                wire = f"; {mbs:,.0f} MB/s, {mbs / 1e3 / loop_gbs:.0%} of the loopback"
+            row(f"replay {name}, {p['clients']} clients, {p['item_bytes']} B items, loopback", f"{p[key]:,.0f}{wire}",
                 f"Reverb {r[key]:,.0f}", f"{ratio:.1f}×", "≥ 50× Reverb", verdict(ratio >= 50), "make bench-replay")
     else:
         row("replay inserts/s and samples/s", "not run", "Reverb 0.14", "–", "≥ 50× Reverb", "–", "make bench-replay")
@@ -196,6 +209,38 @@ def main():
     print(table)
 
 
+def loopback(chunk=128 * 1024, seconds=2.0, runs=3):
+    """Bytes/s one TCP stream carries over 127.0.0.1 between two processes (a sender writing
+    `chunk`-byte buffers, a receiver reading into 1 MiB), best of `runs`: what a replay can
+    hand its clients at most, before any framing, encoding or copying of its own."""
+    import socket
+    import time
+
+    best = 0.0
+    for _ in range(runs):
+        srv = socket.socket()
+        srv.bind(("127.0.0.1", 0))
+        srv.listen(1)
+        pid = os.fork()
+        if pid == 0:
+            c = socket.create_connection(srv.getsockname())
+            c.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+            buf, end = b"\0" * chunk, time.perf_counter() + seconds
+            while time.perf_counter() < end:
+                c.sendall(buf)
+            c.close()
+            os._exit(0)
+        conn, _ = srv.accept()
+        buf, n, t0 = bytearray(1 << 20), 0, time.perf_counter()
+        while k := conn.recv_into(buf):
+            n += k
+        best = max(best, n / (time.perf_counter() - t0))
+        os.waitpid(pid, 0)
+        conn.close()
+        srv.close()
+    return best
+
+
 def probe(out_dir):
     """The machine's reference figures, written to OUT_DIR/machine.json."""
     import time
@@ -225,6 +270,7 @@ def probe(out_dir):
         best = min(best, time.perf_counter() - t0)
     # Read and write: 2 bytes moved per byte copied.
     res["copy_gb_s_1"] = round(2 * src.numel() / best / 1e9, 1)
+    res["loopback_gb_s"] = round(loopback() / 1e9, 2)
     with open(os.path.join(out_dir, "machine.json"), "w") as f:
         f.write(json.dumps(res) + "\n")
     print(json.dumps(res))
@@ -233,5 +279,7 @@ def probe(out_dir):
 if __name__ == "__main__":
     if len(sys.argv) > 2 and sys.argv[1] == "--probe":
         probe(sys.argv[2])
+    elif len(sys.argv) > 1 and sys.argv[1] == "--loopback":
+        print(json.dumps({"loopback_gb_s": round(loopback() / 1e9, 2)}))
     else:
         main()
