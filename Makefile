@@ -36,7 +36,7 @@ RUN_DIR ?= runs/default
 
 REPRODUCE_DIR ?= runs/reproduce
 
-.PHONY: fuzz python test-python bench-gym all build release run reproduce test test-dev test-faults test-fast bench bench-criterion bench-parse fmt clippy clean venv deploy-tools test-compose bench-replay bench-loop bench-wal
+.PHONY: fuzz python test-python bench-gym all build release run reproduce test test-dev test-faults test-fast bench bench-criterion bench-parse fmt clippy clean venv deploy-tools test-compose bench-replay bench-loop bench-wal bench-pinned
 
 all: build
 
@@ -191,3 +191,8 @@ bench-wal: release
 # collected and updates/s learned together, medians of 3 runs, limiter on and off.
 bench-loop: release
 	scripts/bench-loop.sh
+
+# The N-machine model checked on one machine: pmp local with the actors pinned to core 0 and the
+# learner and replay to core 1 (taskset), 1 and 2 actor processes (docs/performance.md).
+bench-pinned: release
+	scripts/bench-pinned.sh
