@@ -6,6 +6,7 @@ use std::collections::HashMap;
 
 use crate::core::Item;
 use pmp_common::grid::{COMPACT_LEN, CompactGrid, ContextGrid, LEN};
+use pmp_proto::f32_le_bytes;
 use pmp_proto::v1::Transition;
 
 use crate::ddqn::{Batch, NamedTensor, Weights};
@@ -16,8 +17,7 @@ const VERSION_KEY: &str = "pmp.version";
 
 /// Encodes `w` as a safetensors file (f32 tensors, the version in the metadata).
 pub fn weights_to_safetensors(w: &Weights) -> Result<Vec<u8>> {
-    let bytes: Vec<Vec<u8>> =
-        w.tensors.iter().map(|t| t.data.iter().flat_map(|x| x.to_le_bytes()).collect()).collect();
+    let bytes: Vec<Vec<u8>> = w.tensors.iter().map(|t| f32_le_bytes(&t.data)).collect();
     let mut views = Vec::with_capacity(w.tensors.len());
     for (t, b) in w.tensors.iter().zip(&bytes) {
         let shape: Vec<usize> = t.shape.iter().map(|&d| d.max(0) as usize).collect();
@@ -102,12 +102,11 @@ pub fn push_transitions(batch: &mut Batch, ts: &[Transition]) -> Result<()> {
 
 /// The wire form of a replay item.
 pub fn item_to_transition(it: &Item) -> Transition {
-    let enc = |v: &[f32]| v.iter().flat_map(|x| x.to_le_bytes()).collect::<Vec<u8>>();
     Transition {
-        embedding: enc(&it.embedding).into(),
+        embedding: f32_le_bytes(&it.embedding).into(),
         action: u32::from(it.action),
         reward: it.reward,
-        next_embedding: enc(&it.next_embedding).into(),
+        next_embedding: f32_le_bytes(&it.next_embedding).into(),
         done: it.done,
         priority: 0.0,
     }

@@ -27,6 +27,22 @@ pub const FILE_DESCRIPTOR_SET: &[u8] = tonic::include_file_descriptor_set!("pmp_
 /// below it).
 pub const MAX_MESSAGE_BYTES: usize = 64 << 20;
 
+/// `values` as little-endian float32 bytes: the wire form of the `bytes` fields of `pmp.v1`
+/// that carry floats (embeddings, grids, tensors).
+pub fn f32_le_bytes(values: &[f32]) -> Vec<u8> {
+    let mut out = vec![0u8; 4 * values.len()];
+    write_f32_le(&mut out, values);
+    out
+}
+
+/// Writes `values` into `out` as little-endian float32 (`out` holds `4 · values.len()`
+/// bytes; a shorter `out` takes the values that fit).
+pub fn write_f32_le(out: &mut [u8], values: &[f32]) {
+    for (b, v) in out.chunks_exact_mut(4).zip(values) {
+        b.copy_from_slice(&v.to_le_bytes());
+    }
+}
+
 /// Largest HTTP/2 frame the servers and clients accept (`SETTINGS_MAX_FRAME_SIZE`; the
 /// protocol's default is 16 KiB). A sampled batch of 256 transitions is 134 KB: in 16 KiB
 /// frames it crosses the loopback in nine frames and as many reads, in one at this size,

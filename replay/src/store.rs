@@ -19,6 +19,7 @@ use rand::{Rng, SeedableRng};
 use serde::{Deserialize, Serialize};
 
 use pmp_proto::v1::Transition;
+use pmp_proto::{f32_le_bytes, write_f32_le};
 
 /// Default bound on the magnitude of embedding values and rewards.
 pub const DEFAULT_MAX_ABS: f32 = 1e6;
@@ -477,7 +478,7 @@ impl TransitionStore {
             self.dim = s.len();
         }
         let prio = if priority > 0.0 { priority } else { self.max_priority };
-        self.push(&le_bytes(s), &le_bytes(s2), action, reward, done, prio);
+        self.push(&f32_le_bytes(s), &f32_le_bytes(s2), action, reward, done, prio);
     }
 
     /// The item of `key` as `(s, s′, action, reward, done, priority)`, if live.
@@ -550,7 +551,7 @@ impl TransitionStore {
         let d = self.dim;
         let mut buf = BytesMut::zeroed(n * 8 * d);
         for (row, &slot) in buf.chunks_exact_mut(8 * d).zip(&slots) {
-            write_le(row, &self.states[slot * 2 * d..(slot + 1) * 2 * d]);
+            write_f32_le(row, &self.states[slot * 2 * d..(slot + 1) * 2 * d]);
         }
         let mut buf = buf.freeze();
         for &slot in &slots {
@@ -676,20 +677,6 @@ impl TransitionStore {
             self.origin = first;
             self.counters = StoreCounters { inserts: first, ..counters };
         }
-    }
-}
-
-/// `values` as little-endian bytes, the wire form of an embedding.
-fn le_bytes(values: &[f32]) -> Vec<u8> {
-    let mut out = vec![0u8; 4 * values.len()];
-    write_le(&mut out, values);
-    out
-}
-
-/// Writes `values` as little-endian bytes into `out` (`4 · values.len()` bytes).
-fn write_le(out: &mut [u8], values: &[f32]) {
-    for (b, v) in out.chunks_exact_mut(4).zip(values) {
-        b.copy_from_slice(&v.to_le_bytes());
     }
 }
 
