@@ -86,6 +86,7 @@ fn write_episodes(
                 "off_road_steps": c.off_road,
                 "jerk_steps": c.jerks,
                 "near_collision_steps": c.near_collisions,
+                "near_collision_rear_steps": (d.near_collision_rear_pct / 100.0).round() as u64,
                 "mean_reward": c.reward_sum / n,
                 "r_dis": d.r_dis / n,
                 "r_imit": d.r_imit / n,
@@ -224,7 +225,7 @@ pub fn run(args: &EvaluateArgs) -> anyhow::Result<()> {
         );
     }
     println!(
-        "{:<10} {:>10} {:>10} {:>12} {:>10} {:>22} {:>24} {:>14} {:>14}",
+        "{:<10} {:>10} {:>10} {:>12} {:>10} {:>22} {:>24} {:>14} {:>14} {:>18}",
         "",
         "reward",
         "r_dis",
@@ -233,13 +234,14 @@ pub fn run(args: &EvaluateArgs) -> anyhow::Result<()> {
         "from recorded (m)",
         "speed − recorded (m/s)",
         "jerk lateral %",
-        "jerk long. %"
+        "jerk long. %",
+        "near coll. rear %"
     );
     for key in ["consensus", "conflict", "all"] {
         let v = &report["metrics"][key];
         let g = |k: &str| v["detail"][k].as_f64().unwrap_or(f64::NAN);
         println!(
-            "{:<10} {:>10.3} {:>10.3} {:>12.3} {:>10.3} {:>22.2} {:>24.2} {:>14.1} {:>14.1}",
+            "{:<10} {:>10.3} {:>10.3} {:>12.3} {:>10.3} {:>22.2} {:>24.2} {:>14.1} {:>14.1} {:>18.1}",
             key,
             v["mean_reward"].as_f64().unwrap_or(f64::NAN),
             g("r_dis"),
@@ -248,7 +250,8 @@ pub fn run(args: &EvaluateArgs) -> anyhow::Result<()> {
             g("log_gap_m"),
             g("speed_diff"),
             g("jerk_lateral_pct"),
-            g("jerk_longitudinal_pct")
+            g("jerk_longitudinal_pct"),
+            g("near_collision_rear_pct")
         );
     }
     Ok(())

@@ -493,6 +493,11 @@ impl Env {
                 speed_diff: v_up - f64::from(ds.speed[row + 1]),
                 jerk_lateral_pct: if jerk_lat { 100.0 } else { 0.0 },
                 jerk_longitudinal_pct: if jerk_lon { 100.0 } else { 0.0 },
+                near_collision_rear_pct: if terms.n_count > 0 && terms.n_behind == terms.n_count {
+                    100.0
+                } else {
+                    0.0
+                },
             },
         };
 

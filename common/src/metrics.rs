@@ -68,10 +68,15 @@ pub struct Detail {
     /// 100 when this step's jerk comes from the longitudinal index, else 0 (a step can count on
     /// both axes).
     pub jerk_longitudinal_pct: f64,
+    /// 100 when this step is a near collision with vehicles behind the ego only (none ahead or
+    /// alongside), else 0: its mean is the share of steps whose near collision comes from the
+    /// rear, in %. Replayed traffic does not react, so these are mostly recorded followers
+    /// that an ego lagging its recorded vehicle has fallen back onto.
+    pub near_collision_rear_pct: f64,
 }
 
 impl Detail {
-    const LEN: usize = 9;
+    const LEN: usize = 10;
 
     fn to_array(self) -> [f64; Self::LEN] {
         [
@@ -84,6 +89,7 @@ impl Detail {
             self.jerk_longitudinal_pct,
             self.lateral_gap_m,
             self.longitudinal_gap_m,
+            self.near_collision_rear_pct,
         ]
     }
 
@@ -98,6 +104,7 @@ impl Detail {
             jerk_longitudinal_pct: a[6],
             lateral_gap_m: a[7],
             longitudinal_gap_m: a[8],
+            near_collision_rear_pct: a[9],
         }
     }
 

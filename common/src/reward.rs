@@ -198,6 +198,9 @@ pub struct RewardTerms {
     pub p_count: u32,
     /// Vehicles in a negative region.
     pub n_count: u32,
+    /// Of those, the vehicles behind the ego (in the front/back region, on the ego's rear
+    /// side): with replayed traffic, a recorded follower the ego has fallen back onto.
+    pub n_behind: u32,
     /// Sum of the positive terms (first P1 only, all P2 and P3).
     pub r_pos: f64,
     /// Sum of the negative terms (each ≤ 0).
@@ -227,6 +230,7 @@ pub fn reward(
 ) -> RewardTerms {
     let half_l = 0.5 * cfg.vehicle_length_ft;
     let (mut p1, mut p2, mut p3, mut p_count, mut n_count) = (0u32, 0u32, 0u32, 0u32, 0u32);
+    let mut n_behind = 0u32;
     let (mut r_pos, mut r_neg) = (0.0f64, 0.0f64);
 
     // Part 1: distance-based reward.
@@ -247,6 +251,8 @@ pub fn reward(
             }
             Region::NegativeFrontBack => {
                 n_count += 1;
+                // y grows in the direction of travel: the ego ahead of `s` has it behind.
+                n_behind += u32::from(dy > 0.0);
                 r_neg += cfg.c1 * (dx.hypot(dy) - cfg.d1_ft).tanh();
             }
             Region::P2 => {
@@ -281,6 +287,7 @@ pub fn reward(
         p3,
         p_count,
         n_count,
+        n_behind,
         r_pos,
         r_neg,
         r_dis,
@@ -555,5 +562,20 @@ mod tests {
         }
         assert!(!near_collision(&cfg, ego, scenes[1]));
         assert!(near_collision(&cfg, ego, scenes[2]));
+    }
+
+    #[test]
+    fn vehicles_behind_in_a_negative_region_are_counted_apart() {
+        // Same lane, 10 ft behind: the front/back region, behind the ego.
+        let t = run(&[at(2.0, -10.0)]);
+        assert_eq!((t.n_count, t.n_behind), (1, 1));
+        // The same distance ahead.
+        let t = run(&[at(2.0, 10.0)]);
+        assert_eq!((t.n_count, t.n_behind), (1, 0));
+        // Alongside (the lateral region) is neither ahead nor behind.
+        let t = run(&[at(4.0, 2.0)]);
+        assert_eq!((t.n_count, t.n_behind), (1, 0));
+        let t = run(&[at(2.0, -10.0), at(2.0, 10.0), at(0.0, -60.0)]);
+        assert_eq!((t.n_count, t.n_behind), (2, 1));
     }
 }

@@ -197,6 +197,13 @@ pub(super) fn reward_terms_section(
         headers.extend(["Jerk, lateral (% of steps)", "Jerk, longitudinal (% of steps)"]);
         doc.p("The last two columns split the uncomfortable steps by axis: a step whose lateral index moved by more than one place from the step before (same lane → hard left, soft left → soft right), and one whose longitudinal index did (accelerate → decelerate, cruise → brake); a step can count on both.");
     }
+    // Reports from before the rear share was measured leave its column out.
+    let rear = |e: &Value| e["metrics"]["all"]["detail"]["near_collision_rear_pct"].is_number();
+    if report["evaluations"].as_array().into_iter().flatten().any(rear) {
+        cols.push(("near_collision_rear_pct", 1));
+        headers.push("Near collision from behind only (% of steps)");
+        doc.p("The near-collision column of the paper's metric counts vehicles behind the ego as well as ahead; the last column is the share of steps whose near collision has vehicles behind only. The replayed traffic does not react, so these are mostly recorded followers that an ego lagging its recorded vehicle has fallen back onto.");
+    }
     for (key, label) in datasets {
         let mut out = Vec::new();
         for row in rows {
