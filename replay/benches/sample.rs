@@ -3,7 +3,7 @@
 //! copying them into the wire form), encoding the `SampledBatch` response with prost (what
 //! tonic does after the lock is released), and decoding it again (the client's side).
 //!
-//! The store holds `ITEMS` items of two 64-value embeddings, as `make bench-replay`'s table
+//! The main store holds 2^20 items of two 64-value embeddings, as `make bench-replay`'s table
 //! does once full: far beyond the caches, so every drawn item is a read from main memory.
 //! A second, cache-resident store shows what the memory latency costs.
 //!
@@ -32,17 +32,6 @@ fn filled(items: usize, sampler: SamplerKind) -> TransitionStore {
     store
 }
 
-fn batch(store: &mut TransitionStore) -> SampledBatch {
-    let drawn = store.sample(BATCH).unwrap();
-    SampledBatch {
-        transitions: drawn.transitions,
-        keys: drawn.keys,
-        probabilities: drawn.probabilities,
-        table_size: store.len() as u64,
-        phase: 0,
-    }
-}
-
 fn sample(c: &mut Criterion) {
     let mut group = c.benchmark_group("replay_sample");
     group.throughput(Throughput::Elements(BATCH as u64));
@@ -57,7 +46,7 @@ fn sample(c: &mut Criterion) {
         });
     }
     let mut store = filled(1 << 12, SamplerKind::Uniform);
-    let response = batch(&mut store);
+    let response = store.sample(BATCH).unwrap().into_batch(store.len() as u64, 0);
     let mut buf = Vec::with_capacity(response.encoded_len());
     group.bench_function("encode", |b| {
         b.iter(|| {

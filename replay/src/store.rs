@@ -18,7 +18,7 @@ use rand::rngs::SmallRng;
 use rand::{Rng, SeedableRng};
 use serde::{Deserialize, Serialize};
 
-use pmp_proto::v1::Transition;
+use pmp_proto::v1::{SampledBatch, Transition};
 use pmp_proto::{f32_le_bytes, write_f32_le};
 
 /// Default bound on the magnitude of embedding values and rewards.
@@ -236,6 +236,20 @@ pub struct Drawn {
     pub keys: Vec<u64>,
     /// Probability of each in one draw.
     pub probabilities: Vec<f64>,
+}
+
+impl Drawn {
+    /// The `Sample` response carrying this batch, drawn from `table_size` live items of a
+    /// table in `phase`.
+    pub fn into_batch(self, table_size: u64, phase: u32) -> SampledBatch {
+        SampledBatch {
+            transitions: self.transitions,
+            keys: self.keys,
+            probabilities: self.probabilities,
+            table_size,
+            phase,
+        }
+    }
 }
 
 impl TransitionStore {

@@ -110,13 +110,7 @@ impl Replay for ReplayService {
                         self.shared.metrics.sampled.add(n as u64);
                         self.shared.metrics.sample_calls.inc();
                         self.shared.changed.notify_waiters();
-                        return Ok(Response::new(SampledBatch {
-                            transitions: drawn.transitions,
-                            keys: drawn.keys,
-                            probabilities: drawn.probabilities,
-                            table_size: size,
-                            phase,
-                        }));
+                        return Ok(Response::new(drawn.into_batch(size, phase)));
                     }
                     Some(why) => {
                         if Instant::now() >= deadline {
