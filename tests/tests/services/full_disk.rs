@@ -112,7 +112,7 @@ fn a_replay_on_a_full_disk_refuses_what_it_cannot_log_and_loses_nothing_acknowle
     // Only what was acknowledged is stored; the server still answers.
     let st = replay_stats(&rt, &addr);
     assert_eq!((st.size, st.inserts), (acked * N as u64, acked * N as u64), "{st:?}");
-    assert!(replay.text().contains("replay log write failed"), "{}", replay.text());
+    replay.wait_text("replay log write failed", Duration::from_secs(10));
     let again = rt.block_on(insert(&addr, batch(acked + 1))).unwrap_err();
     assert_eq!(again.code(), tonic::Code::Unavailable, "{again:?}");
 

@@ -124,6 +124,22 @@ impl Proc {
         self.drain();
         self.log.join("\n")
     }
+
+    /// Waits until the process's output holds `needle`, at most `within` (a line logged as an
+    /// RPC is answered can reach the pipe after the answer reaches the test); panics with the
+    /// output otherwise.
+    fn wait_text(&mut self, needle: &str, within: Duration) {
+        let t0 = Instant::now();
+        while !self.text().contains(needle) {
+            assert!(
+                t0.elapsed() < within,
+                "{} did not print `{needle}` in {within:?}:\n{}",
+                self.name,
+                self.log.join("\n")
+            );
+            std::thread::sleep(Duration::from_millis(20));
+        }
+    }
 }
 
 impl Drop for Proc {
