@@ -53,6 +53,7 @@ pub fn learner(args: LearnerArgs) -> anyhow::Result<()> {
         expected_actors: args.expected_actors,
         publish_every: args.publish_every,
         checkpoint_every: args.checkpoint_every,
+        keep_checkpoints: usize::try_from(args.keep_checkpoints).unwrap_or(usize::MAX),
         exit_when_done: args.exit_when_done,
         resume: !args.fresh,
         auth_tokens: args.auth_tokens.clone(),

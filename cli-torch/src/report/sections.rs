@@ -125,14 +125,21 @@ pub(super) fn synthetic_traffic_section(
     Ok(())
 }
 
-/// The linear probe of the PMP imitation encoders (the DDQN's frozen state): per quantity,
-/// the mean over seeds with its range, trained against untrained.
+/// The linear probe of the DDQN's frozen encoders (the PMP imitation networks', or the plain
+/// PMP networks of `--encoder-training plain`): per quantity, the mean over seeds with its
+/// range, trained against untrained.
 pub(super) fn encoder_probe_section(doc: &mut Doc, report: &Value) {
     let probes: Vec<&Value> = report["encoder_probe"].as_array().into_iter().flatten().collect();
     let Some(first) = probes.first() else { return };
+    let encoder = match report["plan"]["settings"]["encoder_training"].as_str() {
+        Some("plain") => {
+            "the DDQN's encoder (a PMP network trained without the pruning, `--encoder-training plain`)"
+        }
+        _ => "the PMP imitation encoder (the DDQN's)",
+    };
     doc.h(2, "What the frozen encoder carries: a linear probe");
     doc.p(format!(
-        "Ridge regressions from the PMP imitation encoder's embedding, fitted on 80 % of the vehicles of {} (a test window: no imitation network trained on it) and scored on the other 20 % (`pmp eval encoder`). Decisions are read by the argmax of a one-hot regression (accuracy; the baseline is the majority class), continuous quantities by R² (the baseline, the training mean, scores 0). The untrained column is an encoder of the same shape with its initial weights: what the training added is the difference. Mean over {} seeds, range in brackets.",
+        "Ridge regressions from the embedding of {encoder}, fitted on 80 % of the vehicles of {} (a test window: no imitation network trained on it) and scored on the other 20 % (`pmp eval encoder`). Decisions are read by the argmax of a one-hot regression (accuracy; the baseline is the majority class), continuous quantities by R² (the baseline, the training mean, scores 0). The untrained column is an encoder of the same shape with its initial weights: what the training added is the difference. Mean over {} seeds, range in brackets.",
         first["report"]["window"].as_str().unwrap_or(""),
         probes.len()
     ));
@@ -161,6 +168,17 @@ pub(super) fn encoder_probe_section(doc: &mut Doc, report: &Value) {
             .to_vec(),
         rows,
     );
+    let scale = |key: &str| -> Vec<f64> {
+        probes.iter().map(|p| f(&p["report"]["embedding"][key])).collect()
+    };
+    if probes.iter().all(|p| p["report"]["embedding"].is_object()) {
+        doc.p(format!(
+            "The embedding's scale on the same samples (the head reads it beside the ego state, whose values are of order 1): mean norm {}, unit standard deviation {} on the mean, units constant over the samples (dead) {}.",
+            spread_cell(&scale("mean_norm"), 2, ""),
+            spread_cell(&scale("mean_unit_std"), 3, ""),
+            spread_cell(&scale("constant_units"), 0, ""),
+        ));
+    }
 }
 
 /// Every policy's mean reward per step split into Algorithm 2's terms, beside how far it drives

@@ -115,6 +115,7 @@ pub(super) fn make_plan(args: &ReproduceArgs) -> anyhow::Result<Plan> {
         "synth_minutes": args.synth_minutes, "seeds": args.seeds,
         "predictor_epochs": args.predictor_epochs, "imitation_epochs": args.imitation_epochs,
         "imitation_samples": args.imitation_samples, "updates_per_phase": args.updates_per_phase,
+        "encoder_training": args.encoder_training,
         "max_episodes": args.max_episodes, "actors": args.actors,
         "replay_capacity": args.replay_capacity,
         "eval_episodes": args.eval_episodes, "resamples": args.resamples,

@@ -6,11 +6,10 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 
 use anyhow::{Context, bail};
-use pmp_common::grid::GridMode;
 use pmp_learner::coordinator::{CurriculumConfig, PhaseConfig};
 use serde_json::{Value, json};
 
-use super::{Plan, ReproduceArgs, imitation_dir, read_json, write_json};
+use super::{Plan, ReproduceArgs, encoder_dir, read_json, write_json};
 
 /// Runs (or reuses) every seed's curriculum; returns the runs of the default set-up and of
 /// the paper set-up (seed, summary, final checkpoint, and the default's training curve).
@@ -93,7 +92,7 @@ fn run_local(
 ) -> anyhow::Result<()> {
     let pmp = std::env::current_exe()?.with_file_name("pmp");
     let pmp = if pmp.exists() { pmp } else { PathBuf::from("pmp") };
-    let imitation = imitation_dir(args, GridMode::PMP, seed);
+    let imitation = encoder_dir(args, seed);
     let mut data: Vec<String> = plan.files.iter().map(|p| p.display().to_string()).collect();
     if let (true, Some(excerpt)) = (plan.excerpt_phase, &plan.excerpt) {
         data.push(format!("{}={}", super::EXCERPT_SOURCE, excerpt.display()));

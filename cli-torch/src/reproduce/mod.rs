@@ -211,3 +211,12 @@ pub fn run(args: &ReproduceArgs) -> anyhow::Result<()> {
 fn imitation_dir(args: &ReproduceArgs, mode: GridMode, seed: u64) -> PathBuf {
     args.out.join(format!("imitation/{mode}-seed-{seed}"))
 }
+
+/// The checkpoint whose encoder the DDQN of `seed` freezes (`--encoder-training`).
+fn encoder_dir(args: &ReproduceArgs, seed: u64) -> PathBuf {
+    if args.encoder_training == "plain" {
+        args.out.join(format!("imitation/encoder-seed-{seed}"))
+    } else {
+        imitation_dir(args, GridMode::PMP, seed)
+    }
+}

@@ -17,7 +17,7 @@ use serde_json::{Value, json};
 
 use super::super::train::fit_imitation;
 use super::data::Windows;
-use super::{Plan, ReproduceArgs, imitation_dir};
+use super::{Plan, ReproduceArgs, encoder_dir, imitation_dir};
 use pmp_cli::progress::Progress;
 
 /// Trains (or reuses) the predictor; returns its directory and its RMSE rows.
@@ -136,14 +136,47 @@ pub(super) fn imitation_networks(
             }));
         }
     }
+    if args.encoder_training == "plain" {
+        // The DDQN's encoders: PMP networks of the same seeds and samples, trained on every
+        // sample in every epoch (no pruning, every cruise sample).
+        for seed in 1..=args.seeds {
+            let dir = encoder_dir(args, seed);
+            let report = if dir.join("report.json").exists() {
+                println!("  reusing {}", dir.display());
+                ImitationModel::load_report(&dir)?
+            } else {
+                let cfg = ImitationConfig {
+                    seed,
+                    grid_mode: GridMode::PMP,
+                    epochs: args.imitation_epochs,
+                    max_samples: Some(args.imitation_samples),
+                    max_val_samples: Some(args.imitation_samples / 4),
+                    prune_correct: false,
+                    cruise_keep_every: 1,
+                    ..ImitationConfig::default()
+                };
+                let refs: Vec<&Scenario> = train_scs.iter().map(|s| s.as_ref()).collect();
+                let (train, val) = imitation::prepare(&cfg, &refs)?;
+                let (model, report) =
+                    fit_imitation(&cfg, &train, &val, &format!("DDQN encoder seed {seed}"))?;
+                model.save(&dir, &report)?;
+                report
+            };
+            println!(
+                "  DDQN encoder (PMP, no pruning) seed {seed}: held-out accuracy lateral {:.3}, longitudinal {:.3}, joint {:.3}",
+                report.lateral.accuracy, report.longitudinal.accuracy, report.joint_accuracy
+            );
+        }
+    }
     drop(train_scs);
-    // What the DDQN's frozen encoder carries: a linear probe of each PMP seed's encoder on
-    // the first test window, which no imitation network trained on.
+    // What the DDQN's frozen encoder carries: a linear probe of each seed's encoder (the PMP
+    // imitation network's, or the plain one with `--encoder-training plain`) on the first
+    // test window, which no imitation network trained on.
     let mut probes = Vec::new();
     if let Some(first_test) = plan.test.first() {
         let sc = source.scenario(&DatasetName::parse(first_test)?)?;
         for seed in 1..=args.seeds {
-            let model = ImitationModel::load(&imitation_dir(args, GridMode::PMP, seed))?;
+            let model = ImitationModel::load(&encoder_dir(args, seed))?;
             let r = imitation::probe(&model, &sc, 20_000, seed)?;
             if seed == 1 {
                 print!("{}", r.table());

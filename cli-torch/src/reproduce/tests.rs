@@ -184,3 +184,12 @@ fn the_replay_is_kept_across_phases_unless_reset_and_the_plan_says_which() {
     // As the plans of studies from before the replay was kept: no key.
     assert!(plan.settings.get("keep_replay").is_none(), "{}", plan.settings);
 }
+
+#[test]
+fn the_ddqn_encoder_is_the_pmp_imitation_network_unless_plain_is_asked() {
+    let paper = args(&["--out", "study"]);
+    assert_eq!(super::encoder_dir(&paper, 3), Path::new("study/imitation/pmp-seed-3"));
+    let plain = args(&["--out", "study", "--encoder-training", "plain"]);
+    assert_eq!(super::encoder_dir(&plain, 3), Path::new("study/imitation/encoder-seed-3"));
+    assert!(Wrapper::try_parse_from(["reproduce", "--encoder-training", "both"]).is_err());
+}

@@ -44,6 +44,12 @@ pub struct ReproduceArgs {
     /// Imitation training samples at most (a seeded subset of all windows' samples).
     #[arg(long, env = "PMP_IMITATION_SAMPLES", default_value_t = 40_000)]
     pub imitation_samples: usize,
+    /// Where the DDQN's frozen encoder comes from: `imitation`, the PMP imitation network of
+    /// the same seed (the paper's, trained with its pruning), or `plain`, a PMP network of the
+    /// same seed and samples trained without the pruning (every sample, every epoch), made for
+    /// the DDQN alone; the imitation rows of the study stay the paper's networks either way.
+    #[arg(long, env = "PMP_ENCODER_TRAINING", default_value = "imitation", value_parser = ["imitation", "plain"])]
+    pub encoder_training: String,
     /// DDQN updates per curriculum phase (80,000 over the four synthetic phases, 40,000 more on
     /// the excerpt). Against half of it (with a replay of 200,000) this raised every test
     /// window's reward and lowered its near collisions over 5 seeds of `pmp local` (README,

@@ -68,6 +68,11 @@ pub struct LearnerArgs {
     /// Updates between periodic checkpoints.
     #[arg(long, env = "PMP_CHECKPOINT_EVERY", default_value_t = 1000)]
     pub checkpoint_every: u64,
+    /// Periodic checkpoints kept: older ones are deleted as new ones are written (the
+    /// checkpoints that end a phase are always kept). Under `pmp local` set it by the
+    /// environment variable, which the learner process inherits.
+    #[arg(long, env = "PMP_KEEP_CHECKPOINTS", default_value_t = 3, value_parser = clap::value_parser!(u64).range(1..))]
+    pub keep_checkpoints: u64,
     /// Exit once the curriculum is done and evaluated (default: keep serving checkpoints).
     #[arg(long, env = "PMP_EXIT_WHEN_DONE")]
     pub exit_when_done: bool,

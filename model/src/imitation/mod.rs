@@ -91,7 +91,7 @@ pub use config::{ImitationConfig, LabelSource};
 pub use model::{ImitationModel, checkpoint_config};
 pub use net::{ImitationNet, encoder_throughput};
 pub use policy::ImitationPolicy;
-pub use probe::{ProbeReport, ProbeRow, probe};
+pub use probe::{EmbeddingScale, ProbeReport, ProbeRow, probe};
 pub use report::{EpochStats, HeadReport, ImitationReport, PruningStats, confusion_table};
 pub use samples::{Sample, SampleSet, SampleSpec, SampleWindow, prepare};
 pub use training::{TrainProgress, train};

@@ -55,6 +55,42 @@ pub struct ProbeReport {
     pub test_samples: usize,
     /// One row per quantity.
     pub rows: Vec<ProbeRow>,
+    /// The scale of the trained encoder's embedding on the probed samples: what the DDQN's
+    /// head sees beside the ego state, whose values are of order 1.
+    pub embedding: EmbeddingScale,
+}
+
+/// Scale statistics of an embedding `[N, E]`.
+#[derive(Debug, Clone, Copy, Default, Serialize)]
+pub struct EmbeddingScale {
+    /// Mean over samples of the embedding's L2 norm.
+    pub mean_norm: f64,
+    /// Mean over units of each unit's mean value.
+    pub mean_value: f64,
+    /// Mean over units of each unit's standard deviation over the samples.
+    pub mean_unit_std: f64,
+    /// Largest standard deviation of one unit.
+    pub max_unit_std: f64,
+    /// Units whose value never changes over the samples (dead ReLUs).
+    pub constant_units: usize,
+}
+
+impl EmbeddingScale {
+    /// The statistics of `z` (`[N, E]`, rows are samples).
+    fn of(z: &Tensor) -> Result<EmbeddingScale> {
+        let z = z.f_to_kind(Kind::Double)?;
+        let mean_norm = z.f_square()?.f_sum_dim_intlist(1, false, Kind::Double)?.f_sqrt()?;
+        let unit_mean = z.f_mean_dim(0, false, Kind::Double)?;
+        let unit_std = z.f_std_dim(0, false, false)?;
+        let stds: Vec<f64> = Vec::<f64>::try_from(&unit_std)?;
+        Ok(EmbeddingScale {
+            mean_norm: mean_norm.f_mean(Kind::Double)?.f_double_value(&[])?,
+            mean_value: unit_mean.f_mean(Kind::Double)?.f_double_value(&[])?,
+            mean_unit_std: unit_std.f_mean(Kind::Double)?.f_double_value(&[])?,
+            max_unit_std: stds.iter().copied().fold(0.0, f64::max),
+            constant_units: stds.iter().filter(|&&s| s < 1e-9).count(),
+        })
+    }
 }
 
 /// Per-sample targets: lateral class, longitudinal class, lane offset, speed, gap.
@@ -189,8 +225,13 @@ pub fn probe(
     })?;
     let (ta, tb) = (targets(sc, &train), targets(sc, &test));
     let mut rows: Vec<ProbeRow> = Vec::new();
+    let mut embedding = EmbeddingScale::default();
     let mut add = |m: &ImitationModel, first: bool| -> Result<()> {
         let (xa, xb) = (features(m, &train)?, features(m, &test)?);
+        if first {
+            let e = xa.size()[1] - 1;
+            embedding = EmbeddingScale::of(&xa.f_narrow(1, 0, e)?)?;
+        }
         let lat = classify((&xa, &xb), (&ta.lateral, &tb.lateral), LATERAL_CLASSES)?;
         let lon = classify((&xa, &xb), (&ta.longitudinal, &tb.longitudinal), LONGITUDINAL_CLASSES)?;
         let mut values = vec![(lat.0, lat.1), (lon.0, lon.1)];
@@ -221,6 +262,7 @@ pub fn probe(
         train_samples: train.len(),
         test_samples: test.len(),
         rows,
+        embedding,
     })
 }
 
@@ -241,6 +283,11 @@ impl ProbeReport {
                 r.quantity, r.metric, r.trained, r.untrained, r.baseline
             ));
         }
+        let e = &self.embedding;
+        s.push_str(&format!(
+            "  embedding: mean norm {:.3}, mean unit value {:.3}, unit std mean {:.3} (largest {:.3}), {} constant units\n",
+            e.mean_norm, e.mean_value, e.mean_unit_std, e.max_unit_std, e.constant_units
+        ));
         s
     }
 }
@@ -285,5 +332,19 @@ mod tests {
         let (acc, base) = classify((&xe, &xe), (&classes, &classes), 3).unwrap();
         assert_eq!(acc, 1.0);
         assert!(base < 1.0 && base > 0.3, "majority {base}");
+    }
+
+    #[test]
+    fn embedding_scale_reads_norms_spreads_and_dead_units() {
+        // Two samples of three units; units 0 and 2 never change.
+        let z = matrix(&[[3.0, 0.0, 1.0], [3.0, 4.0, 1.0]]);
+        let e = EmbeddingScale::of(&z).unwrap();
+        let norms = [10f64.sqrt(), 26f64.sqrt()];
+        assert!((e.mean_norm - (norms[0] + norms[1]) / 2.0).abs() < 1e-9, "{e:?}");
+        assert!((e.mean_value - (3.0 + 2.0 + 1.0) / 3.0).abs() < 1e-9, "{e:?}");
+        // Population standard deviations: 0, 2, 0.
+        assert!((e.mean_unit_std - 2.0 / 3.0).abs() < 1e-9, "{e:?}");
+        assert!((e.max_unit_std - 2.0).abs() < 1e-9, "{e:?}");
+        assert_eq!(e.constant_units, 2);
     }
 }
