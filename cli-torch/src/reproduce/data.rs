@@ -115,7 +115,6 @@ pub(super) fn make_plan(args: &ReproduceArgs) -> anyhow::Result<Plan> {
         "synth_minutes": args.synth_minutes, "seeds": args.seeds,
         "predictor_epochs": args.predictor_epochs, "imitation_epochs": args.imitation_epochs,
         "imitation_samples": args.imitation_samples, "updates_per_phase": args.updates_per_phase,
-        "encoder_training": args.encoder_training,
         "max_episodes": args.max_episodes, "actors": args.actors,
         "replay_capacity": args.replay_capacity,
         "eval_episodes": args.eval_episodes, "resamples": args.resamples,
@@ -154,6 +153,10 @@ pub(super) fn make_plan(args: &ReproduceArgs) -> anyhow::Result<Plan> {
     }
     if args.lenient {
         settings["lenient"] = json!(true);
+    }
+    // Studies from before the option froze the PMP imitation networks (no key).
+    if args.encoder_training != "imitation" {
+        settings["encoder_training"] = json!(args.encoder_training);
     }
     let Some(dir) = &args.data else {
         let data = args.out.join("data");

@@ -193,3 +193,14 @@ fn the_ddqn_encoder_is_the_pmp_imitation_network_unless_plain_is_asked() {
     assert_eq!(super::encoder_dir(&plain, 3), Path::new("study/imitation/encoder-seed-3"));
     assert!(Wrapper::try_parse_from(["reproduce", "--encoder-training", "both"]).is_err());
 }
+
+#[test]
+fn the_plan_names_the_encoder_only_when_it_is_not_the_papers() {
+    let dir = tempfile::tempdir().expect("temporary directory");
+    let out = dir.path().join("out").display().to_string();
+    let paper = super::data::make_plan(&args(&["--out", &out, "--synth-minutes", "0.2"]));
+    assert!(paper.expect("plan").settings.get("encoder_training").is_none());
+    let plain = args(&["--out", &out, "--synth-minutes", "0.2", "--encoder-training", "plain"]);
+    let plan = super::data::make_plan(&plain).expect("plan");
+    assert_eq!(plan.settings["encoder_training"], json!("plain"));
+}
