@@ -54,7 +54,7 @@ pub(super) fn run_sections(doc: &mut Doc, report: &Value) {
             "Updates/s",
             "Policy lag",
             "Seconds",
-            "Final checkpoint",
+            "Evaluated checkpoint",
         ]
         .map(String::from)
         .to_vec();
@@ -83,5 +83,33 @@ pub(super) fn run_sections(doc: &mut Doc, report: &Value) {
             })
             .collect();
         doc.table(head, rows);
+        let chosen: Vec<&Value> = report["ddqn_runs"]
+            .as_array()
+            .into_iter()
+            .flatten()
+            .filter(|r| r["selection"].is_object())
+            .collect();
+        if !chosen.is_empty() {
+            let scores: Vec<String> = chosen
+                .iter()
+                .map(|r| {
+                    let sel = &r["selection"];
+                    let last = sel["candidates"]
+                        .as_array()
+                        .and_then(|c| c.last())
+                        .map_or(f64::NAN, |c| f(&c["score"]));
+                    format!(
+                        "seed {}: {:.3} against {:.3} for the last",
+                        r["seed"],
+                        f(&sel["selected_score"]),
+                        last
+                    )
+                })
+                .collect();
+            doc.p(format!(
+                "Each run's evaluated checkpoint is the best of its last phase's checkpoints by mean reward per step on the held-out vehicles of the synthetic training windows (`--select-checkpoint validation`; the synthetic phases trained on the other vehicles): {}.",
+                scores.join("; ")
+            ));
+        }
     }
 }

@@ -158,6 +158,11 @@ pub(super) fn make_plan(args: &ReproduceArgs) -> anyhow::Result<Plan> {
     if args.encoder_training != "imitation" {
         settings["encoder_training"] = json!(args.encoder_training);
     }
+    // Studies from before the option evaluated the last checkpoint (no key).
+    if args.select_checkpoint != "last" {
+        settings["select_checkpoint"] = json!(args.select_checkpoint);
+        settings["select_every"] = json!(args.select_every);
+    }
     let Some(dir) = &args.data else {
         let data = args.out.join("data");
         std::fs::create_dir_all(&data).with_context(|| format!("creating {}", data.display()))?;

@@ -7,6 +7,7 @@ use std::process::Command;
 
 use anyhow::{Context, bail};
 use pmp_learner::coordinator::{CurriculumConfig, PhaseConfig};
+use pmp_model::data::DataSource;
 use serde_json::{Value, json};
 
 use super::{Plan, ReproduceArgs, encoder_dir, read_json, write_json};
@@ -16,6 +17,7 @@ use super::{Plan, ReproduceArgs, encoder_dir, read_json, write_json};
 pub(super) fn curriculum_runs(
     args: &ReproduceArgs,
     plan: &Plan,
+    source: &DataSource,
     predictor_dir: &Path,
 ) -> anyhow::Result<(Vec<Value>, Vec<Value>)> {
     let phase = |d: &str, updates: u64| PhaseConfig {
@@ -24,8 +26,16 @@ pub(super) fn curriculum_runs(
         updates,
         max_episodes: Some(args.max_episodes),
     };
-    let mut phases: Vec<PhaseConfig> =
-        plan.train.iter().map(|d| phase(d, args.updates_per_phase)).collect();
+    // With validation, the synthetic phases keep their windows' held-out vehicles for it.
+    let validating = args.select_checkpoint == "validation";
+    let mut phases: Vec<PhaseConfig> = plan
+        .train
+        .iter()
+        .map(|d| {
+            let d = if validating { format!("{d}@train") } else { d.clone() };
+            phase(&d, args.updates_per_phase)
+        })
+        .collect();
     if plan.excerpt_phase {
         phases.push(phase(super::EXCERPT_PHASE, excerpt_updates(args)));
     }
@@ -39,28 +49,49 @@ pub(super) fn curriculum_runs(
     let curriculum_path = args.out.join("curriculum.json");
     write_json(&curriculum_path, &curriculum)?;
     // One `pmp local` run per seed, reused when its summary exists: (summary, checkpoint).
+    let last_phase_updates = curriculum.phases.last().map_or(0, |p| p.updates);
+    let total_updates: u64 = curriculum.phases.iter().map(|p| p.updates).sum();
     let ddqn_run = |ddqn: &pmp_cli::args::DdqnArgs, dir: &Path, seed: u64| {
         let summary_path = dir.join("summary.json");
         if summary_path.exists() {
             println!("  reusing {}", dir.display());
         } else {
             let _ = std::fs::remove_dir_all(dir);
-            run_local(args, ddqn, plan, predictor_dir, &curriculum_path, seed, dir)?;
+            // The learner keeps every periodic checkpoint of the last phase for the choice
+            // (one per `PMP_CHECKPOINT_EVERY` updates, the learner's 1,000 by default).
+            let period = std::env::var("PMP_CHECKPOINT_EVERY")
+                .ok()
+                .and_then(|v| v.parse::<u64>().ok())
+                .unwrap_or(1000)
+                .max(1);
+            let keep = validating.then(|| last_phase_updates / period + 2);
+            run_local(args, ddqn, plan, predictor_dir, &curriculum_path, seed, dir, keep)?;
         }
         let summary: Value = read_json(&summary_path)?;
-        let checkpoint = final_checkpoint(&dir.join("learner/checkpoints"))?;
-        anyhow::Ok((summary, checkpoint))
+        let checkpoints = dir.join("learner/checkpoints");
+        let last = final_checkpoint(&checkpoints)?;
+        let (checkpoint, selection) = if validating {
+            let from = total_updates.saturating_sub(last_phase_updates);
+            let candidates = selection_candidates(&checkpoints, &last, from, args.select_every)?;
+            let (best, record) =
+                super::selection::select(args, ddqn, plan, source, dir, &candidates)?;
+            (best, record)
+        } else {
+            (last, Value::Null)
+        };
+        anyhow::Ok((summary, checkpoint, selection))
     };
     let mut runs = Vec::new();
     for seed in 1..=args.seeds {
         let dir = args.out.join(format!("ddqn/seed-{seed}"));
-        let (summary, checkpoint) = ddqn_run(&args.ddqn, &dir, seed)?;
+        let (summary, checkpoint, selection) = ddqn_run(&args.ddqn, &dir, seed)?;
         let curve =
             read_training_log(&dir.join("learner").join(pmp_learner::service::TRAINING_LOG));
         runs.push(json!({
             "seed": seed,
             "summary": summary,
             "checkpoint": checkpoint,
+            "selection": selection,
             "curve": curve,
         }));
     }
@@ -70,8 +101,10 @@ pub(super) fn curriculum_runs(
     for seed in 1..=args.paper_setup_seeds {
         println!("  paper set-up (--ego-state false --n-step 1), seed {seed}:");
         let dir = args.out.join(format!("ddqn-paper-setup/seed-{seed}"));
-        let (summary, checkpoint) = ddqn_run(&paper_ddqn, &dir, seed)?;
-        paper_runs.push(json!({ "seed": seed, "summary": summary, "checkpoint": checkpoint }));
+        let (summary, checkpoint, selection) = ddqn_run(&paper_ddqn, &dir, seed)?;
+        paper_runs.push(json!({
+            "seed": seed, "summary": summary, "checkpoint": checkpoint, "selection": selection,
+        }));
     }
     Ok((runs, paper_runs))
 }
@@ -89,6 +122,7 @@ fn run_local(
     curriculum: &Path,
     seed: u64,
     dir: &Path,
+    keep_checkpoints: Option<u64>,
 ) -> anyhow::Result<()> {
     let pmp = std::env::current_exe()?.with_file_name("pmp");
     let pmp = if pmp.exists() { pmp } else { PathBuf::from("pmp") };
@@ -125,6 +159,10 @@ fn run_local(
     if args.lenient {
         cmd.arg("--lenient");
     }
+    if let Some(k) = keep_checkpoints {
+        // The learner process inherits it (`pmp learner --keep-checkpoints`).
+        cmd.env("PMP_KEEP_CHECKPOINTS", k.to_string());
+    }
     println!("  seed {seed}: {}", describe(&cmd));
     let status = cmd.status().with_context(|| format!("starting {}", pmp.display()))?;
     if !status.success() {
@@ -159,6 +197,32 @@ pub(super) fn final_checkpoint(dir: &Path) -> anyhow::Result<String> {
         }
     }
     best.map(|b| b.1).with_context(|| format!("no phase checkpoint in {}", dir.display()))
+}
+
+/// The candidates of the checkpoint choice: the periodic checkpoints (`ddqn-u{updates}`) past
+/// `from` updates whose count is a multiple of `every`, in order, then `last` (the checkpoint
+/// that ends the curriculum).
+pub(super) fn selection_candidates(
+    dir: &Path,
+    last: &str,
+    from: u64,
+    every: u64,
+) -> anyhow::Result<Vec<String>> {
+    let mut periodic: Vec<(u64, String)> = Vec::new();
+    for e in std::fs::read_dir(dir).with_context(|| format!("reading {}", dir.display()))? {
+        let e = e?;
+        let name = e.file_name().to_string_lossy().into_owned();
+        let Some(updates) = name.strip_prefix("ddqn-u").and_then(|u| u.parse::<u64>().ok()) else {
+            continue;
+        };
+        if updates > from && updates.is_multiple_of(every.max(1)) {
+            periodic.push((updates, e.path().display().to_string()));
+        }
+    }
+    periodic.sort();
+    let mut out: Vec<String> = periodic.into_iter().map(|(_, p)| p).collect();
+    out.push(last.to_string());
+    Ok(out)
 }
 
 /// The learner's training log, thinned to at most 400 points.

@@ -22,6 +22,7 @@ mod data;
 mod ddqn;
 mod evaluations;
 mod models;
+mod selection;
 #[cfg(test)]
 mod tests;
 
@@ -167,7 +168,7 @@ pub fn run(args: &ReproduceArgs) -> anyhow::Result<()> {
         STEPS,
         "DDQN curriculum (pmp local: replay, learner and actors as processes)",
     )?;
-    let (runs, paper_runs) = ddqn::curriculum_runs(args, &plan, &predictor_dir)?;
+    let (runs, paper_runs) = ddqn::curriculum_runs(args, &plan, &source, &predictor_dir)?;
 
     stages.step(7, STEPS, "every policy on the test windows")?;
     let evaluations =

@@ -204,3 +204,42 @@ fn the_plan_names_the_encoder_only_when_it_is_not_the_papers() {
     let plan = super::data::make_plan(&plain).expect("plan");
     assert_eq!(plan.settings["encoder_training"], json!("plain"));
 }
+
+#[test]
+fn the_choice_weighs_the_last_phases_checkpoints_at_its_period_and_the_last() {
+    let dir = tempfile::tempdir().expect("temporary directory");
+    for name in [
+        "ddqn-u000078000",
+        "ddqn-u000082000",
+        "ddqn-u000083000",
+        "ddqn-u000120000",
+        "ddqn-u000084000",
+        "ddqn-p3-000080000",
+        "ddqn-p4-000120000",
+        "ddqn-u00008x000",
+    ] {
+        std::fs::create_dir(dir.path().join(name)).expect("checkpoint directory");
+    }
+    let last = dir.path().join("ddqn-p4-000120000").display().to_string();
+    let got =
+        super::ddqn::selection_candidates(dir.path(), &last, 80_000, 2_000).expect("candidates");
+    let names: Vec<String> = got
+        .iter()
+        .map(|p| Path::new(p).file_name().unwrap().to_string_lossy().into_owned())
+        .collect();
+    // Past the start of the last phase, on the period, in order; the curriculum's end last.
+    assert_eq!(
+        names,
+        ["ddqn-u000082000", "ddqn-u000084000", "ddqn-u000120000", "ddqn-p4-000120000"]
+    );
+    let plan = |extra: &[&str]| {
+        let out = dir.path().join("study").display().to_string();
+        let mut a = vec!["--out", out.as_str(), "--synth-minutes", "0.2"];
+        a.extend_from_slice(extra);
+        super::data::make_plan(&args(&a)).expect("plan").settings
+    };
+    assert!(plan(&[]).get("select_checkpoint").is_none());
+    let chosen = plan(&["--select-checkpoint", "validation", "--select-every", "2000"]);
+    assert_eq!(chosen["select_checkpoint"], json!("validation"));
+    assert_eq!(chosen["select_every"], json!(2000));
+}

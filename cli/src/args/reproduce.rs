@@ -50,6 +50,17 @@ pub struct ReproduceArgs {
     /// the DDQN alone; the imitation rows of the study stay the paper's networks either way.
     #[arg(long, env = "PMP_ENCODER_TRAINING", default_value = "imitation", value_parser = ["imitation", "plain"])]
     pub encoder_training: String,
+    /// Which checkpoint of each DDQN run the study evaluates: `last`, the one that ends the
+    /// curriculum, or `validation`, the best of the last phase's checkpoints (every
+    /// `--select-every` updates, and the last) by mean reward per step over the held-out
+    /// vehicles (one in five) of the synthetic training windows. With `validation` the
+    /// synthetic phases train on the other vehicles only (`WINDOW@train`), so the choice sees
+    /// no vehicle the DDQN trained on and nothing of the test windows.
+    #[arg(long, env = "PMP_SELECT_CHECKPOINT", default_value = "last", value_parser = ["last", "validation"])]
+    pub select_checkpoint: String,
+    /// Updates between the candidates of `--select-checkpoint validation`.
+    #[arg(long, env = "PMP_SELECT_EVERY", default_value_t = 4_000, value_parser = clap::value_parser!(u64).range(1..))]
+    pub select_every: u64,
     /// DDQN updates per curriculum phase (80,000 over the four synthetic phases, 40,000 more on
     /// the excerpt). Against half of it (with a replay of 200,000) this raised every test
     /// window's reward and lowered its near collisions over 5 seeds of `pmp local` (README,
