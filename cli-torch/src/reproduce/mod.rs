@@ -124,6 +124,17 @@ fn read_json<T: for<'de> Deserialize<'de>>(path: &Path) -> anyhow::Result<T> {
 /// Runs the study.
 pub fn run(args: &ReproduceArgs) -> anyhow::Result<()> {
     let t0 = Instant::now();
+    if args.render_only {
+        let path = args.out.join("report.json");
+        if !path.exists() {
+            bail!("--render-only: {} does not exist (run the study first)", path.display());
+        }
+        let report: Value = read_json(&path)?;
+        for f in super::report::write(&report, &args.out)? {
+            println!("  {}", f.display());
+        }
+        return Ok(());
+    }
     if args.seeds == 0 {
         bail!("--seeds must be at least 1");
     }

@@ -243,3 +243,19 @@ fn the_choice_weighs_the_last_phases_checkpoints_at_its_period_and_the_last() {
     assert_eq!(chosen["select_checkpoint"], json!("validation"));
     assert_eq!(chosen["select_every"], json!(2000));
 }
+
+#[test]
+fn render_only_writes_the_report_from_its_json_and_runs_nothing() {
+    let dir = tempfile::tempdir().expect("temporary directory");
+    let out = dir.path().display().to_string();
+    let none = super::run(&args(&["--out", &out, "--render-only"]));
+    let err = format!("{:#}", none.expect_err("no report.json"));
+    assert!(err.contains("report.json") && err.contains("does not exist"), "{err}");
+    let docs = Path::new(env!("CARGO_MANIFEST_DIR")).join("../docs/reproduce/report.json");
+    std::fs::copy(&docs, dir.path().join("report.json")).expect("report.json copied");
+    super::run(&args(&["--out", &out, "--render-only"])).expect("rendered");
+    let md = std::fs::read_to_string(dir.path().join("report.md")).expect("report.md");
+    assert!(md.contains("DATA: SYNTHETIC"), "{}", &md[..md.len().min(300)]);
+    // No stage ran: no plan, no data.
+    assert!(!dir.path().join("plan.json").exists() && !dir.path().join("data").exists());
+}

@@ -90,6 +90,10 @@ pub struct ReproduceArgs {
     /// Leave out the section on the real NGSIM excerpt shipped with pmp (default data only).
     #[arg(long)]
     pub no_excerpt: bool,
+    /// Only write the report again (markdown, HTML, figures) from `--out`'s `report.json`,
+    /// running no stage: after a change to the report's layout.
+    #[arg(long, env = "PMP_RENDER_ONLY")]
+    pub render_only: bool,
     /// Leave the real excerpt out of the DDQN's training. By default (synthetic studies with
     /// the excerpt) the DDQN curriculum ends with a phase on the excerpt's training vehicles
     /// (4 in 5), and the excerpt's section evaluates its held-out vehicles (1 in 5) only.
