@@ -3,7 +3,7 @@
 //! PMP grids per seed with the linear probe of each PMP encoder (stage 5). Each reuses what an
 //! earlier run of the same study left under `--out`.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::time::Instant;
 
@@ -99,29 +99,32 @@ pub(super) fn imitation_networks(
         .iter()
         .map(|n| source.scenario(&DatasetName::parse(n)?).map_err(anyhow::Error::from))
         .collect::<anyhow::Result<_>>()?;
+    let refs: Vec<&Scenario> = train_scs.iter().map(|s| s.as_ref()).collect();
+    // Trains the network of `cfg` into `dir`, or reads the report of one trained before.
+    let fit_or_reuse = |dir: &Path, cfg: ImitationConfig, what: &str| {
+        if dir.join("report.json").exists() {
+            println!("  reusing {}", dir.display());
+            return Ok(ImitationModel::load_report(dir)?);
+        }
+        let (train, val) = imitation::prepare(&cfg, &refs)?;
+        let (model, report) = fit_imitation(&cfg, &train, &val, what)?;
+        model.save(dir, &report)?;
+        anyhow::Ok(report)
+    };
+    let config = |seed: u64, grid_mode: GridMode| ImitationConfig {
+        seed,
+        grid_mode,
+        epochs: args.imitation_epochs,
+        max_samples: Some(args.imitation_samples),
+        max_val_samples: Some(args.imitation_samples / 4),
+        ..ImitationConfig::default()
+    };
     let mut imitation_reports = Vec::new();
     for mode in [GridMode::P, GridMode::PP, GridMode::PMP] {
         for seed in 1..=args.seeds {
             let dir = imitation_dir(args, mode, seed);
-            let report = if dir.join("report.json").exists() {
-                println!("  reusing {}", dir.display());
-                ImitationModel::load_report(&dir)?
-            } else {
-                let cfg = ImitationConfig {
-                    seed,
-                    grid_mode: mode,
-                    epochs: args.imitation_epochs,
-                    max_samples: Some(args.imitation_samples),
-                    max_val_samples: Some(args.imitation_samples / 4),
-                    ..ImitationConfig::default()
-                };
-                let refs: Vec<&Scenario> = train_scs.iter().map(|s| s.as_ref()).collect();
-                let (train, val) = imitation::prepare(&cfg, &refs)?;
-                let (model, report) =
-                    fit_imitation(&cfg, &train, &val, &format!("imitation {mode} seed {seed}"))?;
-                model.save(&dir, &report)?;
-                report
-            };
+            let report =
+                fit_or_reuse(&dir, config(seed, mode), &format!("imitation {mode} seed {seed}"))?;
             println!(
                 "  {mode} seed {seed}: held-out accuracy lateral {:.3}, longitudinal {:.3}, joint {:.3}",
                 report.lateral.accuracy, report.longitudinal.accuracy, report.joint_accuracy
@@ -140,34 +143,20 @@ pub(super) fn imitation_networks(
         // The DDQN's encoders: PMP networks of the same seeds and samples, trained on every
         // sample in every epoch (no pruning, every cruise sample).
         for seed in 1..=args.seeds {
-            let dir = encoder_dir(args, seed);
-            let report = if dir.join("report.json").exists() {
-                println!("  reusing {}", dir.display());
-                ImitationModel::load_report(&dir)?
-            } else {
-                let cfg = ImitationConfig {
-                    seed,
-                    grid_mode: GridMode::PMP,
-                    epochs: args.imitation_epochs,
-                    max_samples: Some(args.imitation_samples),
-                    max_val_samples: Some(args.imitation_samples / 4),
-                    prune_correct: false,
-                    cruise_keep_every: 1,
-                    ..ImitationConfig::default()
-                };
-                let refs: Vec<&Scenario> = train_scs.iter().map(|s| s.as_ref()).collect();
-                let (train, val) = imitation::prepare(&cfg, &refs)?;
-                let (model, report) =
-                    fit_imitation(&cfg, &train, &val, &format!("DDQN encoder seed {seed}"))?;
-                model.save(&dir, &report)?;
-                report
+            let cfg = ImitationConfig {
+                prune_correct: false,
+                cruise_keep_every: 1,
+                ..config(seed, GridMode::PMP)
             };
+            let report =
+                fit_or_reuse(&encoder_dir(args, seed), cfg, &format!("DDQN encoder seed {seed}"))?;
             println!(
                 "  DDQN encoder (PMP, no pruning) seed {seed}: held-out accuracy lateral {:.3}, longitudinal {:.3}, joint {:.3}",
                 report.lateral.accuracy, report.longitudinal.accuracy, report.joint_accuracy
             );
         }
     }
+    drop(refs);
     drop(train_scs);
     // What the DDQN's frozen encoder carries: a linear probe of each seed's encoder (the PMP
     // imitation network's, or the plain one with `--encoder-training plain`) on the first
