@@ -28,6 +28,9 @@ pub(super) fn curriculum_runs(
     };
     // With validation, the synthetic phases keep their windows' held-out vehicles for it.
     let validating = args.select_checkpoint == "validation";
+    if validating {
+        validation_possible(plan)?;
+    }
     let mut phases: Vec<PhaseConfig> = plan
         .train
         .iter()
@@ -58,14 +61,19 @@ pub(super) fn curriculum_runs(
         } else {
             let _ = std::fs::remove_dir_all(dir);
             // The learner keeps every periodic checkpoint of the last phase for the choice
-            // (one per `PMP_CHECKPOINT_EVERY` updates, the learner's 1,000 by default).
+            // (one per `PMP_CHECKPOINT_EVERY` updates, which the learner inherits too).
             let period = std::env::var("PMP_CHECKPOINT_EVERY")
                 .ok()
                 .and_then(|v| v.parse::<u64>().ok())
-                .unwrap_or(1000)
+                .unwrap_or(pmp_learner::service::LearnerConfig::default().checkpoint_every)
                 .max(1);
-            let keep = validating.then(|| last_phase_updates / period + 2);
-            run_local(args, ddqn, plan, predictor_dir, &curriculum_path, seed, dir, keep)?;
+            let mut cmd =
+                local_command(args, ddqn, plan, predictor_dir, &curriculum_path, seed, dir)?;
+            if validating {
+                // `pmp learner --keep-checkpoints`, through the learner's environment.
+                cmd.env("PMP_KEEP_CHECKPOINTS", (last_phase_updates / period + 2).to_string());
+            }
+            run_local(cmd, seed, dir)?;
         }
         let summary: Value = read_json(&summary_path)?;
         let checkpoints = dir.join("learner/checkpoints");
@@ -73,9 +81,7 @@ pub(super) fn curriculum_runs(
         let (checkpoint, selection) = if validating {
             let from = total_updates.saturating_sub(last_phase_updates);
             let candidates = selection_candidates(&checkpoints, &last, from, args.select_every)?;
-            let (best, record) =
-                super::selection::select(args, ddqn, plan, source, dir, &candidates)?;
-            (best, record)
+            super::selection::select(args, ddqn, plan, source, dir, &candidates)?
         } else {
             (last, Value::Null)
         };
@@ -114,7 +120,8 @@ pub(super) fn excerpt_updates(args: &ReproduceArgs) -> u64 {
     args.excerpt_updates.unwrap_or(2 * args.updates_per_phase)
 }
 
-fn run_local(
+/// The `pmp local` command of one seed's run.
+fn local_command(
     args: &ReproduceArgs,
     ddqn: &pmp_cli::args::DdqnArgs,
     plan: &Plan,
@@ -122,8 +129,7 @@ fn run_local(
     curriculum: &Path,
     seed: u64,
     dir: &Path,
-    keep_checkpoints: Option<u64>,
-) -> anyhow::Result<()> {
+) -> anyhow::Result<Command> {
     let pmp = std::env::current_exe()?.with_file_name("pmp");
     let pmp = if pmp.exists() { pmp } else { PathBuf::from("pmp") };
     let imitation = encoder_dir(args, seed);
@@ -159,12 +165,15 @@ fn run_local(
     if args.lenient {
         cmd.arg("--lenient");
     }
-    if let Some(k) = keep_checkpoints {
-        // The learner process inherits it (`pmp learner --keep-checkpoints`).
-        cmd.env("PMP_KEEP_CHECKPOINTS", k.to_string());
-    }
+    Ok(cmd)
+}
+
+/// Runs one seed's `pmp local` to its end.
+fn run_local(mut cmd: Command, seed: u64, dir: &Path) -> anyhow::Result<()> {
     println!("  seed {seed}: {}", describe(&cmd));
-    let status = cmd.status().with_context(|| format!("starting {}", pmp.display()))?;
+    let status = cmd
+        .status()
+        .with_context(|| format!("starting {}", cmd.get_program().to_string_lossy()))?;
     if !status.success() {
         bail!(
             "the DDQN run of seed {seed} failed ({status}); its logs are above, its files in {}",
@@ -197,6 +206,17 @@ pub(super) fn final_checkpoint(dir: &Path) -> anyhow::Result<String> {
         }
     }
     best.map(|b| b.1).with_context(|| format!("no phase checkpoint in {}", dir.display()))
+}
+
+/// Refuses the choice on validation when the training windows are split already: their
+/// held-out vehicles are then the study's test set.
+pub(super) fn validation_possible(plan: &Plan) -> anyhow::Result<()> {
+    if let Some(split) = plan.train.iter().find(|d| d.contains('@')) {
+        bail!(
+            "--select-checkpoint validation needs whole training windows, whose held-out vehicles it keeps for the choice; this study trains on `{split}` and tests on the same windows' held-out vehicles, so the choice would read the test set"
+        );
+    }
+    Ok(())
 }
 
 /// The candidates of the checkpoint choice: the periodic checkpoints (`ddqn-u{updates}`) past

@@ -54,11 +54,12 @@ pub(super) fn select(
                     .eq(candidates.iter().map(|c| Some(c.as_str())))
             })
             .unwrap_or(false);
-        if same_candidates && cached["settings"] == settings {
-            if let Some(best) = cached["selected"].as_str() {
-                println!("  reusing {}", path.display());
-                return Ok((best.to_string(), cached));
-            }
+        if same_candidates
+            && cached["settings"] == settings
+            && let Some(best) = cached["selected"].as_str()
+        {
+            println!("  reusing {}", path.display());
+            return Ok((best.to_string(), cached));
         }
     }
     let mut targets = Vec::new();

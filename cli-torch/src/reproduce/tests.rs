@@ -259,3 +259,17 @@ fn render_only_writes_the_report_from_its_json_and_runs_nothing() {
     // No stage ran: no plan, no data.
     assert!(!dir.path().join("plan.json").exists() && !dir.path().join("data").exists());
 }
+
+#[test]
+fn the_choice_on_validation_is_refused_when_the_training_windows_are_split_already() {
+    let dir = tempfile::tempdir().expect("temporary directory");
+    let out = dir.path().join("out").display().to_string();
+    let mut plan =
+        super::data::make_plan(&args(&["--out", &out, "--synth-minutes", "0.2"])).expect("plan");
+    super::ddqn::validation_possible(&plan).expect("whole synthetic windows");
+    // As a study of a few NGSIM files: trained on their train splits, tested on the rest.
+    plan.train = vec!["us-101:0750-0805@train".into()];
+    plan.test = vec!["us-101:0750-0805@test".into()];
+    let err = format!("{:#}", super::ddqn::validation_possible(&plan).expect_err("refused"));
+    assert!(err.contains("us-101:0750-0805@train") && err.contains("test set"), "{err}");
+}
