@@ -8,6 +8,9 @@ VENV := $(CURDIR)/.venv
 TORCH_VERSION := 2.13.0
 VENV_STAMP := $(VENV)/.pmp-torch-$(TORCH_VERSION)
 PY_PACKAGES := torch==$(TORCH_VERSION) numpy pandas safetensors
+# --no-compile: no byte-compiling of every module at install time (torch alone has thousands;
+# 80 s -> 61 s for the first venv here); Python compiles what it imports on first import.
+PIP_INSTALL = $(VENV)/bin/pip install --quiet --disable-pip-version-check --no-compile
 # Python gRPC tools: the test suite's grpcio client (scripts/pmp_client.py) generates its stubs
 # from proto/ with grpc_tools.protoc.
 GRPC_VERSION := 1.85.1
@@ -45,7 +48,7 @@ venv: $(VENV_STAMP)
 $(VENV_STAMP):
 	@echo "==> setting up $(VENV) with torch $(TORCH_VERSION) (first use only)"
 	$(PYTHON) -m venv $(VENV)
-	$(VENV)/bin/pip install --quiet --disable-pip-version-check $(PY_PACKAGES)
+	$(PIP_INSTALL) $(PY_PACKAGES)
 	$(VENV)/bin/python -c "import torch; assert torch.__version__.startswith('$(TORCH_VERSION)'), torch.__version__"
 	ln -sfn "$$($(VENV)/bin/python -c 'import torch, os; print(os.path.dirname(torch.__file__))')" $(VENV)/torch
 	@touch $@
@@ -60,17 +63,17 @@ deploy-tools: /usr/bin/docker-compose $(K8S_VALIDATE_STAMP)
 
 $(K8S_VALIDATE_STAMP): $(VENV_STAMP)
 	@echo "==> installing kubernetes-validate $(K8S_VALIDATE_VERSION) into $(VENV) (first use only)"
-	$(VENV)/bin/pip install --quiet --disable-pip-version-check kubernetes-validate==$(K8S_VALIDATE_VERSION)
+	$(PIP_INSTALL) kubernetes-validate==$(K8S_VALIDATE_VERSION)
 	@touch $@
 
 $(TENSORBOARD_STAMP): $(VENV_STAMP)
 	@echo "==> installing tensorboard $(TENSORBOARD_VERSION) into $(VENV) (first use only)"
-	$(VENV)/bin/pip install --quiet --disable-pip-version-check tensorboard==$(TENSORBOARD_VERSION)
+	$(PIP_INSTALL) tensorboard==$(TENSORBOARD_VERSION)
 	@touch $@
 
 $(GYM_STAMP): $(VENV_STAMP)
 	@echo "==> installing maturin, gymnasium and stable-baselines3 into $(VENV) (first use only)"
-	$(VENV)/bin/pip install --quiet --disable-pip-version-check $(GYM_PACKAGES)
+	$(PIP_INSTALL) $(GYM_PACKAGES)
 	@touch $@
 
 # The wheel of the Gymnasium environment (pmp_gym, the Rust simulator through pyo3), with the
@@ -80,7 +83,7 @@ python: $(GYM_STAMP)
 	cp data/ngsim/*.csv.gz data/ngsim/README.md python/py/pmp_gym/data/
 	cd python && CARGO_TARGET_DIR=$(CURDIR)/target/python PATH=$(VENV)/bin:$$PATH \
 		$(VENV)/bin/maturin build --release --quiet --out $(CURDIR)/target/wheels
-	$(VENV)/bin/pip install --quiet --disable-pip-version-check --force-reinstall --no-deps target/wheels/pmp_gym-0.1.0-*.whl
+	$(PIP_INSTALL) --force-reinstall --no-deps target/wheels/pmp_gym-0.1.0-*.whl
 
 # The Gymnasium environment's tests (python/tests): Gymnasium's checker, seeding, truncation,
 # bad input, vectorised use, Stable-Baselines3's DQN end to end.
@@ -93,7 +96,7 @@ bench-gym: python
 
 $(GRPC_STAMP): $(VENV_STAMP)
 	@echo "==> installing the Python gRPC tools into $(VENV) (first use only)"
-	$(VENV)/bin/pip install --quiet --disable-pip-version-check $(GRPC_PACKAGES)
+	$(PIP_INSTALL) $(GRPC_PACKAGES)
 	@touch $@
 
 build: $(VENV_STAMP)
