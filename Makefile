@@ -127,14 +127,15 @@ reproduce: release
 # longer runs fails here, not when someone measures). It runs in the release profile, the one
 # `make run` and `make test-compose` build: one build of the dependencies serves all three,
 # and the learning and service tests run at full speed; scripts/check-build-reuse.py fails the
-# run when the test targets would compile a dependency or workspace library a second time. `make test-dev` runs the same suite
-# in the dev profile (debug assertions and overflow checks on, incremental rebuilds).
+# run when the test targets would compile a dependency or workspace library a second time.
+# `make test-dev` runs the same suite in the dev profile (debug assertions and overflow checks
+# on, incremental rebuilds).
 TEST_PROFILE ?= --release
 
 test: $(VENV_STAMP) $(GRPC_STAMP) $(TENSORBOARD_STAMP) deploy-tools
 	$(CARGO) build $(TEST_PROFILE) --workspace --bins
 	$(CARGO) test $(TEST_PROFILE) --workspace --no-run
-	$(if $(TEST_PROFILE),$(VENV)/bin/python scripts/check-build-reuse.py)
+	$(if $(TEST_PROFILE),CARGO="$(CARGO)" $(VENV)/bin/python scripts/check-build-reuse.py)
 	$(CARGO) test $(TEST_PROFILE) --workspace --no-fail-fast
 	$(CARGO) test $(TEST_PROFILE) --workspace --bench '*'
 	$(MAKE) test-python

@@ -6,8 +6,9 @@ targets. When a dev-dependency switches on a feature of a crate the binaries als
 turning on serde's `alloc`, say), cargo compiles that crate, and everything above it, a second
 time with the other features: the whole workspace twice. The root Cargo.toml pins those features
 for the binaries' build too. This script asks cargo for the artifacts of both builds (both are
-fresh when `make test` runs it after both builds, so it takes a second) and fails, naming the crates and their features,
-when a library the binaries link is not the one the test build links.
+fresh when `make test` runs it after both builds, so it takes a second) and fails, naming the
+crates and their features, when a library the binaries link is not the one the test build
+links. `CARGO` names the cargo to run (default: `cargo` on the PATH).
 
     scripts/check-build-reuse.py [--profile release]
 """
@@ -20,7 +21,7 @@ import sys
 
 
 def artifacts(args):
-    """Library artifacts (not test harnesses) of one cargo invocation: {filename: (crate, features)}."""
+    """Library artifacts (no test harnesses) of one cargo run: {filename: (crate, features)}."""
     cargo = os.environ.get("CARGO", "cargo")
     cmd = [cargo, *args, "--message-format=json-render-diagnostics"]
     # cargo's progress and diagnostics go to the terminal; the JSON messages come back here.
