@@ -54,24 +54,27 @@ pub(super) fn curriculum_runs(
     // One `pmp local` run per seed, reused when its summary exists: (summary, checkpoint).
     let last_phase_updates = curriculum.phases.last().map_or(0, |p| p.updates);
     let total_updates: u64 = curriculum.phases.iter().map(|p| p.updates).sum();
+    // With validation the learner keeps every periodic checkpoint of the last phase for the
+    // choice (one per `PMP_CHECKPOINT_EVERY` updates, which the learner inherits too).
+    let keep_checkpoints = validating.then(|| {
+        let period = std::env::var("PMP_CHECKPOINT_EVERY")
+            .ok()
+            .and_then(|v| v.parse::<u64>().ok())
+            .unwrap_or(pmp_learner::service::LearnerConfig::default().checkpoint_every)
+            .max(1);
+        last_phase_updates / period + 2
+    });
     let ddqn_run = |ddqn: &pmp_cli::args::DdqnArgs, dir: &Path, seed: u64| {
         let summary_path = dir.join("summary.json");
         if summary_path.exists() {
             println!("  reusing {}", dir.display());
         } else {
             let _ = std::fs::remove_dir_all(dir);
-            // The learner keeps every periodic checkpoint of the last phase for the choice
-            // (one per `PMP_CHECKPOINT_EVERY` updates, which the learner inherits too).
-            let period = std::env::var("PMP_CHECKPOINT_EVERY")
-                .ok()
-                .and_then(|v| v.parse::<u64>().ok())
-                .unwrap_or(pmp_learner::service::LearnerConfig::default().checkpoint_every)
-                .max(1);
             let mut cmd =
                 local_command(args, ddqn, plan, predictor_dir, &curriculum_path, seed, dir)?;
-            if validating {
+            if let Some(keep) = keep_checkpoints {
                 // `pmp learner --keep-checkpoints`, through the learner's environment.
-                cmd.env("PMP_KEEP_CHECKPOINTS", (last_phase_updates / period + 2).to_string());
+                cmd.env("PMP_KEEP_CHECKPOINTS", keep.to_string());
             }
             run_local(cmd, seed, dir)?;
         }
