@@ -65,6 +65,11 @@ pub struct CalibrateArgs {
     /// parameters as JSON and check them on a second seed.
     #[arg(long, env = "PMP_CALIBRATE_FIT")]
     pub fit: Option<usize>,
+    /// Then refine them by coordinate descent, at most this many sweeps over the parameters
+    /// (see `synth::calibrate::refine`; without --fit from the calibrated or --params
+    /// values), print the result as JSON and check it on a second seed.
+    #[arg(long, env = "PMP_CALIBRATE_REFINE")]
+    pub refine: Option<usize>,
     /// Measure these NGSIM files' windows instead of simulating.
     #[arg(long, env = "PMP_CALIBRATE_FILES", value_delimiter = ',')]
     pub files: Vec<PathBuf>,
@@ -407,18 +412,29 @@ fn calibrate(args: &CalibrateArgs) -> anyhow::Result<()> {
                 continue;
             }
             let t = std::time::Instant::now();
-            let cfg = match args.fit {
-                Some(n) => {
-                    let (p, l) = pmp_common::synth::calibrate::fit(&cfg, n, args.seed, |it, l| {
-                        eprintln!("{name}: fit {it}/{n}: loss {l:.3}");
-                    })?;
-                    eprintln!("{name}: fitted in {:.0} s, loss {l:.3}", t.elapsed().as_secs_f64());
-                    println!("{name} {}", serde_json::to_string(&p)?);
-                    // Checked on another seed than the one it was fitted on.
-                    SynthConfig { params: Some(p), seed: cfg.seed + 1000, ..cfg }
-                }
-                None => cfg,
-            };
+            let mut fitted = None;
+            let mut cfg = cfg;
+            if let Some(n) = args.fit {
+                let (p, l) = pmp_common::synth::calibrate::fit(&cfg, n, args.seed, |it, l| {
+                    eprintln!("{name}: fit {it}/{n}: loss {l:.3}");
+                })?;
+                eprintln!("{name}: fitted in {:.0} s, loss {l:.3}", t.elapsed().as_secs_f64());
+                cfg = SynthConfig { params: Some(p.clone()), ..cfg };
+                fitted = Some(p);
+            }
+            if let Some(n) = args.refine {
+                let (p, l) = pmp_common::synth::calibrate::refine(&cfg, n, |knob, v, l| {
+                    eprintln!("{name}: refine: {knob} = {v:.4}: loss {l:.3}");
+                })?;
+                eprintln!("{name}: refined in {:.0} s, loss {l:.3}", t.elapsed().as_secs_f64());
+                cfg = SynthConfig { params: Some(p.clone()), ..cfg };
+                fitted = Some(p);
+            }
+            if let Some(p) = fitted {
+                println!("{name} {}", serde_json::to_string(&p)?);
+                // Checked on another seed than the one it was fitted on.
+                cfg.seed += 1000;
+            }
             let ds = dataset(&cfg).with_context(|| format!("simulating {name}"))?;
             let stats = WindowStats::measure(&ds);
             eprintln!(

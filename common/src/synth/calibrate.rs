@@ -204,9 +204,10 @@ struct Knob {
     set: fn(&mut TrafficParams, f64),
 }
 
-/// The parameters [`fit`] moves: demand, desired and bottleneck speeds, the IDM means and
-/// spreads, reaction time, noise and the recording error.
-const KNOBS: [Knob; 16] = [
+/// The parameters [`fit`] moves: demand, desired and bottleneck speeds, the bottleneck's
+/// oscillation, the IDM means and
+/// spreads, the comfortable deceleration, reaction time, noise and the recording error.
+const KNOBS: [Knob; 19] = [
     Knob {
         name: "desired_speed_mps",
         lo: 8.0,
@@ -243,6 +244,20 @@ const KNOBS: [Knob; 16] = [
         set: |p, v| p.bottleneck_lane_spread = v,
     },
     Knob {
+        name: "bottleneck_wave_amp",
+        lo: 0.0,
+        hi: 0.8,
+        get: |p| p.bottleneck_wave_amp,
+        set: |p, v| p.bottleneck_wave_amp = v,
+    },
+    Knob {
+        name: "bottleneck_wave_period_s",
+        lo: 60.0,
+        hi: 600.0,
+        get: |p| p.bottleneck_wave_period_s,
+        set: |p, v| p.bottleneck_wave_period_s = v,
+    },
+    Knob {
         name: "inflow_veh_per_h_per_lane",
         lo: 500.0,
         hi: 2600.0,
@@ -270,6 +285,13 @@ const KNOBS: [Knob; 16] = [
         hi: 0.35,
         get: |p| p.max_accel_spread,
         set: |p, v| p.max_accel_spread = v,
+    },
+    Knob {
+        name: "comfort_decel_mps2",
+        lo: 1.0,
+        hi: 4.0,
+        get: |p| p.comfort_decel_mps2,
+        set: |p, v| p.comfort_decel_mps2 = v,
     },
     Knob {
         name: "reaction_time_s",
@@ -375,6 +397,68 @@ pub fn fit(
             progress(it, best_loss);
         } else {
             step = (step * 1.5f64.powf(-0.25)).max(0.01);
+        }
+    }
+    Ok((best, best_loss))
+}
+
+/// One coordinate step of [`refine`] for `k`: ×/÷ 1.2 for a knob whose range is positive,
+/// ± a tenth of the range for one whose range reaches zero.
+fn nudge(k: &Knob, v: f64, up: bool) -> f64 {
+    let v = if k.lo > 0.0 {
+        if up { v * 1.2 } else { v / 1.2 }
+    } else {
+        let d = 0.1 * (k.hi - k.lo);
+        if up { v + d } else { v - d }
+    };
+    v.clamp(k.lo, k.hi)
+}
+
+/// Refines `cfg`'s traffic parameters by coordinate descent over [`KNOBS`], after [`fit`] or
+/// from a hand-set start (`cfg.resolved_params()`): each sweep tries every knob one step up and
+/// one step down ([`nudge`]) and keeps the first move that lowers the loss on the same
+/// [`FIT_SEEDS`] seeds (common random numbers); it stops after `sweeps` sweeps or a sweep
+/// without a move. An evolution strategy moves every knob at once and rarely finds the
+/// moves that need one knob alone (a higher open-road speed with a stronger oscillation of
+/// the bottleneck); this does. `progress` sees each move (knob, new value, loss). Returns the
+/// best parameters and their loss.
+pub fn refine(
+    cfg: &SynthConfig,
+    sweeps: usize,
+    mut progress: impl FnMut(&str, f64, f64),
+) -> Result<(TrafficParams, f64)> {
+    let mut best = cfg.resolved_params();
+    for k in &KNOBS {
+        let v = (k.get)(&best).clamp(k.lo, k.hi);
+        (k.set)(&mut best, v);
+    }
+    let mut best_loss = evaluate(cfg, &best)?;
+    for _ in 0..sweeps {
+        let mut moved = false;
+        for k in &KNOBS {
+            for up in [true, false] {
+                let v = (k.get)(&best);
+                let next = nudge(k, v, up);
+                if next == v {
+                    continue;
+                }
+                let mut cand = best.clone();
+                (k.set)(&mut cand, next);
+                if cand.validate().is_err() {
+                    continue;
+                }
+                let l = evaluate(cfg, &cand)?;
+                if l < best_loss {
+                    best = cand;
+                    best_loss = l;
+                    moved = true;
+                    progress(k.name, next, l);
+                    break;
+                }
+            }
+        }
+        if !moved {
+            break;
         }
     }
     Ok((best, best_loss))

@@ -131,6 +131,19 @@ pub struct TrafficParams {
     /// bottleneck slows the right lanes most, and the resulting speed differences add
     /// discretionary lane changes (default 0.15 for every level).
     pub bottleneck_lane_spread: f64,
+    /// Relative amplitude of a slow oscillation of the bottleneck's speed over time (default 0:
+    /// constant). Every driver's bottleneck speed is multiplied by
+    /// `1 + amp · (sin(2πt/P + φ₁) + sin(2πt/(gP) + φ₂)) / 2`, with `P` the
+    /// [`bottleneck_wave_period_s`](Self::bottleneck_wave_period_s), `g` the golden ratio (so
+    /// that the pattern does not repeat) and the phases drawn from the seed. A merge's
+    /// discharge rate comes and goes with the gaps that on-ramp vehicles find, and the queue
+    /// answers with the stop-and-go waves that travel upstream through NGSIM's sections
+    /// (Treiber & Kesting 2013, "Traffic Flow Dynamics", ch. 18: oscillating congested traffic
+    /// behind a bottleneck, periods of a few minutes). It widens the speed distribution towards
+    /// NGSIM's quartiles and adds the accelerating and braking phases of the waves.
+    pub bottleneck_wave_amp: f64,
+    /// Period `P` of the first sinusoid of the bottleneck's oscillation, seconds (default 240).
+    pub bottleneck_wave_period_s: f64,
     /// Standard deviation of the Ornstein–Uhlenbeck acceleration noise, m/s² (default 0.15 /
     /// 0.12 / 0.12).
     pub accel_noise_mps2: f64,
@@ -190,6 +203,8 @@ impl TrafficParams {
             bottleneck_end: 2.0,
             bottleneck_speed_mps: Some(9.0),
             bottleneck_lane_spread: 0.15,
+            bottleneck_wave_amp: 0.0,
+            bottleneck_wave_period_s: 240.0,
             accel_noise_mps2: 0.12,
             accel_noise_tau_s: 1.0,
             lateral_wander_ft: 0.8,
@@ -247,6 +262,7 @@ impl TrafficParams {
             ("lane_change_min_s", self.lane_change_min_s),
             ("lane_change_max_s", self.lane_change_max_s),
             ("accel_noise_tau_s", self.accel_noise_tau_s),
+            ("bottleneck_wave_period_s", self.bottleneck_wave_period_s),
         ];
         for (name, v) in positive {
             if !(v.is_finite() && v > 0.0) {
@@ -309,6 +325,12 @@ impl TrafficParams {
             return Err(invalid(
                 "bottleneck_lane_spread",
                 format!("must be in 0..0.9, got {}", self.bottleneck_lane_spread),
+            ));
+        }
+        if !(0.0..0.9).contains(&self.bottleneck_wave_amp) {
+            return Err(invalid(
+                "bottleneck_wave_amp",
+                format!("must be in 0..0.9, got {}", self.bottleneck_wave_amp),
             ));
         }
         if !(-0.5..=1.0).contains(&self.bottleneck_start) {

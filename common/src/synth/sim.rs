@@ -30,6 +30,9 @@ const MIN_SPACE_M: f64 = 0.3;
 /// metres.
 const WANDER_MARGIN_M: f64 = 0.05;
 
+/// Mixed into the seed of the generator of the bottleneck oscillation's phases.
+const WAVE_SEED: u64 = 0x5741_5645;
+
 /// One driver's IDM/MOBIL parameters (SI).
 #[derive(Debug, Clone, Copy)]
 struct Driver {
@@ -117,6 +120,10 @@ struct Sim {
     bottleneck_y: Option<(f64, f64)>,
     /// Per lane, the factor on the bottleneck speed.
     lane_factor: Vec<f64>,
+    /// Phases of the bottleneck's two sinusoids (`TrafficParams::bottleneck_wave_amp`).
+    wave_phase: [f64; 2],
+    /// The bottleneck's speed factor at this step (1 without the oscillation).
+    wave: f64,
     vehs: Vec<Vehicle>,
     /// Per lane, vehicle indices ascending in `y`; a changing vehicle is in both its lanes.
     lists: Vec<Vec<usize>>,
@@ -152,6 +159,11 @@ impl Sim {
                 1.0 + p.bottleneck_lane_spread * (1.0 - 2.0 * pos)
             })
             .collect();
+        // Drawn from their own generator, so that without the oscillation the traffic is the
+        // same draw for draw as before it existed.
+        let mut wave_rng = StdRng::seed_from_u64(cfg.seed ^ WAVE_SEED);
+        let tau = std::f64::consts::TAU;
+        let wave_phase = [wave_rng.random::<f64>() * tau, wave_rng.random::<f64>() * tau];
         Sim {
             p,
             lanes,
@@ -160,6 +172,8 @@ impl Sim {
             y_max: section + RUN_OUT_M,
             bottleneck_y,
             lane_factor,
+            wave_phase,
+            wave: 1.0,
             vehs: Vec::new(),
             lists: vec![Vec::new(); lanes],
             leaders: Vec::new(),
@@ -296,7 +310,7 @@ impl Sim {
         match self.bottleneck_y {
             None => d.v0,
             Some((start, end)) => {
-                let vb = (d.v0_bottleneck * self.lane_factor[lane]).min(d.v0);
+                let vb = (d.v0_bottleneck * self.lane_factor[lane] * self.wave).min(d.v0);
                 if y >= end {
                     // Past the merge: the open road again (IDM accelerates towards it).
                     d.v0
@@ -749,7 +763,21 @@ impl Sim {
         }
     }
 
+    /// The bottleneck's speed factor at `self.time` (`TrafficParams::bottleneck_wave_amp`).
+    fn wave_factor(&self) -> f64 {
+        let amp = self.p.bottleneck_wave_amp;
+        if amp == 0.0 {
+            return 1.0;
+        }
+        let w = std::f64::consts::TAU / self.p.bottleneck_wave_period_s;
+        let golden = 0.5 * (1.0 + 5f64.sqrt());
+        let t = self.time;
+        let s = (w * t + self.wave_phase[0]).sin() + (w / golden * t + self.wave_phase[1]).sin();
+        1.0 + 0.5 * amp * s
+    }
+
     fn step(&mut self, record: Option<(u32, i64)>) {
+        self.wave = self.wave_factor();
         self.build_lists();
         self.accelerations();
         self.lane_changes();

@@ -139,6 +139,8 @@ fn invalid_configs_are_rejected_naming_the_field() {
         (with(|p| p.lane_change_max_s = 1.0), "synth.lane_change_max_s"),
         (with(|p| p.bottleneck_speed_mps = Some(0.0)), "synth.bottleneck_speed_mps"),
         (with(|p| p.truck_share = 1.5), "synth.truck_share"),
+        (with(|p| p.bottleneck_wave_amp = 0.95), "synth.bottleneck_wave_amp"),
+        (with(|p| p.bottleneck_wave_period_s = 0.0), "synth.bottleneck_wave_period_s"),
     ];
     for (c, field) in cases {
         let e = simulate(&c).unwrap_err().to_string();
@@ -318,6 +320,32 @@ fn the_fit_moves_a_wrong_start_towards_the_papers_window() {
     p.validate().unwrap();
 }
 
+#[test]
+fn refining_moves_a_wrong_start_towards_the_papers_window() {
+    use super::calibrate::refine;
+    // The paper's US-101 08:05 window (8.9 m/s) from free flow at 16 m/s.
+    let wrong = TrafficParams {
+        desired_speed_mps: 16.0,
+        bottleneck_speed_mps: None,
+        ..TrafficParams::for_congestion(Congestion::Low)
+    };
+    let cfg = SynthConfig {
+        window_start_minutes: Some(485),
+        minutes: 1.0,
+        seed: 3,
+        params: Some(wrong.clone()),
+        ..SynthConfig::default()
+    };
+    let mut moves = Vec::new();
+    let (p, l) = refine(&cfg, 1, |knob, v, l| moves.push((knob.to_string(), v, l))).unwrap();
+    assert!(!moves.is_empty(), "no move lowered the loss");
+    // Each move lowers the loss, and the last is the result.
+    assert!(moves.windows(2).all(|w| w[1].2 < w[0].2), "{moves:?}");
+    assert_eq!(moves.last().unwrap().2, l);
+    assert_ne!(p, wrong);
+    p.validate().unwrap();
+}
+
 /// The paper's six windows: (site, start in minutes after local midnight).
 const PAPER_WINDOWS: [(Location, u32); 6] = [
     (Location::Us101, 470),
@@ -327,6 +355,29 @@ const PAPER_WINDOWS: [(Location, u32); 6] = [
     (Location::I80, 1020),
     (Location::I80, 1035),
 ];
+
+#[test]
+fn the_bottleneck_oscillation_widens_the_speed_distribution() {
+    use crate::ngsim::stats::summarize;
+    let speeds = |amp: f64| {
+        let mut p = TrafficParams::for_congestion(Congestion::Medium);
+        p.bottleneck_wave_amp = amp;
+        p.bottleneck_wave_period_s = 120.0;
+        let c = SynthConfig { params: Some(p), minutes: 4.0, seed: 5, ..SynthConfig::default() };
+        let ds = calibrate::rows_to_dataset(&c, &simulate(&c).unwrap()).unwrap();
+        summarize(&ds).velocity
+    };
+    let (steady, waves) = (speeds(0.0), speeds(0.6));
+    let iqr = |d: &crate::ngsim::stats::Distribution| d.p75 - d.p25;
+    // Measured: 3.2 → 4.3 m/s on this seed.
+    assert!(
+        iqr(&waves) > 1.2 * iqr(&steady),
+        "interquartile range {:.2} m/s with waves, {:.2} without",
+        iqr(&waves),
+        iqr(&steady)
+    );
+    assert!(waves.p25 < steady.p25, "{waves:?} against {steady:?}");
+}
 
 #[test]
 fn every_paper_window_has_valid_calibrated_traffic() {
@@ -378,8 +429,9 @@ fn calibrated_windows_are_closer_to_the_papers_tables_than_the_congestion_levels
             "{location} {start}: calibrated loss {l_cal:.1} against {l_level:.1} for {level}"
         );
     }
-    // 2 × 58 checks. Measured when the calibration was fitted: 66–70 of 116 within
-    // tolerance (the congestion levels: 28); a fit that regresses by a few checks fails.
-    assert!(within >= 60, "{within} of {total} checks within tolerance (levels: {within_levels})");
+    // 2 × 58 checks. Measured when the calibration was refined with the oscillating
+    // bottleneck: 78 of 116 within tolerance (before it 66–70; the congestion levels 28); a
+    // fit that regresses by a few checks fails.
+    assert!(within >= 72, "{within} of {total} checks within tolerance (levels: {within_levels})");
     assert!(within_levels < within / 2, "levels {within_levels}, calibrated {within}");
 }
