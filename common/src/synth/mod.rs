@@ -35,7 +35,9 @@
 //!   last part of the section (think of a merge or a slow downstream queue). In medium
 //!   congestion the demand stays below that zone's capacity: dense, slow traffic in the zone
 //!   with short-lived queues upstream. In high congestion the demand exceeds it, and a queue
-//!   forms that reaches back to the entry, as in the morning NGSIM windows.
+//!   forms that reaches back to the entry, as in the morning NGSIM windows. The bottleneck's
+//!   speed may oscillate slowly over time ([`TrafficParams::bottleneck_wave_amp`]), as a
+//!   merge's discharge does: the queue then forms the stop-and-go waves of the real windows.
 //! - **Vehicles**: mostly cars (class 2, 13.5–19 ft), a few motorcycles (class 1, ~7 ft) and
 //!   trucks (class 3, 30–60 ft), with per-driver parameters drawn around the level's means.
 //!   Lateral positions wander slowly within the lane (two slow sinusoids per driver), like the
