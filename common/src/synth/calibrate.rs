@@ -353,6 +353,18 @@ fn evaluate(cfg: &SynthConfig, params: &TrafficParams) -> Result<f64> {
     Ok(total / FIT_SEEDS as f64)
 }
 
+/// The start of [`fit`] and [`refine`]: `cfg.resolved_params()` with every knob clamped into
+/// its range, and its loss.
+fn start(cfg: &SynthConfig) -> Result<(TrafficParams, f64)> {
+    let mut p = cfg.resolved_params();
+    for k in &KNOBS {
+        let v = (k.get)(&p).clamp(k.lo, k.hi);
+        (k.set)(&mut p, v);
+    }
+    let loss = evaluate(cfg, &p)?;
+    Ok((p, loss))
+}
+
 /// Fits the traffic parameters of `cfg`'s window to the paper's tables: a (1+1) evolution
 /// strategy over [`KNOBS`] (log space for scales) with the one-fifth success rule, on common random
 /// numbers (every candidate is simulated with the same [`FIT_SEEDS`] seeds), starting from
@@ -367,12 +379,7 @@ pub fn fit(
     use rand::{Rng, SeedableRng};
     use rand_distr::StandardNormal;
     let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
-    let mut best = cfg.resolved_params();
-    for k in &KNOBS {
-        let v = (k.get)(&best).clamp(k.lo, k.hi);
-        (k.set)(&mut best, v);
-    }
-    let mut best_loss = evaluate(cfg, &best)?;
+    let (mut best, mut best_loss) = start(cfg)?;
     progress(0, best_loss);
     let mut step = 0.15f64;
     for it in 1..=iterations {
@@ -427,12 +434,7 @@ pub fn refine(
     sweeps: usize,
     mut progress: impl FnMut(&str, f64, f64),
 ) -> Result<(TrafficParams, f64)> {
-    let mut best = cfg.resolved_params();
-    for k in &KNOBS {
-        let v = (k.get)(&best).clamp(k.lo, k.hi);
-        (k.set)(&mut best, v);
-    }
-    let mut best_loss = evaluate(cfg, &best)?;
+    let (mut best, mut best_loss) = start(cfg)?;
     for _ in 0..sweeps {
         let mut moved = false;
         for k in &KNOBS {
