@@ -2,7 +2,9 @@
 //! forwards on s′, Huber loss, backward, gradient clip, Adam) on a batch of 256 embeddings, on
 //! 2 threads, by both head backends (native, libtorch autograd), for the default head and a few
 //! other widths; and the actor's
-//! batched forward pass (frozen encoder + head over 16 grids), which bounds env steps/s.
+//! batched forward pass (frozen encoder + head over 16 grids), which bounds env steps/s; and
+//! the update's matrix products alone on one thread (ndarray / matrixmultiply, the native
+//! head's kernels), in FLOP/s, the ceiling the native update's rate is measured against.
 //!
 //! `cargo bench -p pmp-model --bench ddqn` (target: ≥ 3,000 updates/s at batch 256, docs/performance.md).
 //! `PMP_BENCH_THREADS` overrides the libtorch thread count (default 2).
@@ -86,5 +88,34 @@ fn actor_forward(c: &mut Criterion) {
     group.finish();
 }
 
-criterion_group!(benches, updates, actor_forward);
+/// The native update's matrix products at the default sizes (batch 256, the ego state's 71
+/// inputs, head 128×64), one thread: `out[n, o] = x[n, i] · w[o, i]ᵀ` for the online forward on
+/// `[s; s′]` (512 rows) and, for the backward pass, `dW1 = dZ1ᵀ · x`. Throughput is in FLOPs
+/// (2·n·i·o), so criterion's elements/s are FLOP/s.
+fn gemm_shapes(c: &mut Criterion) {
+    use ndarray::Array2;
+    use ndarray::linalg::general_mat_mul;
+    let fill = |r: usize, c: usize| {
+        Array2::<f32>::from_shape_fn((r, c), |(a, b)| ((a * 7 + b * 3) % 13) as f32 * 0.1 - 0.6)
+    };
+    let mut group = c.benchmark_group("head_gemm_t1");
+    for (n, i, o) in [(512, 71, 128), (512, 128, 64), (512, 64, 20)] {
+        let (x, w) = (fill(n, i), fill(o, i));
+        let mut out = Array2::<f32>::zeros((n, o));
+        group.throughput(Throughput::Elements((2 * n * i * o) as u64));
+        group.bench_function(format!("forward_{n}x{i}x{o}"), |b| {
+            b.iter(|| general_mat_mul(1.0, black_box(&x), &w.t(), 0.0, &mut out))
+        });
+    }
+    // dW1 [128, 71] = dZ1ᵀ [128, 256] · x [256, 71].
+    let (dz, x) = (fill(256, 128), fill(256, 71));
+    let mut dw = Array2::<f32>::zeros((128, 71));
+    group.throughput(Throughput::Elements((2 * 256 * 128 * 71) as u64));
+    group.bench_function("backward_dw1_128x256x71", |b| {
+        b.iter(|| general_mat_mul(1.0, &black_box(&dz).t(), &x, 0.0, &mut dw))
+    });
+    group.finish();
+}
+
+criterion_group!(benches, updates, actor_forward, gemm_shapes);
 criterion_main!(benches);
