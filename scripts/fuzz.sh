@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # Coverage-guided fuzzing of the readers of untrusted bytes (`make fuzz`): libFuzzer through
 # cargo-fuzz on the targets of fuzz/ (the NGSIM parsers, the compact grid decoder, the
-# replay's snapshot and log readers).
+# replay's snapshot and log readers, raw and with the records re-framed, the checkpoint
+# files' checks).
 #
 #  1. checks for a nightly toolchain (cargo-fuzz builds with sanitizers, which need it) and
 #     installs cargo-fuzz (crates.io, pinned) when it is missing;
@@ -18,7 +19,7 @@ set -euo pipefail
 root=$(cd "$(dirname "$0")/.." && pwd)
 cd "$root"
 seconds=${FUZZ_SECONDS:-60}
-targets=${FUZZ_TARGETS:-ngsim_parse compact_grid replay_snapshot replay_log}
+targets=${FUZZ_TARGETS:-ngsim_parse compact_grid replay_snapshot replay_log replay_log_records checkpoint}
 CARGO_FUZZ_VERSION=0.13.2
 
 if ! rustup toolchain list 2>/dev/null | grep -q '^nightly'; then
@@ -48,6 +49,8 @@ seeds_of() {
     compact_grid) echo "$seeds/compact-grid" ;;
     replay_snapshot) echo "$seeds/replay-snapshot" ;;
     replay_log) echo "$seeds/replay-log-raw" ;;
+    replay_log_records) echo "$seeds/replay-log-records" ;;
+    checkpoint) echo "$seeds/checkpoint-files" ;;
     *) echo "unknown target $1" >&2; exit 1 ;;
     esac
 }

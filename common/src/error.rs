@@ -52,6 +52,14 @@ pub enum Error {
         /// What is wrong with it.
         message: String,
     },
+    /// A checkpoint is missing, of the wrong kind, damaged, or does not fit its manifest.
+    #[error("checkpoint {}: {message}", path.display())]
+    Checkpoint {
+        /// The checkpoint directory.
+        path: PathBuf,
+        /// What is wrong.
+        message: String,
+    },
     /// A cache or model file does not match what it is read for.
     #[error("{}: {message}", path.display())]
     Format {

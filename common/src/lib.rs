@@ -3,6 +3,7 @@
 //! - [`ngsim`]: parsing of both NGSIM layouts (export CSV and research `.txt`, plain or gzip),
 //!   window selection, conversion to SI units and the per-vehicle / per-frame [`ngsim::Dataset`].
 //! - [`action`]: the 20 meta-actions and their (Δv, Δφ).
+//! - [`checkpoint`]: checkpoint manifests and the checks of a weights file (no libtorch).
 //! - [`labels`]: rule-based and human decisions per (vehicle, frame).
 //! - [`predict`]: trajectory predictors and the on-disk prediction cache.
 //! - [`grid`]: the 60×13×3 context-aware occupancy grid and its compact encoding.
@@ -16,6 +17,7 @@
 //! `y` longitudinal in the direction of travel.
 
 pub mod action;
+pub mod checkpoint;
 pub mod env;
 pub mod error;
 pub mod evaluate;

@@ -4,124 +4,20 @@
 //! `safetensors.torch.load_file`) and `manifest.json` (model kind, step, configuration, data
 //! fingerprints, metrics, and the name, shape and dtype of every tensor). It is written into a
 //! temporary sibling directory, each file fsynced, then renamed into place, so a crash never
-//! leaves a half-written checkpoint under the final name.
+//! leaves a half-written checkpoint under the final name. The manifest types and the checks of
+//! the files' bytes are `pmp_common::checkpoint`'s (no libtorch there, so they are fuzzed
+//! under libFuzzer); this module adds what needs the tensors.
 
 use std::path::{Path, PathBuf};
 
-use serde::{Deserialize, Serialize};
 use tch::nn::VarStore;
 use tch::{Kind, Tensor};
 
 use crate::{Error, Result};
 
-/// Version of the checkpoint layout.
-pub const FORMAT_VERSION: u32 = 1;
-/// File name of the weights inside a checkpoint directory.
-pub const WEIGHTS_FILE: &str = "weights.safetensors";
-/// File name of the manifest inside a checkpoint directory.
-pub const MANIFEST_FILE: &str = "manifest.json";
-
-/// What a checkpoint holds.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum ModelKind {
-    /// Memory Neuron Network trajectory predictor.
-    Predictor,
-    /// Imitation network (encoder and decision heads).
-    Imitation,
-    /// Double DQN Q network (frozen encoder and Q head).
-    Ddqn,
-}
-
-impl std::fmt::Display for ModelKind {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.write_str(match self {
-            ModelKind::Predictor => "predictor",
-            ModelKind::Imitation => "imitation",
-            ModelKind::Ddqn => "ddqn",
-        })
-    }
-}
-
-/// Name, shape and dtype of one stored tensor.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct TensorSpec {
-    /// Variable name in the store (e.g. `encoder.conv1.weight`).
-    pub name: String,
-    /// Shape.
-    pub shape: Vec<i64>,
-    /// Element type (always `f32` today).
-    pub dtype: String,
-}
-
-/// A dataset a model was trained on, identified by content.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct DataFingerprint {
-    /// Window name, e.g. `us-101:0750-0805`.
-    pub window: String,
-    /// `Dataset::fingerprint()` in hex.
-    pub fingerprint: String,
-    /// Rows of the window.
-    pub rows: usize,
-}
-
-impl DataFingerprint {
-    /// The fingerprint of a dataset.
-    pub fn of(ds: &pmp_common::ngsim::Dataset) -> Self {
-        DataFingerprint {
-            window: ds.name.clone(),
-            fingerprint: format!("{:016x}", ds.fingerprint()),
-            rows: ds.rows(),
-        }
-    }
-}
-
-/// The JSON manifest of a checkpoint.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct Manifest {
-    /// Layout version ([`FORMAT_VERSION`]).
-    pub format: u32,
-    /// Model kind.
-    pub kind: ModelKind,
-    /// Training step (updates or epochs) that produced the weights; the weights version.
-    pub step: u64,
-    /// Creation time, Unix milliseconds.
-    pub created_unix_ms: u64,
-    /// The model's configuration (architecture and training settings).
-    pub config: serde_json::Value,
-    /// Data the model was trained on.
-    pub data: Vec<DataFingerprint>,
-    /// Evaluation metrics at save time.
-    pub metrics: serde_json::Value,
-    /// Every stored tensor.
-    pub tensors: Vec<TensorSpec>,
-    /// XXH3-64 of `weights.safetensors` (16 hex digits), checked when the checkpoint loads: a
-    /// damaged or truncated weights file is an error, never garbage weights. Checkpoints
-    /// written before the field load unchecked.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub weights_xxh3: Option<String>,
-}
-
-impl Manifest {
-    /// A manifest for `kind` at `step`; tensors are filled in by [`save`].
-    pub fn new(kind: ModelKind, step: u64, config: serde_json::Value) -> Manifest {
-        let created_unix_ms = std::time::SystemTime::now()
-            .duration_since(std::time::UNIX_EPOCH)
-            .map(|d| d.as_millis() as u64)
-            .unwrap_or(0);
-        Manifest {
-            format: FORMAT_VERSION,
-            kind,
-            step,
-            created_unix_ms,
-            config,
-            data: Vec::new(),
-            metrics: serde_json::Value::Null,
-            tensors: Vec::new(),
-            weights_xxh3: None,
-        }
-    }
-}
+pub use pmp_common::checkpoint::{
+    DataFingerprint, FORMAT_VERSION, MANIFEST_FILE, Manifest, ModelKind, TensorSpec, WEIGHTS_FILE,
+};
 
 fn sorted_variables(vs: &VarStore) -> Vec<(String, Tensor)> {
     let mut vars: Vec<(String, Tensor)> = vs.variables().into_iter().collect();
@@ -189,25 +85,9 @@ pub fn save_with(
     Ok(dir.to_path_buf())
 }
 
-/// Reads the manifest of checkpoint `dir`.
+/// Reads the manifest of checkpoint `dir` ([`pmp_common::checkpoint::load_manifest`]).
 pub fn load_manifest(dir: &Path) -> Result<Manifest> {
-    let path = dir.join(MANIFEST_FILE);
-    let bytes = std::fs::read(&path).map_err(|e| {
-        if e.kind() == std::io::ErrorKind::NotFound {
-            Error::checkpoint(dir, format!("no {MANIFEST_FILE}: not a checkpoint directory"))
-        } else {
-            Error::io(&path, e)
-        }
-    })?;
-    let m: Manifest = serde_json::from_slice(&bytes)
-        .map_err(|e| Error::checkpoint(dir, format!("{MANIFEST_FILE}: {e}")))?;
-    if m.format != FORMAT_VERSION {
-        return Err(Error::checkpoint(
-            dir,
-            format!("format version {} (this build reads {FORMAT_VERSION})", m.format),
-        ));
-    }
-    Ok(m)
+    Ok(pmp_common::checkpoint::load_manifest(dir)?)
 }
 
 /// Loads checkpoint `dir` into `vs`, which must hold exactly the checkpoint's variables with
@@ -224,29 +104,9 @@ pub fn load_partial(dir: &Path, kind: ModelKind, vs: &mut VarStore) -> Result<Ma
 }
 
 fn load_inner(dir: &Path, kind: ModelKind, vs: &mut VarStore, partial: bool) -> Result<Manifest> {
-    let manifest = load_manifest(dir)?;
-    if manifest.kind != kind {
-        return Err(Error::checkpoint(
-            dir,
-            format!("holds a {} model, expected a {kind} model", manifest.kind),
-        ));
-    }
-    let weights = dir.join(WEIGHTS_FILE);
-    if !weights.exists() {
-        return Err(Error::checkpoint(dir, format!("no {WEIGHTS_FILE}")));
-    }
-    if let Some(want) = &manifest.weights_xxh3 {
-        let bytes = std::fs::read(&weights).map_err(|e| Error::io(&weights, e))?;
-        let got = format!("{:016x}", xxhash_rust::xxh3::xxh3_64(&bytes));
-        if &got != want {
-            return Err(Error::checkpoint(
-                dir,
-                format!(
-                    "{WEIGHTS_FILE}: checksum {got} is not the manifest's {want} (a damaged or truncated file)"
-                ),
-            ));
-        }
-    }
+    // The manifest and the weights file's bytes are checked before libtorch sees the file.
+    let pmp_common::checkpoint::Checked { manifest, weights, .. } =
+        pmp_common::checkpoint::open(dir, kind)?;
     let stored: std::collections::HashMap<String, Tensor> = Tensor::read_safetensors(&weights)
         .map_err(|e| Error::checkpoint(dir, format!("{WEIGHTS_FILE}: {e}")))?
         .into_iter()
@@ -282,22 +142,7 @@ fn load_inner(dir: &Path, kind: ModelKind, vs: &mut VarStore, partial: bool) -> 
 
 /// Checkpoint directories under `root` (those holding a manifest), sorted by name.
 pub fn list(root: &Path) -> Result<Vec<(PathBuf, Manifest)>> {
-    let mut out = Vec::new();
-    let entries = match std::fs::read_dir(root) {
-        Ok(e) => e,
-        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(out),
-        Err(e) => return Err(Error::io(root, e)),
-    };
-    for entry in entries {
-        let entry = entry.map_err(|e| Error::io(root, e))?;
-        let path = entry.path();
-        let hidden = entry.file_name().to_string_lossy().starts_with('.');
-        if path.is_dir() && !hidden && path.join(MANIFEST_FILE).exists() {
-            out.push((path.clone(), load_manifest(&path)?));
-        }
-    }
-    out.sort_by(|a, b| a.0.cmp(&b.0));
-    Ok(out)
+    Ok(pmp_common::checkpoint::list(root)?)
 }
 
 #[cfg(test)]

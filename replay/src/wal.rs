@@ -112,6 +112,25 @@ pub(crate) enum Record {
 }
 
 const HEADER: usize = 12;
+
+/// Appends one record frame of `payload` to `out`: its length (u32 LE), its XXH3-64 (LE),
+/// the payload.
+fn push_frame(out: &mut Vec<u8>, payload: &[u8]) {
+    out.extend_from_slice(&(payload.len() as u32).to_le_bytes());
+    out.extend_from_slice(&xxhash_rust::xxh3::xxh3_64(payload).to_le_bytes());
+    out.extend_from_slice(payload);
+}
+
+/// A log segment of record `payloads` (each a kind byte and its body), every frame's length
+/// and checksum right: what the fuzz harnesses give the reader so that mutated payloads
+/// reach the record decoder.
+pub fn frame_payloads<P: AsRef<[u8]>>(payloads: &[P]) -> Vec<u8> {
+    let mut out = Vec::new();
+    for p in payloads {
+        push_frame(&mut out, p.as_ref());
+    }
+    out
+}
 /// Largest record accepted when reading: a whole gRPC message and its kind byte.
 const MAX_RECORD: usize = pmp_proto::MAX_MESSAGE_BYTES + 64;
 
@@ -142,9 +161,7 @@ impl Record {
             }
         }
         let mut out = Vec::with_capacity(HEADER + payload.len());
-        out.extend_from_slice(&(payload.len() as u32).to_le_bytes());
-        out.extend_from_slice(&xxhash_rust::xxh3::xxh3_64(&payload).to_le_bytes());
-        out.extend_from_slice(&payload);
+        push_frame(&mut out, &payload);
         out
     }
 

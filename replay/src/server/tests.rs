@@ -395,18 +395,6 @@ async fn a_snapshot_that_cannot_be_written_keeps_the_old_one_and_loses_nothing()
     assert_eq!((s.size, s.actors[0].last_sequence), (15, 5));
 }
 
-/// Re-frames log records `[u32 length][u64 XXH3-64][payload]` (so that mutated payloads pass
-/// the checksum and reach the decoders).
-fn frame_payloads(payloads: &[Vec<u8>]) -> Vec<u8> {
-    let mut out = Vec::new();
-    for p in payloads {
-        out.extend_from_slice(&(p.len() as u32).to_le_bytes());
-        out.extend_from_slice(&xxhash_rust::xxh3::xxh3_64(p).to_le_bytes());
-        out.extend_from_slice(p);
-    }
-    out
-}
-
 /// The payloads of a log segment's records.
 fn payloads(seg: &[u8]) -> Vec<Vec<u8>> {
     let mut out = Vec::new();
@@ -445,12 +433,21 @@ async fn fuzz_the_snapshot_and_log_readers() {
     let seg = std::fs::read(&seg_path).unwrap();
     let records = payloads(&seg);
     assert!(records.len() >= 4, "{} records", records.len());
-    let start = |snap_bytes: &[u8], seg_bytes: &[u8]| -> fuzz::Outcome {
+    // A service on this snapshot (none: `None`) and this one log segment.
+    let start = |snap_bytes: Option<&[u8]>, seg_bytes: &[u8]| -> fuzz::Outcome {
         // Only these two files: a service that started may have opened a new segment.
         for (_, p) in wal::segments(&base).unwrap() {
             std::fs::remove_file(p).unwrap();
         }
-        std::fs::write(&base, snap_bytes).unwrap();
+        match snap_bytes {
+            Some(b) => std::fs::write(&base, b).unwrap(),
+            None => std::fs::remove_file(&base)
+                .or_else(|e| match e.kind() {
+                    std::io::ErrorKind::NotFound => Ok(()),
+                    _ => Err(e),
+                })
+                .unwrap(),
+        }
         std::fs::write(&seg_path, seg_bytes).unwrap();
         match ReplayService::new(cfg.clone(), &Registry::new()) {
             Ok(svc) => {
@@ -465,18 +462,20 @@ async fn fuzz_the_snapshot_and_log_readers() {
         }
     };
     let iters = fuzz::iterations(1_500);
-    let raw =
-        fuzz::run("replay-snapshot-raw", std::slice::from_ref(&snap), iters, 5, |b| start(b, &seg));
+    let raw = fuzz::run("replay-snapshot-raw", std::slice::from_ref(&snap), iters, 5, |b| {
+        start(Some(b), &seg)
+    });
     assert!(raw.refused > 0, "{raw}");
     let body = snap[..snap.len() - 8].to_vec();
     let fixed = fuzz::run("replay-snapshot", &[body], iters, 6, |b| {
         let mut file = b.to_vec();
         file.extend_from_slice(&xxhash_rust::xxh3::xxh3_64(b).to_le_bytes());
-        start(&file, &seg)
+        start(Some(&file), &seg)
     });
     assert!(fixed.refused > 0 && fixed.accepted > 0, "{fixed}");
-    let raw_log =
-        fuzz::run("replay-log-raw", std::slice::from_ref(&seg), iters, 7, |b| start(&snap, b));
+    let raw_log = fuzz::run("replay-log-raw", std::slice::from_ref(&seg), iters, 7, |b| {
+        start(Some(&snap), b)
+    });
     // Cuts and damage at the tail are torn writes (dropped); damage before acknowledged
     // records is refused.
     assert!(raw_log.accepted > 0 && raw_log.refused > 0, "{raw_log}");
@@ -488,9 +487,45 @@ async fn fuzz_the_snapshot_and_log_readers() {
         let framed = fuzz::run(&name, std::slice::from_ref(rec), per, 10 + i as u64, |payload| {
             let mut recs = records.clone();
             recs[i] = payload.to_vec();
-            start(&snap, &frame_payloads(&recs))
+            start(Some(&snap), &wal::frame_payloads(&recs))
         });
         refused += framed.refused;
     }
     assert!(refused > 0, "no mutated record was refused");
+    // The whole record list mutated (records dropped, repeated, cut, joined), each re-framed,
+    // without a snapshot: the seed of the coverage-guided `replay_log_records` target, in its
+    // list format (each payload's length as u32 LE, then the payload). The records of a
+    // service that never took a snapshot, so that the list stands on its own.
+    let fresh = tempfile::tempdir().unwrap();
+    let fresh_cfg = logged(fresh.path(), WalSync::Write);
+    let svc = ReplayService::new(fresh_cfg.clone(), &Registry::new()).unwrap();
+    insert_all(&svc, "a", 1..=2).await;
+    insert_all(&svc, "b", 1..=2).await;
+    svc.reset(Request::new(ResetRequest { phase: 1, keep_items: true, embedding_dim: 0 }))
+        .await
+        .unwrap();
+    svc.sample(Request::new(SampleRequest { batch_size: 4, timeout_ms: 100 })).await.unwrap();
+    drop(svc);
+    let base = fresh_cfg.snapshot.unwrap();
+    let (_, fresh_seg) = wal::segments(&base).unwrap().pop().unwrap();
+    let list: Vec<u8> = payloads(&std::fs::read(fresh_seg).unwrap())
+        .iter()
+        .flat_map(|r| (r.len() as u32).to_le_bytes().into_iter().chain(r.iter().copied()))
+        .collect();
+    let listed = fuzz::run("replay-log-records", &[list], iters, 9, |b| {
+        start(None, &wal::frame_payloads(&split_list(b)))
+    });
+    assert!(listed.accepted > 0 && listed.refused > 0, "{listed}");
+}
+
+/// Payloads of a record list (each a u32 LE length, then that many bytes; a length past the
+/// end takes the rest), as `fuzz/fuzz_targets/replay_log_records.rs` splits its input.
+fn split_list(mut b: &[u8]) -> Vec<&[u8]> {
+    let mut out = Vec::new();
+    while let Some((len, rest)) = b.split_first_chunk::<4>() {
+        let n = (u32::from_le_bytes(*len) as usize).min(rest.len());
+        out.push(&rest[..n]);
+        b = &rest[n..];
+    }
+    out
 }
