@@ -23,15 +23,72 @@ struct OpenLease {
     cruise_dropped: u64,
 }
 
-/// Lease requests in flight at most (renewals aside): with the learner's default cap of 8
-/// episodes a lease, enough to keep 16 environments supplied by one round trip.
+/// Lease requests in flight at most (renewals aside) near the learner: with the learner's
+/// default cap of 8 episodes a lease, enough to keep 16 environments supplied by one round
+/// trip.
 const MAX_LEASE_REQUESTS: usize = 4;
+/// Lease requests in flight at most for an actor whose episodes per round trip need more
+/// ([`LeaseAhead`]).
+const MAX_LEASE_REQUESTS_FAR: usize = 16;
 
-/// A lease request on its way: its answer, whether it asked for episodes, whether it renews.
+/// A lease request on its way: its answer, whether it asked for episodes, whether it renews,
+/// when it was sent.
 struct Asking {
     rx: std::sync::mpsc::Receiver<Result<Lease>>,
     more: bool,
     renew: bool,
+    sent: Instant,
+}
+
+/// How many episodes an actor holds ahead: two per environment, or, where more end during a
+/// lease round trip (an actor far from its learner), twice the episodes that end in one round
+/// trip at the recent rate. The factor two lets a supply-bound actor's ahead grow round trip
+/// by round trip until the environments, not the leases, bound it.
+#[derive(Debug, Clone)]
+pub(crate) struct LeaseAhead {
+    envs: usize,
+    /// Lease round trip (request to answer), exponentially averaged; 0 before the first.
+    rtt_s: f64,
+    /// Episodes ended per second, averaged over windows of at least a second.
+    rate: f64,
+    window_start: Option<Instant>,
+    window_ended: u64,
+}
+
+impl LeaseAhead {
+    pub(crate) fn new(envs: usize) -> LeaseAhead {
+        LeaseAhead { envs: envs.max(1), rtt_s: 0.0, rate: 0.0, window_start: None, window_ended: 0 }
+    }
+
+    /// A lease request sent at `sent` was answered at `now`.
+    pub(crate) fn answered(&mut self, sent: Instant, now: Instant) {
+        let s = now.saturating_duration_since(sent).as_secs_f64();
+        self.rtt_s = if self.rtt_s == 0.0 { s } else { 0.8 * self.rtt_s + 0.2 * s };
+    }
+
+    /// `k` episodes ended at `now`.
+    pub(crate) fn ended(&mut self, k: u64, now: Instant) {
+        let start = *self.window_start.get_or_insert(now);
+        self.window_ended += k;
+        let w = now.saturating_duration_since(start).as_secs_f64();
+        if w >= 1.0 {
+            let r = self.window_ended as f64 / w;
+            self.rate = if self.rate == 0.0 { r } else { 0.5 * self.rate + 0.5 * r };
+            self.window_start = Some(now);
+            self.window_ended = 0;
+        }
+    }
+
+    /// Episodes to hold ahead (waiting in leases or asked for).
+    pub(crate) fn target(&self) -> usize {
+        let per_trip = (2.0 * self.rate * self.rtt_s).ceil();
+        (2 * self.envs).max(if per_trip.is_finite() { per_trip as usize } else { 0 })
+    }
+
+    /// Lease requests in flight at most, for leases of `lease_size` episodes.
+    pub(crate) fn max_requests(&self, lease_size: usize) -> usize {
+        self.target().div_ceil(lease_size.max(1)).clamp(MAX_LEASE_REQUESTS, MAX_LEASE_REQUESTS_FAR)
+    }
 }
 
 pub(super) struct EnvLoop {
@@ -166,6 +223,7 @@ impl EnvLoop {
         // request flies alone), and the lease completions not yet answered.
         let mut asking: Vec<Asking> = Vec::new();
         let mut lease_size = 2 * n;
+        let mut ahead = LeaseAhead::new(n);
         let mut completing: Vec<tokio::task::JoinHandle<()>> = Vec::new();
         let mut env_steps = 0u64;
         // The exploration clock: all actors' environment steps as the learner last counted
@@ -197,20 +255,21 @@ impl EnvLoop {
                 }
             }
             self.sh.metrics.weights_version.set(net.version() as f64);
-            // Lease ahead (keep two episodes waiting per environment), and renew the open
-            // leases every third of their timeout. The requests run on the runtime while
-            // the environments step; the loop waits for an answer only when it has nothing
-            // to step (an actor far from its learner loses no time to the round trip). As
-            // many requests fly at once as it takes to fill the environments at the size of
-            // the last lease (the learner caps a lease at its `lease_episodes`), at most
-            // MAX_LEASE_REQUESTS: a far actor is not held to one lease per round trip.
+            // Lease ahead (keep two episodes waiting per environment, more when more end
+            // in a round trip: LeaseAhead), and renew the open leases every third of their
+            // timeout. The requests run on the runtime while the environments step; the loop
+            // waits for an answer only when it has nothing to step (an actor far from its
+            // learner loses no time to the round trip). As many requests fly at once as it
+            // takes to hold that many at the size of the last lease (the learner caps a
+            // lease at its `lease_episodes`): a far actor is not held to one lease per
+            // round trip.
             let waiting: usize = leases.iter().map(|l| l.pending.len()).sum();
             let flying = asking.iter().filter(|a| a.more).count();
             let renew_due = !leases.is_empty()
                 && last_renewal.elapsed() >= renew_every
                 && !asking.iter().any(|a| a.renew);
-            let more = flying < MAX_LEASE_REQUESTS
-                && waiting + flying * lease_size < 2 * n
+            let more = flying < ahead.max_requests(lease_size)
+                && waiting + flying * lease_size < ahead.target()
                 && Instant::now() >= next_lease_at;
             if renew_due || more {
                 request_id += 1;
@@ -227,7 +286,12 @@ impl EnvLoop {
                 if renew_due {
                     last_renewal = Instant::now();
                 }
-                asking.push(Asking { rx: self.ask_lease(req), more, renew: renew_due });
+                asking.push(Asking {
+                    rx: self.ask_lease(req),
+                    more,
+                    renew: renew_due,
+                    sent: Instant::now(),
+                });
             }
             let mut k = 0;
             while k < asking.len() {
@@ -251,7 +315,11 @@ impl EnvLoop {
                     k += 1;
                     continue;
                 };
-                let more = asking.remove(k).more;
+                let answered = asking.remove(k);
+                let more = answered.more;
+                if more {
+                    ahead.answered(answered.sent, Instant::now());
+                }
                 let lease = lease?;
                 if lease.env_steps > clock_base {
                     clock_base = lease.env_steps;
@@ -321,6 +389,7 @@ impl EnvLoop {
                 self.sh.metrics.cruise_dropped.inc();
             }
             self.sh.metrics.env_steps.add(step.stepped.len() as u64);
+            ahead.ended(step.ended.len() as u64, Instant::now());
             for end in &step.ended {
                 episodes += 1;
                 self.sh.metrics.episodes.inc();
@@ -397,5 +466,37 @@ impl EnvLoop {
             elapsed_s: t0.elapsed().as_secs_f64(),
             stopped_by: stopped_by.into(),
         })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_far_actor_holds_the_episodes_of_two_round_trips_ahead() {
+        let t0 = Instant::now();
+        let at = |ms: u64| t0 + Duration::from_millis(ms);
+        let mut a = LeaseAhead::new(16);
+        // Before any measurement: two per environment, in at most 4 leases of 8.
+        assert_eq!((a.target(), a.max_requests(8)), (32, MAX_LEASE_REQUESTS));
+        // Near the learner (5 ms round trip, 100 episodes/s): still two per environment.
+        a.answered(t0, at(5));
+        for k in 0..=20 {
+            a.ended(10, at(100 * k));
+        }
+        assert_eq!(a.target(), 32);
+        // 500 ms round trip at about 100 episodes/s (the first window counts its first
+        // call too): about 100 episodes ahead, in 13 or 14 leases of 8.
+        let mut far = LeaseAhead::new(16);
+        far.answered(t0, at(500));
+        for k in 0..=20 {
+            far.ended(10, at(100 * k));
+        }
+        assert!((100..=110).contains(&far.target()), "{far:?}");
+        assert!((13..=14).contains(&far.max_requests(8)), "{far:?}");
+        // Farther still: capped.
+        far.answered(t0, at(5_000));
+        assert_eq!(far.max_requests(8), MAX_LEASE_REQUESTS_FAR);
     }
 }

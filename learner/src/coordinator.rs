@@ -7,7 +7,8 @@
 //! back to the pool (its episodes are handed out again), and a late completion of it is
 //! acknowledged as expired and not counted. A phase is done when all its passes are completed
 //! *and* the learner has made its update budget in the phase; while the updates are still
-//! owed, the pool refills with further passes so that actors keep collecting. The learner then
+//! owed, the pool refills with further passes as soon as it runs empty (not when the leases
+//! out are back), so that actors keep collecting. The learner then
 //! checkpoints, evaluates, resets the replay and moves on; after the last phase the run is
 //! finished and leases answer `finished`.
 //!
@@ -442,7 +443,10 @@ impl Coordinator {
     }
 
     /// Whether the current phase may end, given the learner's total updates; refills the
-    /// pool with another pass when the episodes are done but updates are still owed.
+    /// pool with further passes when it runs empty while updates are still owed, without
+    /// waiting for the leases still out: a pass's last episodes (the longest ones, or an
+    /// actor's behind a slow link) must not idle every other environment until they are
+    /// completed. An episode may then be in two leases at once, driven by two actors.
     pub fn phase_done(&mut self, updates: u64) -> bool {
         if self.finished {
             return false;
@@ -451,7 +455,7 @@ impl Coordinator {
         let required = p.episodes.len() as u64 * u64::from(p.cfg.passes);
         let episodes_done = p.completed >= required;
         let updates_done = updates.saturating_sub(p.updates_at_start) >= p.cfg.updates;
-        if episodes_done && !updates_done && p.pool.is_empty() && self.leases.is_empty() {
+        if !updates_done && p.pool.is_empty() {
             let c = self.current;
             self.fill_pool(c);
         }
@@ -706,6 +710,27 @@ mod tests {
         c.advance(5);
         assert!(c.finished());
         assert_eq!(c.lease("a", 9, 8, t0), LeaseAnswer::Finished);
+    }
+
+    #[test]
+    fn the_next_pass_is_offered_while_the_last_leases_are_still_out() {
+        let t0 = Instant::now();
+        let mut c = Coordinator::new(cfg(5), vec![vec![1, 2, 3], vec![7]]).unwrap();
+        let far = granted(c.lease("far", 1, 8, t0));
+        let near = granted(c.lease("near", 1, 8, t0));
+        assert_eq!((far.episodes.len(), near.episodes.len()), (2, 1));
+        assert_eq!(c.complete("near", near.id, &[1.0], t0), Completion::Counted);
+        // The far actor's lease is still out; updates are owed: the next pass is in the pool
+        // at once, not after the far actor's completion comes back.
+        assert!(!c.phase_done(1));
+        let again = granted(c.lease("near", 2, 8, t0));
+        assert_eq!(again.episodes, vec![1, 2]);
+        // Both passes complete; the phase ends once its updates are made too.
+        c.complete("far", far.id, &[2.0, 3.0], t0);
+        c.complete("near", again.id, &[2.0, 3.0], t0);
+        assert!(!c.phase_done(4));
+        assert!(c.phase_done(5));
+        assert_eq!(c.progress(5)[0].completed, 5);
     }
 
     #[test]

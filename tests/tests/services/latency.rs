@@ -214,9 +214,10 @@ fn actors_a_hundred_milliseconds_away_stream_learn_and_lose_nothing_acknowledged
     }
     // The environment thread never waits for a round trip while it has episodes to step
     // (leases and their completions are asked for ahead, on the runtime): behind the pure
-    // delay the far actor keeps most of the near one's pace (61-97 % measured; what is left
-    // is one lease of 8 episodes per round trip). When it waited for each lease and
-    // completion it made 16-18 % of it on this link (docs/performance.md).
+    // delay the far actor keeps most of the near one's pace (97-113 % measured with 4
+    // environments; 73-79 % behind 250 ms each way with 16, where it holds the episodes of
+    // two round trips ahead). When it waited for each lease and completion it made 16-18 %
+    // of it on this link (docs/performance.md).
     let (near_rate, far_rate) = (rate(&reports[0].1), rate(&reports[1].1));
     assert!(
         far_rate >= 0.4 * near_rate,
