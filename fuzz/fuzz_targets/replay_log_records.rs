@@ -12,15 +12,9 @@ mod replay_common;
 use libfuzzer_sys::fuzz_target;
 
 fuzz_target!(|data: &[u8]| {
-    let mut payloads = Vec::new();
-    let mut b = data;
-    while let Some((len, rest)) = b.split_first_chunk::<4>() {
-        let n = (u32::from_le_bytes(*len) as usize).min(rest.len());
-        payloads.push(&rest[..n]);
-        b = &rest[n..];
-    }
     replay_common::clear();
     let base = replay_common::config().snapshot.expect("a snapshot path");
+    let payloads = pmp_replay::wal::split_payload_list(data);
     let segment = pmp_replay::wal::frame_payloads(&payloads);
     std::fs::write(pmp_replay::wal::segment_path(&base, 1), segment).expect("scratch file");
     replay_common::start();

@@ -131,6 +131,19 @@ pub fn frame_payloads<P: AsRef<[u8]>>(payloads: &[P]) -> Vec<u8> {
     }
     out
 }
+
+/// The payloads of a record list as the fuzz harnesses write one (the input of the
+/// `replay_log_records` target): each payload's length as u32 LE, then the payload; a length
+/// past the end takes the rest.
+pub fn split_payload_list(mut bytes: &[u8]) -> Vec<&[u8]> {
+    let mut out = Vec::new();
+    while let Some((len, rest)) = bytes.split_first_chunk::<4>() {
+        let n = (u32::from_le_bytes(*len) as usize).min(rest.len());
+        out.push(&rest[..n]);
+        bytes = &rest[n..];
+    }
+    out
+}
 /// Largest record accepted when reading: a whole gRPC message and its kind byte.
 const MAX_RECORD: usize = pmp_proto::MAX_MESSAGE_BYTES + 64;
 

@@ -513,19 +513,7 @@ async fn fuzz_the_snapshot_and_log_readers() {
         .flat_map(|r| (r.len() as u32).to_le_bytes().into_iter().chain(r.iter().copied()))
         .collect();
     let listed = fuzz::run("replay-log-records", &[list], iters, 9, |b| {
-        start(None, &wal::frame_payloads(&split_list(b)))
+        start(None, &wal::frame_payloads(&wal::split_payload_list(b)))
     });
     assert!(listed.accepted > 0 && listed.refused > 0, "{listed}");
-}
-
-/// Payloads of a record list (each a u32 LE length, then that many bytes; a length past the
-/// end takes the rest), as `fuzz/fuzz_targets/replay_log_records.rs` splits its input.
-fn split_list(mut b: &[u8]) -> Vec<&[u8]> {
-    let mut out = Vec::new();
-    while let Some((len, rest)) = b.split_first_chunk::<4>() {
-        let n = (u32::from_le_bytes(*len) as usize).min(rest.len());
-        out.push(&rest[..n]);
-        b = &rest[n..];
-    }
-    out
 }
