@@ -149,6 +149,9 @@ pub struct Checked {
     pub manifest: Manifest,
     /// The weights file.
     pub weights: PathBuf,
+    /// Its bytes, as checked: what a loader makes the tensors from (the file is read once, so
+    /// what was checked is what is loaded).
+    pub bytes: Vec<u8>,
     /// The weights file's tensors, in the order of their bytes.
     pub tensors: Vec<StoredTensor>,
 }
@@ -202,7 +205,7 @@ pub fn open(dir: &Path, kind: ModelKind) -> Result<Checked> {
         Err(e) => return Err(Error::io(&weights, e)),
     };
     let tensors = check_weights(dir, &manifest, &bytes)?;
-    Ok(Checked { manifest, weights, tensors })
+    Ok(Checked { manifest, weights, bytes, tensors })
 }
 
 /// Checkpoint directories under `root` (those holding a manifest), sorted by name.

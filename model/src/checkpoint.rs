@@ -104,13 +104,18 @@ pub fn load_partial(dir: &Path, kind: ModelKind, vs: &mut VarStore) -> Result<Ma
 }
 
 fn load_inner(dir: &Path, kind: ModelKind, vs: &mut VarStore, partial: bool) -> Result<Manifest> {
-    // The manifest and the weights file's bytes are checked before libtorch sees the file.
-    let pmp_common::checkpoint::Checked { manifest, weights, .. } =
+    // The manifest and the weights file's bytes are checked before libtorch sees them; the
+    // tensors are made from those same bytes (the file is read once).
+    let pmp_common::checkpoint::Checked { manifest, bytes, .. } =
         pmp_common::checkpoint::open(dir, kind)?;
-    let stored: std::collections::HashMap<String, Tensor> = Tensor::read_safetensors(&weights)
-        .map_err(|e| Error::checkpoint(dir, format!("{WEIGHTS_FILE}: {e}")))?
+    let unreadable =
+        |e: &dyn std::fmt::Display| Error::checkpoint(dir, format!("{WEIGHTS_FILE}: {e}"));
+    let views = safetensors::SafeTensors::deserialize(&bytes).map_err(|e| unreadable(&e))?;
+    let stored: std::collections::HashMap<String, Tensor> = views
+        .tensors()
         .into_iter()
-        .collect();
+        .map(|(name, view)| Tensor::try_from(view).map(|t| (name, t)).map_err(|e| unreadable(&e)))
+        .collect::<Result<_>>()?;
     let vars = sorted_variables(vs);
     for (name, var) in &vars {
         let Some(t) = stored.get(name) else {
