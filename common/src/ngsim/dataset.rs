@@ -292,12 +292,12 @@ impl Dataset {
         }
         check_extent(&name, &rows, report)?;
         if let Some(tracks) = Self::tracks(&rows, true) {
-            return Ok(Self::build(name, location, origin_ms, report, &rows, tracks));
+            return Ok(Self::build(name, location, origin_ms, report, rows, tracks));
         }
         let kept = Rows::from(Self::validate(&name, rows.into_vec(), report, lenient)?);
         // Validated rows are sorted and gap-free, so the tracks follow without checks.
         let tracks = Self::tracks(&kept, false).unwrap_or_default();
-        Ok(Self::build(name, location, origin_ms, report, &kept, tracks))
+        Ok(Self::build(name, location, origin_ms, report, kept, tracks))
     }
 
     /// The tracks of rows sorted by vehicle and frame. With `check`, `None` as soon as the rows
@@ -416,43 +416,50 @@ impl Dataset {
 
     /// Indexes validated rows with their `tracks`: the per-row columns, and the frame index
     /// beside them.
+    ///
+    /// The rows are consumed a chunk at a time, each chunk freed as soon as its columns are
+    /// written, and the frame index is built after the last: the columns and the index then
+    /// take most of their pages from the rows just freed, which the kernel hands out again at
+    /// once, instead of pages never touched before (on a virtual machine whose host reclaims
+    /// free memory, a fresh page costs ten times more than a recycled one; see
+    /// docs/performance.md, "Parser").
     fn build(
         name: String,
         location: Location,
         origin_ms: i64,
         report: &ParseReport,
-        rows: &Rows,
+        rows: Rows,
         tracks: Vec<Track>,
     ) -> Dataset {
-        fn column<T>(rows: &Rows, f: impl Fn(&RawRow) -> T) -> Vec<T> {
-            let mut v = crate::mem::huge_vec(rows.len());
-            for chunk in rows.chunks() {
-                v.extend(chunk.iter().map(&f));
-            }
-            v
-        }
-        // Two halves of about equal work: positions and the frame index over them, and the
-        // other columns.
-        let ((x, y, (first_frame, frame_count, index)), (speed, accel, lane, track_of_row)) =
+        let n = rows.len();
+        let (mut x, mut y) = (crate::mem::huge_vec(n), crate::mem::huge_vec(n));
+        let (mut speed, mut accel) = (crate::mem::huge_vec(n), crate::mem::huge_vec(n));
+        let mut lane = crate::mem::huge_vec(n);
+        for chunk in rows.into_chunks() {
+            // Two halves of about equal work: the positions, and the other columns.
             rayon::join(
                 || {
-                    let (x, y) = (column(rows, |r| r.x), column(rows, |r| r.y));
-                    let index = Self::frame_index(&tracks, &x, &y);
-                    (x, y, index)
+                    x.extend(chunk.iter().map(|r| r.x));
+                    y.extend(chunk.iter().map(|r| r.y));
                 },
                 || {
-                    let mut track_of_row = crate::mem::huge_vec(rows.len());
-                    for (ti, t) in tracks.iter().enumerate() {
-                        track_of_row.extend(std::iter::repeat_n(ti as u32, t.len as usize));
-                    }
-                    (
-                        column(rows, |r| r.speed),
-                        column(rows, |r| r.accel),
-                        column(rows, |r| r.lane),
-                        track_of_row,
-                    )
+                    speed.extend(chunk.iter().map(|r| r.speed));
+                    accel.extend(chunk.iter().map(|r| r.accel));
+                    lane.extend(chunk.iter().map(|r| r.lane));
                 },
             );
+            drop(chunk);
+        }
+        let ((first_frame, frame_count, index), track_of_row) = rayon::join(
+            || Self::frame_index(&tracks, &x, &y),
+            || {
+                let mut track_of_row = crate::mem::huge_vec(n);
+                for (ti, t) in tracks.iter().enumerate() {
+                    track_of_row.extend(std::iter::repeat_n(ti as u32, t.len as usize));
+                }
+                track_of_row
+            },
+        );
         let by_vehicle = tracks.iter().enumerate().map(|(i, t)| (t.vehicle, i as u32)).collect();
         Dataset {
             name,

@@ -303,6 +303,12 @@ impl Rows {
         self.chunks.iter().map(|c| c.rows.as_slice())
     }
 
+    /// The chunks' rows in order (`line` relative to each chunk's base), each chunk given up
+    /// to its taker, who frees it when done with it.
+    pub(crate) fn into_chunks(self) -> impl Iterator<Item = Vec<RawRow>> {
+        self.chunks.into_iter().map(|c| c.rows)
+    }
+
     /// Appends a chunk whose rows' lines count from `line_base`.
     fn push_chunk(&mut self, rows: Vec<RawRow>, line_base: u64) {
         if !rows.is_empty() {
