@@ -31,10 +31,11 @@ step() { echo; echo "==> $*  (load average: $(cut -d' ' -f1-3 /proc/loadavg))"; 
 step "machine probe"
 .venv/bin/python scripts/bench_table.py --probe "$OUT"
 
-step "criterion: environment, grids, encoder, replay draw, learner"
+step "criterion: environment, grids, parser, encoder, replay draw, learner"
 cargo build --release --bins
 cargo bench -p pmp-common --bench env -- "${CRIT[@]}"
 cargo bench -p pmp-common --bench grid -- "${CRIT[@]}" step_mask_and_build_pmp
+cargo bench -p pmp-common --bench parse -- "${CRIT[@]}"
 cargo bench -p pmp-model --bench encoder -- "${CRIT[@]}" encoder_forward_1_core/64
 cargo bench -p pmp-replay --bench sample -- "${CRIT[@]}" draw_uniform/1048576
 for t in 1 2; do

@@ -40,7 +40,7 @@ def load(path):
 
 
 def criterion(root):
-    """full_id -> (median seconds per iteration, elements per iteration)."""
+    """full_id -> (median seconds per iteration, elements or bytes per iteration)."""
     out = {}
     for dirpath, _, files in os.walk(root):
         if os.path.basename(dirpath) != "new" or "estimates.json" not in files:
@@ -49,7 +49,8 @@ def criterion(root):
             b = json.load(f)
         with open(os.path.join(dirpath, "estimates.json")) as f:
             e = json.load(f)
-        elems = (b.get("throughput") or {}).get("Elements", 1)
+        tp = b.get("throughput") or {}
+        elems = tp.get("Elements", tp.get("Bytes", 1))
         out[b["full_id"]] = (e["median"]["point_estimate"] * 1e-9, elems)
     return out
 
@@ -108,6 +109,11 @@ def main():
             f"{parse['ratio_wall']:.1f}×", "–", "–", "make bench-parse")
     else:
         row("parse + index", "not run", "pandas.read_csv", "–", "≥ 10× pandas", "–", "make bench-parse")
+    fast = per_s(crit, "parse/fast_export_lines/us101-excerpt")
+    if fast:
+        frac = f"{fast / 1e9 / copy_gbs:.1%} of a 1-thread copy" if copy_gbs else "–"
+        row("parse compute alone, one core, in memory (fast path, real excerpt)", f"{fast / 1e6:,.0f} MB/s",
+            "memory copy, 1 thread", frac, "–", "–", "cargo bench -p pmp-common --bench parse")
 
     # Environment and grids.
     for name, label in (("excerpt", "real excerpt"), ("dense_synthetic", "dense synthetic")):

@@ -13,7 +13,7 @@ mod window;
 pub use dataset::{BIN_M, Dataset, Occupant, Track};
 pub use parse::{
     EXPORT_COLUMNS, Layout, MAX_SKIP_DETAILS, ParseOptions, ParseReport, RESEARCH_COLUMNS, RawRow,
-    Rows, Skipped, parse_f64, parse_int, read_rows,
+    Rows, Skipped, fast_export_lines, parse_f64, parse_int, read_rows,
 };
 pub use window::{Location, WindowSelect, WindowSpec, nominal_start_ms, window_name};
 
