@@ -387,6 +387,77 @@ fn dashboard_metrics(json: &str) -> std::collections::BTreeSet<String> {
     names
 }
 
+/// The ways the dashboard's queries misuse a metric's type, as the services export it
+/// (`# TYPE` lines of `exported`): a counter plotted raw (it only ever grows), a gauge or an
+/// unknown metric under `rate`, `irate` or `increase` (meaningless on a value that goes down),
+/// or any of these without a range selector. Empty when every query fits.
+fn dashboard_type_errors(json: &str, exported: &str) -> Vec<String> {
+    let types: std::collections::HashMap<&str, &str> = exported
+        .lines()
+        .filter_map(|l| l.strip_prefix("# TYPE "))
+        .filter_map(|l| l.split_once(' '))
+        .collect();
+    let v: serde_json::Value = serde_json::from_str(json).expect("the dashboard is JSON");
+    let mut errors = Vec::new();
+    for panel in v["panels"].as_array().expect("panels") {
+        for t in panel["targets"].as_array().expect("targets") {
+            let expr = t["expr"].as_str().expect("expr");
+            let mut at = 0;
+            while let Some(i) = expr[at..].find("pmp_") {
+                let start = at + i;
+                let len = expr[start..]
+                    .find(|c: char| !(c.is_ascii_alphanumeric() || c == '_'))
+                    .unwrap_or(expr.len() - start);
+                let name = &expr[start..start + len];
+                let before = &expr[..start];
+                let per_second = ["rate(", "irate(", "increase("].iter().any(|f| {
+                    before.strip_suffix(f).is_some_and(|b| {
+                        !b.ends_with(|c: char| c.is_ascii_alphanumeric() || c == '_')
+                    })
+                });
+                let ranged = expr[start + len..].starts_with('[');
+                let kind = types.get(name).copied().unwrap_or("unknown");
+                let problem = match (per_second, kind) {
+                    (true, "counter") if !ranged => Some("a rate without a range selector"),
+                    (true, "counter") => None,
+                    (true, _) => Some("a rate of a metric that is not a counter"),
+                    (false, "counter") => Some("a counter plotted raw"),
+                    (false, _) => None,
+                };
+                if let Some(problem) = problem {
+                    errors.push(format!(
+                        "`{expr}` ({}): {problem}: {name} is {kind}",
+                        panel["title"]
+                    ));
+                }
+                at = start + len;
+            }
+        }
+    }
+    errors
+}
+
+#[test]
+fn the_dashboard_type_check_finds_each_misuse() {
+    let exported = "# TYPE pmp_a_total counter\npmp_a_total 3\n# TYPE pmp_g gauge\npmp_g 1\n";
+    let dashboard = |exprs: &[&str]| {
+        let targets: Vec<_> = exprs.iter().map(|e| serde_json::json!({ "expr": e })).collect();
+        serde_json::json!({ "panels": [{ "title": "p", "targets": targets }] }).to_string()
+    };
+    let good = dashboard(&["rate(pmp_a_total[1m])", "sum(irate(pmp_a_total[30s]))", "avg(pmp_g)"]);
+    assert_eq!(dashboard_type_errors(&good, exported), Vec::<String>::new());
+    for (bad, says) in [
+        ("pmp_a_total", "a counter plotted raw"),
+        ("rate(pmp_g[1m])", "not a counter"),
+        ("increase(pmp_missing[5m])", "pmp_missing is unknown"),
+        ("rate(pmp_a_total)", "without a range selector"),
+    ] {
+        let errors = dashboard_type_errors(&dashboard(&[bad]), exported);
+        assert_eq!(errors.len(), 1, "{bad}: {errors:?}");
+        assert!(errors[0].contains(says), "{bad}: {errors:?}");
+    }
+}
+
 fn metrics_addr(p: &mut Proc) -> String {
     let text = p.text();
     let line = text.lines().find(|l| l.contains(" listening on ")).unwrap().to_string();

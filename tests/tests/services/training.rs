@@ -189,6 +189,10 @@ fn replay_learner_and_two_actors_train_and_serve_checkpoints() {
             "the dashboard queries {name}, which no service exports"
         );
     }
+    // And each query fits its metrics' types (a counter under a rate, a gauge plotted as it
+    // is), as the services declare them.
+    let misuses = dashboard_type_errors(&dashboard, &exported);
+    assert!(misuses.is_empty(), "{}", misuses.join("\n"));
 
     // Clean shutdown on SIGTERM; the replay leaves a snapshot.
     learner.stop();
