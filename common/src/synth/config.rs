@@ -161,6 +161,18 @@ pub struct TrafficParams {
     /// evaluation of the Next Generation Simulation (NGSIM) vehicle trajectory dataset"),
     /// which is where much of the logged drivers' near collisions come from (default 0).
     pub position_error_m: f64,
+    /// Recording error of the speed (`v_Vel`), m/s: the standard deviation of an AR(1) error
+    /// per vehicle with correlation time [`speed_error_tau_s`](Self::speed_error_tau_s),
+    /// added to the recorded speed only (the simulation stays exact; a recorded speed is never
+    /// below zero). NGSIM's speeds come from differencing the video-extracted positions and
+    /// carry their frame-to-frame noise (Montanino & Punzo 2015, "Trajectory data
+    /// reconstruction and simulation-based validation against macroscopic traffic patterns";
+    /// Coifman & Li 2017): in the shipped real US-101 excerpt `v_Vel` departs from its own
+    /// 1 s mean by 0.27 m/s (standard deviation), against 0.03 m/s for exact speeds. It
+    /// widens the recorded acceleration distribution towards NGSIM's (default 0).
+    pub speed_error_mps: f64,
+    /// Correlation time of the speed recording error, seconds (default 0.5).
+    pub speed_error_tau_s: f64,
     /// Share of trucks (class 3) (default 0.03).
     pub truck_share: f64,
     /// Share of motorcycles (class 1) (default 0.01).
@@ -209,6 +221,8 @@ impl TrafficParams {
             accel_noise_tau_s: 1.0,
             lateral_wander_ft: 0.8,
             position_error_m: 0.0,
+            speed_error_mps: 0.0,
+            speed_error_tau_s: 0.5,
             truck_share: 0.03,
             motorcycle_share: 0.01,
             warmup_s: 120.0,
@@ -263,6 +277,7 @@ impl TrafficParams {
             ("lane_change_max_s", self.lane_change_max_s),
             ("accel_noise_tau_s", self.accel_noise_tau_s),
             ("bottleneck_wave_period_s", self.bottleneck_wave_period_s),
+            ("speed_error_tau_s", self.speed_error_tau_s),
         ];
         for (name, v) in positive {
             if !(v.is_finite() && v > 0.0) {
@@ -284,6 +299,7 @@ impl TrafficParams {
             ("accel_noise_mps2", self.accel_noise_mps2),
             ("lateral_wander_ft", self.lateral_wander_ft),
             ("position_error_m", self.position_error_m),
+            ("speed_error_mps", self.speed_error_mps),
             ("warmup_s", self.warmup_s),
         ];
         for (name, v) in non_negative {

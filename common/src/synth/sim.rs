@@ -32,6 +32,8 @@ const WANDER_MARGIN_M: f64 = 0.05;
 
 /// Mixed into the seed of the generator of the bottleneck oscillation's phases.
 const WAVE_SEED: u64 = 0x5741_5645;
+/// Seeds the generator of the speed recording error (`TrafficParams::speed_error_mps`).
+const SPEED_ERROR_SEED: u64 = 0x5350_4545;
 
 /// One driver's IDM/MOBIL parameters (SI).
 #[derive(Debug, Clone, Copy)]
@@ -85,6 +87,8 @@ struct Vehicle {
     /// Recording error of the longitudinal position: (amplitude m, angular frequency rad/s,
     /// phase) of two sinusoids.
     y_error: [(f64, f64, f64); 2],
+    /// The recording error of the speed at this frame, m/s (an AR(1) process).
+    speed_error: f64,
     noise: f64,
     /// Accelerations chosen and not yet applied (the reaction delay), oldest first.
     chosen: VecDeque<f64>,
@@ -143,6 +147,9 @@ struct Sim {
     /// Per `Lane_ID`, the recorded vehicles: (index, y m, Local_X ft, Lane_ID).
     rec: Vec<Vec<(usize, f64, f64, u8)>>,
     built: Vec<(usize, SynthRow)>,
+    /// Draws of the speed recording error, apart from the simulation's own, so that without
+    /// the error the traffic is the same draw for draw.
+    speed_error_rng: StdRng,
 }
 
 impl Sim {
@@ -189,6 +196,7 @@ impl Sim {
             v_new: Vec::new(),
             rec: vec![Vec::new(); lanes],
             built: Vec::new(),
+            speed_error_rng: StdRng::seed_from_u64(cfg.seed ^ SPEED_ERROR_SEED),
         }
     }
 
@@ -298,6 +306,7 @@ impl Sim {
             wander,
             wander_max,
             y_error,
+            speed_error: 0.0,
             noise: 0.0,
             chosen: VecDeque::with_capacity(delay + 1),
             rows: Vec::new(),
@@ -680,6 +689,17 @@ impl Sim {
         for l in &mut self.rec {
             l.clear();
         }
+        let sigma = self.p.speed_error_mps;
+        if sigma > 0.0 {
+            // One frame of each vehicle's AR(1) speed error: stationary standard deviation
+            // `sigma`, correlation time `speed_error_tau_s`.
+            let rho = (-DT / self.p.speed_error_tau_s.max(DT)).exp();
+            let kick = sigma * (1.0 - rho * rho).sqrt();
+            for v in &mut self.vehs {
+                let z: f64 = self.speed_error_rng.sample(StandardNormal);
+                v.speed_error = rho * v.speed_error + kick * z;
+            }
+        }
         let lanes = self.lanes;
         for (i, v) in self.vehs.iter().enumerate() {
             if !(0.0..=self.section).contains(&v.y) {
@@ -711,6 +731,8 @@ impl Sim {
         let (i, y, x_ft, lane_id) = l[k];
         let v = &self.vehs[i];
         let vel = v.v / M_PER_FT;
+        // What the recording says the speed was: never below a standstill.
+        let recorded_vel = (v.v + v.speed_error).max(0.0) / M_PER_FT;
         let (preceding, space, time) = match l.get(k + 1) {
             Some(&(j, yj, _, _)) => {
                 let s = (yj - y) / M_PER_FT;
@@ -730,7 +752,7 @@ impl Sim {
             v_length: v.length_ft,
             v_width: v.width_ft,
             v_class: v.class,
-            v_vel: vel as f32,
+            v_vel: recorded_vel as f32,
             v_acc: (v.acc / M_PER_FT) as f32,
             lane_id,
             preceding,

@@ -141,6 +141,8 @@ fn invalid_configs_are_rejected_naming_the_field() {
         (with(|p| p.truck_share = 1.5), "synth.truck_share"),
         (with(|p| p.bottleneck_wave_amp = 0.95), "synth.bottleneck_wave_amp"),
         (with(|p| p.bottleneck_wave_period_s = 0.0), "synth.bottleneck_wave_period_s"),
+        (with(|p| p.speed_error_mps = -0.1), "synth.speed_error_mps"),
+        (with(|p| p.speed_error_tau_s = 0.0), "synth.speed_error_tau_s"),
     ];
     for (c, field) in cases {
         let e = simulate(&c).unwrap_err().to_string();
@@ -377,6 +379,43 @@ fn the_bottleneck_oscillation_widens_the_speed_distribution() {
         iqr(&steady)
     );
     assert!(waves.p25 < steady.p25, "{waves:?} against {steady:?}");
+}
+
+#[test]
+fn the_speed_recording_error_is_in_the_recorded_speed_alone() {
+    let rows = |sigma: f64| {
+        let mut p = TrafficParams::for_congestion(Congestion::Medium);
+        p.speed_error_mps = sigma;
+        p.speed_error_tau_s = 1.0;
+        simulate(&SynthConfig { params: Some(p), minutes: 2.0, seed: 3, ..SynthConfig::default() })
+            .unwrap()
+    };
+    let (exact, noisy) = (rows(0.0), rows(0.65));
+    // The simulation is untouched: the same vehicles at the same places, draw for draw.
+    assert_eq!(exact.len(), noisy.len());
+    for (a, b) in exact.iter().zip(&noisy) {
+        assert_eq!(
+            (a.vehicle, a.frame, a.local_x, a.local_y),
+            (b.vehicle, b.frame, b.local_x, b.local_y)
+        );
+        assert!(b.v_vel >= 0.0, "{b:?}");
+    }
+    // The recorded speed departs from its own 1 s mean as NGSIM's does: the real excerpt's
+    // 0.27 m/s, against a few hundredths for exact speeds.
+    let roughness = |rows: &[SynthRow]| {
+        let mut sq = Vec::new();
+        for track in rows.chunk_by(|a, b| a.vehicle == b.vehicle) {
+            let v: Vec<f64> = track.iter().map(|r| f64::from(r.v_vel) * 0.3048).collect();
+            for w in v.windows(11) {
+                let mean = w.iter().sum::<f64>() / 11.0;
+                sq.push((w[5] - mean).powi(2));
+            }
+        }
+        (sq.iter().sum::<f64>() / sq.len() as f64).sqrt()
+    };
+    let (r0, r1) = (roughness(&exact), roughness(&noisy));
+    assert!(r0 < 0.1, "exact speeds: {r0:.3} m/s");
+    assert!((0.2..0.35).contains(&r1), "recorded with error: {r1:.3} m/s");
 }
 
 #[test]
