@@ -731,8 +731,10 @@ impl Sim {
         let (i, y, x_ft, lane_id) = l[k];
         let v = &self.vehs[i];
         let vel = v.v / M_PER_FT;
-        // What the recording says the speed was: never below a standstill.
-        let recorded_vel = (v.v + v.speed_error).max(0.0) / M_PER_FT;
+        // What the recording says the speed was: never below a standstill (and, without a
+        // recording error, the exact speed as it is).
+        let recorded_vel =
+            if v.speed_error == 0.0 { vel } else { (v.v + v.speed_error).max(0.0) / M_PER_FT };
         let (preceding, space, time) = match l.get(k + 1) {
             Some(&(j, yj, _, _)) => {
                 let s = (yj - y) / M_PER_FT;
