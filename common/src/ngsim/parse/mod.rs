@@ -19,27 +19,6 @@ mod swar;
 
 pub use row::{parse_f64, parse_int};
 
-/// The word-at-a-time export-line parser alone, over the lines of `data` in memory, for the
-/// parser's micro benchmark: (lines it parsed, lines it left to the checked parser, a checksum
-/// of the rows so that nothing is optimised away).
-#[doc(hidden)]
-pub fn fast_export_lines(data: &[u8]) -> (u64, u64, u64) {
-    let (mut parsed, mut left, mut sum) = (0u64, 0u64, 0u64);
-    let mut start = 0;
-    while start < data.len() {
-        let rest = &data[start..];
-        if let Some((_, row, end)) = swar::swar_export_line(rest) {
-            parsed += 1;
-            sum = sum.wrapping_add(u64::from(row.frame) ^ u64::from(row.x.to_bits()));
-            start += end + 1;
-        } else {
-            left += 1;
-            start += memchr::memchr(b'\n', rest).map_or(rest.len(), |p| p + 1);
-        }
-    }
-    (parsed, left, sum)
-}
-
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
@@ -376,6 +355,27 @@ pub type RowGroups = HashMap<(Location, i64), Rows>;
 /// mapped are streamed through a reader thread in fixed-size blocks.
 pub fn read_rows(paths: &[PathBuf], opts: &ParseOptions) -> Result<(RowGroups, ParseReport)> {
     read_rows_with(paths, opts, true)
+}
+
+/// The word-at-a-time export-line parser alone, over the lines of `data` in memory, for the
+/// parser's micro benchmark: (lines it parsed, lines it left to the checked parser, a checksum
+/// of the rows so that nothing is optimised away).
+#[doc(hidden)]
+pub fn fast_export_lines(data: &[u8]) -> (u64, u64, u64) {
+    let (mut parsed, mut left, mut sum) = (0u64, 0u64, 0u64);
+    let mut start = 0;
+    while start < data.len() {
+        let rest = &data[start..];
+        if let Some((_, row, end)) = swar::swar_export_line(rest) {
+            parsed += 1;
+            sum = sum.wrapping_add(u64::from(row.frame) ^ u64::from(row.x.to_bits()));
+            start += end + 1;
+        } else {
+            left += 1;
+            start += memchr::memchr(b'\n', rest).map_or(rest.len(), |p| p + 1);
+        }
+    }
+    (parsed, left, sum)
 }
 
 /// Per-file parsing state.
