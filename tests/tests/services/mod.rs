@@ -368,23 +368,37 @@ fn sample(text: &str, name: &str) -> Option<f64> {
 
 /// The metric names (`pmp_…`) in the expressions of a Grafana dashboard's panels.
 fn dashboard_metrics(json: &str) -> std::collections::BTreeSet<String> {
-    let v: serde_json::Value = serde_json::from_str(json).expect("the dashboard is JSON");
     let mut names = std::collections::BTreeSet::new();
+    for (_, expr) in dashboard_queries(json) {
+        names.extend(query_metrics(&expr).map(|(start, len)| expr[start..start + len].to_string()));
+    }
+    names
+}
+
+/// Every query of the dashboard `json`: (panel title, expression).
+fn dashboard_queries(json: &str) -> Vec<(String, String)> {
+    let v: serde_json::Value = serde_json::from_str(json).expect("the dashboard is JSON");
+    let mut out = Vec::new();
     for panel in v["panels"].as_array().expect("panels") {
         for t in panel["targets"].as_array().expect("targets") {
             let expr = t["expr"].as_str().expect("expr");
-            let mut rest = expr;
-            while let Some(i) = rest.find("pmp_") {
-                let tail = &rest[i..];
-                let end = tail
-                    .find(|c: char| !(c.is_ascii_alphanumeric() || c == '_'))
-                    .unwrap_or(tail.len());
-                names.insert(tail[..end].to_string());
-                rest = &tail[end..];
-            }
+            out.push((panel["title"].to_string(), expr.to_string()));
         }
     }
-    names
+    out
+}
+
+/// Where the project's metric names stand in the query `expr`: (byte offset, length) of each.
+fn query_metrics(expr: &str) -> impl Iterator<Item = (usize, usize)> + '_ {
+    let mut at = 0;
+    std::iter::from_fn(move || {
+        let start = at + expr[at..].find("pmp_")?;
+        let len = expr[start..]
+            .find(|c: char| !(c.is_ascii_alphanumeric() || c == '_'))
+            .unwrap_or(expr.len() - start);
+        at = start + len;
+        Some((start, len))
+    })
 }
 
 /// The ways the dashboard's queries misuse a metric's type, as the services export it
@@ -397,40 +411,27 @@ fn dashboard_type_errors(json: &str, exported: &str) -> Vec<String> {
         .filter_map(|l| l.strip_prefix("# TYPE "))
         .filter_map(|l| l.split_once(' '))
         .collect();
-    let v: serde_json::Value = serde_json::from_str(json).expect("the dashboard is JSON");
     let mut errors = Vec::new();
-    for panel in v["panels"].as_array().expect("panels") {
-        for t in panel["targets"].as_array().expect("targets") {
-            let expr = t["expr"].as_str().expect("expr");
-            let mut at = 0;
-            while let Some(i) = expr[at..].find("pmp_") {
-                let start = at + i;
-                let len = expr[start..]
-                    .find(|c: char| !(c.is_ascii_alphanumeric() || c == '_'))
-                    .unwrap_or(expr.len() - start);
-                let name = &expr[start..start + len];
-                let before = &expr[..start];
-                let per_second = ["rate(", "irate(", "increase("].iter().any(|f| {
-                    before.strip_suffix(f).is_some_and(|b| {
-                        !b.ends_with(|c: char| c.is_ascii_alphanumeric() || c == '_')
-                    })
-                });
-                let ranged = expr[start + len..].starts_with('[');
-                let kind = types.get(name).copied().unwrap_or("unknown");
-                let problem = match (per_second, kind) {
-                    (true, "counter") if !ranged => Some("a rate without a range selector"),
-                    (true, "counter") => None,
-                    (true, _) => Some("a rate of a metric that is not a counter"),
-                    (false, "counter") => Some("a counter plotted raw"),
-                    (false, _) => None,
-                };
-                if let Some(problem) = problem {
-                    errors.push(format!(
-                        "`{expr}` ({}): {problem}: {name} is {kind}",
-                        panel["title"]
-                    ));
-                }
-                at = start + len;
+    for (title, expr) in dashboard_queries(json) {
+        for (start, len) in query_metrics(&expr) {
+            let name = &expr[start..start + len];
+            let before = &expr[..start];
+            let per_second = ["rate(", "irate(", "increase("].iter().any(|f| {
+                before
+                    .strip_suffix(f)
+                    .is_some_and(|b| !b.ends_with(|c: char| c.is_ascii_alphanumeric() || c == '_'))
+            });
+            let ranged = expr[start + len..].starts_with('[');
+            let kind = types.get(name).copied().unwrap_or("unknown");
+            let problem = match (per_second, kind) {
+                (true, "counter") if !ranged => Some("a rate without a range selector"),
+                (true, "counter") => None,
+                (true, _) => Some("a rate of a metric that is not a counter"),
+                (false, "counter") => Some("a counter plotted raw"),
+                (false, _) => None,
+            };
+            if let Some(problem) = problem {
+                errors.push(format!("`{expr}` ({title}): {problem}: {name} is {kind}"));
             }
         }
     }
