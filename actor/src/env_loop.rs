@@ -327,6 +327,7 @@ impl EnvLoop {
                 }
                 if lease.finished {
                     // The curriculum is over: running episodes are of no use any more.
+                    self.sh.finished.store(true, Ordering::Release);
                     break 'run "finished";
                 } else if !more {
                     // A renewal only.

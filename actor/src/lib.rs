@@ -45,7 +45,7 @@ use pmp_proto::v1::learner_client::LearnerClient;
 use pmp_proto::v1::replay_client::ReplayClient;
 use pmp_proto::v1::{
     CompleteLeaseRequest, EpisodeResult, InsertBatch, Lease, LeaseRequest, RegisterRequest,
-    Transition, WeightsRequest,
+    StatusRequest, Transition, WeightsRequest,
 };
 
 mod env_loop;
@@ -225,6 +225,10 @@ pub const SHUTDOWN_LIMIT: Duration = Duration::from_secs(15);
 struct Shared {
     cfg: ActorConfig,
     stop: AtomicBool,
+    /// Set by the environment loop when the learner says the curriculum is over: batches
+    /// still in flight are of no use then, and a replay whose learner stopped sampling may
+    /// hold them back until their timeout, so the sender does not wait for them.
+    finished: AtomicBool,
     /// Shutdown progress, for the watchdog's message.
     stage: std::sync::atomic::AtomicU8,
     inbox: Mutex<Inbox>,
@@ -346,6 +350,7 @@ pub async fn spawn(
     let sh = Arc::new(Shared {
         cfg: cfg.clone(),
         stop: AtomicBool::new(false),
+        finished: AtomicBool::new(false),
         stage: std::sync::atomic::AtomicU8::new(0),
         inbox: Mutex::new(Inbox::default()),
         announced: AtomicU64::new(0),
@@ -358,6 +363,7 @@ pub async fn spawn(
         // Propagate the outer stop flag (and signals) into the shared one.
         {
             let (sh, stop) = (Arc::clone(&sh), Arc::clone(&stop_outer));
+            let mut status_client = learner.clone();
             tokio::spawn(async move {
                 let watch = async {
                     while !stop.load(Ordering::Acquire) && !sh.stop.load(Ordering::Acquire) {
@@ -370,6 +376,17 @@ pub async fn spawn(
                     watch.await;
                 }
                 sh.stop.store(true, Ordering::Release);
+                // Stopped after the learner ended the curriculum (`pmp local` stops its actors
+                // then): the batches in flight are of no use, and the replay, no longer
+                // sampled, may hold them back, so the sender need not wait for them.
+                if !sh.finished.load(Ordering::Acquire) {
+                    let ask = status_client.status(StatusRequest {});
+                    if let Ok(Ok(s)) = tokio::time::timeout(Duration::from_secs(1), ask).await
+                        && s.into_inner().finished
+                    {
+                        sh.finished.store(true, Ordering::Release);
+                    }
+                }
                 // A watchdog for the process (`on_signal`: the `pmp actor` command): whatever
                 // a peer does, a stopping actor is gone within SHUTDOWN_LIMIT (what was not
                 // acknowledged by then is reported and dropped).

@@ -105,16 +105,8 @@ pub(super) async fn sender_task(
         if !input_open && unacked.is_empty() {
             return (acked, reconnects);
         }
-        if !input_open || sh.stop.load(Ordering::Acquire) {
-            // Shutting down: a few seconds to deliver what is in flight, then give up.
-            let d = *drain_deadline.get_or_insert_with(|| Instant::now() + Duration::from_secs(5));
-            if Instant::now() >= d {
-                tracing::warn!(
-                    unacked = unacked.len(),
-                    "insert batches not acknowledged at shutdown"
-                );
-                return (acked, reconnects);
-            }
+        if stop_waiting(&sh, input_open, &rx, &unacked, &mut drain_deadline) {
+            return (acked, reconnects);
         }
         let (req_tx, req_rx) = tokio::sync::mpsc::channel::<InsertBatch>(max_in_flight + 1);
         let mut acks = match client
@@ -157,10 +149,11 @@ pub(super) async fn sender_task(
                     }
                     None => input_open = false,
                 },
-                _ = tokio::time::sleep(Duration::from_millis(200)), if !input_open || sh.stop.load(Ordering::Acquire) => {
-                    let d = *drain_deadline.get_or_insert_with(|| Instant::now() + Duration::from_secs(5));
-                    if Instant::now() >= d {
-                        tracing::warn!(unacked = unacked.len(), "insert batches not acknowledged at shutdown");
+                // Always armed: a stop or the end of the input can come while this select
+                // waits on acknowledgements alone (the input's branch is off while
+                // `max_in_flight` batches are unacknowledged), and must still be seen.
+                _ = tokio::time::sleep(Duration::from_millis(200)) => {
+                    if stop_waiting(&sh, input_open, &rx, &unacked, &mut drain_deadline) {
                         return (acked, reconnects);
                     }
                 },
@@ -212,6 +205,48 @@ pub(super) async fn sender_task(
             tokio::time::sleep(b.delay(failures.min(8))).await;
         }
     }
+}
+
+/// How long a stopping sender waits for the acknowledgement of the batches in flight.
+const DRAIN_LIMIT: Duration = Duration::from_secs(5);
+
+/// Whether the sender stops waiting for acknowledgements. Only once its input is closed or
+/// the actor stops; then at once when the curriculum is over (the batches in flight are of no
+/// use, and a replay whose learner stopped sampling holds them back), otherwise after
+/// [`DRAIN_LIMIT`]. Says what it leaves unacknowledged.
+fn stop_waiting(
+    sh: &Shared,
+    input_open: bool,
+    rx: &tokio::sync::mpsc::Receiver<(u32, Vec<Transition>)>,
+    unacked: &VecDeque<InsertBatch>,
+    deadline: &mut Option<Instant>,
+) -> bool {
+    let stopping = sh.stop.load(Ordering::Acquire);
+    if input_open && !stopping && !rx.is_closed() {
+        return false;
+    }
+    let (batches, transitions) =
+        (unacked.len(), unacked.iter().map(|b| b.transitions.len()).sum::<usize>());
+    if sh.finished.load(Ordering::Acquire) {
+        if batches > 0 {
+            tracing::info!(
+                batches,
+                transitions,
+                "the curriculum is over: not waiting for the batches in flight"
+            );
+        }
+        return true;
+    }
+    if input_open && !stopping {
+        // The input is closed but still holds batches: they go out as acknowledgements come.
+        return false;
+    }
+    let d = *deadline.get_or_insert_with(|| Instant::now() + DRAIN_LIMIT);
+    if Instant::now() >= d {
+        tracing::warn!(batches, transitions, "insert batches not acknowledged at shutdown");
+        return true;
+    }
+    false
 }
 
 /// The sequence number a `FAILED_PRECONDITION` answer says the replay expects next.

@@ -314,3 +314,32 @@ fn pmp_local_runs_every_role_as_a_process_and_stops_them_all_on_ctrl_c() {
     }
     assert!(text.contains("[replay]") && text.contains("replay server stopped"), "{text}");
 }
+
+/// `pmp local` to the end of its curriculum with the actors ahead of the learner: the replay's
+/// limiter holds their last batches once the learner stops sampling, so waiting for those
+/// acknowledgements would keep every actor until its shutdown watchdog (15 s). The actors
+/// learn that the curriculum is over (from their lease, or from the learner's status when
+/// `pmp local` stops them) and end at once.
+#[test]
+fn pmp_local_ends_promptly_when_the_curriculum_is_over() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut cmd = pmp();
+    cmd.args(["local", "--updates-per-phase", "4000"])
+        .arg("--out")
+        .arg(dir.path())
+        .arg("--data")
+        .arg(excerpt());
+    let mut local = Proc::start("local", cmd);
+    local.wait_text("finished=true", Duration::from_secs(180));
+    let done = Instant::now();
+    let st = local.wait_exit(Duration::from_secs(60));
+    let text = local.text();
+    assert!(st.success(), "{st}\n{text}");
+    assert!(!text.contains("shutdown did not finish"), "{text}");
+    assert!(!text.contains("not acknowledged at shutdown"), "{text}");
+    assert!(
+        done.elapsed() < Duration::from_secs(5),
+        "pmp local took {:?} from the curriculum's end to its exit:\n{text}",
+        done.elapsed()
+    );
+}
