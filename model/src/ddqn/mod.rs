@@ -41,7 +41,7 @@ use pmp_common::grid::{CHANNELS, COLS, ContextGrid, EGO_FEATURES, LEN, ROWS};
 use pmp_common::policy::{FollowerConfig, follower_decision};
 
 use crate::checkpoint::{self, DataFingerprint, ModelKind};
-use crate::encoder::{Encoder, EncoderConfig};
+use crate::encoder::{Encoder, EncoderConfig, NativeEncoder};
 use crate::{Error, Result};
 
 mod adam;
@@ -212,10 +212,16 @@ fn state_of<'a>(
 pub struct QNetwork {
     vs: VarStore,
     encoder: Encoder,
+    /// The encoder's weights for its native forward pass ([`NativeEncoder`]), made from
+    /// `encoder` when first needed after its weights changed (`None` in `native_stale`'s
+    /// absence: a width the native pass does not have, which stays on libtorch).
+    native: Option<NativeEncoder>,
+    native_stale: bool,
     head: QHead,
     ego_state: bool,
     version: u64,
     input: Vec<f32>,
+    scratch: Vec<f32>,
 }
 
 impl QNetwork {
@@ -228,7 +234,17 @@ impl QNetwork {
         for (_, v) in vs.variables() {
             let _ = v.set_requires_grad(false);
         }
-        QNetwork { vs, encoder: enc, head, ego_state, version: 0, input: Vec::new() }
+        QNetwork {
+            vs,
+            encoder: enc,
+            native: None,
+            native_stale: true,
+            head,
+            ego_state,
+            version: 0,
+            input: Vec::new(),
+            scratch: Vec::new(),
+        }
     }
 
     /// A network loaded with `weights` (which must cover every variable: encoder and head).
@@ -251,6 +267,9 @@ impl QNetwork {
     /// Loads `weights` (all tensors or only the head's) and takes their version.
     pub fn apply(&mut self, weights: &Weights) -> Result<()> {
         weights.apply_to(&self.vs)?;
+        if weights.tensors.iter().any(|t| has_prefix(&t.name, ENCODER_PREFIX)) {
+            self.native_stale = true;
+        }
         self.version = weights.version;
         Ok(())
     }
@@ -276,9 +295,43 @@ impl QNetwork {
         &mut self,
         grids: impl ExactSizeIterator<Item = &'a ContextGrid>,
     ) -> (Tensor, Tensor) {
-        let e = state_of(&self.encoder, grids, &mut self.input, self.ego_state);
+        let e = self.state(grids);
         let q = tch::no_grad(|| self.head.forward(&e));
         (e, q)
+    }
+
+    /// The head's inputs `[N, E]` for `grids`: as [`state_of`] computes them, through the
+    /// native encoder where it has the network's widths.
+    fn state<'a>(&mut self, grids: impl ExactSizeIterator<Item = &'a ContextGrid>) -> Tensor {
+        if self.native_stale {
+            self.native = NativeEncoder::of(&self.encoder).ok().flatten();
+            self.native_stale = false;
+        }
+        let Some(native) = &self.native else {
+            return state_of(&self.encoder, grids, &mut self.input, self.ego_state);
+        };
+        let grids: Vec<&ContextGrid> = grids.collect();
+        let n = grids.len();
+        self.input.clear();
+        self.input.reserve(n * LEN);
+        for g in &grids {
+            self.input.extend_from_slice(g.values());
+        }
+        let e = native.embedding();
+        let dim = if self.ego_state { e + EGO_FEATURES } else { e };
+        let mut emb = vec![0f32; n * e];
+        native.forward(&self.input, n, &mut emb, &mut self.scratch);
+        let rows: Vec<f32> = if self.ego_state {
+            let mut rows = Vec::with_capacity(n * dim);
+            for (z, g) in emb.chunks_exact(e).zip(&grids) {
+                rows.extend_from_slice(z);
+                rows.extend(g.ego());
+            }
+            rows
+        } else {
+            emb
+        };
+        Tensor::from_slice(&rows).view([n as i64, dim as i64])
     }
 
     /// Encodes `grids` and picks the greedy action of each: `embeddings` receives `N × E`

@@ -11,6 +11,9 @@ use tch::nn::{self, Module};
 
 use pmp_common::grid::{CHANNELS, COLS, ROWS};
 
+pub mod native;
+pub use native::NativeEncoder;
+
 /// Architecture of the encoder.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
