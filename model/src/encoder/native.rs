@@ -204,6 +204,19 @@ impl NativeEncoder {
         }
     }
 
+    /// [`NativeEncoder::forward`] on rayon's pool, in blocks of 64 grids.
+    pub fn forward_par(&self, grids: &[f32], n: usize, out: &mut [f32]) {
+        use rayon::prelude::*;
+        const BLOCK: usize = 64;
+        assert_eq!(grids.len(), n * CHANNELS * SLICE, "grids of {n} states");
+        assert_eq!(out.len(), n * self.embedding, "room for {n} embeddings");
+        out.par_chunks_mut(BLOCK * self.embedding)
+            .zip(grids.par_chunks(BLOCK * CHANNELS * SLICE))
+            .for_each_init(Vec::new, |scratch, (o, g)| {
+                self.forward(g, o.len() / self.embedding, o, scratch)
+            });
+    }
+
     /// One grid `x` through both convolutions into `z` (`y1` for the first one's output),
     /// and with `e` through the linear layer into that embedding.
     fn encode(&self, x: &[f32], y1: &mut [f32], z: &mut [f32], e: Option<&mut [f32]>) {

@@ -10,10 +10,10 @@ use pmp_common::action::{Action, Lateral, Longitudinal};
 use pmp_common::grid::{CHANNELS, COLS, ContextGrid, LEN, ROWS};
 
 use super::net::init_weights;
-use super::samples::grids_tensor;
 use super::training::argmax_rows;
 use super::{ImitationConfig, ImitationNet, ImitationReport, REPORT_FILE};
 use crate::checkpoint::{self, DataFingerprint, Manifest, ModelKind};
+use crate::encoder::NativeEncoder;
 use crate::{Error, Result};
 
 /// A trained (or loaded) imitation network with its configuration.
@@ -24,6 +24,10 @@ pub struct ImitationModel {
     pub(super) cfg: ImitationConfig,
     pub(super) data: Vec<DataFingerprint>,
     pub(super) epochs: u64,
+    /// The encoder in native form ([`NativeEncoder`]) for prediction, made from the weights
+    /// when the model is made (a model's weights do not change after); `None` for widths
+    /// the native pass does not have.
+    pub(super) native: Option<NativeEncoder>,
 }
 
 /// Reads the [`ImitationConfig`] (with its `encoder` and `grid_mode`) and the manifest of an
@@ -50,7 +54,8 @@ impl ImitationModel {
         let vs = nn::VarStore::new(Device::Cpu);
         let net = ImitationNet::new(&vs.root(), cfg);
         init_weights(&vs, cfg.seed, None)?;
-        Ok(ImitationModel { vs, net, cfg: cfg.clone(), data: Vec::new(), epochs: 0 })
+        let native = NativeEncoder::of(&net.encoder)?;
+        Ok(ImitationModel { vs, net, cfg: cfg.clone(), data: Vec::new(), epochs: 0, native })
     }
 
     /// The configuration (architecture, grid mode, training settings).
@@ -103,7 +108,8 @@ impl ImitationModel {
         let mut vs = nn::VarStore::new(Device::Cpu);
         let net = ImitationNet::new(&vs.root(), &cfg);
         let manifest = checkpoint::load(dir, ModelKind::Imitation, &mut vs)?;
-        Ok(ImitationModel { vs, net, cfg, data: manifest.data, epochs: manifest.step })
+        let native = NativeEncoder::of(&net.encoder)?;
+        Ok(ImitationModel { vs, net, cfg, data: manifest.data, epochs: manifest.step, native })
     }
 
     /// Reads the `report.json` of a checkpoint directory.
@@ -130,11 +136,18 @@ impl ImitationModel {
                 ));
             }
         };
-        let x = x.f_to_kind(Kind::Float)?.f_to_device(self.vs.device())?;
-        tch::no_grad(|| {
-            let (a, b) = self.net.logits(&x);
-            Ok((a.f_sigmoid()?, b.f_sigmoid()?))
-        })
+        let x = x.f_to_kind(Kind::Float)?.f_contiguous()?;
+        let n = x.size()[0] as usize;
+        let mut values = vec![0f32; n * LEN];
+        x.f_copy_data(&mut values, n * LEN)?;
+        let (a, b) = self.logits(&values, n)?;
+        Ok((a.f_sigmoid()?, b.f_sigmoid()?))
+    }
+
+    /// Logits of `n` grids' values, through the native encoder where there is one.
+    fn logits(&self, values: &[f32], n: usize) -> Result<(Tensor, Tensor)> {
+        let native = if self.vs.device() == Device::Cpu { self.native.as_ref() } else { None };
+        self.net.logits_of_values(native, values, n, self.vs.device())
     }
 
     /// The actions (argmax per head) of a batch of grids.
@@ -146,7 +159,8 @@ impl ImitationModel {
         for g in grids {
             buf.extend_from_slice(g.values());
         }
-        let (a, b) = self.predict(&grids_tensor(&buf, grids.len())?)?;
+        // The argmax of the logits is the argmax of the probabilities.
+        let (a, b) = self.logits(&buf, grids.len())?;
         let (pa, pb) = (argmax_rows(&a)?, argmax_rows(&b)?);
         pa.iter()
             .zip(&pb)

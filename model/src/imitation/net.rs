@@ -11,7 +11,7 @@ use tch::{Device, Kind, Tensor};
 use pmp_common::grid::{CHANNELS, COLS, ROWS};
 
 use super::{ImitationConfig, LATERAL_CLASSES, LONGITUDINAL_CLASSES, SampleSet};
-use crate::encoder::{Encoder, EncoderConfig};
+use crate::encoder::{Encoder, EncoderConfig, NativeEncoder};
 use crate::{Error, Result};
 
 /// A decision head: one hidden ReLU layer, then one logit per class.
@@ -67,6 +67,33 @@ impl ImitationNet {
     pub fn logits(&self, grids: &Tensor) -> (Tensor, Tensor) {
         let z = self.encoder.forward(grids);
         (self.lateral.forward(&z), self.longitudinal.forward(&z))
+    }
+
+    /// Logits of head inputs (embeddings `[N, E]`).
+    pub fn logits_of_embeddings(&self, z: &Tensor) -> (Tensor, Tensor) {
+        (self.lateral.forward(z), self.longitudinal.forward(z))
+    }
+
+    /// Logits of `n` grids given as their values (`n × 60 × 13 × 3`, `ContextGrid` order),
+    /// without gradients: the embeddings from `native` (this network's encoder in native
+    /// form, on rayon's pool) when given, else from libtorch on `device`.
+    pub fn logits_of_values(
+        &self,
+        native: Option<&NativeEncoder>,
+        grids: &[f32],
+        n: usize,
+        device: Device,
+    ) -> Result<(Tensor, Tensor)> {
+        tch::no_grad(|| match native {
+            Some(enc) => {
+                let e = enc.embedding();
+                let mut z = vec![0f32; n * e];
+                enc.forward_par(grids, n, &mut z);
+                let z = Tensor::f_from_slice(&z)?.f_view([n as i64, e as i64])?;
+                Ok(self.logits_of_embeddings(&z.f_to_device(device)?))
+            }
+            None => Ok(self.logits(&super::samples::grids_tensor(grids, n)?.f_to_device(device)?)),
+        })
     }
 
     /// The loss: BCE of the sigmoid outputs against one-hot targets (`[N, 5]`, `[N, 4]`),

@@ -509,3 +509,30 @@ fn the_linear_probe_reports_every_quantity_on_held_out_vehicles() {
     assert!(gap.untrained > 0.05, "{gap:?}");
     assert!(r.table().contains("linear probe"));
 }
+
+#[test]
+fn predictions_through_the_native_encoder_are_libtorchs() {
+    let model =
+        ImitationModel::new(&ImitationConfig { seed: 9, ..ImitationConfig::default() }).unwrap();
+    assert!(model.native.is_some(), "the default widths have the native pass");
+    let x = Tensor::rand([6, 60, 13, 3], (Kind::Float, Device::Cpu)).lt(0.05).to_kind(Kind::Float);
+    let (a, b) = model.predict(&x).unwrap();
+    let (la, lb) = tch::no_grad(|| model.net().logits(&x));
+    let (ea, eb) = (la.sigmoid(), lb.sigmoid());
+    assert!(a.allclose(&ea, 1e-5, 1e-5, false), "{a} vs {ea}");
+    assert!(b.allclose(&eb, 1e-5, 1e-5, false), "{b} vs {eb}");
+    // And the actions of a batch are the argmax of those probabilities.
+    let grids: Vec<ContextGrid> = (0..6)
+        .map(|i| {
+            let mut g = ContextGrid::new();
+            x.get(i).flatten(0, -1).copy_data(g.values_mut(), LEN);
+            g
+        })
+        .collect();
+    let acts = model.act_batch(&grids).unwrap();
+    let (pa, pb) = (ea.argmax(1, false), eb.argmax(1, false));
+    for (i, act) in acts.iter().enumerate() {
+        assert_eq!(act.lateral as i64, pa.int64_value(&[i as i64]));
+        assert_eq!(act.longitudinal as i64, pb.int64_value(&[i as i64]));
+    }
+}

@@ -17,6 +17,7 @@ use super::{
     EpochStats, HeadReport, ImitationConfig, ImitationModel, ImitationNet, ImitationReport,
     LATERAL_CLASSES, LONGITUDINAL_CLASSES, PruningStats, SampleSet,
 };
+use crate::encoder::NativeEncoder;
 use crate::{Error, Result};
 
 /// Samples per forward pass when evaluating (no gradients).
@@ -86,12 +87,13 @@ pub(super) fn evaluate(
     };
     let mut buf = Vec::new();
     let mut loss_sum = 0.0;
+    // The encoder's native forward pass on the CPU (the weights do not move while this runs).
+    let native = if device == Device::Cpu { NativeEncoder::of(&net.encoder)? } else { None };
     for chunk in idx.chunks(EVAL_BATCH) {
         set.decode_into(chunk, &mut buf)?;
-        let x = grids_tensor(&buf, chunk.len())?.f_to_device(device)?;
         let (lat_t, lon_t) = one_hot(set, chunk)?;
+        let (a, b) = net.logits_of_values(native.as_ref(), &buf, chunk.len(), device)?;
         let (a, b, loss) = tch::no_grad(|| -> Result<(Tensor, Tensor, f64)> {
-            let (a, b) = net.logits(&x);
             let loss = bce(&a, &b, &lat_t.f_to_device(device)?, &lon_t.f_to_device(device)?)?;
             Ok((a, b, loss.f_double_value(&[])?))
         })?;
@@ -350,12 +352,14 @@ pub fn train(
         joint_accuracy: joint,
         seconds: started.elapsed().as_secs_f64(),
     };
+    let native = NativeEncoder::of(&net.encoder)?;
     let model = ImitationModel {
         vs,
         net,
         cfg: cfg.clone(),
         data: train_set.windows().iter().map(|w| w.data.clone()).collect(),
         epochs: report.epochs.len() as u64,
+        native,
     };
     Ok((model, report))
 }
