@@ -133,6 +133,14 @@ def main():
         frac = f"{gf / peak1:.0%} of 1-core sgemm peak" if peak1 else "–"
         row(f"encoder states/s, one core, batch 64 ({flops / 1e6:.2f} MFLOP/state)", f"{enc:,.0f} ({gf:.1f} GFLOP/s)",
             "FLOP peak", frac, "–", "–", "cargo bench -p pmp-model --bench encoder")
+    nat = per_s(crit, "encoder_forward_native_1_core/64")
+    if nat:
+        gf = nat * flops / 1e9
+        frac = f"{gf / peak1:.0%} of 1-core sgemm peak" if peak1 else "–"
+        ratio = f"{nat / enc:.1f}× libtorch" if enc else "–"
+        row(f"encoder states/s, native forward, one core, batch 64 ({flops / 1e6:.2f} MFLOP/state)",
+            f"{nat:,.0f} ({gf:.1f} GFLOP/s)", "libtorch's forward (row above); FLOP peak",
+            f"{ratio}, {frac}", "–", "–", "cargo bench -p pmp-model --bench encoder")
     act = per_s(crit, "actor_forward_t1/encoder_and_head_16_grids")
     if act:
         row("actor forward (encoder + head), one core, 16 grids", f"{act:,.0f} states/s ({1e6 / act:.0f} µs/state)",
