@@ -61,6 +61,14 @@ deploy-tools: /usr/bin/docker-compose $(K8S_VALIDATE_STAMP)
 	apt-get update -qq
 	DEBIAN_FRONTEND=noninteractive apt-get install -y -qq docker-compose
 
+# The partition test (tests/tests/services/partition.rs) cuts a network namespace off with
+# iptables (Debian's package; docker-compose's recommended docker.io brings it too, but the
+# test should not rest on a recommendation).
+/usr/sbin/iptables:
+	@echo "==> installing iptables (Debian package, first use only)"
+	apt-get update -qq
+	DEBIAN_FRONTEND=noninteractive apt-get install -y -qq iptables
+
 $(K8S_VALIDATE_STAMP): $(VENV_STAMP)
 	@echo "==> installing kubernetes-validate $(K8S_VALIDATE_VERSION) into $(VENV) (first use only)"
 	$(PIP_INSTALL) kubernetes-validate==$(K8S_VALIDATE_VERSION)
@@ -132,7 +140,7 @@ reproduce: release
 # on, incremental rebuilds).
 TEST_PROFILE ?= --release
 
-test: $(VENV_STAMP) $(GRPC_STAMP) $(TENSORBOARD_STAMP) deploy-tools
+test: $(VENV_STAMP) $(GRPC_STAMP) $(TENSORBOARD_STAMP) deploy-tools /usr/sbin/iptables
 	$(CARGO) build $(TEST_PROFILE) --workspace --bins
 	$(CARGO) test $(TEST_PROFILE) --workspace --no-run
 	$(if $(TEST_PROFILE),CARGO="$(CARGO)" $(VENV)/bin/python scripts/check-build-reuse.py)
@@ -145,7 +153,7 @@ test-dev:
 
 # The fault and load tests alone (real processes killed, stopped, fed bad input; part of
 # `make test` too): tests/tests/services.rs.
-test-faults: $(VENV_STAMP) $(GRPC_STAMP)
+test-faults: $(VENV_STAMP) $(GRPC_STAMP) /usr/sbin/iptables
 	$(CARGO) build $(TEST_PROFILE) --workspace --bins
 	$(CARGO) test $(TEST_PROFILE) -p pmp-tests --test tests -- services::
 
