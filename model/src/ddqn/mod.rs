@@ -212,9 +212,9 @@ fn state_of<'a>(
 pub struct QNetwork {
     vs: VarStore,
     encoder: Encoder,
-    /// The encoder's weights for its native forward pass ([`NativeEncoder`]), made from
-    /// `encoder` when first needed after its weights changed (`None` in `native_stale`'s
-    /// absence: a width the native pass does not have, which stays on libtorch).
+    /// The encoder's weights for its native forward pass ([`NativeEncoder`]), remade from
+    /// `encoder` on the first forward pass after `native_stale` was set (new encoder
+    /// weights); `None` for widths the native pass does not have, which stay on libtorch.
     native: Option<NativeEncoder>,
     native_stale: bool,
     head: QHead,
@@ -318,20 +318,10 @@ impl QNetwork {
             self.input.extend_from_slice(g.values());
         }
         let e = native.embedding();
-        let dim = if self.ego_state { e + EGO_FEATURES } else { e };
         let mut emb = vec![0f32; n * e];
         native.forward(&self.input, n, &mut emb, &mut self.scratch);
-        let rows: Vec<f32> = if self.ego_state {
-            let mut rows = Vec::with_capacity(n * dim);
-            for (z, g) in emb.chunks_exact(e).zip(&grids) {
-                rows.extend_from_slice(z);
-                rows.extend(g.ego());
-            }
-            rows
-        } else {
-            emb
-        };
-        Tensor::from_slice(&rows).view([n as i64, dim as i64])
+        let emb = Tensor::from_slice(&emb).view([n as i64, e as i64]);
+        if self.ego_state { Tensor::cat(&[emb, ego_tensor(&grids)], 1) } else { emb }
     }
 
     /// Encodes `grids` and picks the greedy action of each: `embeddings` receives `N × E`
