@@ -13,6 +13,15 @@ pub struct TorchRuntime {
     pub check_value: f64,
 }
 
+/// The values of `t` as `f32`, in row-major order (detached, converted, made contiguous).
+pub(crate) fn f32_values(t: &Tensor) -> Result<Vec<f32>, tch::TchError> {
+    let t = t.detach().f_to_kind(Kind::Float)?.f_contiguous()?;
+    let n = t.numel();
+    let mut out = vec![0f32; n];
+    t.f_copy_data(&mut out, n)?;
+    Ok(out)
+}
+
 /// Runs a small real libtorch computation and reports the runtime.
 pub fn runtime() -> TorchRuntime {
     let a = Tensor::arange(9, (Kind::Float, Device::Cpu)).view([3, 3]);

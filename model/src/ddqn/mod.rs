@@ -827,11 +827,7 @@ impl Ddqn {
 
 /// A tensor's values as `f32`, in row-major order.
 fn tensor_values(t: &Tensor) -> Vec<f32> {
-    let t = t.detach().to_kind(Kind::Float).contiguous();
-    let n = t.numel();
-    let mut out = vec![0f32; n];
-    t.copy_data(&mut out, n);
-    out
+    crate::torch::f32_values(t).expect("a CPU tensor's values")
 }
 
 #[cfg(test)]

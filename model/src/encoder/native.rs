@@ -21,6 +21,7 @@ use tch::Tensor;
 use pmp_common::grid::{CHANNELS, COLS, ROWS};
 
 use super::{Encoder, EncoderConfig};
+use crate::torch::f32_values;
 use crate::{Error, Result};
 
 /// Output channels of both convolutions on this path.
@@ -53,17 +54,28 @@ pub struct NativeEncoder {
     embedding: usize,
 }
 
-fn values(t: &Tensor) -> Result<Vec<f32>> {
-    let t = t.f_contiguous()?.f_to_kind(tch::Kind::Float)?;
-    let n = t.numel();
-    let mut v = vec![0f32; n];
-    t.f_copy_data(&mut v, n)?;
-    Ok(v)
+/// A convolution's weights from libtorch's `[C][c_in][k][3][3]` to `[k][3][3][c_in][C]`
+/// (output channel last, as [`conv`] reads them).
+fn taps_last(wt: &[f32], c_in: usize, k: usize) -> Vec<f32> {
+    let mut w = vec![0f32; k * K * K * c_in * C];
+    for o in 0..C {
+        for i in 0..c_in {
+            for kt in 0..k {
+                for kh in 0..K {
+                    for kw in 0..K {
+                        w[(((kt * K + kh) * K + kw) * c_in + i) * C + o] =
+                            wt[(((o * c_in + i) * k + kt) * K + kh) * K + kw];
+                    }
+                }
+            }
+        }
+    }
+    w
 }
 
 fn bias(b: &Option<Tensor>, n: usize) -> Result<Vec<f32>> {
     match b {
-        Some(b) => values(b),
+        Some(b) => Ok(f32_values(b)?),
         None => Ok(vec![0.0; n]),
     }
 }
@@ -79,9 +91,9 @@ impl NativeEncoder {
         let (k1, s1) = (cfg.conv1_time.0 as usize, cfg.conv1_time.1 as usize);
         let (k2, s2) = (cfg.conv2_time.0 as usize, cfg.conv2_time.1 as usize);
         let t1 = (CHANNELS - k1) / s1 + 1;
-        let t2 = (t1 - k2) / s2 + 1;
+        let t2 = cfg.time_out() as usize;
         let embedding = cfg.embedding as usize;
-        let flat = C * t2 * SLICE;
+        let flat = cfg.flat() as usize;
         let shape = |t: &Tensor, want: &[i64], what: &str| -> Result<()> {
             if t.size() != want {
                 return Err(Error::invalid(
@@ -94,35 +106,10 @@ impl NativeEncoder {
         shape(&enc.conv1.ws, &[C as i64, 1, k1 as i64, 3, 3], "conv1.weight")?;
         shape(&enc.conv2.ws, &[C as i64, C as i64, k2 as i64, 3, 3], "conv2.weight")?;
         shape(&enc.fc.ws, &[embedding as i64, flat as i64], "fc.weight")?;
-        // libtorch's layouts: conv [out][in][time][row][lane], linear [out][in] with `in`
-        // as (channel, time, row, lane).
-        let w1t = values(&enc.conv1.ws)?;
-        let mut w1 = vec![0f32; k1 * K * K * C];
-        for o in 0..C {
-            for kt in 0..k1 {
-                for kh in 0..K {
-                    for kw in 0..K {
-                        w1[((kt * K + kh) * K + kw) * C + o] =
-                            w1t[((o * k1 + kt) * K + kh) * K + kw];
-                    }
-                }
-            }
-        }
-        let w2t = values(&enc.conv2.ws)?;
-        let mut w2 = vec![0f32; k2 * K * K * C * C];
-        for o in 0..C {
-            for i in 0..C {
-                for kt in 0..k2 {
-                    for kh in 0..K {
-                        for kw in 0..K {
-                            w2[(((kt * K + kh) * K + kw) * C + i) * C + o] =
-                                w2t[(((o * C + i) * k2 + kt) * K + kh) * K + kw];
-                        }
-                    }
-                }
-            }
-        }
-        let fct = values(&enc.fc.ws)?;
+        // libtorch's linear layout: [out][in] with `in` as (channel, time, row, lane).
+        let w1 = taps_last(&f32_values(&enc.conv1.ws)?, 1, k1);
+        let w2 = taps_last(&f32_values(&enc.conv2.ws)?, C, k2);
+        let fct = f32_values(&enc.fc.ws)?;
         let mut fc = vec![0f32; flat * embedding];
         for e in 0..embedding {
             for c in 0..C {
@@ -400,7 +387,7 @@ mod tests {
     }
 
     fn values_of(t: &Tensor) -> Vec<f32> {
-        values(t).unwrap()
+        f32_values(t).unwrap()
     }
 
     #[test]

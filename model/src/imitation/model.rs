@@ -4,7 +4,7 @@
 use std::path::{Path, PathBuf};
 
 use tch::nn;
-use tch::{Device, Kind, Tensor};
+use tch::{Device, Tensor};
 
 use pmp_common::action::{Action, Lateral, Longitudinal};
 use pmp_common::grid::{CHANNELS, COLS, ContextGrid, LEN, ROWS};
@@ -136,11 +136,8 @@ impl ImitationModel {
                 ));
             }
         };
-        let x = x.f_to_kind(Kind::Float)?.f_contiguous()?;
         let n = x.size()[0] as usize;
-        let mut values = vec![0f32; n * LEN];
-        x.f_copy_data(&mut values, n * LEN)?;
-        let (a, b) = self.logits(&values, n)?;
+        let (a, b) = self.logits(&crate::torch::f32_values(&x)?, n)?;
         Ok((a.f_sigmoid()?, b.f_sigmoid()?))
     }
 
