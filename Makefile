@@ -28,6 +28,11 @@ K8S_VALIDATE_STAMP := $(VENV)/.pmp-kubernetes-validate-$(K8S_VALIDATE_VERSION)
 MATURIN_VERSION := 1.16.0
 GYM_PACKAGES := maturin==$(MATURIN_VERSION) gymnasium==1.4.0 stable-baselines3==2.9.2
 GYM_STAMP := $(VENV)/.pmp-gym-tools-$(MATURIN_VERSION)
+# twine's `check` of the wheel's and the source distribution's metadata (what PyPI renders).
+TWINE_VERSION := 7.0.0
+TWINE_STAMP := $(VENV)/.pmp-twine-$(TWINE_VERSION)
+# A virtual environment with nothing of the project's in it, for the source distribution.
+SDIST_VENV := target/sdist-venv
 
 # .cargo/config.toml points tch at .venv/torch (a link to the wheel's package directory);
 # build.rs files embed its lib directory as an rpath, so nothing needs LD_LIBRARY_PATH.
@@ -39,7 +44,7 @@ RUN_DIR ?= runs/default
 
 REPRODUCE_DIR ?= runs/reproduce
 
-.PHONY: fuzz python test-python bench-gym all build release run reproduce test test-dev test-faults test-fast bench bench-criterion bench-parse fmt clippy clean venv deploy-tools test-compose bench-replay bench-loop bench-wal bench-pinned
+.PHONY: fuzz python python-data python-sdist test-python test-python-sdist bench-gym all build release run reproduce test test-dev test-faults test-fast bench bench-criterion bench-parse fmt clippy clean venv deploy-tools test-compose bench-replay bench-loop bench-wal bench-pinned
 
 all: build
 
@@ -84,14 +89,47 @@ $(GYM_STAMP): $(VENV_STAMP)
 	$(PIP_INSTALL) $(GYM_PACKAGES)
 	@touch $@
 
-# The wheel of the Gymnasium environment (pmp_gym, the Rust simulator through pyo3), with the
-# shipped NGSIM excerpt inside, built into target/wheels and installed in the venv.
-python: $(GYM_STAMP)
+$(TWINE_STAMP): $(VENV_STAMP)
+	@echo "==> installing twine $(TWINE_VERSION) into $(VENV) (first use only)"
+	$(PIP_INSTALL) twine==$(TWINE_VERSION)
+	@touch $@
+
+# The shipped NGSIM excerpt and its README inside the Python package's source tree.
+python-data:
 	mkdir -p python/py/pmp_gym/data
 	cp data/ngsim/*.csv.gz data/ngsim/README.md python/py/pmp_gym/data/
+
+# The wheel of the Gymnasium environment (pmp_gym, the Rust simulator through pyo3), with the
+# shipped NGSIM excerpt inside, built into target/wheels and installed in the venv.
+python: $(GYM_STAMP) python-data
 	cd python && CARGO_TARGET_DIR=$(CURDIR)/target/python PATH=$(VENV)/bin:$$PATH \
 		$(VENV)/bin/maturin build --release --quiet --out $(CURDIR)/target/wheels
 	$(PIP_INSTALL) --force-reinstall --no-deps target/wheels/pmp_gym-0.1.0-*.whl
+
+# The source distribution (target/wheels/pmp_gym-0.1.0.tar.gz: the extension's crate, the
+# pmp-common crate it builds on, the Python package and the excerpt), for platforms without a
+# wheel; `pip install` of it compiles the extension with the Rust toolchain on the PATH.
+python-sdist: $(GYM_STAMP) python-data
+	cd python && $(VENV)/bin/maturin sdist --out $(CURDIR)/target/wheels
+
+# The package as a user meets it: twine's check of both distributions' metadata, the source
+# distribution installed with pip into a new venv (PyPI's gymnasium and numpy, the extension
+# compiled from the sdist's sources; the registry crates it locks come from the wheel's cargo
+# cache, target/python) and checked there from outside the repository (python/tests/
+# installed_check.py: metadata, the excerpt and its attribution inside the package, Gymnasium's
+# checker, a fixed rollout), then the same rollout with the wheel in the project's venv, which
+# must give the same digest.
+test-python-sdist: python python-sdist $(TWINE_STAMP)
+	$(VENV)/bin/twine check --strict target/wheels/pmp_gym-0.1.0.tar.gz target/wheels/pmp_gym-0.1.0-*.whl
+	rm -rf $(SDIST_VENV)
+	$(PYTHON) -m venv $(SDIST_VENV)
+	CARGO_TARGET_DIR=$(CURDIR)/target/python \
+		$(SDIST_VENV)/bin/pip install --quiet --disable-pip-version-check --no-compile target/wheels/pmp_gym-0.1.0.tar.gz
+	$(SDIST_VENV)/bin/pip check
+	cd /tmp && $(CURDIR)/$(SDIST_VENV)/bin/python -W ignore $(CURDIR)/python/tests/installed_check.py \
+		--not-under $(CURDIR)/python --write $(CURDIR)/$(SDIST_VENV)/rollout.json
+	cd /tmp && $(VENV)/bin/python -W ignore $(CURDIR)/python/tests/installed_check.py \
+		--not-under $(CURDIR)/python --compare $(CURDIR)/$(SDIST_VENV)/rollout.json
 
 # The Gymnasium environment's tests (python/tests): Gymnasium's checker, seeding, truncation,
 # bad input, vectorised use, Stable-Baselines3's DQN end to end.
@@ -147,6 +185,7 @@ test: $(VENV_STAMP) $(GRPC_STAMP) $(TENSORBOARD_STAMP) deploy-tools /usr/sbin/ip
 	$(CARGO) test $(TEST_PROFILE) --workspace --no-fail-fast
 	$(CARGO) test $(TEST_PROFILE) --workspace --bench '*'
 	$(MAKE) test-python
+	$(MAKE) test-python-sdist
 
 test-dev:
 	$(MAKE) test TEST_PROFILE=
