@@ -61,6 +61,28 @@ fn updates(c: &mut Criterion) {
     group.finish();
 }
 
+/// The default native update as the learner meets it: each update on another batch (64 of them
+/// in turn, 9 MB, beyond the caches, as the prefetcher hands the learner a new batch each time)
+/// instead of the same batch, whose 145 KB stay in the caches between iterations.
+fn updates_fresh_batches(c: &mut Criterion) {
+    tch::set_num_threads(threads());
+    let cfg = DdqnConfig { batch_size: 256, ..DdqnConfig::default() };
+    let mut d = Ddqn::new(&cfg, &EncoderConfig::default(), 0).expect("ddqn");
+    let batches: Vec<Batch> =
+        (0..64).map(|i| random_batch(d.embedding_dim(), 256, 100 + i)).collect();
+    let mut group = c.benchmark_group(format!("ddqn_update_b256_t{}", tch::get_num_threads()));
+    group.throughput(Throughput::Elements(1));
+    let mut next = 0;
+    let id = format!("native_fresh_batches/{}x{}", cfg.hidden[0], cfg.hidden[1]);
+    group.bench_function(id, |b| {
+        b.iter(|| {
+            next = (next + 1) % batches.len();
+            black_box(d.update(&batches[next]).expect("update"))
+        })
+    });
+    group.finish();
+}
+
 fn actor_forward(c: &mut Criterion) {
     tch::set_num_threads(1);
     let cfg = DdqnConfig::default();
@@ -117,5 +139,5 @@ fn gemm_shapes(c: &mut Criterion) {
     group.finish();
 }
 
-criterion_group!(benches, updates, actor_forward, gemm_shapes);
+criterion_group!(benches, updates, updates_fresh_batches, actor_forward, gemm_shapes);
 criterion_main!(benches);
