@@ -110,7 +110,7 @@ python: $(GYM_STAMP) python-data
 # pmp-common crate it builds on, the Python package and the excerpt), for platforms without a
 # wheel; `pip install` of it compiles the extension with the Rust toolchain on the PATH.
 python-sdist: $(GYM_STAMP) python-data
-	cd python && $(VENV)/bin/maturin sdist --out $(CURDIR)/target/wheels
+	cd python && CARGO_TARGET_DIR=$(CURDIR)/target/python $(VENV)/bin/maturin sdist --out $(CURDIR)/target/wheels
 
 # The package as a user meets it: twine's check of both distributions' metadata, the source
 # distribution installed with pip into a new venv (PyPI's gymnasium and numpy, the extension
