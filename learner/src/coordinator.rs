@@ -366,9 +366,19 @@ impl Coordinator {
             .collect()
     }
 
-    /// Answers a lease request; a retried `(actor, request_id)` gets the lease it got before
-    /// while that lease is open.
-    pub fn lease(&mut self, actor: &str, request_id: u64, max: u32, now: Instant) -> LeaseAnswer {
+    /// Answers a lease request, given the learner's total updates; a retried `(actor,
+    /// request_id)` gets the lease it got before while that lease is open. An empty pool
+    /// refills with the next pass here too while the phase's updates are owed (as
+    /// [`Self::phase_done`] does), so that an actor asking after a pass's last episodes went
+    /// out gets work at once instead of waiting for the learner's next look.
+    pub fn lease(
+        &mut self,
+        actor: &str,
+        request_id: u64,
+        max: u32,
+        updates: u64,
+        now: Instant,
+    ) -> LeaseAnswer {
         self.expire(now);
         if self.finished {
             return LeaseAnswer::Finished;
@@ -385,6 +395,7 @@ impl Coordinator {
             });
         }
         let max = max.clamp(1, self.cfg.lease_episodes) as usize;
+        self.refill_if_owed(updates);
         let p = &mut self.phases[self.current];
         if p.pool.is_empty() {
             return LeaseAnswer::Wait;
@@ -451,15 +462,22 @@ impl Coordinator {
         if self.finished {
             return false;
         }
+        let updates_done = self.refill_if_owed(updates);
         let p = &self.phases[self.current];
         let required = p.episodes.len() as u64 * u64::from(p.cfg.passes);
-        let episodes_done = p.completed >= required;
+        p.completed >= required && updates_done
+    }
+
+    /// Refills the current phase's empty pool with a further pass while its update budget is
+    /// not made at `updates`; returns whether it is made.
+    fn refill_if_owed(&mut self, updates: u64) -> bool {
+        let p = &self.phases[self.current];
         let updates_done = updates.saturating_sub(p.updates_at_start) >= p.cfg.updates;
         if !updates_done && p.pool.is_empty() {
             let c = self.current;
             self.fill_pool(c);
         }
-        episodes_done && updates_done
+        updates_done
     }
 
     /// Ends the current phase at `updates`; moves to the next or finishes. Leases of the old
@@ -678,13 +696,14 @@ mod tests {
         assert_eq!(c.register("a"), 0);
         assert_eq!(c.register("b"), 1);
         assert_eq!(c.register("a"), 0, "registering again keeps the index");
-        let l1 = granted(c.lease("a", 1, 8, t0));
+        let l1 = granted(c.lease("a", 1, 8, 0, t0));
         assert_eq!(l1.episodes, vec![1, 2], "at most lease_episodes");
         // A retried request returns the same lease.
-        assert_eq!(granted(c.lease("a", 1, 8, t0)), l1);
-        let l2 = granted(c.lease("b", 1, 8, t0));
+        assert_eq!(granted(c.lease("a", 1, 8, 0, t0)), l1);
+        let l2 = granted(c.lease("b", 1, 8, 0, t0));
         assert_eq!(l2.episodes, vec![3]);
-        assert_eq!(c.lease("b", 2, 8, t0), LeaseAnswer::Wait);
+        // The pass is out and the budget made: nothing more until the phase moves on.
+        assert_eq!(c.lease("b", 2, 8, 5, t0), LeaseAnswer::Wait);
         assert_eq!(c.complete("b", l1.id, &[1.0, 3.0], t0), Completion::NotYours);
         assert_eq!(c.complete("a", l1.id, &[1.0, 3.0], t0), Completion::Counted);
         assert_eq!(c.complete("a", l1.id, &[1.0, 3.0], t0), Completion::Duplicate);
@@ -692,7 +711,7 @@ mod tests {
         assert_eq!(c.complete("a", 999, &[], t0), Completion::Unknown);
         // Episodes done, updates owed: not done, and another pass is offered.
         assert!(!c.phase_done(3));
-        assert_eq!(granted(c.lease("a", 2, 8, t0)).episodes, vec![1, 2]);
+        assert_eq!(granted(c.lease("a", 2, 8, 3, t0)).episodes, vec![1, 2]);
         assert!(c.phase_done(5));
         let p = &c.progress(5)[0];
         assert_eq!((p.completed, p.required, p.updates), (3, 3, 5));
@@ -700,30 +719,30 @@ mod tests {
         c.advance(5);
         assert_eq!(c.phase(), 1);
         // Phase 1: two episodes (max_episodes), two passes.
-        let l = granted(c.lease("a", 3, 8, t0));
+        let l = granted(c.lease("a", 3, 8, 5, t0));
         assert_eq!((l.phase, l.episodes.clone()), (1, vec![7, 8]));
-        let l2 = granted(c.lease("b", 3, 8, t0));
+        let l2 = granted(c.lease("b", 3, 8, 5, t0));
         assert_eq!(l2.episodes, vec![7, 8]);
         c.complete("a", l.id, &[0.0, 0.0], t0);
         c.complete("b", l2.id, &[0.0, 0.0], t0);
         assert!(c.phase_done(5));
         c.advance(5);
         assert!(c.finished());
-        assert_eq!(c.lease("a", 9, 8, t0), LeaseAnswer::Finished);
+        assert_eq!(c.lease("a", 9, 8, 5, t0), LeaseAnswer::Finished);
     }
 
     #[test]
     fn the_next_pass_is_offered_while_the_last_leases_are_still_out() {
         let t0 = Instant::now();
         let mut c = Coordinator::new(cfg(5), vec![vec![1, 2, 3], vec![7]]).unwrap();
-        let far = granted(c.lease("far", 1, 8, t0));
-        let near = granted(c.lease("near", 1, 8, t0));
+        let far = granted(c.lease("far", 1, 8, 0, t0));
+        let near = granted(c.lease("near", 1, 8, 0, t0));
         assert_eq!((far.episodes.len(), near.episodes.len()), (2, 1));
         assert_eq!(c.complete("near", near.id, &[1.0], t0), Completion::Counted);
         // The far actor's lease is still out; updates are owed: the next pass is in the pool
         // at once, not after the far actor's completion comes back.
         assert!(!c.phase_done(1));
-        let again = granted(c.lease("near", 2, 8, t0));
+        let again = granted(c.lease("near", 2, 8, 1, t0));
         assert_eq!(again.episodes, vec![1, 2]);
         // Both passes complete; the phase ends once its updates are made too.
         c.complete("far", far.id, &[2.0, 3.0], t0);
@@ -734,13 +753,29 @@ mod tests {
     }
 
     #[test]
+    fn an_actor_asking_after_a_pass_went_out_gets_the_next_pass_at_once() {
+        let t0 = Instant::now();
+        let mut c = Coordinator::new(cfg(5), vec![vec![1, 2, 3], vec![7]]).unwrap();
+        assert_eq!(granted(c.lease("a", 1, 8, 0, t0)).episodes, vec![1, 2]);
+        assert_eq!(granted(c.lease("b", 1, 8, 0, t0)).episodes, vec![3]);
+        // The pool is empty and no `phase_done` ran since: updates are owed, so the request
+        // itself refills the pool (an actor must not sit out a retry interval).
+        assert_eq!(granted(c.lease("b", 2, 8, 2, t0)).episodes, vec![1, 2]);
+        assert_eq!(granted(c.lease("a", 2, 8, 2, t0)).episodes, vec![3]);
+        // Once the budget is made, an empty pool stays empty: the phase ends with the
+        // episodes out.
+        assert_eq!(c.lease("a", 3, 8, 5, t0), LeaseAnswer::Wait);
+        assert_eq!(c.phase(), 0);
+    }
+
+    #[test]
     fn an_expired_lease_returns_its_episodes_and_is_not_counted() {
         let t0 = Instant::now();
         let mut c = Coordinator::new(cfg(0), vec![vec![1, 2], vec![3]]).unwrap();
-        let l = granted(c.lease("a", 1, 2, t0));
-        assert_eq!(c.lease("b", 1, 2, t0), LeaseAnswer::Wait);
+        let l = granted(c.lease("a", 1, 2, 0, t0));
+        assert_eq!(c.lease("b", 1, 2, 0, t0), LeaseAnswer::Wait);
         let later = t0 + Duration::from_secs(11);
-        let again = granted(c.lease("b", 2, 2, later));
+        let again = granted(c.lease("b", 2, 2, 0, later));
         assert_eq!(again.episodes, vec![1, 2], "the expired lease's episodes are handed out again");
         assert_eq!(c.expired(), 1);
         assert_eq!(c.complete("a", l.id, &[5.0, 5.0], later), Completion::Expired);
@@ -753,8 +788,8 @@ mod tests {
     fn renewed_leases_outlive_their_timeout() {
         let t0 = Instant::now();
         let mut c = Coordinator::new(cfg(0), vec![vec![1, 2, 3], vec![3]]).unwrap();
-        let l = granted(c.lease("a", 1, 2, t0));
-        let other = granted(c.lease("b", 1, 2, t0));
+        let l = granted(c.lease("a", 1, 2, 0, t0));
+        let other = granted(c.lease("b", 1, 2, 0, t0));
         let t1 = t0 + Duration::from_secs(8);
         assert_eq!(c.renew("a", &[l.id, other.id, 77], t1), vec![l.id], "only a's own open lease");
         let t2 = t0 + Duration::from_secs(15);
@@ -769,8 +804,8 @@ mod tests {
         let mut c = Coordinator::new(cfg(5), vec![vec![1, 2, 3], vec![7, 8, 9]]).unwrap();
         c.register("a");
         c.register("b");
-        let l1 = granted(c.lease("a", 1, 2, t0));
-        let l2 = granted(c.lease("b", 1, 8, t0));
+        let l1 = granted(c.lease("a", 1, 2, 0, t0));
+        let l2 = granted(c.lease("b", 1, 8, 0, t0));
         c.complete("a", l1.id, &[4.0], t0);
         let saved = c.state();
         let json = serde_json::to_string(&saved).unwrap();
@@ -779,7 +814,7 @@ mod tests {
         assert_eq!(r.state(), saved);
         // The open lease is still b's, a retried request gets it again, the next id follows.
         assert_eq!(
-            granted(r.lease("b", 1, 8, t0)),
+            granted(r.lease("b", 1, 8, 0, t0)),
             Granted { timeout: r_timeout(&r), ..l2.clone() }
         );
         assert_eq!(r.complete("a", l2.id, &[1.0], t0), Completion::NotYours);

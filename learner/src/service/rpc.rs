@@ -4,6 +4,12 @@
 use super::rpc_error::RpcError;
 use super::*;
 
+/// Milliseconds an actor waits before asking again when no episode can be leased: the phase's
+/// budget is made and its last episodes are out, so the next lease comes with the next phase
+/// (the update loop moves it on within its 200 ms wait for a batch). Short, since every
+/// environment of the actor may be idle meanwhile; a request is a few hundred bytes.
+const WAIT_RETRY_MS: u64 = 100;
+
 /// The gRPC service.
 #[derive(Debug, Clone)]
 pub struct LearnerService {
@@ -237,7 +243,8 @@ impl Learner for LearnerService {
                 ..Lease::default()
             }));
         }
-        let answer = c.lease(&req.actor_id, req.request_id, req.max_episodes, now);
+        let updates = self.sh.updates.load(Ordering::Acquire);
+        let answer = c.lease(&req.actor_id, req.request_id, req.max_episodes, updates, now);
         drop(c);
         let mut lease = match answer {
             LeaseAnswer::Granted(g) => Lease {
@@ -250,7 +257,7 @@ impl Learner for LearnerService {
                 retry_after_ms: 0,
                 ..Lease::default()
             },
-            LeaseAnswer::Wait => Lease { retry_after_ms: 500, ..Lease::default() },
+            LeaseAnswer::Wait => Lease { retry_after_ms: WAIT_RETRY_MS, ..Lease::default() },
             LeaseAnswer::Finished => Lease { finished: true, ..Lease::default() },
         };
         lease.renewed = renewed;
