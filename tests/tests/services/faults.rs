@@ -135,7 +135,10 @@ fn a_replay_killed_with_sigkill_keeps_every_transition_it_acknowledged() {
         })
         .collect();
     let t0 = Instant::now();
-    while acked.iter().map(|a| a.load(Ordering::Acquire)).sum::<u64>() < 400 {
+    // Every stream has batches acknowledged (a sum over the streams could be reached by
+    // three while the fourth, slow to connect on a loaded machine, has none: then there is
+    // nothing of it to recover and the test would not test four streams).
+    while acked.iter().any(|a| a.load(Ordering::Acquire) < 50) {
         assert!(t0.elapsed() < Duration::from_secs(60), "inserts too slow:\n{}", replay.text());
         std::thread::sleep(Duration::from_millis(5));
     }
