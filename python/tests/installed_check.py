@@ -54,7 +54,9 @@ def check_metadata() -> dict:
             fail(f"package metadata: field {field} is missing")
     if not any(r.startswith("gymnasium") for r in found["requires"]):
         fail(f"package metadata: Requires-Dist {found['requires']} lacks gymnasium")
-    description = meta.get_payload() or meta.get("Description") or ""
+    # The long description is the message's body (Metadata-Version 2.1+) or, older, a field.
+    body = getattr(meta, "get_payload", lambda: None)()
+    description = body or meta.get("Description") or ""
     if "pmp/NGSIM-v0" not in description:
         fail("package metadata: the long description (python/README.md) is missing")
     return found
