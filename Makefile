@@ -184,8 +184,7 @@ test: $(VENV_STAMP) $(GRPC_STAMP) $(TENSORBOARD_STAMP) deploy-tools /usr/sbin/ip
 	$(if $(TEST_PROFILE),CARGO="$(CARGO)" $(VENV)/bin/python scripts/check-build-reuse.py)
 	$(CARGO) test $(TEST_PROFILE) --workspace --no-fail-fast
 	$(CARGO) test $(TEST_PROFILE) --workspace --bench '*'
-	$(MAKE) test-python
-	$(MAKE) test-python-sdist
+	$(MAKE) test-python test-python-sdist
 
 test-dev:
 	$(MAKE) test TEST_PROFILE=
