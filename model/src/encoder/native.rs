@@ -381,7 +381,7 @@ mod tests {
         let g = (sparse + probs).clamp(0.0, 1.0);
         if n > 2 {
             let _ = g.get(1).fill_(0.0);
-            let _ = g.get(2).copy_(&Tensor::rand(&dims[1..], opts));
+            g.get(2).copy_(&Tensor::rand(&dims[1..], opts));
         }
         g
     }
