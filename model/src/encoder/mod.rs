@@ -43,10 +43,14 @@ impl Default for EncoderConfig {
 }
 
 impl EncoderConfig {
+    /// Time steps left after the first convolution.
+    pub fn time_mid(&self) -> i64 {
+        (CHANNELS as i64 - self.conv1_time.0) / self.conv1_time.1 + 1
+    }
+
     /// Time steps left after both convolutions.
     pub fn time_out(&self) -> i64 {
-        let t1 = (CHANNELS as i64 - self.conv1_time.0) / self.conv1_time.1 + 1;
-        (t1 - self.conv2_time.0) / self.conv2_time.1 + 1
+        (self.time_mid() - self.conv2_time.0) / self.conv2_time.1 + 1
     }
 
     /// Size of the flattened convolution output.

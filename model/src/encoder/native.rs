@@ -90,7 +90,7 @@ impl NativeEncoder {
         }
         let (k1, s1) = (cfg.conv1_time.0 as usize, cfg.conv1_time.1 as usize);
         let (k2, s2) = (cfg.conv2_time.0 as usize, cfg.conv2_time.1 as usize);
-        let t1 = (CHANNELS - k1) / s1 + 1;
+        let t1 = cfg.time_mid() as usize;
         let t2 = cfg.time_out() as usize;
         let embedding = cfg.embedding as usize;
         let flat = cfg.flat() as usize;
