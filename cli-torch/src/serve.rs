@@ -82,6 +82,7 @@ pub fn learner(args: LearnerArgs) -> anyhow::Result<()> {
     cfg.ddqn.comfort_margin = args.ddqn.comfort_margin;
     cfg.ddqn.road_guard = args.ddqn.road_guard;
     cfg.ddqn.expert_weight = args.ddqn.expert_weight;
+    cfg.ddqn.policy_average = args.ddqn.policy_average;
     cfg.ddqn.backend = match args.ddqn.head_backend.as_str() {
         "libtorch" => pmp_model::ddqn::HeadBackend::Libtorch,
         _ => pmp_model::ddqn::HeadBackend::Native,

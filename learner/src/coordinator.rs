@@ -58,7 +58,8 @@ pub struct CurriculumConfig {
     pub lease_episodes: u32,
     /// Seconds before an uncompleted lease returns to the pool. Default 300.
     pub lease_timeout_s: f64,
-    /// Episodes evaluated per test dataset at most (evenly spread). Default 40.
+    /// Episodes evaluated per test dataset at most (evenly spread; 0: every episode). Default
+    /// 40.
     pub eval_episodes: usize,
 }
 

@@ -134,7 +134,7 @@ fn the_in_process_trainer_writes_tensorboard_events() {
 
 /// Settings of a small but complete study: every stage runs, on one minute of synthetic
 /// traffic per window.
-const TINY_STUDY: [&str; 22] = [
+const TINY_STUDY: [&str; 24] = [
     "--synth-minutes",
     "1",
     "--seeds",
@@ -157,6 +157,8 @@ const TINY_STUDY: [&str; 22] = [
     "1",
     "--paper-setup-seeds",
     "1",
+    "--phase-eval-episodes",
+    "6",
 ];
 
 #[test]

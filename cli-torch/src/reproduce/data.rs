@@ -118,6 +118,7 @@ pub(super) fn make_plan(args: &ReproduceArgs) -> anyhow::Result<Plan> {
         "max_episodes": args.max_episodes, "actors": args.actors,
         "replay_capacity": args.replay_capacity,
         "eval_episodes": args.eval_episodes, "resamples": args.resamples,
+        "phase_eval_episodes": args.phase_eval_episodes,
         "n_step": args.ddqn.n_step, "ego_state": args.ddqn.ego_state,
         "gamma": args.ddqn.gamma, "decision_period": args.ddqn.decision_period,
         "demonstrations": args.ddqn.demonstrations,
@@ -128,6 +129,9 @@ pub(super) fn make_plan(args: &ReproduceArgs) -> anyhow::Result<Plan> {
     // Only when set, so that the plans of earlier studies still match theirs.
     if args.ddqn.off_road_recover {
         settings["off_road_recover"] = json!(true);
+    }
+    if args.ddqn.policy_average != 0.0 {
+        settings["policy_average"] = json!(args.ddqn.policy_average);
     }
     if args.ddqn.expert_weight != 0.0 {
         settings["expert_weight"] = json!(args.ddqn.expert_weight);

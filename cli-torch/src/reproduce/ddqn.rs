@@ -45,7 +45,7 @@ pub(super) fn curriculum_runs(
     let curriculum = CurriculumConfig {
         phases,
         test: plan.test.clone(),
-        eval_episodes: args.eval_episodes,
+        eval_episodes: args.phase_eval_episodes,
         reset_replay: args.reset_replay,
         ..CurriculumConfig::default()
     };
@@ -155,7 +155,7 @@ fn local_command(
         .arg("--max-episodes")
         .arg(args.max_episodes.to_string())
         .arg("--eval-episodes")
-        .arg(args.eval_episodes.to_string())
+        .arg(args.phase_eval_episodes.to_string())
         .arg("--actors")
         .arg(args.actors.to_string())
         .arg("--replay-capacity")

@@ -67,6 +67,13 @@ pub struct DdqnArgs {
     /// Decision time only: training is unchanged (docs/design.md, "Near ties go to comfort").
     #[arg(long, env = "PMP_COMFORT_MARGIN", default_value_t = pmp_model::ddqn::DEFAULT_COMFORT_MARGIN)]
     pub comfort_margin: f32,
+    /// Decay of the policy average: with a value in (0, 1) the policy the learner evaluates,
+    /// checkpoints and serves is an exponential moving average of its online head over about
+    /// the last 1 / (1 − decay) updates (Polyak averaging); the actors act on the online head.
+    /// 0 is the online head itself, the paper's (`DdqnConfig::policy_average`; docs/design.md
+    /// "The policy is an average of the online heads").
+    #[arg(long, env = "PMP_POLICY_AVERAGE", default_value_t = pmp_model::ddqn::DEFAULT_POLICY_AVERAGE)]
+    pub policy_average: f64,
     /// The road guard over every decision, in training and at evaluation: a decision that
     /// would take the ego off the road (held for the decision period, then keeping the lane
     /// for 2 s) is replaced by the nearest lateral decision that keeps it on, with the same
@@ -88,7 +95,7 @@ pub struct DdqnArgs {
 impl DdqnArgs {
     /// These options with the paper's state, target and decisions: the grid's embedding alone
     /// (`ego_state` false), the one-step target (`n_step` 1), no jerk price, no margin loss
-    /// toward the follower, the plain argmax and no road guard. `pmp reproduce` trains this
+    /// toward the follower, the plain argmax, no road guard and no policy average. `pmp reproduce` trains this
     /// set-up beside the default as an ablation.
     pub fn paper_setup(&self) -> DdqnArgs {
         DdqnArgs {
@@ -98,6 +105,7 @@ impl DdqnArgs {
             comfort_margin: 0.0,
             expert_weight: 0.0,
             road_guard: false,
+            policy_average: 0.0,
             ..self.clone()
         }
     }
@@ -135,6 +143,8 @@ impl DdqnArgs {
             self.road_guard.to_string(),
             "--expert-weight".into(),
             self.expert_weight.to_string(),
+            "--policy-average".into(),
+            self.policy_average.to_string(),
             "--head-backend".into(),
             self.head_backend.clone(),
             "--learner-threads".into(),

@@ -78,9 +78,17 @@ pub struct ReproduceArgs {
     /// Actor processes of the DDQN runs.
     #[arg(long, env = "PMP_ACTORS", default_value_t = 2)]
     pub actors: usize,
-    /// Episodes evaluated per test window and policy (evenly spread).
-    #[arg(long, env = "PMP_EVAL_EPISODES", default_value_t = 60)]
+    /// Episodes evaluated per test window and policy by the study's evaluations (evenly
+    /// spread); 0, the default, drives every episode of the window. 60 of I-80 17:00's 448
+    /// put one seed's reward per step 0.6 above its reward over all of them, and the seeds'
+    /// range at ±65 % of their mean where every episode gives ±28 % (README, "Reproducing the
+    /// paper").
+    #[arg(long, env = "PMP_EVAL_EPISODES", default_value_t = 0)]
     pub eval_episodes: usize,
+    /// Episodes of each test window the learner evaluates after every curriculum phase (the
+    /// training-sequence table and the evaluation curves; evenly spread, 0: every episode).
+    #[arg(long, env = "PMP_PHASE_EVAL_EPISODES", default_value_t = 60)]
+    pub phase_eval_episodes: usize,
     /// The DDQN's options, handed on to `pmp local`.
     #[command(flatten)]
     pub ddqn: DdqnArgs,

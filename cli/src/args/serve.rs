@@ -41,7 +41,7 @@ pub struct LearnerArgs {
     /// Episodes per phase at most (overrides the curriculum's).
     #[arg(long, env = "PMP_MAX_EPISODES")]
     pub max_episodes: Option<usize>,
-    /// Episodes evaluated per test dataset after each phase.
+    /// Episodes evaluated per test dataset after each phase (0: every episode).
     #[arg(long, env = "PMP_EVAL_EPISODES", default_value_t = 40)]
     pub eval_episodes: usize,
     /// Seconds before an uncompleted lease returns to the pool.

@@ -63,7 +63,7 @@ pub struct LocalArgs {
     /// Episodes per phase at most.
     #[arg(long, env = "PMP_MAX_EPISODES")]
     pub max_episodes: Option<usize>,
-    /// Episodes evaluated per test dataset after each phase.
+    /// Episodes evaluated per test dataset after each phase (0: every episode).
     #[arg(long, env = "PMP_EVAL_EPISODES", default_value_t = 40)]
     pub eval_episodes: usize,
     /// Replay capacity.

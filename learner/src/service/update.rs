@@ -181,7 +181,10 @@ fn evaluate(sh: &Shared, weights: &Weights) -> Result<serde_json::Value> {
         let dn = DatasetName::parse(name)?;
         let sc = sh.data.scenario(&dn)?;
         let all = dn.episodes(&sc);
-        let k = sh.cfg.curriculum.eval_episodes.max(1);
+        let k = match sh.cfg.curriculum.eval_episodes {
+            0 => all.len().max(1),
+            k => k,
+        };
         let step = all.len().div_ceil(k).max(1);
         let eps: Vec<u32> = all.iter().copied().step_by(step).collect();
         let t0 = Instant::now();
@@ -329,7 +332,7 @@ pub(super) fn update_loop(
                         tracing::error!(status = %e.message(), "replay reset failed");
                     }
                 }
-                let weights = step.ddqn().weights();
+                let weights = step.ddqn().policy_weights();
                 let sh2 = Arc::clone(&sh);
                 // Evaluations overlap (with the replay kept, phases follow each other at
                 // once); their results land in phase order, as the training log, TensorBoard

@@ -286,6 +286,15 @@ pub struct DdqnConfig {
     /// [`Self::reward_scale`]). Default 0.8 (DQfD's).
     #[serde(default = "default_expert_margin")]
     pub expert_margin: f64,
+    /// Decay δ of the policy average: with δ > 0 the weights the learner evaluates, writes into
+    /// its checkpoints (`weights.safetensors`; the online head goes to `training.safetensors`
+    /// for a resume) and serves are an exponential moving average of the online head over
+    /// about the last `1 / (1 − δ)` updates (Polyak averaging), updated after every update;
+    /// the actors act on the online head. In `[0, 1)`; 0 is the online head itself, the
+    /// paper's (checkpoints without the field were made so). docs/design.md "The policy is an
+    /// average of the online heads".
+    #[serde(default)]
+    pub policy_average: f64,
 }
 
 fn default_expert_margin() -> f64 {
@@ -300,6 +309,9 @@ pub const DEFAULT_JERK_PRICE: f64 = 0.0;
 
 /// [`DdqnConfig::expert_weight`]'s default.
 pub const DEFAULT_EXPERT_WEIGHT: f64 = 0.1;
+
+/// [`DdqnConfig::policy_average`]'s default.
+pub const DEFAULT_POLICY_AVERAGE: f64 = 0.0;
 
 /// [`DdqnConfig::comfort_margin`]'s default.
 pub const DEFAULT_COMFORT_MARGIN: f32 = 0.25;
@@ -332,6 +344,7 @@ impl Default for DdqnConfig {
             backend: HeadBackend::Native,
             expert_weight: DEFAULT_EXPERT_WEIGHT,
             expert_margin: default_expert_margin(),
+            policy_average: DEFAULT_POLICY_AVERAGE,
         }
     }
 }
@@ -419,6 +432,12 @@ impl DdqnConfig {
             if !(v.is_finite() && v >= 0.0) {
                 return Err(Error::invalid(what, format!("must be finite and ≥ 0, got {v}")));
             }
+        }
+        if !(self.policy_average.is_finite() && (0.0..1.0).contains(&self.policy_average)) {
+            return Err(Error::invalid(
+                "ddqn.policy_average",
+                format!("must be in [0, 1), got {}", self.policy_average),
+            ));
         }
         self.epsilon.validate()
     }

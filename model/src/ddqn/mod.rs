@@ -45,6 +45,7 @@ use crate::encoder::{Encoder, EncoderConfig, NativeEncoder};
 use crate::{Error, Result};
 
 mod adam;
+mod average;
 mod batch;
 mod config;
 mod native;
@@ -56,7 +57,7 @@ mod weights;
 pub use batch::Batch;
 pub use config::{
     DEFAULT_COMFORT_MARGIN, DEFAULT_EPISODE_STEPS, DEFAULT_EXPERT_WEIGHT, DEFAULT_JERK_PRICE,
-    DdqnConfig, Demonstrator, EpsilonConfig, HeadBackend,
+    DEFAULT_POLICY_AVERAGE, DdqnConfig, Demonstrator, EpsilonConfig, HeadBackend,
 };
 pub use policy::{GreedyBatch, GreedyPolicy, comfortable_greedy};
 use weights::has_prefix;
@@ -373,6 +374,8 @@ pub struct Ddqn {
     /// Whether the native head has moved since its parameters were last written into the
     /// tensors; whatever reads the tensors writes them first ([`Ddqn::fresh`]).
     stale: std::sync::atomic::AtomicBool,
+    /// The policy average of the online head ([`DdqnConfig::policy_average`] > 0).
+    average: Option<average::PolicyAverage>,
     updates: u64,
     input: Vec<f32>,
 }
@@ -468,6 +471,7 @@ impl Ddqn {
             opt,
             native: None,
             stale: std::sync::atomic::AtomicBool::new(false),
+            average: None,
             updates: 0,
             input: Vec::new(),
         };
@@ -478,7 +482,53 @@ impl Ddqn {
         }
         d.sync_target();
         d.native_from_tensors()?;
+        if cfg.policy_average > 0.0 {
+            let online = d.online_head_values()?;
+            d.average = Some(average::PolicyAverage::new(cfg.policy_average, refs6(&online)));
+        }
         Ok(d)
+    }
+
+    /// The online head's tensors in [`native::NAMES`] order, read from the variables.
+    fn online_head_values(&self) -> Result<[Vec<f32>; 6]> {
+        self.fresh();
+        let vars = self.vs.variables();
+        let mut out: [Vec<f32>; 6] = Default::default();
+        for (k, name) in native::NAMES.iter().enumerate() {
+            let t = vars.get(*name).ok_or_else(|| {
+                Error::invalid("ddqn", format!("the online head has no `{name}`"))
+            })?;
+            out[k] = tensor_values(t);
+        }
+        Ok(out)
+    }
+
+    /// Starts the policy average again at the online head (after a load or an import).
+    fn reset_average(&mut self) -> Result<()> {
+        if self.average.is_some() {
+            let online = self.online_head_values()?;
+            if let Some(a) = &mut self.average {
+                a.reset(refs6(&online));
+            }
+        }
+        Ok(())
+    }
+
+    /// Moves the policy average after an update (the native head's buffers are read in
+    /// place; the libtorch head's tensors are copied out).
+    fn step_average(&mut self) -> Result<()> {
+        let t = self.updates;
+        match (&mut self.average, &self.native) {
+            (None, _) => {}
+            (Some(a), Some(n)) => a.step(n.online(), t),
+            (Some(_), None) => {
+                let online = self.online_head_values()?;
+                if let Some(a) = &mut self.average {
+                    a.step(refs6(&online), t);
+                }
+            }
+        }
+        Ok(())
     }
 
     /// The configuration.
@@ -633,6 +683,7 @@ impl Ddqn {
         if target_synced {
             self.sync_target();
         }
+        self.step_average()?;
         let td = (q.detach() - y).abs();
         let n = td.numel();
         let mut td_abs = vec![0f32; n];
@@ -732,6 +783,7 @@ impl Ddqn {
         // The tensors are written when something reads them (checkpoints, weights for the
         // actors, evaluations): every update would copy the head for nothing.
         self.stale.store(true, std::sync::atomic::Ordering::Release);
+        self.step_average()?;
         let stats = UpdateStats { loss: out.loss, mean_q: out.mean_q, target_synced };
         Ok((stats, out.td_abs))
     }
@@ -791,6 +843,28 @@ impl Ddqn {
         Weights::of(&self.vs, &[], self.updates)
     }
 
+    /// The policy's weights at the current version: the encoder and the policy average of the
+    /// online head ([`DdqnConfig::policy_average`]), or [`weights`](Self::weights) without
+    /// one. What evaluations, checkpoints and queries use.
+    pub fn policy_weights(&self) -> Weights {
+        let Some(avg) = &self.average else { return self.weights() };
+        self.fresh();
+        let mut w = Weights::of(&self.vs, &[ENCODER_PREFIX], self.updates);
+        let vars = self.vs.variables();
+        for (name, values) in native::NAMES.iter().zip(avg.values()) {
+            let shape =
+                vars.get(*name).map(Tensor::size).unwrap_or_else(|| vec![values.len() as i64]);
+            w.tensors.push(NamedTensor { name: (*name).to_string(), shape, data: values.to_vec() });
+        }
+        w.tensors.sort_by(|a, b| a.name.cmp(&b.name));
+        w
+    }
+
+    /// Whether the policy is an average of the online heads ([`DdqnConfig::policy_average`]).
+    pub fn averages_policy(&self) -> bool {
+        self.average.is_some()
+    }
+
     /// Replaces the online weights (all or only the head's) and synchronises the target;
     /// the version becomes the blob's.
     pub fn import_weights(&mut self, w: &Weights) -> Result<()> {
@@ -799,16 +873,17 @@ impl Ddqn {
         w.apply_to(&self.vs)?;
         self.updates = w.version;
         self.sync_target();
-        self.native_from_tensors()
+        self.native_from_tensors()?;
+        self.reset_average()
     }
 
-    /// An inference copy of the current Q network (as an actor would hold it).
+    /// An inference copy of the current policy ([`policy_weights`](Self::policy_weights)).
     pub fn inference_network(&self) -> Result<QNetwork> {
         QNetwork::from_weights(
             &self.encoder_cfg,
             self.cfg.hidden,
             self.cfg.ego_state,
-            &self.weights(),
+            &self.policy_weights(),
         )
     }
 
@@ -823,6 +898,11 @@ impl Ddqn {
             "target": "double_q_online_argmax_target_value",
         })
     }
+}
+
+/// Borrowed views of six owned tensors.
+fn refs6(v: &[Vec<f32>; 6]) -> [&[f32]; 6] {
+    [0, 1, 2, 3, 4, 5].map(|k| v[k].as_slice())
 }
 
 /// A tensor's values as `f32`, in row-major order.

@@ -1,21 +1,50 @@
-//! Checkpoints of the DDQN: plain ones (encoder and online head) and training ones (also the
-//! target head, Adam's moments and the caller's state), and loading them back.
+//! Checkpoints of the DDQN: plain ones (encoder and the policy's head) and training ones (also
+//! the target head, Adam's moments, the online head when the policy is an average, and the
+//! caller's state), and loading them back.
 
 use std::path::{Path, PathBuf};
 
-use tch::{Kind, Tensor};
+use tch::nn::VarStore;
+use tch::{Device, Kind, Tensor};
 
 use super::{
-    Ddqn, DdqnConfig, EncoderOrigin, TRAINING_STATE, TRAINING_TENSORS, native, tensor_values,
+    Ddqn, DdqnConfig, EncoderOrigin, TRAINING_STATE, TRAINING_TENSORS, Weights, native,
+    tensor_values,
 };
 use crate::checkpoint::{self, DataFingerprint, Manifest, ModelKind};
 use crate::encoder::EncoderConfig;
 use crate::{Error, Result};
 
+/// Prefix in `training.safetensors` of the online head when `weights.safetensors` holds the
+/// policy average.
+const ONLINE_PREFIX: &str = "online";
+
+/// A store holding exactly the tensors of `w` under their names (no random initialisation).
+fn store_of(w: &Weights) -> VarStore {
+    let vs = VarStore::new(Device::Cpu);
+    for t in &w.tensors {
+        let mut parts: Vec<&str> = t.name.split('.').collect();
+        let last = parts.pop().unwrap_or_default();
+        let path = parts.into_iter().fold(vs.root(), |p, part| p / part);
+        let _ = path.var_copy(last, &Tensor::from_slice(&t.data).view(t.shape.as_slice()));
+    }
+    vs
+}
+
 impl Ddqn {
+    /// The variables `weights.safetensors` holds: the policy's ([`Ddqn::policy_weights`]),
+    /// which are the online ones without a policy average.
+    fn with_policy_store<T>(&self, f: impl FnOnce(&VarStore) -> Result<T>) -> Result<T> {
+        self.fresh();
+        if self.average.is_none() {
+            return f(&self.vs);
+        }
+        f(&store_of(&self.policy_weights()))
+    }
+
     /// Writes checkpoint `dir` ([`ModelKind::Ddqn`], step = version) with the encoder and the
-    /// online head (the target head equals the online head after a load; the optimizer state
-    /// is not kept).
+    /// policy's head (the online head, or its average with [`DdqnConfig::policy_average`]; the
+    /// target head equals it after a load; the optimizer state is not kept).
     pub fn save(
         &self,
         dir: &Path,
@@ -26,14 +55,15 @@ impl Ddqn {
         let mut manifest = Manifest::new(ModelKind::Ddqn, self.updates, self.manifest_config());
         manifest.data = data;
         manifest.metrics = metrics;
-        let path = checkpoint::save(dir, manifest, &self.vs)?;
+        let path = self.with_policy_store(|vs| checkpoint::save(dir, manifest, vs))?;
         tracing::info!(checkpoint = %path.display(), version = self.updates, "DDQN checkpoint written");
         Ok(path)
     }
 
     /// Like [`save`](Self::save), plus what continuing the training needs: the target head,
-    /// Adam's moments and step count (`training.safetensors`), and `extra` (the caller's own
-    /// state, e.g. the learner's curriculum) in `training.json`. [`restore_training`]
+    /// Adam's moments and step count, with a policy average the online head
+    /// (`training.safetensors`), and `extra` (the caller's own state, e.g. the learner's
+    /// curriculum) in `training.json`. [`restore_training`]
     /// (Self::restore_training) continues from it exactly.
     pub fn save_training(
         &self,
@@ -63,21 +93,31 @@ impl Ddqn {
         for (n, t) in self.target_vs.variables() {
             tensors.push((format!("target.{n}"), t.detach().to_kind(Kind::Float).contiguous()));
         }
+        if self.average.is_some() {
+            for (n, t) in self.vs.variables() {
+                if super::has_prefix(&n, super::HEAD_PREFIX) {
+                    let t = t.detach().to_kind(Kind::Float).contiguous();
+                    tensors.push((format!("{ONLINE_PREFIX}.{n}"), t));
+                }
+            }
+        }
         tensors.sort_by(|a, b| a.0.cmp(&b.0));
         let state = serde_json::json!({
             "updates": self.updates,
             "adam_step": adam_step,
             "extra": extra,
         });
-        let path = checkpoint::save_with(dir, manifest, &self.vs, |tmp| {
-            let t = tmp.join(TRAINING_TENSORS);
-            Tensor::write_safetensors(&tensors, &t)?;
-            checkpoint::fsync_file(&t)?;
-            let j = tmp.join(TRAINING_STATE);
-            let bytes = serde_json::to_vec_pretty(&state)
-                .map_err(|e| Error::checkpoint(dir, format!("{TRAINING_STATE}: {e}")))?;
-            std::fs::write(&j, bytes).map_err(|e| Error::io(&j, e))?;
-            checkpoint::fsync_file(&j)
+        let path = self.with_policy_store(|vs| {
+            checkpoint::save_with(dir, manifest, vs, |tmp| {
+                let t = tmp.join(TRAINING_TENSORS);
+                Tensor::write_safetensors(&tensors, &t)?;
+                checkpoint::fsync_file(&t)?;
+                let j = tmp.join(TRAINING_STATE);
+                let bytes = serde_json::to_vec_pretty(&state)
+                    .map_err(|e| Error::checkpoint(dir, format!("{TRAINING_STATE}: {e}")))?;
+                std::fs::write(&j, bytes).map_err(|e| Error::io(&j, e))?;
+                checkpoint::fsync_file(&j)
+            })
         })?;
         tracing::info!(checkpoint = %path.display(), version = self.updates, "DDQN training checkpoint written");
         Ok(path)
@@ -89,8 +129,10 @@ impl Ddqn {
     }
 
     /// Continues from a [`save_training`](Self::save_training) checkpoint: online weights
-    /// (encoder and head; shapes must match this model's), target head, Adam state and the
-    /// update count; returns the caller's `extra`.
+    /// (encoder and head; shapes must match this model's), target head, Adam state, the policy
+    /// average and the update count; returns the caller's `extra`. A checkpoint of a run with
+    /// a policy average holds the average in `weights.safetensors` and the online head under
+    /// `online.*` of `training.safetensors`; one without starts the average at its head.
     pub fn restore_training(&mut self, dir: &Path) -> Result<serde_json::Value> {
         self.fresh();
         checkpoint::load(dir, ModelKind::Ddqn, &mut self.vs)?;
@@ -131,8 +173,38 @@ impl Ddqn {
             }
             Ok(())
         })?;
+        // `weights.safetensors` is the policy: with an `online.*` head beside it, that is an
+        // average, and the online head is the one to train on.
+        let saved_head = self.online_head_values()?;
+        let online_key = |n: &str| format!("{ONLINE_PREFIX}.{n}");
+        let has_online = native::NAMES.iter().all(|n| stored.contains_key(&online_key(n)));
+        if has_online {
+            tch::no_grad(|| -> Result<()> {
+                let vars = self.vs.variables();
+                for name in native::NAMES {
+                    let (src, mut t) = (&stored[&online_key(name)], vars[name].shallow_clone());
+                    if src.size() != t.size() {
+                        return Err(Error::checkpoint(
+                            dir,
+                            format!(
+                                "`online.{name}` has shape {:?}, the model {:?}",
+                                src.size(),
+                                t.size()
+                            ),
+                        ));
+                    }
+                    t.copy_(src);
+                }
+                Ok(())
+            })?;
+        }
         self.updates = updates;
         self.native_from_tensors().map_err(|e| Error::checkpoint(dir, e.to_string()))?;
+        if let Some(a) = &mut self.average {
+            for (k, values) in saved_head.iter().enumerate() {
+                a.set(k, values).map_err(|e| Error::checkpoint(dir, e.to_string()))?;
+            }
+        }
         Ok(state["extra"].clone())
     }
 
@@ -162,6 +234,7 @@ impl Ddqn {
         d.updates = m.step;
         d.sync_target();
         d.native_from_tensors()?;
+        d.reset_average()?;
         Ok(d)
     }
 }

@@ -639,3 +639,86 @@ fn the_batch_decides_as_each_lane_alone() {
     ends.dedup();
     assert!(ends.len() > 1, "episodes ended at steps {ends:?}");
 }
+
+/// With a policy average the policy (what evaluations, checkpoints and queries use) is the
+/// average of the online heads, updated after every update the same way by both backends; a
+/// plain checkpoint holds the average, a training checkpoint also the online head, and a
+/// resumed learner continues both exactly.
+#[test]
+fn the_policy_is_the_average_of_the_online_heads_and_checkpoints_keep_both() {
+    let cfg = DdqnConfig { hidden: [8, 8], lr: 1e-2, policy_average: 0.9, ..tiny_cfg() };
+    let batches = random_batches(2, 32, 40, 21);
+    let mut a = Ddqn::new(&cfg, &tiny_encoder(), 2).unwrap();
+    let mut torch = Ddqn::new(
+        &DdqnConfig { backend: HeadBackend::Libtorch, ..cfg.clone() },
+        &tiny_encoder(),
+        2,
+    )
+    .unwrap();
+    assert!(a.averages_policy() && torch.averages_policy());
+    assert_eq!(a.policy_weights().tensors, a.weights().tensors, "it starts at the online head");
+    // The average by hand, from the online heads after each update.
+    let head = |w: &Weights| -> Vec<Vec<f32>> {
+        w.tensors.iter().filter(|t| t.name.starts_with("q.")).map(|t| t.data.clone()).collect()
+    };
+    let mut expect = head(&a.weights());
+    for (k, b) in batches[..20].iter().enumerate() {
+        a.update(b).unwrap();
+        torch.update(b).unwrap();
+        let t = (k + 1) as f64;
+        let d = 0.9f64.min((1.0 + t) / (10.0 + t)) as f32;
+        for (e, o) in expect.iter_mut().zip(head(&a.weights())) {
+            for (x, y) in e.iter_mut().zip(o) {
+                *x += (1.0 - d) * (y - *x);
+            }
+        }
+    }
+    let policy = a.policy_weights();
+    let got = head(&policy);
+    let worst = got.iter().flatten().zip(expect.iter().flatten()).map(|(x, y)| (x - y).abs());
+    assert!(worst.fold(0f32, f32::max) < 1e-5, "the average by hand");
+    assert!(max_diff(&policy, &a.weights()) > 1e-3, "the average lags the online head");
+    assert!(max_diff(&policy, &torch.policy_weights()) < 1e-4, "both backends average alike");
+    // The inference network is the policy's: it decides as a model holding the average.
+    let mut averaged =
+        Ddqn::new(&DdqnConfig { policy_average: 0.0, ..cfg.clone() }, &tiny_encoder(), 2).unwrap();
+    averaged.import_weights(&policy).unwrap();
+    let mut grid = ContextGrid::new();
+    grid.values_mut().iter_mut().enumerate().for_each(|(i, v)| *v = (i % 7) as f32 / 7.0);
+    let (_, qn) = a.inference_network().unwrap().forward(std::iter::once(&grid));
+    let (_, qa) = averaged.inference_network().unwrap().forward(std::iter::once(&grid));
+    let (_, qo) = torch.inference_network().unwrap().forward(std::iter::once(&grid));
+    assert!((&qn - &qa).abs().max().double_value(&[]) < 1e-6);
+    assert!((&qn - &qo).abs().max().double_value(&[]) < 1e-4);
+    // A plain checkpoint is the policy; loaded, its policy is what it holds.
+    let dir = tempfile::tempdir().unwrap();
+    let plain = dir.path().join("plain");
+    a.save(&plain, vec![], serde_json::json!({})).unwrap();
+    let loaded = Ddqn::load(&plain).unwrap();
+    assert_eq!(loaded.weights().tensors, policy.tensors);
+    assert_eq!(loaded.policy_weights().tensors, policy.tensors);
+    // A training checkpoint resumes the online head, the target, Adam and the average.
+    let ck = dir.path().join("ck");
+    a.save_training(&ck, vec![], serde_json::json!({}), serde_json::json!({})).unwrap();
+    let mut b = Ddqn::new(&DdqnConfig { seed: 77, ..cfg.clone() }, &tiny_encoder(), 2).unwrap();
+    b.restore_training(&ck).unwrap();
+    assert_eq!(b.head_weights().tensors, a.head_weights().tensors);
+    assert_eq!(b.policy_weights().tensors, a.policy_weights().tensors);
+    for batch in &batches[20..] {
+        let (sa, sb) = (a.update(batch).unwrap(), b.update(batch).unwrap());
+        assert_eq!(sa.loss.to_bits(), sb.loss.to_bits());
+    }
+    assert_eq!(b.policy_weights().tensors, a.policy_weights().tensors);
+    // Resumed without an average, the online head is still the one it trains on.
+    let mut c =
+        Ddqn::new(&DdqnConfig { policy_average: 0.0, ..cfg.clone() }, &tiny_encoder(), 2).unwrap();
+    a.save_training(&ck, vec![], serde_json::json!({}), serde_json::json!({})).unwrap();
+    c.restore_training(&ck).unwrap();
+    assert_eq!(c.head_weights().tensors, a.head_weights().tensors);
+    // Out of range is a configuration error.
+    for bad in [1.0, -0.1, f64::NAN] {
+        let e = Ddqn::new(&DdqnConfig { policy_average: bad, ..cfg.clone() }, &tiny_encoder(), 2)
+            .unwrap_err();
+        assert!(e.to_string().contains("policy_average"), "{e}");
+    }
+}

@@ -1,0 +1,116 @@
+//! The policy average: an exponential moving average of the online head's parameters
+//! (Polyak averaging of the iterates), the weights a [`Ddqn`](super::Ddqn) with
+//! [`DdqnConfig::policy_average`](super::DdqnConfig::policy_average) > 0 evaluates, writes into
+//! its checkpoints and answers queries with. The actors keep acting on the online head.
+//!
+//! Two checkpoints of the same run 1,000 updates apart can differ by as much as two seeds
+//! do (docs/design.md, "The policy is an average of the online heads"): the greedy policy of
+//! one set of weights follows the last few thousand batches. The average over the last
+//! `1 / (1 − δ)` updates keeps what they agree on.
+
+use super::native::NAMES;
+
+/// The averaged head, tensor by tensor in [`NAMES`] order.
+#[derive(Debug, Clone)]
+pub(super) struct PolicyAverage {
+    decay: f64,
+    values: [Vec<f32>; 6],
+}
+
+impl PolicyAverage {
+    /// An average of decay `decay` that starts at `online`.
+    pub(super) fn new(decay: f64, online: [&[f32]; 6]) -> PolicyAverage {
+        PolicyAverage { decay, values: online.map(<[f32]>::to_vec) }
+    }
+
+    /// Starts the average again at `online` (after a load or an import of weights).
+    pub(super) fn reset(&mut self, online: [&[f32]; 6]) {
+        for (v, o) in self.values.iter_mut().zip(online) {
+            v.clear();
+            v.extend_from_slice(o);
+        }
+    }
+
+    /// The decay after update number `t` (1-based): `min(δ, (1 + t) / (10 + t))`, so that the
+    /// average of a young run is not held back by its random initial weights (the
+    /// `num_updates` form of TensorFlow's `ExponentialMovingAverage`).
+    pub(super) fn decay_at(&self, t: u64) -> f64 {
+        let t = t as f64;
+        self.decay.min((1.0 + t) / (10.0 + t))
+    }
+
+    /// Moves the average toward `online` after update number `t`: `a ← a + (1 − d)(θ − a)`.
+    pub(super) fn step(&mut self, online: [&[f32]; 6], t: u64) {
+        let w = (1.0 - self.decay_at(t)) as f32;
+        for (avg, theta) in self.values.iter_mut().zip(online) {
+            for (a, &x) in avg.iter_mut().zip(theta) {
+                *a += w * (x - *a);
+            }
+        }
+    }
+
+    /// The averaged tensors, in [`NAMES`] order.
+    pub(super) fn values(&self) -> [&[f32]; 6] {
+        [0, 1, 2, 3, 4, 5].map(|k| self.values[k].as_slice())
+    }
+
+    /// Replaces averaged tensor `which` ([`NAMES`] index); its length must stay.
+    pub(super) fn set(&mut self, which: usize, values: &[f32]) -> crate::Result<()> {
+        let dst = &mut self.values[which];
+        if dst.len() != values.len() {
+            return Err(crate::Error::invalid(
+                "policy average",
+                format!("`{}` has {} values, the head {}", NAMES[which], values.len(), dst.len()),
+            ));
+        }
+        dst.copy_from_slice(values);
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn head(x: f32) -> [Vec<f32>; 6] {
+        [vec![x; 3], vec![x; 1], vec![x; 2], vec![x; 1], vec![x; 2], vec![x; 1]]
+    }
+
+    fn refs(h: &[Vec<f32>; 6]) -> [&[f32]; 6] {
+        [0, 1, 2, 3, 4, 5].map(|k| h[k].as_slice())
+    }
+
+    /// A constant online head leaves the average where it is; a step toward another head
+    /// moves every value by (1 − d) of the difference, with d the warm-up-limited decay.
+    #[test]
+    fn the_average_moves_by_one_minus_the_decay_of_the_difference() {
+        let (zero, one) = (head(0.0), head(1.0));
+        let mut avg = PolicyAverage::new(0.99, refs(&zero));
+        avg.step(refs(&zero), 1);
+        assert!(avg.values().iter().all(|v| v.iter().all(|&x| x == 0.0)));
+        // Update 1: d = min(0.99, 2 / 11).
+        avg.step(refs(&one), 1);
+        let w = 1.0 - 2.0 / 11.0;
+        assert!(avg.values().iter().all(|v| v.iter().all(|&x| (x - w as f32).abs() < 1e-6)));
+        // Late in a run the decay is δ itself.
+        assert_eq!(avg.decay_at(1_000_000), 0.99);
+        assert!(avg.decay_at(100) < 0.99);
+    }
+
+    /// After many steps toward a fixed head the average is that head; after a reset it is the
+    /// new head at once.
+    #[test]
+    fn the_average_converges_to_a_fixed_head_and_resets_to_a_new_one() {
+        let (zero, two, five) = (head(0.0), head(2.0), head(5.0));
+        let mut avg = PolicyAverage::new(0.9, refs(&zero));
+        for t in 1..=400 {
+            avg.step(refs(&two), t);
+        }
+        assert!(avg.values().iter().all(|v| v.iter().all(|&x| (x - 2.0).abs() < 1e-4)));
+        avg.reset(refs(&five));
+        assert!(avg.values().iter().all(|v| v.iter().all(|&x| x == 5.0)));
+        assert!(avg.set(0, &[1.0]).is_err(), "a tensor of another length is refused");
+        avg.set(0, &[1.0, 2.0, 3.0]).unwrap();
+        assert_eq!(avg.values()[0], &[1.0, 2.0, 3.0]);
+    }
+}
