@@ -70,8 +70,8 @@ pub struct DdqnArgs {
     /// Decay of the policy average: with a value in (0, 1) the policy the learner evaluates,
     /// checkpoints and serves is an exponential moving average of its online head over about
     /// the last 1 / (1 − decay) updates (Polyak averaging); the actors act on the online head.
-    /// 0 is the online head itself, the paper's (`DdqnConfig::policy_average`; docs/design.md
-    /// "The policy is an average of the online heads").
+    /// 0 is the online head itself, the paper's and the default (`DdqnConfig::policy_average`;
+    /// docs/design.md "Averaging the online heads": 0.9998 was measured and bought nothing).
     #[arg(long, env = "PMP_POLICY_AVERAGE", default_value_t = pmp_model::ddqn::DEFAULT_POLICY_AVERAGE)]
     pub policy_average: f64,
     /// The road guard over every decision, in training and at evaluation: a decision that

@@ -3,10 +3,10 @@
 //! [`DdqnConfig::policy_average`](super::DdqnConfig::policy_average) > 0 evaluates, writes into
 //! its checkpoints and answers queries with. The actors keep acting on the online head.
 //!
-//! Two checkpoints of the same run 1,000 updates apart can differ by as much as two seeds
-//! do (docs/design.md, "The policy is an average of the online heads"): the greedy policy of
-//! one set of weights follows the last few thousand batches. The average over the last
-//! `1 / (1 − δ)` updates keeps what they agree on.
+//! Two checkpoints of the same run 1,000 updates apart can differ on a test window by as much
+//! as two seeds do; the average over the last `1 / (1 − δ)` updates was meant to keep what
+//! they agree on. Measured, it scored as the online head does (docs/design.md, "Averaging the
+//! online heads"), so it is off by default.
 
 use super::native::NAMES;
 

@@ -291,8 +291,10 @@ pub struct DdqnConfig {
     /// for a resume) and serves are an exponential moving average of the online head over
     /// about the last `1 / (1 − δ)` updates (Polyak averaging), updated after every update;
     /// the actors act on the online head. In `[0, 1)`; 0 is the online head itself, the
-    /// paper's (checkpoints without the field were made so). docs/design.md "The policy is an
-    /// average of the online heads".
+    /// paper's (checkpoints without the field were made so). Default
+    /// [`DEFAULT_POLICY_AVERAGE`] = 0: over 5 seeds of the study's DDQN runs, 0.9998 gave the
+    /// online head's reward per step and range on every test window, with slightly fewer
+    /// jerks (docs/design.md "Averaging the online heads").
     #[serde(default)]
     pub policy_average: f64,
 }
