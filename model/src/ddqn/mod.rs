@@ -484,51 +484,10 @@ impl Ddqn {
         d.native_from_tensors()?;
         if cfg.policy_average > 0.0 {
             let online = d.online_head_values()?;
-            d.average = Some(average::PolicyAverage::new(cfg.policy_average, refs6(&online)));
+            d.average =
+                Some(average::PolicyAverage::new(cfg.policy_average, average::refs6(&online)));
         }
         Ok(d)
-    }
-
-    /// The online head's tensors in [`native::NAMES`] order, read from the variables.
-    fn online_head_values(&self) -> Result<[Vec<f32>; 6]> {
-        self.fresh();
-        let vars = self.vs.variables();
-        let mut out: [Vec<f32>; 6] = Default::default();
-        for (k, name) in native::NAMES.iter().enumerate() {
-            let t = vars.get(*name).ok_or_else(|| {
-                Error::invalid("ddqn", format!("the online head has no `{name}`"))
-            })?;
-            out[k] = tensor_values(t);
-        }
-        Ok(out)
-    }
-
-    /// Starts the policy average again at the online head (after a load or an import).
-    fn reset_average(&mut self) -> Result<()> {
-        if self.average.is_some() {
-            let online = self.online_head_values()?;
-            if let Some(a) = &mut self.average {
-                a.reset(refs6(&online));
-            }
-        }
-        Ok(())
-    }
-
-    /// Moves the policy average after an update (the native head's buffers are read in
-    /// place; the libtorch head's tensors are copied out).
-    fn step_average(&mut self) -> Result<()> {
-        let t = self.updates;
-        match (&mut self.average, &self.native) {
-            (None, _) => {}
-            (Some(a), Some(n)) => a.step(n.online(), t),
-            (Some(_), None) => {
-                let online = self.online_head_values()?;
-                if let Some(a) = &mut self.average {
-                    a.step(refs6(&online), t);
-                }
-            }
-        }
-        Ok(())
     }
 
     /// The configuration.
@@ -843,28 +802,6 @@ impl Ddqn {
         Weights::of(&self.vs, &[], self.updates)
     }
 
-    /// The policy's weights at the current version: the encoder and the policy average of the
-    /// online head ([`DdqnConfig::policy_average`]), or [`weights`](Self::weights) without
-    /// one. What evaluations, checkpoints and queries use.
-    pub fn policy_weights(&self) -> Weights {
-        let Some(avg) = &self.average else { return self.weights() };
-        self.fresh();
-        let mut w = Weights::of(&self.vs, &[ENCODER_PREFIX], self.updates);
-        let vars = self.vs.variables();
-        for (name, values) in native::NAMES.iter().zip(avg.values()) {
-            let shape =
-                vars.get(*name).map(Tensor::size).unwrap_or_else(|| vec![values.len() as i64]);
-            w.tensors.push(NamedTensor { name: (*name).to_string(), shape, data: values.to_vec() });
-        }
-        w.tensors.sort_by(|a, b| a.name.cmp(&b.name));
-        w
-    }
-
-    /// Whether the policy is an average of the online heads ([`DdqnConfig::policy_average`]).
-    pub fn averages_policy(&self) -> bool {
-        self.average.is_some()
-    }
-
     /// Replaces the online weights (all or only the head's) and synchronises the target;
     /// the version becomes the blob's.
     pub fn import_weights(&mut self, w: &Weights) -> Result<()> {
@@ -898,11 +835,6 @@ impl Ddqn {
             "target": "double_q_online_argmax_target_value",
         })
     }
-}
-
-/// Borrowed views of six owned tensors.
-fn refs6(v: &[Vec<f32>; 6]) -> [&[f32]; 6] {
-    [0, 1, 2, 3, 4, 5].map(|k| v[k].as_slice())
 }
 
 /// A tensor's values as `f32`, in row-major order.
