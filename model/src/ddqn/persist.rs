@@ -2,14 +2,15 @@
 //! the target head, Adam's moments, the online head when the policy is an average, and the
 //! caller's state), and loading them back.
 
+use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
 use tch::nn::VarStore;
 use tch::{Device, Kind, Tensor};
 
 use super::{
-    Ddqn, DdqnConfig, EncoderOrigin, TRAINING_STATE, TRAINING_TENSORS, Weights, native,
-    tensor_values,
+    Ddqn, DdqnConfig, EncoderOrigin, HEAD_PREFIX, TRAINING_STATE, TRAINING_TENSORS, Weights,
+    has_prefix, native, tensor_values,
 };
 use crate::checkpoint::{self, DataFingerprint, Manifest, ModelKind};
 use crate::encoder::EncoderConfig;
@@ -18,6 +19,32 @@ use crate::{Error, Result};
 /// Prefix in `training.safetensors` of the online head when `weights.safetensors` holds the
 /// policy average.
 const ONLINE_PREFIX: &str = "online";
+
+/// Copies `stored["PREFIX.NAME"]` into each variable `(NAME, tensor)` of `vars`: every one must
+/// be there with the variable's shape.
+fn copy_stored(
+    dir: &Path,
+    stored: &HashMap<String, Tensor>,
+    prefix: &str,
+    vars: impl IntoIterator<Item = (String, Tensor)>,
+) -> Result<()> {
+    tch::no_grad(|| {
+        for (n, mut t) in vars {
+            let key = format!("{prefix}.{n}");
+            let src = stored.get(&key).ok_or_else(|| {
+                Error::checkpoint(dir, format!("{TRAINING_TENSORS}: `{key}` is missing"))
+            })?;
+            if src.size() != t.size() {
+                return Err(Error::checkpoint(
+                    dir,
+                    format!("`{key}` has shape {:?}, the model {:?}", src.size(), t.size()),
+                ));
+            }
+            t.copy_(src);
+        }
+        Ok(())
+    })
+}
 
 /// A store holding exactly the tensors of `w` under their names (no random initialisation).
 fn store_of(w: &Weights) -> VarStore {
@@ -95,7 +122,7 @@ impl Ddqn {
         }
         if self.average.is_some() {
             for (n, t) in self.vs.variables() {
-                if super::has_prefix(&n, super::HEAD_PREFIX) {
+                if has_prefix(&n, HEAD_PREFIX) {
                     let t = t.detach().to_kind(Kind::Float).contiguous();
                     tensors.push((format!("{ONLINE_PREFIX}.{n}"), t));
                 }
@@ -146,7 +173,7 @@ impl Ddqn {
             })
         };
         let (updates, adam_step) = (field("updates")?, field("adam_step")?);
-        let stored: std::collections::HashMap<String, Tensor> =
+        let stored: HashMap<String, Tensor> =
             Tensor::read_safetensors(dir.join(TRAINING_TENSORS))?.into_iter().collect();
         self.opt.restore(&stored, adam_step).map_err(|e| Error::checkpoint(dir, e.to_string()))?;
         if let Some(n) = &mut self.native {
@@ -157,46 +184,15 @@ impl Ddqn {
                     .map_err(|e| Error::checkpoint(dir, e.to_string()))?;
             }
         }
-        tch::no_grad(|| -> Result<()> {
-            for (n, mut t) in self.target_vs.variables() {
-                let key = format!("target.{n}");
-                let src = stored.get(&key).ok_or_else(|| {
-                    Error::checkpoint(dir, format!("{TRAINING_TENSORS}: `{key}` is missing"))
-                })?;
-                if src.size() != t.size() {
-                    return Err(Error::checkpoint(
-                        dir,
-                        format!("`{key}` has shape {:?}, the model {:?}", src.size(), t.size()),
-                    ));
-                }
-                t.copy_(src);
-            }
-            Ok(())
-        })?;
+        copy_stored(dir, &stored, "target", self.target_vs.variables())?;
         // `weights.safetensors` is the policy: with an `online.*` head beside it, that is an
         // average, and the online head is the one to train on.
         let saved_head = self.online_head_values()?;
-        let online_key = |n: &str| format!("{ONLINE_PREFIX}.{n}");
-        let has_online = native::NAMES.iter().all(|n| stored.contains_key(&online_key(n)));
+        let has_online =
+            native::NAMES.iter().all(|n| stored.contains_key(&format!("{ONLINE_PREFIX}.{n}")));
         if has_online {
-            tch::no_grad(|| -> Result<()> {
-                let vars = self.vs.variables();
-                for name in native::NAMES {
-                    let (src, mut t) = (&stored[&online_key(name)], vars[name].shallow_clone());
-                    if src.size() != t.size() {
-                        return Err(Error::checkpoint(
-                            dir,
-                            format!(
-                                "`online.{name}` has shape {:?}, the model {:?}",
-                                src.size(),
-                                t.size()
-                            ),
-                        ));
-                    }
-                    t.copy_(src);
-                }
-                Ok(())
-            })?;
+            let head = self.vs.variables().into_iter().filter(|(n, _)| has_prefix(n, HEAD_PREFIX));
+            copy_stored(dir, &stored, ONLINE_PREFIX, head)?;
         }
         self.updates = updates;
         self.native_from_tensors().map_err(|e| Error::checkpoint(dir, e.to_string()))?;
