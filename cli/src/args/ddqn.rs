@@ -95,8 +95,8 @@ pub struct DdqnArgs {
 impl DdqnArgs {
     /// These options with the paper's state, target and decisions: the grid's embedding alone
     /// (`ego_state` false), the one-step target (`n_step` 1), no jerk price, no margin loss
-    /// toward the follower, the plain argmax, no road guard and no policy average. `pmp reproduce` trains this
-    /// set-up beside the default as an ablation.
+    /// toward the follower, the plain argmax, no road guard and no policy average. `pmp
+    /// reproduce` trains this set-up beside the default as an ablation.
     pub fn paper_setup(&self) -> DdqnArgs {
         DdqnArgs {
             ego_state: false,
