@@ -33,8 +33,8 @@ fn curriculum(args: &LearnerArgs) -> anyhow::Result<CurriculumConfig> {
         if let Some(n) = args.passes {
             p.passes = n;
         }
-        if args.max_episodes.is_some() {
-            p.max_episodes = args.max_episodes;
+        if let Some(m) = args.max_episodes {
+            p.max_episodes = (m > 0).then_some(m);
         }
     }
     c.eval_episodes = args.eval_episodes;
@@ -146,4 +146,39 @@ pub fn actor(args: ActorArgs) -> anyhow::Result<()> {
         );
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use clap::Parser;
+
+    use super::*;
+
+    #[derive(Parser)]
+    struct Wrapper {
+        #[command(flatten)]
+        args: LearnerArgs,
+    }
+
+    fn phases_cap(extra: &[&str]) -> Vec<Option<usize>> {
+        let argv = std::iter::once("learner").chain(extra.iter().copied());
+        let args = Wrapper::try_parse_from(argv).expect("arguments parse").args;
+        curriculum(&args)
+            .expect("the paper's curriculum")
+            .phases
+            .iter()
+            .map(|p| p.max_episodes)
+            .collect()
+    }
+
+    #[test]
+    fn max_episodes_caps_every_phase_and_zero_lifts_the_cap() {
+        let paper = ["--curriculum", "paper"];
+        assert_eq!(phases_cap(&paper), vec![None; 4]);
+        assert_eq!(
+            phases_cap(&[&paper[..], &["--max-episodes", "160"]].concat()),
+            vec![Some(160); 4]
+        );
+        assert_eq!(phases_cap(&[&paper[..], &["--max-episodes", "0"]].concat()), vec![None; 4]);
+    }
 }

@@ -24,7 +24,7 @@ pub(super) fn curriculum_runs(
         dataset: d.to_string(),
         passes: 1,
         updates,
-        max_episodes: Some(args.max_episodes),
+        max_episodes: (args.max_episodes > 0).then_some(args.max_episodes),
     };
     // With validation, the synthetic phases keep their windows' held-out vehicles for it.
     let validating = args.select_checkpoint == "validation";

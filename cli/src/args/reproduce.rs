@@ -72,8 +72,11 @@ pub struct ReproduceArgs {
     /// evict the first ones' traffic.
     #[arg(long, env = "PMP_REPRODUCE_REPLAY_CAPACITY", default_value_t = 400_000)]
     pub replay_capacity: usize,
-    /// Episodes driven per curriculum phase at most.
-    #[arg(long, env = "PMP_MAX_EPISODES", default_value_t = 160)]
+    /// Episodes (vehicles) of each curriculum phase's window the DDQN runs drive at most, the
+    /// first in track order; 0, the default, drives every vehicle of the window. A cap of 160
+    /// kept each 3-minute window's first minute or so, and every vehicle raised the reward of
+    /// every test window over 5 seeds (docs/design.md, "Every vehicle of a training window").
+    #[arg(long, env = "PMP_MAX_EPISODES", default_value_t = 0)]
     pub max_episodes: usize,
     /// Actor processes of the DDQN runs.
     #[arg(long, env = "PMP_ACTORS", default_value_t = 2)]

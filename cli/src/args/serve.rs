@@ -38,7 +38,8 @@ pub struct LearnerArgs {
     /// Passes over each phase's episodes (overrides the curriculum's).
     #[arg(long, env = "PMP_PASSES")]
     pub passes: Option<u32>,
-    /// Episodes per phase at most (overrides the curriculum's).
+    /// Episodes per phase at most, the first in track order (overrides the curriculum's; 0:
+    /// every episode).
     #[arg(long, env = "PMP_MAX_EPISODES")]
     pub max_episodes: Option<usize>,
     /// Episodes evaluated per test dataset after each phase (0: every episode).

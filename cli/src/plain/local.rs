@@ -60,7 +60,8 @@ pub struct LocalArgs {
     /// Passes over each phase's episodes.
     #[arg(long, env = "PMP_PASSES", default_value_t = 1)]
     pub passes: u32,
-    /// Episodes per phase at most.
+    /// Episodes per phase at most, the first in track order (overrides the curriculum's; 0:
+    /// every episode).
     #[arg(long, env = "PMP_MAX_EPISODES")]
     pub max_episodes: Option<usize>,
     /// Episodes evaluated per test dataset after each phase (0: every episode).
