@@ -83,6 +83,7 @@ pub fn learner(args: LearnerArgs) -> anyhow::Result<()> {
     cfg.ddqn.road_guard = args.ddqn.road_guard;
     cfg.ddqn.expert_weight = args.ddqn.expert_weight;
     cfg.ddqn.policy_average = args.ddqn.policy_average;
+    cfg.ddqn.lr_decay = args.ddqn.lr_decay;
     cfg.ddqn.backend = match args.ddqn.head_backend.as_str() {
         "libtorch" => pmp_model::ddqn::HeadBackend::Libtorch,
         _ => pmp_model::ddqn::HeadBackend::Native,

@@ -130,6 +130,9 @@ pub(super) fn make_plan(args: &ReproduceArgs) -> anyhow::Result<Plan> {
     if args.ddqn.off_road_recover {
         settings["off_road_recover"] = json!(true);
     }
+    if let Some(d) = args.ddqn.lr_decay {
+        settings["lr_decay"] = json!(d.to_string());
+    }
     if args.ddqn.policy_average != 0.0 {
         settings["policy_average"] = json!(args.ddqn.policy_average);
     }

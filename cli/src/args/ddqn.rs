@@ -3,6 +3,11 @@
 //! applies them to the learner's configuration).
 
 use clap::Args;
+use pmp_model::ddqn::LrDecay;
+
+fn parse_lr_decay(s: &str) -> Result<LrDecay, String> {
+    s.parse().map_err(|e: pmp_model::Error| e.to_string())
+}
 
 /// DDQN options of `pmp reproduce`, `pmp local` and `pmp learner`.
 #[derive(Debug, Clone, Args)]
@@ -10,6 +15,11 @@ pub struct DdqnArgs {
     /// Adam learning rate of the Q head.
     #[arg(long, env = "PMP_LR", default_value_t = 1e-4)]
     pub lr: f64,
+    /// A linear fall of the learning rate, `START:END:FACTOR`: `--lr` until START updates,
+    /// then linearly down to `--lr` × FACTOR at END updates, and that after (e.g.
+    /// `80000:120000:0.1`; `DdqnConfig::lr_decay`). Unset: `--lr` throughout.
+    #[arg(long, env = "PMP_LR_DECAY", value_parser = parse_lr_decay)]
+    pub lr_decay: Option<LrDecay>,
     /// Updates between hard copies of the online head into the target head.
     #[arg(long, env = "PMP_TARGET_UPDATE_PERIOD", default_value_t = 500)]
     pub target_update_period: u64,
@@ -112,7 +122,7 @@ impl DdqnArgs {
 
     /// The same options as command-line arguments of a child `pmp learner`.
     pub fn to_args(&self) -> Vec<String> {
-        vec![
+        let mut args = vec![
             "--lr".into(),
             self.lr.to_string(),
             "--target-update-period".into(),
@@ -149,6 +159,10 @@ impl DdqnArgs {
             self.head_backend.clone(),
             "--learner-threads".into(),
             self.learner_threads.to_string(),
-        ]
+        ];
+        if let Some(d) = self.lr_decay {
+            args.extend(["--lr-decay".into(), d.to_string()]);
+        }
+        args
     }
 }

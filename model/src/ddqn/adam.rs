@@ -19,14 +19,13 @@ const EPS: f64 = 1e-8;
 /// The optimizer: one `(name, parameter, m, v)` per trained tensor, sorted by name.
 #[derive(Debug)]
 pub(crate) struct Adam {
-    lr: f64,
     step: u64,
     params: Vec<(String, Tensor, Tensor, Tensor)>,
 }
 
 impl Adam {
-    /// Adam over `params` (shallow clones of the variables) at learning rate `lr`.
-    pub(crate) fn new(mut params: Vec<(String, Tensor)>, lr: f64) -> Adam {
+    /// Adam over `params` (shallow clones of the variables); each step is given its rate.
+    pub(crate) fn new(mut params: Vec<(String, Tensor)>) -> Adam {
         params.sort_by(|a, b| a.0.cmp(&b.0));
         let params = params
             .into_iter()
@@ -36,7 +35,7 @@ impl Adam {
                 (n, p, m, v)
             })
             .collect();
-        Adam { lr, step: 0, params }
+        Adam { step: 0, params }
     }
 
     /// Clears the parameters' gradients.
@@ -72,13 +71,13 @@ impl Adam {
         });
     }
 
-    /// One step on the current gradients (parameters without a gradient are left alone).
-    pub(crate) fn step(&mut self) {
+    /// One step of rate `lr` on the current gradients (parameters without a gradient are
+    /// left alone).
+    pub(crate) fn step(&mut self, lr: f64) {
         self.step += 1;
         let t = self.step as f64;
         let bc1 = 1.0 - BETA1.powf(t);
         let bc2 = 1.0 - BETA2.powf(t);
-        let lr = self.lr;
         tch::no_grad(|| {
             for (_, p, m, v) in &mut self.params {
                 let g = p.grad();
@@ -144,7 +143,7 @@ mod tests {
         let mut vs_b = nn::VarStore::new(tch::Device::Cpu);
         let lin_b = nn::linear(vs_b.root() / "l", 4, 3, Default::default());
         vs_b.copy(&vs_a).unwrap();
-        let mut ours = Adam::new(vs_a.variables().into_iter().collect(), 1e-2);
+        let mut ours = Adam::new(vs_a.variables().into_iter().collect());
         let mut theirs = nn::Adam::default().build(&vs_b, 1e-2).unwrap();
         let init = lin_a.ws.copy();
         for k in 0..25 {
@@ -156,7 +155,7 @@ mod tests {
             ours.zero_grad();
             (lin_a.forward(&x) - &y).square().mean(Kind::Float).backward();
             ours.clip_grad_norm(1.0);
-            ours.step();
+            ours.step(1e-2);
             theirs.zero_grad();
             (lin_b.forward(&x) - &y).square().mean(Kind::Float).backward();
             theirs.clip_grad_norm(1.0);

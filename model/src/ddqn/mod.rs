@@ -57,7 +57,7 @@ mod weights;
 pub use batch::Batch;
 pub use config::{
     DEFAULT_COMFORT_MARGIN, DEFAULT_EPISODE_STEPS, DEFAULT_EXPERT_WEIGHT, DEFAULT_JERK_PRICE,
-    DEFAULT_POLICY_AVERAGE, DdqnConfig, Demonstrator, EpsilonConfig, HeadBackend,
+    DEFAULT_POLICY_AVERAGE, DdqnConfig, Demonstrator, EpsilonConfig, HeadBackend, LrDecay,
 };
 pub use policy::{GreedyBatch, GreedyPolicy, comfortable_greedy};
 use weights::has_prefix;
@@ -457,7 +457,7 @@ impl Ddqn {
         // Only the head is trained: the encoder is frozen.
         let head_params: Vec<(String, Tensor)> =
             vs.variables().into_iter().filter(|(n, _)| has_prefix(n, HEAD_PREFIX)).collect();
-        let opt = adam::Adam::new(head_params, cfg.lr);
+        let opt = adam::Adam::new(head_params);
         let mut d = Ddqn {
             cfg: cfg.clone(),
             encoder_cfg: encoder_cfg.clone(),
@@ -636,7 +636,7 @@ impl Ddqn {
         if let Some(c) = self.cfg.grad_clip {
             self.opt.clip_grad_norm(c);
         }
-        self.opt.step();
+        self.opt.step(self.cfg.lr_at(self.updates));
         self.updates += 1;
         let target_synced = self.updates.is_multiple_of(self.cfg.target_update_period);
         if target_synced {
@@ -708,7 +708,7 @@ impl Ddqn {
             discount: self.bootstrap_discount() as f32,
             huber_delta: self.cfg.huber_delta as f32,
             grad_clip: self.cfg.grad_clip,
-            lr: self.cfg.lr,
+            lr: self.cfg.lr_at(self.updates),
             expert_weight: self.cfg.expert_weight as f32,
             expert_margin: self.cfg.expert_margin as f32,
         };

@@ -722,3 +722,43 @@ fn the_policy_is_the_average_of_the_online_heads_and_checkpoints_keep_both() {
         assert!(e.to_string().contains("policy_average"), "{e}");
     }
 }
+
+/// `lr_decay` falls linearly between its two update counts, and each backend's update takes
+/// the rate of its own update count: the same updates as a run whose constant rate is set to
+/// that value before each of them, and not the undecayed run's.
+#[test]
+fn the_learning_rate_falls_linearly_over_its_range_in_both_backends() {
+    let decay = LrDecay { start: 2, end: 6, factor: 0.5 };
+    let cfg = DdqnConfig { hidden: [8, 8], lr: 1e-2, lr_decay: Some(decay), ..tiny_cfg() };
+    let close = |a: f64, b: f64| (a - b).abs() < 1e-15;
+    for (t, lr) in [(0, 1e-2), (2, 1e-2), (3, 8.75e-3), (4, 7.5e-3), (6, 5e-3), (1000, 5e-3)] {
+        assert!(close(cfg.lr_at(t), lr), "after {t} updates: {} instead of {lr}", cfg.lr_at(t));
+    }
+    let batches = random_batches(2, 32, 9, 4);
+    for backend in [HeadBackend::Native, HeadBackend::Libtorch] {
+        let decayed = DdqnConfig { backend, ..cfg.clone() };
+        let mut a = Ddqn::new(&decayed, &tiny_encoder(), 1).unwrap();
+        let mut b =
+            Ddqn::new(&DdqnConfig { lr_decay: None, ..decayed.clone() }, &tiny_encoder(), 1)
+                .unwrap();
+        let mut plain =
+            Ddqn::new(&DdqnConfig { lr_decay: None, ..decayed.clone() }, &tiny_encoder(), 1)
+                .unwrap();
+        for (k, batch) in batches.iter().enumerate() {
+            b.cfg.lr = decayed.lr_at(k as u64);
+            a.update(batch).unwrap();
+            b.update(batch).unwrap();
+            plain.update(batch).unwrap();
+            assert_eq!(max_diff(&a.head_weights(), &b.head_weights()), 0.0, "{backend:?} {k}");
+        }
+        let off = max_diff(&a.head_weights(), &plain.head_weights());
+        assert!(off > 1e-5, "{backend:?}: the decay changed the weights by only {off}");
+    }
+    for bad in ["1:1:0.5", "2:1:0.5", "0:10:0", "0:10:1.5", "0:10", "a:10:0.5", "0:10:x"] {
+        let e = bad.parse::<LrDecay>().expect_err(bad).to_string();
+        assert!(e.contains(bad), "{bad}: {e}");
+    }
+    assert_eq!("80000:120000:0.1".parse::<LrDecay>().unwrap().to_string(), "80000:120000:0.1");
+    let invalid = DdqnConfig { lr_decay: Some(LrDecay { factor: 0.0, ..decay }), ..cfg };
+    assert!(invalid.validate().is_err());
+}
