@@ -299,6 +299,9 @@ pub struct DdqnConfig {
     pub policy_average: f64,
     /// A linear fall of the learning rate over a range of updates (`None`: [`Self::lr`]
     /// throughout, the default and the paper's). [`Self::lr_at`] gives the rate of an update.
+    /// A fall to a tenth over the study's last phase steadied each run's last checkpoints but
+    /// not the spread between seeds (docs/design.md, "The seeds' spread is between their
+    /// policies").
     #[serde(default)]
     pub lr_decay: Option<LrDecay>,
 }
