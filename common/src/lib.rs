@@ -31,6 +31,7 @@ pub mod paper;
 pub mod policy;
 pub mod predict;
 pub mod reward;
+pub mod schedule;
 pub mod synth;
 pub mod units;
 

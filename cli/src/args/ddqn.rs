@@ -3,10 +3,10 @@
 //! applies them to the learner's configuration).
 
 use clap::Args;
-use pmp_model::ddqn::LrDecay;
+use pmp_common::schedule::LrDecay;
 
 fn parse_lr_decay(s: &str) -> Result<LrDecay, String> {
-    s.parse().map_err(|e: pmp_model::Error| e.to_string())
+    s.parse().map_err(|e: pmp_common::Error| e.to_string())
 }
 
 /// DDQN options of `pmp reproduce`, `pmp local` and `pmp learner`.

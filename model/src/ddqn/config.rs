@@ -2,6 +2,8 @@
 
 use serde::{Deserialize, Serialize};
 
+pub use pmp_common::schedule::LrDecay;
+
 use crate::{Error, Result};
 
 /// The ε-greedy exploration of the actors.
@@ -304,71 +306,6 @@ pub struct DdqnConfig {
     /// policies").
     #[serde(default)]
     pub lr_decay: Option<LrDecay>,
-}
-
-/// A linear fall of the learning rate: [`DdqnConfig::lr`] until `start` updates, then
-/// linearly down to `lr · factor` at `end` updates, and that from then on. Written
-/// `START:END:FACTOR` on command lines (`80000:120000:0.1`).
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct LrDecay {
-    /// Updates made when the fall starts.
-    pub start: u64,
-    /// Updates made when it ends; more than `start`.
-    pub end: u64,
-    /// The final rate's fraction of [`DdqnConfig::lr`], in (0, 1].
-    pub factor: f64,
-}
-
-impl LrDecay {
-    fn validate(&self) -> Result<()> {
-        if self.end <= self.start {
-            return Err(Error::invalid(
-                "ddqn.lr_decay",
-                format!("must end after it starts, got {}..{} updates", self.start, self.end),
-            ));
-        }
-        if !(self.factor > 0.0 && self.factor <= 1.0) {
-            return Err(Error::invalid(
-                "ddqn.lr_decay.factor",
-                format!("must lie in (0, 1], got {}", self.factor),
-            ));
-        }
-        Ok(())
-    }
-}
-
-impl std::str::FromStr for LrDecay {
-    type Err = Error;
-
-    fn from_str(s: &str) -> Result<LrDecay> {
-        let bad = |why: String| Error::invalid("lr decay", format!("`{s}`: {why}"));
-        let parts: Vec<&str> = s.split(':').collect();
-        let [start, end, factor] = parts[..] else {
-            return Err(bad("expected START:END:FACTOR (e.g. 80000:120000:0.1)".into()));
-        };
-        let count = |what: &str, v: &str| {
-            v.trim()
-                .parse::<u64>()
-                .map_err(|e| bad(format!("{what} `{v}` is not an update count: {e}")))
-        };
-        let d = LrDecay {
-            start: count("START", start)?,
-            end: count("END", end)?,
-            factor: factor
-                .trim()
-                .parse()
-                .map_err(|e| bad(format!("FACTOR `{factor}` is not a number: {e}")))?,
-        };
-        d.validate().map_err(|e| bad(e.to_string()))?;
-        Ok(d)
-    }
-}
-
-impl std::fmt::Display for LrDecay {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        write!(f, "{}:{}:{}", self.start, self.end, self.factor)
-    }
 }
 
 fn default_expert_margin() -> f64 {

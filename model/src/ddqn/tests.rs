@@ -754,11 +754,6 @@ fn the_learning_rate_falls_linearly_over_its_range_in_both_backends() {
         let off = max_diff(&a.head_weights(), &plain.head_weights());
         assert!(off > 1e-5, "{backend:?}: the decay changed the weights by only {off}");
     }
-    for bad in ["1:1:0.5", "2:1:0.5", "0:10:0", "0:10:1.5", "0:10", "a:10:0.5", "0:10:x"] {
-        let e = bad.parse::<LrDecay>().expect_err(bad).to_string();
-        assert!(e.contains(bad), "{bad}: {e}");
-    }
-    assert_eq!("80000:120000:0.1".parse::<LrDecay>().unwrap().to_string(), "80000:120000:0.1");
     let invalid = DdqnConfig { lr_decay: Some(LrDecay { factor: 0.0, ..decay }), ..cfg };
     assert!(invalid.validate().is_err());
 }
