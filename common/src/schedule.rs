@@ -20,6 +20,13 @@ pub struct LrDecay {
 }
 
 impl LrDecay {
+    /// The rate after `updates` updates of a run whose configured rate is `lr`.
+    pub fn rate(&self, lr: f64, updates: u64) -> f64 {
+        let done =
+            (updates.saturating_sub(self.start) as f64 / (self.end - self.start) as f64).min(1.0);
+        lr * (1.0 - (1.0 - self.factor) * done)
+    }
+
     /// Checks that the fall ends after it starts and that its factor lies in (0, 1].
     pub fn validate(&self) -> Result<()> {
         if self.end <= self.start {

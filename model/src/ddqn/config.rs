@@ -364,9 +364,7 @@ impl Default for DdqnConfig {
 impl DdqnConfig {
     /// The learning rate of the update made after `updates` updates ([`Self::lr_decay`]).
     pub fn lr_at(&self, updates: u64) -> f64 {
-        let Some(d) = self.lr_decay else { return self.lr };
-        let done = (updates.saturating_sub(d.start) as f64 / (d.end - d.start) as f64).min(1.0);
-        self.lr * (1.0 - (1.0 - d.factor) * done)
+        self.lr_decay.map_or(self.lr, |d| d.rate(self.lr, updates))
     }
 
     /// Checks ranges.
