@@ -112,6 +112,7 @@ fn write_episodes(
 /// Runs the evaluation.
 pub fn run(args: &EvaluateArgs) -> anyhow::Result<()> {
     let policy = Named::load(&args.policy, args.checkpoint.as_deref())?
+        .with_ensemble(&args.ensemble)?
         .with_comfort_margin(args.comfort_margin)
         .with_road_guard(args.road_guard);
     let mut env = EnvConfig::default();
@@ -166,6 +167,7 @@ pub fn run(args: &EvaluateArgs) -> anyhow::Result<()> {
     let report = serde_json::json!({
         "policy": args.policy,
         "checkpoint": args.checkpoint,
+        "ensemble": args.ensemble,
         "window": sc.ds.name,
         "split": args.split,
         "grid": env.mode.to_string(),

@@ -71,8 +71,9 @@ pub enum Named {
     Follower,
     /// `imitation` with its checkpoint's grid mode.
     Imitation(Arc<Mutex<ImitationModel>>, GridMode),
-    /// `ddqn`: its network and how it decides.
-    Ddqn(Arc<Mutex<QNetwork>>, Decide),
+    /// `ddqn`: its network, how it decides, and the networks of an ensemble whose Q values
+    /// are averaged with its own (none for one checkpoint).
+    Ddqn(Arc<Mutex<QNetwork>>, Decide, Vec<Arc<Mutex<QNetwork>>>),
 }
 
 /// How a DDQN checkpoint's greedy policy decides (from its `DdqnConfig`, overridable per
@@ -104,17 +105,13 @@ impl Named {
                 Named::Imitation(Arc::new(Mutex::new(m)), mode)
             }
             "ddqn" => {
-                let dir = need()?;
-                let d = Ddqn::load(dir)
-                    .with_context(|| format!("loading DDQN checkpoint {}", dir.display()))?;
-                let net = d.inference_network()?;
-                let c = d.config();
+                let (net, c) = load_ddqn(need()?)?;
                 let decide = Decide {
                     period: c.decision_period,
                     comfort_margin: c.comfort_margin,
                     road_guard: c.road_guard,
                 };
-                Named::Ddqn(Arc::new(Mutex::new(net)), decide)
+                Named::Ddqn(net, decide, Vec::new())
             }
             other => bail!(
                 "unknown policy `{other}` (expected rule, reactive, human, follower, imitation or ddqn)"
@@ -122,10 +119,35 @@ impl Named {
         })
     }
 
+    /// `self` deciding on the mean Q values of its DDQN checkpoint and those of `dirs` (an
+    /// ensemble of runs, `pmp evaluate --ensemble`). Each must decide as the first does
+    /// (decision period); only a DDQN policy takes an ensemble.
+    pub fn with_ensemble(self, dirs: &[std::path::PathBuf]) -> anyhow::Result<Named> {
+        if dirs.is_empty() {
+            return Ok(self);
+        }
+        let Named::Ddqn(net, decide, mut others) = self else {
+            bail!("--ensemble needs --policy ddqn");
+        };
+        for dir in dirs {
+            let (other, c) = load_ddqn(dir)?;
+            if c.decision_period != decide.period {
+                bail!(
+                    "ensemble checkpoint {} decides every {} steps, the first every {}",
+                    dir.display(),
+                    c.decision_period,
+                    decide.period
+                );
+            }
+            others.push(other);
+        }
+        Ok(Named::Ddqn(net, decide, others))
+    }
+
     /// `self` with its DDQN comfort margin replaced by `margin` (other policies unchanged).
     pub fn with_comfort_margin(self, margin: Option<f32>) -> Named {
         match (self, margin) {
-            (Named::Ddqn(m, d), Some(c)) => Named::Ddqn(m, Decide { comfort_margin: c, ..d }),
+            (Named::Ddqn(m, d, e), Some(c)) => Named::Ddqn(m, Decide { comfort_margin: c, ..d }, e),
             (other, _) => other,
         }
     }
@@ -133,7 +155,7 @@ impl Named {
     /// `self` with its DDQN road guard switched to `on` (other policies unchanged).
     pub fn with_road_guard(self, on: Option<bool>) -> Named {
         match (self, on) {
-            (Named::Ddqn(m, d), Some(g)) => Named::Ddqn(m, Decide { road_guard: g, ..d }),
+            (Named::Ddqn(m, d, e), Some(g)) => Named::Ddqn(m, Decide { road_guard: g, ..d }, e),
             (other, _) => other,
         }
     }
@@ -171,14 +193,23 @@ impl Named {
     pub fn make_lanes(&self, lanes: usize) -> Box<dyn BatchPolicy + Send> {
         match self {
             Named::Imitation(m, _) => Box::new(SharedImitation::new(m, lanes)),
-            Named::Ddqn(m, d) => Box::new(
+            Named::Ddqn(m, d, e) => Box::new(
                 GreedyBatch::new(m, d.period, lanes)
                     .with_comfort_margin(d.comfort_margin)
-                    .with_road_guard(d.road_guard),
+                    .with_road_guard(d.road_guard)
+                    .with_ensemble(e),
             ),
             other => Box::new(Lanes((0..lanes).map(|_| Boxed(other.make())).collect())),
         }
     }
+}
+
+/// The greedy network of the DDQN checkpoint in `dir`, shared, with its configuration.
+fn load_ddqn(dir: &Path) -> anyhow::Result<(Arc<Mutex<QNetwork>>, pmp_model::ddqn::DdqnConfig)> {
+    let d =
+        Ddqn::load(dir).with_context(|| format!("loading DDQN checkpoint {}", dir.display()))?;
+    let net = d.inference_network()?;
+    Ok((Arc::new(Mutex::new(net)), d.config().clone()))
 }
 
 /// A boxed policy as a [`Policy`].

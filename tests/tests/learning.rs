@@ -132,6 +132,58 @@ fn the_in_process_trainer_writes_tensorboard_events() {
     }
 }
 
+/// `pmp evaluate --ensemble` decides on the mean Q values of several DDQN checkpoints: the
+/// mean of a network with itself decides as the network alone, to the last metric; the
+/// ensemble is recorded in the report; a member that is missing, or an ensemble for a policy
+/// without a Q network, is a clear error.
+#[test]
+fn an_ensemble_of_checkpoints_decides_on_their_mean_q_values() {
+    let dir = tempfile::tempdir().unwrap();
+    let (ck, cache) = (dir.path().join("ddqn"), dir.path().join("cache"));
+    let run = pmp()
+        .args(["train", "ddqn", "--env-steps", "3000", "--min-replay", "500", "--data"])
+        .arg(excerpt())
+        .arg("--out")
+        .arg(&ck)
+        .arg("--cache")
+        .arg(&cache)
+        .output()
+        .unwrap();
+    assert!(run.status.success(), "{}", String::from_utf8_lossy(&run.stderr));
+    let evaluate = |policy: &str, ensemble: &[&std::path::Path]| {
+        let mut cmd = pmp();
+        cmd.args(["evaluate", "--policy", policy, "--episodes", "6", "--json", "--checkpoint"])
+            .arg(&ck)
+            .arg("--data")
+            .arg(excerpt())
+            .arg("--cache")
+            .arg(&cache);
+        for m in ensemble {
+            cmd.arg("--ensemble").arg(m);
+        }
+        cmd.output().unwrap()
+    };
+    let json = |out: &std::process::Output| -> serde_json::Value {
+        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+        serde_json::from_slice(&out.stdout).unwrap()
+    };
+    let alone = json(&evaluate("ddqn", &[]));
+    let twice = json(&evaluate("ddqn", &[&ck, &ck]));
+    assert_eq!(alone["metrics"], twice["metrics"], "the mean of equal Q values is the same");
+    assert!(alone["metrics"]["all"]["steps"].as_u64().unwrap() > 0);
+    assert_eq!(twice["ensemble"].as_array().map(Vec::len), Some(2));
+    assert_eq!(alone["ensemble"].as_array().map(Vec::len), Some(0));
+
+    let missing = dir.path().join("no-such-checkpoint");
+    let out = evaluate("ddqn", &[&missing]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && err.contains("no-such-checkpoint"), "{err}");
+    assert!(!err.contains("panicked"), "{err}");
+    let out = evaluate("rule", &[&ck]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && err.contains("--ensemble needs --policy ddqn"), "{err}");
+}
+
 /// Settings of a small but complete study: every stage runs, on one minute of synthetic
 /// traffic per window.
 const TINY_STUDY: [&str; 24] = [

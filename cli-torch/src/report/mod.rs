@@ -27,7 +27,7 @@ use cells::{entries, f, mean_of, test_windows, window_label};
 use doc::Doc;
 
 /// Every policy row of the report's whole-study tables, in their order.
-const POLICY_ROWS: [&str; 11] = [
+const POLICY_ROWS: [&str; 12] = [
     "Rule based",
     "Reactive planner",
     "Human (logged)",
@@ -38,6 +38,7 @@ const POLICY_ROWS: [&str; 11] = [
     "PMP-DRL",
     super::reproduce::ARGMAX_ROW,
     super::reproduce::UNGUARDED_ROW,
+    super::reproduce::SINGLE_ROW,
     super::reproduce::PAPER_SETUP_ROW,
 ];
 

@@ -170,6 +170,11 @@ pub(super) fn make_plan(args: &ReproduceArgs) -> anyhow::Result<Plan> {
         settings["select_checkpoint"] = json!(args.select_checkpoint);
         settings["select_every"] = json!(args.select_every);
     }
+    // Studies from before snapshot ensembles decided with the last checkpoint (no key).
+    if args.snapshots > 1 {
+        settings["snapshots"] = json!(args.snapshots);
+        settings["snapshot_every"] = json!(args.snapshot_every);
+    }
     let Some(dir) = &args.data else {
         let data = args.out.join("data");
         std::fs::create_dir_all(&data).with_context(|| format!("creating {}", data.display()))?;

@@ -31,6 +31,12 @@ pub(super) fn curriculum_runs(
     if validating {
         validation_possible(plan)?;
     }
+    let snapshots = args.snapshots.max(1);
+    if validating && snapshots > 1 {
+        bail!(
+            "--snapshots {snapshots} needs --select-checkpoint last: the snapshots are the checkpoints before the last one"
+        );
+    }
     let mut phases: Vec<PhaseConfig> = plan
         .train
         .iter()
@@ -56,31 +62,58 @@ pub(super) fn curriculum_runs(
     let total_updates: u64 = curriculum.phases.iter().map(|p| p.updates).sum();
     // With validation the learner keeps every periodic checkpoint of the last phase for the
     // choice (one per `PMP_CHECKPOINT_EVERY` updates, which the learner inherits too).
-    let keep_checkpoints = validating.then(|| {
+    // With snapshots the learner writes a checkpoint every `--snapshot-every` updates and keeps
+    // the last `--snapshots` of them.
+    let keep_checkpoints = if validating {
         let period = std::env::var("PMP_CHECKPOINT_EVERY")
             .ok()
             .and_then(|v| v.parse::<u64>().ok())
             .unwrap_or(pmp_learner::service::LearnerConfig::default().checkpoint_every)
             .max(1);
-        last_phase_updates / period + 2
-    });
-    let ddqn_run = |ddqn: &pmp_cli::args::DdqnArgs, dir: &Path, seed: u64| {
+        Some((last_phase_updates / period + 2, None))
+    } else if snapshots > 1 {
+        Some((snapshots, Some(args.snapshot_every)))
+    } else {
+        None
+    };
+    // Snapshots are taken from runs whose default set-up decides with them (not the paper's).
+    let ddqn_run = |ddqn: &pmp_cli::args::DdqnArgs, dir: &Path, seed: u64, members: u64| {
         let summary_path = dir.join("summary.json");
-        if summary_path.exists() {
+        let checkpoints = dir.join("learner/checkpoints");
+        let have_snapshots = || {
+            let last = final_checkpoint(&checkpoints).ok()?;
+            snapshot_members(&checkpoints, &last, members, args.snapshot_every).ok()
+        };
+        if summary_path.exists() && (members <= 1 || have_snapshots().is_some()) {
             println!("  reusing {}", dir.display());
         } else {
+            if summary_path.exists() {
+                println!(
+                    "  {} lacks {members} snapshots {} updates apart: training it again",
+                    dir.display(),
+                    args.snapshot_every
+                );
+            }
             let _ = std::fs::remove_dir_all(dir);
             let mut cmd =
                 local_command(args, ddqn, plan, predictor_dir, &curriculum_path, seed, dir)?;
-            if let Some(keep) = keep_checkpoints {
-                // `pmp learner --keep-checkpoints`, through the learner's environment.
+            if let Some((keep, every)) = keep_checkpoints {
+                // `pmp learner --keep-checkpoints` (and `--checkpoint-every`), through the
+                // learner's environment.
                 cmd.env("PMP_KEEP_CHECKPOINTS", keep.to_string());
+                if let Some(every) = every {
+                    cmd.env("PMP_CHECKPOINT_EVERY", every.to_string());
+                }
             }
             run_local(cmd, seed, dir)?;
         }
         let summary: Value = read_json(&summary_path)?;
-        let checkpoints = dir.join("learner/checkpoints");
         let last = final_checkpoint(&checkpoints)?;
+        let ensemble = if members > 1 {
+            snapshot_members(&checkpoints, &last, members, args.snapshot_every)?
+        } else {
+            Vec::new()
+        };
         let (checkpoint, selection) = if validating {
             let from = total_updates.saturating_sub(last_phase_updates);
             let candidates = selection_candidates(&checkpoints, &last, from, args.select_every)?;
@@ -88,12 +121,13 @@ pub(super) fn curriculum_runs(
         } else {
             (last, Value::Null)
         };
-        anyhow::Ok((summary, checkpoint, selection))
+        anyhow::Ok((summary, checkpoint, selection, ensemble))
     };
     let mut runs = Vec::new();
     for seed in 1..=args.seeds {
         let dir = args.out.join(format!("ddqn/seed-{seed}"));
-        let (summary, checkpoint, selection) = ddqn_run(&args.ddqn, &dir, seed)?;
+        let (summary, checkpoint, selection, ensemble) =
+            ddqn_run(&args.ddqn, &dir, seed, snapshots)?;
         let curve =
             read_training_log(&dir.join("learner").join(pmp_learner::service::TRAINING_LOG));
         runs.push(json!({
@@ -101,6 +135,7 @@ pub(super) fn curriculum_runs(
             "summary": summary,
             "checkpoint": checkpoint,
             "selection": selection,
+            "ensemble": ensemble,
             "curve": curve,
         }));
     }
@@ -110,7 +145,7 @@ pub(super) fn curriculum_runs(
     for seed in 1..=args.paper_setup_seeds {
         println!("  paper set-up (--ego-state false --n-step 1), seed {seed}:");
         let dir = args.out.join(format!("ddqn-paper-setup/seed-{seed}"));
-        let (summary, checkpoint, selection) = ddqn_run(&paper_ddqn, &dir, seed)?;
+        let (summary, checkpoint, selection, _) = ddqn_run(&paper_ddqn, &dir, seed, 1)?;
         paper_runs.push(json!({
             "seed": seed, "summary": summary, "checkpoint": checkpoint, "selection": selection,
         }));
@@ -209,6 +244,36 @@ pub(super) fn final_checkpoint(dir: &Path) -> anyhow::Result<String> {
         }
     }
     best.map(|b| b.1).with_context(|| format!("no phase checkpoint in {}", dir.display()))
+}
+
+/// The snapshots that decide with the checkpoint `last` (the one that ends the curriculum, at
+/// `T` updates): the periodic checkpoints `ddqn-u{T - i·every}` for `i` in `1..count`, newest
+/// first. Errors when one is missing (a run trained with another checkpoint period or fewer
+/// kept).
+pub(super) fn snapshot_members(
+    dir: &Path,
+    last: &str,
+    count: u64,
+    every: u64,
+) -> anyhow::Result<Vec<String>> {
+    let updates = Path::new(last)
+        .file_name()
+        .and_then(|n| n.to_str())
+        .and_then(|n| n.rsplit('-').next())
+        .and_then(|u| u.parse::<u64>().ok())
+        .with_context(|| format!("no update count in the checkpoint name {last}"))?;
+    let mut out = Vec::new();
+    for i in 1..count {
+        let at = updates.checked_sub(i * every).filter(|&u| u > 0).with_context(|| {
+            format!("{count} snapshots {every} updates apart need more than {updates} updates")
+        })?;
+        let path = dir.join(format!("ddqn-u{at:09}"));
+        if !path.join("manifest.json").exists() {
+            bail!("snapshot {} is missing", path.display());
+        }
+        out.push(path.display().to_string());
+    }
+    Ok(out)
 }
 
 /// Refuses the choice on validation when the training windows are split already: their

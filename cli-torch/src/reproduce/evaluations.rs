@@ -28,9 +28,14 @@ pub(super) fn evaluate_all(
     paper_runs: &[Value],
 ) -> anyhow::Result<Vec<Value>> {
     let mut evaluations = Vec::new();
-    let checkpoints = |runs: &[Value]| -> Vec<(u64, PathBuf)> {
+    let checkpoints = |runs: &[Value]| -> Vec<Run> {
         runs.iter()
-            .filter_map(|r| Some((r["seed"].as_u64()?, PathBuf::from(r["checkpoint"].as_str()?))))
+            .filter_map(|r| {
+                let ensemble = r["ensemble"].as_array().map_or_else(Vec::new, |a| {
+                    a.iter().filter_map(|p| p.as_str().map(PathBuf::from)).collect()
+                });
+                Some((r["seed"].as_u64()?, PathBuf::from(r["checkpoint"].as_str()?), ensemble))
+            })
             .collect()
     };
     let (ddqn_checkpoints, paper_checkpoints) = (checkpoints(&runs), checkpoints(&paper_runs));
@@ -82,6 +87,9 @@ pub(super) fn evaluate_all(
     Ok(evaluations)
 }
 
+/// One DDQN run to evaluate: seed, final checkpoint and the snapshots deciding with it.
+pub(super) type Run = (u64, PathBuf, Vec<PathBuf>);
+
 /// One evaluation target: dataset key, provenance, scenario, episodes and their split.
 type Target = (String, String, Arc<Scenario>, Vec<u32>, &'static str);
 
@@ -116,9 +124,16 @@ pub(super) fn cached_margin(v: &Value) -> f32 {
 /// for the fixed baselines and for checkpoints without one): a cached evaluation stands only
 /// for the weights it evaluated, so a model retrained in the same directory is evaluated anew.
 pub(super) fn weights_hash(p: &PolicySpec) -> Option<String> {
-    let dir = p.checkpoint.as_ref()?;
-    let m: Value = read_json(&dir.join("manifest.json")).ok()?;
-    m["weights_xxh3"].as_str().map(str::to_string)
+    let hash = |dir: &PathBuf| -> Option<String> {
+        let m: Value = read_json(&dir.join("manifest.json")).ok()?;
+        m["weights_xxh3"].as_str().map(str::to_string)
+    };
+    // An ensemble stands for all of its members' weights.
+    std::iter::once(p.checkpoint.as_ref()?)
+        .chain(&p.ensemble)
+        .map(hash)
+        .collect::<Option<Vec<_>>>()
+        .map(|h| h.join("+"))
 }
 
 /// The weights a cached evaluation evaluated (`None`: a baseline, or an evaluation from
@@ -147,6 +162,9 @@ pub(super) struct PolicySpec {
     pub(super) seed: Option<u64>,
     /// A learned policy's checkpoint (or imitation directory).
     pub(super) checkpoint: Option<PathBuf>,
+    /// A DDQN's snapshots whose Q values are averaged with its checkpoint's (none: the
+    /// checkpoint alone).
+    pub(super) ensemble: Vec<PathBuf>,
     /// A DDQN's comfort margin for this evaluation (the study's, not the checkpoint's).
     pub(super) comfort_margin: Option<f32>,
     /// Whether a DDQN's decisions are guarded against leaving the road in this evaluation
@@ -157,8 +175,8 @@ pub(super) struct PolicySpec {
 /// Every policy the study evaluates, in the report's order.
 pub(super) fn policy_list(
     args: &ReproduceArgs,
-    ddqn: &[(u64, PathBuf)],
-    paper_setup: &[(u64, PathBuf)],
+    ddqn: &[Run],
+    paper_setup: &[Run],
 ) -> Vec<PolicySpec> {
     let fixed = |key: &str, row: &str, kind: &'static str| PolicySpec {
         key: key.into(),
@@ -167,6 +185,7 @@ pub(super) fn policy_list(
         grid: GridMode::PMP,
         seed: None,
         checkpoint: None,
+        ensemble: Vec::new(),
         comfort_margin: None,
         road_guard: None,
     };
@@ -185,41 +204,46 @@ pub(super) fn policy_list(
                 grid: mode,
                 seed: Some(seed),
                 checkpoint: Some(imitation_dir(args, mode, seed)),
+                ensemble: Vec::new(),
                 comfort_margin: None,
                 road_guard: None,
             });
         }
     }
-    // The study's DDQN checkpoints `list`, keyed `{stem}-seed-{seed}`, deciding with `margin`
-    // and `guard`: PMP-DRL, then the same checkpoints by the plain argmax (what the comfort
-    // tie-break buys) and without the road guard (what the guard buys at decision time), then
-    // the paper set-up.
+    // The study's DDQN runs `list`, keyed `{stem}-seed-{seed}`, deciding with `margin` and
+    // `guard`, with their snapshots when `snapshots`: PMP-DRL, then the same runs by the plain
+    // argmax (what the comfort tie-break buys), without the road guard (what the guard buys at
+    // decision time) and by their last checkpoint alone (what the snapshots buy), then the
+    // paper set-up.
     let ddqn_rows = |v: &mut Vec<PolicySpec>,
-                     list: &[(u64, PathBuf)],
+                     list: &[Run],
                      stem: &str,
                      row: &str,
-                     margin: f32,
-                     guard: bool| {
-        v.extend(list.iter().map(|(seed, ck)| PolicySpec {
+                     (margin, guard, snapshots): (f32, bool, bool)| {
+        v.extend(list.iter().map(|(seed, ck, ensemble)| PolicySpec {
             key: format!("{stem}-seed-{seed}"),
             row: row.into(),
             kind: "ddqn",
             grid: GridMode::PMP,
             seed: Some(*seed),
             checkpoint: Some(ck.clone()),
+            ensemble: if snapshots { ensemble.clone() } else { Vec::new() },
             comfort_margin: Some(margin),
             road_guard: Some(guard),
         }));
     };
     let (margin, guard) = (args.ddqn.comfort_margin, args.ddqn.road_guard);
-    ddqn_rows(&mut v, ddqn, "ddqn", "PMP-DRL", margin, guard);
+    ddqn_rows(&mut v, ddqn, "ddqn", "PMP-DRL", (margin, guard, true));
     if margin > 0.0 {
-        ddqn_rows(&mut v, ddqn, "ddqn-argmax", ARGMAX_ROW, 0.0, guard);
+        ddqn_rows(&mut v, ddqn, "ddqn-argmax", ARGMAX_ROW, (0.0, guard, true));
     }
     if guard {
-        ddqn_rows(&mut v, ddqn, "ddqn-unguarded", UNGUARDED_ROW, margin, false);
+        ddqn_rows(&mut v, ddqn, "ddqn-unguarded", UNGUARDED_ROW, (margin, false, true));
     }
-    ddqn_rows(&mut v, paper_setup, "ddqn-paper-setup", PAPER_SETUP_ROW, 0.0, false);
+    if ddqn.iter().any(|(_, _, e)| !e.is_empty()) {
+        ddqn_rows(&mut v, ddqn, "ddqn-single", SINGLE_ROW, (margin, guard, false));
+    }
+    ddqn_rows(&mut v, paper_setup, "ddqn-paper-setup", PAPER_SETUP_ROW, (0.0, false, false));
     v
 }
 
@@ -228,6 +252,10 @@ pub const PAPER_SETUP_ROW: &str = "PMP-DRL (paper set-up)";
 
 /// The report's row of the study's DDQN checkpoints deciding by the plain argmax.
 pub const ARGMAX_ROW: &str = "PMP-DRL (plain argmax)";
+
+/// The report's row of the study's DDQN runs deciding by their last checkpoint alone (beside
+/// PMP-DRL's snapshot ensemble).
+pub const SINGLE_ROW: &str = "PMP-DRL (last checkpoint only)";
 
 /// The report's row of the study's DDQN checkpoints deciding without the road guard.
 pub const UNGUARDED_ROW: &str = "PMP-DRL (no road guard)";
@@ -242,6 +270,7 @@ fn evaluate_one(
 ) -> anyhow::Result<Value> {
     let env = EnvConfig { mode: p.grid, ..EnvConfig::default() };
     let policy = Named::load(p.kind, p.checkpoint.as_deref())?
+        .with_ensemble(&p.ensemble)?
         .with_comfort_margin(p.comfort_margin)
         .with_road_guard(p.road_guard);
     let pb = Progress::new(eps.len() as u64, &format!("{} on {dataset}", p.key));
@@ -270,6 +299,7 @@ fn evaluate_one(
         "grid": p.grid.to_string(),
         "seed": p.seed,
         "checkpoint": p.checkpoint,
+        "ensemble": p.ensemble,
         "comfort_margin": p.comfort_margin,
         "road_guard": p.road_guard,
         "episodes": eps.len(),

@@ -3,8 +3,9 @@ use std::path::{Path, PathBuf};
 use clap::Parser;
 use serde_json::json;
 
+use super::evaluations::Run;
 use super::evaluations::{cached_guard, cached_margin, cached_weights, policy_list, weights_hash};
-use super::{ARGMAX_ROW, PAPER_SETUP_ROW, ReproduceArgs, Stages, UNGUARDED_ROW};
+use super::{ARGMAX_ROW, PAPER_SETUP_ROW, ReproduceArgs, SINGLE_ROW, Stages, UNGUARDED_ROW};
 
 #[derive(Parser)]
 struct Wrapper {
@@ -17,8 +18,8 @@ fn args(extra: &[&str]) -> ReproduceArgs {
     Wrapper::try_parse_from(argv).expect("arguments parse").args
 }
 
-fn checkpoints(n: u64, stem: &str) -> Vec<(u64, PathBuf)> {
-    (1..=n).map(|s| (s, PathBuf::from(format!("{stem}/seed-{s}")))).collect()
+fn checkpoints(n: u64, stem: &str) -> Vec<Run> {
+    (1..=n).map(|s| (s, PathBuf::from(format!("{stem}/seed-{s}")), Vec::new())).collect()
 }
 
 #[test]
@@ -54,6 +55,58 @@ fn every_policy_is_evaluated_once_with_its_own_margin() {
     assert!(list.iter().all(|p| p.row != UNGUARDED_ROW && p.road_guard != Some(true)));
     let argmax: Vec<_> = list.iter().filter(|p| p.row == ARGMAX_ROW).collect();
     assert_eq!(argmax[1].checkpoint.as_deref(), Some(Path::new("ddqn/seed-2")));
+    assert!(list.iter().all(|p| p.row != SINGLE_ROW && p.ensemble.is_empty()), "no snapshots");
+}
+
+#[test]
+fn snapshots_decide_with_pmp_drl_and_its_ablations_and_the_last_checkpoint_is_a_row() {
+    let a = args(&["--seeds", "2", "--comfort-margin", "0.25"]);
+    let mut runs = checkpoints(2, "ddqn");
+    for (seed, _, e) in &mut runs {
+        *e = vec![PathBuf::from(format!("ddqn/seed-{seed}/u1")), PathBuf::from("u2")];
+    }
+    let list = policy_list(&a, &runs, &checkpoints(1, "paper"));
+    assert_eq!(list.len(), 4 + 6 + 2 + 2 + 2 + 2 + 1);
+    let members = |row: &str| -> Vec<usize> {
+        list.iter().filter(|p| p.row == row).map(|p| p.ensemble.len()).collect()
+    };
+    assert_eq!(members("PMP-DRL"), vec![2, 2]);
+    assert_eq!(members(ARGMAX_ROW), vec![2, 2]);
+    assert_eq!(members(UNGUARDED_ROW), vec![2, 2]);
+    assert_eq!(members(SINGLE_ROW), vec![0, 0]);
+    assert_eq!(members(PAPER_SETUP_ROW), vec![0], "the paper's set-up decides by one network");
+    let single: Vec<_> = list.iter().filter(|p| p.row == SINGLE_ROW).collect();
+    assert_eq!(single[0].key, "ddqn-single-seed-1");
+    assert_eq!(single[0].comfort_margin, Some(0.25));
+    assert_eq!(single[1].checkpoint.as_deref(), Some(Path::new("ddqn/seed-2")));
+}
+
+#[test]
+fn snapshots_are_the_periodic_checkpoints_before_the_last_and_a_gap_is_an_error() {
+    let dir = tempfile::tempdir().expect("temporary directory");
+    let ck = |name: &str| {
+        let d = dir.path().join(name);
+        std::fs::create_dir_all(&d).unwrap();
+        std::fs::write(d.join("manifest.json"), "{}").unwrap();
+    };
+    for name in ["ddqn-p4-000012000", "ddqn-u000012000", "ddqn-u000010000", "ddqn-u000008000"] {
+        ck(name);
+    }
+    ck("ddqn-u000011000");
+    let last = dir.path().join("ddqn-p4-000012000").display().to_string();
+    let got = super::ddqn::snapshot_members(dir.path(), &last, 3, 2000).expect("both there");
+    let names: Vec<String> = got
+        .iter()
+        .map(|p| Path::new(p).file_name().unwrap().to_string_lossy().into_owned())
+        .collect();
+    assert_eq!(names, ["ddqn-u000010000", "ddqn-u000008000"]);
+    assert!(super::ddqn::snapshot_members(dir.path(), &last, 1, 2000).unwrap().is_empty());
+    let e = super::ddqn::snapshot_members(dir.path(), &last, 4, 2000).unwrap_err().to_string();
+    assert!(e.contains("ddqn-u000006000") && e.contains("missing"), "{e}");
+    let e = super::ddqn::snapshot_members(dir.path(), &last, 2, 20_000).unwrap_err().to_string();
+    assert!(e.contains("need more than 12000 updates"), "{e}");
+    let a = args(&["--snapshots", "3"]);
+    assert_eq!((a.snapshots, a.snapshot_every), (3, 1000), "a period of 1,000 by default");
 }
 
 #[test]
@@ -71,7 +124,7 @@ fn a_cached_evaluation_stands_for_the_weights_it_evaluated() {
     std::fs::create_dir_all(&ck).unwrap();
     std::fs::write(ck.join("manifest.json"), r#"{"weights_xxh3": "00ff00ff00ff00ff"}"#).unwrap();
     let a = args(&["--seeds", "1"]);
-    let list = policy_list(&a, &[(1, ck.clone())], &[]);
+    let list = policy_list(&a, &[(1, ck.clone(), Vec::new())], &[]);
     let ddqn = list.iter().find(|p| p.row == "PMP-DRL").unwrap();
     assert_eq!(weights_hash(ddqn).as_deref(), Some("00ff00ff00ff00ff"));
     let rule = list.iter().find(|p| p.row == "Rule based").unwrap();
@@ -81,6 +134,15 @@ fn a_cached_evaluation_stands_for_the_weights_it_evaluated() {
     let cached = json!({ "key": "ddqn-seed-1", "weights_xxh3": "00ff00ff00ff00ff" });
     assert_ne!(cached_weights(&cached), weights_hash(ddqn).as_deref());
     assert_eq!(cached_weights(&json!({ "key": "rule" })), None);
+    // An ensemble's hash covers every member: one member retrained, another hash.
+    let snap = dir.path().join("ddqn/seed-1-u");
+    std::fs::create_dir_all(&snap).unwrap();
+    std::fs::write(snap.join("manifest.json"), r#"{"weights_xxh3": "aaaa"}"#).unwrap();
+    let list = policy_list(&a, &[(1, ck.clone(), vec![snap.clone()])], &[]);
+    let ens = list.iter().find(|p| p.row == "PMP-DRL").unwrap();
+    assert_eq!(weights_hash(ens).as_deref(), Some("1111222233334444+aaaa"));
+    std::fs::write(snap.join("manifest.json"), r#"{"weights_xxh3": "bbbb"}"#).unwrap();
+    assert_eq!(weights_hash(ens).as_deref(), Some("1111222233334444+bbbb"));
 }
 
 #[test]

@@ -15,6 +15,10 @@ pub struct EvaluateArgs {
     /// Checkpoint directory of a learned policy.
     #[arg(long, env = "PMP_CHECKPOINT")]
     pub checkpoint: Option<PathBuf>,
+    /// More DDQN checkpoint directories (repeat the flag, or commas in the variable) whose Q
+    /// values are averaged with `--checkpoint`'s at each decision: an ensemble of runs.
+    #[arg(long, env = "PMP_ENSEMBLE", value_delimiter = ',')]
+    pub ensemble: Vec<PathBuf>,
     /// The data, predictor and prediction cache.
     #[command(flatten)]
     pub source: SourceArgs,

@@ -58,6 +58,17 @@ pub struct ReproduceArgs {
     /// no vehicle the DDQN trained on and nothing of the test windows.
     #[arg(long, env = "PMP_SELECT_CHECKPOINT", default_value = "last", value_parser = ["last", "validation"])]
     pub select_checkpoint: String,
+    /// Snapshots of each DDQN run the study's PMP-DRL decides with: the mean Q values of the
+    /// checkpoint that ends the curriculum and of the periodic checkpoints before it,
+    /// `--snapshot-every` updates apart (a snapshot ensemble; 1 is the last checkpoint alone,
+    /// evaluated beside it as "PMP-DRL (last checkpoint only)" when more). Needs
+    /// `--select-checkpoint last`.
+    #[arg(long, env = "PMP_SNAPSHOTS", default_value_t = 1, value_parser = clap::value_parser!(u64).range(1..=64))]
+    pub snapshots: u64,
+    /// Updates between the snapshots of `--snapshots` (the learner's checkpoint period in the
+    /// study's runs).
+    #[arg(long, env = "PMP_SNAPSHOT_EVERY", default_value_t = 1_000, value_parser = clap::value_parser!(u64).range(1..))]
+    pub snapshot_every: u64,
     /// Updates between the candidates of `--select-checkpoint validation`.
     #[arg(long, env = "PMP_SELECT_EVERY", default_value_t = 4_000, value_parser = clap::value_parser!(u64).range(1..))]
     pub select_every: u64,

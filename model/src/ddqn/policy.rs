@@ -23,6 +23,7 @@ pub type GreedyPolicy = OneLane<GreedyBatch>;
 #[derive(Debug)]
 pub struct GreedyBatch {
     net: Arc<Mutex<QNetwork>>,
+    ensemble: Vec<Arc<Mutex<QNetwork>>>,
     grids: Vec<ContextGrid>,
     holds: Vec<Hold>,
     comfort_margin: f32,
@@ -37,6 +38,7 @@ impl GreedyBatch {
     pub fn new(net: &Arc<Mutex<QNetwork>>, decision_period: u32, lanes: usize) -> GreedyBatch {
         GreedyBatch {
             net: Arc::clone(net),
+            ensemble: Vec::new(),
             grids: (0..lanes).map(|_| ContextGrid::new()).collect(),
             holds: vec![Hold::new(decision_period); lanes],
             comfort_margin: 0.0,
@@ -71,6 +73,14 @@ impl GreedyBatch {
         self
     }
 
+    /// Decides on the mean Q values of this batch's network and `others` (an ensemble of
+    /// independently trained runs on the same action space): each network scores the lanes
+    /// due for a decision, and the greedy decision is taken on the mean of the scores.
+    pub fn with_ensemble(mut self, others: &[Arc<Mutex<QNetwork>>]) -> GreedyBatch {
+        self.ensemble = others.iter().map(Arc::clone).collect();
+        self
+    }
+
     /// Breaks near ties toward comfort: see [`comfortable_greedy`]. 0 is the plain argmax.
     pub fn with_comfort_margin(mut self, margin: f32) -> GreedyBatch {
         self.comfort_margin = if margin.is_finite() { margin.max(0.0) } else { 0.0 };
@@ -97,6 +107,16 @@ impl BatchPolicy for GreedyBatch {
             // A poisoned lock means another evaluation thread panicked; its network is intact.
             let mut net = self.net.lock().unwrap_or_else(|p| p.into_inner());
             let (_, q) = net.forward(grids);
+            drop(net);
+            let mut q = q;
+            for other in &self.ensemble {
+                let grids = self.due.iter().map(|&j| &self.grids[active[j].0]);
+                let mut other = other.lock().unwrap_or_else(|p| p.into_inner());
+                q += other.forward(grids).1;
+            }
+            if !self.ensemble.is_empty() {
+                q /= (self.ensemble.len() + 1) as f64;
+            }
             let len = self.q.len().min(q.numel());
             q.view([-1]).copy_data(&mut self.q[..len], len);
         }
