@@ -291,6 +291,27 @@ impl QNetwork {
         state_dim(&self.encoder.cfg, self.ego_state) as usize
     }
 
+    /// Q values `[N, 20]` of head inputs `state` `[N, E]` (as [`QNetwork::forward`] returns
+    /// them), through this network's head alone (no gradient).
+    pub fn head_q(&self, state: &Tensor) -> Tensor {
+        tch::no_grad(|| self.head.forward(state))
+    }
+
+    /// Whether `other` computes the same head inputs as this network: the same encoder
+    /// weights and the same ego state (snapshots of one run over its frozen encoder), so that
+    /// one encoder pass serves both heads.
+    pub fn same_state_as(&self, other: &QNetwork) -> bool {
+        if self.ego_state != other.ego_state || self.encoder.cfg != other.encoder.cfg {
+            return false;
+        }
+        let theirs = other.vs.variables();
+        self.vs
+            .variables()
+            .iter()
+            .filter(|(k, _)| has_prefix(k, ENCODER_PREFIX))
+            .all(|(k, v)| theirs.get(k).is_some_and(|w| v.size() == w.size() && v.equal(w)))
+    }
+
     /// Head inputs `[N, E]` and Q values `[N, 20]` of `grids` (no gradient).
     pub fn forward<'a>(
         &mut self,

@@ -23,7 +23,8 @@ pub type GreedyPolicy = OneLane<GreedyBatch>;
 #[derive(Debug)]
 pub struct GreedyBatch {
     net: Arc<Mutex<QNetwork>>,
-    ensemble: Vec<Arc<Mutex<QNetwork>>>,
+    /// The other networks of an ensemble, each with whether it shares `net`'s head inputs.
+    ensemble: Vec<(Arc<Mutex<QNetwork>>, bool)>,
     grids: Vec<ContextGrid>,
     holds: Vec<Hold>,
     comfort_margin: f32,
@@ -75,10 +76,24 @@ impl GreedyBatch {
 
     /// Decides on the mean Q values of this batch's network and `others` (an ensemble of
     /// independently trained runs on the same action space): each network scores the lanes
-    /// due for a decision, and the greedy decision is taken on the mean of the scores.
+    /// due for a decision, and the greedy decision is taken on the mean of the scores. The
+    /// members with this network's encoder (snapshots of one run) share one encoder pass.
     pub fn with_ensemble(mut self, others: &[Arc<Mutex<QNetwork>>]) -> GreedyBatch {
-        self.ensemble = others.iter().map(Arc::clone).collect();
+        let net = self.net.lock().unwrap_or_else(|p| p.into_inner());
+        let shared = |other: &Arc<Mutex<QNetwork>>| {
+            Arc::ptr_eq(&self.net, other)
+                || net.same_state_as(&other.lock().unwrap_or_else(|p| p.into_inner()))
+        };
+        let ensemble = others.iter().map(|o| (Arc::clone(o), shared(o))).collect();
+        drop(net);
+        self.ensemble = ensemble;
         self
+    }
+
+    /// The Q values of the last decisions (one row of 20 per lane that was due).
+    #[cfg(test)]
+    pub(super) fn last_q_values(&self) -> &[f32] {
+        &self.q
     }
 
     /// Breaks near ties toward comfort: see [`comfortable_greedy`]. 0 is the plain argmax.
@@ -106,13 +121,15 @@ impl BatchPolicy for GreedyBatch {
             let grids = self.due.iter().map(|&j| &self.grids[active[j].0]);
             // A poisoned lock means another evaluation thread panicked; its network is intact.
             let mut net = self.net.lock().unwrap_or_else(|p| p.into_inner());
-            let (_, q) = net.forward(grids);
+            let (state, mut q) = net.forward(grids);
             drop(net);
-            let mut q = q;
-            for other in &self.ensemble {
-                let grids = self.due.iter().map(|&j| &self.grids[active[j].0]);
+            for (other, shared) in &self.ensemble {
                 let mut other = other.lock().unwrap_or_else(|p| p.into_inner());
-                q += other.forward(grids).1;
+                q += if *shared {
+                    other.head_q(&state)
+                } else {
+                    other.forward(self.due.iter().map(|&j| &self.grids[active[j].0])).1
+                };
             }
             if !self.ensemble.is_empty() {
                 q /= (self.ensemble.len() + 1) as f64;

@@ -757,3 +757,49 @@ fn the_learning_rate_falls_linearly_over_its_range_in_both_backends() {
     let invalid = DdqnConfig { lr_decay: Some(LrDecay { factor: 0.0, ..decay }), ..cfg };
     assert!(invalid.validate().is_err());
 }
+
+#[test]
+fn an_ensemble_decides_on_the_mean_q_and_snapshots_share_one_encoder_pass() {
+    use pmp_common::env::{Env, EnvConfig, Scenario};
+    use pmp_common::ngsim::ParseOptions;
+    use pmp_common::policy::BatchPolicy;
+    use std::sync::{Arc, Mutex};
+
+    let path = PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+        .join("../data/ngsim/us101-0750-0805-subset.csv.gz");
+    let (mut sets, _) = pmp_common::ngsim::load(&[path], &ParseOptions::default()).unwrap();
+    let sc = Arc::new(Scenario::constant_velocity(sets.remove(0)).unwrap());
+    let cfg = DdqnConfig { hidden: [16, 8], decision_period: 1, lr: 1e-2, ..DdqnConfig::default() };
+    let enc = tiny_encoder();
+    let mut run = Ddqn::new(&cfg, &enc, 5).unwrap();
+    let first = run.inference_network().unwrap();
+    for b in &random_batches(run.embedding_dim(), 32, 5, 9) {
+        run.update(b).unwrap();
+    }
+    // A later snapshot of the same run (its encoder frozen) and a run with another encoder.
+    let snapshot = run.inference_network().unwrap();
+    let other = Ddqn::new(&cfg, &enc, 6).unwrap().inference_network().unwrap();
+    assert!(first.same_state_as(&snapshot), "the frozen encoder is the run's");
+    assert!(!first.same_state_as(&other), "another seed's encoder");
+
+    let mut env = Env::new(Arc::clone(&sc), EnvConfig::default());
+    let mut grid = ContextGrid::new();
+    env.reset(sc.episodes()[3], &mut grid).unwrap();
+    let first = Arc::new(Mutex::new(first));
+    let q_of = |n: &Arc<Mutex<QNetwork>>| values(&n.lock().unwrap().forward([&grid].into_iter()).1);
+    let q_first = q_of(&first);
+    for member in [snapshot, other] {
+        let member = Arc::new(Mutex::new(member));
+        let q_member = q_of(&member);
+        let mean: Vec<f32> = q_first.iter().zip(&q_member).map(|(a, b)| (a + b) / 2.0).collect();
+        let spread = mean.iter().zip(&q_first).map(|(m, f)| (m - f).abs()).fold(0f32, f32::max);
+        assert!(spread > 1e-4, "the member's Q values differ from the first's");
+        let mut batch = GreedyBatch::new(&first, 1, 1).with_ensemble(&[Arc::clone(&member)]);
+        let mut actions = Vec::new();
+        batch.act_lanes(&[(0, &env)], &mut actions);
+        let got = batch.last_q_values();
+        let worst = got.iter().zip(&mean).map(|(g, m)| (g - m).abs()).fold(0f32, f32::max);
+        assert!(worst < 1e-5, "mean Q {got:?} against {mean:?}");
+        assert_eq!(actions, [comfortable_greedy(&mean, None, 0.0)]);
+    }
+}
