@@ -28,6 +28,7 @@ pub(super) fn metric_figures(
         "Imitation (PP)",
         "Imitation (PMP)",
         "PMP-DRL",
+        super::super::reproduce::ENSEMBLE_ROW,
         "Human (logged)",
     ];
     let mut datasets: Vec<(String, String)> =

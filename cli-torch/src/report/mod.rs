@@ -27,7 +27,7 @@ use cells::{entries, f, mean_of, test_windows, window_label};
 use doc::Doc;
 
 /// Every policy row of the report's whole-study tables, in their order.
-const POLICY_ROWS: [&str; 12] = [
+const POLICY_ROWS: [&str; 13] = [
     "Rule based",
     "Reactive planner",
     "Human (logged)",
@@ -36,6 +36,7 @@ const POLICY_ROWS: [&str; 12] = [
     "Imitation (PP)",
     "Imitation (PMP)",
     "PMP-DRL",
+    super::reproduce::ENSEMBLE_ROW,
     super::reproduce::ARGMAX_ROW,
     super::reproduce::UNGUARDED_ROW,
     super::reproduce::SINGLE_ROW,

@@ -73,14 +73,15 @@ pub(super) fn training_section(doc: &mut Doc, report: &Value) {
 pub(super) fn comparison_sections(doc: &mut Doc, report: &Value) {
     // 6. Comparative.
     doc.h(2, "6. Comparative results (Table \"Comparative results\")");
-    doc.p("Every policy drives the same episodes of each test window greedily. The reactive planner (present only, keeps gaps, changes lanes into safe gaps), the car-follower (the ego state alone: follows its leader, goes with the traffic, steers to the route's lane) and the logged human decisions are not in the paper; the rule-based policy plays the labels, which look 4–5 s into the recorded future.");
+    doc.p("Every policy drives the same episodes of each test window greedily. The reactive planner (present only, keeps gaps, changes lanes into safe gaps), the car-follower (the ego state alone: follows its leader, goes with the traffic, steers to the route's lane) and the logged human decisions are not in the paper; the rule-based policy plays the labels, which look 4–5 s into the recorded future. The ensemble of the seeds is one planner: greedy on the mean Q values of every seed's PMP-DRL run, deciding as they do.");
     let tests = test_windows(report);
-    let comp_rows: [(&str, Option<&str>); 6] = [
+    let comp_rows: [(&str, Option<&str>); 7] = [
         ("Rule based", Some("Rule based")),
         ("Reactive planner", None),
         ("Car-follower (ego state)", None),
         ("Imitation (PMP)", Some("Imitation")),
         ("PMP-DRL", Some("PMP-DRL")),
+        (super::super::reproduce::ENSEMBLE_ROW, None),
         ("Human (logged)", None),
     ];
     for d in &tests {

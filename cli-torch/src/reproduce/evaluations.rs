@@ -234,6 +234,22 @@ pub(super) fn policy_list(
     };
     let (margin, guard) = (args.ddqn.comfort_margin, args.ddqn.road_guard);
     ddqn_rows(&mut v, ddqn, "ddqn", "PMP-DRL", (margin, guard, true));
+    // One planner of every seed's run: the mean Q values of their last checkpoints.
+    if let [(_, first, _), rest @ ..] = ddqn
+        && !rest.is_empty()
+    {
+        v.push(PolicySpec {
+            key: "ddqn-ensemble".into(),
+            row: ENSEMBLE_ROW.into(),
+            kind: "ddqn",
+            grid: GridMode::PMP,
+            seed: None,
+            checkpoint: Some(first.clone()),
+            ensemble: rest.iter().map(|(_, ck, _)| ck.clone()).collect(),
+            comfort_margin: Some(margin),
+            road_guard: Some(guard),
+        });
+    }
     if margin > 0.0 {
         ddqn_rows(&mut v, ddqn, "ddqn-argmax", ARGMAX_ROW, (0.0, guard, true));
     }
@@ -252,6 +268,10 @@ pub const PAPER_SETUP_ROW: &str = "PMP-DRL (paper set-up)";
 
 /// The report's row of the study's DDQN checkpoints deciding by the plain argmax.
 pub const ARGMAX_ROW: &str = "PMP-DRL (plain argmax)";
+
+/// The report's row of one planner made of every seed's run: greedy on the mean Q values of
+/// their last checkpoints, deciding as PMP-DRL does.
+pub const ENSEMBLE_ROW: &str = "PMP-DRL (ensemble of the seeds)";
 
 /// The report's row of the study's DDQN runs deciding by their last checkpoint alone (beside
 /// PMP-DRL's snapshot ensemble).

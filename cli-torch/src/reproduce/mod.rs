@@ -44,7 +44,7 @@ pub const EXCERPT_SOURCE: &str = "excerpt";
 pub const EXCERPT_PHASE: &str = "excerpt@train";
 /// The excerpt's held-out vehicles: its split in the study's evaluations.
 pub const EXCERPT_TEST: &str = "excerpt@test";
-pub use evaluations::{ARGMAX_ROW, PAPER_SETUP_ROW, SINGLE_ROW, UNGUARDED_ROW};
+pub use evaluations::{ARGMAX_ROW, ENSEMBLE_ROW, PAPER_SETUP_ROW, SINGLE_ROW, UNGUARDED_ROW};
 
 /// What a study runs on and with which settings; `plan.json` under `--out`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

@@ -5,7 +5,9 @@ use serde_json::json;
 
 use super::evaluations::Run;
 use super::evaluations::{cached_guard, cached_margin, cached_weights, policy_list, weights_hash};
-use super::{ARGMAX_ROW, PAPER_SETUP_ROW, ReproduceArgs, SINGLE_ROW, Stages, UNGUARDED_ROW};
+use super::{
+    ARGMAX_ROW, ENSEMBLE_ROW, PAPER_SETUP_ROW, ReproduceArgs, SINGLE_ROW, Stages, UNGUARDED_ROW,
+};
 
 #[derive(Parser)]
 struct Wrapper {
@@ -26,9 +28,9 @@ fn checkpoints(n: u64, stem: &str) -> Vec<Run> {
 fn every_policy_is_evaluated_once_with_its_own_margin() {
     let a = args(&["--seeds", "2", "--comfort-margin", "0.25"]);
     let list = policy_list(&a, &checkpoints(2, "ddqn"), &checkpoints(1, "paper"));
-    // 4 fixed baselines, 3 grids × 2 imitation seeds, 2 PMP-DRL, 2 plain argmax, 2 without the
-    // road guard, 1 paper set-up.
-    assert_eq!(list.len(), 4 + 6 + 2 + 2 + 2 + 1);
+    // 4 fixed baselines, 3 grids × 2 imitation seeds, 2 PMP-DRL, their ensemble, 2 plain
+    // argmax, 2 without the road guard, 1 paper set-up.
+    assert_eq!(list.len(), 4 + 6 + 2 + 1 + 2 + 2 + 1);
     let mut keys: Vec<&str> = list.iter().map(|p| p.key.as_str()).collect();
     keys.sort_unstable();
     keys.dedup();
@@ -41,6 +43,15 @@ fn every_policy_is_evaluated_once_with_its_own_margin() {
     assert_eq!(margin(PAPER_SETUP_ROW), vec![Some(0.0)]);
     assert_eq!(margin("Rule based"), vec![None]);
     assert_eq!(margin(UNGUARDED_ROW), vec![Some(0.25); 2]);
+    // The seeds' ensemble: one planner of both runs, deciding as PMP-DRL does.
+    let ens: Vec<_> = list.iter().filter(|p| p.row == ENSEMBLE_ROW).collect();
+    assert_eq!(ens.len(), 1);
+    assert_eq!(
+        (ens[0].seed, ens[0].comfort_margin, ens[0].road_guard),
+        (None, Some(0.25), Some(true))
+    );
+    assert_eq!(ens[0].checkpoint.as_deref(), Some(Path::new("ddqn/seed-1")));
+    assert_eq!(ens[0].ensemble, [PathBuf::from("ddqn/seed-2")]);
     let guard = |row: &str| -> Vec<Option<bool>> {
         list.iter().filter(|p| p.row == row).map(|p| p.road_guard).collect()
     };
@@ -55,7 +66,11 @@ fn every_policy_is_evaluated_once_with_its_own_margin() {
     assert!(list.iter().all(|p| p.row != UNGUARDED_ROW && p.road_guard != Some(true)));
     let argmax: Vec<_> = list.iter().filter(|p| p.row == ARGMAX_ROW).collect();
     assert_eq!(argmax[1].checkpoint.as_deref(), Some(Path::new("ddqn/seed-2")));
-    assert!(list.iter().all(|p| p.row != SINGLE_ROW && p.ensemble.is_empty()), "no snapshots");
+    let single_runs = list.iter().filter(|p| p.row != ENSEMBLE_ROW);
+    assert!(
+        single_runs.clone().all(|p| p.row != SINGLE_ROW && p.ensemble.is_empty()),
+        "no snapshots"
+    );
 }
 
 #[test]
@@ -66,7 +81,7 @@ fn snapshots_decide_with_pmp_drl_and_its_ablations_and_the_last_checkpoint_is_a_
         *e = vec![PathBuf::from(format!("ddqn/seed-{seed}/u1")), PathBuf::from("u2")];
     }
     let list = policy_list(&a, &runs, &checkpoints(1, "paper"));
-    assert_eq!(list.len(), 4 + 6 + 2 + 2 + 2 + 2 + 1);
+    assert_eq!(list.len(), 4 + 6 + 2 + 1 + 2 + 2 + 2 + 1);
     let members = |row: &str| -> Vec<usize> {
         list.iter().filter(|p| p.row == row).map(|p| p.ensemble.len()).collect()
     };
@@ -114,6 +129,7 @@ fn the_plain_argmax_row_needs_a_margin() {
     let a = args(&["--seeds", "1", "--comfort-margin", "0"]);
     let list = policy_list(&a, &checkpoints(1, "ddqn"), &[]);
     assert!(list.iter().all(|p| p.row != ARGMAX_ROW && p.row != PAPER_SETUP_ROW));
+    assert!(list.iter().all(|p| p.row != ENSEMBLE_ROW), "one seed is no ensemble");
     assert_eq!(list.len(), 4 + 3 + 1 + 1);
 }
 
