@@ -36,7 +36,8 @@ pub fn run(args: &RenderArgs) -> anyhow::Result<()> {
     }
 
     // The policy first: an imitation checkpoint decides the default grid mode and geometry.
-    let named = Named::load(args.policy.name(), args.checkpoint.as_deref())?;
+    let named = Named::load(args.policy.name(), args.checkpoint.as_deref())?
+        .with_ensemble(&args.ensemble)?;
     let mode: GridMode = match (&args.grid, named.grid_mode()) {
         (Some(g), _) => g.parse()?,
         (None, Some(m)) => m,

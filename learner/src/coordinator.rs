@@ -34,7 +34,8 @@ pub struct PhaseConfig {
     /// Updates the learner makes in this phase before it may end. Default 0.
     #[serde(default)]
     pub updates: u64,
-    /// Use at most this many episodes of the dataset (the first in track order). Default all.
+    /// Use at most this many episodes of the dataset (the first in track order). Default all;
+    /// 0 is all too (as `--max-episodes 0` on the command line).
     #[serde(default)]
     pub max_episodes: Option<usize>,
 }
@@ -240,7 +241,7 @@ impl Coordinator {
         }
         let mut phases = Vec::with_capacity(episodes.len());
         for (i, (pc, mut eps)) in cfg.phases.iter().zip(episodes).enumerate() {
-            if let Some(m) = pc.max_episodes {
+            if let Some(m) = pc.max_episodes.filter(|&m| m > 0) {
                 eps.truncate(m);
             }
             if eps.is_empty() {
@@ -854,5 +855,18 @@ mod tests {
         let mut bad = cfg(0);
         bad.phases[0].dataset = "nowhere:1".into();
         assert!(bad.validate().is_err());
+    }
+
+    #[test]
+    fn a_cap_of_zero_episodes_is_no_cap() {
+        let mut c = cfg(0);
+        c.phases[1].max_episodes = Some(0);
+        let json = serde_json::to_string(&c).unwrap();
+        let back: CurriculumConfig = serde_json::from_str(&json).unwrap();
+        let co = Coordinator::new(back, vec![vec![1, 2], vec![4, 5, 6]]).unwrap();
+        assert_eq!(co.phases[1].episodes, [4, 5, 6], "every episode of the phase");
+        c.phases[1].max_episodes = Some(2);
+        let co = Coordinator::new(c, vec![vec![1, 2], vec![4, 5, 6]]).unwrap();
+        assert_eq!(co.phases[1].episodes, [4, 5]);
     }
 }

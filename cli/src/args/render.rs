@@ -64,6 +64,10 @@ pub struct RenderArgs {
     /// Checkpoint directory of the imitation or DDQN policy.
     #[arg(long)]
     pub checkpoint: Option<PathBuf>,
+    /// More DDQN checkpoint directories whose Q values are averaged with `--checkpoint`'s (an
+    /// ensemble of runs, as `pmp evaluate --ensemble`).
+    #[arg(long, env = "PMP_ENSEMBLE", value_delimiter = ',')]
+    pub ensemble: Vec<PathBuf>,
     /// MNN predictor checkpoint for the future channels; constant velocity when absent.
     #[arg(long, env = "PMP_PREDICTOR")]
     pub predictor: Option<PathBuf>,
