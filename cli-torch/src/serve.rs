@@ -84,6 +84,9 @@ pub fn learner(args: LearnerArgs) -> anyhow::Result<()> {
     cfg.ddqn.expert_weight = args.ddqn.expert_weight;
     cfg.ddqn.policy_average = args.ddqn.policy_average;
     cfg.ddqn.lr_decay = args.ddqn.lr_decay;
+    if let Some(hidden) = args.ddqn.hidden {
+        cfg.ddqn.hidden = hidden;
+    }
     cfg.ddqn.backend = match args.ddqn.head_backend.as_str() {
         "libtorch" => pmp_model::ddqn::HeadBackend::Libtorch,
         _ => pmp_model::ddqn::HeadBackend::Native,

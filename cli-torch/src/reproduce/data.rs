@@ -133,6 +133,9 @@ pub(super) fn make_plan(args: &ReproduceArgs) -> anyhow::Result<Plan> {
     if let Some(d) = args.ddqn.lr_decay {
         settings["lr_decay"] = json!(d.to_string());
     }
+    if let Some(h) = args.ddqn.hidden {
+        settings["hidden"] = json!(h);
+    }
     if args.ddqn.policy_average != 0.0 {
         settings["policy_average"] = json!(args.ddqn.policy_average);
     }

@@ -9,6 +9,16 @@ fn parse_lr_decay(s: &str) -> Result<LrDecay, String> {
     s.parse().map_err(|e: pmp_common::Error| e.to_string())
 }
 
+/// `W1,W2`: the widths of the Q head's two hidden layers, each at least 1.
+fn parse_hidden(s: &str) -> Result<[i64; 2], String> {
+    let bad = || format!("expected two widths of at least 1 as `W1,W2` (e.g. `128,64`), got `{s}`");
+    let (a, b) = s.split_once(',').ok_or_else(bad)?;
+    match (a.trim().parse::<i64>(), b.trim().parse::<i64>()) {
+        (Ok(a), Ok(b)) if a >= 1 && b >= 1 => Ok([a, b]),
+        _ => Err(bad()),
+    }
+}
+
 /// DDQN options of `pmp reproduce`, `pmp local` and `pmp learner`.
 #[derive(Debug, Clone, Args)]
 pub struct DdqnArgs {
@@ -100,6 +110,10 @@ pub struct DdqnArgs {
     /// intra-op threads). 1 leaves the other core to the actors on a 2-core machine.
     #[arg(long, env = "PMP_LEARNER_THREADS", default_value_t = 1)]
     pub learner_threads: i32,
+    /// Widths of the Q head's two hidden layers, `W1,W2` (`DdqnConfig::hidden`; unset: 128,64).
+    /// The update's cost grows with them (docs/performance.md, "Learner").
+    #[arg(long, env = "PMP_HIDDEN", value_parser = parse_hidden)]
+    pub hidden: Option<[i64; 2]>,
 }
 
 impl DdqnArgs {
@@ -163,6 +177,24 @@ impl DdqnArgs {
         if let Some(d) = self.lr_decay {
             args.extend(["--lr-decay".into(), d.to_string()]);
         }
+        if let Some([a, b]) = self.hidden {
+            args.extend(["--hidden".into(), format!("{a},{b}")]);
+        }
         args
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::parse_hidden;
+
+    #[test]
+    fn hidden_widths_parse_and_bad_ones_say_what_is_expected() {
+        assert_eq!(parse_hidden("128,64"), Ok([128, 64]));
+        assert_eq!(parse_hidden(" 64 , 32 "), Ok([64, 32]));
+        for bad in ["128", "0,64", "a,b", "64,-1", ""] {
+            let e = parse_hidden(bad).unwrap_err();
+            assert!(e.contains("W1,W2") && e.contains(&format!("`{bad}`")), "{e}");
+        }
     }
 }

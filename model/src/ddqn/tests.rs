@@ -583,17 +583,22 @@ fn without_the_ego_state_there_is_no_margin() {
     assert!(c.loss > a.loss, "margin loss {} over plain {}", c.loss, a.loss);
 }
 
+/// The shipped real excerpt as a scenario (constant-velocity predictions).
+fn excerpt_scenario() -> std::sync::Arc<pmp_common::env::Scenario> {
+    let path = PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+        .join("../data/ngsim/us101-0750-0805-subset.csv.gz");
+    let opts = pmp_common::ngsim::ParseOptions::default();
+    let (mut sets, _) = pmp_common::ngsim::load(&[path], &opts).unwrap();
+    std::sync::Arc::new(pmp_common::env::Scenario::constant_velocity(sets.remove(0)).unwrap())
+}
+
 #[test]
 fn the_batch_decides_as_each_lane_alone() {
-    use pmp_common::env::{Env, EnvConfig, Scenario};
-    use pmp_common::ngsim::ParseOptions;
+    use pmp_common::env::{Env, EnvConfig};
     use pmp_common::policy::{BatchPolicy, Policy};
     use std::sync::{Arc, Mutex};
 
-    let path = PathBuf::from(env!("CARGO_MANIFEST_DIR"))
-        .join("../data/ngsim/us101-0750-0805-subset.csv.gz");
-    let (mut sets, _) = pmp_common::ngsim::load(&[path], &ParseOptions::default()).unwrap();
-    let sc = Arc::new(Scenario::constant_velocity(sets.remove(0)).unwrap());
+    let sc = excerpt_scenario();
     let cfg = DdqnConfig { hidden: [16, 8], decision_period: 3, ..DdqnConfig::default() };
     let enc = tiny_encoder();
     let net = Arc::new(Mutex::new(Ddqn::new(&cfg, &enc, 5).unwrap().inference_network().unwrap()));
@@ -760,15 +765,11 @@ fn the_learning_rate_falls_linearly_over_its_range_in_both_backends() {
 
 #[test]
 fn an_ensemble_decides_on_the_mean_q_and_snapshots_share_one_encoder_pass() {
-    use pmp_common::env::{Env, EnvConfig, Scenario};
-    use pmp_common::ngsim::ParseOptions;
+    use pmp_common::env::{Env, EnvConfig};
     use pmp_common::policy::BatchPolicy;
     use std::sync::{Arc, Mutex};
 
-    let path = PathBuf::from(env!("CARGO_MANIFEST_DIR"))
-        .join("../data/ngsim/us101-0750-0805-subset.csv.gz");
-    let (mut sets, _) = pmp_common::ngsim::load(&[path], &ParseOptions::default()).unwrap();
-    let sc = Arc::new(Scenario::constant_velocity(sets.remove(0)).unwrap());
+    let sc = excerpt_scenario();
     let cfg = DdqnConfig { hidden: [16, 8], decision_period: 1, lr: 1e-2, ..DdqnConfig::default() };
     let enc = tiny_encoder();
     let mut run = Ddqn::new(&cfg, &enc, 5).unwrap();
