@@ -264,10 +264,19 @@ fn reproduce_runs_the_whole_study_and_resumes() {
     // The ablation with the paper's state and target: one seed.
     assert_eq!(report["paper_setup_runs"].as_array().map(Vec::len), Some(1));
     // 2 test windows + the real excerpt, × (rule, reactive, human, follower, 3 grids × 2 seeds of
-    // imitation, 2 DDQN seeds with the comfort margin, the same 2 by the plain argmax and
-    // without the road guard, 1 seed of the paper's set-up).
+    // imitation, 2 DDQN seeds with the comfort margin, their ensemble, the same 2 by the plain
+    // argmax and without the road guard, 1 seed of the paper's set-up).
     let evals = report["evaluations"].as_array().unwrap();
-    assert_eq!(evals.len(), 3 * (4 + 6 + 2 + 2 + 2 + 1));
+    assert_eq!(evals.len(), 3 * (4 + 6 + 2 + 1 + 2 + 2 + 1));
+    // The seeds' ensemble: one planner of both runs' last checkpoints on every window.
+    let ensemble: Vec<&serde_json::Value> =
+        evals.iter().filter(|e| e["policy"] == "PMP-DRL (ensemble of the seeds)").collect();
+    assert_eq!(ensemble.len(), 3);
+    for e in &ensemble {
+        assert_eq!(e["ensemble"].as_array().map(Vec::len), Some(1), "{e}");
+        assert!(e["seed"].is_null(), "{e}");
+        assert!(e["metrics"]["all"]["steps"].as_u64().unwrap() > 0, "{e}");
+    }
     // The excerpt's rows are its held-out vehicles only; the test windows' all of theirs.
     for e in evals {
         let split = if e["dataset"] == "excerpt" { "test" } else { "all" };
